@@ -1,0 +1,5 @@
+import sys
+
+from simdex.cli import main
+
+sys.exit(main())

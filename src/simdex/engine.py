@@ -1,0 +1,69 @@
+"""Executors that run a job's units of work: the same units on one machine or on a cluster.
+
+A unit of work is a picklable function applied to one item (for example "one shard of episodes
+→ one shard of the store"). ``map`` returns results in item order whatever the completion order,
+so outputs never depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+               else os.cpu_count() or 1)
+
+
+class LocalEngine:
+    """Run units in a local process pool (``workers=1`` runs them in this process)."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        self.workers = workers or default_workers()
+
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any],
+            progress: Callable[[int], None] | None = None) -> list[Any]:
+        items = list(items)
+        results: list[Any] = [None] * len(items)
+        if self.workers <= 1 or len(items) <= 1:
+            for i, item in enumerate(items):
+                results[i] = fn(item)
+                if progress:
+                    progress(1)
+            return results
+        # spawn, not fork: workers may import torch/faiss, which are not fork-safe.
+        import multiprocessing as mp
+
+        with ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn")) as pool:
+            futures = {pool.submit(fn, item): i for i, item in enumerate(items)}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                if progress:
+                    progress(1)
+        return results
+
+
+def get_engine(name: str = "local", workers: int | None = None, address: str | None = None):
+    """The engine called ``name`` ("local" or "ray")."""
+    if name == "local":
+        return LocalEngine(workers)
+    if name == "ray":
+        from simdex.engine_ray import RayEngine  # optional extra
+
+        return RayEngine(workers=workers, address=address)
+    from simdex.errors import SimdexError
+
+    raise SimdexError(f"unknown engine {name!r}: use 'local' or 'ray'")
+
+
+def chunks(items: Iterable[Any], size: int) -> list[list[Any]]:
+    items = list(items)
+    return [items[i:i + size] for i in range(0, len(items), size)]

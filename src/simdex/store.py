@@ -1,0 +1,371 @@
+"""The on-disk store shared by the human pool and the robot store (layout in ``docs/formats.md``).
+
+A store is a directory::
+
+    manifest.json          format, kind, version, counts, build settings, input checksums
+    episodes.parquet       one row per episode (column list: EPISODE_COLUMNS)
+    errors.parquet         inputs that were skipped: path, reason
+    instructions.parquet   instruction_id, instruction (distinct, sorted)
+    embeddings.npy         (n_instructions, 384) float32, l2-normalised MiniLM embeddings
+    frames/action.npy      (n_frames, 42) float16   shared action (simdex.layout)
+    frames/valid.npy       (n_frames,)    uint8     bit 0: left hand valid, bit 1: right hand valid
+    frames/wrist.npy       (n_frames, 2, 3, 4) float32  canonical wrist pose [R | o], body frame
+    frames/robot.npy       (n_frames, 46) float32   robot stores only: robot-specific dims
+    frames/mask.npy        (n_frames, 88) bool      robot stores only: valid dims of the 88-D action
+    samples/episode.npy    (n_samples,) int32   episode id of each window sample
+    samples/start.npy      (n_samples,) int64   global frame index of the window's first frame
+    samples/valid.npy      (n_samples,) uint8   per-hand validity over all 31 frames (same bits)
+
+Frames of episode ``e`` are rows ``first_frame[e] : first_frame[e] + n_frames[e]``; a sample's
+window is rows ``start : start + 31`` and its action chunk rows ``start : start + 30``.
+
+Stores are built in shards (:func:`write_shard`), one shard of episodes to one shard of the
+store, then put together by :func:`assemble`; the unit of work is the same for every engine.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from simdex.errors import StoreError
+from simdex.io import (
+    atomic_save_npy,
+    atomic_write_bytes,
+    atomic_write_json,
+    atomic_write_parquet,
+    load_npy,
+    read_json,
+)
+from simdex.layout import ACTION_DIM, ROBOT_DIM, SHARED_DIM, WINDOW, delta_slice, tips_slice
+
+log = logging.getLogger(__name__)
+
+FORMAT = "simdex-store"
+VERSION = 1
+LEFT, RIGHT = 1, 2  # validity bits
+
+EPISODE_COLUMNS = (
+    "episode", "path", "task", "instruction", "instruction_id", "n_frames", "first_frame",
+    "n_samples", "first_sample", "session", "valid_left", "valid_right", "has_video", "video",
+    "confidence_known", "metadata",
+)
+
+
+@dataclass
+class EpisodeRecord:
+    """One episode after its source and :func:`simdex.representation.retarget`.
+
+    Attributes
+    ----------
+    path : str
+        Source file or episode key, relative to the source root.
+    task, instruction, session : str
+    action : float32 array of shape (n, 42)
+    valid : uint8 array of shape (n,)     validity bits per frame
+    wrist : float32 array of shape (n, 2, 3, 4)
+    video : str                           video path relative to the source root, "" if none
+    confidence_known : bool               False when the source had no confidences
+    metadata : dict                       everything else the source knows (JSON-serialisable)
+    robot : float32 array of shape (n, 46), robot stores only
+    mask : bool array of shape (n, 88), robot stores only
+    """
+
+    path: str
+    task: str
+    instruction: str
+    session: str
+    action: np.ndarray
+    valid: np.ndarray
+    wrist: np.ndarray
+    video: str = ""
+    confidence_known: bool = True
+    metadata: dict[str, Any] = field(default_factory=dict)
+    robot: np.ndarray | None = None
+    mask: np.ndarray | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.action)
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing.
+
+_DONE = "_DONE"
+
+
+def shard_done(shard_dir: Path) -> bool:
+    return (Path(shard_dir) / _DONE).exists()
+
+
+def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tuple[str, str]],
+                robot: bool) -> None:
+    """Write one shard's episodes and errors; the completion marker is written last."""
+    shard_dir = Path(shard_dir)
+    if shard_dir.exists():
+        shutil.rmtree(shard_dir)  # a half-written shard from a killed run
+    shard_dir.mkdir(parents=True)
+    n = [r.n_frames for r in records]
+
+    def cat(get, shape, dtype):
+        return np.concatenate([get(r) for r in records]) if records else np.zeros(shape, dtype)
+
+    atomic_save_npy(shard_dir / "action.npy",
+                    cat(lambda r: r.action.astype(np.float16), (0, SHARED_DIM), np.float16))
+    atomic_save_npy(shard_dir / "valid.npy", cat(lambda r: r.valid.astype(np.uint8), (0,), np.uint8))
+    atomic_save_npy(shard_dir / "wrist.npy",
+                    cat(lambda r: r.wrist.astype(np.float32), (0, 2, 3, 4), np.float32))
+    if robot:
+        atomic_save_npy(shard_dir / "robot.npy",
+                        cat(lambda r: r.robot.astype(np.float32), (0, ROBOT_DIM), np.float32))
+        atomic_save_npy(shard_dir / "mask.npy",
+                        cat(lambda r: r.mask.astype(bool), (0, ACTION_DIM), bool))
+    meta = [
+        dict(path=r.path, task=r.task, instruction=r.instruction, session=r.session,
+             n_frames=n_i, video=r.video, confidence_known=r.confidence_known,
+             metadata=r.metadata)
+        for r, n_i in zip(records, n, strict=True)
+    ]
+    atomic_write_json(shard_dir / "episodes.json", meta)
+    atomic_write_json(shard_dir / "errors.json", [list(e) for e in errors])
+    atomic_write_bytes(shard_dir / _DONE, b"")
+
+
+def window_valid(valid: np.ndarray, n_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                    np.ndarray]:
+    """Sample table from per-frame validity: every start with a full 31-frame window.
+
+    Parameters
+    ----------
+    valid : uint8 array of shape (total_frames,)
+    n_frames : int array of shape (n_episodes,)
+
+    Returns
+    -------
+    episode : int32 (n_samples,), start : int64 (n_samples,), sample_valid : uint8 (n_samples,)
+    """
+    first = np.concatenate([[0], np.cumsum(n_frames)[:-1]]).astype(np.int64)
+    n_samp = np.maximum(np.asarray(n_frames, dtype=np.int64) - (WINDOW - 1), 0)
+    episode = np.repeat(np.arange(len(n_frames), dtype=np.int32), n_samp)
+    offs = np.arange(n_samp.sum()) - np.repeat(np.cumsum(n_samp) - n_samp, n_samp)
+    start = np.repeat(first, n_samp) + offs
+    out = np.zeros(len(start), dtype=np.uint8)
+    for bit in (LEFT, RIGHT):
+        ok = ((valid & bit) > 0).astype(np.int64)
+        csum = np.concatenate([[0], np.cumsum(ok)])
+        full = (csum[start + WINDOW] - csum[start]) == WINDOW
+        out |= np.where(full, bit, 0).astype(np.uint8)
+    return episode, start.astype(np.int64), out
+
+
+def _concat_npy(parts: list[Path], out: Path) -> None:
+    """Concatenate shard ``.npy`` files into one without holding them all in memory."""
+    arrays = [load_npy(p) for p in parts]
+    total = sum(len(a) for a in arrays)
+    tail, dtype = arrays[0].shape[1:], arrays[0].dtype
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(total,) + tail)
+    i = 0
+    for a in arrays:
+        mm[i:i + len(a)] = a
+        i += len(a)
+    mm.flush()
+    del mm
+    tmp.replace(out)
+
+
+def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, inputs: dict[str, str],
+             source_root: str) -> dict:
+    """Put shards together into the store at ``out``; the manifest is written last.
+
+    The result depends only on the shards' contents and order, never on how many workers wrote
+    them. Returns the manifest.
+    """
+    from simdex.embed import embed_texts
+
+    out = Path(out)
+    robot = kind == "robot"
+    metas: list[dict] = []
+    errors: list[list[str]] = []
+    for d in shard_dirs:
+        metas += read_json(d / "episodes.json")
+        errors += read_json(d / "errors.json")
+    names = ["action", "valid", "wrist"] + (["robot", "mask"] if robot else [])
+    for name in names:
+        _concat_npy([d / f"{name}.npy" for d in shard_dirs], out / "frames" / f"{name}.npy")
+
+    n_frames = np.array([m["n_frames"] for m in metas], dtype=np.int64)
+    valid = load_npy(out / "frames" / "valid.npy", mmap=False)
+    s_ep, s_start, s_valid = window_valid(valid, n_frames)
+    atomic_save_npy(out / "samples" / "episode.npy", s_ep)
+    atomic_save_npy(out / "samples" / "start.npy", s_start)
+    atomic_save_npy(out / "samples" / "valid.npy", s_valid)
+
+    instructions = sorted({m["instruction"] for m in metas})
+    instr_id = {s: i for i, s in enumerate(instructions)}
+    atomic_write_parquet(out / "instructions.parquet", pa.table({
+        "instruction_id": pa.array(range(len(instructions)), pa.int32()),
+        "instruction": pa.array(instructions, pa.string())}))
+    atomic_save_npy(out / "embeddings.npy", embed_texts(instructions))
+
+    first_frame = np.concatenate([[0], np.cumsum(n_frames)[:-1]]).astype(np.int64)
+    n_samples = np.bincount(s_ep, minlength=len(metas)).astype(np.int64)
+    first_sample = np.concatenate([[0], np.cumsum(n_samples)[:-1]]).astype(np.int64)
+    vfrac = [np.zeros(len(metas), np.float32), np.zeros(len(metas), np.float32)]
+    for e in range(len(metas)):
+        v = valid[first_frame[e]:first_frame[e] + n_frames[e]]
+        for h, bit in enumerate((LEFT, RIGHT)):
+            vfrac[h][e] = float(((v & bit) > 0).mean()) if len(v) else 0.0
+    episodes = pa.table({
+        "episode": pa.array(range(len(metas)), pa.int32()),
+        "path": [m["path"] for m in metas],
+        "task": [m["task"] for m in metas],
+        "instruction": [m["instruction"] for m in metas],
+        "instruction_id": pa.array([instr_id[m["instruction"]] for m in metas], pa.int32()),
+        "n_frames": pa.array(n_frames, pa.int64()),
+        "first_frame": pa.array(first_frame, pa.int64()),
+        "n_samples": pa.array(n_samples, pa.int64()),
+        "first_sample": pa.array(first_sample, pa.int64()),
+        "session": [m["session"] for m in metas],
+        "valid_left": pa.array(vfrac[0], pa.float32()),
+        "valid_right": pa.array(vfrac[1], pa.float32()),
+        "has_video": pa.array([bool(m["video"]) for m in metas], pa.bool_()),
+        "video": [m["video"] for m in metas],
+        "confidence_known": pa.array([m["confidence_known"] for m in metas], pa.bool_()),
+        "metadata": [json.dumps(m["metadata"], sort_keys=True) for m in metas],
+    })
+    atomic_write_parquet(out / "episodes.parquet", episodes)
+    atomic_write_parquet(out / "errors.parquet", pa.table({
+        "path": pa.array([e[0] for e in errors], pa.string()),
+        "reason": pa.array([e[1] for e in errors], pa.string())}))
+    manifest = {
+        "format": FORMAT, "version": VERSION, "kind": kind,
+        "n_episodes": len(metas), "n_frames": int(n_frames.sum()), "n_samples": int(len(s_ep)),
+        "n_errors": len(errors), "n_short_episodes": int((n_frames < WINDOW).sum()),
+        "n_instructions": len(instructions), "source_root": source_root,
+        "settings": settings, "inputs": inputs,
+    }
+    atomic_write_json(out / "manifest.json", manifest)
+    return manifest
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading.
+
+
+class Store:
+    """A read-only, memory-mapped view of a pool or robot store.
+
+    Use :meth:`open`; arrays are memory-mapped, so opening a 32M-sample store is instant and
+    gathers touch only the pages they read.
+    """
+
+    kind: str | None = None
+
+    def __init__(self, path: Path, manifest: dict):
+        self.path = Path(path)
+        self.manifest = manifest
+        f, s = self.path / "frames", self.path / "samples"
+        self.action = load_npy(f / "action.npy")          # (n_frames, 42) float16
+        self.valid = load_npy(f / "valid.npy")            # (n_frames,) uint8
+        self.wrist = load_npy(f / "wrist.npy")            # (n_frames, 2, 3, 4) float32
+        self.sample_episode = load_npy(s / "episode.npy")  # (n_samples,) int32
+        self.sample_start = load_npy(s / "start.npy")      # (n_samples,) int64
+        self.sample_valid = load_npy(s / "valid.npy")      # (n_samples,) uint8
+        self.embeddings = load_npy(self.path / "embeddings.npy", mmap=False)
+        self.episodes = pq.read_table(self.path / "episodes.parquet")
+        self.errors = pq.read_table(self.path / "errors.parquet")
+        self.instructions = pq.read_table(self.path / "instructions.parquet")
+        self.robot = load_npy(f / "robot.npy") if (f / "robot.npy").exists() else None
+        self.mask = load_npy(f / "mask.npy") if (f / "mask.npy").exists() else None
+
+    @classmethod
+    def open(cls, path: str | Path) -> Store:
+        path = Path(path)
+        mpath = path / "manifest.json"
+        if not mpath.exists():
+            raise StoreError(f"{path}: not a simdex store (no manifest.json; unfinished build?)")
+        manifest = read_json(mpath)
+        if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+            raise StoreError(f"{path}: format {manifest.get('format')!r} version "
+                             f"{manifest.get('version')!r}, expected {FORMAT!r} {VERSION}")
+        if cls.kind is not None and manifest["kind"] != cls.kind:
+            raise StoreError(f"{path}: a {manifest['kind']} store, expected a {cls.kind} store")
+        return cls(path, manifest)
+
+    # -- sizes ----------------------------------------------------------------------------
+    @property
+    def n_episodes(self) -> int:
+        return self.manifest["n_episodes"]
+
+    @property
+    def n_frames(self) -> int:
+        return self.manifest["n_frames"]
+
+    @property
+    def n_samples(self) -> int:
+        return self.manifest["n_samples"]
+
+    def column(self, name: str) -> np.ndarray:
+        """A column of ``episodes.parquet`` as a numpy array."""
+        return self.episodes.column(name).to_numpy(zero_copy_only=False)
+
+    def sample_instruction(self, samples: np.ndarray) -> np.ndarray:
+        """Instruction id ``(k,)`` of each sample id in ``samples`` ``(k,)``."""
+        return self.column("instruction_id")[self.sample_episode[samples]]
+
+    def sample_frame(self, samples: np.ndarray) -> np.ndarray:
+        """Start frame within its episode ``(k,)`` of each sample."""
+        ep = self.sample_episode[samples]
+        return self.sample_start[samples] - self.column("first_frame")[ep]
+
+    def sample_id(self, episode: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        """Sample id of (episode id, start frame within the episode); the inverse of the above."""
+        return self.column("first_sample")[episode] + np.asarray(frame, dtype=np.int64)
+
+    # -- gathers --------------------------------------------------------------------------
+    def windows(self, samples: np.ndarray, length: int = WINDOW, block: int = 65536) -> np.ndarray:
+        """Shared action of whole windows.
+
+        Parameters
+        ----------
+        samples : int array of shape (k,)
+        length : frames per window (31 for a whole window, 30 for an action chunk)
+
+        Returns
+        -------
+        float32 array of shape (k, length, 42)
+        """
+        samples = np.asarray(samples, dtype=np.int64)
+        out = np.empty((len(samples), length, SHARED_DIM), dtype=np.float32)
+        offs = np.arange(length)
+        for i in range(0, len(samples), block):
+            rows = self.sample_start[samples[i:i + block]][:, None] + offs
+            out[i:i + block] = self.action[rows]
+        return out
+
+    def shared_mask(self, frames: np.ndarray) -> np.ndarray:
+        """The 42-D validity mask ``(..., 42)`` of frames ``(...)`` from the per-hand bits."""
+        if self.mask is not None:
+            return np.asarray(self.mask[frames][..., :SHARED_DIM])
+        v = np.asarray(self.valid[frames])
+        m = np.zeros(v.shape + (SHARED_DIM,), dtype=bool)
+        for h, bit in enumerate((LEFT, RIGHT)):
+            ok = (v & bit) > 0
+            m[..., delta_slice(h)] = ok[..., None]
+            m[..., tips_slice(h)] = ok[..., None]
+        return m
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({str(self.path)!r}: {self.n_episodes} episodes, "
+                f"{self.n_frames} frames, {self.n_samples} samples)")
