@@ -51,7 +51,7 @@ log = logging.getLogger(__name__)
 
 FORMAT = "simdex-store"
 VERSION = 1
-LEFT, RIGHT = 1, 2  # validity bits
+LEFT, RIGHT = 1, 2  # validity bits (a source may add its own flags in higher bits)
 
 EPISODE_COLUMNS = (
     "episode", "path", "task", "instruction", "instruction_id", "n_frames", "first_frame",
@@ -108,8 +108,8 @@ def shard_done(shard_dir: Path) -> bool:
 
 
 def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tuple[str, str]],
-                robot: bool) -> None:
-    """Write one shard's episodes and errors; the completion marker is written last."""
+                robot: bool, inputs: dict[str, str] | None = None) -> None:
+    """Write one shard's episodes, errors and input checksums; the completion marker is last."""
     shard_dir = Path(shard_dir)
     if shard_dir.exists():
         shutil.rmtree(shard_dir)  # a half-written shard from a killed run
@@ -137,6 +137,7 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
     ]
     atomic_write_json(shard_dir / "episodes.json", meta)
     atomic_write_json(shard_dir / "errors.json", [list(e) for e in errors])
+    atomic_write_json(shard_dir / "inputs.json", inputs or {})
     atomic_write_bytes(shard_dir / _DONE, b"")
 
 
@@ -189,7 +190,7 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
     """Put shards together into the store at ``out``; the manifest is written last.
 
     The result depends only on the shards' contents and order, never on how many workers wrote
-    them. Returns the manifest.
+    them. ``inputs`` (path -> sha256) is merged with the shards' own. Returns the manifest.
     """
     from simdex.embed import embed_texts
 
@@ -200,6 +201,7 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
     for d in shard_dirs:
         metas += read_json(d / "episodes.json")
         errors += read_json(d / "errors.json")
+        inputs = {**inputs, **read_json(d / "inputs.json")}
     names = ["action", "valid", "wrist"] + (["robot", "mask"] if robot else [])
     for name in names:
         _concat_npy([d / f"{name}.npy" for d in shard_dirs], out / "frames" / f"{name}.npy")
@@ -253,7 +255,7 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
         "n_episodes": len(metas), "n_frames": int(n_frames.sum()), "n_samples": int(len(s_ep)),
         "n_errors": len(errors), "n_short_episodes": int((n_frames < WINDOW).sum()),
         "n_instructions": len(instructions), "source_root": source_root,
-        "settings": settings, "inputs": inputs,
+        "settings": settings, "inputs": dict(sorted(inputs.items())),
     }
     atomic_write_json(out / "manifest.json", manifest)
     return manifest

@@ -1,0 +1,62 @@
+"""``simdex pool build|info``."""
+
+from __future__ import annotations
+
+import json
+
+from simdex.cli.common import add_engine_args, engine_from_args, progress_bar
+
+
+def register(sub) -> None:
+    p = sub.add_parser("pool", help="build and inspect human pools")
+    ps = p.add_subparsers(dest="pool_verb", required=True, metavar="ACTION")
+    b = ps.add_parser("build", help="build a pool store from EgoDex episodes under ROOT")
+    b.add_argument("root", help="directory walked for <N>.hdf5 episodes")
+    b.add_argument("--out", required=True, help="pool directory to write (resumes if present)")
+    add_engine_args(b)
+    b.set_defaults(func=_build)
+    i = ps.add_parser("info", help="print a pool's summary")
+    i.add_argument("pool")
+    i.add_argument("--json", action="store_true", help="machine-readable output")
+    i.set_defaults(func=_info)
+
+
+def _build(args) -> int:
+    from simdex.pool import Pool
+
+    with progress_bar("pool build (shards)") as update:
+        pool = Pool.build(args.root, args.out, engine=engine_from_args(args), progress=update)
+    print_summary(pool.summary())
+    return 0
+
+
+def _info(args) -> int:
+    from simdex.pool import Pool
+
+    s = Pool.open(args.pool).summary()
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print_summary(s)
+    return 0
+
+
+def print_summary(s: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    t = Table(title=f"pool {s['path']}", show_header=False)
+    t.add_row("episodes", f"{s['episodes']:,} ({s['short_episodes']} shorter than a window)")
+    t.add_row("frames / hours", f"{s['frames']:,} / {s['hours']:.3f} h")
+    t.add_row("samples", f"{s['samples']:,}")
+    t.add_row("valid frames (left / right)", f"{s['valid_left']:.1%} / {s['valid_right']:.1%}")
+    t.add_row("valid samples (left / right)",
+              f"{s['samples_valid_left']:.1%} / {s['samples_valid_right']:.1%}")
+    t.add_row("with video", str(s["with_video"]))
+    t.add_row("without confidences (flagged)", str(s["without_confidences"]))
+    t.add_row("tasks", ", ".join(f"{k} ({v})" for k, v in s["tasks"].items()))
+    t.add_row("skipped or flagged inputs", str(len(s["errors"])))
+    c.print(t)
+    for e in s["errors"]:
+        c.print(f"  [yellow]{e['path']}[/yellow]: {e['reason']}")

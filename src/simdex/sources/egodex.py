@@ -1,0 +1,315 @@
+"""EgoDex episodes (Apple's egocentric hand-tracking HDF5) → :class:`simdex.store.EpisodeRecord`.
+
+The steps follow SiMDex §3.1 ("Sources"), in this order:
+
+1. :func:`read_raw` reads the joints simdex uses, the confidences (or notes they are missing) and
+   the file attributes, and checks them (missing joint, NaN/inf, non-orthonormal rotations).
+2. Validity per hand and frame from the confidences (:class:`EgoDexConfig` thresholds).
+3. A body-centred frame from ``hip`` (gravity-aligned: +Y is world up; heading from the hip's +Z
+   projected on the floor; smoothed), which removes ego-motion from the wrist trajectories.
+4. A velocity filter that invalidates tracking glitches.
+5. Savitzky–Golay smoothing of positions and of rotations (as unit quaternions), within each
+   contiguous run of valid frames so that lost-tracking frames never leak into valid ones.
+6. :func:`simdex.representation.retarget` with the fixed EgoDex wrist axes :data:`EGODEX_AXES`.
+
+Format facts (checked on real files) are in ``docs/formats.md`` and the EgoDex format notes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+from simdex.errors import InputError
+from simdex.representation import canonical_axes, orthonormality_error, retarget
+from simdex.store import LEFT, RIGHT, EpisodeRecord
+
+SIDES = ("left", "right")
+TIP_JOINTS = ("ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip", "LittleFingerTip")
+JOINTS: tuple[str, ...] = ("hip",) + tuple(
+    f"{s}{j}" for s in SIDES for j in ("Hand",) + TIP_JOINTS
+)
+"""Joints simdex reads (plus ``camera``, optional)."""
+
+CONF_UNKNOWN = 4
+"""Validity bit set on frames of an episode without a ``confidences`` group."""
+
+DEFAULT_INTRINSIC = np.array([[736.6339, 0, 960], [0, 736.6339, 540], [0, 0, 1]], np.float32)
+
+# Knuckles in each native wrist frame, the mean over confident frames of the 13 real episodes
+# with confidences (docs/formats.md). They fix the native → canonical wrist axes.
+_KNUCKLES = {
+    "left": dict(middle=(0.087, -0.002, -0.008), index=(0.088, -0.001, -0.028),
+                 little=(0.078, 0.002, 0.030)),
+    "right": dict(middle=(-0.087, 0.002, 0.008), index=(-0.088, 0.001, 0.028),
+                  little=(-0.078, -0.002, -0.030)),
+}
+EGODEX_AXES = np.stack([
+    canonical_axes(_KNUCKLES[s]["middle"], _KNUCKLES[s]["index"], _KNUCKLES[s]["little"], s)
+    for s in SIDES
+])
+"""(2, 3, 3): native EgoDex wrist frame → canonical frame, left (det −1) and right."""
+
+
+@dataclass(frozen=True)
+class EgoDexConfig:
+    """Quality settings. Defaults were chosen by looking at the 18 real episodes.
+
+    Attributes
+    ----------
+    wrist_conf : float
+        Minimum wrist confidence. Tracked wrists read 0.8–1.0 on real files; a lost hand reads 0
+        (``sort_beads/9``, left) or drops below 0.4 (``open_close/2``).
+    tip_conf : float
+        Minimum *mean* confidence of the five fingertips. Real fingertips sit at 0.25–0.8 and fall
+        to ~0.06 when the hand is occluded, so a low bar keeps ordinary frames.
+    max_wrist_speed : float
+        m/s; faster wrist steps are glitches (real motions peak below 1 m/s).
+    max_tip_speed : float
+        m/s of a fingertip relative to its wrist.
+    smooth_window : int
+        Savitzky–Golay window in frames (odd); runs shorter than it are left unsmoothed.
+    smooth_order : int
+    max_rotation_error : float
+        Largest ``|RᵀR − I|`` accepted in a wrist or hip rotation before the file is rejected.
+    """
+
+    wrist_conf: float = 0.5
+    tip_conf: float = 0.1
+    max_wrist_speed: float = 3.0
+    max_tip_speed: float = 2.0
+    smooth_window: int = 7
+    smooth_order: int = 2
+    max_rotation_error: float = 0.05
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class RawEpisode:
+    """The parts of one EgoDex file simdex uses, before any processing.
+
+    Attributes
+    ----------
+    path : str                                  relative to the source root
+    transforms : dict of name -> float32 (n, 4, 4), joint-to-world
+    confidences : dict of name -> float32 (n,), or None when the file has no confidences
+    attrs : dict                                file attributes (str, bool, float, list[str])
+    video : str                                 the ``.mp4`` beside it, relative; "" if none
+    intrinsic : float32 (3, 3) or None
+    """
+
+    path: str
+    transforms: dict[str, np.ndarray]
+    confidences: dict[str, np.ndarray] | None
+    attrs: dict[str, Any]
+    video: str = ""
+    intrinsic: np.ndarray | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.transforms["hip"])
+
+
+def _attr(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return v.decode("utf-8", "replace")
+    if isinstance(v, np.ndarray):
+        return [_attr(x) for x in v.tolist()]
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def read_raw(path: Path, root: Path) -> RawEpisode:
+    """Read one ``N.hdf5`` (and note its ``N.mp4``); raises :class:`InputError` if unusable."""
+    import h5py
+
+    path, root = Path(path), Path(root)
+    rel = str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
+    try:
+        with h5py.File(path, "r") as f:
+            if "transforms" not in f:
+                raise InputError(rel, "no 'transforms' group")
+            tf = f["transforms"]
+            missing = [j for j in JOINTS if j not in tf]
+            if missing:
+                raise InputError(rel, f"missing joint(s) {', '.join(missing)} in transforms/")
+            names = list(JOINTS) + (["camera"] if "camera" in tf else [])
+            transforms = {j: np.asarray(tf[j][()], dtype=np.float32) for j in names}
+            conf = None
+            if "confidences" in f:
+                cg = f["confidences"]
+                conf = {j: np.asarray(cg[j][()], dtype=np.float32) for j in JOINTS if j in cg}
+            intr = None
+            if "camera" in f and "intrinsic" in f["camera"]:
+                intr = np.asarray(f["camera/intrinsic"][()], dtype=np.float32)
+            attrs = {k: _attr(v) for k, v in f.attrs.items()}
+    except InputError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise InputError(rel, f"unreadable HDF5 ({type(e).__name__}: {e})") from None
+    mp4 = path.with_suffix(".mp4")
+    video = ""
+    if mp4.exists():
+        video = str(mp4.relative_to(root)) if mp4.is_relative_to(root) else str(mp4)
+    if intr is None or intr.shape != (3, 3):
+        intr = DEFAULT_INTRINSIC.copy()  # some downloads hold an empty (0, 3) array
+    return RawEpisode(rel, transforms, conf, attrs, video, intr)
+
+
+def instruction_of(attrs: dict[str, Any]) -> str:
+    """The instruction: ``llm_description`` or, for reversible tasks, the one picked by
+    ``which_llm_description`` (the string '1' or '2'; absent in older downloads)."""
+    text = attrs.get("llm_description", "")
+    if attrs.get("llm_type") == "reversible" and str(attrs.get("which_llm_description")) == "2":
+        text = attrs.get("llm_description2", "")
+    text = str(text or "").strip()
+    return "" if text == "None" else text
+
+
+def _check(raw: RawEpisode, cfg: EgoDexConfig) -> int:
+    n = raw.n_frames
+    for j, T in raw.transforms.items():
+        if T.shape != (n, 4, 4):
+            raise InputError(raw.path, f"transforms/{j} has shape {T.shape}, expected ({n}, 4, 4)")
+        bad = ~np.isfinite(T).all(axis=(1, 2))
+        if bad.any():
+            idx = np.flatnonzero(bad)
+            raise InputError(raw.path, f"transforms/{j} has NaN/inf in {len(idx)} frame(s), "
+                                       f"first {idx[0]}")
+        if j != "camera" and (j == "hip" or j.endswith("Hand")):
+            err = orthonormality_error(T[:, :3, :3])
+            if err.max() > cfg.max_rotation_error:
+                raise InputError(raw.path, f"transforms/{j} is not a rotation in frame "
+                                           f"{int(err.argmax())} (|RᵀR−I| = {err.max():.3g})")
+    if raw.confidences is not None:
+        for j, c in raw.confidences.items():
+            if c.shape != (n,) or not np.isfinite(c).all():
+                raise InputError(raw.path, f"confidences/{j} has shape {c.shape} or NaN values")
+    return n
+
+
+def body_frames(hip: np.ndarray, cfg: EgoDexConfig) -> np.ndarray:
+    """Gravity-aligned body frames ``(n, 4, 4)`` (body-to-world) from hip poses ``(n, 4, 4)``.
+
+    Axes: +Y world up, +Z the hip's forward direction projected on the floor, +X = Y × Z (the
+    subject's left); origin at the hip. Position and heading are smoothed.
+    """
+    n = len(hip)
+    fwd = hip[:, :3, 2].astype(np.float64)
+    heading = np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2]))
+    pos = hip[:, :3, 3].astype(np.float64)
+    if n >= cfg.smooth_window:
+        heading = savgol_filter(heading, cfg.smooth_window, cfg.smooth_order)
+        pos = savgol_filter(pos, cfg.smooth_window, cfg.smooth_order, axis=0)
+    z = np.stack([np.sin(heading), np.zeros(n), np.cos(heading)], axis=1)
+    y = np.broadcast_to([0.0, 1.0, 0.0], (n, 3))
+    x = np.cross(y, z)
+    B = np.zeros((n, 4, 4))
+    B[:, :3, 0], B[:, :3, 1], B[:, :3, 2], B[:, :3, 3], B[:, 3, 3] = x, y, z, pos, 1
+    return B
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open [a, b) runs of True in a boolean array."""
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+def _smooth_hand(R: np.ndarray, o: np.ndarray, tips: np.ndarray, ok: np.ndarray,
+                 cfg: EgoDexConfig) -> None:
+    """Savitzky–Golay smoothing in place, within runs of valid frames ``ok``.
+
+    Rotations are smoothed as sign-aligned unit quaternions, then renormalised.
+    """
+    w, k = cfg.smooth_window, cfg.smooth_order
+    for a, b in _runs(ok):
+        if b - a < w:
+            continue
+        o[a:b] = savgol_filter(o[a:b], w, k, axis=0)
+        tips[a:b] = savgol_filter(tips[a:b], w, k, axis=0)
+        q = Rotation.from_matrix(R[a:b]).as_quat()
+        flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
+        q[1:] *= flip[:, None]
+        q = savgol_filter(q, w, k, axis=0)
+        R[a:b] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
+
+
+def _validity(raw: RawEpisode, side: str, cfg: EgoDexConfig) -> np.ndarray:
+    n = raw.n_frames
+    if raw.confidences is None:
+        return np.ones(n, dtype=bool)
+    c = raw.confidences
+    wrist = c.get(f"{side}Hand", np.zeros(n, np.float32))
+    tips = np.stack([c.get(f"{side}{t}", np.zeros(n, np.float32)) for t in TIP_JOINTS])
+    return (wrist >= cfg.wrist_conf) & (tips.mean(axis=0) >= cfg.tip_conf)
+
+
+def _speed_ok(o: np.ndarray, tips_local: np.ndarray, cfg: EgoDexConfig) -> np.ndarray:
+    """False on frames entering or leaving a step faster than the configured limits."""
+    n = len(o)
+    ok = np.ones(n, dtype=bool)
+    if n < 2:
+        return ok
+    v_w = np.linalg.norm(np.diff(o, axis=0), axis=1) * 30.0
+    v_t = np.linalg.norm(np.diff(tips_local, axis=0), axis=2).max(axis=1) * 30.0
+    fast = (v_w > cfg.max_wrist_speed) | (v_t > cfg.max_tip_speed)
+    ok[:-1] &= ~fast
+    ok[1:] &= ~fast
+    return ok
+
+
+def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> EpisodeRecord:
+    """Run steps 2–6 of the module docstring on one raw episode.
+
+    Returns
+    -------
+    EpisodeRecord with ``action`` (n, 42), ``valid`` (n,) bits and ``wrist`` (n, 2, 3, 4) in the
+    body frame. Raises :class:`InputError` for an unusable file.
+    """
+    cfg = config or EgoDexConfig()
+    n = _check(raw, cfg)
+    instruction = instruction_of(raw.attrs)
+    if not instruction:
+        raise InputError(raw.path, "empty instruction (llm_description)")
+    B_inv = np.linalg.inv(body_frames(raw.transforms["hip"], cfg))
+    wrist = np.zeros((n, 2, 4, 4))
+    tips = np.zeros((n, 2, 5, 3))
+    valid = np.zeros(n, dtype=np.uint8)
+    for h, side in enumerate(SIDES):
+        T = B_inv @ raw.transforms[f"{side}Hand"].astype(np.float64)
+        q = np.stack([raw.transforms[f"{side}{t}"][:, :3, 3] for t in TIP_JOINTS], axis=1)
+        q = np.einsum("nij,nkj->nki", B_inv[:, :3, :3], q) + B_inv[:, None, :3, 3]
+        R, o = T[:, :3, :3].copy(), T[:, :3, 3].copy()
+        local = np.einsum("nji,nkj->nki", R, q - o[:, None])
+        ok = _validity(raw, side, cfg) & _speed_ok(o, local, cfg)
+        _smooth_hand(R, o, q, ok, cfg)
+        wrist[:, h, :3, :3], wrist[:, h, :3, 3], wrist[:, h, 3, 3] = R, o, 1
+        tips[:, h] = q
+        valid |= np.where(ok, LEFT if h == 0 else RIGHT, 0).astype(np.uint8)
+    if raw.confidences is None:
+        valid |= CONF_UNKNOWN
+    out = retarget(wrist, tips, EGODEX_AXES)
+    a = raw.attrs
+    meta = {k: a[k] for k in sorted(a) if k not in ("llm_description", "llm_description2")}
+    meta = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in meta.items()}
+    return EpisodeRecord(
+        path=raw.path, task=str(a.get("task", "")), instruction=instruction,
+        session=str(a.get("session_name", "")), action=out.action, valid=valid,
+        wrist=out.wrist, video=raw.video, confidence_known=raw.confidences is not None,
+        metadata=meta,
+    )
+
+
+def find_episodes(root: Path) -> list[Path]:
+    """Every ``*.hdf5`` under ``root``, sorted by relative path (the episode order of a pool)."""
+    root = Path(root)
+    return sorted(root.rglob("*.hdf5"), key=lambda p: p.relative_to(root).as_posix())
