@@ -99,7 +99,8 @@ class Pool(Store):
     @classmethod
     def build(cls, root: str | Path, out: str | Path, workers: int | None = None,
               config: EgoDexConfig | None = None, engine=None,
-              progress: Callable[[int, int], None] | None = None) -> Pool:
+              progress: Callable[[int, int], None] | None = None,
+              shard_episodes: int = SHARD_EPISODES) -> Pool:
         """Build (or resume building) a pool from every ``*.hdf5`` under ``root``.
 
         Parameters
@@ -110,6 +111,7 @@ class Pool(Store):
         config : quality settings; part of the manifest
         engine : an engine from :func:`simdex.engine.get_engine` (default local)
         progress : called as ``progress(done, total)`` in shards
+        shard_episodes : episodes per shard (the unit of work)
         """
         from simdex.engine import LocalEngine
 
@@ -120,7 +122,7 @@ class Pool(Store):
         paths = [p.relative_to(root).as_posix() for p in find_episodes(root)]
         if not paths:
             raise SimdexError(f"{root}: no EgoDex episodes (*.hdf5) found")
-        settings = {"egodex": cfg.to_dict(), "shard_episodes": SHARD_EPISODES,
+        settings = {"egodex": cfg.to_dict(), "shard_episodes": shard_episodes,
                     "episode_paths_sha": _list_hash(paths)}
         if (out / "manifest.json").exists():
             if read_json(out / "manifest.json").get("settings") == settings:
@@ -128,9 +130,9 @@ class Pool(Store):
                 return cls.open(out)
             (out / "manifest.json").unlink()  # a rebuild: never leave a stale complete marker
         shard_root = out / "_shards"
-        tasks = [ShardTask(str(root), tuple(paths[i:i + SHARD_EPISODES]),
+        tasks = [ShardTask(str(root), tuple(paths[i:i + shard_episodes]),
                            str(shard_root / f"{k:06d}"), cfg)
-                 for k, i in enumerate(range(0, len(paths), SHARD_EPISODES))]
+                 for k, i in enumerate(range(0, len(paths), shard_episodes))]
         todo = [t for t in tasks if not shard_done(Path(t.out))]
         done = len(tasks) - len(todo)
         log.info("pool build: %d episodes in %d shards (%d already done)", len(paths),

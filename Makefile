@@ -1,0 +1,30 @@
+# Two entry points for a fresh clone: `make demo` (the main job on the bundled data) and
+# `make test` (the whole suite). Both create .venv on first use.
+PY ?= python3.11
+VENV := .venv
+BIN := $(VENV)/bin
+DEMO_OUT ?= out/demo
+
+.PHONY: venv demo test lint clean
+
+$(BIN)/simdex: pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# torch first and pinned: the CPU wheel; an unpinned torch pulls a multi-GB CUDA build
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(BIN)/simdex
+
+venv: $(BIN)/simdex
+
+demo: venv
+	$(BIN)/simdex demo --out $(DEMO_OUT)
+
+test: venv
+	$(BIN)/pytest -q -n 2 --durations=15
+
+lint: venv
+	$(BIN)/ruff check src tests
+
+clean:
+	rm -rf $(VENV) out
