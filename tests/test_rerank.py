@@ -1,0 +1,171 @@
+"""Stage III on real video: EgoDex MP4 (H.264, 1080p) and the Unitree G1 head camera (AV1)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from simdex.errors import InputError, SimdexError
+from simdex.rerank import (
+    DescriptorCache,
+    FlowConfig,
+    clip_descriptor,
+    is_static,
+    rerank,
+    rerank_order,
+    window_descriptors,
+)
+from simdex.video import read_clip, read_frames, video_info
+
+ROOT = Path(__file__).resolve().parents[1]
+EGODEX = ROOT / "data" / "egodex_sample"
+PICK = EGODEX / "basic_pick_and_place" / "0.mp4"  # 126 frames
+LID = EGODEX / "add_remove_lid" / "0.mp4"  # 94 frames
+G1 = Path("/work/shared/data/g1_inspire_pick_bottle")
+G1_VIDEO = G1 / "videos/chunk-000/observation.images.cam_high/episode_000001.mp4"
+
+
+@pytest.fixture(scope="module")
+def pick() -> np.ndarray:
+    return read_frames(PICK, 160)
+
+
+@pytest.fixture(scope="module")
+def g1() -> np.ndarray:
+    return read_frames(G1_VIDEO, 160)
+
+
+def test_egodex_mp4_decodes_at_the_hdf5_frame_count(pick):
+    assert video_info(PICK) == (126, 30.0, 1920, 1080)
+    assert pick.shape == (126, 90, 160) and pick.dtype == np.uint8
+
+
+def test_g1_av1_decodes_with_the_episode_length():
+    lengths = {}
+    for line in (G1 / "meta" / "episodes.jsonl").read_text().splitlines():
+        row = json.loads(line)
+        lengths[row["episode_index"]] = row["length"]
+    frames = read_frames(G1_VIDEO, (80, 60))
+    assert video_info(G1_VIDEO).n_frames == lengths[1] == 393
+    assert frames.shape == (lengths[1], 60, 80)
+    assert frames.std() > 10  # real picture content, not blank frames
+
+
+def test_read_clip_matches_decoding_everything(pick):
+    # start 100 goes through the seek path, start 5 through sequential reading
+    for start in (5, 100):
+        clip = read_clip(PICK, start, 20, size=160)
+        np.testing.assert_array_equal(clip, pick[start:start + 20])
+    rgb = read_clip(G1_VIDEO, 300, 2, size=(64, 48), gray=False)
+    assert rgb.shape == (2, 48, 64, 3)
+
+
+def test_missing_and_bad_videos_name_the_file(tmp_path):
+    missing = tmp_path / "nope.mp4"
+    for call in (lambda: video_info(missing), lambda: read_frames(missing),
+                 lambda: DescriptorCache(tmp_path).descriptors(missing, [0])):
+        with pytest.raises(InputError, match="nope.mp4") as err:
+            call()
+        assert err.value.path == str(missing)
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"not a video at all" * 100)
+    with pytest.raises(InputError, match="junk.mp4"):
+        read_frames(junk)
+    with pytest.raises(InputError, match="past the end"):
+        read_clip(PICK, 100, 31)
+
+
+def test_descriptor_shape_and_normalisation(pick):
+    config = FlowConfig()
+    desc = clip_descriptor(pick[10:41], config)
+    assert desc.shape == (config.dim,) == (216,) and desc.dtype == np.float32
+    assert np.linalg.norm(desc) == pytest.approx(1.0, abs=1e-5)
+    assert (desc >= 0).all()
+    assert rerank(desc, desc[None], np.array([True]))[0] == pytest.approx(1.0, abs=1e-6)
+
+
+def test_window_descriptors_equal_single_clips_bit_for_bit(pick):
+    starts = np.array([0, 7, 10, 95, 10])
+    batch = window_descriptors(pick, starts)
+    for row, start in zip(batch, starts, strict=True):
+        assert row.tobytes() == clip_descriptor(pick[start:start + 31]).tobytes()
+    # full-resolution colour frames are converted to the same grey 160 px frames
+    full = read_clip(PICK, 0, 31, gray=False)
+    np.testing.assert_allclose(clip_descriptor(full), batch[0], atol=0.05)
+    with pytest.raises(SimdexError, match="do not fit"):
+        window_descriptors(pick, [96])
+
+
+def test_static_clip_gives_a_flagged_zero_descriptor(g1):
+    still = np.repeat(g1[200:201], 31, axis=0)
+    desc = clip_descriptor(still)
+    assert is_static(desc) and not np.any(desc)
+    moving = clip_descriptor(g1[200:231])
+    assert not is_static(moving)
+    scores = rerank(moving, np.stack([desc, moving]), np.array([True, True]))
+    assert scores[0] == 0.0 and scores[1] == pytest.approx(1.0, abs=1e-6)
+    assert np.isfinite(rerank(desc, moving[None], np.array([True]))).all()
+
+
+@pytest.mark.parametrize("which", ["pick", "g1"])
+def test_neighbouring_windows_beat_reversed_and_other_task_clips(which, pick, g1):
+    # Checked on these videos: a window and the one 3 frames later score ~0.85-0.95; the same
+    # window played backwards ~0.05-0.4; a different task's windows ~0.3-0.4 on average.
+    frames = pick if which == "pick" else g1
+    other = read_frames(LID, 160)
+    n = len(frames)
+    starts = np.arange(0, n - 34, 5)
+    desc = window_descriptors(frames, starts)
+    moving = ~is_static(desc)
+    later = window_descriptors(frames, starts + 3)
+    backwards = window_descriptors(frames[::-1].copy(), n - 31 - starts)
+    others = window_descriptors(other, np.arange(0, len(other) - 30, 5))
+    s_later = np.sum(desc * later, axis=1)[moving]
+    s_back = np.sum(desc * backwards, axis=1)[moving]
+    s_other = (desc @ others.T)[moving].mean(axis=1)
+    assert moving.sum() >= 15
+    assert (s_later > s_back).all() and (s_later > s_other).all()
+    assert s_later.mean() > s_back.mean() + 0.3
+
+
+def test_rerank_scores_nan_without_video():
+    rng = np.random.default_rng(0)
+    cands = np.abs(rng.normal(size=(4, 216))).astype(np.float32)
+    scores = rerank(cands[2], cands, np.array([True, False, True, True]))
+    assert np.isnan(scores[1]) and scores[2] == pytest.approx(1.0)
+    assert np.isfinite(scores[[0, 2, 3]]).all()
+    assert np.isnan(rerank(None, cands, np.ones(4, bool))).all()
+
+
+def test_rerank_order_keeps_no_video_candidates_in_place():
+    stage2 = np.array([3, 0, 1, 2, 4])  # Stage II order: 1, 2, 3, 0, 4
+    flow = np.array([0.9, 0.1, np.nan, 0.5, 0.5])
+    order = rerank_order(stage2, flow)
+    # position 1 (candidate 2, no video) stays; 0 > 3 = 4 > 1 fill the others, tie by rank
+    assert order.tolist() == [0, 2, 3, 4, 1]
+    assert rerank_order(stage2, np.full(5, np.nan)).tolist() == [1, 2, 3, 0, 4]
+    assert rerank_order(stage2, np.zeros(5)).tolist() == [1, 2, 3, 0, 4]
+
+
+def test_cache_computes_once_and_returns_identical_bytes(tmp_path):
+    config = FlowConfig(preset="ultrafast")
+    cache = DescriptorCache(tmp_path, config)
+    first = cache.descriptors(G1_VIDEO, [300, 0, 150])
+    assert (cache.computed, cache.decoded) == (3, 1)
+    npy = next(cache.root.glob("*.npy"))
+    stored = npy.read_bytes()
+    again = DescriptorCache(tmp_path, config)  # a new process: reads the disk
+    second = again.descriptors(G1_VIDEO, [300, 0, 150])
+    assert second.tobytes() == first.tobytes()
+    assert (again.computed, again.decoded) == (0, 0) and npy.read_bytes() == stored
+    # a new start is added to the same file; the old ones are not recomputed
+    third = again.descriptors(G1_VIDEO, [0, 10])
+    assert again.computed == 1 and third[0].tobytes() == first[1].tobytes()
+    index = json.loads((cache.root / "index.json").read_text())
+    assert index[npy.stem]["n_windows"] == 4 and index[npy.stem]["n_frames"] == 393
+    with pytest.raises(InputError, match="do not fit"):
+        again.descriptors(G1_VIDEO, [380])
+    assert DescriptorCache(tmp_path, FlowConfig(step=3)).root != cache.root
