@@ -1,0 +1,315 @@
+"""Embodiment files (TOML): how to get wrists, fingertips and robot dims out of a dataset.
+
+The schema is the one in ``docs/design.md`` ("Embodiment files"), with these extensions:
+
+- ``[[attach]]`` (mujoco only): further models (MJCF or URDF) attached into the main model with
+  ``MjSpec``, e.g. a hand on an arm's wrist link::
+
+      [[attach]]
+      model = "inspire_hand_right.urdf"   # relative to the TOML file
+      body = "R_hand_base_link"           # the attached model's root body
+      parent = "right_wrist_yaw_link"     # body of the main model it is mounted on
+      pos = [0.05, 0.0, 0.0]              # mount offset in the parent's frame, metres
+      quat = [0.0, 0.7071068, -0.7071068, 0.0]   # mount rotation (w, x, y, z)
+      prefix = ""                         # name prefix for the attached elements
+
+- ``kinematics = "poses"``: per hand ``wrist = { position = REF, rotation = REF }`` where
+  ``REF = { feature = "...", index = i }`` names 3 consecutive values for positions and
+  ``rotation.format`` one of "quat_wxyz" (4 values, default), "quat_xyzw", "rotvec" (3),
+  "matrix" (9, row-major); ``tips = { thumb = REF, ... }`` (3 values each) and ``knuckles`` either
+  REFs (averaged over the episode, in the native wrist frame) or constant ``[x, y, z]`` vectors in
+  the native wrist frame.
+- ``fps`` is not part of the file: it comes from the dataset.
+
+Built-in embodiments live in ``simdex/embodiments/<name>/`` (``embodiment.toml`` or
+``<name>.toml``) and are addressable by name: ``Embodiment.load("g1_inspire")``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from simdex.errors import InputError
+from simdex.layout import FINGERS, HANDS, ROBOT_DIM
+
+BUILTIN_DIR = Path(__file__).resolve().parent.parent / "embodiments"
+KNUCKLES = ("middle", "index", "little")
+ROT_FORMATS = {"quat_wxyz": 4, "quat_xyzw": 4, "rotvec": 3, "matrix": 9}
+
+
+@dataclass(frozen=True)
+class Ref:
+    """A model element (``kind`` "body" or "site", ``name``) with an optional ``offset`` (3,)
+    in its frame; or, in "poses" embodiments, a dataset column (``kind`` "feature", ``name`` =
+    feature, ``index`` = first value) or a constant vector (``kind`` "const", ``offset``)."""
+
+    kind: str
+    name: str = ""
+    index: int = 0
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    format: str = ""
+
+
+@dataclass(frozen=True)
+class JointMap:
+    """Model joint ``joint`` = ``feature[index] * scale + offset``."""
+
+    joint: str
+    feature: str
+    index: int
+    scale: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class Coupling:
+    """Mimic joint: ``joint = source * multiplier + offset`` (applied after the mapped joints)."""
+
+    joint: str
+    source: str
+    multiplier: float = 1.0
+    offset: float = 0.0
+
+
+@dataclass(frozen=True)
+class Attachment:
+    model: str
+    body: str
+    parent: str
+    pos: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    quat: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    prefix: str = ""
+
+
+@dataclass(frozen=True)
+class Hand:
+    side: str
+    wrist: Ref
+    wrist_rotation: Ref | None
+    tips: dict[str, Ref]
+    knuckles: dict[str, Ref]
+    joints: tuple[JointMap, ...] = ()
+    coupled: tuple[Coupling, ...] = ()
+
+
+@dataclass(frozen=True)
+class Embodiment:
+    """A parsed, validated embodiment file. Use :meth:`load`.
+
+    Attributes
+    ----------
+    name, kinematics : str        kinematics is "mujoco" or "poses"
+    path : Path                   the TOML file
+    model : Path | None           main model file (mujoco)
+    base : str                    body whose frame is the body-centred frame ("world" allowed)
+    hands : dict                  "left"/"right" -> Hand; a missing hand is masked
+    robot_feature : str           feature holding the robot-specific dims
+    robot_indices : tuple of int  its columns, at most 46
+    attach : tuple of Attachment
+    """
+
+    name: str
+    kinematics: str
+    path: Path
+    model: Path | None
+    base: str
+    hands: dict[str, Hand]
+    robot_feature: str
+    robot_indices: tuple[int, ...]
+    attach: tuple[Attachment, ...] = ()
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
+
+    @classmethod
+    def load(cls, name_or_path: str | Path) -> Embodiment:
+        """Load a built-in embodiment by name, or a TOML file (or a folder holding one).
+
+        Raises
+        ------
+        InputError
+            Naming the file and the field when the file is missing, not TOML, or invalid.
+        """
+        path = resolve(name_or_path)
+        try:
+            raw = tomllib.loads(path.read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise InputError(str(path), f"unreadable embodiment file: {e}") from e
+        return _parse(raw, path)
+
+    def files(self) -> list[Path]:
+        """The TOML file and every model file it uses (for checksums)."""
+        out = [self.path] + ([self.model] if self.model else [])
+        return out + [self.path.parent / a.model for a in self.attach]
+
+    def checksum(self) -> str:
+        """sha256 over the TOML and model files' bytes."""
+        h = hashlib.sha256()
+        for p in self.files():
+            h.update(p.read_bytes())
+        return h.hexdigest()
+
+    def features(self) -> set[str]:
+        """Every dataset feature the embodiment reads."""
+        out = {self.robot_feature}
+        for hand in self.hands.values():
+            out |= {j.feature for j in hand.joints}
+            refs = [hand.wrist, hand.wrist_rotation, *hand.tips.values(), *hand.knuckles.values()]
+            out |= {r.name for r in refs if r is not None and r.kind == "feature"}
+        return out
+
+
+def builtin_names() -> list[str]:
+    """Names of the embodiments shipped with simdex."""
+    if not BUILTIN_DIR.is_dir():
+        return []
+    return sorted(p.name for p in BUILTIN_DIR.iterdir() if p.is_dir() and _toml_in(p))
+
+
+def _toml_in(folder: Path) -> Path | None:
+    for cand in (folder / "embodiment.toml", folder / f"{folder.name}.toml"):
+        if cand.is_file():
+            return cand
+    found = sorted(folder.glob("*.toml"))
+    return found[0] if len(found) == 1 else None
+
+
+def resolve(name_or_path: str | Path) -> Path:
+    """The TOML file meant by a built-in name, a file path or a folder path."""
+    p = Path(name_or_path)
+    if p.is_file():
+        return p.resolve()
+    if p.is_dir() and (t := _toml_in(p)):
+        return t.resolve()
+    if (BUILTIN_DIR / str(name_or_path)).is_dir() and (t := _toml_in(BUILTIN_DIR / str(p))):
+        return t.resolve()
+    raise InputError(str(name_or_path), "no such embodiment file, and not a built-in embodiment "
+                                        f"(built-in: {', '.join(builtin_names()) or 'none'})")
+
+
+# ---------------------------------------------------------------------------------------------
+# Parsing.
+
+
+def _get(d: dict, key: str, where: str, path: Path, types: type | tuple = object,
+         default: Any = ...) -> Any:
+    if key not in d:
+        if default is ...:
+            raise InputError(str(path), f"field {where}{key}: missing")
+        return default
+    v = d[key]
+    if not isinstance(v, types) or isinstance(v, bool) and types in (int, float, (int, float)):
+        raise InputError(str(path), f"field {where}{key}: {v!r} has the wrong type")
+    return v
+
+
+def _vec(v: Any, n: int, where: str, path: Path) -> tuple[float, ...]:
+    if not isinstance(v, list) or len(v) != n or not all(isinstance(x, int | float) for x in v):
+        raise InputError(str(path), f"field {where}: expected {n} numbers, got {v!r}")
+    return tuple(float(x) for x in v)
+
+
+def _ref(v: Any, where: str, path: Path, poses: bool) -> Ref:
+    if poses and isinstance(v, list):
+        return Ref("const", offset=_vec(v, 3, where, path))  # type: ignore[arg-type]
+    if not isinstance(v, dict):
+        raise InputError(str(path), f"field {where}: expected a table, got {v!r}")
+    off = _vec(v.get("offset", [0, 0, 0]), 3, where + ".offset", path)
+    if poses:
+        fmt = str(v.get("format", ""))
+        if fmt and fmt not in ROT_FORMATS:
+            raise InputError(str(path), f"field {where}.format: {fmt!r} is not one of "
+                                        f"{', '.join(ROT_FORMATS)}")
+        return Ref("feature", _get(v, "feature", where + ".", path, str),
+                   _get(v, "index", where + ".", path, int, 0), off, fmt)  # type: ignore[arg-type]
+    kinds = [k for k in ("body", "site") if k in v]
+    if len(kinds) != 1:
+        raise InputError(str(path), f"field {where}: give exactly one of body or site")
+    return Ref(kinds[0], str(v[kinds[0]]), offset=off)  # type: ignore[arg-type]
+
+
+def _hand(side: str, d: dict, path: Path, poses: bool) -> Hand:
+    w = f"hands.{side}."
+    wrist_d = _get(d, "wrist", w, path, dict)
+    if poses:
+        wrist = _ref(_get(wrist_d, "position", w + "wrist.", path, dict), w + "wrist.position",
+                     path, True)
+        rot = _ref(_get(wrist_d, "rotation", w + "wrist.", path, dict), w + "wrist.rotation",
+                   path, True)
+        rot = Ref(rot.kind, rot.name, rot.index, rot.offset, rot.format or "quat_wxyz")
+    else:
+        wrist, rot = _ref(wrist_d, w + "wrist", path, False), None
+    tips_d = _get(d, "tips", w, path, dict)
+    bad = sorted(set(tips_d) - set(FINGERS))
+    if bad or not tips_d:
+        raise InputError(str(path), f"field {w}tips: fingers must be among {FINGERS}, got "
+                                    f"{sorted(tips_d)}")
+    tips = {f: _ref(tips_d[f], f"{w}tips.{f}", path, poses) for f in FINGERS if f in tips_d}
+    kn_d = _get(d, "knuckles", w, path, dict)
+    missing = [k for k in KNUCKLES if k not in kn_d]
+    if missing:
+        raise InputError(str(path), f"field {w}knuckles: needs {KNUCKLES}, missing {missing}")
+    knuckles = {k: _ref(kn_d[k], f"{w}knuckles.{k}", path, poses) for k in KNUCKLES}
+    joints, coupled = [], []
+    for i, j in enumerate(_get(d, "joints", w, path, list, [])):
+        wj = f"{w}joints[{i}]."
+        joints.append(JointMap(_get(j, "joint", wj, path, str), _get(j, "feature", wj, path, str),
+                               _get(j, "index", wj, path, int),
+                               float(_get(j, "scale", wj, path, (int, float), 1.0)),
+                               float(_get(j, "offset", wj, path, (int, float), 0.0))))
+    for i, c in enumerate(_get(d, "coupled", w, path, list, [])):
+        wc = f"{w}coupled[{i}]."
+        coupled.append(Coupling(_get(c, "joint", wc, path, str), _get(c, "source", wc, path, str),
+                                float(_get(c, "multiplier", wc, path, (int, float), 1.0)),
+                                float(_get(c, "offset", wc, path, (int, float), 0.0))))
+    if not poses and not joints:
+        raise InputError(str(path), f"field {w}joints: a mujoco hand needs mapped joints")
+    return Hand(side, wrist, rot, tips, knuckles, tuple(joints), tuple(coupled))
+
+
+def _attach(items: list, path: Path) -> tuple[Attachment, ...]:
+    out = []
+    for i, a in enumerate(items):
+        w = f"attach[{i}]."
+        if not isinstance(a, dict):
+            raise InputError(str(path), f"field attach[{i}]: expected a table")
+        model = _get(a, "model", w, path, str)
+        if not (path.parent / model).is_file():
+            raise InputError(str(path), f"field {w}model: {model} does not exist")
+        out.append(Attachment(model, _get(a, "body", w, path, str), _get(a, "parent", w, path, str),
+                              _vec(a.get("pos", [0, 0, 0]), 3, w + "pos", path),  # type: ignore
+                              _vec(a.get("quat", [1, 0, 0, 0]), 4, w + "quat", path),  # type: ignore
+                              str(a.get("prefix", ""))))
+    return tuple(out)
+
+
+def _parse(raw: dict, path: Path) -> Embodiment:
+    kin = _get(raw, "kinematics", "", path, str)
+    if kin not in ("mujoco", "poses"):
+        raise InputError(str(path), f"field kinematics: {kin!r} is not 'mujoco' or 'poses'")
+    poses = kin == "poses"
+    model = None
+    if not poses:
+        model = path.parent / _get(raw, "model", "", path, str)
+        if not model.is_file():
+            raise InputError(str(path), f"field model: {model} does not exist")
+    hands_d = _get(raw, "hands", "", path, dict)
+    bad = sorted(set(hands_d) - set(HANDS))
+    if bad or not hands_d:
+        raise InputError(str(path), f"field hands: expected 'left' and/or 'right', got "
+                                    f"{sorted(hands_d)}")
+    hands = {s: _hand(s, hands_d[s], path, poses) for s in HANDS if s in hands_d}
+    rd = _get(raw, "robot_dims", "", path, dict)
+    indices = _get(rd, "indices", "robot_dims.", path, list)
+    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in indices):
+        raise InputError(str(path), "field robot_dims.indices: expected non-negative integers")
+    if len(indices) > ROBOT_DIM:
+        raise InputError(str(path), f"field robot_dims.indices: {len(indices)} robot dims, at "
+                                    f"most {ROBOT_DIM} fit the 88-D action")
+    return Embodiment(
+        name=str(raw.get("name", path.stem)), kinematics=kin, path=path, model=model,
+        base=str(raw.get("base", "world")), hands=hands,
+        robot_feature=_get(rd, "feature", "robot_dims.", path, str),
+        robot_indices=tuple(indices), attach=_attach(raw.get("attach", []), path), raw=raw)

@@ -1,0 +1,405 @@
+"""Robot forward kinematics with MuJoCo, and resampling to 30 Hz.
+
+:class:`ForwardKinematics` compiles an embodiment's model once (URDFs through MuJoCo's compiler,
+with ``<visual>``/``<collision>`` dropped and ``fusestatic="false"`` so meshes are not needed and
+fixed-joint fingertip links survive; ``[[attach]]`` models mounted with ``MjSpec``), then per frame
+sets ``qpos`` from the mapped dataset columns (``value * scale + offset``), applies the coupled
+(mimic) joints itself (``mj_kinematics`` ignores equality constraints), runs ``mj_kinematics`` and
+reads the wrist frames and fingertips in the ``base`` body's frame. The fixed native→canonical
+matrices come from the model's own knuckles at the rest pose (``qpos0``) through
+:func:`simdex.representation.canonical_axes`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from simdex.errors import InputError
+from simdex.layout import FINGERS, FPS, HANDS
+from simdex.representation import canonical_axes, se3, se3_inverse, transform_points
+from simdex.robot.embodiment import Attachment, Embodiment, Ref
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Model loading.
+
+
+def _strip_urdf(root: ET.Element) -> ET.Element:
+    """Drop meshes and MuJoCo settings: forward kinematics needs neither."""
+    for link in root.iter("link"):
+        for tag in ("visual", "collision"):
+            for e in link.findall(tag):
+                link.remove(e)
+    for m in root.findall("mujoco"):
+        root.remove(m)
+    return root
+
+
+def _parse_urdf(path: Path) -> ET.Element:
+    try:
+        return _strip_urdf(ET.parse(path).getroot())
+    except (ET.ParseError, OSError) as e:
+        raise InputError(str(path), f"model does not load: {e}") from e
+
+
+def _merge_urdf(root: ET.Element, child: ET.Element, a: Attachment) -> None:
+    """Mount the URDF ``child`` on link ``a.parent`` of ``root`` with a fixed joint."""
+    from scipy.spatial.transform import Rotation
+
+    def rename(e: ET.Element, attr: str = "name") -> None:
+        e.set(attr, a.prefix + e.get(attr, ""))
+
+    for e in child:
+        if e.tag not in ("link", "joint"):
+            continue
+        if a.prefix:
+            rename(e)
+            for sub in ("parent", "child"):
+                for s in e.findall(sub):
+                    rename(s, "link")
+            for s in e.findall("mimic"):
+                rename(s, "joint")
+        root.append(e)
+    w, x, y, z = a.quat
+    rpy = Rotation.from_quat([x, y, z, w]).as_euler("xyz")  # URDF rpy: R = Rz(y) Ry(p) Rx(r)
+    j = ET.SubElement(root, "joint", name=f"{a.prefix}{a.body}_mount", type="fixed")
+    ET.SubElement(j, "origin", xyz=" ".join(f"{float(v):.12g}" for v in a.pos),
+                  rpy=" ".join(f"{float(v):.12g}" for v in rpy))
+    ET.SubElement(j, "parent", link=a.parent)
+    ET.SubElement(j, "child", link=a.prefix + a.body)
+
+
+def _spec(emb: Embodiment):
+    """An ``MjSpec`` of the main model with every attachment mounted.
+
+    URDFs attached to a URDF are merged as XML (a fixed joint per mount), so names stay as in the
+    files; MJCF models are attached with ``MjSpec`` frames (names get ``prefix``).
+    """
+    import mujoco
+
+    urdf = emb.model.suffix.lower() == ".urdf"
+    xml_att = [a for a in emb.attach if urdf and a.model.lower().endswith(".urdf")]
+    spec_att = [a for a in emb.attach if a not in xml_att]
+    try:
+        if urdf:
+            root = _parse_urdf(emb.model)
+            links = {e.get("name") for e in root.iter("link")}
+            for a in xml_att:
+                if a.parent not in links:
+                    raise InputError(str(emb.path), f"field attach: link {a.parent!r} is not in "
+                                                    f"{emb.model.name}")
+                _merge_urdf(root, _parse_urdf(emb.path.parent / a.model), a)
+            ET.SubElement(ET.SubElement(root, "mujoco"), "compiler", fusestatic="false",
+                          discardvisual="true")
+            spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
+        else:
+            spec = mujoco.MjSpec.from_file(str(emb.model))
+    except ValueError as e:
+        raise InputError(str(emb.model), f"model does not load: {e}") from e
+    children = []  # the attached specs must outlive the compile
+    for a in spec_att:
+        path = emb.path.parent / a.model
+        try:
+            child = (mujoco.MjSpec.from_string(ET.tostring(_parse_urdf(path), encoding="unicode"))
+                     if path.suffix.lower() == ".urdf" else mujoco.MjSpec.from_file(str(path)))
+        except ValueError as e:
+            raise InputError(str(path), f"model does not load: {e}") from e
+        children.append(child)
+        parent, body = spec.body(a.parent), child.body(a.body)
+        if parent is None or body is None:
+            miss = a.parent if parent is None else a.body
+            raise InputError(str(emb.path), f"field attach: body {miss!r} is not in the model")
+        parent.add_frame(pos=list(a.pos), quat=list(a.quat)).attach_body(body, a.prefix, "")
+    return spec, children
+
+
+def compile_model(emb: Embodiment):
+    """The embodiment's ``mujoco.MjModel`` (main model plus ``[[attach]]`` models).
+
+    Raises
+    ------
+    InputError
+        Naming the model file when it does not load or compile, or a body is missing.
+    """
+    spec, _children = _spec(emb)
+    try:
+        return spec.compile()
+    except ValueError as e:
+        raise InputError(str(emb.model), f"model does not compile: {e}") from e
+
+
+# ---------------------------------------------------------------------------------------------
+# Forward kinematics.
+
+
+class ForwardKinematics:
+    """Batched MuJoCo FK for one embodiment (``kinematics = "mujoco"``).
+
+    Parameters
+    ----------
+    emb : Embodiment
+    """
+
+    def __init__(self, emb: Embodiment):
+        import mujoco
+
+        self.emb = emb
+        self.model = compile_model(emb)
+        self.data = mujoco.MjData(self.model)
+        self.base_id = self._body(emb.base, "base")
+        self.hands = [emb.hands.get(s) for s in HANDS]
+        self.joint_adr: list[np.ndarray] = []
+        self.couple: list[tuple[int, int, float, float]] = []
+        for hand in (h for h in self.hands if h is not None):
+            for j in hand.joints:
+                self._joint(j.joint, f"hands.{hand.side}.joints")
+            for c in hand.coupled:
+                self.couple.append((self._joint(c.joint, f"hands.{hand.side}.coupled"),
+                                    self._joint(c.source, f"hands.{hand.side}.coupled"),
+                                    c.multiplier, c.offset))
+        self.frames_per_s = 0.0
+        self.tip_mask = np.array([[h is not None and f in h.tips for f in FINGERS]
+                                  for h in self.hands])  # (2, 5) bool
+        self.refs = self._refs()  # resolved once; validates every name up front
+        self.axes = self._rest_axes()  # (2, 3, 3)
+
+    # -- name resolution ------------------------------------------------------------------
+    def _body(self, name: str, field: str) -> int:
+        import mujoco
+
+        if name == "world":
+            return 0
+        i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+        if i < 0:
+            raise InputError(str(self.emb.path), f"field {field}: body {name!r} is not in the model")
+        return i
+
+    def _joint(self, name: str, field: str) -> int:
+        import mujoco
+
+        i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if i < 0:
+            raise InputError(str(self.emb.path),
+                             f"field {field}: joint {name!r} is not in the model")
+        if int(self.model.jnt_type[i]) not in (int(mujoco.mjtJoint.mjJNT_HINGE),
+                                               int(mujoco.mjtJoint.mjJNT_SLIDE)):
+            raise InputError(str(self.emb.path), f"field {field}: joint {name!r} is not a "
+                                                 "hinge or slide joint")
+        return int(self.model.jnt_qposadr[i])
+
+    def _resolve(self, ref: Ref, field: str) -> tuple[bool, int, np.ndarray]:
+        """(is_site, id, offset) of a body or site reference."""
+        import mujoco
+
+        if ref.kind == "site":
+            i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, ref.name)
+            if i < 0:
+                raise InputError(str(self.emb.path), f"field {field}: site {ref.name!r} is not "
+                                                     "in the model")
+            return True, i, np.asarray(ref.offset)
+        return False, self._body(ref.name, field), np.asarray(ref.offset)
+
+    def _pose(self, ref: tuple[bool, int, np.ndarray]) -> np.ndarray:
+        """World pose (4, 4) of a resolved body or site (with its offset) from the data."""
+        is_site, i, off = ref
+        d = self.data
+        R = (d.site_xmat if is_site else d.xmat)[i].reshape(3, 3)
+        o = (d.site_xpos if is_site else d.xpos)[i]
+        return se3(R.copy(), o + R @ off)
+
+    def _refs(self) -> list[tuple[int, int, tuple[bool, int, np.ndarray]]]:
+        """(hand, slot, resolved ref) of every frame read per step: slot 0 wrist, 1..5 tips."""
+        out = []
+        for h, hand in enumerate(self.hands):
+            if hand is None:
+                continue
+            out.append((h, 0, self._resolve(hand.wrist, f"hands.{hand.side}.wrist")))
+            for k, f in enumerate(FINGERS):
+                if f in hand.tips:
+                    out.append((h, k + 1, self._resolve(hand.tips[f],
+                                                         f"hands.{hand.side}.tips.{f}")))
+        return out
+
+    def _rest_axes(self) -> np.ndarray:
+        import mujoco
+
+        self.data.qpos[:] = self.model.qpos0
+        self._apply_couplings()
+        mujoco.mj_kinematics(self.model, self.data)
+        axes = np.tile(np.eye(3), (2, 1, 1))
+        for h, hand in enumerate(self.hands):
+            if hand is None:
+                continue
+            Tw_inv = se3_inverse(self._pose(self._resolve(hand.wrist, "wrist")))
+            kn = {}
+            for k, r in hand.knuckles.items():
+                p = self._pose(self._resolve(r, f"hands.{hand.side}.knuckles.{k}"))[:, 3]
+                kn[k] = (Tw_inv @ p)[:3]
+            axes[h] = canonical_axes(kn["middle"], kn["index"], kn["little"], hand.side)
+        return axes
+
+    def _apply_couplings(self) -> None:
+        q = self.data.qpos
+        for dst, src, mul, off in self.couple:
+            q[dst] = q[src] * mul + off
+
+    # -- the batched loop -----------------------------------------------------------------
+    def joint_values(self, columns: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Model joint values from dataset columns.
+
+        Parameters
+        ----------
+        columns : feature name -> float64 array of shape (n, dim)
+
+        Returns
+        -------
+        adr : int array (k,)       qpos addresses
+        q : float64 array (n, k)   values (``value * scale + offset``)
+        """
+        adr, cols = [], []
+        for hand in (h for h in self.hands if h is not None):
+            for j in hand.joints:
+                adr.append(self._joint(j.joint, "joints"))
+                cols.append(columns[j.feature][:, j.index] * j.scale + j.offset)
+        return np.array(adr, dtype=np.int64), np.stack(cols, axis=1)
+
+    def run(self, adr: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """FK of every frame.
+
+        Parameters
+        ----------
+        adr : int array (k,)        qpos addresses (from :meth:`joint_values`)
+        q : float array (n, k)      joint values per frame
+
+        Returns
+        -------
+        wrist : float64 array (n, 2, 4, 4)   native wrist poses in the base frame (identity for a
+                                             missing hand)
+        tips : float64 array (n, 2, 5, 3)    fingertips in the base frame (0 where missing)
+        """
+        import mujoco
+
+        n = len(q)
+        m, d = self.model, self.data
+        refs = self.refs
+        poses = np.tile(np.eye(4), (n, 2, 6, 1, 1))
+        base = np.tile(np.eye(4), (n, 1, 1))
+        t0 = time.perf_counter()
+        for t in range(n):
+            d.qpos[:] = m.qpos0
+            d.qpos[adr] = q[t]
+            self._apply_couplings()
+            mujoco.mj_kinematics(m, d)
+            for h, slot, ref in refs:
+                poses[t, h, slot] = self._pose(ref)
+            if self.base_id:
+                base[t, :3, :3] = d.xmat[self.base_id].reshape(3, 3)
+                base[t, :3, 3] = d.xpos[self.base_id]
+        dt = time.perf_counter() - t0
+        self.frames_per_s = n / dt if dt > 0 else float("inf")
+        log.debug("FK: %d frames in %.3f s (%.0f frames/s)", n, dt, self.frames_per_s)
+        inv = se3_inverse(base)[:, None, None]
+        poses = inv @ poses
+        wrist = poses[:, :, 0]
+        tips = poses[:, :, 1:, :3, 3] * self.tip_mask[None, :, :, None]
+        return wrist, tips
+
+
+# ---------------------------------------------------------------------------------------------
+# Poses from the dataset (kinematics = "poses").
+
+
+def _rotations(x: np.ndarray, fmt: str) -> np.ndarray:
+    if fmt == "quat_wxyz":
+        return Rotation.from_quat(x[:, [1, 2, 3, 0]]).as_matrix()
+    if fmt == "quat_xyzw":
+        return Rotation.from_quat(x).as_matrix()
+    if fmt == "rotvec":
+        return Rotation.from_rotvec(x).as_matrix()
+    return x.reshape(-1, 3, 3)
+
+
+def poses_from_columns(emb: Embodiment, columns: dict[str, np.ndarray]
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Wrists, fingertips and canonical axes straight from dataset features.
+
+    Returns
+    -------
+    wrist : float64 (n, 2, 4, 4), tips : float64 (n, 2, 5, 3), axes : float64 (2, 3, 3),
+    tip_mask : bool (2, 5)
+    """
+    from simdex.robot.embodiment import ROT_FORMATS
+
+    n = len(next(iter(columns.values())))
+    wrist = np.tile(np.eye(4), (n, 2, 1, 1))
+    tips = np.zeros((n, 2, 5, 3))
+    axes = np.tile(np.eye(3), (2, 1, 1))
+    tip_mask = np.zeros((2, 5), dtype=bool)
+
+    def vec(r: Ref, k: int = 3) -> np.ndarray:
+        return columns[r.name][:, r.index:r.index + k]
+
+    for h, side in enumerate(HANDS):
+        hand = emb.hands.get(side)
+        if hand is None:
+            continue
+        rot = hand.wrist_rotation
+        wrist[:, h] = se3(_rotations(vec(rot, ROT_FORMATS[rot.format]), rot.format), vec(hand.wrist))
+        for k, f in enumerate(FINGERS):
+            if f in hand.tips:
+                tips[:, h, k] = vec(hand.tips[f])
+                tip_mask[h, k] = True
+        inv = se3_inverse(wrist[:, h])
+        kn = {}
+        for name, r in hand.knuckles.items():
+            kn[name] = (np.asarray(r.offset) if r.kind == "const"
+                        else transform_points(inv, vec(r)[:, None])[:, 0].mean(axis=0))
+        axes[h] = canonical_axes(kn["middle"], kn["index"], kn["little"], side)
+    return wrist, tips, axes, tip_mask
+
+
+# ---------------------------------------------------------------------------------------------
+# Resampling.
+
+
+def resample_times(n: int, fps: float, where: str) -> np.ndarray:
+    """Source-frame positions (float, (m,)) of the 30 Hz frames covering ``n`` frames at ``fps``.
+
+    Raises
+    ------
+    InputError
+        When ``fps`` is not a finite rate of at least 1 Hz.
+    """
+    if not np.isfinite(fps) or fps < 1.0:
+        raise InputError(where, f"field fps: {fps!r} cannot be resampled to {FPS} Hz "
+                                "(needs a finite rate of at least 1 Hz)")
+    if fps == FPS or n < 2:
+        return np.arange(n, dtype=np.float64)
+    m = int(np.floor((n - 1) * FPS / fps + 1e-9)) + 1
+    return np.arange(m) * (fps / FPS)
+
+
+def resample_linear(x: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``x`` (n, ...) at fractional frame positions ``at`` (m,)."""
+    if len(at) == len(x) and np.array_equal(at, np.arange(len(x))):
+        return x
+    i0 = np.clip(np.floor(at).astype(np.int64), 0, len(x) - 1)
+    i1 = np.minimum(i0 + 1, len(x) - 1)
+    w = (at - i0).reshape((-1,) + (1,) * (x.ndim - 1))
+    return x[i0] * (1 - w) + x[i1] * w
+
+
+def resample_poses(T: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Poses (n, 4, 4) at positions ``at``: translations interpolated, rotations slerped."""
+    if len(at) == len(T) and np.array_equal(at, np.arange(len(T))):
+        return T
+    slerp = Slerp(np.arange(len(T), dtype=np.float64), Rotation.from_matrix(T[:, :3, :3]))
+    return se3(slerp(np.clip(at, 0, len(T) - 1)).as_matrix(), resample_linear(T[:, :3, 3], at))

@@ -1,0 +1,294 @@
+"""The robot store: LeRobot demonstrations → the 88-D action (SiMDex §3.1, "Sources").
+
+    >>> robot = RobotStore.import_dataset("demos/", "g1_inspire", "out/robot")   # doctest: +SKIP
+
+Per episode: read the embodiment's columns, check them (present, in range, finite), resample to
+30 Hz, forward kinematics (or poses from the data), then :func:`simdex.representation.retarget`,
+the one code path shared with the human pool. Per frame the 88-D mask says which dims are real:
+the shared dims of each hand the robot has (deltas but the episode's last, one fingertip per finger
+the hand has) and the first ``len(robot_dims.indices)`` robot dims.
+
+The import is cut into shards of episodes (fixed size, in ``episode_index`` order) built by
+:func:`import_shard` and assembled like the pool: byte-identical for any worker count, resumable
+(done shards are skipped), and the manifest is written last.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from simdex.errors import InputError, SimdexError
+from simdex.io import read_json, sha256_file
+from simdex.layout import (
+    ACTION_DIM,
+    FINGERS,
+    HANDS,
+    ROBOT,
+    SHARED_DIM,
+    WINDOW,
+    delta_slice,
+    finger_slice,
+)
+from simdex.representation import retarget
+from simdex.robot.embodiment import Embodiment
+from simdex.robot.kinematics import (
+    ForwardKinematics,
+    poses_from_columns,
+    resample_linear,
+    resample_poses,
+    resample_times,
+)
+from simdex.sources.lerobot import LeRobotDataset, feature_array
+from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, shard_done, write_shard
+
+log = logging.getLogger(__name__)
+
+SHARD_EPISODES = 8
+"""Episodes per shard (the unit of work)."""
+
+
+@dataclass(frozen=True)
+class ImportTask:
+    """One unit of work: episodes ``episodes`` of the dataset at ``root`` → shard ``out``."""
+
+    root: str
+    embodiment: str
+    episodes: tuple[int, ...]
+    out: str
+
+
+@functools.lru_cache(maxsize=2)
+def _dataset(root: str) -> LeRobotDataset:
+    return LeRobotDataset.open(root)
+
+
+@functools.lru_cache(maxsize=2)
+def _kinematics(path: str) -> tuple[Embodiment, ForwardKinematics | None]:
+    emb = Embodiment.load(path)
+    return emb, (ForwardKinematics(emb) if emb.kinematics == "mujoco" else None)
+
+
+def _columns(emb: Embodiment, table, where: str) -> dict[str, np.ndarray]:
+    """The embodiment's features as float64 (n, dim) arrays, checked for range and NaNs."""
+    cols = {f: feature_array(table, f, where) for f in sorted(emb.features())}
+    used: dict[str, set[int]] = {f: set() for f in cols}
+    used[emb.robot_feature] |= set(emb.robot_indices)
+    for hand in emb.hands.values():
+        for j in hand.joints:
+            used[j.feature].add(j.index)
+        refs = [hand.wrist, hand.wrist_rotation, *hand.tips.values(), *hand.knuckles.values()]
+        for r in refs:
+            if r is not None and r.kind == "feature":
+                k = {"quat_wxyz": 4, "quat_xyzw": 4, "rotvec": 3, "matrix": 9}.get(r.format, 3)
+                used[r.name] |= set(range(r.index, r.index + k))
+    for f, idx in used.items():
+        dim = cols[f].shape[1]
+        if idx and max(idx) >= dim:
+            raise InputError(where, f"field {f!r}: index {max(idx)} out of range (dim {dim})")
+        sub = cols[f][:, sorted(idx)]
+        bad = ~np.isfinite(sub)
+        if bad.any():
+            rows = np.flatnonzero(bad.any(axis=1))
+            cols_bad = sorted({sorted(idx)[c] for c in np.flatnonzero(bad.any(axis=0))})
+            raise InputError(where, f"field {f!r}: non-finite values (NaN/inf) in "
+                                    f"{len(rows)} frames (first {rows[0]}), indices {cols_bad}")
+    return cols
+
+
+def _mask(emb: Embodiment, n: int, tip_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame validity bits (n,) uint8 and the 88-D mask (n, 88) bool."""
+    mask = np.zeros((n, ACTION_DIM), dtype=bool)
+    valid = np.zeros(n, dtype=np.uint8)
+    for h, side in enumerate(HANDS):
+        if side not in emb.hands:
+            continue
+        valid |= (LEFT, RIGHT)[h]
+        mask[:-1, delta_slice(h)] = True  # the last frame's delta is not valid (simdex.layout)
+        for k in range(len(FINGERS)):
+            if tip_mask[h, k]:
+                mask[:, finger_slice(h, k)] = True
+    mask[:, ROBOT.start:ROBOT.start + len(emb.robot_indices)] = True
+    return valid, mask
+
+
+def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | None,
+                   index: int) -> EpisodeRecord:
+    """One episode → its record with the 42-D shared action, robot dims and 88-D mask.
+
+    Raises
+    ------
+    InputError
+        Naming the dataset, the episode and the field for any bad input.
+    """
+    info = ds.episode(index)
+    where = f"{ds.root}: episode {index}"
+    cols = _columns(emb, ds.episode_table(index), where)
+    n_in = len(next(iter(cols.values())))
+    at = resample_times(n_in, ds.fps, where)
+    if len(at) < WINDOW:
+        raise InputError(where, f"field length: {len(at)} frames at 30 Hz, shorter than one "
+                                f"{WINDOW}-frame window")
+    if fk is not None:
+        adr, q = fk.joint_values(cols)
+        wrist, tips = fk.run(adr, resample_linear(q, at))  # joints interpolated, then FK
+        axes, tip_mask = fk.axes, fk.tip_mask
+    else:
+        wrist, tips, axes, tip_mask = poses_from_columns(emb, cols)
+        wrist = np.stack([resample_poses(wrist[:, h], at) for h in range(2)], axis=1)
+        tips = resample_linear(tips, at)
+    n = len(at)
+    ret = retarget(wrist, tips, axes)
+    action = ret.action.copy()
+    valid, mask = _mask(emb, n, tip_mask)
+    action[~mask[:, :SHARED_DIM]] = 0.0
+    robot = np.zeros((n, ACTION_DIM - SHARED_DIM), dtype=np.float32)
+    robot[:, :len(emb.robot_indices)] = resample_linear(
+        cols[emb.robot_feature][:, list(emb.robot_indices)], at)
+    video, v_from, v_to = ds.video(index)
+    meta = {"episode_index": index, "data_file": info.data_file, "fps_source": ds.fps,
+            "n_frames_source": n_in, "video_from": v_from, "video_to": v_to,
+            "embodiment": emb.name}
+    return EpisodeRecord(path=f"episode_{index:06d}", task=info.task, instruction=info.task,
+                         session=ds.name, action=action, valid=valid, wrist=ret.wrist,
+                         video=video, confidence_known=False, metadata=meta, robot=robot,
+                         mask=mask)
+
+
+def import_shard(task: ImportTask) -> str:
+    """Import one shard of episodes and write it (skipped when already complete)."""
+    out = Path(task.out)
+    if shard_done(out):
+        return task.out
+    ds = _dataset(task.root)
+    emb, fk = _kinematics(task.embodiment)
+    records, errors = [], []
+    for i in task.episodes:
+        try:
+            records.append(episode_record(ds, emb, fk, i))
+        except InputError as e:
+            log.warning("skipped: %s", e)
+            errors.append((e.path, e.reason))
+    write_shard(out, records, errors, robot=True)
+    return task.out
+
+
+def _inputs(ds: LeRobotDataset, emb: Embodiment) -> dict[str, str]:
+    """sha256 of the dataset's metadata and data files and of the embodiment's files."""
+    root = ds.root
+    files = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
+    files += sorted({root / e.data_file for e in ds.episodes if (root / e.data_file).exists()})
+    out = {p.relative_to(root).as_posix(): sha256_file(p) for p in files}
+    for p in emb.files():
+        out[f"embodiment/{p.name}"] = sha256_file(p)
+    return out
+
+
+class RobotStore(Store):
+    """A robot store: the pool's arrays plus ``robot`` (n, 46) float32 and ``mask`` (n, 88) bool.
+
+    Attributes
+    ----------
+    import_stats : dict        after :meth:`import_dataset`: episodes, frames, seconds, frames/s
+    """
+
+    kind = "robot"
+    import_stats: dict | None = None
+
+    @classmethod
+    def import_dataset(cls, dataset: str | Path, embodiment: str | Path | Embodiment,
+                       out: str | Path, workers: int | None = None,
+                       progress: Callable[[int, int], None] | None = None, engine=None,
+                       shard_episodes: int = SHARD_EPISODES) -> RobotStore:
+        """Import (or resume importing) a LeRobot dataset into a robot store.
+
+        Parameters
+        ----------
+        dataset : LeRobot v2.1 / v3.0 dataset root
+        embodiment : built-in name, TOML path, or a loaded :class:`Embodiment`
+        out : the store directory to write
+        workers : processes for the local engine (default: all cores)
+        progress : called as ``progress(done, total)`` in shards
+        engine : an engine from :func:`simdex.engine.get_engine` (default local)
+        shard_episodes : episodes per shard (the unit of work; part of the settings)
+
+        Raises
+        ------
+        InputError
+            When the dataset's metadata, the embodiment file or its model is unusable (bad
+            episodes are recorded in ``errors.parquet`` and skipped instead).
+        """
+        import time
+
+        from simdex.engine import LocalEngine
+
+        t0 = time.perf_counter()
+        ds = LeRobotDataset.open(Path(dataset).resolve())
+        emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
+        if emb.kinematics == "mujoco":
+            _kinematics(str(emb.path))  # compile and check names once, before any work
+        out = Path(out)
+        if not ds.episodes:
+            raise SimdexError(f"{ds.root}: the dataset has no episodes")
+        settings = {"embodiment": emb.name, "embodiment_sha256": emb.checksum(),
+                    "dataset_version": ds.version, "fps_source": ds.fps,
+                    "shard_episodes": shard_episodes}
+        if (out / "manifest.json").exists():
+            if read_json(out / "manifest.json").get("settings") == settings:
+                log.info("%s is already imported with these settings", out)
+                return cls.open(out)
+            (out / "manifest.json").unlink()  # a rebuild: never leave a stale complete marker
+        idx = [e.index for e in ds.episodes]
+        tasks = [ImportTask(str(ds.root), str(emb.path), tuple(idx[i:i + shard_episodes]),
+                            str(out / "_shards" / f"{k:06d}"))
+                 for k, i in enumerate(range(0, len(idx), shard_episodes))]
+        todo = [t for t in tasks if not shard_done(Path(t.out))]
+        done = [len(tasks) - len(todo)]
+        log.info("robot import: %d episodes in %d shards (%d already done)", len(idx),
+                 len(tasks), done[0])
+        if progress:
+            progress(done[0], len(tasks))
+
+        def tick(k: int) -> None:
+            done[0] += k
+            if progress:
+                progress(done[0], len(tasks))
+
+        (engine or LocalEngine(workers)).map(import_shard, todo, progress=tick)
+        manifest = assemble(out, [Path(t.out) for t in tasks], kind="robot", settings=settings,
+                            inputs=_inputs(ds, emb), source_root=str(ds.root))
+        shutil.rmtree(out / "_shards", ignore_errors=True)
+        dt = time.perf_counter() - t0
+        store = cls.open(out)
+        store.import_stats = {"episodes": manifest["n_episodes"], "frames": manifest["n_frames"],
+                              "errors": manifest["n_errors"], "seconds": dt,
+                              "frames_per_s": manifest["n_frames"] / dt if dt > 0 else 0.0}
+        log.info("robot import: %(frames)d frames in %(seconds).1f s (%(frames_per_s).0f "
+                 "frames/s)", store.import_stats)
+        return store
+
+    def summary(self) -> dict:
+        """Counts for ``simdex robot info``."""
+        n_frames = self.column("n_frames")
+        robot_dims = int(np.asarray(self.mask[:1, ROBOT]).sum()) if self.n_frames else 0
+        return {
+            "path": str(self.path),
+            "source_root": self.manifest.get("source_root", ""),
+            "embodiment": self.manifest.get("settings", {}).get("embodiment", ""),
+            "episodes": self.n_episodes,
+            "frames": self.n_frames,
+            "samples": self.n_samples,
+            "hours": float(n_frames.sum()) / 30.0 / 3600.0,
+            "instructions": self.instructions.column("instruction").to_pylist(),
+            "with_video": int(self.column("has_video").sum()),
+            "robot_dims": robot_dims,
+            "errors": [dict(path=p, reason=r) for p, r in zip(
+                self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
+                strict=True)],
+        }
