@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 EGODEX = ROOT / "data" / "egodex_sample"
 PICK = EGODEX / "basic_pick_and_place" / "0.mp4"  # 126 frames
 LID = EGODEX / "add_remove_lid" / "0.mp4"  # 94 frames
-G1 = Path("/work/shared/data/g1_inspire_pick_bottle")
+G1 = ROOT / "data" / "g1_inspire_pick_bottle"
 G1_VIDEO = G1 / "videos/chunk-000/observation.images.cam_high/episode_000001.mp4"
 
 
