@@ -1,0 +1,422 @@
+"""Training data: robot and mined human samples in one 88-D action space (SiMDex §3.3).
+
+An item is the observation at frame ``t`` and the action chunk, rows ``t … t+29``:
+
+- **robot** samples: the 88-D action of a frame is ``concat(action[:, :42], robot)`` with the
+  store's ``mask``; every dim the robot has is supervised.
+- **human** samples: the 42 shared dims come from the pool, masked where a hand is invalid
+  (:meth:`simdex.store.Store.shared_mask`); the 46 robot-specific dims are zero placeholders and
+  always masked.
+
+The proprio state is the 88-D action frame at ``t`` with its mask, except the 12 wrist-delta
+dims: ``d_t`` is the motion from ``t`` to ``t+1``, i.e. the first row of the chunk being
+predicted, so it is zeroed and masked in the state to keep the target out of the input. What
+remains is the fingertip positions (human and robot) and the robot-specific dims (the robot's own
+``observation.state``). A human state therefore carries the 30 fingertip dims and zeros.
+
+Two streams, robot and human, are drawn by :class:`StreamSampler` with independent weights.
+Normalisation statistics (:class:`NormStats`) are per dim over valid entries only.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simdex.errors import InputError, SimdexError
+from simdex.io import read_json
+from simdex.layout import ACTION_DIM, FPS, HORIZON, SHARED_DIM, delta_slice
+from simdex.store import Store
+
+log = logging.getLogger(__name__)
+
+ROBOT_STREAM, HUMAN_STREAM = 0, 1
+STREAM_NAMES = ("robot", "human")
+_STATE_HIDDEN = np.zeros(ACTION_DIM, dtype=bool)
+_STATE_HIDDEN[delta_slice(0)] = _STATE_HIDDEN[delta_slice(1)] = True  # d_t is the target's row 0
+
+
+@dataclass
+class Batch:
+    """A batch of items in original units (numpy).
+
+    Attributes
+    ----------
+    actions : float32 array of shape (B, 30, 88)   0 where masked
+    mask : bool array of shape (B, 30, 88)
+    state : float32 array of shape (B, 88)         0 where masked
+    state_mask : bool array of shape (B, 88)
+    lang : float32 array of shape (B, 384)
+    source : uint8 array of shape (B,)             ROBOT_STREAM or HUMAN_STREAM
+    image : uint8 array of shape (B, 3, S, S), or None when images are off
+    image_valid : bool array of shape (B,), or None
+    """
+
+    actions: np.ndarray
+    mask: np.ndarray
+    state: np.ndarray
+    state_mask: np.ndarray
+    lang: np.ndarray
+    source: np.ndarray
+    image: np.ndarray | None = None
+    image_valid: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @staticmethod
+    def concat(parts: list[Batch]) -> Batch:
+        def cat(name: str) -> np.ndarray | None:
+            vals = [getattr(p, name) for p in parts]
+            return None if any(v is None for v in vals) else np.concatenate(vals)
+
+        names = ("actions", "mask", "state", "state_mask", "lang", "source", "image",
+                 "image_valid")
+        return Batch(**{n: cat(n) for n in names})
+
+
+class ChunkSource:
+    """The samples of one stream: a robot store, or a pool restricted to some sample ids.
+
+    Parameters
+    ----------
+    store : an open robot or pool :class:`Store`
+    samples : int64 array of shape (n,), sample ids; None for all of the store's samples
+    images : also read the camera frame at ``t`` where the episode has video (off by default)
+    image_size : side of the square frames, pixels
+    """
+
+    def __init__(self, store: Store, samples: np.ndarray | None = None, images: bool = False,
+                 image_size: int = 64):
+        self.store = store
+        self.samples = (np.arange(store.n_samples, dtype=np.int64) if samples is None
+                        else np.asarray(samples, dtype=np.int64))
+        self.is_robot = store.robot is not None and store.mask is not None
+        self.images = images
+        self.image_size = image_size
+        self._video = None
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    @property
+    def stream(self) -> int:
+        return ROBOT_STREAM if self.is_robot else HUMAN_STREAM
+
+    def frames_88(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """88-D action and mask of frames ``rows`` (any shape ``S``): ``(*S, 88)`` each."""
+        st = self.store
+        a = np.zeros(rows.shape + (ACTION_DIM,), dtype=np.float32)
+        a[..., :SHARED_DIM] = st.action[rows]
+        if self.is_robot:
+            a[..., SHARED_DIM:] = st.robot[rows]
+            m = np.asarray(st.mask[rows], dtype=bool)
+        else:
+            m = np.zeros(rows.shape + (ACTION_DIM,), dtype=bool)
+            m[..., :SHARED_DIM] = st.shared_mask(rows)
+        m &= np.isfinite(a)  # a non-finite value is a missing value
+        a[~m] = 0.0
+        return a, m
+
+    def gather(self, idx: np.ndarray) -> Batch:
+        """Items ``idx`` ``(k,)`` (positions in this source, not sample ids) as a :class:`Batch`."""
+        samples = self.samples[np.asarray(idx, dtype=np.int64)]
+        rows = self.store.sample_start[samples][:, None] + np.arange(HORIZON)  # (k, 30)
+        actions, mask = self.frames_88(rows)                                    # (k, 30, 88)
+        state_mask = mask[:, 0] & ~_STATE_HIDDEN                                # (k, 88)
+        state = np.where(state_mask, actions[:, 0], 0.0).astype(np.float32)
+        lang = self.store.embeddings[self.store.sample_instruction(samples)]   # (k, 384)
+        batch = Batch(actions, mask, state, state_mask, np.asarray(lang, dtype=np.float32),
+                      np.full(len(samples), self.stream, dtype=np.uint8))
+        if self.images:
+            batch.image, batch.image_valid = self._frames(samples)
+        return batch
+
+    def _frames(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._video is None:
+            self._video = VideoFrames(self.store, self.image_size)
+        return self._video.read(self.store.sample_episode[samples],
+                                self.store.sample_frame(samples))
+
+
+class ChunkDataset:
+    """A map-style PyTorch dataset over one :class:`ChunkSource`; items are dicts of arrays.
+
+    The trainer gathers whole batches with :meth:`ChunkSource.gather` instead (one memory-mapped
+    gather per batch); this class is for users who want a ``torch.utils.data.DataLoader``.
+    """
+
+    def __init__(self, source: ChunkSource):
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+        b = self.source.gather(np.array([i]))
+        return {k: v[0] for k, v in vars(b).items() if v is not None}
+
+
+class VideoFrames:
+    """Camera frames of a store's episodes, read with OpenCV, as small square RGB images.
+
+    Video paths are relative to the store's ``source_root``. An episode without video, or whose
+    video cannot be read, gives a black frame with ``valid`` False (logged once per file).
+    """
+
+    def __init__(self, store: Store, size: int, max_open: int = 8):
+        self.store, self.size, self.max_open = store, size, max_open
+        self.video = store.column("video")
+        self.root = Path(store.manifest.get("source_root") or store.path)
+        self._open: dict[int, Any] = {}
+        self._bad: set[int] = set()
+
+    def read(self, episodes: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frames ``(k, 3, S, S)`` uint8 and validity ``(k,)`` bool of (episode, frame) pairs."""
+        out = np.zeros((len(episodes), 3, self.size, self.size), dtype=np.uint8)
+        valid = np.zeros(len(episodes), dtype=bool)
+        for i, (e, t) in enumerate(zip(episodes.tolist(), frames.tolist(), strict=True)):
+            img = self._frame(e, t)
+            if img is not None:
+                out[i], valid[i] = img, True
+        return out, valid
+
+    def _frame(self, e: int, t: int) -> np.ndarray | None:
+        import cv2
+
+        cap = self._capture(e)
+        if cap is None:
+            return None
+        fps = cap.get(cv2.CAP_PROP_FPS) or FPS
+        cap.set(cv2.CAP_PROP_POS_FRAMES, round(t * fps / FPS))  # stores are 30 Hz
+        ok, bgr = cap.read()
+        if not ok:
+            return None
+        rgb = cv2.cvtColor(cv2.resize(bgr, (self.size, self.size),
+                                      interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
+        return rgb.transpose(2, 0, 1)
+
+    def _capture(self, e: int) -> Any:
+        import cv2
+
+        if e in self._open:
+            return self._open[e]
+        if not self.video[e] or e in self._bad:
+            return None
+        path = Path(self.video[e])
+        path = path if path.is_absolute() else self.root / path
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            log.warning("%s: cannot open video of episode %d; its frames are masked", path, e)
+            self._bad.add(e)
+            return None
+        if len(self._open) >= self.max_open:
+            self._open.pop(next(iter(self._open))).release()
+        self._open[e] = cap
+        return cap
+
+
+# ---------------------------------------------------------------------------------------------
+# Normalisation.
+
+
+@dataclass
+class NormStats:
+    """Per-dim mean and std of the 88-D action over valid entries only.
+
+    Dims with no valid entries get mean 0 and std 1; so do (std only) constant dims, which would
+    otherwise be divided by ~0.
+
+    Attributes
+    ----------
+    mean, std : float32 arrays of shape (88,)
+    count : int64 array of shape (88,)   valid entries seen per dim
+    """
+
+    mean: np.ndarray
+    std: np.ndarray
+    count: np.ndarray
+
+    @classmethod
+    def compute(cls, sources: list[ChunkSource], max_frames: int = 1_000_000,
+                block: int = 65536) -> NormStats:
+        """Statistics over the distinct frames the sources' action chunks cover.
+
+        Each source contributes at most ``max_frames`` frames (an even, deterministic stride).
+        """
+        s1 = np.zeros(ACTION_DIM)
+        s2 = np.zeros(ACTION_DIM)
+        n = np.zeros(ACTION_DIM, dtype=np.int64)
+        for src in sources:
+            rows = _covered_frames(src)
+            if len(rows) > max_frames:
+                rows = rows[np.linspace(0, len(rows) - 1, max_frames).astype(np.int64)]
+            for i in range(0, len(rows), block):
+                a, m = src.frames_88(rows[i:i + block])  # (b, 88) each, 0 where masked
+                a = a.astype(np.float64)
+                s1 += a.sum(0)
+                s2 += (a * a).sum(0)
+                n += m.sum(0)
+        mean = np.where(n > 0, s1 / np.maximum(n, 1), 0.0)
+        var = np.where(n > 1, s2 / np.maximum(n, 1) - mean**2, 1.0)
+        std = np.sqrt(np.maximum(var, 0.0))
+        std = np.where(std < 1e-6, 1.0, std)
+        return cls(mean.astype(np.float32), std.astype(np.float32), n)
+
+    def normalize(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """``(x − mean) / std`` ``(..., 88)`` float32; masked entries are 0."""
+        return np.where(mask, (x - self.mean) / self.std, 0.0).astype(np.float32)
+
+    def denormalize(self, x: np.ndarray) -> np.ndarray:
+        """Original units ``(..., 88)`` float32 of normalised ``x``."""
+        return (np.asarray(x, dtype=np.float32) * self.std + self.mean).astype(np.float32)
+
+    def to_dict(self) -> dict[str, list]:
+        return {"mean": self.mean.tolist(), "std": self.std.tolist(),
+                "count": self.count.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, list]) -> NormStats:
+        return cls(np.array(d["mean"], dtype=np.float32), np.array(d["std"], dtype=np.float32),
+                   np.array(d["count"], dtype=np.int64))
+
+
+def _covered_frames(src: ChunkSource) -> np.ndarray:
+    """Sorted distinct frame rows ``(f,)`` int64 of all the source's action chunks."""
+    cover = np.zeros(src.store.n_frames + 1, dtype=np.int32)  # difference array
+    starts = src.store.sample_start[src.samples]
+    np.add.at(cover, starts, 1)
+    np.add.at(cover, starts + HORIZON, -1)
+    return np.flatnonzero(np.cumsum(cover[:-1]) > 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Two weighted streams.
+
+
+class StreamSampler:
+    """Seeded, resumable sampling of batches from weighted streams.
+
+    Each batch element picks a stream with probability proportional to its weight (from a
+    generator seeded by ``(seed, step)``); within a stream, items come from a permutation seeded
+    by ``(seed, stream, epoch)``, reshuffled each epoch. The whole state is a few integers, saved
+    in checkpoints, so a resumed run draws exactly the batches an uninterrupted one would.
+
+    Parameters
+    ----------
+    sizes : items per stream, e.g. ``[n_robot, n_human]``
+    weights : non-negative weight per stream; a stream with no items gets weight 0
+    seed : int
+    """
+
+    def __init__(self, sizes: list[int], weights: list[float], seed: int):
+        if len(sizes) != len(weights):
+            raise SimdexError(f"sampler: {len(sizes)} streams but {len(weights)} weights")
+        w = np.array([wt if n > 0 else 0.0 for n, wt in zip(sizes, weights, strict=True)])
+        if (w < 0).any() or not np.isfinite(w).all() or w.sum() <= 0:
+            raise SimdexError(f"sampler: weights {weights} for stream sizes {sizes} leave "
+                              "nothing to sample")
+        self.sizes, self.prob, self.seed = list(sizes), w / w.sum(), int(seed)
+        self.weights = [float(x) for x in weights]
+        self.step = 0
+        self.epoch = [0] * len(sizes)
+        self.cursor = [0] * len(sizes)
+
+    def next_indices(self, batch_size: int) -> list[np.ndarray]:
+        """Item positions ``(k_s,)`` int64 per stream for the next batch; ``Σ k_s = batch_size``."""
+        rng = np.random.default_rng([self.seed, 7919, self.step])
+        choice = rng.choice(len(self.sizes), size=batch_size, p=self.prob)
+        out = [self._take(s, int((choice == s).sum())) for s in range(len(self.sizes))]
+        self.step += 1
+        return out
+
+    def _take(self, s: int, k: int) -> np.ndarray:
+        got: list[np.ndarray] = []
+        while k > 0:
+            perm = np.random.default_rng([self.seed, s, self.epoch[s]]).permutation(self.sizes[s])
+            part = perm[self.cursor[s]:self.cursor[s] + k]
+            got.append(part)
+            k -= len(part)
+            self.cursor[s] += len(part)
+            if self.cursor[s] == self.sizes[s]:
+                self.epoch[s], self.cursor[s] = self.epoch[s] + 1, 0
+        return np.concatenate(got) if got else np.zeros(0, dtype=np.int64)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"sizes": self.sizes, "weights": self.weights, "seed": self.seed,
+                "step": self.step, "epoch": list(self.epoch), "cursor": list(self.cursor)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state["sizes"] != self.sizes or state["weights"] != self.weights \
+                or state["seed"] != self.seed:
+            raise SimdexError(f"sampler state is for streams {state['sizes']} weights "
+                              f"{state['weights']} seed {state['seed']}, not {self.sizes} "
+                              f"{self.weights} {self.seed}")
+        self.step, self.epoch, self.cursor = state["step"], state["epoch"], state["cursor"]
+
+
+def draw_batch(sources: list[ChunkSource | None], indices: list[np.ndarray]) -> Batch:
+    """Gather the sampler's ``indices`` from their streams into one batch (streams in order)."""
+    parts = [src.gather(idx) for src, idx in zip(sources, indices, strict=True)
+             if src is not None and len(idx)]
+    return Batch.concat(parts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Mined runs.
+
+
+def load_mined(run: str | Path, pool: str | Path | None = None) -> tuple[Store, np.ndarray]:
+    """The pool and the sample ids of a mined (or random) run directory.
+
+    Parameters
+    ----------
+    run : directory with ``mined.parquet`` (``episode``, ``start_frame``, ...) and ``run.json``
+    pool : the pool directory; default ``run.json``'s ``inputs.pool.path``
+
+    Returns
+    -------
+    pool : Store
+    samples : int64 array of shape (n,), sorted distinct sample ids; rows naming no sample of
+        the pool are logged and skipped
+    """
+    import pyarrow.parquet as pq
+
+    run = Path(run)
+    table_path = run / "mined.parquet"
+    if not table_path.exists():
+        raise InputError(str(table_path), "no mined.parquet in the run directory")
+    if pool is None:
+        pool = _pool_from_run(run)
+    store = Store.open(pool)
+    table = pq.read_table(table_path, columns=["episode", "start_frame"])
+    ep = table.column("episode").to_numpy().astype(np.int64)
+    frame = table.column("start_frame").to_numpy().astype(np.int64)
+    ok = (ep >= 0) & (ep < store.n_episodes)
+    n_samp = store.column("n_samples")
+    ok[ok] &= (frame[ok] >= 0) & (frame[ok] < n_samp[ep[ok]])
+    if not ok.all():
+        log.warning("%s: %d of %d rows name no sample of %s; skipped", table_path,
+                    int((~ok).sum()), len(ok), store.path)
+    samples = np.unique(store.sample_id(ep[ok], frame[ok]).astype(np.int64))
+    log.info("%s: %d mined samples from %s", run, len(samples), store.path)
+    return store, samples
+
+
+def _pool_from_run(run: Path) -> Path:
+    meta_path = run / "run.json"
+    if not meta_path.exists():
+        raise InputError(str(meta_path), "no run.json to name the pool; pass the pool explicitly")
+    meta = read_json(meta_path)
+    try:
+        path = Path(meta["inputs"]["pool"]["path"])
+    except (KeyError, TypeError) as e:
+        raise InputError(str(meta_path), "has no inputs.pool.path; pass the pool explicitly") \
+            from e
+    if not path.is_absolute() and not path.exists() and (run / path).exists():
+        path = run / path  # a run directory that names its pool relative to itself
+    return path

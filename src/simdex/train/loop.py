@@ -1,0 +1,305 @@
+"""Co-training on robot demonstrations and mined human samples: the loop, top to bottom.
+
+A model directory describes itself::
+
+    model.json                        format, step, policy and train config, normalisation stats,
+                                      sampler state, inputs, loss history, checkpoint file names
+                                      and their sha256 (written last, atomically)
+    checkpoints/step-NNNNNNN/
+        model.safetensors             policy parameters
+        optimizer.safetensors         AdamW moments (param groups are in model.json)
+
+No pickles: tensors are safetensors, everything else JSON. Running :func:`train` again on the
+same directory resumes from the last checkpoint; the sampler state and per-step seeds make the
+resumed run bitwise identical to an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simdex.errors import InputError, SimdexError
+from simdex.io import atomic_write_json, read_json, sha256_file
+from simdex.store import Store
+from simdex.train.data import (
+    HUMAN_STREAM,
+    ROBOT_STREAM,
+    Batch,
+    ChunkSource,
+    NormStats,
+    StreamSampler,
+    draw_batch,
+    load_mined,
+)
+from simdex.train.model import PolicyConfig
+
+log = logging.getLogger(__name__)
+
+FORMAT = "simdex-policy"
+VERSION = 1
+# Config fields a resumed run may change; any other difference is a different run.
+RESUMABLE_CHANGES = ("steps", "checkpoint_every")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides a training run, apart from its inputs."""
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 3e-4
+    min_lr_frac: float = 0.1     # cosine decay from lr to lr * min_lr_frac
+    warmup: int = 100
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    seed: int = 0
+    human_weight: float = 1.0    # robot stream weight is 1
+    checkpoint_every: int = 250
+    images: bool = False
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "policy": self.policy.to_dict()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        return cls(**{**d, "policy": PolicyConfig.from_dict(d["policy"])})
+
+
+@dataclass
+class TrainResult:
+    model: Path
+    step: int
+    loss: float              # mean loss over the last logged interval
+    steps_per_s: float       # this call's throughput
+
+
+def lr_at(step: int, c: TrainConfig) -> float:
+    """Linear warm-up, then cosine decay to ``lr · min_lr_frac`` at ``steps``."""
+    if step < c.warmup:
+        return c.lr * (step + 1) / c.warmup
+    frac = min(1.0, (step - c.warmup) / max(1, c.steps - c.warmup))
+    return c.lr * (c.min_lr_frac + (1 - c.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def step_generator(seed: int, step: int):
+    """The torch generator that draws τ and ε of one step, from ``(seed, step)`` alone."""
+    import torch
+
+    s = np.random.SeedSequence([seed, step]).generate_state(1, np.uint64)[0]
+    return torch.Generator().manual_seed(int(s))
+
+
+def batch_tensors(batch: Batch, norm: NormStats):
+    """Normalised torch tensors of a batch.
+
+    Returns
+    -------
+    actions : float32 tensor of shape (B, 30, 88), 0 where masked
+    mask : bool tensor of shape (B, 30, 88)
+    obs : :class:`simdex.train.model.Observation`
+    """
+    import torch
+
+    from simdex.train.model import Observation
+
+    image = valid = None
+    if batch.image is not None:
+        image = torch.from_numpy(batch.image).float() / 255.0      # (B, 3, S, S)
+        valid = torch.from_numpy(batch.image_valid)
+    obs = Observation(torch.from_numpy(norm.normalize(batch.state, batch.state_mask)),
+                      torch.from_numpy(batch.state_mask), torch.from_numpy(batch.lang),
+                      image, valid)
+    return (torch.from_numpy(norm.normalize(batch.actions, batch.mask)),
+            torch.from_numpy(batch.mask), obs)
+
+
+def open_robot(path: str | Path) -> Store:
+    """A robot store, checked to have the 46 robot dims and a mask."""
+    store = Store.open(path)
+    if store.robot is None or store.mask is None:
+        raise InputError(str(path), "not a robot store (no frames/robot.npy and frames/mask.npy)")
+    if store.n_samples == 0:
+        raise InputError(str(path), "has no 31-frame samples to train on")
+    return store
+
+
+def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
+          pool: str | Path | None = None, config: TrainConfig | None = None,
+          on_step: Callable[[int, float, float], None] | None = None) -> TrainResult:
+    """Train (or resume training) a policy on a robot store and, optionally, a mined run.
+
+    Parameters
+    ----------
+    robot : robot store directory
+    out : model directory; an existing one with a checkpoint is resumed
+    human : mined (or random) run directory with ``mined.parquet``; None for robot only
+    pool : the pool of ``human``; default the run's ``run.json`` ``inputs.pool.path``
+    config : :class:`TrainConfig` (defaults if None)
+    on_step : called as ``on_step(step, loss, lr)`` after every step (progress bars)
+    """
+    import torch
+
+    from simdex.train.flow import flow_loss
+    from simdex.train.model import build_policy
+
+    c, out = config or TrainConfig(), Path(out)
+    inputs = {"robot": str(Path(robot).resolve()), "human": None, "pool": None}
+    sources: list[ChunkSource | None] = [None, None]
+    sources[ROBOT_STREAM] = ChunkSource(open_robot(robot), images=c.images,
+                                        image_size=c.policy.image_size)
+    if human is not None:
+        pool_store, samples = load_mined(human, pool)
+        sources[HUMAN_STREAM] = ChunkSource(pool_store, samples, images=c.images,
+                                            image_size=c.policy.image_size)
+        inputs.update(human=str(Path(human).resolve()), pool=str(pool_store.path.resolve()))
+    c = replace(c, policy=replace(c.policy, image=c.images))
+    sampler = StreamSampler([len(s) if s else 0 for s in sources], [1.0, c.human_weight], c.seed)
+
+    meta = _resume_meta(out, c, inputs)
+    torch.manual_seed(c.seed)  # parameter init
+    policy = build_policy(c.policy)
+    optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
+                              betas=(0.9, 0.95))
+    if meta is None:
+        norm = NormStats.compute([s for s in sources if s is not None])
+        meta = {"step": 0, "history": []}
+        log.info("%s: new run, %s robot and %s human samples", out, sampler.sizes[0],
+                 sampler.sizes[1])
+    else:
+        norm = NormStats.from_dict(meta["norm"])
+        _load_checkpoint(out, meta, policy, optim)
+        sampler.load_state_dict(meta["sampler"])
+        log.info("%s: resuming at step %d", out, meta["step"])
+
+    step, history, window = meta["step"], meta["history"], []
+    start_step, t0 = step, time.perf_counter()
+    policy.train()
+    try:
+        while step < c.steps:
+            for group in optim.param_groups:
+                group["lr"] = lr_at(step, c)
+            batch = draw_batch(sources, sampler.next_indices(c.batch_size))
+            actions, mask, obs = batch_tensors(batch, norm)        # (B, 30, 88) x2, obs
+            loss = flow_loss(policy, actions, mask, obs, step_generator(c.seed, step))
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), c.grad_clip)
+            optim.step()
+            step += 1
+            loss_value = loss.item()
+            window.append(loss_value)
+            if step % 50 == 0 or step == c.steps:
+                history.append([step, float(np.mean(window))])
+                window = []
+            if step % c.checkpoint_every == 0 or step == c.steps:
+                _save(out, policy, optim, c, norm, sampler, inputs, step, history)
+            if on_step is not None:
+                on_step(step, loss_value, lr_at(step - 1, c))
+    except KeyboardInterrupt:
+        _save(out, policy, optim, c, norm, sampler, inputs, step, history)
+        raise
+    rate = (step - start_step) / max(time.perf_counter() - t0, 1e-9)
+    last = history[-1][1] if history else float("nan")
+    return TrainResult(out, step, last, rate)
+
+
+def _resume_meta(out: Path, c: TrainConfig, inputs: dict) -> dict | None:
+    """The saved model.json when ``out`` holds a compatible run; None for a new directory."""
+    if not (out / "model.json").exists():
+        return None
+    meta = read_model_json(out)
+    saved, now = meta["train"], c.to_dict()
+    diff = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k])
+    diff += sorted(k for k in inputs if meta["inputs"].get(k) != inputs[k])
+    if diff:
+        raise SimdexError(f"{out}: holds a run with other {', '.join(diff)}; "
+                          "choose another --out to start a new run")
+    return meta
+
+
+def read_model_json(model: str | Path) -> dict:
+    path = Path(model) / "model.json"
+    if not path.exists():
+        raise InputError(str(path), "no model.json: not a simdex model directory")
+    meta = read_json(path)
+    if meta.get("format") != FORMAT or meta.get("version") != VERSION:
+        raise InputError(str(path), f"format {meta.get('format')!r} version "
+                         f"{meta.get('version')!r}, expected {FORMAT!r} {VERSION}")
+    return meta
+
+
+def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: StreamSampler,
+          inputs: dict, step: int, history: list) -> None:
+    """Write a checkpoint; model.json last, then remove older checkpoints."""
+    from safetensors.torch import save_file
+
+    rel = Path("checkpoints") / f"step-{step:07d}"
+    ck = out / rel
+    ck.mkdir(parents=True, exist_ok=True)
+    opt = optim.state_dict()
+    moments = {f"{i}.{k}": v.contiguous() for i, st in opt["state"].items()
+               for k, v in st.items()}
+    files = {"model": rel / "model.safetensors", "optimizer": rel / "optimizer.safetensors"}
+    for name, tensors in (("model", policy.state_dict()), ("optimizer", moments)):
+        tmp = out / files[name].with_name(f".{files[name].name}.tmp")
+        save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp))
+        os.replace(tmp, out / files[name])
+    atomic_write_json(out / "model.json", {
+        "format": FORMAT, "version": VERSION, "step": step, "policy": c.policy.to_dict(),
+        "train": c.to_dict(), "norm": norm.to_dict(), "sampler": sampler.state_dict(),
+        "inputs": inputs, "history": history, "param_groups": opt["param_groups"],
+        "files": {k: str(v) for k, v in files.items()},
+        "sha256": {k: sha256_file(out / v) for k, v in files.items()},
+    })
+    for old in (out / "checkpoints").iterdir():
+        if old.name != rel.name:
+            shutil.rmtree(old, ignore_errors=True)
+    log.info("%s: checkpoint at step %d", out, step)
+
+
+def _load_tensors(model: Path, meta: dict, name: str) -> dict:
+    from safetensors.torch import load_file
+
+    path = model / meta["files"][name]
+    if not path.exists() or sha256_file(path) != meta["sha256"][name]:
+        raise InputError(str(path), "missing or does not match its sha256 in model.json")
+    return load_file(str(path))
+
+
+def _load_checkpoint(model: Path, meta: dict, policy, optim) -> None:
+    policy.load_state_dict(_load_tensors(model, meta, "model"))
+    state: dict[int, dict] = {}
+    for key, v in _load_tensors(model, meta, "optimizer").items():
+        i, k = key.split(".", 1)
+        state.setdefault(int(i), {})[k] = v
+    optim.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def load_policy(model: str | Path):
+    """A trained policy, ready for sampling.
+
+    Returns
+    -------
+    policy : the reference policy in eval mode
+    norm : :class:`NormStats` it was trained with
+    meta : the model directory's model.json
+    """
+    from simdex.train.model import build_policy
+
+    model = Path(model)
+    meta = read_model_json(model)
+    policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
+    policy.load_state_dict(_load_tensors(model, meta, "model"))
+    policy.eval()
+    return policy, NormStats.from_dict(meta["norm"]), meta

@@ -1,0 +1,268 @@
+"""Co-training: masked flow matching, the two streams, checkpoints and resume, eval.
+
+Stores are real (``write_shard`` + ``assemble``, real MiniLM embeddings) built from synthetic
+episodes with smooth random motions; training is real torch on CPU, a few steps.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from simdex.layout import ACTION_DIM, HORIZON, ROBOT_DIM, SHARED_DIM, delta_slice, finger_slice
+from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, write_shard
+from simdex.train.data import (
+    HUMAN_STREAM,
+    ROBOT_STREAM,
+    ChunkDataset,
+    ChunkSource,
+    NormStats,
+    StreamSampler,
+    load_mined,
+)
+from simdex.train.evaluate import evaluate, evaluate_policy
+from simdex.train.flow import interpolate, masked_mse, sample_chunk, sample_tau
+from simdex.train.loop import TrainConfig, load_policy, train
+from simdex.train.model import PolicyConfig, build_policy
+
+torch.set_num_threads(2)
+ROBOT_JOINTS = 20          # robot-specific dims this synthetic robot has; the rest are masked
+TINY = PolicyConfig(d_model=64, n_layers=2, n_heads=4, d_ff=128)
+
+
+def _smooth(rng: np.random.Generator, n: int, dims: int, scale: float) -> np.ndarray:
+    """Sums of three random sinusoids per dim: (n, dims) float32."""
+    t = np.arange(n)[:, None] / 30.0
+    out = np.zeros((n, dims))
+    for _ in range(3):
+        f, ph = rng.uniform(0.2, 1.0, dims), rng.uniform(0, 2 * np.pi, dims)
+        out += rng.normal(0, scale, dims) * np.sin(2 * np.pi * f * t + ph)
+    return out.astype(np.float32)
+
+
+def _episode(rng: np.random.Generator, i: int, n: int, robot: bool, task: str) -> EpisodeRecord:
+    action = _smooth(rng, n, SHARED_DIM, 0.05)
+    action[-1, delta_slice(0)] = action[-1, delta_slice(1)] = 0.0
+    valid = np.full(n, LEFT | RIGHT, dtype=np.uint8)
+    if not robot and i % 2:
+        valid[n // 3: n // 2] = RIGHT  # the left hand drops out for a while
+    wrist = np.tile(np.eye(3, 4, dtype=np.float32), (n, 2, 1, 1))
+    wrist[:, 0, 2, 2] = -1.0  # the left hand lives in the mirror image (improper rotation)
+    rec = EpisodeRecord(path=f"ep{i}.hdf5", task=task, instruction=f"{task} the object",
+                        session="s0", action=action, valid=valid, wrist=wrist)
+    if robot:
+        rec.robot = np.zeros((n, ROBOT_DIM), dtype=np.float32)
+        rec.robot[:, :ROBOT_JOINTS] = _smooth(rng, n, ROBOT_JOINTS, 0.5) + 1.0
+        rec.mask = np.ones((n, ACTION_DIM), dtype=bool)
+        rec.mask[:, SHARED_DIM + ROBOT_JOINTS:] = False
+        rec.mask[:, finger_slice(0, 4)] = rec.mask[:, finger_slice(1, 4)] = False  # no little
+        rec.mask[-1, delta_slice(0)] = rec.mask[-1, delta_slice(1)] = False
+    return rec
+
+
+def _store(root: Path, name: str, kind: str, n_eps: int, n: int, seed: int) -> Path:
+    rng = np.random.default_rng(seed)
+    tasks = ("pour", "stack")
+    recs = [_episode(rng, i, n, kind == "robot", tasks[i % 2]) for i in range(n_eps)]
+    shard = root / f"{name}-shard"
+    write_shard(shard, recs, [], robot=kind == "robot")
+    assemble(root / name, [shard], kind, {}, {}, str(root))
+    return root / name
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("train")
+    paths = {"robot": _store(root, "robot", "robot", 3, 45, 0),
+             "heldout": _store(root, "heldout", "robot", 2, 45, 1),
+             "pool": _store(root, "pool", "pool", 4, 50, 2)}
+    run = root / "run"
+    run.mkdir()
+    pq.write_table(pa.table({"episode": pa.array([0, 1, 1, 3, 7], pa.int32()),
+                             "start_frame": pa.array([0, 5, 12, 19, 0], pa.int64()),
+                             "best_rank": [0, 1, 2, 3, 4], "n_anchors": [1] * 5,
+                             "score": [0.9, 0.8, 0.7, 0.6, 0.5]}), run / "mined.parquet")
+    (run / "run.json").write_text(json.dumps({"inputs": {"pool": {"path": str(paths["pool"])}}}))
+    paths["run"] = run
+    return paths
+
+
+# -- flow matching -----------------------------------------------------------------------------
+
+def test_loss_matches_hand_computation_and_masked_dims_get_zero_gradient():
+    g = torch.Generator().manual_seed(0)
+    pred = torch.randn(2, 3, 4, generator=g, requires_grad=True)
+    target = torch.randn(2, 3, 4, generator=g)
+    mask = torch.rand(2, 3, 4, generator=g) > 0.5
+    target_bad = target.masked_fill(~mask, float("inf"))  # placeholders must not matter
+    loss = masked_mse(pred, target_bad, mask)
+    p, t, m = pred.detach().numpy(), target.numpy(), mask.numpy()
+    hand = sum((p[i] - t[i]) ** 2 for i in np.ndindex(m.shape) if m[i]) / m.sum()
+    assert loss.item() == pytest.approx(hand, rel=1e-6)
+    loss.backward()
+    assert torch.all(pred.grad[~mask] == 0)
+    assert torch.all(pred.grad[mask] != 0)
+
+
+def test_all_masked_batch_gives_zero_loss_and_finite_gradients():
+    pred = torch.randn(2, HORIZON, ACTION_DIM, requires_grad=True)
+    loss = masked_mse(pred, torch.randn(2, HORIZON, ACTION_DIM),
+                      torch.zeros(2, HORIZON, ACTION_DIM, dtype=torch.bool))
+    loss.backward()
+    assert loss.item() == 0.0 and torch.all(pred.grad == 0)
+
+
+def test_tau_distribution_and_interpolation():
+    tau = sample_tau(200_000, torch.Generator().manual_seed(1))
+    assert tau.min() >= 0.001 and tau.max() <= 1.0
+    assert tau.mean().item() == pytest.approx(0.001 + 0.999 * 0.6, abs=3e-3)  # Beta(1.5,1): 3/5
+    a, eps = torch.randn(3, 2, 2), torch.randn(3, 2, 2)
+    x, u = interpolate(a, eps, torch.tensor([0.0, 0.5, 1.0]))
+    assert torch.allclose(x[0], a[0]) and torch.allclose(x[2], eps[2])
+    assert torch.allclose(u, eps - a)
+
+
+def test_euler_sampler_integrates_a_known_field():
+    class ToTarget:  # velocity eps - a for a fixed a: the exact flow ends at a
+        def velocity(self, x, tau, obs):
+            return (x - self.a) / tau[:, None, None]
+
+    pol = ToTarget()
+    pol.a = torch.full((2, 3, 4), 0.7)
+    out = sample_chunk(pol, None, (2, 3, 4), torch.Generator().manual_seed(0))
+    assert torch.allclose(out, pol.a, atol=1e-5)
+
+
+def test_human_batch_gives_robot_dims_exactly_zero_gradient(data):
+    """End to end: on human samples the 46 robot dims are masked, so the output head's rows for
+    them get exactly zero gradient, and the rows of valid dims do not."""
+    from simdex.train.flow import flow_loss
+    from simdex.train.loop import batch_tensors
+
+    src = ChunkSource(Store.open(data["pool"]))
+    actions, mask, obs = batch_tensors(src.gather(np.arange(6)), NormStats.compute([src]))
+    torch.manual_seed(0)
+    policy = build_policy(TINY)
+    flow_loss(policy, actions, mask, obs, torch.Generator().manual_seed(3)).backward()
+    w, b = policy.head.weight.grad, policy.head.bias.grad  # (88, d), (88,)
+    assert torch.all(w[SHARED_DIM:] == 0) and torch.all(b[SHARED_DIM:] == 0)
+    assert torch.all(b[:SHARED_DIM] != 0)
+
+
+# -- data ---------------------------------------------------------------------------------------
+
+def test_robot_and_human_items(data):
+    robot = ChunkSource(Store.open(data["robot"]))
+    pool, samples = load_mined(data["run"])
+    human = ChunkSource(pool, samples)
+    assert len(samples) == 4  # the row naming episode 7 of a 4-episode pool is skipped
+    r = robot.gather(np.array([0, 5]))
+    assert r.actions.shape == (2, HORIZON, ACTION_DIM) and r.lang.shape == (2, 384)
+    st = robot.store
+    np.testing.assert_array_equal(r.actions[1, :, SHARED_DIM:],
+                                  np.where(st.mask[5:35, SHARED_DIM:], st.robot[5:35], 0))
+    assert r.mask[:, :, SHARED_DIM + ROBOT_JOINTS:].sum() == 0
+    assert not r.state_mask[:, delta_slice(1)].any() and r.state_mask[:, SHARED_DIM].all()
+    assert (r.source == ROBOT_STREAM).all()
+    h = human.gather(np.arange(len(human)))
+    assert (h.source == HUMAN_STREAM).all()
+    assert not h.mask[:, :, SHARED_DIM:].any() and not h.actions[:, :, SHARED_DIM:].any()
+    assert not h.mask.all(axis=(0, 1))[delta_slice(0)].any()  # episode 1 loses its left hand
+    item = ChunkDataset(human)[0]
+    assert item["actions"].shape == (HORIZON, ACTION_DIM) and item["mask"].dtype == bool
+
+
+def test_norm_stats_use_valid_entries_only(data):
+    robot = ChunkSource(Store.open(data["robot"]))
+    norm = NormStats.compute([robot])
+    covered = np.concatenate([np.arange(e * 45, e * 45 + 44) for e in range(3)])  # chunk rows
+    col = SHARED_DIM + 3
+    assert norm.mean[col] == pytest.approx(float(robot.store.robot[covered, 3].mean()), rel=1e-5)
+    assert norm.mean[-1] == 0.0 and norm.std[-1] == 1.0 and norm.count[-1] == 0
+    pool = Store.open(data["pool"])
+    pnorm = NormStats.compute([ChunkSource(pool)])
+    rows = np.concatenate([np.arange(e * 50, e * 50 + 49) for e in range(4)])
+    rows = rows[(pool.valid[rows] & LEFT) > 0]  # the left hand's dropped frames do not count
+    left = pool.action[rows, 0].astype(np.float64)
+    assert pnorm.count[0] == len(rows) < 4 * 49
+    assert pnorm.mean[0] == pytest.approx(left.mean(), rel=1e-4)
+    assert pnorm.std[0] == pytest.approx(left.std(), rel=1e-3)
+    x = norm.normalize(np.ones((2, ACTION_DIM), np.float32), np.zeros((2, ACTION_DIM), bool))
+    assert not x.any()
+    assert NormStats.from_dict(json.loads(json.dumps(norm.to_dict()))).mean.tobytes() == \
+        norm.mean.tobytes()
+
+
+def test_sampler_weights_and_resume():
+    s = StreamSampler([100, 7], [1.0, 3.0], seed=5)
+    counts = np.zeros(2)
+    for _ in range(50):
+        counts += [len(i) for i in s.next_indices(32)]
+    assert counts[1] / counts.sum() == pytest.approx(0.75, abs=0.05)
+    a = StreamSampler([10, 7], [1.0, 1.0], seed=2)
+    for _ in range(4):
+        a.next_indices(6)
+    b = StreamSampler([10, 7], [1.0, 1.0], seed=2)
+    b.load_state_dict(json.loads(json.dumps(a.state_dict())))
+    for _ in range(5):
+        assert all(np.array_equal(x, y) for x, y in zip(a.next_indices(6), b.next_indices(6),
+                                                          strict=True))
+    only_robot = StreamSampler([10, 0], [1.0, 1.0], seed=0)
+    assert len(only_robot.next_indices(8)[1]) == 0
+
+
+# -- training, resume, eval -------------------------------------------------------------------
+
+def _cfg(**kw) -> TrainConfig:
+    base = TrainConfig(steps=6, batch_size=8, warmup=2, lr=1e-3, checkpoint_every=2,
+                       policy=TINY, seed=3)
+    return replace(base, **kw)
+
+
+def test_resume_is_bitwise_identical(data, tmp_path):
+    whole = train(data["robot"], tmp_path / "whole", human=data["run"], config=_cfg())
+    assert whole.step == 6
+
+    def crash(step, loss, lr):
+        if step == 3:
+            raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(), on_step=crash)
+    assert json.loads((tmp_path / "cut" / "model.json").read_text())["step"] == 2
+    train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg())
+    p1, _, m1 = load_policy(tmp_path / "whole")
+    p2, _, m2 = load_policy(tmp_path / "cut")
+    for (k, v1), v2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
+        assert torch.equal(v1, v2), k
+    assert m1["sampler"] == m2["sampler"] and m2["inputs"]["pool"] == str(data["pool"].resolve())
+    with pytest.raises(ValueError, match="batch_size"):
+        train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(batch_size=4))
+
+
+def test_training_reduces_loss_and_eval_error(data, tmp_path):
+    cfg = _cfg(steps=150, batch_size=16, warmup=10, checkpoint_every=1000, human_weight=0.5)
+    losses: list[float] = []
+    res = train(data["robot"], tmp_path / "m", human=data["run"], config=cfg,
+                on_step=lambda s, loss, lr: losses.append(loss))
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:10])
+    after = evaluate(tmp_path / "m", data["heldout"], n_samples=16, seed=0)
+    assert after == evaluate(tmp_path / "m", data["heldout"], n_samples=16, seed=0)  # seeded
+    _, norm, _ = load_policy(tmp_path / "m")
+    torch.manual_seed(cfg.seed)
+    before = evaluate_policy(build_policy(TINY).eval(), norm,
+                             ChunkSource(Store.open(data["heldout"])), n_samples=16, seed=0)
+    for r in (before, after):
+        assert all(np.isfinite(v) for v in (r.mse_all, r.mse_shared, r.mse_all_norm,
+                                            r.mse_shared_norm))
+    assert after.mse_all_norm < before.mse_all_norm
+    assert after.mse_shared < before.mse_shared
+    assert after.n_entries_shared < after.n_entries_all
+    assert res.steps_per_s > 0
