@@ -179,7 +179,8 @@ class ForwardKinematics:
             return 0
         i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
         if i < 0:
-            raise InputError(str(self.emb.path), f"field {field}: body {name!r} is not in the model")
+            raise InputError(str(self.emb.path),
+                             f"field {field}: body {name!r} is not in the model")
         return i
 
     def _joint(self, name: str, field: str) -> int:
@@ -352,7 +353,8 @@ def poses_from_columns(emb: Embodiment, columns: dict[str, np.ndarray]
         if hand is None:
             continue
         rot = hand.wrist_rotation
-        wrist[:, h] = se3(_rotations(vec(rot, ROT_FORMATS[rot.format]), rot.format), vec(hand.wrist))
+        R = _rotations(vec(rot, ROT_FORMATS[rot.format]), rot.format)
+        wrist[:, h] = se3(R, vec(hand.wrist))
         for k, f in enumerate(FINGERS):
             if f in hand.tips:
                 tips[:, h, k] = vec(hand.tips[f])
