@@ -9,7 +9,10 @@ A store is a directory::
     embeddings.npy         (n_instructions, 384) float32, l2-normalised MiniLM embeddings
     frames/action.npy      (n_frames, 42) float16   shared action (simdex.layout)
     frames/valid.npy       (n_frames,)    uint8     bit 0: left hand valid, bit 1: right hand valid
-    frames/wrist.npy       (n_frames, 2, 3, 4) float32  canonical wrist pose [R | o], body frame
+    frames/wrist.npy       (n_frames, 2, 7) float16  canonical wrist pose per hand, body frame:
+                           position (m), then the unit quaternion (x, y, z, w) of R·F, where
+                           F = diag(1, 1, −1) for the (mirrored, improper) left hand, I for the
+                           right; :meth:`Store.wrist_pose` unpacks it
     frames/robot.npy       (n_frames, 46) float32   robot stores only: robot-specific dims
     frames/mask.npy        (n_frames, 88) bool      robot stores only: valid dims of the 88-D action
     samples/episode.npy    (n_samples,) int32   episode id of each window sample
@@ -122,8 +125,8 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
     atomic_save_npy(shard_dir / "action.npy",
                     cat(lambda r: r.action.astype(np.float16), (0, SHARED_DIM), np.float16))
     atomic_save_npy(shard_dir / "valid.npy", cat(lambda r: r.valid.astype(np.uint8), (0,), np.uint8))
-    atomic_save_npy(shard_dir / "wrist.npy",
-                    cat(lambda r: r.wrist.astype(np.float32), (0, 2, 3, 4), np.float32))
+    atomic_save_npy(shard_dir / "wrist.npy", cat(lambda r: pack_wrist(r.wrist), (0, 2, 7),
+                                                 np.float16))
     if robot:
         atomic_save_npy(shard_dir / "robot.npy",
                         cat(lambda r: r.robot.astype(np.float32), (0, ROBOT_DIM), np.float32))
@@ -139,6 +142,39 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
     atomic_write_json(shard_dir / "errors.json", [list(e) for e in errors])
     atomic_write_json(shard_dir / "inputs.json", inputs or {})
     atomic_write_bytes(shard_dir / _DONE, b"")
+
+
+_MIRROR = np.diag([1.0, 1.0, -1.0])
+
+
+def pack_wrist(wrist: np.ndarray) -> np.ndarray:
+    """Canonical wrist poses ``(n, 2, 3, 4)`` → the stored ``(n, 2, 7)`` float16 form."""
+    from scipy.spatial.transform import Rotation
+
+    n = len(wrist)
+    out = np.zeros((n, 2, 7), dtype=np.float32)
+    for h in range(2):
+        R = np.asarray(wrist[:, h, :, :3], dtype=np.float64)
+        if h == 0:
+            R = R @ _MIRROR
+        out[:, h, :3] = wrist[:, h, :, 3]
+        if n:
+            out[:, h, 3:] = Rotation.from_matrix(R).as_quat()
+    return out.astype(np.float16)
+
+
+def unpack_wrist(packed: np.ndarray) -> np.ndarray:
+    """Stored ``(..., 2, 7)`` → canonical ``[R | o]`` of shape ``(..., 2, 3, 4)`` float32."""
+    from scipy.spatial.transform import Rotation
+
+    p = np.asarray(packed, dtype=np.float64)
+    lead = p.shape[:-2]
+    q = p[..., 3:].reshape(-1, 4)
+    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
+    R = Rotation.from_quat(q).as_matrix().reshape(lead + (2, 3, 3))
+    R[..., 0, :, :] = R[..., 0, :, :] @ _MIRROR
+    out = np.concatenate([R, p[..., :3, None]], axis=-1)
+    return out.astype(np.float32)
 
 
 def window_valid(valid: np.ndarray, n_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray,
@@ -280,7 +316,7 @@ class Store:
         f, s = self.path / "frames", self.path / "samples"
         self.action = load_npy(f / "action.npy")          # (n_frames, 42) float16
         self.valid = load_npy(f / "valid.npy")            # (n_frames,) uint8
-        self.wrist = load_npy(f / "wrist.npy")            # (n_frames, 2, 3, 4) float32
+        self.wrist = load_npy(f / "wrist.npy")            # (n_frames, 2, 7) float16, packed
         self.sample_episode = load_npy(s / "episode.npy")  # (n_samples,) int32
         self.sample_start = load_npy(s / "start.npy")      # (n_samples,) int64
         self.sample_valid = load_npy(s / "valid.npy")      # (n_samples,) uint8
@@ -355,6 +391,10 @@ class Store:
             rows = self.sample_start[samples[i:i + block]][:, None] + offs
             out[i:i + block] = self.action[rows]
         return out
+
+    def wrist_pose(self, frames: np.ndarray) -> np.ndarray:
+        """Canonical wrist poses ``[R | o]`` ``(..., 2, 3, 4)`` float32 of frame indices ``(...)``."""
+        return unpack_wrist(self.wrist[frames])
 
     def shared_mask(self, frames: np.ndarray) -> np.ndarray:
         """The 42-D validity mask ``(..., 42)`` of frames ``(...)`` from the per-hand bits."""

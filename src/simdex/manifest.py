@@ -1,0 +1,148 @@
+"""The mined subset and the per-stage candidate lists: the tables of a run directory.
+
+``candidates.parquet`` (long format, one row per anchor, kept candidate and stage that ran):
+
+=================  ======  ==========================================================
+anchor_episode     int32   robot episode id (``episodes.parquet`` of the robot store)
+anchor_frame       int32   the anchor's start frame in that episode
+episode            int32   pool episode id
+start_frame        int32   the candidate window's start frame in that episode
+stage              string  "recall", "rank" or "rerank"
+rank               int32   1-based rank of the candidate for the anchor at that stage: its
+                           place in the fused recall list (recall), or in the list
+                           deduplicated by source episode (rank, rerank)
+score              float64 recall: fused RRF score (higher is better); rank: the rank sum
+                           r_tr + r_rot + r_fg + r_ee (lower is better); rerank: optical-flow
+                           cosine similarity (higher is better; NaN without video)
+pose_rank          int32   recall rows: rank in the pose list (0 = absent)
+lang_rank          int32   recall rows: language rank (0 = language off)
+r_tr … r_ee        int32   rank rows: the four component ranks among the recall candidates
+no_video           bool    rerank rows: either clip had no video; the Stage II order is kept
+=================  ======  ==========================================================
+
+Kept candidates are each anchor's deduplicated Stage II list (``per_anchor``, or ``rerank_k``
+when Stage III runs), not all ``recall_k`` recall candidates: at the paper's scale those would
+be 135M rows.
+
+``mined.parquet``: one row per mined pool sample, sorted by ``best_rank`` then ``score``:
+``sample`` (pool sample id), ``episode``, ``start_frame``, ``task``, ``best_rank`` (best final
+rank over the anchors that chose it), ``n_anchors`` (how many anchors chose it), ``score``
+(``Σ 1/rank`` over those anchors).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from simdex.errors import StoreError
+from simdex.io import read_json
+from simdex.store import Store
+
+MINED_COLUMNS = ("sample", "episode", "start_frame", "task", "best_rank", "n_anchors", "score")
+
+
+def _col(table: pa.Table, name: str) -> np.ndarray:
+    return table.column(name).to_numpy(zero_copy_only=False)
+
+
+def final_stage(table: pa.Table) -> str:
+    for stage in ("rerank", "rank", "recall"):
+        if f"{stage}_rank" in table.column_names:
+            return stage
+    raise ValueError("no stage columns")
+
+
+def candidates_table(table: pa.Table, robot: Store, pool: Store, cfg) -> pa.Table:
+    """Long-format candidates from the wide per-batch rows (columns in the module docstring)."""
+    anchor = _col(table, "anchor")
+    sample = _col(table, "sample")
+    a_ep = robot.sample_episode[anchor].astype(np.int32)
+    a_fr = robot.sample_frame(anchor).astype(np.int32)
+    p_ep = pool.sample_episode[sample].astype(np.int32)
+    p_fr = pool.sample_frame(sample).astype(np.int32)
+    n = table.num_rows
+    parts = []
+    zero = np.zeros(n, np.int32)
+    for stage in cfg.stages:
+        if f"{stage}_rank" not in table.column_names:
+            continue
+        cols = {
+            "anchor_episode": a_ep, "anchor_frame": a_fr, "episode": p_ep, "start_frame": p_fr,
+            "stage": pa.array([stage] * n, pa.string()),
+            "rank": _col(table, f"{stage}_rank").astype(np.int32),
+            "score": _col(table, f"{stage}_score").astype(np.float64),
+        }
+        for name in ("pose_rank", "lang_rank", "r_tr", "r_rot", "r_fg", "r_ee"):
+            own = (stage == "recall") == (name in ("pose_rank", "lang_rank"))
+            src = name in table.column_names and own
+            cols[name] = _col(table, name).astype(np.int32) if src else zero
+        nv = _col(table, "no_video") if ("no_video" in table.column_names
+                                          and stage == "rerank") else np.zeros(n, bool)
+        cols["no_video"] = nv.astype(bool)
+        parts.append(pa.table(cols))
+    out = pa.concat_tables(parts)
+    keys = [(c, "ascending") for c in ("anchor_episode", "anchor_frame")]
+    order = pa.compute.sort_indices(
+        out.append_column("_s", pa.array(np.concatenate(
+            [np.full(n, i) for i in range(len(parts))]))),
+        sort_keys=keys + [("_s", "ascending"), ("rank", "ascending")])
+    return out.take(order)
+
+
+def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
+    """The mined subset: each anchor's top ``per_anchor`` of its final stage, united."""
+    stage = final_stage(table)
+    rank = _col(table, f"{stage}_rank")
+    keep = rank <= cfg.per_anchor
+    sample = _col(table, "sample")[keep]
+    rank = rank[keep].astype(np.int64)
+    uniq, inv = np.unique(sample, return_inverse=True)
+    best = np.full(len(uniq), np.iinfo(np.int64).max)
+    np.minimum.at(best, inv, rank)
+    n_anchors = np.bincount(inv, minlength=len(uniq))
+    score = np.bincount(inv, weights=1.0 / rank, minlength=len(uniq))
+    order = np.lexsort((uniq, -score, best))
+    if cfg.budget is not None:
+        order = order[:cfg.budget]
+    s = uniq[order]
+    ep = pool.sample_episode[s]
+    tasks = pool.column("task")
+    return pa.table({
+        "sample": pa.array(s, pa.int64()),
+        "episode": pa.array(ep.astype(np.int32), pa.int32()),
+        "start_frame": pa.array(pool.sample_frame(s).astype(np.int32), pa.int32()),
+        "task": pa.array(tasks[ep].tolist() if len(s) else [], pa.string()),
+        "best_rank": pa.array(best[order].astype(np.int32), pa.int32()),
+        "n_anchors": pa.array(n_anchors[order].astype(np.int32), pa.int32()),
+        "score": pa.array(score[order], pa.float64()),
+    })
+
+
+class Run:
+    """A finished run directory (``mine`` or ``sample-random``): ``Run.open(path)``."""
+
+    def __init__(self, path: Path, info: dict):
+        self.path = Path(path)
+        self.info = info
+        self.mined = pq.read_table(self.path / "mined.parquet")
+        cpath = self.path / "candidates.parquet"
+        self.candidates = pq.read_table(cpath) if cpath.exists() else None
+
+    @classmethod
+    def open(cls, path: str | Path) -> Run:
+        path = Path(path)
+        if not (path / "run.json").exists() or not (path / "mined.parquet").exists():
+            raise StoreError(f"{path}: not a finished simdex run (no run.json / mined.parquet)")
+        return cls(path, read_json(path / "run.json"))
+
+    @property
+    def pool_path(self) -> Path:
+        return Path(self.info["inputs"]["pool"]["path"])
+
+    def samples(self) -> np.ndarray:
+        """Pool sample ids ``(k,)`` of the mined subset."""
+        return _col(self.mined, "sample").astype(np.int64)

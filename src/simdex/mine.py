@@ -1,0 +1,280 @@
+"""The mining cascade end to end (SiMDex §3.2): anchors → recall → ranking → re-ranking → run.
+
+    >>> from simdex import mine, MineConfig                      # doctest: +SKIP
+    >>> mine("out/robot", "out/pool", "out/run", MineConfig(per_anchor=10))
+
+A run directory holds ``run.json`` (config, input checksums, counts, time and peak memory per
+stage), ``candidates.parquet`` (per anchor and kept candidate, one row per stage that ran, with
+that stage's ``rank`` and ``score``) and ``mined.parquet`` (the mined subset). Anchors are
+processed in batches; each finished batch is written to ``_work/`` so a killed run resumes, and
+``candidates.parquet``/``mined.parquet`` are byte-identical for the same inputs and config.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from simdex.errors import SimdexError
+from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
+from simdex.ranking import (
+    component_distances,
+    dedup_by_episode,
+    fused_ranks,
+    motion_features,
+    stage2_order,
+)
+from simdex.recall import Recall, RecallConfig, pose_descriptors
+from simdex.store import Store
+
+log = logging.getLogger(__name__)
+
+STAGES = ("recall", "rank", "rerank")
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class MineConfig:
+    """Cascade settings (recorded in ``run.json``).
+
+    Attributes
+    ----------
+    stages : which stages run, in order, a prefix of ("recall", "rank", "rerank")
+    anchor_stride : one anchor every this many frames of each robot episode
+    per_anchor : mined samples kept per anchor (after deduplication by source episode)
+    rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
+    budget : cap on the mined subset's size (by best rank), None for no cap
+    batch : anchors per unit of work (the resume granularity)
+    recall : Stage I settings
+    flow : Stage III settings (``simdex.rerank.FlowConfig`` fields), None for defaults
+    """
+
+    stages: tuple[str, ...] = ("recall", "rank", "rerank")
+    anchor_stride: int = 10
+    per_anchor: int = 10
+    rerank_k: int = 30
+    budget: int | None = None
+    batch: int = 256
+    recall: RecallConfig = field(default_factory=RecallConfig)
+    flow: dict | None = None
+
+    def __post_init__(self):
+        if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
+            raise SimdexError(f"stages must be a prefix of {STAGES}, not {self.stages}")
+        if self.per_anchor < 1 or self.anchor_stride < 1 or self.batch < 1:
+            raise SimdexError("per_anchor, anchor_stride and batch must be positive")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["stages"] = list(self.stages)
+        return d
+
+    @property
+    def keep(self) -> int:
+        """Candidates each anchor keeps out of Stage II."""
+        return max(self.rerank_k, self.per_anchor) if "rerank" in self.stages else self.per_anchor
+
+
+def anchor_samples(robot: Store, stride: int) -> np.ndarray:
+    """Robot sample ids taken every ``stride`` frames of every episode (with a valid hand)."""
+    first = robot.column("first_sample")
+    n = robot.column("n_samples")
+    ids = np.concatenate([f + np.arange(0, k, stride) for f, k in zip(first, n, strict=True)]
+                         ) if len(n) else np.zeros(0, np.int64)
+    ids = ids.astype(np.int64)
+    return ids[np.asarray(robot.sample_valid)[ids] > 0]
+
+
+def store_checksum(store: Store) -> str:
+    h = hashlib.sha256()
+    for f in ("manifest.json", "episodes.parquet"):
+        h.update(sha256_file(store.path / f).encode())
+    return h.hexdigest()
+
+
+class _Meter:
+    """Wall time and peak resident memory per stage (Linux: VmHWM, reset per measurement)."""
+
+    def __init__(self):
+        self.time: dict[str, float] = {}
+        self.peak: dict[str, int] = {}
+
+    def __call__(self, stage: str):
+        meter = self
+
+        class _Ctx:
+            def __enter__(self):
+                _reset_peak()
+                self.t = time.perf_counter()
+
+            def __exit__(self, *exc):
+                meter.time[stage] = meter.time.get(stage, 0.0) + time.perf_counter() - self.t
+                meter.peak[stage] = max(meter.peak.get(stage, 0), _peak_bytes())
+
+        return _Ctx()
+
+
+def _reset_peak() -> None:
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+    except OSError:
+        pass
+
+
+def _peak_bytes() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def _batch_table(robot: Store, pool: Store, anchors: np.ndarray, cand: np.ndarray,
+                 rec: tuple, ranked: list, keep: int) -> pa.Table:
+    """Rows for one batch: per anchor, its kept candidates with recall and rank results."""
+    _, rscore, prank, lrank = rec
+    cols: dict[str, list] = {k: [] for k in (
+        "anchor", "sample", "recall_rank", "recall_score", "pose_rank", "lang_rank",
+        "rank_rank", "rank_score", "r_tr", "r_rot", "r_fg", "r_ee")}
+    for i, (pos, ranks, rsum) in enumerate(ranked):
+        order = stage2_order(rsum)
+        kept = dedup_by_episode(order, pool.sample_episode[cand[i][pos]], keep)
+        stage2_rank = np.empty(len(order), np.int64)
+        stage2_rank[order] = np.arange(1, len(order) + 1)
+        # ranks after deduplication: position in the deduplicated list
+        for j, c in enumerate(kept):
+            p = pos[c]
+            cols["anchor"].append(int(anchors[i]))
+            cols["sample"].append(int(cand[i][p]))
+            cols["recall_rank"].append(int(p) + 1)
+            cols["recall_score"].append(float(rscore[i][p]))
+            cols["pose_rank"].append(int(prank[i][p]))
+            cols["lang_rank"].append(int(lrank[i][p]))
+            cols["rank_rank"].append(j + 1)
+            cols["rank_score"].append(float(rsum[c]))
+            for n, r in zip(("r_tr", "r_rot", "r_fg", "r_ee"), ranks[:, c], strict=True):
+                cols[n].append(int(r))
+    return pa.table(cols)
+
+
+def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) -> pa.Table:
+    cand, rscore, prank, lrank = rec
+    rows = {k: [] for k in ("anchor", "sample", "recall_rank", "recall_score", "pose_rank",
+                            "lang_rank")}
+    for i in range(len(anchors)):
+        ok = np.flatnonzero(cand[i] >= 0)
+        kept = dedup_by_episode(ok, pool.sample_episode[cand[i][ok]], keep)
+        for j, p in enumerate(kept):
+            rows["anchor"].append(int(anchors[i]))
+            rows["sample"].append(int(cand[i][p]))
+            rows["recall_rank"].append(j + 1)
+            rows["recall_score"].append(float(rscore[i][p]))
+            rows["pose_rank"].append(int(prank[i][p]))
+            rows["lang_rank"].append(int(lrank[i][p]))
+    return pa.table(rows)
+
+
+def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, cfg: MineConfig,
+               meter: _Meter) -> pa.Table:
+    with meter("recall"):
+        desc = pose_descriptors(robot, anchors)
+        rec = recall.search(desc, robot.sample_instruction(anchors), robot.embeddings)
+    if "rank" not in cfg.stages:
+        return _recall_only_table(anchors, pool, rec, cfg.keep)
+    with meter("rank"):
+        cand = rec[0]
+        a_feat = motion_features(robot, anchors)
+        ranked = []
+        for i in range(len(anchors)):
+            pos = np.flatnonzero(cand[i] >= 0)
+            c_feat = motion_features(pool, cand[i][pos])
+            dist = component_distances(a_feat, i, c_feat)
+            ranks, rsum = fused_ranks(dist)
+            ranked.append((pos, ranks, rsum))
+        return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
+
+
+def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
+         config: MineConfig | None = None, progress: Progress | None = None) -> dict:
+    """Run the cascade for every anchor of ``robot`` against ``pool``; returns ``run.json``.
+
+    Resumes a killed run with the same inputs and config; a different config starts over.
+    """
+    from simdex.pool import Pool
+    from simdex.robot.store import RobotStore
+
+    cfg = config or MineConfig()
+    robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
+    pool = pool if isinstance(pool, Store) else Pool.open(pool)
+    out = Path(out)
+    work = out / "_work"
+    inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
+              "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
+    ident = {"config": cfg.to_dict(), "inputs": inputs}
+    if work.exists() and (not (work / "ident.json").exists()
+                          or read_json(work / "ident.json") != json.loads(json.dumps(ident))):
+        log.info("%s: earlier work used other inputs or settings; starting over", out)
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(work / "ident.json", ident)
+    for f in ("run.json", "candidates.parquet", "mined.parquet"):
+        (out / f).unlink(missing_ok=True)
+
+    meter = _Meter()
+    anchors = anchor_samples(robot, cfg.anchor_stride)
+    if len(anchors) == 0:
+        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
+    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+    with meter("index"):
+        recall = Recall(cfg.recall).build(pool)
+    for b, ids in enumerate(batches):
+        path = work / f"batch-{b:06d}.parquet"
+        if not path.exists():
+            atomic_write_parquet(path, _run_batch(robot, pool, recall, ids, cfg, meter))
+        if progress:
+            progress("recall+rank", b + 1, len(batches))
+    table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
+                              for b in range(len(batches))])
+    if "rerank" in cfg.stages:
+        from simdex.rerank_stage import rerank_table
+
+        with meter("rerank"):
+            table = rerank_table(table, robot, pool, cfg, work, progress)
+    from simdex.manifest import candidates_table, mined_table
+
+    cands = candidates_table(table, robot, pool, cfg)
+    mined = mined_table(table, pool, cfg)
+    atomic_write_parquet(out / "candidates.parquet", cands)
+    atomic_write_parquet(out / "mined.parquet", mined)
+    run = {
+        "format": "simdex-run", "version": 1, "kind": "mine",
+        "config": cfg.to_dict(), "inputs": inputs,
+        "recall_index": recall.index_kind,
+        "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
+                   "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
+                   "candidate_rows": cands.num_rows, "mined": mined.num_rows},
+        "time_s": {k: round(v, 3) for k, v in meter.time.items()},
+        "peak_rss_bytes": meter.peak,
+    }
+    atomic_write_json(out / "run.json", run)
+    shutil.rmtree(work, ignore_errors=True)
+    return run
+
+
+def with_stages(cfg: MineConfig, stages: tuple[str, ...], **recall_changes) -> MineConfig:
+    """A copy of ``cfg`` with other stages or recall settings (for ablations)."""
+    return replace(cfg, stages=stages, recall=replace(cfg.recall, **recall_changes))

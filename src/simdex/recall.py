@@ -1,0 +1,233 @@
+"""Stage I of the cascade, recall (SiMDex §3.2): pose and language, fused by rank.
+
+**Pose.** A sample's descriptor is its initial fingertip state ``p_H`` (15-D per hand, frame
+``t``) l2-normalised per hand. The two hands are combined by concatenation into 30-D, with an
+invalid hand set to zero; the anchor's query zeroes a hand that is invalid in the anchor, so it
+does not vote. FAISS then searches by inner product: for unit vectors
+``‖a − b‖² = 2 − 2 a·b``, so the score is the sum over the anchor's valid hands of the per-hand
+Euclidean nearest-neighbour criterion of the paper, and a pool hand that is invalid scores 0
+(as far as an orthogonal posture). The index is exact (``IndexFlatIP``) up to
+``exact_max`` samples and IVF (``IndexIVFFlat``, trained on a seeded sample) above it.
+
+**Language.** Cosine similarity of the 384-D MiniLM embeddings of the anchor's and the sample's
+instructions, computed once per distinct (anchor instruction, pool instruction) pair. A sample's
+language rank is the competition rank of its instruction's similarity counted in samples
+(1 + the number of samples whose instruction is strictly more similar). The language list takes
+the most similar instructions' samples, ties in a fixed seeded order, up to ``lang_k``.
+
+**Fusion.** Reciprocal rank fusion over the union of the two lists,
+``s = Σ_lists 1 / (rrf_k + rank)``, a list an item is absent from adding nothing; the top
+``recall_k`` by ``(−s, seeded tie order)`` are the candidates.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from simdex.layout import tips_slice
+from simdex.store import LEFT, RIGHT, Store
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RecallConfig:
+    """Stage I settings (all recorded in ``run.json``).
+
+    Attributes
+    ----------
+    recall_k : candidates kept per anchor after fusion
+    pose_k, lang_k : length of the pose and language lists (default: ``recall_k`` each)
+    rrf_k : the reciprocal-rank-fusion constant
+    use_pose, use_language : the ablations of RQ3 (at least one must be on)
+    exact_max : largest pool searched exactly; above it an IVF index is used
+    nlist : IVF lists (0 = ``4·sqrt(n)`` rounded to a power of two)
+    nprobe : IVF lists visited per query
+    train_size : vectors sampled to train the IVF quantiser
+    seed : sampling seed (IVF training sample, language tie order)
+    """
+
+    recall_k: int = 1000
+    pose_k: int | None = None
+    lang_k: int | None = None
+    rrf_k: float = 60.0
+    use_pose: bool = True
+    use_language: bool = True
+    exact_max: int = 2_000_000
+    nlist: int = 0
+    nprobe: int = 32
+    train_size: int = 500_000
+    seed: int = 0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray | None = None
+                     ) -> np.ndarray:
+    """Per-hand l2-normalised initial fingertip states, concatenated.
+
+    Parameters
+    ----------
+    store : the pool or robot store
+    samples : int array of shape (k,)
+    hand_valid : uint8 (k,) validity bits to use (default: the samples' own)
+
+    Returns
+    -------
+    float32 array of shape (k, 30): left 15 then right 15, zero where the hand is invalid.
+    """
+    samples = np.asarray(samples, dtype=np.int64)
+    a = np.asarray(store.action[store.sample_start[samples]], dtype=np.float32)
+    v = store.sample_valid[samples] if hand_valid is None else hand_valid
+    out = np.zeros((len(samples), 30), dtype=np.float32)
+    for h, bit in enumerate((LEFT, RIGHT)):
+        p = a[:, tips_slice(h)]
+        norm = np.linalg.norm(p, axis=1, keepdims=True)
+        ok = ((v & bit) > 0)[:, None] & (norm > 1e-9)
+        out[:, 15 * h:15 * (h + 1)] = np.where(ok, p / np.maximum(norm, 1e-9), 0.0)
+    return out
+
+
+class Recall:
+    """Stage I: ``Recall(config).build(pool)`` then ``.search(...)`` per batch of anchors."""
+
+    def __init__(self, config: RecallConfig | None = None):
+        self.config = config or RecallConfig()
+
+    # -- index ----------------------------------------------------------------------------
+    def build(self, pool: Store, block: int = 1 << 20) -> Recall:
+        """Index every pool sample with at least one valid hand (in blocks; constant memory)."""
+        import faiss
+
+        cfg = self.config
+        if not (cfg.use_pose or cfg.use_language):
+            from simdex.errors import SimdexError
+
+            raise SimdexError("recall needs pose, language or both")
+        self.pool = pool
+        sv = np.asarray(pool.sample_valid)
+        self.indexed = np.flatnonzero(sv & (LEFT | RIGHT)).astype(np.int64)
+        self.index_kind = "none"
+        if cfg.use_pose:
+            n = len(self.indexed)
+            if n <= cfg.exact_max:
+                index = faiss.IndexFlatIP(30)
+                self.index_kind = "flat"
+            else:
+                nlist = cfg.nlist or int(2 ** round(np.log2(4 * np.sqrt(n))))
+                quant = faiss.IndexFlatIP(30)
+                index = faiss.IndexIVFFlat(quant, 30, nlist, faiss.METRIC_INNER_PRODUCT)
+                rng = np.random.default_rng(cfg.seed)
+                sample = np.sort(rng.choice(self.indexed, min(n, max(cfg.train_size, 39 * nlist)),
+                                            replace=False))
+                log.info("training IVF%d on %d of %d descriptors", nlist, len(sample), n)
+                index.train(pose_descriptors(pool, sample))
+                index.nprobe = cfg.nprobe
+                self.index_kind = f"ivf{nlist},nprobe{cfg.nprobe}"
+            for i in range(0, n, block):
+                index.add(pose_descriptors(pool, self.indexed[i:i + block]))
+            self.index = index
+        self._prepare_language()
+        return self
+
+    def _prepare_language(self) -> None:
+        pool, cfg = self.pool, self.config
+        instr = np.asarray(pool.sample_instruction(self.indexed), dtype=np.int64)
+        # indexed samples grouped by instruction, each group in a fixed seeded order
+        rng = np.random.default_rng(cfg.seed + 1)
+        tie = rng.permutation(len(instr))
+        order = np.lexsort((tie, instr))
+        self._by_instr = self.indexed[order]
+        counts = np.bincount(instr, minlength=len(pool.instructions))
+        self._instr_counts = counts
+        self._instr_first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        self._sample_instr = np.full(pool.n_samples, -1, dtype=np.int32)
+        self._sample_instr[self.indexed] = instr
+        self._tie = np.zeros(pool.n_samples, dtype=np.int64)  # the seeded order breaks ties
+        self._tie[self._by_instr] = np.arange(len(self._by_instr))
+
+    # -- search ---------------------------------------------------------------------------
+    def language_similarity(self, anchor_emb: np.ndarray) -> np.ndarray:
+        """Cosine similarities ``(a, n_pool_instructions)`` of anchor instruction embeddings
+        ``(a, 384)`` (one row per *distinct* anchor instruction)."""
+        return np.asarray(anchor_emb, np.float32) @ np.asarray(self.pool.embeddings).T
+
+    def _language(self, sim: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Language ranks of every instruction, and the language list, for one anchor instruction.
+
+        Returns (rank_of_instruction (n_instr,) int64, list (≤ lang_k,) sample ids).
+        """
+        counts = self._instr_counts
+        order = np.lexsort((np.arange(len(sim)), -sim))
+        # competition rank in samples: 1 + samples of strictly more similar instructions
+        csum = np.concatenate([[0], np.cumsum(counts[order])])
+        sorted_sim = sim[order]
+        first_of_tie = np.searchsorted(-sorted_sim, -sorted_sim, side="left")
+        rank = np.empty(len(sim), dtype=np.int64)
+        rank[order] = 1 + csum[first_of_tie]
+        lang_k = self.config.lang_k or self.config.recall_k
+        ids, got = [], 0
+        for i in order:
+            if got >= lang_k:
+                break
+            take = min(counts[i], lang_k - got)
+            if take:
+                ids.append(self._by_instr[self._instr_first[i]:self._instr_first[i] + take])
+                got += take
+        lst = np.concatenate(ids) if ids else np.zeros(0, np.int64)
+        return rank, lst
+
+    def search(self, anchor_desc: np.ndarray, anchor_instr: np.ndarray, anchor_emb: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Candidates for a batch of anchors.
+
+        Parameters
+        ----------
+        anchor_desc : float32 (a, 30)   pose queries (:func:`pose_descriptors` with the anchors'
+                                       validity; zero rows when pose is off)
+        anchor_instr : int (a,)         index of each anchor's instruction in ``anchor_emb``
+        anchor_emb : float32 (u, 384)   embeddings of the distinct anchor instructions
+
+        Returns
+        -------
+        cand : int64 (a, recall_k)       pool sample ids, best first (−1 pads short lists)
+        score : float32 (a, recall_k)    fused RRF score
+        pose_rank, lang_rank : int64 (a, recall_k)  1-based ranks in each list (0 = absent)
+        """
+        cfg = self.config
+        a = len(anchor_desc)
+        pose_k = cfg.pose_k or cfg.recall_k
+        if cfg.use_pose:
+            k = min(pose_k, len(self.indexed))
+            _, I = self.index.search(np.ascontiguousarray(anchor_desc, np.float32), k)
+            pose_ids = np.where(I >= 0, self.indexed[np.maximum(I, 0)], -1)
+        else:
+            pose_ids = np.full((a, 0), -1, np.int64)
+        lang = {}
+        if cfg.use_language:
+            sims = self.language_similarity(anchor_emb)
+            lang = {u: self._language(sims[u]) for u in np.unique(anchor_instr)}
+        out = [np.full((a, cfg.recall_k), v, dt) for v, dt in
+               ((-1, np.int64), (0.0, np.float32), (0, np.int64), (0, np.int64))]
+        for i in range(a):
+            p_ids = pose_ids[i][pose_ids[i] >= 0]
+            if cfg.use_language:
+                inst_rank, l_ids = lang[int(anchor_instr[i])]
+                ids = np.union1d(p_ids, l_ids)
+                lr = inst_rank[self._sample_instr[ids]]
+            else:
+                ids, lr = np.sort(p_ids), np.zeros(len(p_ids), np.int64)
+            pr = np.zeros(len(ids), np.int64)
+            pos = np.searchsorted(ids, p_ids)
+            pr[pos] = np.arange(1, len(p_ids) + 1)
+            s = np.where(pr > 0, 1.0 / (cfg.rrf_k + pr), 0.0)
+            s = s + np.where(lr > 0, 1.0 / (cfg.rrf_k + lr), 0.0)
+            top = np.lexsort((self._tie[ids], -s))[:cfg.recall_k]
+            m = len(top)
+            out[0][i, :m], out[1][i, :m] = ids[top], s[top]
+            out[2][i, :m], out[3][i, :m] = pr[top], lr[top]
+        return tuple(out)  # type: ignore[return-value]
