@@ -13,8 +13,8 @@ import h5py
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from conftest import EGODEX, copy_episodes
+
 from simdex.errors import SimdexError, StoreError
 from simdex.layout import WINDOW
 from simdex.pool import Pool

@@ -12,7 +12,8 @@ Per timestep ``a_t = (d_L, d_R, p_L, p_R)``:
   frame, ``q_loc = T_t⁻¹ q`` in metres, each as x, y, z.
 
 The left hand is expressed in the mirror image of the right hand's convention (see
-:mod:`simdex.representation`), so a left and a right hand doing the same thing give the same numbers.
+:mod:`simdex.representation`), so a left and a right hand doing the same thing give the same
+numbers.
 
 The 88-D training action appends 46 robot-specific dims (arm and hand joints in the robot's own
 units); human samples leave them masked.

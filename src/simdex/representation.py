@@ -1,4 +1,4 @@
-"""The morphology-agnostic representation (SiMDex §3.1): canonical wrist frames and the shared action.
+"""The morphology-agnostic representation (SiMDex §3.1): canonical wrist frames, shared action.
 
 Both sources (EgoDex humans, robots through forward kinematics) end in :func:`retarget`: one
 function, two sources. Each source gives per-frame wrist poses in its *native* wrist frames and

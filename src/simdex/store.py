@@ -124,7 +124,8 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
 
     atomic_save_npy(shard_dir / "action.npy",
                     cat(lambda r: r.action.astype(np.float16), (0, SHARED_DIM), np.float16))
-    atomic_save_npy(shard_dir / "valid.npy", cat(lambda r: r.valid.astype(np.uint8), (0,), np.uint8))
+    atomic_save_npy(shard_dir / "valid.npy",
+                    cat(lambda r: r.valid.astype(np.uint8), (0,), np.uint8))
     atomic_save_npy(shard_dir / "wrist.npy", cat(lambda r: pack_wrist(r.wrist), (0, 2, 7),
                                                  np.float16))
     if robot:
@@ -393,7 +394,7 @@ class Store:
         return out
 
     def wrist_pose(self, frames: np.ndarray) -> np.ndarray:
-        """Canonical wrist poses ``[R | o]`` ``(..., 2, 3, 4)`` float32 of frame indices ``(...)``."""
+        """Canonical wrist poses ``[R | o]`` ``(..., 2, 3, 4)`` float32 of frames ``(...)``."""
         return unpack_wrist(self.wrist[frames])
 
     def shared_mask(self, frames: np.ndarray) -> np.ndarray:

@@ -22,7 +22,8 @@ def progress_bar(description: str) -> Iterator[Callable[[int, int], None]]:
 
 
 def add_engine_args(p) -> None:
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="where units of work run (default local)")
     p.add_argument("--address", default=None,

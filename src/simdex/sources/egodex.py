@@ -300,7 +300,8 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     out = retarget(wrist, tips, EGODEX_AXES)
     a = raw.attrs
     meta = {k: a[k] for k in sorted(a) if k not in ("llm_description", "llm_description2")}
-    meta = {k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in meta.items()}
+    meta = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in meta.items()}
     return EpisodeRecord(
         path=raw.path, task=str(a.get("task", "")), instruction=instruction,
         session=str(a.get("session_name", "")), action=out.action, valid=valid,
