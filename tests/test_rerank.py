@@ -1,4 +1,4 @@
-"""Stage III on real video: EgoDex MP4 (H.264, 1080p) and the Unitree G1 head camera (AV1)."""
+"""Stage III on real video: EgoDex MP4 (1080p, H.264 and MPEG-4 Part 2) and the G1 camera (AV1)."""
 
 from __future__ import annotations
 
@@ -22,8 +22,9 @@ from simdex.video import read_clip, read_frames, video_info
 
 ROOT = Path(__file__).resolve().parents[1]
 EGODEX = ROOT / "data" / "egodex_sample"
-PICK = EGODEX / "basic_pick_and_place" / "0.mp4"  # 126 frames
-LID = EGODEX / "add_remove_lid" / "0.mp4"  # 94 frames
+PICK = EGODEX / "basic_pick_and_place" / "0.mp4"  # 126 frames, MPEG-4 Part 2 ("mp4v")
+LID = EGODEX / "add_remove_lid" / "0.mp4"  # 94 frames, MPEG-4 Part 2
+VERTICAL = EGODEX / "vertical_pick_place" / "49.mp4"  # 32 frames, H.264 ("avc1")
 G1 = ROOT / "data" / "g1_inspire_pick_bottle"
 G1_VIDEO = G1 / "videos/chunk-000/observation.images.cam_high/episode_000001.mp4"
 
@@ -41,6 +42,10 @@ def g1() -> np.ndarray:
 def test_egodex_mp4_decodes_at_the_hdf5_frame_count(pick):
     assert video_info(PICK) == (126, 30.0, 1920, 1080)
     assert pick.shape == (126, 90, 160) and pick.dtype == np.uint8
+    h264 = read_frames(VERTICAL, 160)
+    assert h264.shape == (32, 90, 160) and h264.std() > 10
+    descs = window_descriptors(h264, [0, 1])
+    assert np.linalg.norm(descs, axis=1) == pytest.approx([1.0, 1.0], abs=1e-5)
 
 
 def test_g1_av1_decodes_with_the_episode_length():

@@ -1,9 +1,13 @@
-"""Reading frames from episode videos: EgoDex MP4 (H.264, 1920x1080) and LeRobot AV1 (640x480).
+"""Reading frames from episode videos: EgoDex MP4 (1920x1080; H.264 or MPEG-4 Part 2 in the
+bundled sample) and LeRobot AV1 (the Unitree G1 head camera, 640x480).
 
-OpenCV's FFmpeg backend decodes both (the ``opencv-python-headless`` 5.1 wheel bundles an FFmpeg
-with an AV1 decoder; checked on the Unitree G1 head-camera videos), so no other video library is
-needed. Seeking with ``CAP_PROP_POS_FRAMES`` was checked to be frame-accurate on both codecs; it
-is used when the clip starts far enough into the video, otherwise frames are read sequentially.
+OpenCV's FFmpeg backend decodes all three. AV1 needs an OpenCV wheel that bundles libdav1d:
+``opencv-python-headless`` 5.1 does (checked on the G1 videos); the Linux wheels up to 4.11 do
+not (they open the file and then decode no frame, reported here as an ``InputError`` that names
+the codec), so no other video library is needed with a recent wheel.
+
+Seeking with ``CAP_PROP_POS_FRAMES`` was checked to be frame-accurate on all three codecs; it is
+used when the clip starts far enough into the video, otherwise frames are read sequentially.
 
 Frames come back as uint8 arrays, grey by default, resized with ``INTER_AREA`` (the right filter
 for shrinking: it averages, so fine texture does not alias into false motion). Code that needs
@@ -49,6 +53,15 @@ def _open(path: str | Path):
         cap.release()
         raise InputError(str(path), "cannot open video (unknown container or codec)")
     return cap
+
+
+def _codec(cap) -> str:
+    import cv2
+
+    fourcc = int(cap.get(cv2.CAP_PROP_FOURCC))
+    name = fourcc.to_bytes(4, "little").decode("latin-1").strip("\0 ")
+    hint = " (this OpenCV build may lack an AV1 decoder)" if name.lower() == "av01" else ""
+    return f"codec {name or 'unknown'}{hint}"
 
 
 def _info(cap, path: str | Path) -> VideoInfo:
@@ -126,8 +139,8 @@ def _read_n(cap, path: str | Path, first: int, count: int, out: tuple[int, int],
     for k in range(count):
         ok, frame = cap.read()
         if not ok:
-            raise InputError(str(path), f"decoding stopped at frame {first + k} "
-                             f"(wanted frames {first}-{first + count - 1})")
+            raise InputError(str(path), f"decoding stopped at frame {first + k} (wanted "
+                             f"frames {first}-{first + count - 1}; {_codec(cap)})")
         frames.append(_convert(frame, out, gray))
     return frames
 
@@ -177,7 +190,7 @@ def read_clip(path: str | Path, start: int, length: int, size: Size = None,
         else:
             for k in range(start):  # grab() decodes but skips the colour conversion
                 if not cap.grab():
-                    raise InputError(str(path), f"decoding stopped at frame {k}")
+                    raise InputError(str(path), f"decoding stopped at frame {k}; {_codec(cap)}")
         return _stack(_read_n(cap, path, start, length, out, gray), out, gray)
     finally:
         cap.release()
@@ -215,10 +228,10 @@ def read_frames(path: str | Path, size: Size = None, gray: bool = True) -> np.nd
             if not ok:
                 break
             frames.append(_convert(frame, out, gray))
+        if not frames:
+            raise InputError(str(path), f"no frame decodes; {_codec(cap)}")
     finally:
         cap.release()
-    if not frames:
-        raise InputError(str(path), "no frame decodes")
     if len(frames) != info.n_frames:
         log.warning("%s: decoded %d frames, container says %d", path, len(frames), info.n_frames)
     return _stack(frames, out, gray)
