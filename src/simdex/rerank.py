@@ -91,6 +91,9 @@ class FlowConfig:
     window: int = WINDOW
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "grid", tuple(int(v) for v in self.grid))  # JSON gives lists
+        if len(self.grid) != 2:
+            raise SimdexError(f"FlowConfig.grid: want (rows, cols), got {self.grid}")
         if self.preset not in PRESETS:
             raise SimdexError(f"FlowConfig.preset: {self.preset!r} is not one of {list(PRESETS)}")
         if not 1 <= self.step < self.window:
