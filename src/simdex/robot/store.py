@@ -190,6 +190,16 @@ def _inputs(ds: LeRobotDataset, emb: Embodiment) -> dict[str, str]:
     return out
 
 
+def _check_any(tasks: list[ImportTask], ds: LeRobotDataset) -> None:
+    """Refuse to assemble a store without a single episode, naming the first error."""
+    if any(read_json(Path(t.out) / "episodes.json") for t in tasks):
+        return
+    errors = [e for t in tasks for e in read_json(Path(t.out) / "errors.json")]
+    first = f"; first: {errors[0][0]}: {errors[0][1]}" if errors else ""
+    raise InputError(str(ds.root), f"no episode could be imported ({len(errors)} "
+                                   f"skipped){first}")
+
+
 class RobotStore(Store):
     """A robot store: the pool's arrays plus ``robot`` (n, 46) float32 and ``mask`` (n, 88) bool.
 
@@ -229,6 +239,8 @@ class RobotStore(Store):
         from simdex.engine import LocalEngine
 
         t0 = time.perf_counter()
+        _dataset.cache_clear()  # in-process units must see the files as they are now
+        _kinematics.cache_clear()
         ds = LeRobotDataset.open(Path(dataset).resolve())
         emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
         if emb.kinematics == "mujoco":
@@ -261,6 +273,7 @@ class RobotStore(Store):
                 progress(done[0], len(tasks))
 
         (engine or LocalEngine(workers)).map(import_shard, todo, progress=tick)
+        _check_any(tasks, ds)
         manifest = assemble(out, [Path(t.out) for t in tasks], kind="robot", settings=settings,
                             inputs=_inputs(ds, emb), source_root=str(ds.root))
         shutil.rmtree(out / "_shards", ignore_errors=True)

@@ -163,7 +163,8 @@ class LeRobotDataset:
         if not path.exists():
             raise InputError(where, f"data file {ep.data_file} is missing")
         try:
-            table = _read_parquet(str(path))
+            st = path.stat()
+            table = _read_parquet(str(path), st.st_mtime_ns, st.st_size)
         except (OSError, pa.ArrowException) as e:
             raise InputError(where, f"data file {ep.data_file} is unreadable: {e}") from e
         if "episode_index" in table.column_names:
@@ -186,8 +187,9 @@ class LeRobotDataset:
 
 
 @functools.lru_cache(maxsize=2)
-def _read_parquet(path: str) -> pa.Table:
-    # v3.0 files hold many episodes: keep the last file read for the next episode.
+def _read_parquet(path: str, mtime_ns: int, size: int) -> pa.Table:
+    # v3.0 files hold many episodes: keep the last file read for the next episode (keyed by
+    # mtime and size too, so a rewritten file is read again).
     return pq.read_table(path)
 
 
