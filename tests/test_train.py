@@ -32,7 +32,7 @@ from simdex.train.flow import interpolate, masked_mse, sample_chunk, sample_tau
 from simdex.train.loop import TrainConfig, load_policy, train
 from simdex.train.model import PolicyConfig, build_policy
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # two shared cores; one thread avoids oversubscription
 ROBOT_JOINTS = 20          # robot-specific dims this synthetic robot has; the rest are masked
 TINY = PolicyConfig(d_model=64, n_layers=2, n_heads=4, d_ff=128)
 
@@ -67,10 +67,13 @@ def _episode(rng: np.random.Generator, i: int, n: int, robot: bool, task: str) -
     return rec
 
 
-def _store(root: Path, name: str, kind: str, n_eps: int, n: int, seed: int) -> Path:
+def _store(root: Path, name: str, kind: str, n_eps: int, n: int, seed: int,
+           videos: dict[int, str] | None = None) -> Path:
     rng = np.random.default_rng(seed)
     tasks = ("pour", "stack")
     recs = [_episode(rng, i, n, kind == "robot", tasks[i % 2]) for i in range(n_eps)]
+    for i, video in (videos or {}).items():
+        recs[i].video = video
     shard = root / f"{name}-shard"
     write_shard(shard, recs, [], robot=kind == "robot")
     assemble(root / name, [shard], kind, {}, {}, str(root))
@@ -266,3 +269,26 @@ def test_training_reduces_loss_and_eval_error(data, tmp_path):
     assert after.mse_shared < before.mse_shared
     assert after.n_entries_shared < after.n_entries_all
     assert res.steps_per_s > 0
+
+
+def test_camera_frames_are_optional_features(data, tmp_path):
+    import cv2
+
+    writer = cv2.VideoWriter(str(tmp_path / "ep0.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 30,
+                             (48, 48))
+    for i in range(45):  # brightness 5 * frame index, so a frame read can be told apart
+        writer.write(np.full((48, 48, 3), 5 * i, np.uint8))
+    writer.release()
+    store = Store.open(_store(tmp_path, "cam", "robot", 2, 45, 4, videos={0: "ep0.mp4"}))
+    src = ChunkSource(store, images=True, image_size=16)
+    b = src.gather(np.array([0, 10, 14, 15]))  # episode 0 frames 0, 10, 14; episode 1 frame 0
+    assert b.image.shape == (4, 3, 16, 16) and b.image.dtype == np.uint8
+    assert b.image_valid.tolist() == [True, True, True, False] and not b.image[3].any()
+    np.testing.assert_allclose(b.image[:3].mean(axis=(1, 2, 3)), [0, 50, 70], atol=12)
+    assert ChunkSource(store).gather(np.array([0])).image is None  # off by default
+    cfg = _cfg(steps=2, images=True, policy=replace(TINY, image_size=16))
+    train(tmp_path / "cam", tmp_path / "m", config=cfg)
+    policy, _, meta = load_policy(tmp_path / "m")
+    assert meta["policy"]["image"] and policy.image_in is not None
+    r = evaluate(tmp_path / "m", tmp_path / "cam", n_samples=4)
+    assert np.isfinite(r.mse_all)

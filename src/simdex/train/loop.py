@@ -154,28 +154,18 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     from simdex.train.model import build_policy
 
     c, out = config or TrainConfig(), Path(out)
-    inputs = {"robot": str(Path(robot).resolve()), "human": None, "pool": None}
-    sources: list[ChunkSource | None] = [None, None]
-    sources[ROBOT_STREAM] = ChunkSource(open_robot(robot), images=c.images,
-                                        image_size=c.policy.image_size)
-    if human is not None:
-        pool_store, samples = load_mined(human, pool)
-        sources[HUMAN_STREAM] = ChunkSource(pool_store, samples, images=c.images,
-                                            image_size=c.policy.image_size)
-        inputs.update(human=str(Path(human).resolve()), pool=str(pool_store.path.resolve()))
     c = replace(c, policy=replace(c.policy, image=c.images))
+    sources, inputs = _open_sources(robot, human, pool, c)
     sampler = StreamSampler([len(s) if s else 0 for s in sources], [1.0, c.human_weight], c.seed)
-
-    meta = _resume_meta(out, c, inputs)
     torch.manual_seed(c.seed)  # parameter init
     policy = build_policy(c.policy)
     optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
                               betas=(0.9, 0.95))
+    meta = _resume_meta(out, c, inputs)
     if meta is None:
         norm = NormStats.compute([s for s in sources if s is not None])
         meta = {"step": 0, "history": []}
-        log.info("%s: new run, %s robot and %s human samples", out, sampler.sizes[0],
-                 sampler.sizes[1])
+        log.info("%s: new run, %d robot and %d human samples", out, *sampler.sizes)
     else:
         norm = NormStats.from_dict(meta["norm"])
         _load_checkpoint(out, meta, policy, optim)
@@ -212,6 +202,21 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     rate = (step - start_step) / max(time.perf_counter() - t0, 1e-9)
     last = history[-1][1] if history else float("nan")
     return TrainResult(out, step, last, rate)
+
+
+def _open_sources(robot: str | Path, human: str | Path | None, pool: str | Path | None,
+                  c: TrainConfig) -> tuple[list[ChunkSource | None], dict]:
+    """The robot and human streams (human None without a run) and the resolved input paths."""
+    inputs = {"robot": str(Path(robot).resolve()), "human": None, "pool": None}
+    sources: list[ChunkSource | None] = [None, None]
+    sources[ROBOT_STREAM] = ChunkSource(open_robot(robot), images=c.images,
+                                        image_size=c.policy.image_size)
+    if human is not None:
+        pool_store, samples = load_mined(human, pool)
+        sources[HUMAN_STREAM] = ChunkSource(pool_store, samples, images=c.images,
+                                            image_size=c.policy.image_size)
+        inputs.update(human=str(Path(human).resolve()), pool=str(pool_store.path.resolve()))
+    return sources, inputs
 
 
 def _resume_meta(out: Path, c: TrainConfig, inputs: dict) -> dict | None:

@@ -1,0 +1,88 @@
+"""``simdex train`` and ``simdex eval``: co-train a policy on robot + mined human data, score it."""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("train", help="co-train a flow-matching policy on robot + mined human data",
+                       description="Train the reference policy on a robot store and, optionally, "
+                       "a mined run. Running the same command again resumes from the last "
+                       "checkpoint in --out; a larger --steps continues a finished run.")
+    p.add_argument("--robot", required=True, help="robot store directory")
+    p.add_argument("--human", default=None, help="mined (or random) run directory")
+    p.add_argument("--pool", default=None, help="pool of --human (default: the run's run.json)")
+    p.add_argument("--out", required=True, help="model directory to write (resumes if present)")
+    p.add_argument("--human-weight", type=float, default=1.0,
+                   help="weight of the human stream against the robot stream's 1 (default 1)")
+    p.add_argument("--steps", type=int, default=2000, help="total optimiser steps (default 2000)")
+    p.add_argument("--batch-size", type=int, default=64, help="samples per step (default 64)")
+    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default 3e-4)")
+    p.add_argument("--seed", type=int, default=0, help="seed of init, sampler and noise")
+    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints")
+    p.add_argument("--images", action="store_true",
+                   help="add camera-frame features where the store has video (off by default)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.set_defaults(func=_train)
+
+    e = sub.add_parser("eval", help="action-chunk error of a trained model on held-out robot data")
+    e.add_argument("--model", required=True, help="model directory written by simdex train")
+    e.add_argument("--robot", required=True, help="held-out robot store directory")
+    e.add_argument("--samples", type=int, default=512,
+                   help="samples scored, drawn by --seed (default 512; 0 for all)")
+    e.add_argument("--seed", type=int, default=0, help="picks samples and starting noise")
+    e.add_argument("--json", action="store_true", help="machine-readable output")
+    e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    e.set_defaults(func=_eval)
+
+
+def _threads(n: int | None) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(n)
+
+
+def _train(args) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from simdex.train.loop import TrainConfig, train
+
+    _threads(args.threads)
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                         seed=args.seed, human_weight=args.human_weight,
+                         checkpoint_every=args.checkpoint_every, images=args.images)
+    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
+                  ) as prog:
+        task = prog.add_task("train", total=args.steps, loss=float("nan"), lr=0.0)
+
+        def on_step(step: int, loss: float, lr: float) -> None:
+            prog.update(task, completed=step, loss=loss, lr=lr)
+
+        res = train(args.robot, args.out, human=args.human, pool=args.pool, config=config,
+                    on_step=on_step)
+    print(f"{res.model}: step {res.step}, loss {res.loss:.4f}, {res.steps_per_s:.1f} steps/s")
+    return 0
+
+
+def _eval(args) -> int:
+    from rich.console import Console
+    from rich.table import Table
+
+    from simdex.train.evaluate import evaluate
+
+    _threads(args.threads)
+    r = evaluate(args.model, args.robot, n_samples=args.samples or None, seed=args.seed)
+    if args.json:
+        print(json.dumps(r.to_dict(), indent=2))
+        return 0
+    t = Table(title=f"{args.model} on {args.robot} ({r.n_samples} samples, seed {r.seed})")
+    for col in ("action-chunk MSE", "normalised", "original units", "entries"):
+        t.add_column(col)
+    t.add_row("all 88 dims", f"{r.mse_all_norm:.5f}", f"{r.mse_all:.6g}", f"{r.n_entries_all:,}")
+    t.add_row("42 shared dims", f"{r.mse_shared_norm:.5f}", f"{r.mse_shared:.6g}",
+              f"{r.n_entries_shared:,}")
+    Console().print(t)
+    return 0
