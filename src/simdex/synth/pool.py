@@ -1,0 +1,139 @@
+"""A pool store of synthetic episodes written directly, without HDF5 (scale tests, up to 32M).
+
+    >>> from simdex.synth import SynthConfig, synth_pool
+    >>> pool = synth_pool("out/pool32m", 32_034_551, SynthConfig(seed=0))   # doctest: +SKIP
+
+The requested sample count is cut into shards of :data:`SHARD_SAMPLES` window samples (the last
+shard takes the remainder). A shard draws episodes from a generator seeded by
+(seed, shard index) until its quota is met, shortening its last episode to exactly the samples
+left (an episode of ``n`` frames gives ``n − 30`` samples), runs each through
+:func:`simdex.sources.egodex.process_episode` (the same code path as real files) and writes one
+store shard. So the pool has exactly the requested samples, each shard is independent of every
+other and of the worker count, memory stays constant (one shard at a time per worker), and a
+killed build resumes from its finished shards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from simdex.errors import InputError, SimdexError
+from simdex.io import read_json
+from simdex.layout import HORIZON
+from simdex.sources.egodex import EgoDexConfig, process_episode
+from simdex.store import assemble, shard_done, write_shard
+from simdex.synth.egodex import SynthConfig, generate_episode
+
+log = logging.getLogger(__name__)
+
+SHARD_SAMPLES = 65536
+"""Window samples per shard: about 80K frames, some 25 MB of arrays in memory per worker."""
+_POOL_STREAM = 1  # keeps pool seeds apart from write_egodex's (seed, crc32(skill), i)
+
+
+@dataclass(frozen=True)
+class PoolShard:
+    """One unit of work: shard ``index`` of ``n_samples`` samples → store shard ``out``."""
+
+    index: int
+    n_samples: int
+    out: str
+    config: SynthConfig
+
+
+def synth_shard(task: PoolShard) -> str:
+    """Generate and write one shard (skipped when already complete); returns its directory."""
+    out = Path(task.out)
+    if shard_done(out):
+        return task.out
+    cfg = task.config
+    names = cfg.skill_names()
+    lo, hi = cfg.frames
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _POOL_STREAM, task.index]))
+    records, errors = [], []
+    left, j = task.n_samples, 0
+    while left > 0:
+        skill = names[int(rng.integers(len(names)))]
+        n = int(rng.integers(max(lo, HORIZON + 1), max(hi, HORIZON + 1) + 1))
+        n = min(n, left + HORIZON)  # the last episode gives exactly the samples left
+        path = f"synth/{skill}/{task.index:06d}-{j:05d}"
+        try:
+            records.append(process_episode(generate_episode(rng, skill, cfg, path=path,
+                                                            n_frames=n)))
+        except InputError as e:  # not expected; reported like a bad real file
+            errors.append((e.path, e.reason))
+        left -= n - HORIZON
+        j += 1
+    write_shard(out, records, errors, robot=False)
+    return task.out
+
+
+def _settings(n_samples: int, cfg: SynthConfig) -> dict:
+    return {"synth": cfg.to_dict(), "n_samples": int(n_samples), "shard_samples": SHARD_SAMPLES,
+            "egodex": EgoDexConfig().to_dict()}
+
+
+def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = None,
+               workers: int | None = None, engine=None,
+               progress: Callable[[int, int], None] | None = None):
+    """Write (or resume writing) a pool store of ``n_samples`` synthetic window samples.
+
+    Parameters
+    ----------
+    out : the pool directory
+    n_samples : exact number of 31-frame window samples in the result
+    config : generator settings (``video`` is ignored: a pool has no videos)
+    workers : processes for the local engine (default: all cores)
+    engine : an engine from :func:`simdex.engine.get_engine` (default ``LocalEngine(workers)``)
+    progress : called as ``progress(done, total)`` in shards
+
+    Returns
+    -------
+    simdex.pool.Pool
+        Byte-for-byte the same for any worker count.
+    """
+    from simdex.engine import LocalEngine
+    from simdex.pool import Pool
+
+    cfg = config or SynthConfig()
+    cfg.skill_names()  # fail early on bad settings
+    if n_samples < 1:
+        raise SimdexError(f"n_samples must be at least 1, not {n_samples}")
+    out = Path(out)
+    settings = _settings(n_samples, cfg)
+    if (out / "manifest.json").exists():
+        if read_json(out / "manifest.json").get("settings") == settings:
+            log.info("%s is already built with these settings", out)
+            return Pool.open(out)
+        (out / "manifest.json").unlink()  # different settings: rebuild, never keep a stale marker
+    # Shards live under a hash of the settings, so shards of other settings are never reused.
+    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
+    shard_root = out / "_shards" / key
+    quotas = [SHARD_SAMPLES] * (n_samples // SHARD_SAMPLES)
+    quotas += [n_samples % SHARD_SAMPLES] if n_samples % SHARD_SAMPLES else []
+    tasks = [PoolShard(k, q, str(shard_root / f"{k:06d}"), cfg) for k, q in enumerate(quotas)]
+    todo = [t for t in tasks if not shard_done(Path(t.out))]
+    done = [len(tasks) - len(todo)]
+    log.info("synth pool: %d samples in %d shards (%d already done)", n_samples, len(tasks),
+             done[0])
+    if progress:
+        progress(done[0], len(tasks))
+
+    def tick(k: int) -> None:
+        done[0] += k
+        if progress:
+            progress(done[0], len(tasks))
+
+    (engine or LocalEngine(workers)).map(synth_shard, todo, progress=tick)
+    assemble(out, [Path(t.out) for t in tasks], kind="pool", settings=settings, inputs={},
+             source_root="")
+    shutil.rmtree(out / "_shards", ignore_errors=True)
+    return Pool.open(out)
