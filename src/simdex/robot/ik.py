@@ -36,23 +36,27 @@ class IKConfig:
     Attributes
     ----------
     damping : float
-        λ in metres. Fingertip Jacobians are a few cm per radian, so 5 mm damps only steps
+        λ in metres. Fingertip Jacobians are a few cm per radian, so 1 cm damps mostly steps
         toward near-singular or unreachable targets.
     iterations : int
         Most iterations per frame (a warm-started frame typically needs 2–6).
     tolerance : float
         Stop when every fingertip is this close to its target (m).
     min_step : float
-        Stop when the largest joint step falls below this (rad): the target is unreachable and
-        the solver has settled on the nearest reachable point.
+        Stop when the largest joint step falls below this (rad).
+    min_gain : float
+        Stop when an iteration brings no fingertip more than this much closer (m): the target is
+        out of reach (most human fingertips are, by some millimetres: the hands differ) and the
+        solver has settled on the nearest reachable point.
     max_step : float
         Largest joint step per iteration (rad); larger steps are scaled down.
     """
 
-    damping: float = 0.005
-    iterations: int = 30
+    damping: float = 0.01
+    iterations: int = 20
     tolerance: float = 2e-4
     min_step: float = 1e-4
+    min_gain: float = 2e-5
     max_step: float = 0.3
 
 
@@ -206,15 +210,17 @@ class FingertipIK:
         cfg, d = self.config, self.data
         site = np.array([i for _, _, i in self.slots])
         rows = np.flatnonzero(ok)
-        lam2 = cfg.damping ** 2
-        it = 0
+        damp = cfg.damping ** 2 * np.eye(3 * len(rows))
+        it, last = 0, np.inf
         for it in range(1, cfg.iterations + 1):  # noqa: B007 (the count is returned)
             self._set(q)
             err = world[rows] - d.site_xpos[site[rows]]
-            if not len(rows) or np.abs(err).max() < cfg.tolerance:
+            dist = np.linalg.norm(err, axis=1) if len(rows) else np.zeros(1)
+            if dist.max() < cfg.tolerance or np.max(last - dist) < cfg.min_gain:
                 break
+            last = dist
             J = self._jacobian(rows)
-            dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(len(J)), err.reshape(-1))
+            dq = J.T @ np.linalg.solve(J @ J.T + damp, err.reshape(-1))
             big = np.abs(dq).max()
             if big > cfg.max_step:
                 dq *= cfg.max_step / big
