@@ -290,25 +290,33 @@ class ForwardKinematics:
 
         n = len(q)
         m, d = self.model, self.data
-        refs = self.refs
-        poses = np.tile(np.eye(4), (n, 2, 6, 1, 1))
-        base = np.tile(np.eye(4), (n, 1, 1))
+        # Bodies and sites read per frame: the base body first, then every wrist and tip.
+        bodies = np.array([self.base_id] + [r[1] for _, _, r in self.refs if not r[0]], np.int64)
+        sites = np.array([r[1] for _, _, r in self.refs if r[0]], np.int64)
+        bpos, bmat = np.empty((n, len(bodies), 3)), np.empty((n, len(bodies), 9))
+        spos, smat = np.empty((n, len(sites), 3)), np.empty((n, len(sites), 9))
+        q0 = m.qpos0.copy()
         t0 = time.perf_counter()
         for t in range(n):
-            d.qpos[:] = m.qpos0
+            d.qpos[:] = q0
             d.qpos[adr] = q[t]
             self._apply_couplings()
             mujoco.mj_kinematics(m, d)
-            for h, slot, ref in refs:
-                poses[t, h, slot] = self._pose(ref)
-            if self.base_id:
-                base[t, :3, :3] = d.xmat[self.base_id].reshape(3, 3)
-                base[t, :3, 3] = d.xpos[self.base_id]
+            bpos[t], bmat[t] = d.xpos[bodies], d.xmat[bodies]
+            if len(sites):
+                spos[t], smat[t] = d.site_xpos[sites], d.site_xmat[sites]
         dt = time.perf_counter() - t0
         self.frames_per_s = n / dt if dt > 0 else float("inf")
         log.debug("FK: %d frames in %.3f s (%.0f frames/s)", n, dt, self.frames_per_s)
-        inv = se3_inverse(base)[:, None, None]
-        poses = inv @ poses
+        base = se3_inverse(se3(bmat[:, 0].reshape(n, 3, 3), bpos[:, 0]))
+        poses = np.tile(np.eye(4), (n, 2, 6, 1, 1))
+        kb, ks = 1, 0
+        for h, slot, (is_site, _, off) in self.refs:
+            if is_site:
+                R, o, ks = smat[:, ks].reshape(n, 3, 3), spos[:, ks], ks + 1
+            else:
+                R, o, kb = bmat[:, kb].reshape(n, 3, 3), bpos[:, kb], kb + 1
+            poses[:, h, slot] = base @ se3(R, o + R @ off)
         wrist = poses[:, :, 0]
         tips = poses[:, :, 1:, :3, 3] * self.tip_mask[None, :, :, None]
         return wrist, tips
