@@ -246,6 +246,19 @@ def test_resume_is_bitwise_identical(data, tmp_path):
     for (k, v1), v2 in zip(p1.state_dict().items(), p2.state_dict().values(), strict=True):
         assert torch.equal(v1, v2), k
     assert m1["sampler"] == m2["sampler"] and m2["inputs"]["pool"] == str(data["pool"].resolve())
+
+    def interrupt(step, loss, lr):  # Ctrl-C saves a checkpoint at the step reached
+        if step == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(data["robot"], tmp_path / "ctrl-c", human=data["run"], config=_cfg(),
+              on_step=interrupt)
+    assert json.loads((tmp_path / "ctrl-c" / "model.json").read_text())["step"] == 3
+    train(data["robot"], tmp_path / "ctrl-c", human=data["run"], config=_cfg())
+    p3, _, _ = load_policy(tmp_path / "ctrl-c")
+    assert all(torch.equal(a, b) for a, b in zip(p1.state_dict().values(),
+                                                 p3.state_dict().values(), strict=True))
     with pytest.raises(ValueError, match="batch_size"):
         train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(batch_size=4))
 
@@ -292,3 +305,20 @@ def test_camera_frames_are_optional_features(data, tmp_path):
     assert meta["policy"]["image"] and policy.image_in is not None
     r = evaluate(tmp_path / "m", tmp_path / "cam", n_samples=4)
     assert np.isfinite(r.mse_all)
+
+
+def test_cli_train_then_eval(data, tmp_path, capsys):
+    from simdex.cli import main
+
+    out = tmp_path / "cli-model"
+    assert main(["train", "--robot", str(data["robot"]), "--human", str(data["run"]),
+                 "--out", str(out), "--steps", "3", "--batch-size", "4", "--human-weight", "2",
+                 "--seed", "1"]) == 0
+    meta = json.loads((out / "model.json").read_text())
+    assert meta["step"] == 3 and meta["train"]["human_weight"] == 2.0
+    capsys.readouterr()
+    assert main(["eval", "--model", str(out), "--robot", str(data["heldout"]), "--json",
+                 "--samples", "4"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["n_samples"] == 4 and np.isfinite(result["mse_shared"])
+    assert main(["train", "--robot", str(data["pool"]), "--out", str(tmp_path / "x")]) == 2
