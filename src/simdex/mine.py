@@ -198,12 +198,14 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
     with meter("rank"):
         cand = rec[0]
         a_feat = motion_features(robot, anchors)
+        # neighbouring anchors share most candidates: features once per distinct sample
+        uniq = np.unique(cand[cand >= 0])
+        c_feat = motion_features(pool, uniq)
         ranked = []
         for i in range(len(anchors)):
             pos = np.flatnonzero(cand[i] >= 0)
-            c_feat = motion_features(pool, cand[i][pos])
-            dist = component_distances(a_feat, i, c_feat)
-            ranks, rsum = fused_ranks(dist)
+            rows = np.searchsorted(uniq, cand[i][pos])
+            ranks, rsum = fused_ranks(component_distances(a_feat, i, c_feat, rows))
             ranked.append((pos, ranks, rsum))
         return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
 
@@ -267,6 +269,8 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
                    "candidate_rows": cands.num_rows, "mined": mined.num_rows},
+        "flagged_videos": json.loads((table.schema.metadata or {}).get(
+            b"flagged_videos", b"{}")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
         "peak_rss_bytes": meter.peak,
     }
@@ -278,3 +282,38 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
 def with_stages(cfg: MineConfig, stages: tuple[str, ...], **recall_changes) -> MineConfig:
     """A copy of ``cfg`` with other stages or recall settings (for ablations)."""
     return replace(cfg, stages=stages, recall=replace(cfg.recall, **recall_changes))
+
+
+def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Path) -> dict:
+    """The equal-size random baseline: ``count`` pool samples (with a valid hand), seeded.
+
+    Writes ``mined.parquet`` in the mined schema (``best_rank`` and ``n_anchors`` are 0,
+    ``score`` 0.0) and ``run.json``; returns the latter.
+    """
+    from simdex.pool import Pool
+
+    pool = pool if isinstance(pool, Store) else Pool.open(pool)
+    valid = np.flatnonzero(np.asarray(pool.sample_valid) > 0)
+    if count < 0 or count > len(valid):
+        raise SimdexError(f"{pool.path}: cannot draw {count} of {len(valid)} valid samples")
+    rng = np.random.default_rng(seed)
+    s = np.sort(rng.choice(valid, count, replace=False)).astype(np.int64)
+    ep = pool.sample_episode[s]
+    n = len(s)
+    table = pa.table({
+        "sample": pa.array(s, pa.int64()),
+        "episode": pa.array(ep.astype(np.int32), pa.int32()),
+        "start_frame": pa.array(pool.sample_frame(s).astype(np.int32), pa.int32()),
+        "task": pa.array(pool.column("task")[ep].tolist() if n else [], pa.string()),
+        "best_rank": pa.array(np.zeros(n, np.int32), pa.int32()),
+        "n_anchors": pa.array(np.zeros(n, np.int32), pa.int32()),
+        "score": pa.array(np.zeros(n), pa.float64()),
+    })
+    out = Path(out)
+    atomic_write_parquet(out / "mined.parquet", table)
+    run = {"format": "simdex-run", "version": 1, "kind": "random", "config": {
+        "count": count, "seed": seed},
+        "inputs": {"pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}},
+        "counts": {"mined": n, "pool_samples": pool.n_samples}}
+    atomic_write_json(out / "run.json", run)
+    return run

@@ -28,62 +28,75 @@ from simdex.layout import HORIZON, WINDOW, delta_slice, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
 COMPONENTS = ("tr", "rot", "fg", "ee")
+SIZES = (HORIZON, HORIZON, HORIZON * 15, WINDOW * 3)  # 30, 30, 450, 93
+BOUNDS = np.cumsum((0,) + SIZES)[:-1]
+FEATURE_DIM = int(sum(SIZES))  # 603 per hand
 
 
 @dataclass
 class MotionFeatures:
-    """Stage II features of ``k`` samples, per hand (axis 1: left, right).
+    """Stage II features of ``k`` samples.
 
     Attributes
     ----------
-    tr, rot : float32 (k, 2, 30)
-    fg : float32 (k, 2, 30, 15)
-    ee : float32 (k, 2, 31, 3)
+    flat : float32 (k, 2, 603)
+        Per hand (left, right) the four components flattened and concatenated in the order
+        of :data:`COMPONENTS`: tr (30), rot (30), fg (30 × 15), ee (31 × 3).
     valid : uint8 (k,) validity bits of the whole window
     """
 
-    tr: np.ndarray
-    rot: np.ndarray
-    fg: np.ndarray
-    ee: np.ndarray
+    flat: np.ndarray
     valid: np.ndarray
 
+    def component(self, name: str) -> np.ndarray:
+        """One component ``(k, 2, size)``."""
+        c = COMPONENTS.index(name)
+        return self.flat[..., BOUNDS[c]:BOUNDS[c] + SIZES[c]]
 
-def motion_features(store: Store, samples: np.ndarray) -> MotionFeatures:
+
+def motion_features(store: Store, samples: np.ndarray, block: int = 16384) -> MotionFeatures:
     """Features of pool or robot samples ``(k,)`` — the same code for both sides."""
     samples = np.asarray(samples, dtype=np.int64)
+    flat = np.empty((len(samples), 2, FEATURE_DIM), np.float32)
+    for i in range(0, len(samples), block):
+        flat[i:i + block] = _flat(store, samples[i:i + block])
+    return MotionFeatures(flat, np.asarray(store.sample_valid[samples]))
+
+
+def _flat(store: Store, samples: np.ndarray) -> np.ndarray:
     w = store.windows(samples)  # (k, 31, 42)
     start = store.sample_start[samples]
     k = len(samples)
-    tr = np.empty((k, 2, HORIZON), np.float32)
-    rot = np.empty((k, 2, HORIZON), np.float32)
-    fg = np.empty((k, 2, HORIZON, 15), np.float32)
-    for h in range(2):
-        d = w[:, :HORIZON, delta_slice(h)]
-        tr[:, h] = np.linalg.norm(d[..., :3], axis=-1)
-        rot[:, h] = np.linalg.norm(d[..., 3:], axis=-1)
-        fg[:, h] = w[:, :HORIZON, tips_slice(h)]
+    out = np.empty((k, 2, FEATURE_DIM), np.float32)
     rows = start[:, None] + np.arange(WINDOW)
     pos = np.asarray(store.wrist[rows][..., :3], dtype=np.float32)  # (k, 31, 2, 3)
     R0 = store.wrist_pose(start)[..., :3]                             # (k, 2, 3, 3)
-    rel = pos - pos[:, :1]
-    ee = np.einsum("khji,kthj->khti", R0, rel).astype(np.float32)     # R_tᵀ (o − o_t)
-    return MotionFeatures(tr, rot, fg, ee, np.asarray(store.sample_valid[samples]))
+    ee = np.einsum("khji,kthj->khti", R0, pos - pos[:, :1])           # R_tᵀ (o − o_t)
+    for h in range(2):
+        d = w[:, :HORIZON, delta_slice(h)]
+        out[:, h, BOUNDS[0]:BOUNDS[1]] = np.linalg.norm(d[..., :3], axis=-1)
+        out[:, h, BOUNDS[1]:BOUNDS[2]] = np.linalg.norm(d[..., 3:], axis=-1)
+        out[:, h, BOUNDS[2]:BOUNDS[3]] = w[:, :HORIZON, tips_slice(h)].reshape(k, -1)
+        out[:, h, BOUNDS[3]:] = ee[:, h].reshape(k, -1)
+    return out
 
 
-def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures
-                        ) -> np.ndarray:
-    """Distances ``(4, k)`` (tr, rot, fg, ee) from anchor ``i`` to every candidate."""
-    dist = np.zeros((4, len(cand.valid)), dtype=np.float64)
+def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
+                        rows: np.ndarray | None = None) -> np.ndarray:
+    """Distances ``(4, k)`` (tr, rot, fg, ee) from anchor ``i`` to candidates.
+
+    ``rows`` selects the candidates among ``cand``'s samples (default: all of them).
+    """
+    flat = cand.flat if rows is None else cand.flat[rows]
+    valid = cand.valid if rows is None else cand.valid[rows]
+    dist = np.zeros((4, len(valid)), dtype=np.float64)
     for h, bit in enumerate((LEFT, RIGHT)):
         if not anchor.valid[i] & bit:
             continue  # a hand invalid in the anchor does not vote
-        miss = (cand.valid & bit) == 0
-        for c, name in enumerate(COMPONENTS):
-            a = getattr(anchor, name)[i, h]
-            b = getattr(cand, name)[:, h]
-            d = np.sqrt(((b - a) ** 2).reshape(len(b), -1).sum(axis=1))
-            dist[c] += np.where(miss, np.inf, d)
+        diff = flat[:, h] - anchor.flat[i, h]
+        sq = np.add.reduceat(diff * diff, BOUNDS, axis=1)  # (k, 4)
+        miss = (valid & bit) == 0
+        dist += np.where(miss[None], np.inf, np.sqrt(sq.T))
     return dist
 
 

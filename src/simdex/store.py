@@ -191,7 +191,8 @@ def window_valid(valid: np.ndarray, n_frames: np.ndarray) -> tuple[np.ndarray, n
     -------
     episode : int32 (n_samples,), start : int64 (n_samples,), sample_valid : uint8 (n_samples,)
     """
-    first = np.concatenate([[0], np.cumsum(n_frames)[:-1]]).astype(np.int64)
+    n_frames = np.asarray(n_frames, dtype=np.int64)
+    first = np.cumsum(n_frames) - n_frames
     n_samp = np.maximum(np.asarray(n_frames, dtype=np.int64) - (WINDOW - 1), 0)
     episode = np.repeat(np.arange(len(n_frames), dtype=np.int32), n_samp)
     offs = np.arange(n_samp.sum()) - np.repeat(np.cumsum(n_samp) - n_samp, n_samp)
@@ -257,9 +258,9 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
         "instruction": pa.array(instructions, pa.string())}))
     atomic_save_npy(out / "embeddings.npy", embed_texts(instructions))
 
-    first_frame = np.concatenate([[0], np.cumsum(n_frames)[:-1]]).astype(np.int64)
+    first_frame = np.cumsum(n_frames) - n_frames
     n_samples = np.bincount(s_ep, minlength=len(metas)).astype(np.int64)
-    first_sample = np.concatenate([[0], np.cumsum(n_samples)[:-1]]).astype(np.int64)
+    first_sample = np.cumsum(n_samples) - n_samples
     vfrac = [np.zeros(len(metas), np.float32), np.zeros(len(metas), np.float32)]
     for e in range(len(metas)):
         v = valid[first_frame[e]:first_frame[e] + n_frames[e]]

@@ -1,0 +1,85 @@
+"""``simdex mine`` and ``simdex sample-random``."""
+
+from __future__ import annotations
+
+from simdex.cli.common import progress_bar
+
+
+def register(sub) -> None:
+    p = sub.add_parser("mine", help="mine the pool for samples like each robot anchor")
+    p.add_argument("--robot", required=True, help="robot store (simdex robot import)")
+    p.add_argument("--pool", required=True, help="human pool store (simdex pool build)")
+    p.add_argument("--out", required=True, help="run directory (resumes if present)")
+    p.add_argument("--stages", default="recall,rank,rerank",
+                   help="comma-separated prefix of recall,rank,rerank (default: all three)")
+    p.add_argument("--no-language", action="store_true", help="recall by pose only")
+    p.add_argument("--no-pose", action="store_true", help="recall by language only")
+    p.add_argument("--anchor-stride", type=int, default=10)
+    p.add_argument("--recall-k", type=int, default=1000)
+    p.add_argument("--per-anchor", type=int, default=10)
+    p.add_argument("--rerank-k", type=int, default=30,
+                   help="Stage II list length handed to Stage III")
+    p.add_argument("--budget", type=int, default=None, help="cap on the mined subset's size")
+    p.add_argument("--rrf-k", type=float, default=60.0)
+    p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited (large pools)")
+    p.add_argument("--batch", type=int, default=256, help="anchors per unit of work")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_mine)
+
+    r = sub.add_parser("sample-random", help="an equal-size random baseline in the mined schema")
+    r.add_argument("--pool", required=True)
+    r.add_argument("--count", type=int, required=True)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", required=True)
+    r.set_defaults(func=_random)
+
+
+def _mine(args) -> int:
+    from simdex.mine import MineConfig, mine
+    from simdex.recall import RecallConfig
+
+    cfg = MineConfig(
+        stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
+        anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
+        budget=args.budget, batch=args.batch,
+        recall=RecallConfig(recall_k=args.recall_k, rrf_k=args.rrf_k, nprobe=args.nprobe,
+                            use_pose=not args.no_pose, use_language=not args.no_language,
+                            seed=args.seed))
+    with progress_bar("mine") as update:
+        run = mine(args.robot, args.pool, args.out, cfg,
+                   progress=lambda stage, done, total: update(done, total))
+    print_run(args.out, run)
+    return 0
+
+
+def _random(args) -> int:
+    from simdex.mine import sample_random
+
+    run = sample_random(args.pool, args.count, args.seed, args.out)
+    print(f"{run['counts']['mined']:,} random samples written to {args.out}/mined.parquet")
+    return 0
+
+
+def print_run(out: str, run: dict, top: int = 3) -> None:
+    """Per anchor (the first few episodes) the top human samples with task and scores."""
+    import pyarrow.parquet as pq
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    counts = run["counts"]
+    c.print(f"[bold]{out}[/bold]: {counts['anchors']:,} anchors, {counts['mined']:,} mined "
+            f"samples; time " + ", ".join(f"{k} {v:.1f}s" for k, v in run["time_s"].items()))
+    cand = pq.read_table(f"{out}/candidates.parquet").to_pylist()
+    tasks = pq.read_table(f"{run['inputs']['pool']['path']}/episodes.parquet",
+                          columns=["task"]).column("task").to_pylist()
+    final = run["config"]["stages"][-1]
+    rows = [r for r in cand if r["stage"] == final and r["rank"] <= top]
+    t = Table(title=f"top {top} per anchor after '{final}' (first anchors)")
+    for col in ("anchor (episode:frame)", "rank", "pool episode:frame", "human task", "score"):
+        t.add_column(col)
+    for r in rows[: top * 8]:
+        t.add_row(f"{r['anchor_episode']}:{r['anchor_frame']}", str(r["rank"]),
+                  f"{r['episode']}:{r['start_frame']}", tasks[r["episode"]],
+                  f"{r['score']:.4g}")
+    c.print(t)
