@@ -114,16 +114,16 @@ def _draw_params(rng: np.random.Generator, sk: Skill, cfg: SynthConfig, n: int |
 
 def _confidences(rng: np.random.Generator, n: int, lost: np.ndarray) -> dict[str, np.ndarray]:
     """Confidences (n,) float32 like the real files', collapsed in lost frames."""
-    conf: dict[str, np.ndarray] = {"hip": np.ones(n, np.float32)}
-    for hnd, side in enumerate(SIDES):
-        drop = np.where(lost[hnd], rng.uniform(0.0, 0.15, n), 1.0)
-        base = {"Hand": rng.uniform(0.9, 0.99)}
-        base |= {j: rng.uniform(0.25, 0.8) for j in TIPS}
-        base |= {j: rng.uniform(0.55, 0.8) for j in KNUCKLE_JOINTS}
-        for j, b in base.items():
-            spread = 0.02 if j == "Hand" else 0.05
-            c = (b + mo.smooth_noise(rng, (n,), spread, 10)) * drop
-            conf[f"{side}{j}"] = np.clip(c, 0.0, 1.0).astype(np.float32)
+    joints = ("Hand",) + TIPS + KNUCKLE_JOINTS
+    lo = np.array([0.9] + [0.25] * 5 + [0.55] * 4)
+    hi = np.array([0.99] + [0.8] * 5 + [0.8] * 4)
+    spread = np.array([0.02] + [0.05] * 9)
+    base = rng.uniform(lo, hi, (2, len(joints)))                           # per hand and joint
+    drop = np.where(lost, rng.uniform(0.0, 0.15, (2, n)), 1.0).T           # (n, 2)
+    c = (base + spread * mo.smooth_noise(rng, (n, 2, len(joints)), 1.0, 10)) * drop[..., None]
+    c = np.clip(c, 0.0, 1.0).astype(np.float32)
+    conf = {"hip": np.ones(n, np.float32)}
+    conf |= {f"{side}{j}": c[:, h, i] for h, side in enumerate(SIDES) for i, j in enumerate(joints)}
     return conf
 
 
@@ -180,12 +180,13 @@ def generate_episode(rng: np.random.Generator, skill: str, config: SynthConfig |
     o, R, close, grips = mo.hand_motion(rng, sk, p, mo.phase(rng, p, sk))
     lost = mo.dropouts(rng, p.n, cfg.lost_hand, cfg.dropout)
     mo.freeze(o, R, lost, rng)
-    local = mo.joints(o, R, close, grips, p.scale, rng, cfg.noise)
-    local["camera"] = mo.camera(rng, p, o)
+    names, poses = mo.joints(o, R, close, grips, p.scale, rng, cfg.noise)
+    names.append("camera")
+    poses = np.concatenate([poses, mo.camera(rng, p, o)[:, None]], axis=1)
     B, hip = mo.body(rng, p)
+    world = (B[:, None] @ poses).astype(np.float32)                        # (n, 21, 4, 4)
     transforms = {"hip": hip.astype(np.float32)}
-    for name in JOINT_NAMES[1:]:
-        transforms[name] = (B @ local[name]).astype(np.float32)
+    transforms |= {name: np.ascontiguousarray(world[:, i]) for i, name in enumerate(names)}
     conf = _confidences(rng, p.n, lost)
     return RawEpisode(path=path or f"{skill}/0.hdf5",
                       transforms={k: transforms[k] for k in JOINT_NAMES},

@@ -185,30 +185,34 @@ def freeze(o: np.ndarray, R: np.ndarray, lost: np.ndarray, rng: np.random.Genera
 
 
 def joints(o: np.ndarray, R: np.ndarray, close: np.ndarray, grips: list[str], scale: float,
-            rng: np.random.Generator, noise: float) -> dict[str, np.ndarray]:
-    """Joint-to-body poses (n, 4, 4) of both hands: wrist, fingertips, knuckles."""
+           rng: np.random.Generator, noise: float) -> tuple[list[str], np.ndarray]:
+    """Joint-to-body poses of both hands (wrist, fingertips, knuckles) with tracking noise.
+
+    Returns
+    -------
+    names : list of the 2 x 10 joint names
+    poses : float64 array of shape (n, 20, 4, 4)
+    """
     n = len(o)
-    out: dict[str, np.ndarray] = {}
+    rv = smooth_noise(rng, (n, 2, 3), 0.012 * noise, 3)
+    Rw = R @ Rotation.from_rotvec(rv.reshape(-1, 3)).as_matrix().reshape(n, 2, 3, 3)
+    ow = o + smooth_noise(rng, (n, 2, 3), 0.0015 * noise, 3) + rng.normal(0, 0.0007 * noise,
+                                                                          (n, 2, 3))
+    tip_noise = smooth_noise(rng, (n, 2, 5, 3), 0.002 * noise, 2) + rng.normal(
+        0, 0.0015 * noise, (n, 2, 5, 3))
     knuckles = np.concatenate([KNUCKLES[[0, 1, 3]], THUMB_KNUCKLE[None]]) * scale   # (4, 3)
+    names: list[str] = []
+    poses = np.zeros((n, 20, 4, 4))
     for hnd, side in enumerate(SIDES):
-        sign = 1.0 if side == "left" else -1.0  # right-hand local coordinates are negated
-        Rw = R[:, hnd] @ Rotation.from_rotvec(
-            smooth_noise(rng, (n, 3), 0.012 * noise, 3)).as_matrix()
-        ow = o[:, hnd] + smooth_noise(rng, (n, 3), 0.0015 * noise, 3) \
-            + rng.normal(0, 0.0007 * noise, (n, 3))
         tips, flex = grip_pose(grips[hnd], close[:, hnd], scale)
-        tips = tips + smooth_noise(rng, (n, 5, 3), 0.002 * noise, 2) \
-            + rng.normal(0, 0.0015 * noise, (n, 5, 3))
-        locs = [(f"{side}Hand", np.zeros((n, 3)), np.zeros(n))]
-        locs += [(f"{side}{j}", tips[:, i], flex[:, i]) for i, j in enumerate(TIPS)]
-        locs += [(f"{side}{j}", np.broadcast_to(knuckles[i], (n, 3)), np.zeros(n))
-                 for i, j in enumerate(KNUCKLE_JOINTS)]
-        for name, loc, ang in locs:
-            T = np.zeros((n, 4, 4))
-            T[:, :3, :3] = Rw @ _rot_z(ang)
-            T[:, :3, 3] = ow + np.einsum("nij,nj->ni", Rw, sign * loc)
-            T[:, 3, 3] = 1
-            out[name] = T
-    return out
-
-
+        loc = np.concatenate([np.zeros((n, 1, 3)), tips + tip_noise[:, hnd],
+                              np.broadcast_to(knuckles, (n, 4, 3))], axis=1)       # (n, 10, 3)
+        ang = np.concatenate([np.zeros((n, 1)), flex, np.zeros((n, 4))], axis=1)   # (n, 10)
+        if side == "right":
+            loc = -loc  # right-hand wrist-local coordinates are the left's negated
+        sl = slice(10 * hnd, 10 * hnd + 10)
+        poses[:, sl, :3, :3] = Rw[:, hnd, None] @ _rot_z(ang)
+        poses[:, sl, :3, 3] = ow[:, hnd, None] + np.einsum("nij,nkj->nki", Rw[:, hnd], loc)
+        names += [f"{side}{j}" for j in ("Hand",) + TIPS + KNUCKLE_JOINTS]
+    poses[..., 3, 3] = 1
+    return names, poses

@@ -76,14 +76,15 @@ def synth_shard(task: PoolShard) -> str:
     return task.out
 
 
-def _settings(n_samples: int, cfg: SynthConfig) -> dict:
-    return {"synth": cfg.to_dict(), "n_samples": int(n_samples), "shard_samples": SHARD_SAMPLES,
+def _settings(n_samples: int, cfg: SynthConfig, shard_samples: int) -> dict:
+    return {"synth": cfg.to_dict(), "n_samples": int(n_samples), "shard_samples": shard_samples,
             "egodex": EgoDexConfig().to_dict()}
 
 
 def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = None,
                workers: int | None = None, engine=None,
-               progress: Callable[[int, int], None] | None = None):
+               progress: Callable[[int, int], None] | None = None,
+               shard_samples: int = SHARD_SAMPLES):
     """Write (or resume writing) a pool store of ``n_samples`` synthetic window samples.
 
     Parameters
@@ -94,6 +95,7 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     workers : processes for the local engine (default: all cores)
     engine : an engine from :func:`simdex.engine.get_engine` (default ``LocalEngine(workers)``)
     progress : called as ``progress(done, total)`` in shards
+    shard_samples : samples per shard (part of the settings: it changes the episodes drawn)
 
     Returns
     -------
@@ -105,10 +107,11 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
 
     cfg = config or SynthConfig()
     cfg.skill_names()  # fail early on bad settings
-    if n_samples < 1:
-        raise SimdexError(f"n_samples must be at least 1, not {n_samples}")
+    if n_samples < 1 or shard_samples < 1:
+        raise SimdexError(f"n_samples ({n_samples}) and shard_samples ({shard_samples}) must be "
+                          "at least 1")
     out = Path(out)
-    settings = _settings(n_samples, cfg)
+    settings = _settings(n_samples, cfg, shard_samples)
     if (out / "manifest.json").exists():
         if read_json(out / "manifest.json").get("settings") == settings:
             log.info("%s is already built with these settings", out)
@@ -117,8 +120,8 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     # Shards live under a hash of the settings, so shards of other settings are never reused.
     key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
     shard_root = out / "_shards" / key
-    quotas = [SHARD_SAMPLES] * (n_samples // SHARD_SAMPLES)
-    quotas += [n_samples % SHARD_SAMPLES] if n_samples % SHARD_SAMPLES else []
+    quotas = [shard_samples] * (n_samples // shard_samples)
+    quotas += [n_samples % shard_samples] if n_samples % shard_samples else []
     tasks = [PoolShard(k, q, str(shard_root / f"{k:06d}"), cfg) for k, q in enumerate(quotas)]
     todo = [t for t in tasks if not shard_done(Path(t.out))]
     done = [len(tasks) - len(todo)]
