@@ -228,8 +228,10 @@ class VideoFrames:
 class NormStats:
     """Per-dim mean and std of the 88-D action over valid entries only.
 
-    Dims with no valid entries get mean 0 and std 1; so do (std only) constant dims, which would
-    otherwise be divided by ~0.
+    Pooled over every stream's distinct chunk frames, unweighted by the stream weights (a shared
+    dim mixes robot and human frames; robot-specific dims see robot frames only). Dims with no
+    valid entries get mean 0 and std 1; so do (std only) constant dims, which would otherwise be
+    divided by ~0.
 
     Attributes
     ----------
@@ -287,11 +289,13 @@ class NormStats:
 
 def _covered_frames(src: ChunkSource) -> np.ndarray:
     """Sorted distinct frame rows ``(f,)`` int64 of all the source's action chunks."""
-    cover = np.zeros(src.store.n_frames + 1, dtype=np.int32)  # difference array
-    starts = src.store.sample_start[src.samples]
-    np.add.at(cover, starts, 1)
-    np.add.at(cover, starts + HORIZON, -1)
-    return np.flatnonzero(np.cumsum(cover[:-1]) > 0)
+    starts = np.unique(src.store.sample_start[src.samples])
+    # Difference array: distinct starts put at most one +1 and one -1 on a row, and at most 30
+    # chunks overlap, so int8 holds it (1 byte per frame of the store).
+    cover = np.zeros(src.store.n_frames + HORIZON, dtype=np.int8)
+    cover[starts] += 1
+    cover[starts + HORIZON] -= 1
+    return np.flatnonzero(np.cumsum(cover[:src.store.n_frames], dtype=np.int8) > 0)
 
 
 # ---------------------------------------------------------------------------------------------
