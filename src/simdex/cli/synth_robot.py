@@ -31,6 +31,8 @@ def register(synth_subparsers) -> None:
     p.add_argument("--embodiment", default="shadow_bimanual",
                    help="built-in embodiment name or TOML file (default shadow_bimanual)")
     p.add_argument("--out", required=True, metavar="DATASET", help="dataset folder to write")
+    p.add_argument("--min-frames", type=int, default=31,
+                   help="skip human episodes shorter than this (default 31, one window)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_run)
@@ -49,7 +51,8 @@ def _run(args) -> int:
     with progress_bar("synth robot (episodes)") as update:
         rep = synth_robot(args.out, egodex=args.from_egodex, root=args.root, skills=args.skills,
                           episodes=args.episodes, seed=args.seed, embodiment=args.embodiment,
-                          overwrite=args.overwrite, progress=update)
+                          overwrite=args.overwrite, min_frames=args.min_frames,
+                          progress=update)
     if args.json:
         print(json.dumps(asdict(rep), indent=2))
         return 0

@@ -50,6 +50,13 @@ class IKConfig:
         solver has settled on the nearest reachable point.
     max_step : float
         Largest joint step per iteration (rad); larger steps are scaled down.
+    reseed : float
+        A fingertip left farther than this from its target (m) is solved again from the
+        sampled configuration whose tip is nearest the target, and the better of the two
+        solutions is kept. Warm starts follow the previous frame into local minima when a
+        target moves fast (the thumb especially); 0 disables.
+    samples : int
+        Configurations sampled per finger for the reseeding table (uniform within the limits).
     """
 
     damping: float = 0.01
@@ -58,6 +65,8 @@ class IKConfig:
     min_step: float = 1e-4
     min_gain: float = 2e-5
     max_step: float = 0.3
+    reseed: float = 0.015
+    samples: int = 1024
 
 
 @dataclass(frozen=True)
@@ -135,6 +144,32 @@ class FingertipIK:
         self.couplings = self._couplings(jids, lo, hi)
         self.lo, self.hi = lo, hi
         self.frames_per_s = 0.0
+        self.finger_vars = self._finger_vars(jids)
+        self._table: tuple[np.ndarray, np.ndarray] | None = None
+
+    def _finger_vars(self, jids: list[int]) -> list[np.ndarray]:
+        """Per slot, the solved joints that move its tip and no other slot's tip."""
+        m = self.model
+        moves = np.zeros((len(self.slots), len(jids)), dtype=bool)
+        for r, (_, _, site) in enumerate(self.slots):
+            b = int(m.site_bodyid[site])
+            while b > 0:
+                moves[r] |= m.jnt_bodyid[jids] == b
+                b = int(m.body_parentid[b])
+        own = moves & (moves.sum(axis=0) == 1)[None]
+        return [np.flatnonzero(row) for row in own]
+
+    def _seed_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """(configurations (S, k), local tips (S, K, 3)) sampled once, lazily, seeded."""
+        if self._table is None:
+            rng = np.random.default_rng(0)
+            lo = np.where(np.isfinite(self.lo), self.lo, -np.pi)
+            hi = np.where(np.isfinite(self.hi), self.hi, np.pi)
+            Q = rng.uniform(lo, hi, size=(self.config.samples, len(lo)))
+            tips = np.stack([self.local_tips(q)[[h for h, _, _ in self.slots],
+                                                [k for _, k, _ in self.slots]] for q in Q])
+            self._table = (Q, tips)
+        return self._table
 
     def _couplings(self, jids: list[int], lo: np.ndarray, hi: np.ndarray) -> list[tuple]:
         """(var index, driven qpos adr, driven dof adr, c0, c1) from joint equalities; narrows
@@ -233,6 +268,25 @@ class FingertipIK:
         res = np.linalg.norm(world - d.site_xpos[site], axis=1)
         return q, res, it
 
+    def _reseed(self, q: np.ndarray, res: np.ndarray, world: np.ndarray, ok: np.ndarray,
+                local: np.ndarray, Tw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Solve the far fingers again from their nearest sampled configurations; keep, per
+        finger, whichever solution ends closer. Leaves ``self.data`` at the result."""
+        Q, tips = self._seed_table()
+        far = np.flatnonzero(ok & (res > self.config.reseed))
+        q_seed = q.copy()
+        for r in far:
+            h, k, _ = self.slots[r]
+            best = np.argmin(np.linalg.norm(tips[:, r] - local[h, k], axis=1))
+            q_seed[self.finger_vars[r]] = Q[best, self.finger_vars[r]]
+        q2, res2, _ = self._solve_frame(q_seed, world, ok)
+        better = [r for r in far if res2[r] < res[r]]
+        for r in better:
+            q[self.finger_vars[r]] = q2[self.finger_vars[r]]
+            res[r] = res2[r]
+        self._set(q)
+        return q, res
+
     def solve(self, targets: np.ndarray, q0: np.ndarray | None = None) -> IKResult:
         """Solve every frame of an episode, each warm-started from the one before.
 
@@ -265,6 +319,8 @@ class FingertipIK:
                               for h, k, _ in self.slots])
             ok = np.isfinite(world).all(axis=1)
             q, res, iters[t] = self._solve_frame(q, world, ok)
+            if self.config.reseed > 0 and np.any(ok & (res > self.config.reseed)):
+                q, res = self._reseed(q, res, world, ok, targets[t], Tw)
             qpos[t] = self.data.qpos
             for r, (h, k, _) in enumerate(self.slots):
                 residual[t, h, k] = res[r] if ok[r] else np.nan

@@ -32,7 +32,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from simdex.errors import SimdexError
-from simdex.layout import FINGERS, FPS, HANDS, tips_slice
+from simdex.layout import FINGERS, FPS, HANDS, WINDOW, tips_slice
 from simdex.robot.ik import FingertipIK, HandChain, IKConfig
 from simdex.store import LEFT, RIGHT, EpisodeRecord
 
@@ -349,7 +349,8 @@ def _embodiment_files(emb) -> dict[str, bytes]:
 def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | None = None,
                 skills: list | tuple = (), episodes: int = 0, seed: int = 0,
                 embodiment: str = "shadow_bimanual", config: RetargetConfig | None = None,
-                overwrite: bool = False, progress=None) -> SynthRobotReport:
+                overwrite: bool = False, min_frames: int = WINDOW,
+                progress=None) -> SynthRobotReport:
     """Make a LeRobot v3.0 dataset of retargeted demonstrations.
 
     Parameters
@@ -363,6 +364,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     embodiment : built-in name or TOML path (a floating-mount hand embodiment)
     config : RetargetConfig
     overwrite : replace an existing dataset
+    min_frames : human episodes shorter than this are skipped (default one 31-frame window,
+        the shortest episode a robot store imports)
     progress : optional ``callable(done, total)``
 
     Returns
@@ -385,6 +388,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     eps, tasks, meta, errors, residuals, ik_time = [], [], [], [], [], 0.0
     for done, (src, rec) in enumerate(_human_sources(list(egodex), root, list(skills),
                                                      episodes, seed), 1):
+        if not isinstance(rec, Exception) and rec.n_frames < min_frames:
+            rec = SimdexError(f"{src}: {rec.n_frames} frames, shorter than {min_frames}")
         if isinstance(rec, Exception):
             log.warning("skipped %s: %s", src, rec)
             errors.append((src, str(rec)))
