@@ -123,6 +123,11 @@ class RobotRetargeter:
         self.emb = Embodiment.load(embodiment)
         fk = ForwardKinematics(self.emb)
         self.model, self.axes = fk.model, fk.axes  # axes (2, 3, 3): native -> canonical
+        feats = {j.feature for h in self.emb.hands.values() for j in h.joints}
+        if len(feats) != 1:
+            raise SimdexError(f"{self.emb.path}: retargeting writes one state feature; the "
+                              f"joints map to {sorted(feats)}")
+        self.state_feature = feats.pop()
         self.state_names: list[str] = [""] * (1 + max(j.index for h in self.emb.hands.values()
                                                       for j in h.joints))
         for hand in self.emb.hands.values():
@@ -275,7 +280,7 @@ class RobotRetargeter:
     def features(self) -> dict[str, dict]:
         """LeRobot features of the retargeted episodes."""
         ft = {"dtype": "float32", "shape": [len(self.state_names)], "names": self.state_names}
-        return {"observation.state": dict(ft), "action": dict(ft)}
+        return {self.state_feature: dict(ft), "action": dict(ft)}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,7 +401,7 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
         else:
             ep = rt.retarget(rec)
             ik_time += rec.n_frames / max(rt.ik.frames_per_s, 1e-9)
-            eps.append({"observation.state": ep.state, "action": ep.action})
+            eps.append({rt.state_feature: ep.state, "action": ep.action})
             tasks.append(rec.instruction)
             r = ep.residual[np.isfinite(ep.residual)] * 1000
             residuals.append(r)
