@@ -129,23 +129,38 @@ def body(rng: np.random.Generator, p: EpisodeParams) -> tuple[np.ndarray, np.nda
     return B, hip
 
 
-def camera(rng: np.random.Generator, p: EpisodeParams, wrist: np.ndarray) -> np.ndarray:
-    """Camera-to-body poses (n, 4, 4), OpenCV axes, the head turned partly toward the hands."""
-    n = p.n
-    head = np.array([0.02, 0.70 if p.sitting else 0.67, 0.18]) + smooth_noise(rng, (n, 3),
-                                                                              0.006, 20)
-    target = gaussian_filter1d(wrist.mean(axis=1), 8, axis=0, mode="nearest")
-    d = target - head
-    yaw = 0.7 * np.arctan2(d[:, 0], d[:, 2]) + smooth_noise(rng, (n,), 0.03, 25)
-    down = 0.6 * np.arctan2(-d[:, 1], np.hypot(d[:, 0], d[:, 2])) + rng.normal(0, 0.05)
+def _look(yaw: np.ndarray, down: np.ndarray, roll: np.ndarray) -> np.ndarray:
+    """Camera axes (n, 3, 3), OpenCV (x right, y down, z forward), from yaw, pitch down, roll."""
     z = np.stack([np.cos(down) * np.sin(yaw), -np.sin(down), np.cos(down) * np.cos(yaw)], 1)
     x = np.cross(z, [0.0, 1.0, 0.0])
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
-    roll = smooth_noise(rng, (n,), 0.02, 30)[:, None]
-    x, y = np.cos(roll) * x + np.sin(roll) * y, np.cos(roll) * y - np.sin(roll) * x
+    r = roll[:, None]
+    return np.stack([np.cos(r) * x + np.sin(r) * y, np.cos(r) * y - np.sin(r) * x, z], axis=2)
+
+
+def camera(rng: np.random.Generator, p: EpisodeParams, wrist: np.ndarray) -> np.ndarray:
+    """Camera-to-body poses (n, 4, 4), OpenCV axes, the head turned partly toward the hands.
+
+    ``wrist`` (n, 2, 3) are the wrist positions in the body frame.
+    """
+    n = p.n
+    head = np.array([0.02, 0.70 if p.sitting else 0.67, 0.18]) + smooth_noise(rng, (n, 3),
+                                                                              0.006, 20)
+    hands = gaussian_filter1d(wrist, 8, axis=0, mode="nearest") - head[:, None]     # (n, 2, 3)
+    d = hands.mean(axis=1)
+    yaw = 0.7 * np.arctan2(d[:, 0], d[:, 2]) + smooth_noise(rng, (n,), 0.03, 25)
+    # Pitch part of the way toward the hands, as in the real files (about 25 degrees down) ...
+    down = 0.6 * np.arctan2(-d[:, 1], np.hypot(d[:, 0], d[:, 2])) + rng.normal(0, 0.04)
+    roll = smooth_noise(rng, (n,), 0.02, 30)
+    # ... but more where the lower hand would leave the image (y / z below 0.6 of 0.73).
+    R = _look(yaw, down, roll)
+    cam = np.einsum("nji,nkj->nki", R, hands)                                      # (n, 2, 3)
+    ratio = (cam[..., 1] / np.maximum(cam[..., 2], 0.05)).max(axis=1)
+    extra = np.maximum(np.arctan(ratio) - np.arctan(0.6), 0.0)
+    R = _look(yaw, down + gaussian_filter1d(extra, 5, mode="nearest") * 1.2, roll)
     C = np.zeros((n, 4, 4))
-    C[:, :3, 0], C[:, :3, 1], C[:, :3, 2], C[:, :3, 3], C[:, 3, 3] = x, y, z, head, 1
+    C[:, :3, :3], C[:, :3, 3], C[:, 3, 3] = R, head, 1
     return C
 
 
