@@ -175,8 +175,10 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     step, history, window = meta["step"], meta["history"], []
     start_step, t0 = step, time.perf_counter()
     policy.train()
+    between_steps = True  # params, optimiser and sampler all agree with ``step``
     try:
         while step < c.steps:
+            between_steps = False
             for group in optim.param_groups:
                 group["lr"] = lr_at(step, c)
             batch = draw_batch(sources, sampler.next_indices(c.batch_size))
@@ -187,6 +189,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             torch.nn.utils.clip_grad_norm_(policy.parameters(), c.grad_clip)
             optim.step()
             step += 1
+            between_steps = True
             loss_value = loss.item()
             window.append(loss_value)
             if step % 50 == 0 or step == c.steps:
@@ -197,7 +200,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             if on_step is not None:
                 on_step(step, loss_value, lr_at(step - 1, c))
     except KeyboardInterrupt:
-        _save(out, policy, optim, c, norm, sampler, inputs, step, history)
+        if between_steps:  # else a half-done step: the last periodic checkpoint stands
+            _save(out, policy, optim, c, norm, sampler, inputs, step, history)
         raise
     rate = (step - start_step) / max(time.perf_counter() - t0, 1e-9)
     last = history[-1][1] if history else float("nan")
