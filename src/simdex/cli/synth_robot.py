@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 from simdex.cli.common import progress_bar
@@ -48,7 +49,8 @@ def _run(args) -> int:
         raise SimdexError("synth robot: give --from-egodex EPISODE.hdf5 ... and/or --skills NAME")
     if args.episodes < 1:
         raise SimdexError(f"synth robot: --episodes must be at least 1, not {args.episodes}")
-    with progress_bar("synth robot (episodes)") as update:
+    bar = contextlib.nullcontext(None) if args.json else progress_bar("synth robot (episodes)")
+    with bar as update:
         rep = synth_robot(args.out, egodex=args.from_egodex, root=args.root, skills=args.skills,
                           episodes=args.episodes, seed=args.seed, embodiment=args.embodiment,
                           overwrite=args.overwrite, min_frames=args.min_frames,

@@ -269,11 +269,12 @@ class FingertipIK:
         return q, res, it
 
     def _reseed(self, q: np.ndarray, res: np.ndarray, world: np.ndarray, ok: np.ndarray,
-                local: np.ndarray, Tw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Solve the far fingers again from their nearest sampled configurations; keep, per
-        finger, whichever solution ends closer. Leaves ``self.data`` at the result."""
+                local: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+        """Solve the fingers farther than ``limit`` again from their nearest sampled
+        configurations; keep, per finger, whichever solution ends closer. Leaves
+        ``self.data`` at the result."""
         Q, tips = self._seed_table()
-        far = np.flatnonzero(ok & (res > self.config.reseed))
+        far = np.flatnonzero(ok & (res > limit))
         q_seed = q.copy()
         for r in far:
             h, k, _ = self.slots[r]
@@ -319,8 +320,10 @@ class FingertipIK:
                               for h, k, _ in self.slots])
             ok = np.isfinite(world).all(axis=1)
             q, res, iters[t] = self._solve_frame(q, world, ok)
-            if self.config.reseed > 0 and np.any(ok & (res > self.config.reseed)):
-                q, res = self._reseed(q, res, world, ok, targets[t], Tw)
+            # the first frame is a cold start: reseed every finger that is not there yet
+            limit = self.config.reseed if t else 1e-3
+            if self.config.reseed > 0 and np.any(ok & (res > limit)):
+                q, res = self._reseed(q, res, world, ok, targets[t], limit)
             qpos[t] = self.data.qpos
             for r, (h, k, _) in enumerate(self.slots):
                 residual[t, h, k] = res[r] if ok[r] else np.nan
