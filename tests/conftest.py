@@ -12,6 +12,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 REPO = Path(__file__).resolve().parents[1]
 EGODEX = REPO / "data" / "egodex_sample"
+G1 = REPO / "data" / "g1_inspire_pick_bottle"
 
 
 @pytest.fixture(scope="session")
@@ -26,6 +27,15 @@ def real_pool(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("real_pool") / "pool"
     return Pool.build(EGODEX, out, workers=1)
+
+
+@pytest.fixture(scope="session")
+def g1_store(tmp_path_factory):
+    """All 100 real G1 + Inspire episodes imported once per test session."""
+    from simdex.robot import RobotStore
+
+    out = tmp_path_factory.mktemp("g1") / "robot"
+    return RobotStore.import_dataset(G1, "g1_inspire", out, workers=1)
 
 
 def copy_episodes(dst: Path, rels: list[str]) -> Path:

@@ -10,15 +10,8 @@ import pytest
 from simdex.layout import ROBOT, SHARED_DIM, WINDOW, tips_slice
 from simdex.robot import Embodiment, ForwardKinematics, RobotStore
 
-G1 = Path("/work/shared/data/g1_inspire_pick_bottle")
+G1 = Path(__file__).resolve().parents[1] / "data" / "g1_inspire_pick_bottle"
 VIDEO_EPISODES = [1, 2, 4, 5, 7, 8, 10, 11, 12, 13]
-
-
-@pytest.fixture(scope="session")
-def g1_store(tmp_path_factory) -> RobotStore:
-    """All 100 real episodes imported once per test session."""
-    out = tmp_path_factory.mktemp("g1") / "robot"
-    return RobotStore.import_dataset(G1, "g1_inspire", out, workers=1)
 
 
 def _tips(store: RobotStore, hand: int) -> np.ndarray:

@@ -14,7 +14,7 @@ import pytest
 from simdex.errors import InputError
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 
-G1 = Path("/work/shared/data/g1_inspire_pick_bottle")
+G1 = Path(__file__).resolve().parents[1] / "data" / "g1_inspire_pick_bottle"
 CAM = "observation.images.cam_high"
 
 

@@ -56,6 +56,7 @@ class MineConfig:
     budget : cap on the mined subset's size (by best rank), None for no cap
     batch : anchors per unit of work (the resume granularity)
     recall : Stage I settings
+    normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.rerank.FlowConfig`` fields), None for defaults
     """
 
@@ -66,6 +67,7 @@ class MineConfig:
     budget: int | None = None
     batch: int = 256
     recall: RecallConfig = field(default_factory=RecallConfig)
+    normalize_fingers: bool = True
     flow: dict | None = None
 
     def __post_init__(self):
@@ -197,10 +199,10 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     with meter("rank"):
         cand = rec[0]
-        a_feat = motion_features(robot, anchors)
+        a_feat = motion_features(robot, anchors, cfg.normalize_fingers)
         # neighbouring anchors share most candidates: features once per distinct sample
         uniq = np.unique(cand[cand >= 0])
-        c_feat = motion_features(pool, uniq)
+        c_feat = motion_features(pool, uniq, cfg.normalize_fingers)
         ranked = []
         for i in range(len(anchors)):
             pos = np.flatnonzero(cand[i] >= 0)

@@ -6,7 +6,10 @@ For a sample starting at frame ``t`` and each hand ``H``, over the 30-step futur
   (m per frame), the norm of the delta's translation, ``k = 0 … 29``;
 - rotation-speed waveform ``v_rot ∈ R^30``: the norm of the delta's rotation vector (rad/frame);
 - finger trajectory ``F_fg ∈ R^{30×15}``: the wrist-local fingertips ``p_H`` of frames
-  ``t … t+29``;
+  ``t … t+29``; with ``normalize_fingers`` (the default) divided by ``‖p_H(t)‖``, the norm of
+  the window's initial fingertip state. That is the scale recall's l2-normalised descriptor
+  already ignores: a robot hand 1.3× the size of a human's would otherwise be far from every
+  human hand whatever it does (measured on the G1 + Inspire data, ``docs/benchmarks.md``);
 - wrist trajectory ``F_ee ∈ R^{31×3}``: wrist positions ``t … t+30`` in the wrist frame of ``t``,
   ``R_tᵀ(o_{t+k} − o_t)`` (equal to integrating the deltas).
 
@@ -54,16 +57,17 @@ class MotionFeatures:
         return self.flat[..., BOUNDS[c]:BOUNDS[c] + SIZES[c]]
 
 
-def motion_features(store: Store, samples: np.ndarray, block: int = 16384) -> MotionFeatures:
+def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool = True,
+                    block: int = 16384) -> MotionFeatures:
     """Features of pool or robot samples ``(k,)`` — the same code for both sides."""
     samples = np.asarray(samples, dtype=np.int64)
     flat = np.empty((len(samples), 2, FEATURE_DIM), np.float32)
     for i in range(0, len(samples), block):
-        flat[i:i + block] = _flat(store, samples[i:i + block])
+        flat[i:i + block] = _flat(store, samples[i:i + block], normalize_fingers)
     return MotionFeatures(flat, np.asarray(store.sample_valid[samples]))
 
 
-def _flat(store: Store, samples: np.ndarray) -> np.ndarray:
+def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool) -> np.ndarray:
     w = store.windows(samples)  # (k, 31, 42)
     start = store.sample_start[samples]
     k = len(samples)
@@ -76,7 +80,11 @@ def _flat(store: Store, samples: np.ndarray) -> np.ndarray:
         d = w[:, :HORIZON, delta_slice(h)]
         out[:, h, BOUNDS[0]:BOUNDS[1]] = np.linalg.norm(d[..., :3], axis=-1)
         out[:, h, BOUNDS[1]:BOUNDS[2]] = np.linalg.norm(d[..., 3:], axis=-1)
-        out[:, h, BOUNDS[2]:BOUNDS[3]] = w[:, :HORIZON, tips_slice(h)].reshape(k, -1)
+        fg = w[:, :HORIZON, tips_slice(h)]
+        if normalize_fingers:
+            scale = np.linalg.norm(fg[:, 0], axis=-1)
+            fg = fg / np.maximum(scale, 1e-6)[:, None, None]
+        out[:, h, BOUNDS[2]:BOUNDS[3]] = fg.reshape(k, -1)
         out[:, h, BOUNDS[3]:] = ee[:, h].reshape(k, -1)
     return out
 

@@ -1,0 +1,201 @@
+"""The mining cascade on real data: real G1 anchors, the real EgoDex pool, real FAISS and MiniLM."""
+
+from __future__ import annotations
+
+import filecmp
+import subprocess
+import sys
+import time
+
+import faiss
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from simdex.errors import SimdexError
+from simdex.manifest import Run
+from simdex.mine import MineConfig, anchor_samples, mine, sample_random
+from simdex.ranking import (
+    COMPONENTS,
+    component_distances,
+    dedup_by_episode,
+    fused_ranks,
+    motion_features,
+)
+from simdex.recall import Recall, RecallConfig, pose_descriptors
+
+FAST = dict(anchor_stride=60, batch=64)
+
+
+def cfg(**kw) -> MineConfig:
+    return MineConfig(**{**FAST, **kw})
+
+
+@pytest.fixture(scope="module")
+def g1_run(g1_store, real_pool, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "run"
+    mine(g1_store, real_pool, out, cfg(recall=RecallConfig(recall_k=500)))
+    return Run.open(out)
+
+
+def test_run_outputs_and_schema(g1_run, g1_store, real_pool):
+    info = g1_run.info
+    assert info["counts"]["anchors"] == len(anchor_samples(g1_store, 60))
+    assert set(info["time_s"]) >= {"index", "recall", "rank", "rerank"}
+    assert all(v > 0 for v in info["peak_rss_bytes"].values())
+    cand = g1_run.candidates
+    for col in ("anchor_episode", "anchor_frame", "episode", "start_frame", "stage", "rank",
+                "score"):
+        assert col in cand.column_names
+    mined = g1_run.mined
+    for col in ("episode", "start_frame", "best_rank", "n_anchors", "score"):
+        assert col in mined.column_names
+    # every mined window exists in the pool and has a valid hand
+    s = g1_run.samples()
+    assert (real_pool.sample_id(mined.column("episode").to_numpy(),
+                                mined.column("start_frame").to_numpy()) == s).all()
+    assert (np.asarray(real_pool.sample_valid)[s] > 0).all()
+    # per anchor and stage: ranks 1..k, at most one sample per source episode
+    rows = cand.to_pylist()
+    by = {}
+    for r in rows:
+        by.setdefault((r["anchor_episode"], r["anchor_frame"], r["stage"]), []).append(r)
+    for (_, _, stage), rs in by.items():
+        if stage != "recall":
+            assert sorted(r["rank"] for r in rs) == list(range(1, len(rs) + 1))
+            assert len({r["episode"] for r in rs}) == len(rs)
+    # anchors with video get flow scores; the rest keep Stage II order and are marked
+    rr = [r for r in rows if r["stage"] == "rerank"]
+    with_video = set(np.flatnonzero(g1_store.column("has_video")))
+    assert any(not r["no_video"] for r in rr if r["anchor_episode"] in with_video)
+    assert all(r["no_video"] for r in rr if r["anchor_episode"] not in with_video)
+
+
+def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path):
+    # a second run in the same process: identical tables
+    again = tmp_path / "again"
+    mine(g1_store, real_pool, again, cfg(recall=RecallConfig(recall_k=500)))
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(g1_run.path / f, again / f, shallow=False)
+    # kill a run after some batches, then resume it
+    killed = tmp_path / "killed"
+    code = ("from simdex.mine import mine, MineConfig; from simdex.recall import RecallConfig; "
+            f"mine({str(g1_store.path)!r}, {str(real_pool.path)!r}, {str(killed)!r}, "
+            "MineConfig(anchor_stride=60, batch=8, recall=RecallConfig(recall_k=500)))")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.time() + 180
+    while time.time() < deadline and len(list(killed.glob("_work/batch-*.parquet"))) < 2:
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    assert not (killed / "mined.parquet").exists()
+    mine(g1_store, real_pool, killed, cfg(batch=8, recall=RecallConfig(recall_k=500)))
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(g1_run.path / f, killed / f, shallow=False)
+
+
+def test_stage2_matches_a_direct_computation(g1_store, real_pool):
+    """Ranks from the vectorised features equal a plain per-pair computation of the definitions."""
+    anchors = anchor_samples(g1_store, 200)[:3]
+    cand = np.flatnonzero(np.asarray(real_pool.sample_valid) == 3)[::7][:60]
+    A, C = motion_features(g1_store, anchors), motion_features(real_pool, cand)
+    from simdex.layout import delta_slice, tips_slice
+    from simdex.store import unpack_wrist
+
+    def feats(store, s):
+        st = store.sample_start[s]
+        w = np.asarray(store.action[st:st + 31], np.float64)
+        out = []
+        for h in range(2):
+            d = w[:30, delta_slice(h)]
+            fg = w[:30, tips_slice(h)]
+            fg = fg / np.linalg.norm(fg[0])
+            W = unpack_wrist(store.wrist[st:st + 31]).astype(np.float64)[:, h]
+            ee = (W[:, :, 3] - W[0, :, 3]) @ W[0, :, :3]
+            out.append([np.linalg.norm(d[:, :3], axis=1), np.linalg.norm(d[:, 3:], axis=1),
+                        fg, ee])
+        return out
+
+    for i, a in enumerate(anchors):
+        fa = feats(g1_store, a)
+        ref = np.zeros((4, len(cand)))
+        for j, c in enumerate(cand):
+            fc = feats(real_pool, c)
+            for h in range(2):
+                if g1_store.sample_valid[a] & (1 << h):
+                    for k in range(4):
+                        ref[k, j] += np.linalg.norm(fa[h][k] - fc[h][k])
+        got = component_distances(A, i, C)
+        np.testing.assert_allclose(got, ref, rtol=2e-3, atol=2e-4)
+        assert len(COMPONENTS) == 4
+        ranks, total = fused_ranks(got)
+        assert (ranks.sum(axis=0) == total).all() and set(ranks[0]) == set(range(1, 61))
+
+
+def test_dedup_keeps_the_best_of_each_episode():
+    order = np.array([3, 0, 2, 1, 4])
+    episodes = np.array([7, 7, 5, 5, 9])
+    np.testing.assert_array_equal(dedup_by_episode(order, episodes, 10), [3, 0, 4])
+    np.testing.assert_array_equal(dedup_by_episode(order, episodes, 2), [3, 0])
+
+
+def test_ivf_recall_against_exact_search(real_pool, g1_store):
+    """The IVF index (forced on this small pool) finds ≥ 0.95 of exact search's neighbours."""
+    queries = pose_descriptors(g1_store, anchor_samples(g1_store, 40))
+    exact = Recall(RecallConfig(recall_k=50, use_language=False)).build(real_pool)
+    ivf = Recall(RecallConfig(recall_k=50, use_language=False, exact_max=0, nlist=16,
+                              nprobe=8, train_size=1000)).build(real_pool)
+    assert exact.index_kind == "flat" and ivf.index_kind.startswith("ivf16")
+    e = exact.search(queries, np.zeros(len(queries), int), g1_store.embeddings)[0]
+    f = ivf.search(queries, np.zeros(len(queries), int), g1_store.embeddings)[0]
+    overlap = np.mean([len(np.intersect1d(a, b)) / len(a) for a, b in zip(e, f, strict=True)])
+    assert overlap >= 0.95
+    # and the flat index is what FAISS's exact inner product gives
+    idx = faiss.IndexFlatIP(30)
+    idx.add(pose_descriptors(real_pool, exact.indexed))
+    _, I = idx.search(queries, 50)
+    assert np.mean([len(np.intersect1d(exact.indexed[i], a)) / 50
+                    for i, a in zip(I, e, strict=True)]) == 1.0
+
+
+def test_language_ranks_follow_instruction_similarity(real_pool, g1_store):
+    rec = Recall(RecallConfig(recall_k=200, use_pose=False)).build(real_pool)
+    q = pose_descriptors(g1_store, anchor_samples(g1_store, 500)[:2])
+    cand, _, prank, lrank = rec.search(q, np.zeros(2, int), g1_store.embeddings)
+    assert (prank == 0).all() and (lrank[cand >= 0] > 0).all()
+    sims = (g1_store.embeddings @ real_pool.embeddings.T)[0]
+    s = sims[real_pool.sample_instruction(cand[0][cand[0] >= 0])]
+    assert (np.diff(s) <= 1e-6).all()  # most similar instructions first
+    assert s[0] == pytest.approx(sims.max(), abs=1e-6)
+
+
+def test_ablations_budget_and_errors(g1_store, real_pool, tmp_path):
+    run = mine(g1_store, real_pool, tmp_path / "pose", cfg(stages=("recall", "rank"),
+                                                            budget=5,
+                                                            recall=RecallConfig(
+                                                                use_language=False)))
+    assert run["counts"]["mined"] == 5
+    m = pq.read_table(tmp_path / "pose" / "mined.parquet")
+    assert m.column("best_rank").to_pylist() == sorted(m.column("best_rank").to_pylist())
+    run = mine(g1_store, real_pool, tmp_path / "lang", cfg(stages=("recall",),
+                                                            recall=RecallConfig(use_pose=False)))
+    assert run["counts"]["mined"] > 0 and "rank" not in run["time_s"]
+    with pytest.raises(SimdexError, match="prefix"):
+        MineConfig(stages=("rank",))
+    with pytest.raises(SimdexError, match="pose, language"):
+        mine(g1_store, real_pool, tmp_path / "none",
+             cfg(recall=RecallConfig(use_pose=False, use_language=False)))
+
+
+def test_sample_random_is_seeded_and_in_the_mined_schema(real_pool, tmp_path):
+    a = sample_random(real_pool, 100, 3, tmp_path / "a")
+    sample_random(real_pool, 100, 3, tmp_path / "b")
+    sample_random(real_pool, 100, 4, tmp_path / "c")
+    assert a["counts"]["mined"] == 100
+    assert filecmp.cmp(tmp_path / "a/mined.parquet", tmp_path / "b/mined.parquet", shallow=False)
+    ra, rc = Run.open(tmp_path / "a"), Run.open(tmp_path / "c")
+    assert set(ra.samples()) != set(rc.samples())
+    assert ra.mined.column_names[:7] == ["sample", "episode", "start_frame", "task",
+                                         "best_rank", "n_anchors", "score"]
+    with pytest.raises(SimdexError, match="cannot draw"):
+        sample_random(real_pool, 10**9, 0, tmp_path / "d")
