@@ -205,6 +205,9 @@ def test_synth_pool_exact_count_worker_independent_and_resumable(tmp_path):
     for other in ("w2", "resumed"):
         for f in files:
             assert (tmp_path / "w1" / f).read_bytes() == (tmp_path / other / f).read_bytes(), f
+    stamp = (tmp_path / "w1" / "manifest.json").stat().st_mtime_ns
+    assert synth_pool(tmp_path / "w1", 2500, cfg, workers=1, shard_samples=1000).n_samples == 2500
+    assert (tmp_path / "w1" / "manifest.json").stat().st_mtime_ns == stamp  # nothing rebuilt
     tasks = set(Store.open(tmp_path / "w1").column("task"))
     assert tasks <= set(SKILLS) and len(tasks) > 3
 

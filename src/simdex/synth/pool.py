@@ -77,8 +77,9 @@ def synth_shard(task: PoolShard) -> str:
 
 
 def _settings(n_samples: int, cfg: SynthConfig, shard_samples: int) -> dict:
-    return {"synth": cfg.to_dict(), "n_samples": int(n_samples), "shard_samples": shard_samples,
-            "egodex": EgoDexConfig().to_dict()}
+    s = {"synth": cfg.to_dict(), "n_samples": int(n_samples), "shard_samples": shard_samples,
+         "egodex": EgoDexConfig().to_dict()}
+    return json.loads(json.dumps(s))  # as the manifest reads back (tuples become lists)
 
 
 def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = None,
@@ -115,6 +116,7 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     if (out / "manifest.json").exists():
         if read_json(out / "manifest.json").get("settings") == settings:
             log.info("%s is already built with these settings", out)
+            shutil.rmtree(out / "_shards", ignore_errors=True)  # killed just before the cleanup
             return Pool.open(out)
         (out / "manifest.json").unlink()  # different settings: rebuild, never keep a stale marker
     # Shards live under a hash of the settings, so shards of other settings are never reused.
