@@ -138,6 +138,7 @@ class RobotRetargeter:
         self.rest_q = self.ik.rest()
         self.rest_tips = self.ik.local_tips(self.rest_q)  # (2, 5, 3)
         self.scale = self._hand_length() / self.config.human_hand_length
+        self.mounts = self._mount_frames()
 
     def _hand(self, side: str) -> dict:
         import mujoco
@@ -156,17 +157,17 @@ class RobotRetargeter:
         hinge_body = int(m.jnt_bodyid[jid[3]])
         wrist_body = int(m.site_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE,
                                                           hand.wrist.name)])
-        ancestors = set()
-        b = wrist_body
+        ancestors, b = set(), wrist_body
         while b > 0:
             ancestors.add(b)
             b = int(m.body_parentid[b])
         driven = {int(m.eq_obj1id[e]) for e in range(m.neq)
                   if m.eq_type[e] == mujoco.mjtEq.mjEQ_JOINT}
-        solved = tuple(n for n in names if n not in mount
-                       and int(m.jnt_bodyid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)])
-                       not in ancestors
-                       and mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) not in driven)
+        # solved: the hand's joints below the wrist and not driven by a coupling; joints
+        # between the mount and the wrist (WRJ1, WRJ0) stay at qpos0
+        ids = {n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names}
+        solved = tuple(n for n, i in ids.items() if n not in mount and i not in driven
+                       and int(m.jnt_bodyid[i]) not in ancestors)
         tips = tuple(hand.tips[f].name if f in hand.tips else "" for f in FINGERS)
         return dict(side=side, map=names, mount=mount, seq=seq, hinge_body=hinge_body,
                     chain=HandChain(hand.wrist.name, tips, solved))
@@ -192,11 +193,10 @@ class RobotRetargeter:
 
     def _hand_length(self) -> float:
         """Wrist to middle knuckle plus middle knuckle to middle tip, at rest (m)."""
-        hand = self.emb.hands["right"] if "right" in self.emb.hands else next(
-            iter(self.emb.hands.values()))
-        h = HANDS.index(hand.side)
         import mujoco
 
+        hand = self.emb.hands.get("right") or next(iter(self.emb.hands.values()))
+        h = HANDS.index(hand.side)
         d = self.ik.data
         self.ik.local_tips(self.rest_q)
         kn = hand.knuckles["middle"]
@@ -213,12 +213,11 @@ class RobotRetargeter:
         scaled fingertip targets (n, 5, 3) of hand ``h``, bridged over invalid frames."""
         n = rec.n_frames
         off = np.asarray(self.config.base_offset, dtype=np.float64)
-        if not ok.any():
-            R0 = self._mount_frames()[h][0]
-            o = BODY_TO_BASE.T @ np.asarray(REST_WRIST[HANDS[h]])  # body-frame rest position
-            R = np.repeat(R0[None], n, axis=0)
-            return R, np.tile(o @ BODY_TO_BASE.T + off, (n, 1)), np.repeat(
-                self.rest_tips[h][None], n, axis=0)
+        if not ok.any():  # the rest pose: mount rotation at zero, fingers at rest
+            Rb, T = self.mounts[h]
+            R = np.repeat((Rb @ T[:3, :3])[None], n, axis=0)
+            o = np.tile(np.asarray(REST_WRIST[HANDS[h]]) + off, (n, 1))
+            return R, o, np.repeat(self.rest_tips[h][None], n, axis=0)
         C = rec.wrist[:, h, :, :3].astype(np.float64)
         o = rec.wrist[:, h, :, 3].astype(np.float64)
         M = self.axes[h]
@@ -230,7 +229,7 @@ class RobotRetargeter:
 
     def _mount_values(self, h: int, R: np.ndarray, o: np.ndarray) -> np.ndarray:
         """Mount joint values (n, 6) that put the wrist site at poses (R, o) in the base."""
-        Rb, T = self._mount_frames()[h]
+        Rb, T = self.mounts[h]
         chain = np.einsum("ji,njk,lk->nil", Rb, R, T[:3, :3])  # Rbᵀ R T_Rᵀ
         angles = np.unwrap(Rotation.from_matrix(chain).as_euler(self.hands[h]["seq"]), axis=0)
         pos = o - np.einsum("nij,j->ni", R @ T[:3, :3].T, T[:3, 3])
@@ -382,7 +381,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     SimdexError
         When no episode could be made, or ``out`` exists and ``overwrite`` is False.
     """
-    from simdex.io import sha256_file
+    import json
+
     from simdex.sources.lerobot_write import write_lerobot_v30
 
     out = Path(out)
@@ -403,34 +403,41 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
             ik_time += rec.n_frames / max(rt.ik.frames_per_s, 1e-9)
             eps.append({rt.state_feature: ep.state, "action": ep.action})
             tasks.append(rec.instruction)
-            r = ep.residual[np.isfinite(ep.residual)] * 1000
-            residuals.append(r)
-            meta.append({"episode_index": len(eps) - 1, "source": src, "task": rec.task,
-                         "instruction": rec.instruction, "n_frames": rec.n_frames,
-                         "human_valid_left": float(((rec.valid & LEFT) > 0).mean()),
-                         "human_valid_right": float(((rec.valid & RIGHT) > 0).mean()),
-                         "residual_mm_median": float(np.median(r)) if len(r) else None})
+            residuals.append(ep.residual[np.isfinite(ep.residual)] * 1000)
+            meta.append(_episode_meta(len(eps) - 1, src, rec, residuals[-1]))
         if progress:
             progress(done, total)
     if not eps:
         raise SimdexError(f"{out}: no episode could be made ({len(errors)} skipped inputs)")
-    r = np.concatenate(residuals) if residuals else np.zeros(0)
+    r = np.concatenate(residuals)
     stats = ({"median": float(np.median(r)), "p95": float(np.percentile(r, 95)),
               "max": float(r.max())} if len(r) else {})
-    n_frames = sum(len(e["action"]) for e in eps)
-    prov = {"generator": "simdex synth robot", "embodiment": rt.emb.name,
-            "embodiment_sha256": rt.emb.checksum(), "scale": rt.scale, "seed": seed,
-            "retarget": {"human_hand_length": rt.config.human_hand_length,
-                         "base_offset": list(rt.config.base_offset),
-                         "ik": vars(rt.config.ik)},
-            "residual_mm": stats, "episodes": meta,
-            "errors": [list(e) for e in errors],
-            "inputs": {str(p): sha256_file(p) for p in egodex if Path(p).is_file()}}
-    import json
-
     files = _embodiment_files(rt.emb)
+    prov = _provenance(rt, seed, stats, meta, errors, egodex)
     files["simdex_synth.json"] = (json.dumps(prov, indent=2, sort_keys=True) + "\n").encode()
     write_lerobot_v30(out, eps, rt.features(), FPS, tasks, robot_type=rt.emb.name,
                       extra_files=files, overwrite=overwrite)
+    n_frames = sum(len(e["action"]) for e in eps)
     return SynthRobotReport(str(out), len(eps), n_frames, errors, stats,
                             n_frames / ik_time if ik_time > 0 else 0.0, rt.scale)
+
+
+def _episode_meta(index: int, src: str, rec: EpisodeRecord, res_mm: np.ndarray) -> dict:
+    """One episode's provenance: where it came from and its true task."""
+    return {"episode_index": index, "source": src, "path": rec.path, "task": rec.task,
+            "instruction": rec.instruction, "n_frames": rec.n_frames,
+            "human_valid_left": float(((rec.valid & LEFT) > 0).mean()),
+            "human_valid_right": float(((rec.valid & RIGHT) > 0).mean()),
+            "residual_mm_median": float(np.median(res_mm)) if len(res_mm) else None}
+
+
+def _provenance(rt: RobotRetargeter, seed: int, stats: dict, meta: list, errors: list,
+                egodex) -> dict:
+    from simdex.io import sha256_file
+
+    return {"generator": "simdex synth robot", "embodiment": rt.emb.name,
+            "embodiment_sha256": rt.emb.checksum(), "scale": rt.scale, "seed": seed,
+            "retarget": {"human_hand_length": rt.config.human_hand_length,
+                         "base_offset": list(rt.config.base_offset), "ik": vars(rt.config.ik)},
+            "residual_mm": stats, "episodes": meta, "errors": [list(e) for e in errors],
+            "inputs": {str(p): sha256_file(p) for p in egodex if Path(p).is_file()}}
