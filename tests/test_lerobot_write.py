@@ -14,7 +14,7 @@ from simdex.errors import SimdexError
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 from simdex.sources.lerobot_write import DEFAULT_FEATURES, write_lerobot_v30
 
-G1 = Path("/work/shared/data/g1_inspire_pick_bottle")
+G1 = Path(__file__).resolve().parents[1] / "data" / "g1_inspire_pick_bottle"
 CAM = "observation.images.cam_high"
 EPISODES = (10, 13)  # the two shortest real episodes with a video (290 and 342 frames)
 
