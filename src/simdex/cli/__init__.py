@@ -14,7 +14,7 @@ import sys
 from simdex.errors import SimdexError
 
 # Modules under simdex.cli that add verbs, in help order.
-VERB_MODULES = ("pool", "synth", "robot", "mine", "train", "export", "report", "bench")
+VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "train", "export", "report", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
