@@ -17,17 +17,17 @@ Format facts (checked on real files) are in ``docs/formats.md`` and the EgoDex f
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from simdex.errors import InputError
-from simdex.representation import canonical_axes, orthonormality_error, retarget
+from simdex.representation import canonical_axes, orthonormality_error, retarget, se3_inverse
 from simdex.store import LEFT, RIGHT, EpisodeRecord
 
 SIDES = ("left", "right")
@@ -208,8 +208,8 @@ def body_frames(hip: np.ndarray, cfg: EgoDexConfig) -> np.ndarray:
     heading = np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2]))
     pos = hip[:, :3, 3].astype(np.float64)
     if n >= cfg.smooth_window:
-        heading = savgol_filter(heading, cfg.smooth_window, cfg.smooth_order)
-        pos = savgol_filter(pos, cfg.smooth_window, cfg.smooth_order, axis=0)
+        hp = savgol(np.column_stack([heading, pos]), cfg.smooth_window, cfg.smooth_order)
+        heading, pos = hp[:, 0], hp[:, 1:]
     z = np.stack([np.sin(heading), np.zeros(n), np.cos(heading)], axis=1)
     y = np.broadcast_to([0.0, 1.0, 0.0], (n, 3))
     x = np.cross(y, z)
@@ -224,23 +224,58 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
 
 
+@functools.lru_cache(maxsize=8)
+def _savgol_matrices(w: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Savitzky–Golay as linear maps: interior weights ``(w,)`` and the edge fits
+    ``(h, w)`` for the first and last ``h = w // 2`` samples (scipy's ``mode='interp'``)."""
+    t = np.arange(w, dtype=np.float64)
+    V = np.vander(t, k + 1, increasing=True)
+    H = V @ np.linalg.pinv(V)  # least-squares polynomial fit, evaluated at every sample
+    h = w // 2
+    return H[h], H[:h], H[w - h:]
+
+
+def savgol(x: np.ndarray, w: int, k: int) -> np.ndarray:
+    """Savitzky–Golay smoothing of ``x`` ``(m, c)`` along axis 0 (``m ≥ w``), all columns at once.
+
+    Matches ``scipy.signal.savgol_filter(x, w, k, axis=0)`` (``mode='interp'``) to rounding, at a
+    fraction of its cost for the short runs typical of hand tracking.
+    """
+    mid, first, last = _savgol_matrices(w, k)
+    h = w // 2
+    out = np.empty_like(x, dtype=np.float64)
+    win = np.lib.stride_tricks.sliding_window_view(x, w, axis=0)  # (m - w + 1, c, w)
+    out[h:len(x) - h] = win @ mid
+    out[:h] = first @ x[:w]
+    out[len(x) - h:] = last @ x[-w:]
+    return out
+
+
 def _smooth_hand(R: np.ndarray, o: np.ndarray, tips: np.ndarray, ok: np.ndarray,
                  cfg: EgoDexConfig) -> None:
     """Savitzky–Golay smoothing in place, within runs of valid frames ``ok``.
 
-    Rotations are smoothed as sign-aligned unit quaternions, then renormalised.
+    Rotations are smoothed as sign-aligned unit quaternions, then renormalised. Position, the
+    five fingertips and the quaternion (22 columns) are filtered in one pass per run.
     """
     w, k = cfg.smooth_window, cfg.smooth_order
-    for a, b in _runs(ok):
-        if b - a < w:
-            continue
-        o[a:b] = savgol_filter(o[a:b], w, k, axis=0)
-        tips[a:b] = savgol_filter(tips[a:b], w, k, axis=0)
-        q = Rotation.from_matrix(R[a:b]).as_quat()
-        flip = np.cumprod(np.where(np.sum(q[1:] * q[:-1], axis=1) < 0, -1.0, 1.0))
-        q[1:] *= flip[:, None]
-        q = savgol_filter(q, w, k, axis=0)
-        R[a:b] = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()
+    runs = [(a, b) for a, b in _runs(ok) if b - a >= w]
+    if not runs:
+        return
+    n = len(o)
+    q = Rotation.from_matrix(R).as_quat()
+    cols = np.concatenate([o, tips.reshape(n, 15), q], axis=1)
+    touched = np.zeros(n, dtype=bool)
+    for a, b in runs:
+        qa = cols[a:b, 18:]
+        flip = np.cumprod(np.where(np.sum(qa[1:] * qa[:-1], axis=1) < 0, -1.0, 1.0))
+        qa[1:] *= flip[:, None]
+        cols[a:b] = savgol(cols[a:b], w, k)
+        touched[a:b] = True
+    o[touched] = cols[touched, :3]
+    tips[touched] = cols[touched, 3:18].reshape(-1, 5, 3)
+    qs = cols[touched, 18:]
+    R[touched] = Rotation.from_quat(qs / np.linalg.norm(qs, axis=1, keepdims=True)).as_matrix()
 
 
 def _validity(raw: RawEpisode, side: str, cfg: EgoDexConfig) -> np.ndarray:
@@ -280,7 +315,7 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     instruction = instruction_of(raw.attrs)
     if not instruction:
         raise InputError(raw.path, "empty instruction (llm_description)")
-    B_inv = np.linalg.inv(body_frames(raw.transforms["hip"], cfg))
+    B_inv = se3_inverse(body_frames(raw.transforms["hip"], cfg))
     wrist = np.zeros((n, 2, 4, 4))
     tips = np.zeros((n, 2, 5, 3))
     valid = np.zeros(n, dtype=np.uint8)
