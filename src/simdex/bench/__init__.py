@@ -1,0 +1,82 @@
+"""Benchmarks: each measures one claim and writes its section of ``docs/benchmarks.md``.
+
+A benchmark module under ``simdex.bench`` exposes ``register(subparsers)`` (its ``simdex bench
+NAME`` verb) and writes its results with :func:`write_section`, which replaces only that
+benchmark's section (between ``<!-- bench:NAME -->`` markers) and records the command, the machine
+and the date, so figures are never edited by hand.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import re
+import shlex
+import sys
+from pathlib import Path
+
+DOC = Path(__file__).resolve().parents[3] / "docs" / "benchmarks.md"
+BENCHES = ("pool", "mine", "g1", "retrieval", "cotrain")
+
+_HEADER = """# Benchmarks
+
+Every section below is written by the `simdex bench …` command it names; rerunning the command
+replaces that section. Figures are measured on the machine the section names.
+"""
+
+
+def machine() -> str:
+    """A one-line description of this machine (CPU model, cores, memory, Python)."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(Path("/proc/meminfo").read_text().split()[1])
+        mem = f", {kb / 2**20:.0f} GiB RAM"
+    except (OSError, ValueError, IndexError):
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return f"{cpu}, {cores} cores{mem}, Python {platform.python_version()}, {platform.system()}"
+
+
+def write_section(name: str, body: str, command: str | None = None,
+                  doc: Path | None = None) -> Path:
+    """Replace the section ``name`` of the benchmarks document with ``body`` (markdown)."""
+    from simdex.io import atomic_write_bytes
+
+    doc = Path(doc or DOC)
+    command = command or "simdex " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    block = (f"<!-- bench:{name} -->\n{body.strip()}\n\n"
+             f"*Command:* `{command}`  \n*Machine:* {machine()}  \n*Date:* {stamp}\n"
+             f"<!-- /bench:{name} -->")
+    text = doc.read_text() if doc.exists() else _HEADER
+    pat = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->",
+                     re.S)
+    text = pat.sub(lambda _: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block
+    atomic_write_bytes(doc, (text.rstrip() + "\n").encode())
+    return doc
+
+
+def table(rows: list[dict], cols: list[str] | None = None) -> str:
+    """A markdown table from a list of dicts."""
+    cols = cols or list(rows[0]) if rows else []
+    out = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        out.append("| " + " | ".join(_fmt(r.get(c, "")) for c in cols) + " |")
+    return "\n".join(out)
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        return f"{v:,.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+    if isinstance(v, int):
+        return f"{v:,}"
+    return str(v)
