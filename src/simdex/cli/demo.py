@@ -88,7 +88,7 @@ def _demo(args) -> int:
     shadow = RobotStore.import_dataset(dataset, dataset / "embodiment", out / "robot_shadow",
                                        workers=args.workers)
     srun = mine(shadow, rest, out / "run_shadow", MineConfig(anchor_stride=args.anchor_stride))
-    _print_task_match(c, shadow, rest, out / "run_shadow")
+    _print_task_match(c, dataset, rest, out / "run_shadow")
     del srun
 
     _step(c, "5. report")
@@ -102,17 +102,20 @@ def _demo(args) -> int:
     return 0
 
 
-def _print_task_match(c, robot, pool, run_dir: Path) -> None:
-    """For each Shadow anchor episode: the share of anchors whose top sample has its task."""
+def _print_task_match(c, dataset: Path, pool, run_dir: Path) -> None:
+    """Per Shadow anchor episode: how many anchors have a top sample of the true source task."""
+    import json
+
     import pyarrow.parquet as pq
 
+    truth = [e["task"] for e in json.loads((dataset / "simdex_synth.json").read_text())
+             ["episodes"]]
     cand = pq.read_table(run_dir / "candidates.parquet").to_pylist()
     p_task = pool.column("task")
-    r_task = robot.column("task")
     final = max((r["stage"] for r in cand), key=["recall", "rank", "rerank"].index)
-    for e in range(robot.n_episodes):
+    for e, task in enumerate(truth):
         top = [r for r in cand if r["anchor_episode"] == e and r["stage"] == final
                and r["rank"] == 1]
-        hit = sum(p_task[r["episode"]] == r_task[e] for r in top)
-        c.print(f"Shadow anchors from a [bold]{r_task[e]}[/bold] episode: top sample of the "
-                f"same task for {hit}/{len(top)} anchors")
+        hit = sum(p_task[r["episode"]] == task for r in top)
+        c.print(f"Shadow anchors retargeted from a [bold]{task}[/bold] episode: the top human "
+                f"sample has the same task for {hit}/{len(top)} anchors")
