@@ -55,11 +55,51 @@ def transform_points(T: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.einsum("...ij,...kj->...ki", T[..., :3, :3], q) + T[..., None, :3, 3]
 
 
-def rotvec(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors ``(..., 3)`` (radians) of proper rotations ``(..., 3, 3)``."""
+def quat_from_matrix(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(..., 4)`` (x, y, z, w; w ≥ 0) of proper rotations ``(..., 3, 3)``.
+
+    Shepperd's method, vectorised: each matrix uses the largest of the four candidate
+    denominators, so it is exact to rounding without the SVD scipy's ``from_matrix`` runs.
+    """
+    R = np.asarray(R, dtype=np.float64)
     shape = R.shape[:-2]
-    flat = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    return Rotation.from_matrix(flat).as_rotvec().reshape(shape + (3,))
+    m = R.reshape(-1, 3, 3)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    cand = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2], tr], axis=1)
+    k = cand.argmax(axis=1)
+    q = np.empty((len(m), 4))
+    for c in range(4):
+        sel = k == c
+        if not sel.any():
+            continue
+        r = m[sel]
+        if c == 3:
+            w = np.sqrt(1.0 + tr[sel]) * 2
+            q[sel] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / w, (r[:, 0, 2] - r[:, 2, 0]) / w,
+                               (r[:, 1, 0] - r[:, 0, 1]) / w, 0.25 * w], axis=1)
+        else:
+            i, j, l = c, (c + 1) % 3, (c + 2) % 3
+            s = np.sqrt(1.0 + r[:, i, i] - r[:, j, j] - r[:, l, l]) * 2
+            v = np.empty((len(r), 4))
+            v[:, i] = 0.25 * s
+            v[:, j] = (r[:, j, i] + r[:, i, j]) / s
+            v[:, l] = (r[:, l, i] + r[:, i, l]) / s
+            v[:, 3] = (r[:, l, j] - r[:, j, l]) / s
+            q[sel] = v
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, 3:] < 0, -1.0, 1.0)
+    return q.reshape(shape + (4,))
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors ``(..., 3)`` (radians, angle in [0, π]) of proper rotations."""
+    q = quat_from_matrix(R)
+    v = q[..., :3]
+    sin = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2 * np.arctan2(sin, q[..., 3:])
+    # angle / sin(angle / 2), with its limit 2 at zero
+    scale = np.where(sin > 1e-12, angle / np.maximum(sin, 1e-300), 2.0)
+    return v * scale
 
 
 def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:

@@ -150,7 +150,7 @@ _MIRROR = np.diag([1.0, 1.0, -1.0])
 
 def pack_wrist(wrist: np.ndarray) -> np.ndarray:
     """Canonical wrist poses ``(n, 2, 3, 4)`` → the stored ``(n, 2, 7)`` float16 form."""
-    from scipy.spatial.transform import Rotation
+    from simdex.representation import quat_from_matrix
 
     n = len(wrist)
     out = np.zeros((n, 2, 7), dtype=np.float32)
@@ -160,7 +160,7 @@ def pack_wrist(wrist: np.ndarray) -> np.ndarray:
             R = R @ _MIRROR
         out[:, h, :3] = wrist[:, h, :, 3]
         if n:
-            out[:, h, 3:] = Rotation.from_matrix(R).as_quat()
+            out[:, h, 3:] = quat_from_matrix(R)
     return out.astype(np.float16)
 
 
@@ -374,24 +374,30 @@ class Store:
         return self.column("first_sample")[episode] + np.asarray(frame, dtype=np.int64)
 
     # -- gathers --------------------------------------------------------------------------
-    def windows(self, samples: np.ndarray, length: int = WINDOW, block: int = 65536) -> np.ndarray:
+    def windows(self, samples: np.ndarray, length: int = WINDOW, dtype=np.float32,
+                block: int = 65536) -> np.ndarray:
         """Shared action of whole windows.
 
         Parameters
         ----------
         samples : int array of shape (k,)
         length : frames per window (31 for a whole window, 30 for an action chunk)
+        dtype : output dtype; ``np.float16`` returns the stored values without conversion
 
         Returns
         -------
-        float32 array of shape (k, length, 42)
+        array of shape (k, length, 42)
         """
         samples = np.asarray(samples, dtype=np.int64)
-        out = np.empty((len(samples), length, SHARED_DIM), dtype=np.float32)
-        offs = np.arange(length)
+        a = self.action
+        # every window is a contiguous block of rows: index a strided view of all windows,
+        # so each gather is one block copy instead of length x 42 scattered reads
+        view = np.lib.stride_tricks.as_strided(
+            a, shape=(max(a.shape[0] - length + 1, 0), length, SHARED_DIM),
+            strides=(a.strides[0], a.strides[0], a.strides[1]), writeable=False)
+        out = np.empty((len(samples), length, SHARED_DIM), dtype=dtype)
         for i in range(0, len(samples), block):
-            rows = self.sample_start[samples[i:i + block]][:, None] + offs
-            out[i:i + block] = self.action[rows]
+            out[i:i + block] = view[self.sample_start[samples[i:i + block]]]
         return out
 
     def wrist_pose(self, frames: np.ndarray) -> np.ndarray:

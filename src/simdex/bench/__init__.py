@@ -53,7 +53,7 @@ def write_section(name: str, body: str, command: str | None = None,
 
     doc = Path(doc or DOC)
     command = command or "simdex " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     block = (f"<!-- bench:{name} -->\n{body.strip()}\n\n"
              f"*Command:* `{command}`  \n*Machine:* {machine()}  \n*Date:* {stamp}\n"
              f"<!-- /bench:{name} -->")

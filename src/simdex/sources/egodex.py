@@ -27,7 +27,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from simdex.errors import InputError
-from simdex.representation import canonical_axes, orthonormality_error, retarget, se3_inverse
+from simdex.representation import (
+    canonical_axes,
+    orthonormality_error,
+    quat_from_matrix,
+    retarget,
+    se3_inverse,
+)
 from simdex.store import LEFT, RIGHT, EpisodeRecord
 
 SIDES = ("left", "right")
@@ -263,7 +269,7 @@ def _smooth_hand(R: np.ndarray, o: np.ndarray, tips: np.ndarray, ok: np.ndarray,
     if not runs:
         return
     n = len(o)
-    q = Rotation.from_matrix(R).as_quat()
+    q = quat_from_matrix(R)
     cols = np.concatenate([o, tips.reshape(n, 15), q], axis=1)
     touched = np.zeros(n, dtype=bool)
     for a, b in runs:
