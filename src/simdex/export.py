@@ -1,0 +1,431 @@
+"""Export robot episodes and mined human windows as one LeRobot v3.0 dataset (SiMDex §3.3).
+
+    >>> export_lerobot("out/robot", "out/run", "out/lerobot")          # doctest: +SKIP
+
+So that LeRobot- or openpi-based trainers can co-train on the mined data without simdex. The
+dataset is written by :func:`simdex.sources.lerobot_write.write_lerobot_v30`; every row is one
+30 Hz frame, and the per-frame values are those :mod:`simdex.train.data` trains on:
+
+==================  =========  ==============================================================
+feature             dtype      per frame ``t``
+==================  =========  ==============================================================
+action              f32 (88)   the 88-D action frame (:meth:`ChunkSource.frames_88`): shared
+                               42 dims (deltas ``t → t+1``, fingertips), then the 46 robot
+                               dims; 0 where masked. A chunk is rows ``t … t+29`` (LeRobot:
+                               ``delta_timestamps={"action": [k / 30 for k in range(30)]}``)
+action_mask         bool (88)  which action dims are real. Human rows: False on the 46 robot
+                               dims, on an invalid hand, and on non-finite values
+observation.state   f32 (88)   the action frame at ``t`` with the 12 wrist-delta dims zeroed
+                               (they are row 0 of the chunk to predict); the state of
+                               :meth:`ChunkSource.gather`. Human rows hold fingertips only
+state_mask          bool (88)  the mask of ``observation.state``
+source              int64      0 robot, 1 human (:data:`simdex.train.data.STREAM_NAMES`)
+source_episode      int64      episode id in the robot store or the pool
+source_frame        int64      frame index in that source episode
+sample_start        bool       a simdex sample starts here: robot, every frame with a full
+                               31-frame window; human, the mined window starts
+image_valid         bool       the video frame is real (False: a black placeholder)
+``<video_key>``     video      optional: one camera key for both sources (below)
+==================  =========  ==============================================================
+
+Masked dims hold 0. Only ``action``, ``observation.*`` and the video key carry LeRobot's
+prefixes: LeRobot's ``dataset_to_policy_features`` turns every ``observation*`` key into a
+policy input and every ``action*`` key into an output, so the other fields are kept out of them
+(``action_mask`` keeps the name users ask for; a LeRobot policy config should list only
+``action`` as its output). ``task`` is the episode's instruction (``meta/tasks.parquet``).
+
+**Human episodes.** Mined windows of the same pool episode that overlap or touch are merged into
+one episode covering their union, so no frame is stored twice: duplicated frames would weight
+overlaps more in every frame-sampling trainer and in LeRobot's statistics, and would be decoded
+and encoded twice. A lone window gives a 31-frame episode (``t … t+30``); ``sample_start`` marks
+the mined starts. Robot episodes are exported whole.
+
+**Video.** LeRobot's reader decodes every video key for every episode, so the dataset has one
+key (default ``observation.images.head``: the G1 head camera and the EgoDex head-mounted view
+are both egocentric) with every episode's frames, letterboxed (aspect kept, black bars) to one
+size and re-encoded (mp4v). Robot frames are taken at the store's 30 Hz frame times from the
+source video (v2.1 per-episode files or v3.0 shared files at ``from_timestamp``); human frames
+are the pool's frames cut to the episode. An episode without a usable video gets black frames
+with ``image_valid`` False; with no video anywhere there is no video key.
+
+``meta/simdex.json`` records the inputs (paths, checksums), these conventions and the per-dim
+normalisation statistics over valid entries only (:class:`simdex.train.data.NormStats`, what
+``simdex train`` uses); LeRobot's own ``meta/stats.json`` counts the placeholder zeros too.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from simdex.errors import InputError, SimdexError
+from simdex.io import sha256_file
+from simdex.layout import ACTION_NAMES, FPS, WINDOW
+from simdex.store import Store
+from simdex.train import data as train_data
+from simdex.train.data import HUMAN_STREAM, ROBOT_STREAM, STREAM_NAMES, ChunkSource, NormStats
+
+log = logging.getLogger(__name__)
+
+FORMAT = "simdex-lerobot-export"
+VERSION = 1
+VIDEO_KEY = "observation.images.head"
+_CLAMP = 2  # video frames a clip may run past the end of its file (rounding of durations)
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Export settings (recorded in ``meta/simdex.json``).
+
+    Attributes
+    ----------
+    video : export camera frames where the sources have video
+    video_size : (width, height) of the exported frames, both even (mp4v with yuv420p)
+    video_key : the one video feature of the dataset
+    robot_episodes : robot store episode ids to export, None for all
+    overwrite : replace an existing dataset at ``out``
+    """
+
+    video: bool = True
+    video_size: tuple[int, int] = (640, 480)
+    video_key: str = VIDEO_KEY
+    robot_episodes: tuple[int, ...] | None = None
+    overwrite: bool = False
+
+    def __post_init__(self):
+        w, h = self.video_size
+        if w < 2 or h < 2 or w % 2 or h % 2:
+            raise SimdexError(f"video_size {self.video_size}: width and height must be even "
+                              "and at least 2")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One exported episode: ``length`` frames of store episode ``episode`` from ``start``.
+
+    Attributes
+    ----------
+    source : ROBOT_STREAM or HUMAN_STREAM
+    episode : episode id in its store
+    start, length : first frame within the store episode, number of frames
+    starts : sample start frames, relative to ``start``
+    """
+
+    source: int
+    episode: int
+    start: int
+    length: int
+    starts: tuple[int, ...] = field(default=())
+
+
+@dataclass
+class ExportResult:
+    """What :func:`export_lerobot` wrote."""
+
+    root: Path
+    info: dict
+    n_robot_episodes: int
+    n_human_episodes: int
+    n_human_windows: int
+    n_frames: int
+    n_with_video: int
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes.
+
+
+def human_segments(pool: Store, samples: np.ndarray) -> list[Segment]:
+    """Mined windows → episodes: overlapping or touching windows of a pool episode merged.
+
+    Parameters
+    ----------
+    pool : the pool the samples belong to
+    samples : int64 array of shape (k,), sample ids (any order, duplicates allowed)
+
+    Returns
+    -------
+    Segments sorted by (pool episode, start); each covers the union of its windows.
+    """
+    samples = np.unique(np.asarray(samples, dtype=np.int64))
+    if not len(samples):
+        return []
+    ep = pool.sample_episode[samples].astype(np.int64)
+    fr = pool.sample_frame(samples).astype(np.int64)
+    order = np.lexsort((fr, ep))
+    ep, fr = ep[order], fr[order]
+    # A new episode where the pool episode changes or a gap opens after the previous window.
+    new = np.ones(len(ep), dtype=bool)
+    new[1:] = (ep[1:] != ep[:-1]) | (fr[1:] - fr[:-1] > WINDOW)
+    bounds = np.append(np.flatnonzero(new), len(ep))
+    out = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        s0 = int(fr[a])
+        out.append(Segment(HUMAN_STREAM, int(ep[a]), s0, int(fr[b - 1]) + WINDOW - s0,
+                           tuple(int(f) - s0 for f in fr[a:b])))
+    return out
+
+
+def robot_segments(robot: Store, episodes: Sequence[int] | None = None) -> list[Segment]:
+    """Whole robot episodes (all, or ids ``episodes`` in that order) as segments."""
+    n_frames, n_samples = robot.column("n_frames"), robot.column("n_samples")
+    ids = range(robot.n_episodes) if episodes is None else episodes
+    out = []
+    for e in ids:
+        if not 0 <= int(e) < robot.n_episodes:
+            raise SimdexError(f"{robot.path}: no robot episode {e} "
+                              f"({robot.n_episodes} episodes)")
+        out.append(Segment(ROBOT_STREAM, int(e), 0, int(n_frames[e]),
+                           tuple(range(int(n_samples[e])))))
+    return out
+
+
+def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
+    """The non-video features of one segment's frames (names and meaning: module docstring).
+
+    Returns
+    -------
+    dict of feature name -> array with ``seg.length`` rows: ``action``, ``action_mask``,
+    ``observation.state``, ``state_mask`` (n, 88); ``source``, ``source_episode``,
+    ``source_frame`` int64 (n,); ``sample_start`` bool (n,)
+    """
+    first = int(src.store.column("first_frame")[seg.episode])
+    frame = seg.start + np.arange(seg.length, dtype=np.int64)
+    action, mask = src.frames_88(first + frame)                      # (n, 88) each
+    state_mask = mask & ~train_data._STATE_HIDDEN                     # as ChunkSource.gather
+    state = np.where(state_mask, action, 0.0).astype(np.float32)
+    start = np.zeros(seg.length, dtype=bool)
+    start[list(seg.starts)] = True
+    return {"action": action, "action_mask": mask, "observation.state": state,
+            "state_mask": state_mask, "source": np.full(seg.length, seg.source, np.int64),
+            "source_episode": np.full(seg.length, seg.episode, np.int64),
+            "source_frame": frame, "sample_start": start}
+
+
+def features(video_key: str | None, video_size: tuple[int, int]) -> dict[str, dict]:
+    """The dataset's features in ``info.json`` form (the video key only when given)."""
+    names = list(ACTION_NAMES)
+    ft: dict[str, dict] = {
+        "action": {"dtype": "float32", "shape": [88], "names": names},
+        "action_mask": {"dtype": "bool", "shape": [88], "names": names},
+        "observation.state": {"dtype": "float32", "shape": [88], "names": names},
+        "state_mask": {"dtype": "bool", "shape": [88], "names": names},
+        "source": {"dtype": "int64", "shape": [1], "names": None},
+        "source_episode": {"dtype": "int64", "shape": [1], "names": None},
+        "source_frame": {"dtype": "int64", "shape": [1], "names": None},
+        "sample_start": {"dtype": "bool", "shape": [1], "names": None},
+    }
+    if video_key:
+        w, h = video_size
+        ft["image_valid"] = {"dtype": "bool", "shape": [1], "names": None}
+        ft[video_key] = {"dtype": "video", "shape": [h, w, 3],
+                         "names": ["height", "width", "channels"]}
+    return ft
+
+
+# ---------------------------------------------------------------------------------------------
+# Video.
+
+
+@dataclass(frozen=True)
+class _Clip:
+    """Where a segment's frames are: ``path``, frame indices ``(n,)`` into it."""
+
+    path: Path
+    frames: np.ndarray
+
+
+def _clip(store: Store, seg: Segment) -> _Clip | None:
+    """The video frames of a segment (store frame times → video frames), or None."""
+    from simdex.video import video_info
+
+    rel = str(store.column("video")[seg.episode])
+    if not rel:
+        return None
+    path = Path(rel)
+    path = path if path.is_absolute() else Path(store.manifest.get("source_root") or "") / path
+    meta = json.loads(store.column("metadata")[seg.episode] or "{}")
+    try:
+        info = video_info(path)
+    except InputError as e:
+        log.warning("%s; episode %d of %s exported without video", e, seg.episode, store.path)
+        return None
+    fps = info.fps if info.fps > 0 else FPS
+    t = float(meta.get("video_from", 0.0)) + (seg.start + np.arange(seg.length)) / FPS
+    frames = np.round(t * fps).astype(np.int64)
+    if frames[-1] >= info.n_frames + _CLAMP:
+        log.warning("%s: %d frames, episode %d of %s needs frame %d; exported without video",
+                    path, info.n_frames, seg.episode, store.path, frames[-1])
+        return None
+    return _Clip(path, np.minimum(frames, info.n_frames - 1))
+
+
+def _letterbox(clip: _Clip, size: tuple[int, int]) -> np.ndarray:
+    """The clip's frames fitted into ``size`` with black bars: uint8 (n, H, W, 3) RGB."""
+    from simdex.video import read_clip, video_info
+
+    W, H = size
+    info = video_info(clip.path)
+    s = min(W / info.width, H / info.height)
+    fw, fh = max(1, round(info.width * s)), max(1, round(info.height * s))
+    lo = int(clip.frames[0])
+    raw = read_clip(clip.path, lo, int(clip.frames[-1]) - lo + 1, size=(fw, fh), gray=False)
+    out = np.zeros((len(clip.frames), H, W, 3), dtype=np.uint8)
+    y, x = (H - fh) // 2, (W - fw) // 2
+    out[:, y:y + fh, x:x + fw] = raw[clip.frames - lo]
+    return out
+
+
+class _VideoFailed(Exception):
+    def __init__(self, index: int, error: InputError):
+        super().__init__(str(error))
+        self.index, self.error = index, error
+
+
+class _Videos(Sequence):
+    """Each episode's frames, decoded only when the writer reaches it (one in memory)."""
+
+    def __init__(self, clips: list[_Clip | None], lengths: list[int], size: tuple[int, int]):
+        self.clips, self.lengths, self.size = clips, lengths, size
+
+    def __len__(self) -> int:
+        return len(self.clips)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        clip = self.clips[i]
+        if clip is None:
+            W, H = self.size
+            return np.zeros((self.lengths[i], H, W, 3), dtype=np.uint8)
+        try:
+            return _letterbox(clip, self.size)
+        except InputError as e:
+            raise _VideoFailed(i, e) from e
+
+
+# ---------------------------------------------------------------------------------------------
+# The export.
+
+
+def _norm_stats(robot: ChunkSource, segs: list[Segment], human: ChunkSource | None) -> dict:
+    """Valid-only statistics of the exported robot episodes' and mined samples' chunks."""
+    first = robot.store.column("first_sample")
+    ids = [first[s.episode] + np.asarray(s.starts, dtype=np.int64)
+           for s in segs if s.source == ROBOT_STREAM]
+    srcs = [ChunkSource(robot.store, np.concatenate(ids))] if ids else []
+    if human is not None and len(human):
+        srcs.append(human)
+    return NormStats.compute(srcs).to_dict() if srcs else {}
+
+
+def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportConfig,
+              segs: list[Segment], video_key: str | None, norm: dict) -> dict:
+    inputs = {"robot": {"path": str(robot.path.resolve()),
+                        "manifest_sha256": sha256_file(robot.path / "manifest.json")}}
+    if run is not None and pool is not None:
+        inputs["run"] = {"path": str(run.resolve()),
+                         "mined_sha256": sha256_file(run / "mined.parquet")}
+        inputs["pool"] = {"path": str(pool.path.resolve()),
+                          "manifest_sha256": sha256_file(pool.path / "manifest.json")}
+    human = [s for s in segs if s.source == HUMAN_STREAM]
+    return {
+        "format": FORMAT, "version": VERSION, "config": asdict(cfg), "inputs": inputs,
+        "source_codes": {name: i for i, name in enumerate(STREAM_NAMES)},
+        "action_names": list(ACTION_NAMES), "shared_dims": [0, 42], "robot_dims": [42, 88],
+        "state": "observation.state = action at t with the 12 wrist-delta dims masked; "
+                 "state_mask its mask",
+        "placeholder": "masked dims hold 0",
+        "human_episodes": "mined windows (31 frames t..t+30) of one pool episode that overlap "
+                          "or touch, merged into one episode; sample_start marks mined starts",
+        "video": {"key": video_key, "size": list(cfg.video_size), "fit": "letterbox",
+                  "missing": "black frames with image_valid False"},
+        "counts": {"robot_episodes": len(segs) - len(human), "human_episodes": len(human),
+                   "human_windows": sum(len(s.starts) for s in human),
+                   "frames": sum(s.length for s in segs)},
+        "norm_stats": norm,
+    }
+
+
+_README = """# simdex export: robot episodes + mined human windows (LeRobot v3.0)
+
+Written by `simdex export lerobot`. Every row is one 30 Hz frame. `action` and
+`observation.state` are 88-D (names in `meta/info.json`); `action_mask` / `state_mask` say which
+dims are real (masked dims hold 0). `source` is 0 for robot rows and 1 for human rows; human
+rows never supervise the 46 robot dims (42-87). Train with a masked loss
+`sum(m * err) / sum(m)`. Conventions, inputs and valid-only normalisation statistics:
+`meta/simdex.json`.
+"""
+
+
+def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str | Path,
+                   pool: str | Path | None = None,
+                   config: ExportConfig | None = None) -> ExportResult:
+    """Write robot episodes and a run's mined human windows as one LeRobot v3.0 dataset.
+
+    Parameters
+    ----------
+    robot : robot store (path or open store)
+    human : mined (or random) run directory with ``mined.parquet``; None for robot only
+    out : the dataset folder to create
+    pool : the run's pool (default: the pool named in the run's ``run.json``)
+    config : settings (:class:`ExportConfig`)
+
+    Returns
+    -------
+    ExportResult
+
+    Raises
+    ------
+    SimdexError
+        When ``robot`` is not a robot store, an episode id is out of range, ``out`` exists
+        without ``overwrite``, or there is nothing to export. An unreadable video is logged and
+        its episode exported with placeholder frames.
+    """
+    from simdex.robot.store import RobotStore
+    from simdex.sources.lerobot_write import write_lerobot_v30
+
+    cfg = config or ExportConfig()
+    robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
+    if robot.mask is None or robot.robot is None:
+        raise SimdexError(f"{robot.path}: not a robot store (no frames/robot.npy, mask.npy)")
+    srcs: dict[int, ChunkSource] = {ROBOT_STREAM: ChunkSource(robot)}
+    segs = robot_segments(robot, cfg.robot_episodes)
+    pool_store, run = None, None
+    if human is not None:
+        run = Path(human)
+        pool_store, samples = train_data.load_mined(run, pool)
+        srcs[HUMAN_STREAM] = ChunkSource(pool_store, samples)
+        segs += human_segments(pool_store, samples)
+    if not segs:
+        raise SimdexError(f"nothing to export: no robot episodes and no mined windows ({out})")
+    episodes = [segment_columns(srcs[s.source], s) for s in segs]
+    tasks = [str(srcs[s.source].store.column("instruction")[s.episode]) for s in segs]
+    clips = [_clip(srcs[s.source].store, s) if cfg.video else None for s in segs]
+    norm = _norm_stats(srcs[ROBOT_STREAM], segs, srcs.get(HUMAN_STREAM))
+    while True:
+        key = cfg.video_key if any(c is not None for c in clips) else None
+        for ep, c in zip(episodes, clips, strict=True):
+            ep["image_valid"] = np.full(len(ep["action"]), c is not None)
+        meta = _metadata(robot, run, pool_store, cfg, segs, key, norm)
+        extra = {"meta/simdex.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
+                 "README.md": _README.encode()}
+        videos = {key: _Videos(clips, [s.length for s in segs], cfg.video_size)} if key else None
+        try:
+            info = write_lerobot_v30(out, episodes, features(key, cfg.video_size), FPS, tasks,
+                                     videos=videos, robot_type=robot.manifest.get(
+                                         "settings", {}).get("embodiment"),
+                                     extra_files=extra, overwrite=cfg.overwrite)
+            break
+        except _VideoFailed as e:  # rare: the container opened but decoding failed
+            log.warning("%s; episode %d exported without video", e.error, e.index)
+            clips[e.index] = None
+    human_segs = [s for s in segs if s.source == HUMAN_STREAM]
+    return ExportResult(root=Path(out), info=info, n_robot_episodes=len(segs) - len(human_segs),
+                        n_human_episodes=len(human_segs),
+                        n_human_windows=sum(len(s.starts) for s in human_segs),
+                        n_frames=sum(s.length for s in segs),
+                        n_with_video=sum(c is not None for c in clips))
