@@ -1,0 +1,57 @@
+"""``simdex export lerobot``: robot episodes + mined human windows as one LeRobot v3.0 dataset."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT, e.g. 640x480") from e
+    return w, h
+
+
+def _episodes(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected episode ids like 0,3,7") from e
+
+
+def register(sub) -> None:
+    p = sub.add_parser("export", help="export for other trainers (LeRobot v3.0)")
+    fmt = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
+    le = fmt.add_parser(
+        "lerobot", help="robot episodes + mined human windows as one LeRobot v3.0 dataset",
+        description="Write one LeRobot v3.0 dataset: every robot episode and the mined human "
+        "windows (overlapping windows of a pool episode merged), with the 88-D action, "
+        "action_mask, observation.state, task, source (0 robot, 1 human) and one video key. "
+        "Conventions: the dataset's meta/simdex.json and README.md.")
+    le.add_argument("--robot", required=True, help="robot store directory")
+    le.add_argument("--human", required=True, help="mined (or random) run directory")
+    le.add_argument("--pool", default=None, help="pool of --human (default: the run's run.json)")
+    le.add_argument("--out", required=True, help="dataset directory to create")
+    le.add_argument("--robot-episodes", type=_episodes, default=None,
+                    help="comma-separated robot store episode ids (default: all)")
+    le.add_argument("--no-video", action="store_true", help="write no video key")
+    le.add_argument("--video-size", type=_size, default=(640, 480),
+                    help="exported frame size WIDTHxHEIGHT, letterboxed (default 640x480)")
+    le.add_argument("--video-key", default="observation.images.head",
+                    help="name of the video feature (default observation.images.head)")
+    le.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    le.set_defaults(func=_lerobot)
+
+
+def _lerobot(args) -> int:
+    from simdex.export import ExportConfig, export_lerobot
+
+    cfg = ExportConfig(video=not args.no_video, video_size=args.video_size,
+                       video_key=args.video_key, robot_episodes=args.robot_episodes,
+                       overwrite=args.overwrite)
+    r = export_lerobot(args.robot, args.human, args.out, pool=args.pool, config=cfg)
+    video = f", {r.n_with_video} with video" if r.n_with_video else ", no video"
+    print(f"{r.root}: {r.n_robot_episodes} robot + {r.n_human_episodes} human episodes "
+          f"({r.n_human_windows} mined windows), {r.n_frames} frames{video}")
+    return 0
