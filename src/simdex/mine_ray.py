@@ -1,0 +1,457 @@
+"""Mining on a Ray cluster: the pool split into shards, each held by a Ray actor.
+
+    >>> mine_distributed("out/robot", "out/pool", "out/run", cfg, address="head:6379",
+    ...                  shards=64)                                  # doctest: +SKIP
+
+The pool's sample ids are cut into ``shards`` contiguous ranges. Each range is held by one
+:class:`PoseShard` actor, which opens the pool from storage every node sees, indexes the range's
+pose descriptors in its own FAISS index and answers two calls per batch of anchors:
+
+- **Stage I, pose.** :meth:`PoseShard.search` returns the range's top ``pose_k`` by exact score
+  (:func:`pose_topk`); the driver merges the shard lists into the global top ``pose_k`` by
+  (score desc, sample id) — the list one index over the whole pool gives under the same rule.
+  Above ``exact_max`` samples the shards share one IVF quantiser trained as the one-machine
+  index is, so every shard probes the same lists and the merge stays exact.
+- **Stage II, next to the data.** :meth:`PoseShard.distances` computes the four component
+  distances from each anchor to the fused candidates the shard holds; the driver puts them back
+  in Stage I order and takes the ranks after the merge.
+
+Language recall, RRF fusion, ranks, deduplication, Stage III and the run tables are the
+one-machine code (:mod:`simdex.recall`, :mod:`simdex.ranking`, :mod:`simdex.mine`) on the driver.
+Anchors go in batches of ``batch``; each finished batch is written to ``_work/`` (a killed run
+resumes). Actors are restartable and their calls are retried, so a batch whose worker died is
+computed again on the restarted actor, not lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from simdex.errors import SimdexError
+from simdex.recall import Recall, RecallConfig, pose_descriptors
+from simdex.store import LEFT, RIGHT, Store
+
+log = logging.getLogger(__name__)
+
+POSE_EPS = 1e-4
+"""Bound on FAISS's float32 error of a 30-D inner product of unit vectors (pairs of hands)."""
+ACTOR_RETRIES = 3
+"""Restarts of a dead shard actor, and retries of a call it was running."""
+
+
+def exact_scores(desc: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Inner products ``(m,)`` float64 of descriptors ``(m, 30)`` float32 with ``query (30,)``.
+
+    Products of float32 are exact in float64 and the sum runs over the columns in a fixed
+    order, so a pair's score never depends on the index layout, the batch or the shard.
+    """
+    p = np.asarray(desc, np.float64) * np.asarray(query, np.float64)
+    acc = p[:, 0].copy()
+    for j in range(1, p.shape[1]):
+        acc += p[:, j]
+    return acc
+
+
+def pose_topk(index, indexed: np.ndarray, store: Store, queries: np.ndarray, k: int,
+              eps: float = POSE_EPS) -> tuple[np.ndarray, np.ndarray]:
+    """The exact top ``k`` of a FAISS index by (exact score desc, sample id asc).
+
+    FAISS proposes a longer list; its members are re-scored with :func:`exact_scores`. A
+    vector FAISS left out scores at most (its last score + ``eps``), so while the k-th exact
+    score is not above that bound, the query is searched again with a list twice as long.
+
+    Parameters
+    ----------
+    index : a FAISS index whose vector ``i`` is the descriptor of sample ``indexed[i]``
+    indexed : int64 (n,) sample ids in index order
+    store : the store the descriptors come from (:func:`simdex.recall.pose_descriptors`)
+    queries : float32 (a, 30)
+    k : list length (shorter when the index holds fewer vectors)
+
+    Returns
+    -------
+    ids : int64 (a, min(k, n)), −1 pads;  score : float64 (a, min(k, n)), −inf pads
+    """
+    n = int(index.ntotal)
+    k = min(k, n)
+    a = len(queries)
+    ids = np.full((a, k), -1, np.int64)
+    score = np.full((a, k), -np.inf)
+    todo, kk = np.arange(a), min(n, k + max(16, k // 8))
+    while len(todo) and k:
+        D, I = index.search(np.ascontiguousarray(queries[todo], np.float32), kk)
+        uniq = np.unique(I[I >= 0])
+        desc = pose_descriptors(store, indexed[uniq])
+        again = []
+        for j, r in enumerate(todo):
+            ok = I[j] >= 0
+            rows = np.searchsorted(uniq, I[j][ok])
+            cand, ex = indexed[I[j][ok]], exact_scores(desc[rows], queries[r])
+            top = np.lexsort((cand, -ex))[:k]
+            ids[r, :len(top)], score[r, :len(top)] = cand[top], ex[top]
+            if ok.all() and kk < n and len(top) == k and ex[top[-1]] <= D[j, -1] + eps:
+                again.append(r)  # a vector beyond FAISS's list could still be in the top k
+        todo, kk = np.asarray(again, np.int64), min(n, 2 * kk)
+    return ids, score
+
+
+def merge_topk(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
+    """Global top ``k`` sample ids ``(a, ≤k)`` (−1 pads) from per-shard (ids, score) lists."""
+    ids = np.concatenate([p[0] for p in parts], axis=1)
+    sc = np.concatenate([p[1] for p in parts], axis=1)
+    k = min(k, ids.shape[1])
+    out = np.full((len(ids), k), -1, np.int64)
+    for r in range(len(ids)):
+        ok = ids[r] >= 0
+        top = np.lexsort((ids[r][ok], -sc[r][ok]))[:k]
+        out[r, :len(top)] = ids[r][ok][top]
+    return out
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    """One shard: pool samples ``lo … hi-1`` of the pool at ``pool``.
+
+    ``trained`` is a serialised trained-and-empty FAISS IVF index (uint8) shared by every
+    shard, or None for an exact flat index; ``pose`` False builds no index (language only).
+    """
+
+    pool: str
+    lo: int
+    hi: int
+    pose: bool = True
+    trained: np.ndarray | None = None
+    nprobe: int = 32
+    normalize_fingers: bool = True
+    threads: int = 1
+
+
+class PoseShard:
+    """A shard's FAISS index and its Stage II features (run as a Ray actor)."""
+
+    def __init__(self, spec: ShardSpec, block: int = 1 << 20):
+        import faiss
+
+        from simdex.pool import Pool
+
+        t0 = time.perf_counter()
+        faiss.omp_set_num_threads(max(1, spec.threads))
+        self.spec = spec
+        self.pool = Pool.open(spec.pool)
+        sv = np.asarray(self.pool.sample_valid[spec.lo:spec.hi])
+        self.indexed = (spec.lo + np.flatnonzero(sv & (LEFT | RIGHT))).astype(np.int64)
+        self.index = None
+        if spec.pose:
+            if spec.trained is None:
+                self.index = faiss.IndexFlatIP(30)
+            else:
+                self.index = faiss.deserialize_index(np.asarray(spec.trained, np.uint8))
+                self.index.nprobe = spec.nprobe
+            for i in range(0, len(self.indexed), block):
+                self.index.add(pose_descriptors(self.pool, self.indexed[i:i + block]))
+        self.build_s = time.perf_counter() - t0
+
+    def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """This shard's exact top ``k`` for each query (:func:`pose_topk`)."""
+        return pose_topk(self.index, self.indexed, self.pool, queries, k)
+
+    def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, anchor_of: np.ndarray,
+                  samples: np.ndarray) -> np.ndarray:
+        """Stage II distances ``(4, m)`` float64 of candidate ``samples (m,)`` of this shard
+        to anchors ``anchor_of (m,)`` (rows of ``a_flat (a, 2, 603)`` float32)."""
+        from simdex.ranking import MotionFeatures, component_distances, motion_features
+
+        anchors = MotionFeatures(np.asarray(a_flat), np.asarray(a_valid))
+        uniq = np.unique(samples)
+        feat = motion_features(self.pool, uniq, self.spec.normalize_fingers)
+        out = np.zeros((4, len(samples)))
+        for i in np.unique(anchor_of):
+            sel = np.flatnonzero(anchor_of == i)
+            out[:, sel] = component_distances(anchors, int(i), feat,
+                                              np.searchsorted(uniq, samples[sel]))
+        return out
+
+    def stats(self) -> dict:
+        """Samples indexed, build seconds, the process id and its resident memory."""
+        return {"lo": self.spec.lo, "hi": self.spec.hi, "indexed": int(len(self.indexed)),
+                "build_s": round(self.build_s, 3), "pid": os.getpid(),
+                "rss_bytes": _rss_bytes()}
+
+
+def _rss_bytes() -> int:
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0
+
+
+def shard_bounds(n_samples: int, shards: int) -> list[tuple[int, int]]:
+    """``shards`` contiguous sample ranges of near-equal size covering ``0 … n_samples-1``."""
+    if shards < 1:
+        raise SimdexError(f"shards must be positive, not {shards}")
+    edges = [n_samples * k // shards for k in range(shards + 1)]
+    return list(zip(edges[:-1], edges[1:], strict=True))
+
+
+def train_ivf(pool: Store, indexed: np.ndarray, cfg: RecallConfig) -> tuple[np.ndarray | None, str]:
+    """The shared IVF quantiser (serialised) trained as :meth:`Recall.build` trains its own,
+    or None with "flat" when the pool is searched exactly."""
+    n = len(indexed)
+    if n <= cfg.exact_max:
+        return None, "flat"
+    import faiss
+
+    nlist = cfg.nlist or int(2 ** round(np.log2(4 * np.sqrt(n))))
+    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(30), 30, nlist, faiss.METRIC_INNER_PRODUCT)
+    rng = np.random.default_rng(cfg.seed)
+    sample = np.sort(rng.choice(indexed, min(n, max(cfg.train_size, 39 * nlist)), replace=False))
+    log.info("training the shared IVF%d on %d of %d descriptors", nlist, len(sample), n)
+    index.train(pose_descriptors(pool, sample))
+    return faiss.serialize_index(index), f"ivf{nlist},nprobe{cfg.nprobe}"
+
+
+def fuse(lang: Recall, pose_ids: np.ndarray, anchor_instr: np.ndarray, anchor_emb: np.ndarray
+         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Stage I's fusion (as :meth:`Recall.search`) of merged pose lists with language lists.
+
+    ``lang`` is a :class:`Recall` built for the pool (its language lists and tie order);
+    ``pose_ids`` int64 (a, ≤pose_k), −1 pads. Returns ``Recall.search``'s four arrays.
+    """
+    cfg = lang.config
+    a = len(pose_ids)
+    lists = {}
+    if cfg.use_language:
+        sims = lang.language_similarity(anchor_emb)
+        lists = {u: lang._language(sims[u]) for u in np.unique(anchor_instr)}
+    out = [np.full((a, cfg.recall_k), v, dt) for v, dt in
+           ((-1, np.int64), (0.0, np.float32), (0, np.int64), (0, np.int64))]
+    for i in range(a):
+        p_ids = pose_ids[i][pose_ids[i] >= 0]
+        if cfg.use_language:
+            inst_rank, l_ids = lists[int(anchor_instr[i])]
+            ids = np.union1d(p_ids, l_ids)
+            lr = inst_rank[lang._sample_instr[ids]]
+        else:
+            ids, lr = np.sort(p_ids), np.zeros(len(p_ids), np.int64)
+        pr = np.zeros(len(ids), np.int64)
+        pr[np.searchsorted(ids, p_ids)] = np.arange(1, len(p_ids) + 1)
+        s = np.where(pr > 0, 1.0 / (cfg.rrf_k + pr), 0.0)
+        s = s + np.where(lr > 0, 1.0 / (cfg.rrf_k + lr), 0.0)
+        top = np.lexsort((lang._tie[ids], -s))[:cfg.recall_k]
+        m = len(top)
+        out[0][i, :m], out[1][i, :m] = ids[top], s[top]
+        out[2][i, :m], out[3][i, :m] = pr[top], lr[top]
+    return tuple(out)  # type: ignore[return-value]
+
+
+class ShardSet:
+    """The shard actors of one run and the calls the driver makes to them."""
+
+    def __init__(self, pool: Store, shards: int, cfg, trained: np.ndarray | None,
+                 cpus_per_shard: float = 1.0):
+        from simdex.engine_ray import ray_module
+
+        ray = ray_module()
+        self.ray = ray
+        self.bounds = shard_bounds(pool.n_samples, shards)
+        self.token = secrets.token_hex(4)
+        cls = ray.remote(PoseShard)
+        threads = max(1, int(cpus_per_shard))
+        self.actors = [cls.options(
+            name=f"simdex-shard-{self.token}-{k:04d}", num_cpus=cpus_per_shard,
+            max_restarts=ACTOR_RETRIES, max_task_retries=ACTOR_RETRIES).remote(ShardSpec(
+            str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, trained, cfg.recall.nprobe,
+            cfg.normalize_fingers, threads)) for k, (lo, hi) in enumerate(self.bounds)]
+        self.stats = self.ray.get([a.stats.remote() for a in self.actors])  # waits for builds
+
+    def search(self, queries: np.ndarray, k: int) -> np.ndarray:
+        """Merged global top-``k`` pose lists ``(a, ≤k)`` of all shards."""
+        q = self.ray.put(np.ascontiguousarray(queries, np.float32))  # sent once to every node
+        parts = self.ray.get([a.search.remote(q, k) for a in self.actors])
+        return merge_topk(parts, k)
+
+    def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, cand: np.ndarray
+                  ) -> list[np.ndarray]:
+        """Per anchor the distances ``(4, n_i)`` to its candidates ``cand[i] >= 0`` in order."""
+        anchor_of, col = np.nonzero(cand >= 0)  # row-major: Stage I order within each anchor
+        samples = cand[anchor_of, col]
+        shard = np.searchsorted([hi for _, hi in self.bounds], samples, side="right")
+        af, av = self.ray.put(np.asarray(a_flat)), self.ray.put(np.asarray(a_valid))
+        refs, sels = [], []
+        for k, actor in enumerate(self.actors):
+            sel = np.flatnonzero(shard == k)
+            if len(sel):
+                refs.append(actor.distances.remote(af, av, anchor_of[sel], samples[sel]))
+                sels.append(sel)
+        dist = np.zeros((4, len(samples)))
+        for sel, d in zip(sels, self.ray.get(refs), strict=True):
+            dist[:, sel] = d
+        ends = np.cumsum(np.bincount(anchor_of, minlength=len(cand)))
+        return np.split(dist, ends[:-1], axis=1)
+
+    def close(self) -> None:
+        for a in self.actors:
+            self.ray.kill(a, no_restart=True)
+
+
+Progress = Callable[[str, int, int], None]
+
+
+def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray,
+           cfg, meter):
+    """One batch's wide rows (the table of ``simdex.mine._run_batch``)."""
+    from simdex.mine import _batch_table, _recall_only_table
+    from simdex.ranking import fused_ranks, motion_features
+
+    rc = cfg.recall
+    with meter("recall"):
+        if rc.use_pose:
+            pose_ids = shards.search(pose_descriptors(robot, anchors), rc.pose_k or rc.recall_k)
+        else:
+            pose_ids = np.full((len(anchors), 0), -1, np.int64)
+        rec = fuse(lang, pose_ids, robot.sample_instruction(anchors), robot.embeddings)
+    if "rank" not in cfg.stages:
+        return _recall_only_table(anchors, pool, rec, cfg.keep)
+    with meter("rank"):
+        cand = rec[0]
+        a_feat = motion_features(robot, anchors, cfg.normalize_fingers)
+        dists = shards.distances(a_feat.flat, a_feat.valid, cand)
+        ranked = [(np.flatnonzero(cand[i] >= 0), *fused_ranks(d)) for i, d in enumerate(dists)]
+        return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
+
+
+def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
+                     config=None, address: str | None = None, shards: int = 2,
+                     progress: Progress | None = None, cpus_per_shard: float = 1.0) -> dict:
+    """:func:`simdex.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
+
+    ``candidates.parquet`` and ``mined.parquet`` equal the one-machine run's byte for byte
+    when that run ranks pose lists by the same exact rule (:func:`pose_topk`). ``run.json``
+    adds ``engine`` (name, shards, per-shard size, build time and resident memory).
+
+    Parameters
+    ----------
+    robot, pool, out, config : as :func:`simdex.mine.mine`
+    address : the Ray cluster (see :func:`simdex.engine_ray.connect`; None starts one here)
+    shards : pool shards, one actor each (about ``n_samples / shards`` samples per actor)
+    progress : called as ``progress(stage, done, total)`` after each batch
+    cpus_per_shard : CPUs each actor reserves (its FAISS threads)
+    """
+    from simdex.engine_ray import connect
+    from simdex.io import atomic_write_parquet
+    from simdex.mine import MineConfig, _Meter, anchor_samples
+
+    cfg = config or MineConfig()
+    robot, pool, out, inputs = _prepare(robot, pool, Path(out), cfg)
+    work = out / "_work"
+    meter = _Meter()
+    anchors = anchor_samples(robot, cfg.anchor_stride)
+    if len(anchors) == 0:
+        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
+    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+    owns = connect(address)
+    shard_set = None
+    try:
+        with meter("index"):
+            # language lists and the seeded tie order come from the one-machine code
+            lang = Recall(replace(cfg.recall, use_pose=False, use_language=True)).build(pool)
+            lang.config = cfg.recall
+            trained, kind = (train_ivf(pool, lang.indexed, cfg.recall) if cfg.recall.use_pose
+                             else (None, "none"))
+            shard_set = ShardSet(pool, shards, cfg, trained, cpus_per_shard)
+        for b, ids in enumerate(batches):
+            path = work / f"batch-{b:06d}.parquet"
+            if not path.exists():
+                atomic_write_parquet(path, _batch(robot, pool, lang, shard_set, ids, cfg, meter))
+            if progress:
+                progress("recall+rank", b + 1, len(batches))
+        stats = shard_set.ray.get([a.stats.remote() for a in shard_set.actors])
+    finally:
+        if shard_set is not None:
+            shard_set.close()
+        if owns:
+            from simdex.engine_ray import ray_module
+
+            ray_module().shutdown()
+    engine = {"name": "ray", "address": address, "shards": shards, "shard_stats": stats,
+              "shard_build_s": [s["build_s"] for s in shard_set.stats]}
+    return _finish(robot, pool, out, cfg, inputs, anchors, len(batches), lang, kind, meter,
+                   engine, progress)
+
+
+def _prepare(robot, pool, out: Path, cfg) -> tuple[Store, Store, Path, dict]:
+    """Open the stores and the run directory (``simdex.mine.mine``'s resume rule)."""
+    import json
+
+    from simdex.io import atomic_write_json, read_json
+    from simdex.mine import store_checksum
+    from simdex.pool import Pool
+    from simdex.robot.store import RobotStore
+
+    robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
+    pool = pool if isinstance(pool, Store) else Pool.open(pool)
+    work = out / "_work"
+    inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
+              "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
+    ident = {"config": cfg.to_dict(), "inputs": inputs}
+    if work.exists() and (not (work / "ident.json").exists()
+                          or read_json(work / "ident.json") != json.loads(json.dumps(ident))):
+        log.info("%s: earlier work used other inputs or settings; starting over", out)
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(work / "ident.json", ident)
+    for f in ("run.json", "candidates.parquet", "mined.parquet"):
+        (out / f).unlink(missing_ok=True)
+    return robot, pool, out, inputs
+
+
+def _finish(robot: Store, pool: Store, out: Path, cfg, inputs: dict, anchors: np.ndarray,
+            n_batches: int, lang: Recall, kind: str, meter, engine: dict, progress) -> dict:
+    """Stage III, the run tables and ``run.json`` (as ``simdex.mine.mine`` writes them)."""
+    import json
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from simdex.io import atomic_write_json, atomic_write_parquet
+    from simdex.manifest import candidates_table, mined_table
+
+    work = out / "_work"
+    table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
+                              for b in range(n_batches)])
+    if "rerank" in cfg.stages:
+        from simdex.rerank_stage import rerank_table
+
+        with meter("rerank"):
+            table = rerank_table(table, robot, pool, cfg, work, progress)
+    cands = candidates_table(table, robot, pool, cfg)
+    mined = mined_table(table, pool, cfg)
+    atomic_write_parquet(out / "candidates.parquet", cands)
+    atomic_write_parquet(out / "mined.parquet", mined)
+    run = {
+        "format": "simdex-run", "version": 1, "kind": "mine",
+        "config": cfg.to_dict(), "inputs": inputs, "recall_index": kind,
+        "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
+                   "pool_samples": pool.n_samples, "pool_indexed": int(len(lang.indexed)),
+                   "candidate_rows": cands.num_rows, "mined": mined.num_rows},
+        "flagged_videos": json.loads((table.schema.metadata or {}).get(
+            b"flagged_videos", b"{}")),
+        "time_s": {k: round(v, 3) for k, v in meter.time.items()},
+        "peak_rss_bytes": meter.peak,
+        "engine": engine,
+    }
+    atomic_write_json(out / "run.json", run)
+    shutil.rmtree(work, ignore_errors=True)
+    return run
