@@ -134,6 +134,26 @@ def _attr(v: Any) -> Any:
     return v
 
 
+def _read_all(f, group: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Datasets ``group/name`` that exist, as float32 arrays.
+
+    Uses h5py's low-level dataset API: a pool build reads ~30 small datasets per file, and the
+    high-level object lookups cost more than the reads themselves.
+    """
+    import h5py
+
+    out = {}
+    for name in names:
+        try:
+            dsid = h5py.h5d.open(f.id, f"{group}/{name}".encode())
+        except KeyError:
+            continue
+        arr = np.empty(dsid.shape, dtype=np.float32)
+        dsid.read(h5py.h5s.ALL, h5py.h5s.ALL, arr)
+        out[name] = arr
+    return out
+
+
 def read_raw(path: Path, root: Path) -> RawEpisode:
     """Read one ``N.hdf5`` (and note its ``N.mp4``); raises :class:`InputError` if unusable."""
     import h5py
@@ -144,16 +164,11 @@ def read_raw(path: Path, root: Path) -> RawEpisode:
         with h5py.File(path, "r") as f:
             if "transforms" not in f:
                 raise InputError(rel, "no 'transforms' group")
-            tf = f["transforms"]
-            missing = [j for j in JOINTS if j not in tf]
+            transforms = _read_all(f, "transforms", JOINTS + ("camera",))
+            missing = [j for j in JOINTS if j not in transforms]
             if missing:
                 raise InputError(rel, f"missing joint(s) {', '.join(missing)} in transforms/")
-            names = list(JOINTS) + (["camera"] if "camera" in tf else [])
-            transforms = {j: np.asarray(tf[j][()], dtype=np.float32) for j in names}
-            conf = None
-            if "confidences" in f:
-                cg = f["confidences"]
-                conf = {j: np.asarray(cg[j][()], dtype=np.float32) for j in JOINTS if j in cg}
+            conf = _read_all(f, "confidences", JOINTS) if "confidences" in f else None
             intr = None
             if "camera" in f and "intrinsic" in f["camera"]:
                 intr = np.asarray(f["camera/intrinsic"][()], dtype=np.float32)
