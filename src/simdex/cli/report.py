@@ -1,0 +1,29 @@
+"""``simdex report``: a static HTML page of a mining run."""
+
+from __future__ import annotations
+
+
+def register(sub) -> None:
+    p = sub.add_parser("report", help="write a static HTML report of a mining run")
+    p.add_argument("run", help="run directory (simdex mine or sample-random)")
+    p.add_argument("--out", required=True, help="report directory (index.html and PNGs)")
+    p.add_argument("--anchors", type=int, default=None,
+                   help="anchors shown in detail, spread over the robot tasks "
+                        "(default: --per-task per robot task)")
+    p.add_argument("--per-task", type=int, default=3,
+                   help="anchors per robot task when --anchors is not given (default 3)")
+    p.add_argument("--pool", default=None, help="pool store, if moved since the run")
+    p.add_argument("--robot", default=None, help="robot store, if moved since the run")
+    p.set_defaults(func=_report)
+
+
+def _report(args) -> int:
+    from simdex.errors import SimdexError
+    from simdex.report import write_report
+
+    if args.anchors is not None and args.anchors < 1 or args.per_task < 1:
+        raise SimdexError("--anchors and --per-task must be positive")
+    index = write_report(args.run, args.out, anchors=args.anchors, per_task=args.per_task,
+                         pool=args.pool, robot=args.robot)
+    print(index)
+    return 0
