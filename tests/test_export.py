@@ -1,0 +1,307 @@
+"""LeRobot v3.0 export of the real G1 robot store and windows mined from the real EgoDex pool."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from simdex.cli import main
+from simdex.errors import SimdexError
+from simdex.export import VIDEO_KEY, ExportConfig, export_lerobot, human_segments
+from simdex.layout import ROBOT, SHARED_DIM, WINDOW, delta_slice, tips_slice
+from simdex.mine import MineConfig, mine, sample_random
+from simdex.sources.lerobot import LeRobotDataset, feature_array
+from simdex.store import LEFT, RIGHT
+from simdex.train.data import ChunkSource
+
+ROBOT_EPISODES = (0, 10, 13)  # 0 has no video; 10 and 13 are the shortest with one
+SIZE = (64, 48)  # small frames keep the encode and the writer's video statistics quick
+STATS = ("min", "max", "mean", "std", "count")
+
+
+@pytest.fixture(scope="module")
+def g1_run(g1_store, real_pool, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export_run") / "run"
+    mine(g1_store, real_pool, out, MineConfig(anchor_stride=100, stages=("recall", "rank")))
+    return out
+
+
+@pytest.fixture(scope="module")
+def exported(g1_store, g1_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("export") / "ds"
+    res = export_lerobot(g1_store, g1_run, out,
+                         config=ExportConfig(video_size=SIZE, robot_episodes=ROBOT_EPISODES))
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    cols = {k: _array(data, k) for k in data.column_names}
+    return res, out, cols
+
+
+def _array(table: pa.Table, name: str) -> np.ndarray:
+    """A column as (n, dim); bool columns too (simdex's feature_array takes numbers only)."""
+    col = table.column(name).combine_chunks()
+    if pa.types.is_fixed_size_list(col.type):
+        return col.flatten().to_numpy(zero_copy_only=False).reshape(len(col), col.type.list_size)
+    return col.to_numpy(zero_copy_only=False).reshape(len(col), 1)
+
+
+def _episodes(out: Path) -> pa.Table:
+    return pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet")
+
+
+def _rows(cols: dict, source: int) -> np.ndarray:
+    return np.flatnonzero(cols["source"][:, 0] == source)
+
+
+def test_layout_follows_lerobot_rules(exported):
+    """The rules LeRobot's v3.0 reader relies on (utils.py, lerobot_dataset.py)."""
+    res, out, cols = exported
+    info = json.loads((out / "meta/info.json").read_text())
+    ft = info["features"]
+    assert info["codebase_version"] == "v3.0" and info["fps"] == 30
+    assert info["robot_type"] == "g1_inspire" and info["splits"] == {"train": "0:19"}
+    assert ft["action"] == {"dtype": "float32", "shape": [88], "names": ft["action"]["names"]}
+    assert len(ft["action"]["names"]) == 88 and ft["action_mask"]["dtype"] == "bool"
+    assert ft[VIDEO_KEY]["shape"] == [SIZE[1], SIZE[0], 3]
+    assert ft[VIDEO_KEY]["names"] == ["height", "width", "channels"]
+    assert all("/" not in k and {"dtype", "shape", "names"} <= set(f) for k, f in ft.items())
+    # get_hf_features_from_features: shape (1,) -> Value(dtype), (k,) -> Sequence(length=k).
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    assert sorted(data.column_names) == sorted(k for k, f in ft.items() if f["dtype"] != "video")
+    for k in data.column_names:
+        typ, f = data.schema.field(k).type, ft[k]
+        if f["shape"] == [1]:
+            assert typ == pa.from_numpy_dtype(np.dtype(f["dtype"])), k
+        else:
+            assert pa.types.is_fixed_size_list(typ) and typ.list_size == f["shape"][0], k
+    # dataset_to_policy_features: only the real inputs and the action carry its prefixes.
+    assert sorted(k for k in ft if k.startswith(("observation", "action"))) == \
+        ["action", "action_mask", "observation.images.head", "observation.state"]
+
+    n = info["total_frames"]
+    assert n == res.n_frames == len(cols["index"]) and np.array_equal(cols["index"][:, 0],
+                                                                      np.arange(n))
+    eps = _episodes(out).to_pylist()
+    assert info["total_episodes"] == len(eps) == 19
+    tasks = pq.read_table(out / "meta/tasks.parquet")
+    assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+    task_of = dict(zip(tasks.column("task_index").to_pylist(), tasks.column("task").to_pylist(),
+                       strict=True))
+    assert info["total_tasks"] == len(task_of)
+    for e in eps:
+        a, b = e["dataset_from_index"], e["dataset_to_index"]
+        assert b - a == e["length"] and e["data/chunk_index"] == e["data/file_index"] == 0
+        assert np.all(cols["episode_index"][a:b, 0] == e["episode_index"])
+        assert np.array_equal(cols["frame_index"][a:b, 0], np.arange(b - a))
+        assert np.allclose(cols["timestamp"][a:b, 0], np.arange(b - a) / 30, atol=1e-5)
+        assert {task_of[int(t)] for t in cols["task_index"][a:b, 0]} == set(e["tasks"])
+        assert e[f"videos/{VIDEO_KEY}/from_timestamp"] == pytest.approx(a / 30)
+        assert e[f"videos/{VIDEO_KEY}/to_timestamp"] == pytest.approx(b / 30)
+        assert e["stats/action/count"] == [e["length"]]
+        assert all(f"stats/{k}/{s}" in e for k in ft for s in STATS)
+    stats = json.loads((out / "meta/stats.json").read_text())
+    assert set(stats) == set(ft)
+    for k, s in stats.items():
+        assert {*STATS, "q01", "q50", "q99"} <= set(s) and s["count"] == [n], k
+    assert np.allclose(stats["action"]["mean"], cols["action"].mean(0), atol=1e-5)
+
+
+def test_robot_episodes_equal_the_store_frames(exported, g1_store):
+    res, out, cols = exported
+    assert res.n_robot_episodes == len(ROBOT_EPISODES)
+    rows = _rows(cols, 0)
+    ep, frame = cols["source_episode"][rows, 0], cols["source_frame"][rows, 0]
+    assert list(dict.fromkeys(ep.astype(int))) == list(ROBOT_EPISODES)
+    g = (g1_store.column("first_frame")[ep.astype(int)] + frame).astype(np.int64)
+    assert len(g) == sum(int(g1_store.column("n_frames")[e]) for e in ROBOT_EPISODES)
+    mask = np.asarray(g1_store.mask[g])
+    want = np.concatenate([g1_store.action[g].astype(np.float32), g1_store.robot[g]], axis=1)
+    assert np.array_equal(cols["action_mask"][rows].astype(bool), mask)
+    assert np.array_equal(cols["action"][rows], np.where(mask, want, 0.0).astype(np.float32))
+    assert mask[:, ROBOT].any() and mask[:, :SHARED_DIM].any()
+    # observation.state is exactly ChunkSource.gather's state at every sample start.
+    starts = rows[cols["sample_start"][rows, 0] > 0]
+    assert len(starts) == sum(int(g1_store.column("n_samples")[e]) for e in ROBOT_EPISODES)
+    sid = g1_store.sample_id(cols["source_episode"][starts, 0].astype(int),
+                             cols["source_frame"][starts, 0].astype(int))
+    batch = ChunkSource(g1_store).gather(sid)
+    assert np.array_equal(cols["observation.state"][starts], batch.state)
+    assert np.array_equal(cols["state_mask"][starts].astype(bool), batch.state_mask)
+    assert not cols["state_mask"][:, delta_slice(0)].any()
+    assert not cols["state_mask"][:, delta_slice(1)].any()
+
+
+def _check_human_masks(cols: dict, pool) -> int:
+    """Human rows: robot dims masked, hands masked by the pool's validity bits; returns the
+    number of rows with an invalid hand."""
+    rows = _rows(cols, 1)
+    g = (pool.column("first_frame")[cols["source_episode"][rows, 0].astype(int)]
+         + cols["source_frame"][rows, 0]).astype(np.int64)
+    mask = cols["action_mask"][rows].astype(bool)
+    assert not mask[:, ROBOT].any() and not cols["action"][rows][:, ROBOT].any()
+    valid = np.asarray(pool.valid[g])
+    for h, bit in enumerate((LEFT, RIGHT)):
+        ok = (valid & bit) > 0
+        for sl in (delta_slice(h), tips_slice(h)):
+            assert np.array_equal(mask[:, sl], np.repeat(ok[:, None], sl.stop - sl.start, 1))
+    a = np.asarray(pool.action[g], dtype=np.float32)
+    assert np.array_equal(cols["action"][rows][:, :SHARED_DIM],
+                          np.where(mask[:, :SHARED_DIM], a, 0))
+    assert np.array_equal(cols["state_mask"][rows].astype(bool)[:, :SHARED_DIM],
+                          mask[:, :SHARED_DIM] & ~_delta_dims())
+    return int(((valid & (LEFT | RIGHT)) != (LEFT | RIGHT)).sum())
+
+
+def _delta_dims() -> np.ndarray:
+    d = np.zeros(SHARED_DIM, dtype=bool)
+    d[delta_slice(0)] = d[delta_slice(1)] = True
+    return d
+
+
+def test_human_rows_are_the_mined_windows_masked(exported, g1_run, real_pool):
+    res, out, cols = exported
+    rows = _rows(cols, 1)
+    ep = cols["source_episode"][rows, 0].astype(int)
+    fr = cols["source_frame"][rows, 0].astype(int)
+    pairs = set(zip(ep.tolist(), fr.tolist(), strict=True))
+    assert len(pairs) == len(rows)  # merged windows: no frame is stored twice
+    mined = pq.read_table(g1_run / "mined.parquet")
+    want = set(zip(mined.column("episode").to_pylist(), mined.column("start_frame").to_pylist(),
+                   strict=True))
+    starts = cols["sample_start"][rows, 0] > 0
+    assert set(zip(ep[starts].tolist(), fr[starts].tolist(), strict=True)) == want
+    assert res.n_human_windows == len(want) and res.n_human_episodes < len(want)
+    assert all((e, f + k) in pairs for e, f in want for k in range(WINDOW))
+    assert len(pairs) == len({(e, f + k) for e, f in want for k in range(WINDOW)})
+
+    _check_human_masks(cols, real_pool)
+    sid = real_pool.sample_id(ep[starts], fr[starts])
+    assert np.array_equal(cols["observation.state"][rows[starts]],
+                          ChunkSource(real_pool, sid).gather(np.arange(len(sid))).state)
+    tasks = {t for e in _episodes(out).to_pylist() for t in e["tasks"]}
+    assert set(real_pool.column("instruction")[np.unique(ep)]) <= tasks
+
+
+def test_random_windows_with_one_hand_mask_the_other(g1_store, real_pool, tmp_path):
+    sample_random(real_pool, 600, 0, tmp_path / "random")
+    out = tmp_path / "ds"
+    export_lerobot(g1_store, tmp_path / "random", out,
+                   config=ExportConfig(video=False, robot_episodes=(10,)))
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    cols = {k: _array(data, k) for k in data.column_names}
+    assert _check_human_masks(cols, real_pool) > 0
+
+
+def test_video_frames_match_the_episodes(exported, real_pool):
+    import cv2
+
+    res, out, cols = exported
+    path = out / f"videos/{VIDEO_KEY}/chunk-000/file-000.mp4"
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        frames.append(bgr)
+    cap.release()
+    frames = np.stack(frames)
+    assert frames.shape == (res.n_frames, SIZE[1], SIZE[0], 3)
+    valid = cols["image_valid"][:, 0] > 0
+    src, ep = cols["source"][:, 0], cols["source_episode"][:, 0].astype(int)
+    human_video = real_pool.column("has_video")[ep[src == 1]]
+    assert np.array_equal(valid[src == 1], human_video) and human_video.any()
+    assert not valid[(src == 0) & (ep == 0)].any() and valid[(src == 0) & (ep == 10)].all()
+    assert res.n_with_video == len(set(cols["episode_index"][valid, 0].tolist())) > 2
+    mean = frames.reshape(len(frames), -1).mean(1)
+    assert mean[~valid].max() < 3 and mean[valid].min() > 10  # black placeholders, real frames
+    # EgoDex 16:9 letterboxed into 4:3: black bars above and below; G1 4:3 fills the frame.
+    bar = frames[:, :4].reshape(len(frames), -1).mean(1)
+    assert bar[(src == 1) & valid].max() < 3 and bar[(src == 0) & valid].min() > 10
+
+
+def test_reads_back_through_simdex_reader(exported):
+    res, out, cols = exported
+    ds = LeRobotDataset.open(out)
+    assert ds.version == "v3.0" and len(ds.episodes) == 19 and ds.video_keys == [VIDEO_KEY]
+    for e in ds.episodes:
+        t = ds.episode_table(e.index)
+        a = feature_array(t, "action")
+        ix = feature_array(t, "index")[:, 0].astype(int)
+        assert np.array_equal(a, cols["action"][ix]) and len(a) == e.length
+        rel, t0, t1 = ds.video(e.index)
+        assert rel and t1 - t0 == pytest.approx(e.length / 30)
+    meta = json.loads((out / "meta/simdex.json").read_text())
+    assert meta["source_codes"] == {"robot": 0, "human": 1}
+    assert meta["counts"]["human_windows"] == res.n_human_windows
+    assert len(meta["norm_stats"]["mean"]) == 88
+    assert meta["norm_stats"]["count"][50] > 0 and meta["norm_stats"]["count"][87] == 0
+
+
+def test_same_inputs_give_the_same_bytes(exported, g1_store, g1_run, tmp_path):
+    _, out, _ = exported
+    again = tmp_path / "again"
+    export_lerobot(g1_store, g1_run, again,
+                   config=ExportConfig(video_size=SIZE, robot_episodes=ROBOT_EPISODES))
+    files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
+    for f in files:
+        assert (out / f).read_bytes() == (again / f).read_bytes(), f
+
+
+def test_human_windows_merge_where_they_overlap_or_touch(real_pool):
+    e = int(np.argmax(real_pool.column("n_samples")))
+    starts = [0, 10, 41, 72, 104, 104]  # 10 overlaps 0; 41 touches 10's end; 104 leaves a gap
+    segs = human_segments(real_pool, real_pool.sample_id(np.full(6, e), np.array(starts)))
+    assert [(s.episode, s.start, s.length, s.starts) for s in segs] == \
+        [(e, 0, 72 + WINDOW, (0, 10, 41, 72)), (e, 104, WINDOW, (0,))]
+
+
+def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run, tmp_path):
+    res = export_lerobot(g1_store, g1_run, tmp_path / "novideo",
+                         config=ExportConfig(video=False, robot_episodes=(10,)))
+    info = json.loads((tmp_path / "novideo/meta/info.json").read_text())
+    assert info["video_path"] is None and VIDEO_KEY not in info["features"]
+    assert "image_valid" not in info["features"] and not (tmp_path / "novideo/videos").exists()
+    assert res.n_with_video == 0 and LeRobotDataset.open(tmp_path / "novideo").video_keys == []
+
+    broken = tmp_path / "robot"  # a copy of the store whose episode 10 names a missing video
+    shutil.copytree(g1_store.path, broken)
+    t = pq.read_table(broken / "episodes.parquet")
+    video = t.column("video").to_pylist()
+    video[10] = "videos/missing.mp4"
+    t = t.set_column(t.column_names.index("video"), "video", pa.array(video, pa.string()))
+    pq.write_table(t, broken / "episodes.parquet")
+    res = export_lerobot(broken, None, tmp_path / "broken",
+                         config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13)))
+    ds = LeRobotDataset.open(tmp_path / "broken")
+    assert res.n_with_video == 1 and res.n_human_episodes == 0
+    valid = _array(ds.episode_table(0), "image_valid")
+    assert not valid.any() and _array(ds.episode_table(1), "image_valid").all()
+
+
+def test_bad_use_is_refused(g1_store, g1_run, real_pool, tmp_path):
+    with pytest.raises(SimdexError, match="no robot episode 100"):
+        export_lerobot(g1_store, None, tmp_path / "a", config=ExportConfig(robot_episodes=(100,)))
+    with pytest.raises(SimdexError, match="not a robot store"):
+        export_lerobot(real_pool, None, tmp_path / "b")
+    with pytest.raises(SimdexError, match="even"):
+        ExportConfig(video_size=(65, 48))
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_cli(g1_store, g1_run, real_pool, tmp_path, capsys):
+    out = tmp_path / "ds"
+    args = ["export", "lerobot", "--robot", str(g1_store.path), "--human", str(g1_run),
+            "--pool", str(real_pool.path), "--out", str(out), "--no-video",
+            "--robot-episodes", "10,13"]
+    assert main(args) == 0
+    assert "2 robot + " in capsys.readouterr().out
+    assert [e.length for e in LeRobotDataset.open(out).episodes[:2]] == [290, 342]
+    assert main(args) == 2 and "already exists" in capsys.readouterr().err
+    assert main(args + ["--overwrite"]) == 0
