@@ -255,3 +255,12 @@ def test_random_run_report(real_pool, tmp_path):
     sample_random(real_pool, 40, 0, tmp_path / "random")
     html = write_report(tmp_path / "random", tmp_path / "rep").read_text()
     assert "Not a mining run" in html and "pool (errors.parquet)" in html
+
+
+def test_recall_only_run(g1_store, real_pool, tmp_path):
+    """Only the stages that ran are shown: a recall-only run has no rank/rerank columns."""
+    mine(g1_store, real_pool, tmp_path / "run", MineConfig(stages=("recall",), anchor_stride=300))
+    html = write_report(tmp_path / "run", tmp_path / "rep", anchors=1).read_text()
+    assert "<td>recall top</td>" in html and "rank top" not in html
+    assert "<th>recall rank / score</th>" in html and "rerank rank" not in html
+    assert "<tr><td>recall</td>" in html and "<tr><td>rank</td>" not in html

@@ -140,7 +140,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     for old in sorted(ctx.out.glob("fig-*.png")):
         if old.name not in ctx.images:
             old.unlink()
-    page = PAGE.format(title=escape(f"simdex run {run.path.name}"), body="\n".join(body))
+    title = f"simdex {run.info.get('kind', '')} run: {run.path}"
+    page = PAGE.format(title=escape(title), body="\n".join(body))
     index = ctx.out / "index.html"
     atomic_write_bytes(index, page.encode())
     log.info("wrote %s (%d figures)", index, len(ctx.images))

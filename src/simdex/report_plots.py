@@ -92,14 +92,14 @@ def _png(fig) -> bytes:
     return buf.getvalue()
 
 
-def _figure(width: float, height: float):
+def _figure(width: float, height: float, layout: str | None = "constrained"):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     plt.rcParams.update({"font.size": 9, "axes.titlesize": 10})
-    return plt.figure(figsize=(width, height), dpi=90, layout="constrained")
+    return plt.figure(figsize=(width, height), dpi=90, layout=layout)
 
 
 def _limits(points: list[np.ndarray]) -> tuple[np.ndarray, float]:
@@ -185,7 +185,7 @@ def _row_speed(fig, grid, row: int, panels: list[Panel], field: str, unit: str) 
         ax.set_title(f"{field.replace('_', ' ')} ({unit})")
         ax.grid(alpha=0.3)
         if j <= 1:
-            ax.legend(fontsize=7, frameon=False, loc="upper right")
+            ax.legend(fontsize=7, frameon=False, loc="best")
 
 
 def motion_figure(panels: list[Panel]) -> bytes:
@@ -202,9 +202,10 @@ def motion_figure(panels: list[Panel]) -> bytes:
         A PNG, about 300 px wide per panel and 1200 px high.
     """
     n = len(panels)
-    fig = _figure(max(3.4 * n, 6.0), 13.5)
-    fig.get_layout_engine().set(rect=(0, 0, 0.985, 1))  # room for the last z label
-    grid = fig.add_gridspec(5, n, height_ratios=(1.25, 1.1, 1.1, 0.6, 0.6))
+    # fixed margins: a constrained layout of 3D axes costs as much as drawing them
+    fig = _figure(max(3.4 * n, 6.0), 13.5, layout=None)
+    grid = fig.add_gridspec(5, n, height_ratios=(1.25, 1.1, 1.1, 0.6, 0.6), left=0.04,
+                            right=0.97, top=0.955, bottom=0.04, hspace=0.42, wspace=0.22)
     _row_3d(fig, grid, 0, panels, _wrists, "wrist paths, start wrist frame")
     _row_3d(fig, grid, 1, panels, _tips(1), "right fingertips, wrist frame")
     _row_3d(fig, grid, 2, panels, _tips(0), "left fingertips, wrist frame (mirrored)")
