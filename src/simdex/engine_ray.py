@@ -95,14 +95,15 @@ class RayEngine:
         if not items:
             return []
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries,
-                            retry_exceptions=False)(fn)
+                            retry_exceptions=False)(_run_unit)
+        fn_ref = ray.put(fn)  # shipped once, not with every task
         window = self.workers or len(items)
         results: list[Any] = [None] * len(items)
         pending: dict[Any, int] = {}
         nxt = 0
         while nxt < len(items) or pending:
             while nxt < len(items) and len(pending) < window:
-                pending[remote.remote(items[nxt])] = nxt
+                pending[remote.remote(fn_ref, items[nxt])] = nxt
                 nxt += 1
             done, _ = ray.wait(list(pending), num_returns=1)
             for ref in done:
@@ -125,12 +126,28 @@ class RayEngine:
         self.close()
 
 
+def _run_unit(fn: Callable[[Any], Any], item: Any) -> tuple[bool, Any]:
+    """``(True, fn(item))`` in the worker, or ``(False, (path, reason))`` of an InputError
+    (whose two-argument constructor Ray cannot rebuild from a raised exception)."""
+    from simdex.errors import InputError
+
+    try:
+        return True, fn(item)
+    except InputError as e:
+        return False, (e.path, e.reason)
+
+
 def _get(ray, ref):
     """``ray.get(ref)``, re-raising an exception of the unit itself as its own type."""
+    from simdex.errors import InputError
+
     try:
-        return ray.get(ref)
+        ok, value = ray.get(ref)
     except ray.exceptions.RayTaskError as e:
         cause = getattr(e, "cause", None)
         if isinstance(cause, Exception):
             raise cause from None
         raise
+    if not ok:
+        raise InputError(*value)
+    return value
