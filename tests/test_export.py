@@ -22,6 +22,7 @@ from simdex.train.data import ChunkSource
 
 ROBOT_EPISODES = (0, 10, 13)  # 0 has no video; 10 and 13 are the shortest with one
 SIZE = (64, 48)  # small frames keep the encode and the writer's video statistics quick
+G1 = Path(__file__).resolve().parents[1] / "data" / "g1_inspire_pick_bottle"
 STATS = ("min", "max", "mean", "std", "count")
 
 
@@ -270,19 +271,24 @@ def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run,
     assert "image_valid" not in info["features"] and not (tmp_path / "novideo/videos").exists()
     assert res.n_with_video == 0 and LeRobotDataset.open(tmp_path / "novideo").video_keys == []
 
-    broken = tmp_path / "robot"  # a copy of the store whose episode 10 names a missing video
+    # A copy of the store whose episode 10 names a missing video and 13 an undecodable one
+    # (the container opens, the AV1 data is zeroed): both are exported with placeholders.
+    broken = tmp_path / "robot"
     shutil.copytree(g1_store.path, broken)
     t = pq.read_table(broken / "episodes.parquet")
     video = t.column("video").to_pylist()
-    video[10] = "videos/missing.mp4"
+    raw = bytearray((G1 / video[13]).read_bytes())
+    raw[len(raw) // 20:len(raw) * 19 // 20] = bytes(len(raw) * 19 // 20 - len(raw) // 20)
+    (tmp_path / "zeroed.mp4").write_bytes(raw)
+    video[10], video[13] = "videos/missing.mp4", str(tmp_path / "zeroed.mp4")
     t = t.set_column(t.column_names.index("video"), "video", pa.array(video, pa.string()))
     pq.write_table(t, broken / "episodes.parquet")
     res = export_lerobot(broken, None, tmp_path / "broken",
-                         config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13)))
+                         config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13, 12)))
     ds = LeRobotDataset.open(tmp_path / "broken")
-    assert res.n_with_video == 1 and res.n_human_episodes == 0
-    valid = _array(ds.episode_table(0), "image_valid")
-    assert not valid.any() and _array(ds.episode_table(1), "image_valid").all()
+    assert res.n_with_video == 1 and res.n_human_episodes == 0 and len(ds.episodes) == 3
+    valid = [_array(ds.episode_table(i), "image_valid") for i in range(3)]
+    assert not valid[0].any() and not valid[1].any() and valid[2].all()
 
 
 def test_bad_use_is_refused(g1_store, g1_run, real_pool, tmp_path):
