@@ -51,6 +51,8 @@ class Browser:
     """Headless Chromium driven over the DevTools protocol (a websocket per page)."""
 
     def __init__(self, profile: Path):
+        if not Path(CHROMIUM).exists():
+            pytest.fail("no chromium: the report test needs Debian's (apt-get install chromium)")
         self.proc = subprocess.Popen(
             [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu",
              "--disable-background-networking", "--disable-component-update", "--disable-sync",
@@ -62,6 +64,9 @@ class Browser:
             if port_file.exists() and port_file.read_text().strip():
                 break
             time.sleep(0.05)
+        else:
+            self.proc.kill()
+            pytest.fail(f"chromium did not start: no {port_file}")
         port = int(port_file.read_text().split()[0])
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:
             page = next(t for t in json.load(r) if t["type"] == "page")

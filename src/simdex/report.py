@@ -261,17 +261,20 @@ def _video_of(store: Store, episode: int) -> tuple[Path | None, int]:
     return Path(store.manifest.get("source_root", "")) / rel, offset
 
 
-def _strip(ctx: _Ctx, store: Store, episode: int, frame: int, name: str) -> str:
+def _strip(ctx: _Ctx, store: Store, episode: int, frame: int, name: str, label: str) -> str:
+    """A labelled strip of video frames of one window, or a line saying why there is none."""
     path, offset = _video_of(store, episode)
     if path is None:
-        return '<span class="muted">no video</span>'
+        return f'<p class="strip">{escape(label)}: <span class="muted">no video</span></p>'
     try:
         png = video_strip(path, offset + frame)
     except InputError as e:
         log.warning("report: no frames from %s: %s", path, e.reason)
         ctx.unreadable[str(path)] = e.reason
-        return f'<span class="muted">video unreadable: {escape(e.reason)}</span>'
-    return ctx.image(name, png, f"video frames of {path.name} from frame {offset + frame}")
+        return (f'<p class="strip">{escape(label)}: <span class="muted">video unreadable: '
+                f'{escape(e.reason)}</span></p>')
+    img = ctx.image(name, png, f"video frames of {path.name} from frame {offset + frame}")
+    return f'<p class="strip">{escape(label)} ({escape(path.name)})</p>{img}'
 
 
 def _one_anchor(ctx: _Ctx, k: int, episode: int, frame: int) -> str:
@@ -287,18 +290,20 @@ def _one_anchor(ctx: _Ctx, k: int, episode: int, frame: int) -> str:
                     f"motion of anchor {episode}:{frame} and its top candidates")
     r_task = str(robot.column("task")[episode])
     rows = [["anchor", f"robot {episode}:{frame}", escape(r_task),
-             escape(str(robot.column("instruction")[episode])),
-             *["" for _ in ctx.stages],
-             _strip(ctx, robot, episode, frame, f"anchor{k:02d}-video-anchor")]]
+             escape(str(robot.column("instruction")[episode])), *["" for _ in ctx.stages]]]
+    strips = [_strip(ctx, robot, episode, frame, f"anchor{k:02d}-video-anchor",
+                     f"anchor, robot {episode}:{frame}")]
     for stage, ep, fr, scores in tops:
-        cells = [_score_cell(scores.get(s)) for s in ctx.stages]
         rows.append([f"{stage} top", f"human {ep}:{fr}", escape(str(pool.column("task")[ep])),
-                     escape(str(pool.column("instruction")[ep])), *cells,
-                     _strip(ctx, pool, ep, fr, f"anchor{k:02d}-video-{stage}")])
+                     escape(str(pool.column("instruction")[ep])),
+                     *[_score_cell(scores.get(s)) for s in ctx.stages]])
+        strips.append(_strip(ctx, pool, ep, fr, f"anchor{k:02d}-video-{stage}",
+                             f"{stage} top, human {ep}:{fr}"))
     head = ["", "episode:frame", "task", "instruction",
-            *[f"{s} rank / score" for s in ctx.stages], "video frames +0, +10, +20, +30"]
+            *[f"{s} rank / score" for s in ctx.stages]]
     return (f'<h3 id="anchor-{k}">Anchor {k + 1}: robot episode {episode}, frame {frame} '
-            f'— {escape(r_task)}</h3>{fig}' + table(head, rows, raw=True))
+            f'— {escape(r_task)}</h3>{fig}' + table(head, rows, raw=True)
+            + "<h4>Video frames +0, +10, +20, +30 of each window</h4>" + "".join(strips))
 
 
 def _score_cell(rank_score: tuple[int, float] | None) -> str:
@@ -429,6 +434,7 @@ th {{ background: #f4f4f4; }}
 img {{ max-width: 100%; height: auto; display: block; }}
 pre {{ background: #f7f7f7; padding: .7em; overflow: auto; max-height: 24em; font-size: 13px; }}
 nav a {{ margin-right: 1em; }} .muted {{ color: #888; }}
+h4 {{ margin: 1em 0 .2em; }} p.strip {{ margin: .6em 0 .2em; font-weight: 600; }}
 </style></head><body>
 <h1>{title}</h1>
 <nav><a href="#summary">Summary</a><a href="#anchors">Anchors</a>
