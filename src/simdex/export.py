@@ -38,7 +38,10 @@ policy input and every ``action*`` key into an output, so the other fields are k
 one episode covering their union, so no frame is stored twice: duplicated frames would weight
 overlaps more in every frame-sampling trainer and in LeRobot's statistics, and would be decoded
 and encoded twice. A lone window gives a 31-frame episode (``t … t+30``); ``sample_start`` marks
-the mined starts. Robot episodes are exported whole.
+the mined starts (frames between two overlapping mined starts are samplable starts too; a
+trainer that wants exactly the mined samples draws its starts from ``sample_start``, and LeRobot
+pads chunks that run past an episode's end, ``action_is_pad``). Robot episodes are exported
+whole.
 
 **Video.** LeRobot's reader decodes every video key for every episode, so the dataset has one
 key (default ``observation.images.head``: the G1 head camera and the EgoDex head-mounted view
@@ -58,7 +61,7 @@ from __future__ import annotations
 import json
 import logging
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -113,6 +116,7 @@ class Segment:
     source : ROBOT_STREAM or HUMAN_STREAM
     episode : episode id in its store
     start, length : first frame within the store episode, number of frames
+    row : the store's global frame row of the first frame
     starts : sample start frames, relative to ``start``
     """
 
@@ -120,7 +124,8 @@ class Segment:
     episode: int
     start: int
     length: int
-    starts: tuple[int, ...] = field(default=())
+    row: int
+    starts: tuple[int, ...]
 
 
 @dataclass
@@ -163,24 +168,26 @@ def human_segments(pool: Store, samples: np.ndarray) -> list[Segment]:
     new = np.ones(len(ep), dtype=bool)
     new[1:] = (ep[1:] != ep[:-1]) | (fr[1:] - fr[:-1] > WINDOW)
     bounds = np.append(np.flatnonzero(new), len(ep))
+    first = pool.column("first_frame")
     out = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        s0 = int(fr[a])
-        out.append(Segment(HUMAN_STREAM, int(ep[a]), s0, int(fr[b - 1]) + WINDOW - s0,
-                           tuple(int(f) - s0 for f in fr[a:b])))
+        e, s0 = int(ep[a]), int(fr[a])
+        out.append(Segment(HUMAN_STREAM, e, s0, int(fr[b - 1]) + WINDOW - s0,
+                           int(first[e]) + s0, tuple(int(f) - s0 for f in fr[a:b])))
     return out
 
 
 def robot_segments(robot: Store, episodes: Sequence[int] | None = None) -> list[Segment]:
     """Whole robot episodes (all, or ids ``episodes`` in that order) as segments."""
     n_frames, n_samples = robot.column("n_frames"), robot.column("n_samples")
+    first = robot.column("first_frame")
     ids = range(robot.n_episodes) if episodes is None else episodes
     out = []
     for e in ids:
         if not 0 <= int(e) < robot.n_episodes:
             raise SimdexError(f"{robot.path}: no robot episode {e} "
                               f"({robot.n_episodes} episodes)")
-        out.append(Segment(ROBOT_STREAM, int(e), 0, int(n_frames[e]),
+        out.append(Segment(ROBOT_STREAM, int(e), 0, int(n_frames[e]), int(first[e]),
                            tuple(range(int(n_samples[e])))))
     return out
 
@@ -194,9 +201,8 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     ``observation.state``, ``state_mask`` (n, 88); ``source``, ``source_episode``,
     ``source_frame`` int64 (n,); ``sample_start`` bool (n,)
     """
-    first = int(src.store.column("first_frame")[seg.episode])
     frame = seg.start + np.arange(seg.length, dtype=np.int64)
-    action, mask = src.frames_88(first + frame)                      # (n, 88) each
+    action, mask = src.frames_88(seg.row - seg.start + frame)         # (n, 88) each
     state_mask = mask & ~train_data._STATE_HIDDEN                     # as ChunkSource.gather
     state = np.where(state_mask, action, 0.0).astype(np.float32)
     start = np.zeros(seg.length, dtype=bool)
@@ -240,16 +246,20 @@ class _Clip:
     frames: np.ndarray
 
 
-def _clip(store: Store, seg: Segment) -> _Clip | None:
-    """The video frames of a segment (store frame times → video frames), or None."""
+def _clips(store: Store, segs: list[Segment]) -> list[_Clip | None]:
+    """The video frames of each segment of ``store``, or None where it has no usable video."""
+    video, meta = store.column("video"), store.column("metadata")
+    root = Path(store.manifest.get("source_root") or "")
+    return [_clip(store, s, root / str(video[s.episode]) if video[s.episode] else None,
+                  json.loads(meta[s.episode] or "{}")) for s in segs]
+
+
+def _clip(store: Store, seg: Segment, path: Path | None, meta: dict) -> _Clip | None:
+    """Store frame times → video frames (``meta["video_from"]`` s into the file)."""
     from simdex.video import video_info
 
-    rel = str(store.column("video")[seg.episode])
-    if not rel:
+    if path is None:
         return None
-    path = Path(rel)
-    path = path if path.is_absolute() else Path(store.manifest.get("source_root") or "") / path
-    meta = json.loads(store.column("metadata")[seg.episode] or "{}")
     try:
         info = video_info(path)
     except InputError as e:
@@ -403,8 +413,14 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
     if not segs:
         raise SimdexError(f"nothing to export: no robot episodes and no mined windows ({out})")
     episodes = [segment_columns(srcs[s.source], s) for s in segs]
-    tasks = [str(srcs[s.source].store.column("instruction")[s.episode]) for s in segs]
-    clips = [_clip(srcs[s.source].store, s) if cfg.video else None for s in segs]
+    instr = {k: src.store.column("instruction") for k, src in srcs.items()}
+    tasks = [str(instr[s.source][s.episode]) for s in segs]
+    clips: list[_Clip | None] = [None] * len(segs)
+    for k, src in srcs.items():
+        if cfg.video:
+            idx = [i for i, s in enumerate(segs) if s.source == k]
+            for i, c in zip(idx, _clips(src.store, [segs[i] for i in idx]), strict=True):
+                clips[i] = c
     norm = _norm_stats(srcs[ROBOT_STREAM], segs, srcs.get(HUMAN_STREAM))
     while True:
         key = cfg.video_key if any(c is not None for c in clips) else None
