@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 DEMO_OUT ?= out/demo
 
-.PHONY: venv demo test lint clean
+.PHONY: venv demo test lint clean chromium
 
 $(BIN)/simdex: pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -20,7 +20,11 @@ venv: $(BIN)/simdex
 demo: venv
 	$(BIN)/simdex demo --out $(DEMO_OUT)
 
-test: venv
+chromium:
+	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && \
+	  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; }
+
+test: venv chromium
 	$(BIN)/pytest -q -n 2 --durations=15
 
 lint: venv

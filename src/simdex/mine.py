@@ -25,15 +25,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simdex.engine import default_workers
 from simdex.errors import SimdexError
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
-from simdex.ranking import (
-    component_distances,
-    dedup_by_episode,
-    fused_ranks,
-    motion_features,
-    stage2_order,
-)
+from simdex.ranking import dedup_by_episode, motion_features, rank_candidates, stage2_order
 from simdex.recall import Recall, RecallConfig, pose_descriptors
 from simdex.store import Store
 
@@ -55,6 +50,7 @@ class MineConfig:
     rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
     budget : cap on the mined subset's size (by best rank), None for no cap
     batch : anchors per unit of work (the resume granularity)
+    threads : threads for Stage II within a batch (0: all cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.rerank.FlowConfig`` fields), None for defaults
@@ -66,6 +62,7 @@ class MineConfig:
     rerank_k: int = 30
     budget: int | None = None
     batch: int = 256
+    threads: int = 0
     recall: RecallConfig = field(default_factory=RecallConfig)
     normalize_fingers: bool = True
     flow: dict | None = None
@@ -199,16 +196,12 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     with meter("rank"):
         cand = rec[0]
+        threads = cfg.threads or default_workers()
         a_feat = motion_features(robot, anchors, cfg.normalize_fingers)
         # neighbouring anchors share most candidates: features once per distinct sample
         uniq = np.unique(cand[cand >= 0])
-        c_feat = motion_features(pool, uniq, cfg.normalize_fingers)
-        ranked = []
-        for i in range(len(anchors)):
-            pos = np.flatnonzero(cand[i] >= 0)
-            rows = np.searchsorted(uniq, cand[i][pos])
-            ranks, rsum = fused_ranks(component_distances(a_feat, i, c_feat, rows))
-            ranked.append((pos, ranks, rsum))
+        c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
+        ranked = rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
         return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
 
 
@@ -228,7 +221,9 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
     work = out / "_work"
     inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
               "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
-    ident = {"config": cfg.to_dict(), "inputs": inputs}
+    # threads change speed, never results: a resumed run may use another count
+    ident = {"config": {k: v for k, v in cfg.to_dict().items() if k != "threads"},
+             "inputs": inputs}
     if work.exists() and (not (work / "ident.json").exists()
                           or read_json(work / "ident.json") != json.loads(json.dumps(ident))):
         log.info("%s: earlier work used other inputs or settings; starting over", out)

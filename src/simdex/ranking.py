@@ -58,13 +58,29 @@ class MotionFeatures:
 
 
 def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool = True,
-                    block: int = 16384) -> MotionFeatures:
+                    block: int = 8192, threads: int = 1) -> MotionFeatures:
     """Features of pool or robot samples ``(k,)`` — the same code for both sides."""
     samples = np.asarray(samples, dtype=np.int64)
     flat = np.empty((len(samples), 2, FEATURE_DIM), np.float32)
-    for i in range(0, len(samples), block):
+
+    def fill(i: int) -> None:
         flat[i:i + block] = _flat(store, samples[i:i + block], normalize_fingers)
+
+    starts = range(0, len(samples), block)
+    if threads <= 1 or len(samples) <= block:
+        for i in starts:
+            fill(i)
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(threads) as ex:
+            list(ex.map(fill, starts))
     return MotionFeatures(flat, np.asarray(store.sample_valid[samples]))
+
+
+def _norm3(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over a last axis of size 3 (much cheaper than ``np.linalg.norm``)."""
+    return np.sqrt(x[..., 0] ** 2 + x[..., 1] ** 2 + x[..., 2] ** 2)
 
 
 def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool) -> np.ndarray:
@@ -74,18 +90,18 @@ def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool) -> np.ndar
     out = np.empty((k, 2, FEATURE_DIM), np.float32)
     rows = start[:, None] + np.arange(WINDOW)
     pos = np.asarray(store.wrist[rows][..., :3], dtype=np.float32)  # (k, 31, 2, 3)
+    rel = pos - pos[:, :1]
     R0 = store.wrist_pose(start)[..., :3]                             # (k, 2, 3, 3)
-    ee = np.einsum("khji,kthj->khti", R0, pos - pos[:, :1])           # R_tᵀ (o − o_t)
     for h in range(2):
         d = w[:, :HORIZON, delta_slice(h)]
-        out[:, h, BOUNDS[0]:BOUNDS[1]] = np.linalg.norm(d[..., :3], axis=-1)
-        out[:, h, BOUNDS[1]:BOUNDS[2]] = np.linalg.norm(d[..., 3:], axis=-1)
+        out[:, h, BOUNDS[0]:BOUNDS[1]] = _norm3(d[..., :3])
+        out[:, h, BOUNDS[1]:BOUNDS[2]] = _norm3(d[..., 3:])
         fg = w[:, :HORIZON, tips_slice(h)]
         if normalize_fingers:
-            scale = np.linalg.norm(fg[:, 0], axis=-1)
+            scale = np.sqrt((fg[:, 0] ** 2).sum(axis=1))
             fg = fg / np.maximum(scale, 1e-6)[:, None, None]
         out[:, h, BOUNDS[2]:BOUNDS[3]] = fg.reshape(k, -1)
-        out[:, h, BOUNDS[3]:] = ee[:, h].reshape(k, -1)
+        out[:, h, BOUNDS[3]:] = (rel[:, :, h] @ R0[:, h]).reshape(k, -1)  # R_tᵀ (o − o_t)
     return out
 
 
@@ -106,6 +122,37 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
         miss = (valid & bit) == 0
         dist += np.where(miss[None], np.inf, np.sqrt(sq.T))
     return dist
+
+
+def rank_candidates(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarray,
+                    feats: MotionFeatures, threads: int = 1
+                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Stage II for a batch of anchors.
+
+    Parameters
+    ----------
+    anchor : features of the ``a`` anchors
+    cand_ids : int (a, K) Stage I candidates per anchor, best first (−1 pads)
+    uniq : int (u,) sorted distinct candidate ids; ``feats`` are their features
+    threads : anchors scored in parallel (numpy releases the GIL in the array work)
+
+    Returns
+    -------
+    per anchor ``(pos, ranks, rank_sum)``: positions in its Stage I list of the real candidates,
+    component ranks (4, k) and their sums (k,).
+    """
+    def one(i: int):
+        pos = np.flatnonzero(cand_ids[i] >= 0)
+        rows = np.searchsorted(uniq, cand_ids[i][pos])
+        ranks, rsum = fused_ranks(component_distances(anchor, i, feats, rows))
+        return pos, ranks, rsum
+
+    if threads <= 1:
+        return [one(i) for i in range(len(cand_ids))]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(threads) as ex:
+        return list(ex.map(one, range(len(cand_ids))))
 
 
 def fused_ranks(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -166,16 +166,16 @@ def pack_wrist(wrist: np.ndarray) -> np.ndarray:
 
 def unpack_wrist(packed: np.ndarray) -> np.ndarray:
     """Stored ``(..., 2, 7)`` → canonical ``[R | o]`` of shape ``(..., 2, 3, 4)`` float32."""
-    from scipy.spatial.transform import Rotation
-
-    p = np.asarray(packed, dtype=np.float64)
-    lead = p.shape[:-2]
-    q = p[..., 3:].reshape(-1, 4)
-    q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
-    R = Rotation.from_quat(q).as_matrix().reshape(lead + (2, 3, 3))
-    R[..., 0, :, :] = R[..., 0, :, :] @ _MIRROR
-    out = np.concatenate([R, p[..., :3, None]], axis=-1)
-    return out.astype(np.float32)
+    p = np.asarray(packed, dtype=np.float32)
+    q = p[..., 3:] / np.maximum(np.linalg.norm(p[..., 3:], axis=-1, keepdims=True), 1e-12)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    R = np.stack([
+        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
+        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
+        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
+    ], axis=-1).reshape(q.shape[:-1] + (3, 3))
+    R[..., 0, :, 2] *= -1  # the left hand's frame is mirrored: R·F with F = diag(1, 1, −1)
+    return np.concatenate([R, p[..., :3, None]], axis=-1)
 
 
 def window_valid(valid: np.ndarray, n_frames: np.ndarray) -> tuple[np.ndarray, np.ndarray,

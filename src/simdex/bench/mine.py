@@ -1,0 +1,200 @@
+"""``simdex bench mine``: the cascade at the paper's scale on one machine.
+
+Targets (issue 4, this 2-core, 24 GiB machine): for a 32M-sample pool and 135K anchors,
+Stage I + II in ≤ 15 minutes with peak memory ≤ 16 GiB; Stage I recall ≥ 0.95 of exact
+search's candidates; on a subsample, the cascade's per-anchor top 10 overlapping ≥ 0.9 with an
+exhaustive Stage II ranking of every pool sample, and the speed ratio between the two.
+
+The pool is synthetic (``simdex.synth.synth_pool``). The anchors are the samples, every 10th
+frame, of a second synthetic store of 1.35M frames (another seed, marked as robot data by the
+benchmark only): Stage I and II read only the shared action, which robot and human stores hold
+in the same form, so this measures the same work as 1.35M real robot frames would.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from simdex.bench import table, write_section
+
+
+def register(sub) -> None:
+    p = sub.add_parser("mine", help="Stage I + II at scale; recall and exhaustive agreement")
+    p.add_argument("--samples", type=int, default=32_034_551, help="pool samples")
+    p.add_argument("--anchor-frames", type=int, default=1_350_000,
+                   help="frames of the anchor store (anchors = frames / stride)")
+    p.add_argument("--stride", type=int, default=10)
+    p.add_argument("--recall-k", type=int, default=1000)
+    p.add_argument("--nprobe", type=int, default=32)
+    p.add_argument("--exact-queries", type=int, default=500,
+                   help="anchors whose IVF candidates are checked against exact search")
+    p.add_argument("--sub-samples", type=int, default=500_000,
+                   help="pool size of the side-by-side exhaustive comparison")
+    p.add_argument("--sub-anchors", type=int, default=100)
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--work", default="out/bench/mine")
+    p.add_argument("--no-write", action="store_true")
+    p.set_defaults(func=_run)
+
+
+def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
+    from simdex.store import Store
+    from simdex.synth import SynthConfig, synth_pool
+
+    t = time.perf_counter()
+    pool = synth_pool(work / "pool", samples, SynthConfig(seed=0), workers=workers)
+    build_s = time.perf_counter() - t
+    anchors = synth_pool(work / "anchors", max(anchor_frames - 30, 1), SynthConfig(seed=1),
+                         workers=workers)
+    return pool, Store.open(anchors.path), build_s
+
+
+def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
+    """Share of exact search's pose top-k that the configured (IVF) index also returns."""
+    import faiss
+
+    from simdex.mine import anchor_samples
+    from simdex.recall import Recall, pose_descriptors
+
+    rec = Recall(cfg).build(pool)
+    if rec.index_kind == "flat":
+        return 1.0
+    a = anchor_samples(robot, 10)
+    a = a[np.linspace(0, len(a) - 1, min(n_queries, len(a))).astype(int)]
+    q = pose_descriptors(robot, a)
+    k = cfg.pose_k or cfg.recall_k
+    _, approx = rec.index.search(q, k)
+    exact = faiss.IndexFlatIP(30)
+    block = 1 << 22
+    # exact top-k in blocks (never the whole 32M x 30 matrix at once): merge per block
+    best_d = np.full((len(q), k), -np.inf, np.float32)
+    best_i = np.full((len(q), k), -1, np.int64)
+    for i in range(0, len(rec.indexed), block):
+        exact.reset()
+        exact.add(pose_descriptors(pool, rec.indexed[i:i + block]))
+        D, I = exact.search(q, k)
+        D2 = np.concatenate([best_d, D], axis=1)
+        I2 = np.concatenate([best_i, np.where(I >= 0, I + i, -1)], axis=1)
+        top = np.argsort(-D2, axis=1, kind="stable")[:, :k]
+        best_d, best_i = np.take_along_axis(D2, top, 1), np.take_along_axis(I2, top, 1)
+    hits = [len(np.intersect1d(a_, e_)) / k for a_, e_ in zip(approx, best_i, strict=True)]
+    return float(np.mean(hits))
+
+
+def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200_000):
+    """What earlier retrieval tools do: Stage II against every pool sample, no index.
+
+    Returns the deduplicated top ``keep`` sample ids per anchor and the wall time.
+    """
+    from simdex.ranking import (
+        component_distances,
+        dedup_by_episode,
+        fused_ranks,
+        motion_features,
+        stage2_order,
+    )
+
+    t = time.perf_counter()
+    A = motion_features(robot, anchors)
+    ids = np.flatnonzero(np.asarray(pool.sample_valid) > 0)
+    dist = np.zeros((len(anchors), 4, len(ids)), np.float32)
+    for i in range(0, len(ids), block):
+        C = motion_features(pool, ids[i:i + block])
+        for j in range(len(anchors)):
+            dist[j, :, i:i + block] = component_distances(A, j, C)
+    tops = []
+    for j in range(len(anchors)):
+        _, rsum = fused_ranks(dist[j])
+        order = stage2_order(rsum)
+        tops.append(ids[dedup_by_episode(order, pool.sample_episode[ids], keep)])
+    return tops, time.perf_counter() - t
+
+
+def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
+    """The cascade's deduplicated Stage II top ``keep`` per anchor, and its wall time."""
+    from simdex.ranking import (
+        component_distances,
+        dedup_by_episode,
+        fused_ranks,
+        motion_features,
+        stage2_order,
+    )
+    from simdex.recall import Recall, pose_descriptors
+
+    t = time.perf_counter()
+    rec = Recall(cfg).build(pool)
+    cand = rec.search(pose_descriptors(robot, anchors), robot.sample_instruction(anchors),
+                      robot.embeddings)[0]
+    A = motion_features(robot, anchors)
+    tops = []
+    for j in range(len(anchors)):
+        c = cand[j][cand[j] >= 0]
+        _, rsum = fused_ranks(component_distances(A, j, motion_features(pool, c)))
+        tops.append(c[dedup_by_episode(stage2_order(rsum), pool.sample_episode[c], keep)])
+    return tops, time.perf_counter() - t
+
+
+def _run(args) -> int:
+    from simdex.mine import MineConfig, anchor_samples, mine
+    from simdex.recall import RecallConfig
+    from simdex.store import Store
+    from simdex.synth import SynthConfig, synth_pool
+
+    work = Path(args.work)
+    pool, robot, build_s = _stores(work, args.samples, args.anchor_frames, args.workers)
+    rcfg = RecallConfig(recall_k=args.recall_k, nprobe=args.nprobe)
+    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
+                     batch=512)
+    t = time.perf_counter()
+    run = mine(robot, pool, work / "run", cfg)
+    wall = time.perf_counter() - t
+    st = run["time_s"]
+    peak = max(run["peak_rss_bytes"].values())
+    rec = recall_vs_exact(pool, robot, rcfg, args.exact_queries)
+
+    sub = synth_pool(work / "sub", args.sub_samples, SynthConfig(seed=2), workers=args.workers)
+    sub = Store.open(sub.path)
+    a = anchor_samples(robot, args.stride)
+    a = a[np.linspace(0, len(a) - 1, min(args.sub_anchors, len(a))).astype(int)]
+    sub_cfg = RecallConfig(recall_k=args.recall_k, use_language=False)
+    c_top, c_s = cascade_top(sub, robot, a, sub_cfg, 10)
+    e_top, e_s = exhaustive_top(sub, robot, a, 10)
+    overlap = float(np.mean([len(np.intersect1d(c, e)) / 10 for c, e in
+                             zip(c_top, e_top, strict=True)]))
+    rows = [
+        {"measure": "pool / anchors", "value": f"{pool.n_samples:,} samples "
+         f"({pool.n_episodes:,} episodes) / {run['counts']['anchors']:,} anchors",
+         "target": "32,034,551 / 135,000", "met": ""},
+        {"measure": "Stage I index", "value": run["recall_index"], "target": "", "met": ""},
+        {"measure": "Stage I time (index build + search)",
+         "value": f"{st.get('index', 0) + st.get('recall', 0):,.0f} s "
+                  f"(build {st.get('index', 0):,.0f} s)", "target": "", "met": ""},
+        {"measure": "Stage II time", "value": f"{st.get('rank', 0):,.0f} s", "target": "",
+         "met": ""},
+        {"measure": "Stage I + II wall time (whole `mine` call)", "value": f"{wall:,.0f} s",
+         "target": "≤ 900 s", "met": "yes" if wall <= 900 else "no"},
+        {"measure": "peak memory (resident)", "value": f"{peak / 2**30:.2f} GiB",
+         "target": "≤ 16 GiB", "met": "yes" if peak <= 16 * 2**30 else "no"},
+        {"measure": f"Stage I recall vs exact search ({args.exact_queries} anchors, "
+                    f"top {rcfg.recall_k})", "value": f"{rec:.3f}", "target": "≥ 0.95",
+         "met": "yes" if rec >= 0.95 else "no"},
+        {"measure": f"top-10 overlap, cascade vs exhaustive ({len(a)} anchors, "
+                    f"{sub.n_samples:,}-sample pool, pose-only recall)",
+         "value": f"{overlap:.3f}", "target": "≥ 0.9", "met": "yes" if overlap >= 0.9 else "no"},
+        {"measure": "cascade vs exhaustive wall time (same subsample)",
+         "value": f"{c_s:.1f} s vs {e_s:.1f} s: {e_s / c_s:.1f}× faster", "target": "",
+         "met": ""},
+    ]
+    body = ("## Mining at scale (`simdex bench mine`)\n\n"
+            f"Synthetic pool built with `synth_pool` in {build_s:,.0f} s (or reused). Anchors: "
+            "samples every 10th frame of a second synthetic store (see `simdex.bench.mine`). "
+            f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
+            + table(rows, ["measure", "value", "target", "met"]))
+    print(body)
+    if not args.no_write:
+        print(f"written to {write_section('mine', body)}")
+    return 0
