@@ -112,8 +112,12 @@ def merge_topk(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray
     out = np.full((len(ids), k), -1, np.int64)
     for r in range(len(ids)):
         ok = ids[r] >= 0
-        top = np.lexsort((ids[r][ok], -sc[r][ok]))[:k]
-        out[r, :len(top)] = ids[r][ok][top]
+        i, s = ids[r][ok], sc[r][ok]
+        if len(s) > k:  # keep what scores at least the k-th best (its ties included): O(n)
+            keep = s >= -np.partition(-s, k - 1)[k - 1]
+            i, s = i[keep], s[keep]
+        top = np.lexsort((i, -s))[:k]
+        out[r, :len(top)] = i[top]
     return out
 
 
