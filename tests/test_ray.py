@@ -159,11 +159,11 @@ def test_sharded_mining_equals_one_index(cluster, real_pool, g1_store, tmp_path,
 
 
 def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path):
-    """Language recall and Stage II in the shards: the same bytes as ``simdex.mine.mine``."""
+    """Pose and language recall, Stage II in the shards: the same bytes as ``simdex.mine.mine``."""
     from simdex.mine import mine
     from simdex.mine_ray import mine_distributed
 
-    cfg = _cfg(use_pose=False)
+    cfg = _cfg()
     mine(g1_store, real_pool, tmp_path / "local", cfg)
     run = mine_distributed(g1_store, real_pool, tmp_path / "ray", cfg, cluster, shards=3,
                            cpus_per_shard=0.5)
@@ -174,8 +174,8 @@ def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path
 def test_pose_topk_is_exact_with_ties(real_pool):
     import faiss
 
-    from simdex.mine_ray import exact_scores, merge_topk, pose_topk
-    from simdex.recall import pose_descriptors
+    from simdex.mine_ray import merge_topk
+    from simdex.recall import exact_scores, pose_descriptors, pose_topk
 
     ids = np.flatnonzero(np.asarray(real_pool.sample_valid) > 0).astype(np.int64)
     desc = pose_descriptors(real_pool, ids)

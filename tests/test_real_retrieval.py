@@ -8,8 +8,8 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-
 from conftest import EGODEX
+
 from simdex.manifest import Run
 from simdex.mine import MineConfig, mine
 from simdex.pool import Pool

@@ -15,6 +15,10 @@ class InputError(SimdexError):
         self.path = str(path)
         self.reason = reason
 
+    def __reduce__(self):
+        # rebuild from (path, reason) in another process (worker pools, Ray)
+        return (type(self), (self.path, self.reason))
+
 
 class StoreError(SimdexError):
     """A store directory is missing, incomplete, or of another format version."""

@@ -8,8 +8,8 @@ The pool's sample ids are cut into ``shards`` contiguous ranges. Each range is h
 pose descriptors in its own FAISS index and answers two calls per batch of anchors:
 
 - **Stage I, pose.** :meth:`PoseShard.search` returns the range's top ``pose_k`` by exact score
-  (:func:`pose_topk`); the driver merges the shard lists into the global top ``pose_k`` by
-  (score desc, sample id) — the list one index over the whole pool gives under the same rule.
+  (``simdex.recall.pose_topk``); the driver merges the shard lists into the global top
+  ``pose_k`` by (score desc, sample id): the list one index over the whole pool gives.
   Above ``exact_max`` samples the shards share one IVF quantiser trained as the one-machine
   index is, so every shard probes the same lists and the merge stays exact.
 - **Stage II, next to the data.** :meth:`PoseShard.distances` computes the four component
@@ -37,71 +37,12 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import SimdexError
-from simdex.recall import Recall, RecallConfig, pose_descriptors
+from simdex.recall import Recall, RecallConfig, pose_descriptors, pose_topk
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
 
-POSE_EPS = 1e-4
-"""Bound on FAISS's float32 error of a 30-D inner product of unit vectors (pairs of hands)."""
 ACTOR_RETRIES = 3
-"""Restarts of a dead shard actor, and retries of a call it was running."""
-
-
-def exact_scores(desc: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Inner products ``(m,)`` float64 of descriptors ``(m, 30)`` float32 with ``query (30,)``.
-
-    Products of float32 are exact in float64 and the sum runs over the columns in a fixed
-    order, so a pair's score never depends on the index layout, the batch or the shard.
-    """
-    p = np.asarray(desc, np.float64) * np.asarray(query, np.float64)
-    acc = p[:, 0].copy()
-    for j in range(1, p.shape[1]):
-        acc += p[:, j]
-    return acc
-
-
-def pose_topk(index, indexed: np.ndarray, store: Store, queries: np.ndarray, k: int,
-              eps: float = POSE_EPS) -> tuple[np.ndarray, np.ndarray]:
-    """The exact top ``k`` of a FAISS index by (exact score desc, sample id asc).
-
-    FAISS proposes a longer list; its members are re-scored with :func:`exact_scores`. A
-    vector FAISS left out scores at most (its last score + ``eps``), so while the k-th exact
-    score is not above that bound, the query is searched again with a list twice as long.
-
-    Parameters
-    ----------
-    index : a FAISS index whose vector ``i`` is the descriptor of sample ``indexed[i]``
-    indexed : int64 (n,) sample ids in index order
-    store : the store the descriptors come from (:func:`simdex.recall.pose_descriptors`)
-    queries : float32 (a, 30)
-    k : list length (shorter when the index holds fewer vectors)
-
-    Returns
-    -------
-    ids : int64 (a, min(k, n)), −1 pads;  score : float64 (a, min(k, n)), −inf pads
-    """
-    n = int(index.ntotal)
-    k = min(k, n)
-    a = len(queries)
-    ids = np.full((a, k), -1, np.int64)
-    score = np.full((a, k), -np.inf)
-    todo, kk = np.arange(a), min(n, k + max(16, k // 8))
-    while len(todo) and k:
-        D, I = index.search(np.ascontiguousarray(queries[todo], np.float32), kk)
-        uniq = np.unique(I[I >= 0])
-        desc = pose_descriptors(store, indexed[uniq])
-        again = []
-        for j, r in enumerate(todo):
-            ok = I[j] >= 0
-            rows = np.searchsorted(uniq, I[j][ok])
-            cand, ex = indexed[I[j][ok]], exact_scores(desc[rows], queries[r])
-            top = np.lexsort((cand, -ex))[:k]
-            ids[r, :len(top)], score[r, :len(top)] = cand[top], ex[top]
-            if ok.all() and kk < n and len(top) == k and ex[top[-1]] <= D[j, -1] + eps:
-                again.append(r)  # a vector beyond FAISS's list could still be in the top k
-        todo, kk = np.asarray(again, np.int64), min(n, 2 * kk)
-    return ids, score
 
 
 def merge_topk(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
@@ -165,7 +106,7 @@ class PoseShard:
         self.build_s = time.perf_counter() - t0
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """This shard's exact top ``k`` for each query (:func:`pose_topk`)."""
+        """This shard's exact top ``k`` for each query (:func:`simdex.recall.pose_topk`)."""
         return pose_topk(self.index, self.indexed, self.pool, queries, k)
 
     def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, anchor_of: np.ndarray,
@@ -342,7 +283,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     """:func:`simdex.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
 
     ``candidates.parquet`` and ``mined.parquet`` equal the one-machine run's byte for byte
-    when that run ranks pose lists by the same exact rule (:func:`pose_topk`). ``run.json``
+    (both rank pose lists by the exact rule of ``simdex.recall.pose_topk``). ``run.json``
     adds ``engine`` (name, shards, per-shard size, build time and resident memory).
 
     Parameters

@@ -92,6 +92,67 @@ def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray |
     return out
 
 
+POSE_EPS = 1e-4
+"""Bound on FAISS's float32 error of a 30-D inner product of unit vectors (pairs of hands)."""
+"""Restarts of a dead shard actor, and retries of a call it was running."""
+
+
+def exact_scores(desc: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Inner products ``(m,)`` float64 of descriptors ``(m, 30)`` float32 with ``query (30,)``.
+
+    Products of float32 are exact in float64 and the sum runs over the columns in a fixed
+    order, so a pair's score never depends on the index layout, the batch or the shard.
+    """
+    p = np.asarray(desc, np.float64) * np.asarray(query, np.float64)
+    acc = p[:, 0].copy()
+    for j in range(1, p.shape[1]):
+        acc += p[:, j]
+    return acc
+
+
+def pose_topk(index, indexed: np.ndarray, store: Store, queries: np.ndarray, k: int,
+              eps: float = POSE_EPS) -> tuple[np.ndarray, np.ndarray]:
+    """The exact top ``k`` of a FAISS index by (exact score desc, sample id asc).
+
+    FAISS proposes a longer list; its members are re-scored with :func:`exact_scores`. A
+    vector FAISS left out scores at most (its last score + ``eps``), so while the k-th exact
+    score is not above that bound, the query is searched again with a list twice as long.
+
+    Parameters
+    ----------
+    index : a FAISS index whose vector ``i`` is the descriptor of sample ``indexed[i]``
+    indexed : int64 (n,) sample ids in index order
+    store : the store the descriptors come from (:func:`simdex.recall.pose_descriptors`)
+    queries : float32 (a, 30)
+    k : list length (shorter when the index holds fewer vectors)
+
+    Returns
+    -------
+    ids : int64 (a, min(k, n)), −1 pads;  score : float64 (a, min(k, n)), −inf pads
+    """
+    n = int(index.ntotal)
+    k = min(k, n)
+    a = len(queries)
+    ids = np.full((a, k), -1, np.int64)
+    score = np.full((a, k), -np.inf)
+    todo, kk = np.arange(a), min(n, k + max(16, k // 8))
+    while len(todo) and k:
+        D, I = index.search(np.ascontiguousarray(queries[todo], np.float32), kk)
+        uniq = np.unique(I[I >= 0])
+        desc = pose_descriptors(store, indexed[uniq])
+        again = []
+        for j, r in enumerate(todo):
+            ok = I[j] >= 0
+            rows = np.searchsorted(uniq, I[j][ok])
+            cand, ex = indexed[I[j][ok]], exact_scores(desc[rows], queries[r])
+            top = np.lexsort((cand, -ex))[:k]
+            ids[r, :len(top)], score[r, :len(top)] = cand[top], ex[top]
+            if ok.all() and kk < n and len(top) == k and ex[top[-1]] <= D[j, -1] + eps:
+                again.append(r)  # a vector beyond FAISS's list could still be in the top k
+        todo, kk = np.asarray(again, np.int64), min(n, 2 * kk)
+    return ids, score
+
+
 class Recall:
     """Stage I: ``Recall(config).build(pool)`` then ``.search(...)`` per batch of anchors."""
 
@@ -202,9 +263,8 @@ class Recall:
         a = len(anchor_desc)
         pose_k = cfg.pose_k or cfg.recall_k
         if cfg.use_pose:
-            k = min(pose_k, len(self.indexed))
-            _, I = self.index.search(np.ascontiguousarray(anchor_desc, np.float32), k)
-            pose_ids = np.where(I >= 0, self.indexed[np.maximum(I, 0)], -1)
+            # exact scores decide the order, so sharded indexes give the same lists
+            pose_ids, _ = pose_topk(self.index, self.indexed, self.pool, anchor_desc, pose_k)
         else:
             pose_ids = np.full((a, 0), -1, np.int64)
         lang = {}

@@ -24,6 +24,11 @@ def register(sub) -> None:
     p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited (large pools)")
     p.add_argument("--batch", type=int, default=256, help="anchors per unit of work")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="ray: the pool in shards held by Ray actors (same output)")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster address (default: start a local instance)")
+    p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
     p.set_defaults(func=_mine)
 
     r = sub.add_parser("sample-random", help="an equal-size random baseline in the mined schema")
@@ -46,8 +51,16 @@ def _mine(args) -> int:
                             use_pose=not args.no_pose, use_language=not args.no_language,
                             seed=args.seed))
     with progress_bar("mine") as update:
-        run = mine(args.robot, args.pool, args.out, cfg,
-                   progress=lambda stage, done, total: update(done, total))
+        def report(stage: str, done: int, total: int) -> None:
+            update(done, total)
+
+        if args.engine == "ray":
+            from simdex.mine_ray import mine_distributed
+
+            run = mine_distributed(args.robot, args.pool, args.out, cfg, address=args.address,
+                                   shards=args.shards, progress=report)
+        else:
+            run = mine(args.robot, args.pool, args.out, cfg, progress=report)
     print_run(args.out, run)
     return 0
 
