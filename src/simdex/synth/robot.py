@@ -354,7 +354,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
                 skills: list | tuple = (), episodes: int = 0, seed: int = 0,
                 embodiment: str = "shadow_bimanual", config: RetargetConfig | None = None,
                 overwrite: bool = False, min_frames: int = WINDOW,
-                progress=None) -> SynthRobotReport:
+                progress=None, video: bool = False,
+                video_size: tuple[int, int] = (320, 180)) -> SynthRobotReport:
     """Make a LeRobot v3.0 dataset of retargeted demonstrations.
 
     Parameters
@@ -371,6 +372,9 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     min_frames : human episodes shorter than this are skipped (default one 31-frame window,
         the shortest episode a robot store imports)
     progress : optional ``callable(done, total)``
+    video : also draw each episode's head-camera clip (:mod:`simdex.synth.robot_video`) as the
+        video feature ``observation.images.head``, for Stage III
+    video_size : (width, height) of those clips
 
     Returns
     -------
@@ -391,6 +395,7 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     rt = RobotRetargeter(embodiment, config)
     total = len(egodex) + len(skills) * episodes
     eps, tasks, meta, errors, residuals, ik_time = [], [], [], [], [], 0.0
+    clips = _clips(rt, out, video_size) if video else None
     for done, (src, rec) in enumerate(_human_sources(list(egodex), root, list(skills),
                                                      episodes, seed), 1):
         if not isinstance(rec, Exception) and rec.n_frames < min_frames:
@@ -402,12 +407,16 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
             ep = rt.retarget(rec)
             ik_time += rec.n_frames / max(rt.ik.frames_per_s, 1e-9)
             eps.append({rt.state_feature: ep.state, "action": ep.action})
+            if clips is not None:
+                clips.add(ep.state)
             tasks.append(rec.instruction)
             residuals.append(ep.residual[np.isfinite(ep.residual)] * 1000)
             meta.append(_episode_meta(len(eps) - 1, src, rec, residuals[-1]))
         if progress:
             progress(done, total)
     if not eps:
+        if clips is not None:
+            clips.close()
         raise SimdexError(f"{out}: no episode could be made ({len(errors)} skipped inputs)")
     r = np.concatenate(residuals)
     stats = ({"median": float(np.median(r)), "p95": float(np.percentile(r, 95)),
@@ -415,11 +424,26 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     files = _embodiment_files(rt.emb)
     prov = _provenance(rt, seed, stats, meta, errors, egodex)
     files["simdex_synth.json"] = (json.dumps(prov, indent=2, sort_keys=True) + "\n").encode()
-    write_lerobot_v30(out, eps, rt.features(), FPS, tasks, robot_type=rt.emb.name,
-                      extra_files=files, overwrite=overwrite)
+    features = rt.features()
+    try:
+        if clips is not None:
+            features[clips.KEY] = clips.feature_info()
+        write_lerobot_v30(out, eps, features, FPS, tasks, robot_type=rt.emb.name,
+                          extra_files=files, overwrite=overwrite,
+                          videos={clips.KEY: clips.paths} if clips is not None else None)
+    finally:
+        if clips is not None:
+            clips.close()
     n_frames = sum(len(e["action"]) for e in eps)
     return SynthRobotReport(str(out), len(eps), n_frames, errors, stats,
                             n_frames / ik_time if ik_time > 0 else 0.0, rt.scale)
+
+
+def _clips(rt: RobotRetargeter, out: Path, size: tuple[int, int]):
+    from simdex.synth.robot_video import ClipWriter
+
+    return ClipWriter(rt.emb, rt.state_feature, BODY_TO_BASE,
+                      np.asarray(rt.config.base_offset, np.float64), out, size)
 
 
 def _episode_meta(index: int, src: str, rec: EpisodeRecord, res_mm: np.ndarray) -> dict:

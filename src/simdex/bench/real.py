@@ -1,0 +1,77 @@
+"""Retrieval on the bundled real EgoDex episodes, leave one out.
+
+Every real episode long enough for a window is retargeted onto the Shadow hand
+(``synth_robot`` from EgoDex, with head-camera clips) and imported as a robot store. For each
+episode whose task has another real episode, a pool is built from all the *other* real
+episodes, the cascade mines it with every anchor of the robot store, and the anchors of the
+left-out episode are scored: is the first candidate from an episode of the same task? Chance
+is the share of the pool's episodes that have that task.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections import Counter
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from simdex.bench import data as bd
+
+NAMES = ("pose: recall + rank", "recall + rank", "recall + rank + rerank")
+
+
+def _loo_pool(work: Path, files: list[Path], leave: Path, workers: int):
+    from simdex.pool import Pool
+
+    root = work / f"pool_root_{leave.parent.name}_{leave.stem}"
+    shutil.rmtree(root, ignore_errors=True)
+    for f in files:
+        if f == leave:
+            continue
+        (root / f.parent.name).mkdir(parents=True, exist_ok=True)
+        for g in (f, f.with_suffix(".mp4")):
+            if g.exists():
+                (root / f.parent.name / g.name).symlink_to(g.resolve())
+    return Pool.build(root, work / f"pool_{leave.parent.name}_{leave.stem}", workers=workers)
+
+
+def real_table(work: Path, cfg) -> dict:
+    """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
+    from simdex.bench.retrieval import mine_config, run_config, slug
+    from simdex.manifest import Run
+
+    work.mkdir(parents=True, exist_ok=True)
+    files = sorted(bd.REAL.rglob("*.hdf5"))
+    robot = bd.robot_store(work, "robot", (), 0, 0, egodex=files, root=bd.REAL)
+    prov = json.loads((Path(robot.manifest["source_root"]) / "simdex_synth.json").read_text())
+    src = {int(e["episode_index"]): e["path"] for e in prov["episodes"]}
+    ep_path = [src[int(json.loads(m)["episode_index"])] for m in robot.column("metadata")]
+    truth = bd.robot_truth(robot)
+    counts = Counter(truth.tolist())
+    hits = {n: [] for n in NAMES}
+    chance, rows = [], []
+    for e, rel in enumerate(ep_path):
+        if counts[truth[e]] < 2:
+            continue  # no other episode of this task to find
+        pool = _loo_pool(work, files, bd.REAL / rel, cfg.workers)
+        pool_task = np.asarray(pool.column("task"))
+        chance.append(float(np.mean(pool_task[pool.column("n_samples") > 0] == truth[e])))
+        row = {"episode": rel, "task": truth[e]}
+        for name in NAMES:
+            mcfg = mine_config(name, cfg)
+            mcfg = replace(mcfg, recall=replace(mcfg.recall, recall_k=min(cfg.recall_k,
+                                                                          pool.n_samples)))
+            out = work / "runs" / f"{Path(rel).parent.name}_{Path(rel).stem}" / slug(name)
+            run_config(robot, pool, out, mcfg, work / "flow_cache")
+            stage = mcfg.stages[-1]
+            lists = [x for x in bd.stage_lists(Run.open(out).candidates, stage) if x[0] == e]
+            h = [float(pool_task[ep[0]] == truth[e]) for _, _, ep, _ in lists if len(ep)]
+            hits[name] += h
+            row[name] = float(np.mean(h)) if h else float("nan")
+        rows.append(row)
+    return {"episodes": rows, "chance": float(np.mean(chance)) if chance else float("nan"),
+            "top1": {n: float(np.mean(v)) if v else float("nan") for n, v in hits.items()},
+            "anchors": len(hits[NAMES[0]]), "robot_episodes": robot.n_episodes}

@@ -1,0 +1,282 @@
+"""``simdex bench retrieval``: does each stage of the cascade retrieve the anchor's skill? (RQ3)
+
+Inputs (:mod:`simdex.bench.data`): a pool of synthetic episodes of all 14 skills (HDF5 + rendered
+mp4, several simulated operators, noise and dropouts) plus the bundled real EgoDex episodes, and
+Shadow-hand robot demonstrations of the three target skills with head-camera clips. Every anchor
+of the robot store is scored by precision@k: the share of its first ``k`` candidates (one per
+source episode, as mining keeps them) whose episode has the anchor's skill.
+
+How the lists are made: configurations without Stage III keep 100 candidates per anchor. A
+configuration with Stage III re-ranks the first ``rerank_k`` (30, the default) of Stage II's
+list, as mining does; its list for p@100 is those 30 followed by places 31-100 of the same
+Stage II list (Stage III only re-orders the head). The mined subset of a configuration is the
+union of every anchor's first 10 (``per_anchor``).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from simdex.bench import data as bd
+
+log = logging.getLogger(__name__)
+
+LIST_K = 100
+MINED_K = 10
+# name, stages, recall changes, the Stage II run whose tail extends a re-ranked list
+CONFIGS = (
+    ("recall", ("recall",), {}, None),
+    ("recall + rank", ("recall", "rank"), {}, None),
+    ("recall + rank + rerank", ("recall", "rank", "rerank"), {}, "recall + rank"),
+    ("pose: recall", ("recall",), {"use_language": False}, None),
+    ("pose: recall + rank", ("recall", "rank"), {"use_language": False}, None),
+    ("pose: recall + rank + rerank", ("recall", "rank", "rerank"), {"use_language": False},
+     "pose: recall + rank"),
+    ("language: recall", ("recall",), {"use_pose": False}, None),
+)
+CORRUPTED = ("recall + rank", "recall + rank + rerank", "pose: recall + rank",
+             "pose: recall + rank + rerank")
+
+
+@dataclass(frozen=True)
+class RetrievalConfig:
+    """Sizes of the benchmark (defaults: about 15 minutes on two cores)."""
+
+    per_skill: int = 100          # synthetic pool episodes per skill (14 skills)
+    frames: tuple[int, int] = (90, 150)
+    robot_episodes: int = 4       # robot demonstrations per target skill
+    anchor_stride: int = 10
+    recall_k: int = 3000
+    rerank_k: int = 30
+    peer_per_skill: int = 8       # pool episodes per skill of the side-by-side with the peers
+    peer_anchor_stride: int = 30
+    offset: tuple[float, float, float] = (0.06, 0.03, 0.0)  # wrong wrist offset, m
+    seed: int = 0
+    workers: int = 2
+    real: bool = True
+
+
+QUICK = RetrievalConfig(per_skill=6, frames=(70, 100), robot_episodes=1, recall_k=500,
+                        peer_per_skill=3, real=True)
+
+
+def mine_config(name: str, cfg: RetrievalConfig, stride: int | None = None):
+    """The :class:`MineConfig` of one named configuration."""
+    from simdex.mine import MineConfig
+    from simdex.recall import RecallConfig
+
+    _, stages, changes, _ = next(c for c in CONFIGS if c[0] == name)
+    rerank = "rerank" in stages
+    return MineConfig(stages=stages, anchor_stride=stride or cfg.anchor_stride,
+                      per_anchor=MINED_K if rerank else LIST_K, rerank_k=cfg.rerank_k,
+                      recall=replace(RecallConfig(recall_k=cfg.recall_k), **changes))
+
+
+def run_config(robot, pool, out: Path, mcfg, flow_cache: Path) -> dict:
+    """Mine into ``out`` (kept if already finished with the same config), sharing one flow
+    descriptor cache between runs."""
+    from simdex.manifest import Run
+    from simdex.mine import mine
+
+    if (out / "run.json").exists():
+        info = json.loads((out / "run.json").read_text())
+        if info.get("config") == json.loads(json.dumps(mcfg.to_dict())):
+            return info
+    out.mkdir(parents=True, exist_ok=True)
+    flow_cache.mkdir(parents=True, exist_ok=True)
+    link = out / "flow_cache"
+    if not link.exists():
+        link.symlink_to(flow_cache.resolve(), target_is_directory=True)
+    t = time.perf_counter()
+    info = mine(robot, pool, out, mcfg)
+    info["wall_s"] = time.perf_counter() - t
+    Run.open(out)  # a finished run
+    (out / "wall.json").write_text(json.dumps({"wall_s": info["wall_s"]}))
+    return info
+
+
+def score_runs(robot, pool, runs: Path, names, cfg: RetrievalConfig) -> dict[str, dict]:
+    """precision@k, mined skill shares and time of each named configuration's run."""
+    from simdex.manifest import Run
+
+    pool_task = np.asarray(pool.column("task"))
+    truth = bd.robot_truth(robot)
+    lists, out = {}, {}
+    for name in names:
+        _, stages, _, tail = next(c for c in CONFIGS if c[0] == name)
+        run = Run.open(runs / slug(name))
+        lst = bd.stage_lists(run.candidates, stages[-1])
+        mined = [(a, f, e[:MINED_K], s[:MINED_K]) for a, f, e, s in lst]
+        if tail is not None:
+            lst = bd.extend(lst, lists[tail])
+        lists[name] = lst
+        pairs = {(int(x), int(y)) for _, _, e, s in mined for x, y in zip(e, s, strict=True)}
+        eps = np.array([p[0] for p in pairs], np.int64)
+        wall = json.loads((runs / slug(name) / "wall.json").read_text())["wall_s"]
+        out[name] = {"p": bd.precision_at(lst, pool_task, truth),
+                     "shares": bd.skill_shares(eps, pool_task, bd.TARGETS),
+                     "mined": len(pairs), "anchors": len(lst), "wall_s": wall,
+                     "time_s": run.info["time_s"],
+                     "list_len": float(np.mean([len(e) for _, _, e, _ in lst]))}
+    return out
+
+
+def slug(name: str) -> str:
+    return name.replace(": ", "-").replace(" + ", "+").replace(" ", "_")
+
+
+def random_baseline(robot, pool, count: int, seed: int, out: Path) -> dict:
+    """Skill shares of an equal-size random draw, and its precision (the anchor skill's share)."""
+    from simdex.manifest import Run
+    from simdex.mine import sample_random
+
+    sample_random(pool, count, seed, out)
+    eps = Run.open(out).mined.column("episode").to_numpy()
+    pool_task = np.asarray(pool.column("task"))
+    shares = bd.skill_shares(eps, pool_task, bd.TARGETS)
+    truth = bd.robot_truth(robot)
+    from simdex.mine import anchor_samples
+
+    a_task = truth[robot.sample_episode[anchor_samples(robot, 10)]]
+    p = float(np.mean([shares.get(t, 0.0) for t in a_task]))
+    return {"p": {1: p, 10: p, 100: p}, "shares": shares, "mined": int(len(eps))}
+
+
+def run_benchmark(work: str | Path, cfg: RetrievalConfig) -> dict:
+    """Build the inputs, mine every configuration (clean and corrupted), score, compare peers."""
+    from simdex.bench.peers import compare_peers
+    from simdex.bench.real import real_table
+
+    work = Path(work)
+    t0 = time.perf_counter()
+    pool = bd.human_pool(work, cfg.per_skill, cfg.seed, cfg.frames, cfg.workers, cfg.real)
+    robot = bd.robot_store(work, "robot", bd.TARGETS, cfg.robot_episodes, cfg.seed + 1)
+    emb = bd.offset_embodiment(work / "robot_ds" / "embodiment", work / "embodiment_offset",
+                               cfg.offset)
+    bad = bd.robot_store(work, "robot_offset", bd.TARGETS, cfg.robot_episodes, cfg.seed + 1,
+                         embodiment=emb)
+    build_s = time.perf_counter() - t0
+    cache = work / "flow_cache"
+    for store, runs, names in ((robot, work / "runs", [c[0] for c in CONFIGS]),
+                               (bad, work / "runs_offset", CORRUPTED)):
+        for name in names:
+            log.info("mining %s (%s)", name, runs.name)
+            run_config(store, pool, runs / slug(name), mine_config(name, cfg), cache)
+    clean = score_runs(robot, pool, work / "runs", [c[0] for c in CONFIGS], cfg)
+    corrupted = score_runs(bad, pool, work / "runs_offset", CORRUPTED, cfg)
+    rnd = random_baseline(robot, pool, clean["recall + rank + rerank"]["mined"], cfg.seed,
+                          work / "random")
+    res = {"config": asdict(cfg), "build_s": build_s, "clean": clean, "corrupted": corrupted,
+           "random": rnd,
+           "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples,
+                    "frames": pool.n_frames,
+                    "real_episodes": int(sum(t in _real_tasks(pool) for t in
+                                             pool.column("task")))},
+           "robot": {"episodes": robot.n_episodes, "frames": robot.n_frames,
+                     "anchors": clean["recall"]["anchors"]}}
+    res["peers"] = compare_peers(work, robot, cfg)
+    if cfg.real:
+        res["real"] = real_table(work / "real", cfg)
+    res["total_s"] = time.perf_counter() - t0
+    (work / "results.json").write_text(json.dumps(res, indent=1, default=str))
+    return res
+
+
+def _real_tasks(pool) -> set[str]:
+    from simdex.synth import SKILLS
+
+    return {t for t in pool.column("task") if t not in SKILLS}
+
+
+def _prow(name: str, r: dict) -> dict:
+    p = r["p"]
+    return {"configuration": name, "p@1": p[1], "p@10": p[10], "p@100": p[100]}
+
+
+def retrieval_markdown(res: dict, figures: bool = True) -> str:
+    """The ``retrieval`` section of docs/benchmarks.md (and its figure) from the results."""
+    from simdex.bench import table
+
+    clean, bad, rnd = res["clean"], res["corrupted"], res["random"]
+    c = res["config"]
+    out = [f"Pool: {res['pool']['episodes']:,} episodes ({res['pool']['samples']:,} samples, "
+           f"{res['pool']['real_episodes']} real), {c['per_skill']} synthetic episodes per "
+           f"skill, 14 skills, seed {c['seed']}, rendered video. Robot: {res['robot']['episodes']}"
+           f" Shadow-hand episodes of {', '.join(bd.TARGETS)} (seed {c['seed'] + 1}), "
+           f"{res['robot']['anchors']} anchors (stride {c['anchor_stride']}). "
+           f"recall_k {c['recall_k']}, rerank_k {c['rerank_k']}; inputs built in "
+           f"{res['build_s']:.0f} s, whole benchmark {res['total_s']:.0f} s.", "",
+           "**Precision@k of the anchor's skill** (one candidate per source episode; a "
+           "re-ranked list is its top 30 followed by Stage II places 31-100):", ""]
+    rows = [_prow(n, r) | {"list length": r["list_len"], "mine s": r["wall_s"]}
+            for n, r in clean.items()]
+    rows.append(_prow("random sampling", rnd))
+    out += [table(rows), "", f"**Mined subset per skill** (union of each anchor's top "
+            f"{MINED_K}; 'other' = the 11 other skills and the real episodes):", ""]
+    rows = [{"configuration": n, "samples": r["mined"]} | r["shares"] for n, r in clean.items()]
+    rows.append({"configuration": "random sampling (equal count)", "samples": rnd["mined"]}
+                | rnd["shares"])
+    out += [table(rows), "", f"**Corrupted retargeting**: the robot store imported with a "
+            f"wrong wrist-frame offset {list(c['offset'])} m on both wrist sites (the clips are "
+            "unchanged, drawn from the true motion):", ""]
+    rows = [{"configuration": n, "clean p@1": clean[n]["p"][1], "corrupted p@1": r["p"][1],
+             "clean p@10": clean[n]["p"][10], "corrupted p@10": r["p"][10],
+             "corrupted p@100": r["p"][100]} for n, r in bad.items()]
+    out += [table(rows), ""]
+    peers = res["peers"]
+    out += [f"**Peers** on a smaller pool ({peers['pool_episodes']} episodes, "
+            f"{peers['pool_samples']:,} samples; {peers['anchors']} anchors), same features "
+            "(speed ratio: wall time over the pose-only cascade's):", ""]
+    out += [table([{"method": r["method"], "p@1": r["p"][1], "p@10": r["p"][10],
+                    "p@100": r["p"][100], "wall s": r["wall_s"], "x cascade time": r["ratio"]}
+                   for r in peers["rows"]]), ""]
+    if "real" in res:
+        real = res["real"]
+        out += [f"**Real episodes, leave one out**: {real['robot_episodes']} real episodes "
+                f"retargeted onto the Shadow hand; {real['anchors']} anchors of the "
+                f"{len(real['episodes'])} episodes whose task has another episode; top-1 "
+                f"same-task rate (chance {real['chance']:.2f}):", ""]
+        rows = [{"left-out episode": r["episode"], "task": r["task"]}
+                | {n: r[n] for n in real["top1"]} for r in real["episodes"]]
+        rows.append({"left-out episode": "all anchors", "task": ""} | real["top1"])
+        out += [table(rows), ""]
+    if figures:
+        from simdex.bench.plots import FIGURES, precision_figure
+
+        precision_figure({"clean": clean, "corrupted wrist offset": bad}, rnd["p"][1],
+                         FIGURES / "retrieval_precision.png")
+        out += ["![precision per stage](figures/retrieval_precision.png)", ""]
+    return "\n".join(out)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("retrieval", help="precision@k per cascade stage, peers, real episodes")
+    p.add_argument("--work", default="out/bench/retrieval")
+    p.add_argument("--quick", action="store_true", help="CI-sized smoke run")
+    p.add_argument("--per-skill", type=int, default=None, help="synthetic episodes per skill")
+    p.add_argument("--robot-episodes", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from simdex.bench import write_section
+
+    cfg = QUICK if args.quick else RetrievalConfig()
+    changes = {k: v for k, v in (("per_skill", args.per_skill),
+                                 ("robot_episodes", args.robot_episodes)) if v is not None}
+    cfg = replace(cfg, seed=args.seed, workers=args.workers, **changes)
+    res = run_benchmark(args.work, cfg)
+    body = retrieval_markdown(res, figures=not args.no_write)
+    print(body)
+    if not args.no_write:
+        print(f"wrote {write_section('retrieval', body)}")
+    return 0
