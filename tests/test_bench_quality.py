@@ -1,0 +1,149 @@
+"""Smoke runs of the retrieval and co-training benchmarks at toy size, and their parts.
+
+Real components throughout: synthetic EgoDex files with rendered video, the Shadow-hand
+retargeter and MuJoCo FK, FAISS, MiniLM, the optical-flow re-ranker, the reference policy.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from simdex.bench import data as bd
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench")
+
+
+@pytest.fixture(scope="module")
+def pool(work):
+    from simdex.pool import Pool
+
+    root = bd.write_human(work / "human", per_skill=3, seed=0, frames=(60, 80), workers=1,
+                          real=False)
+    return Pool.build(root, work / "pool", workers=1)
+
+
+@pytest.fixture(scope="module")
+def robot(work):
+    return bd.robot_store(work, "robot", bd.TARGETS, 1, seed=1)
+
+
+def test_robot_clips_are_the_datasets_video(robot):
+    import cv2
+
+    from simdex.sources.lerobot import LeRobotDataset
+
+    ds = LeRobotDataset.open(robot.manifest["source_root"])
+    assert ds.video_keys == ["observation.images.head"]
+    assert robot.column("has_video").all()
+    path, t0, t1 = ds.video(1)
+    cap = cv2.VideoCapture(str(ds.root / path))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok and n == robot.n_frames
+    assert round((t1 - t0) * 30) == robot.column("n_frames")[1]
+    # the hands are drawn: coloured pixels (green left, red right) besides the grey grid
+    colour = np.abs(frame.astype(int) - frame.mean(axis=2, keepdims=True)).max(axis=2) > 40
+    assert colour.sum() > 50
+
+
+def test_truth_and_wrong_wrist_offset(work, robot):
+    assert sorted(bd.robot_truth(robot)) == sorted(bd.TARGETS)
+    toml = bd.offset_embodiment(work / "robot_ds" / "embodiment", work / "emb_off",
+                                (0.06, 0.03, 0.0))
+    assert toml.read_text().count("offset = [0.06, 0.03, 0]") == 2
+    bad = bd.robot_store(work, "robot_off", bd.TARGETS, 1, seed=1, embodiment=toml)
+    a, b = np.asarray(robot.action, np.float32), np.asarray(bad.action, np.float32)
+    assert a.shape == b.shape and np.abs(a - b).max() > 0.01  # fingertips moved by the offset
+
+
+def test_cascade_beats_random_and_lists_are_scored(work, pool, robot):
+    from simdex.bench.retrieval import (
+        RetrievalConfig,
+        mine_config,
+        random_baseline,
+        run_config,
+        score_runs,
+        slug,
+    )
+
+    cfg = RetrievalConfig(recall_k=400)
+    names = ["pose: recall", "pose: recall + rank", "pose: recall + rank + rerank"]
+    for name in names:
+        run_config(robot, pool, work / "runs" / slug(name), mine_config(name, cfg),
+                   work / "flow_cache")
+    res = score_runs(robot, pool, work / "runs", names, cfg)
+    rnd = random_baseline(robot, pool, res[names[1]]["mined"], 0, work / "random")
+    for r in res.values():
+        assert all(0.0 <= v <= 1.0 for v in r["p"].values())
+        assert abs(sum(r["shares"].values()) - 1.0) < 1e-9
+    # 3 of 14 skills are targets: random is near 3/14 of samples, chance precision near 1/14
+    assert rnd["p"][1] < 0.2
+    assert res["pose: recall + rank"]["p"][1] > 2 * rnd["p"][1]
+    assert 1.0 - res["pose: recall + rank"]["shares"]["other"] > 1.0 - rnd["shares"]["other"]
+    # a re-ranked list is its 30 followed by the rest of Stage II's list
+    assert res[names[2]]["list_len"] >= min(res[names[1]]["list_len"], 30)
+
+
+def test_subsequence_dtw_finds_an_embedded_query():
+    from simdex.bench.peers import subsequence_dtw
+
+    rng = np.random.default_rng(0)
+    traj = rng.normal(size=(2, 40, 3))                   # (E, T, F)
+    query = traj[1, 12:20].copy()                        # (W, F)
+    cost = np.linalg.norm(query[None, :, None, None] - traj[None, None], axis=-1)
+    total, start = subsequence_dtw(cost.astype(np.float32), np.array([40, 40]))
+    assert total[0, 1] == pytest.approx(0.0, abs=1e-6) and start[0, 1] == 12
+    assert total[0, 0] > 1.0
+    # padding past a trajectory's length is never matched
+    total2, _ = subsequence_dtw(cost.astype(np.float32), np.array([40, 15]))
+    assert total2[0, 1] > 0.5
+
+
+def test_peers_return_one_entry_per_episode(pool, robot):
+    from simdex.bench.peers import exhaustive_search, strap_search
+    from simdex.mine import anchor_samples
+
+    anchors = anchor_samples(robot, 40)
+    for fn in (exhaustive_search, strap_search):
+        lists = fn(robot, anchors, pool, keep=20)
+        assert len(lists) == len(anchors)
+        assert all(len(np.unique(e)) == len(e) == min(20, pool.n_episodes) for e in lists)
+        truth = bd.robot_truth(robot)[robot.sample_episode[anchors]]
+        task = np.asarray(pool.column("task"))
+        p1 = np.mean([task[e[0]] == t for e, t in zip(lists, truth, strict=True)])
+        assert p1 > 1 / 14  # better than chance on the 14 skills
+
+
+def test_cotrain_smoke(work, tmp_path):
+    from simdex.bench.cotrain import QUICK, STREAMS, cotrain_markdown, gains, run_benchmark
+
+    cfg = replace(QUICK, base_episodes=1, scales=(1.0,), pool_samples=4000, seeds=(0, 1),
+                  steps=4, eval_samples=16, workers=1)
+    res = run_benchmark(tmp_path / "cotrain", cfg)
+    assert [c["stream"] for c in res["cells"]] == list(STREAMS)
+    for c in res["cells"]:
+        assert np.isfinite(c["mse_shared"][0]) and c["mse_shared"][0] > 0
+        assert np.isfinite(c["mse_all"][0]) and c["mse_all"][0] > 0
+    mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
+    assert mined["human_samples"] > 0 and mined["target_share"] > 3 / 14
+    assert set(gains(res["cells"], "mse_shared")) == {1.0}
+    md = cotrain_markdown(res, figures=False)
+    assert "robot + mined" in md and "±" in md
+    again = run_benchmark(tmp_path / "cotrain", cfg)  # cached cells: same numbers
+    assert json.dumps(again["cells"]) == json.dumps(res["cells"])
+
+
+def test_cli_registers_both_benchmarks():
+    out = subprocess.run([sys.executable, "-m", "simdex", "bench", "--help"], text=True,
+                         capture_output=True, check=True).stdout
+    assert "retrieval" in out and "cotrain" in out
