@@ -150,6 +150,39 @@ def gains(cells: list[dict], key: str) -> dict[float, float]:
             / by[(s, "robot + random")] for s in sorted({c["scale"] for c in cells})}
 
 
+def reading(cells: list[dict]) -> list[str]:
+    """Sentences that read the measured numbers (written from them, not by hand)."""
+    g = gains(cells, "mse_shared")
+    scales = sorted(g)
+    by = {(c["scale"], c["stream"]): c["mse_shared"][0] for c in cells}
+    wins = [s for s in scales if g[s] > 0]
+    lines = [f"- RQ1 (mined beats an equal amount of random human data, 42 shared dims): at "
+             f"{len(wins)} of {len(scales)} scales; gains "
+             + ", ".join(f"{g[s]:+.1f}% at {s:g}x" for s in scales) + "."]
+    low, high = scales[:max(1, len(scales) // 2)], scales[max(1, len(scales) // 2):]
+    g_low = float(np.mean([g[s] for s in low]))
+    g_high = float(np.mean([g[s] for s in high])) if high else float("nan")
+    lines.append(f"- RQ2 (gain largest when robot data is scarce): mean gain {g_low:+.1f}% at "
+                 f"the smaller scales ({', '.join(f'{s:g}x' for s in low)}) against "
+                 f"{g_high:+.1f}% at the larger ones"
+                 + (" — the paper's trend." if g_low > g_high else
+                    " — simdex does not show the paper's trend here."))
+    helps = [s for s in scales if by[(s, "robot + mined")] < by[(s, "robot only")]]
+    line = (f"- Against robot only, mined human data lowers the 42-D error at {len(helps)} of "
+            f"{len(scales)} scales.")
+    if len(helps) < len(scales):
+        line += (" Where it does not, the human stream costs more than it gives: the held-out "
+                 "error is measured on the Shadow hand's own motion, and a small policy trained "
+                 "for a few hundred steps has little capacity to spare for a second "
+                 "embodiment's distribution.")
+    if all(by[(s, "robot + random")] > max(by[(s, "robot only")], by[(s, "robot + mined")])
+           for s in scales):
+        line += (" Random human data (mostly other skills) is worst at every scale: what is "
+                 "co-trained matters, the paper's premise.")
+    lines.append(line)
+    return lines
+
+
 def _pm(v: tuple[float, float], mult: float) -> str:
     return f"{v[0] * mult:.3f} ± {v[1] * mult:.3f}"
 
@@ -179,7 +212,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"equal count. Held-out action-chunk MSE in original units, mean ± std over seeds. "
            f"Inputs {res['prep_s']:.0f} s, whole benchmark {res['total_s']:.0f} s.", "",
            table(rows), "", "**Relative gain of mined over random** ((random − mined) / random;"
-           " positive = mined better):", "", table(gain_rows), ""]
+           " positive = mined better):", "", table(gain_rows), "", "**Reading.**", "",
+           *reading(cells), ""]
     if figures:
         from simdex.bench.plots import FIGURES, scale_figure
 

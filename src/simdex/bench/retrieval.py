@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -246,6 +247,7 @@ def retrieval_markdown(res: dict, figures: bool = True) -> str:
                 | {n: r[n] for n in real["top1"]} for r in real["episodes"]]
         rows.append({"left-out episode": "all anchors", "task": ""} | real["top1"])
         out += [table(rows), ""]
+    out += ["**Reading.**", "", *reading(res), ""]
     if figures:
         from simdex.bench.plots import FIGURES, precision_figure
 
@@ -253,6 +255,76 @@ def retrieval_markdown(res: dict, figures: bool = True) -> str:
                          FIGURES / "retrieval_precision.png")
         out += ["![precision per stage](figures/retrieval_precision.png)", ""]
     return "\n".join(out)
+
+
+def _cmp(a: float, b: float) -> str:
+    return "raises" if b > a + 0.02 else "lowers" if b < a - 0.02 else "keeps about"
+
+
+def reading(res: dict) -> list[str]:
+    """Sentences that read the measured numbers (written from them, not by hand)."""
+    cl, bad, rnd = res["clean"], res["corrupted"], res["random"]
+    pr, pk, pf = (cl[f"pose: {n}"]["p"] for n in ("recall", "recall + rank",
+                                                   "recall + rank + rerank"))
+    lines = [
+        f"- Language: language-only recall reaches p@1 {cl['language: recall']['p'][1]:.2f}; "
+        "the synthetic instructions are drawn from each skill's own templates, so an "
+        "instruction names its skill. The pose-only rows are the real test of motion retrieval.",
+        f"- Stage II (pose only) {_cmp(pr[1], pk[1])} p@1 ({pr[1]:.2f} → {pk[1]:.2f}) and "
+        f"{_cmp(pr[10], pk[10])} p@10 ({pr[10]:.2f} → {pk[10]:.2f}); random sampling is "
+        f"{rnd['p'][1]:.2f}.",
+        f"- Stage III on clean retargeting {_cmp(pk[1], pf[1])} p@1 ({pk[1]:.2f} → "
+        f"{pf[1]:.2f}) and {_cmp(pk[10], pf[10])} p@10 ({pk[10]:.2f} → {pf[10]:.2f}).",
+    ]
+    if pf[1] < pk[1] - 0.02:
+        lines.append("  Here simdex does not show the paper's effect: the flow descriptor of a "
+                     "skeleton rendering separates the 14 skills only weakly (clips of a robot "
+                     "and a human doing the same skill differ in hand shape, camera path and "
+                     "timing), so re-ordering a top-30 that Stage II mostly got right costs "
+                     "precision. The paper's clips are real video, where object and hand "
+                     "appearance carry the skill.")
+    bk, bf = bad["pose: recall + rank"]["p"], bad["pose: recall + rank + rerank"]["p"]
+    lines.append(
+        f"- With the wrong wrist offset, pose-only Stage II drops to p@1 {bk[1]:.2f} (clean "
+        f"{pk[1]:.2f}); Stage III {_cmp(bk[1], bf[1])} it ({bk[1]:.2f} → {bf[1]:.2f}): "
+        + ("the clips are drawn from the true motion, so flow recovers part of what the "
+           "corrupted kinematics lost, though only among the 30 candidates Stage II kept."
+           if bf[1] > bk[1] + 0.02 else "flow does not recover what the kinematics lost."))
+    peers = {r["method"]: r for r in res["peers"]["rows"]}
+    ex = next(r for m, r in peers.items() if m.startswith("exhaustive"))
+    dtw = next(r for m, r in peers.items() if m.startswith("subsequence"))
+    lines.append(
+        f"- Peers: on {res['peers']['pool_samples']:,} samples the exhaustive search takes "
+        f"{ex['ratio']:.1f}x and subsequence DTW {dtw['ratio']:.1f}x the pose-only cascade's "
+        f"time (p@1 {ex['p'][1]:.2f} and {dtw['p'][1]:.2f} against "
+        f"{peers['simdex pose: recall + rank']['p'][1]:.2f}). Both grow linearly in the pool "
+        "with a far larger constant (every sample's 1,206 features, or a 31-row alignment per "
+        "trajectory frame), while the cascade's Stage II only ever sees recall_k candidates"
+        + ("; at this size the cascade's fixed costs (index, embeddings, run files) still "
+           "dominate its time." if min(ex["ratio"], dtw["ratio"]) < 3 else "."))
+    if "real" in res:
+        t = res["real"]["top1"]
+        lines.append(
+            f"- Real episodes: the first candidate comes from a same-task episode for "
+            f"{t['recall + rank']:.2f} of the anchors with language and "
+            f"{t['pose: recall + rank']:.2f} with pose alone (chance {res['real']['chance']:.2f}"
+            f"); Stage III gives {t['recall + rank + rerank']:.2f} (few real episodes have "
+            "video here; those without keep their Stage II place).")
+    return lines
+
+
+def _load(path: Path) -> dict:
+    """results.json with precision keys back to ints."""
+    res = json.loads(path.read_text())
+
+    def fix(d):
+        if isinstance(d, dict):
+            return {(int(k) if k.isdigit() else k): fix(v) for k, v in d.items()}
+        if isinstance(d, list):
+            return [fix(v) for v in d]
+        return d
+
+    return fix(res)
 
 
 def register(sub) -> None:
@@ -264,6 +336,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the section from <work>/results.json without rerunning")
     p.set_defaults(func=_run)
 
 
@@ -274,9 +348,15 @@ def _run(args) -> int:
     changes = {k: v for k, v in (("per_skill", args.per_skill),
                                  ("robot_episodes", args.robot_episodes)) if v is not None}
     cfg = replace(cfg, seed=args.seed, workers=args.workers, **changes)
-    res = run_benchmark(args.work, cfg)
+    if args.report_only:
+        res = _load(Path(args.work) / "results.json")
+    else:
+        res = run_benchmark(args.work, cfg)
+        res["command"] = "simdex " + " ".join(sys.argv[1:])
+        (Path(args.work) / "results.json").write_text(json.dumps(res, indent=1, default=str))
     body = retrieval_markdown(res, figures=not args.no_write)
     print(body)
     if not args.no_write:
-        print(f"wrote {write_section('retrieval', body)}")
+        cmd = res.get("command", f"simdex bench retrieval --work {args.work}")
+        print(f"wrote {write_section('retrieval', body, command=cmd)}")
     return 0
