@@ -246,6 +246,16 @@ class _Clip:
     frames: np.ndarray
 
 
+def _all_clips(srcs: dict[int, ChunkSource], segs: list[Segment]) -> list[_Clip | None]:
+    """The clip of every segment, in order (columns read once per store)."""
+    clips: list[_Clip | None] = [None] * len(segs)
+    for k, src in srcs.items():
+        idx = [i for i, s in enumerate(segs) if s.source == k]
+        for i, c in zip(idx, _clips(src.store, [segs[i] for i in idx]), strict=True):
+            clips[i] = c
+    return clips
+
+
 def _clips(store: Store, segs: list[Segment]) -> list[_Clip | None]:
     """The video frames of each segment of ``store``, or None where it has no usable video."""
     video, meta = store.column("video"), store.column("metadata")
@@ -415,17 +425,13 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
     episodes = [segment_columns(srcs[s.source], s) for s in segs]
     instr = {k: src.store.column("instruction") for k, src in srcs.items()}
     tasks = [str(instr[s.source][s.episode]) for s in segs]
-    clips: list[_Clip | None] = [None] * len(segs)
-    for k, src in srcs.items():
-        if cfg.video:
-            idx = [i for i, s in enumerate(segs) if s.source == k]
-            for i, c in zip(idx, _clips(src.store, [segs[i] for i in idx]), strict=True):
-                clips[i] = c
+    clips = _all_clips(srcs, segs) if cfg.video else [None] * len(segs)
     norm = _norm_stats(srcs[ROBOT_STREAM], segs, srcs.get(HUMAN_STREAM))
     while True:
         key = cfg.video_key if any(c is not None for c in clips) else None
         for ep, c in zip(episodes, clips, strict=True):
-            ep["image_valid"] = np.full(len(ep["action"]), c is not None)
+            if key:
+                ep["image_valid"] = np.full(len(ep["action"]), c is not None)
         meta = _metadata(robot, run, pool_store, cfg, segs, key, norm)
         extra = {"meta/simdex.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
                  "README.md": _README.encode()}
