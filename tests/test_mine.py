@@ -7,7 +7,6 @@ import subprocess
 import sys
 import time
 
-import faiss
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -150,12 +149,12 @@ def test_ivf_recall_against_exact_search(real_pool, g1_store):
     f = ivf.search(queries, np.zeros(len(queries), int), g1_store.embeddings)[0]
     overlap = np.mean([len(np.intersect1d(a, b)) / len(a) for a, b in zip(e, f, strict=True)])
     assert overlap >= 0.95
-    # and the flat index is what FAISS's exact inner product gives
-    idx = faiss.IndexFlatIP(30)
-    idx.add(pose_descriptors(real_pool, exact.indexed))
-    _, I = idx.search(queries, 50)
-    assert np.mean([len(np.intersect1d(exact.indexed[i], a)) / 50
-                    for i, a in zip(I, e, strict=True)]) == 1.0
+    # and the flat index gives exactly brute force: score desc (float64), then sample id
+    desc = pose_descriptors(real_pool, exact.indexed).astype(np.float64)
+    for q, got in zip(queries.astype(np.float64), e, strict=True):
+        sc = desc @ q
+        want = exact.indexed[np.lexsort((exact.indexed, -sc))[:50]]
+        np.testing.assert_array_equal(got[:50], want)
 
 
 def test_language_ranks_follow_instruction_similarity(real_pool, g1_store):

@@ -203,7 +203,7 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     """
     frame = seg.start + np.arange(seg.length, dtype=np.int64)
     action, mask = src.frames_88(seg.row - seg.start + frame)         # (n, 88) each
-    state_mask = mask & ~train_data._STATE_HIDDEN                     # as ChunkSource.gather
+    state_mask = mask & ~train_data.STATE_HIDDEN                     # as ChunkSource.gather
     state = np.where(state_mask, action, 0.0).astype(np.float32)
     start = np.zeros(seg.length, dtype=bool)
     start[list(seg.starts)] = True

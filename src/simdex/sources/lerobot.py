@@ -294,6 +294,7 @@ def feature_array(table: pa.Table, name: str, where: str = "") -> np.ndarray:
         arr, shape = values, (n, dim)
     else:
         arr, shape = col, (n, 1)
-    if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type)):
+    if not (pa.types.is_floating(arr.type) or pa.types.is_integer(arr.type)
+            or pa.types.is_boolean(arr.type)):
         raise InputError(where, f"field {name!r}: type {col.type} is not numeric")
     return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64).reshape(shape)

@@ -90,8 +90,10 @@ def _video_stats(frames: np.ndarray) -> dict[str, list]:
     x = frames[::step].astype(np.float64) / 255.0
     out = {"min": x.min((0, 1, 2)), "max": x.max((0, 1, 2)), "mean": x.mean((0, 1, 2)),
            "std": x.std((0, 1, 2))}
+    px = x.reshape(-1, 3)
+    px = px[:: max(1, len(px) // 10_000)]  # quantiles of ~10k pixels: exact ones cost seconds
     for q in QUANTILES:
-        out[f"q{round(q * 100):02d}"] = np.quantile(x.reshape(-1, 3), q, axis=0)
+        out[f"q{round(q * 100):02d}"] = np.quantile(px, q, axis=0)
     stats = {k: v.reshape(3, 1, 1).tolist() for k, v in out.items()}
     stats["count"] = [int(len(frames))]
     return stats

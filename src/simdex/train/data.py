@@ -36,8 +36,8 @@ log = logging.getLogger(__name__)
 
 ROBOT_STREAM, HUMAN_STREAM = 0, 1
 STREAM_NAMES = ("robot", "human")
-_STATE_HIDDEN = np.zeros(ACTION_DIM, dtype=bool)
-_STATE_HIDDEN[delta_slice(0)] = _STATE_HIDDEN[delta_slice(1)] = True  # d_t is the target's row 0
+STATE_HIDDEN = np.zeros(ACTION_DIM, dtype=bool)
+STATE_HIDDEN[delta_slice(0)] = STATE_HIDDEN[delta_slice(1)] = True  # d_t is the target's row 0
 
 
 @dataclass
@@ -127,7 +127,7 @@ class ChunkSource:
         samples = self.samples[np.asarray(idx, dtype=np.int64)]
         rows = self.store.sample_start[samples][:, None] + np.arange(HORIZON)  # (k, 30)
         actions, mask = self.frames_88(rows)                                    # (k, 30, 88)
-        state_mask = mask[:, 0] & ~_STATE_HIDDEN                                # (k, 88)
+        state_mask = mask[:, 0] & ~STATE_HIDDEN                                # (k, 88)
         state = np.where(state_mask, actions[:, 0], 0.0).astype(np.float32)
         lang = self.store.embeddings[self.store.sample_instruction(samples)]   # (k, 384)
         batch = Batch(actions, mask, state, state_mask, np.asarray(lang, dtype=np.float32),
