@@ -73,8 +73,9 @@ def _random(args) -> int:
     return 0
 
 
-def print_run(out: str, run: dict, top: int = 3) -> None:
-    """Per anchor (the first few episodes) the top human samples with task and scores."""
+def print_run(out: str, run: dict, top: int = 3, anchors: int = 6) -> None:
+    """For a few anchors (one per robot episode, those with video first) the top human samples,
+    with task and the score of every stage."""
     import pyarrow.parquet as pq
     from rich.console import Console
     from rich.table import Table
@@ -86,13 +87,36 @@ def print_run(out: str, run: dict, top: int = 3) -> None:
     cand = pq.read_table(f"{out}/candidates.parquet").to_pylist()
     tasks = pq.read_table(f"{run['inputs']['pool']['path']}/episodes.parquet",
                           columns=["task"]).column("task").to_pylist()
-    final = run["config"]["stages"][-1]
-    rows = [r for r in cand if r["stage"] == final and r["rank"] <= top]
-    t = Table(title=f"top {top} per anchor after '{final}' (first anchors)")
-    for col in ("anchor (episode:frame)", "rank", "pool episode:frame", "human task", "score"):
+    r_video = pq.read_table(f"{run['inputs']['robot']['path']}/episodes.parquet",
+                            columns=["has_video"]).column("has_video").to_pylist()
+    stages = run["config"]["stages"]
+    final = stages[-1]
+    score = {(r["anchor_episode"], r["anchor_frame"], r["episode"], r["start_frame"],
+              r["stage"]): r for r in cand}
+    frames: dict[int, list[int]] = {}
+    for r in cand:
+        if r["stage"] == final:
+            frames.setdefault(r["anchor_episode"], []).append(r["anchor_frame"])
+    order = sorted(frames, key=lambda e: (not r_video[e], e))[:anchors]
+    t = Table(title=f"top {top} human samples per anchor after '{final}'")
+    for col in ("anchor (episode:frame)", "rank", "human episode:frame", "human task",
+                *stages):
         t.add_column(col)
-    for r in rows[: top * 8]:
-        t.add_row(f"{r['anchor_episode']}:{r['anchor_frame']}", str(r["rank"]),
-                  f"{r['episode']}:{r['start_frame']}", tasks[r["episode"]],
-                  f"{r['score']:.4g}")
+    for e in order:
+        mid = sorted(set(frames[e]))[len(set(frames[e])) // 2]
+        rows = sorted((r for r in cand if r["stage"] == final and r["anchor_episode"] == e
+                       and r["anchor_frame"] == mid), key=lambda r: r["rank"])[:top]
+        for r in rows:
+            key = (e, mid, r["episode"], r["start_frame"])
+            cells = []
+            for st in stages:
+                x = score.get(key + (st,))
+                if x is None:
+                    cells.append("")
+                elif st == "rerank" and x["no_video"]:
+                    cells.append("no video")
+                else:
+                    cells.append(f"#{x['rank']} ({x['score']:.3g})")
+            t.add_row(f"{e}:{mid}", str(r["rank"]), f"{r['episode']}:{r['start_frame']}",
+                      tasks[r["episode"]], *cells)
     c.print(t)
