@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import logging
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -180,6 +181,17 @@ def reading(cells: list[dict]) -> list[str]:
         line += (" Random human data (mostly other skills) is worst at every scale: what is "
                  "co-trained matters, the paper's premise.")
     lines.append(line)
+    ro = [by[(s, "robot only")] for s in scales]
+    if ro[-1] >= ro[0]:
+        lines.append(f"- Robot-only error does not fall with more robot data ({ro[0] * 1e3:.3f} "
+                     f"at {scales[0]:g}x, {ro[-1] * 1e3:.3f} at {scales[-1]:g}x, x1e3): with a "
+                     "fixed number of steps the policy is limited by training steps, not by "
+                     "data, so this scale axis does not make robot data scarce in the paper's "
+                     "sense, a likely reason RQ2 does not show here. More steps per cell (the "
+                     "--steps option) would be the test, beyond this machine's 45 minutes.")
+    lines.append("- The 88-D error is dominated by the 46 robot dims (mount pose and joint "
+                 "angles), which human samples do not carry (masked), so the human stream moves "
+                 "it much less than the 42 shared dims.")
     return lines
 
 
@@ -231,6 +243,8 @@ def register(sub) -> None:
     p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the section from <work>/results.json without rerunning")
     p.set_defaults(func=_run)
 
 
@@ -242,9 +256,16 @@ def _run(args) -> int:
         cfg = replace(cfg, steps=args.steps)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))
-    res = run_benchmark(args.work, cfg)
+    results = Path(args.work) / "results.json"
+    if args.report_only:
+        res = json.loads(results.read_text())
+    else:
+        res = run_benchmark(args.work, cfg)
+        res["command"] = "simdex " + " ".join(sys.argv[1:])
+        results.write_text(json.dumps(res, indent=1))
     body = cotrain_markdown(res, figures=not args.no_write)
     print(body)
     if not args.no_write:
-        print(f"wrote {write_section('cotrain', body)}")
+        cmd = res.get("command", f"simdex bench cotrain --work {args.work}")
+        print(f"wrote {write_section('cotrain', body, command=cmd)}")
     return 0

@@ -42,10 +42,10 @@ def precision_figure(panels: dict[str, dict[str, dict]], random_p: float,
         ax.axhline(random_p, color="k", ls="--", lw=1, label="random")
         ax.set_xticks(x, [n.replace(" + ", "\n+ ").replace(": ", ":\n") for n in names],
                       fontsize=7)
-        ax.set_ylim(0, 1.05)
+        ax.set_ylim(0, 1.22)
         ax.set_title(title, fontsize=10)
         ax.set_ylabel("precision (anchor's skill)")
-    axes[0][0].legend(fontsize=8, loc="upper right")
+    axes[0][0].legend(fontsize=8, loc="upper left", ncol=4)
     fig.tight_layout()
     return _save(fig, path)
 
@@ -67,6 +67,8 @@ def scale_figure(cells: list[dict], path: str | Path) -> Path:
             e = [c[key][1] for c in rows]
             ax.errorbar(s, m, yerr=e, marker="o", capsize=3, label=stream)
         ax.set_xscale("log", base=2)
+        scales = sorted({c["scale"] for c in cells})
+        ax.set_xticks(scales, [f"{x:g}x" for x in scales])
         ax.set_xlabel("robot data (x base size)")
         ax.set_ylabel("held-out action-chunk MSE")
         ax.set_title(title, fontsize=10)

@@ -276,20 +276,27 @@ def reading(res: dict) -> list[str]:
         f"- Stage III on clean retargeting {_cmp(pk[1], pf[1])} p@1 ({pk[1]:.2f} → "
         f"{pf[1]:.2f}) and {_cmp(pk[10], pf[10])} p@10 ({pk[10]:.2f} → {pf[10]:.2f}).",
     ]
-    if pf[1] < pk[1] - 0.02:
-        lines.append("  Here simdex does not show the paper's effect: the flow descriptor of a "
-                     "skeleton rendering separates the 14 skills only weakly (clips of a robot "
-                     "and a human doing the same skill differ in hand shape, camera path and "
-                     "timing), so re-ordering a top-30 that Stage II mostly got right costs "
-                     "precision. The paper's clips are real video, where object and hand "
+    if pf[1] <= pk[1] + 0.02:
+        lines.append("  Here simdex does not show the paper's Stage III gain: the flow descriptor "
+                     "of a skeleton rendering separates the 14 skills only weakly (clips of a "
+                     "robot and a human doing the same skill differ in hand shape, camera path "
+                     "and timing), so it has little to add to a top-30 that Stage II mostly got "
+                     "right. The paper's clips are real video, where objects and hand "
                      "appearance carry the skill.")
+    ll = cl["language: recall"]["list_len"]
+    if ll < LIST_K:
+        lines.append(f"- Language-only lists hold {ll:.0f} episodes on average: the language "
+                     "list takes recall_k samples of the most similar instructions, which come "
+                     "from few episodes, so its p@100 counts the missing places as misses.")
     bk, bf = bad["pose: recall + rank"]["p"], bad["pose: recall + rank + rerank"]["p"]
     lines.append(
         f"- With the wrong wrist offset, pose-only Stage II drops to p@1 {bk[1]:.2f} (clean "
         f"{pk[1]:.2f}); Stage III {_cmp(bk[1], bf[1])} it ({bk[1]:.2f} → {bf[1]:.2f}): "
         + ("the clips are drawn from the true motion, so flow recovers part of what the "
            "corrupted kinematics lost, though only among the 30 candidates Stage II kept."
-           if bf[1] > bk[1] + 0.02 else "flow does not recover what the kinematics lost."))
+           if bf[1] > bk[1] + 0.02 else "flow does not recover what the kinematics lost: it "
+           "only re-orders the 30 candidates Stage II kept, few of which have the right skill "
+           "once the kinematics are wrong, and it is a weak signal itself (above)."))
     peers = {r["method"]: r for r in res["peers"]["rows"]}
     ex = next(r for m, r in peers.items() if m.startswith("exhaustive"))
     dtw = next(r for m, r in peers.items() if m.startswith("subsequence"))
@@ -297,11 +304,12 @@ def reading(res: dict) -> list[str]:
         f"- Peers: on {res['peers']['pool_samples']:,} samples the exhaustive search takes "
         f"{ex['ratio']:.1f}x and subsequence DTW {dtw['ratio']:.1f}x the pose-only cascade's "
         f"time (p@1 {ex['p'][1]:.2f} and {dtw['p'][1]:.2f} against "
-        f"{peers['simdex pose: recall + rank']['p'][1]:.2f}). Both grow linearly in the pool "
-        "with a far larger constant (every sample's 1,206 features, or a 31-row alignment per "
-        "trajectory frame), while the cascade's Stage II only ever sees recall_k candidates"
-        + ("; at this size the cascade's fixed costs (index, embeddings, run files) still "
-           "dominate its time." if min(ex["ratio"], dtw["ratio"]) < 3 else "."))
+        f"{peers['simdex pose: recall + rank']['p'][1]:.2f}). Both are linear in the pool with a "
+        "larger cost per sample (1,206 features per sample, or a 31-row alignment per "
+        "trajectory frame, against recall's 30-D descriptor), while the cascade's Stage II only "
+        "ever sees recall_k candidates; this pool is too small to show it"
+        + (": the cascade's fixed costs (index, embeddings, run files) dominate its time."
+           if min(ex["ratio"], dtw["ratio"]) < 3 else "."))
     if "real" in res:
         t = res["real"]["top1"]
         lines.append(
