@@ -35,6 +35,8 @@ def register(synth_subparsers) -> None:
     p.add_argument("--min-frames", type=int, default=31,
                    help="skip human episodes shorter than this (default 31, one window)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    p.add_argument("--video", action="store_true",
+                   help="render each episode's clip (the robot skeleton from a head camera)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=_run)
 
@@ -54,6 +56,7 @@ def _run(args) -> int:
         rep = synth_robot(args.out, egodex=args.from_egodex, root=args.root, skills=args.skills,
                           episodes=args.episodes, seed=args.seed, embodiment=args.embodiment,
                           overwrite=args.overwrite, min_frames=args.min_frames,
+                          video=args.video,
                           progress=update)
     if args.json:
         print(json.dumps(asdict(rep), indent=2))
