@@ -205,16 +205,13 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
         return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
 
 
-def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
-         config: MineConfig | None = None, progress: Progress | None = None) -> dict:
-    """Run the cascade for every anchor of ``robot`` against ``pool``; returns ``run.json``.
-
-    Resumes a killed run with the same inputs and config; a different config starts over.
-    """
+def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
+                cfg: MineConfig) -> tuple[Store, Store, Path, dict]:
+    """Open the stores and the run directory; keep finished batches only if they were made
+    from the same inputs and config (else start over). Returns (robot, pool, out, inputs)."""
     from simdex.pool import Pool
     from simdex.robot.store import RobotStore
 
-    cfg = config or MineConfig()
     robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
     out = Path(out)
@@ -232,22 +229,17 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
     atomic_write_json(work / "ident.json", ident)
     for f in ("run.json", "candidates.parquet", "mined.parquet"):
         (out / f).unlink(missing_ok=True)
+    return robot, pool, out, inputs
 
-    meter = _Meter()
-    anchors = anchor_samples(robot, cfg.anchor_stride)
-    if len(anchors) == 0:
-        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
-    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
-    with meter("index"):
-        recall = Recall(cfg.recall).build(pool)
-    for b, ids in enumerate(batches):
-        path = work / f"batch-{b:06d}.parquet"
-        if not path.exists():
-            atomic_write_parquet(path, _run_batch(robot, pool, recall, ids, cfg, meter))
-        if progress:
-            progress("recall+rank", b + 1, len(batches))
+
+def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
+               anchors: np.ndarray, n_batches: int, recall: Recall, index_kind: str,
+               meter: _Meter, progress: Progress | None = None, extra: dict | None = None
+               ) -> dict:
+    """Stage III over the finished batches, the run tables and ``run.json``; returns the latter."""
+    work = out / "_work"
     table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
-                              for b in range(len(batches))])
+                              for b in range(n_batches)])
     if "rerank" in cfg.stages:
         from simdex.rerank_stage import rerank_table
 
@@ -262,7 +254,7 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
     run = {
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
-        "recall_index": recall.index_kind,
+        "recall_index": index_kind,
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
                    "candidate_rows": cands.num_rows, "mined": mined.num_rows},
@@ -270,10 +262,37 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
             b"flagged_videos", b"{}")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
         "peak_rss_bytes": meter.peak,
+        **(extra or {}),
     }
     atomic_write_json(out / "run.json", run)
     shutil.rmtree(work, ignore_errors=True)
     return run
+
+
+def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
+         config: MineConfig | None = None, progress: Progress | None = None) -> dict:
+    """Run the cascade for every anchor of ``robot`` against ``pool``; returns ``run.json``.
+
+    Resumes a killed run with the same inputs and config; a different config starts over.
+    """
+    cfg = config or MineConfig()
+    robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
+    work = out / "_work"
+    meter = _Meter()
+    anchors = anchor_samples(robot, cfg.anchor_stride)
+    if len(anchors) == 0:
+        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
+    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+    with meter("index"):
+        recall = Recall(cfg.recall).build(pool)
+    for b, ids in enumerate(batches):
+        path = work / f"batch-{b:06d}.parquet"
+        if not path.exists():
+            atomic_write_parquet(path, _run_batch(robot, pool, recall, ids, cfg, meter))
+        if progress:
+            progress("recall+rank", b + 1, len(batches))
+    return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), recall,
+                      recall.index_kind, meter, progress)
 
 
 def with_stages(cfg: MineConfig, stages: tuple[str, ...], **recall_changes) -> MineConfig:

@@ -28,7 +28,6 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -167,40 +166,6 @@ def train_ivf(pool: Store, indexed: np.ndarray, cfg: RecallConfig) -> tuple[np.n
     return faiss.serialize_index(index), f"ivf{nlist},nprobe{cfg.nprobe}"
 
 
-def fuse(lang: Recall, pose_ids: np.ndarray, anchor_instr: np.ndarray, anchor_emb: np.ndarray
-         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Stage I's fusion (as :meth:`Recall.search`) of merged pose lists with language lists.
-
-    ``lang`` is a :class:`Recall` built for the pool (its language lists and tie order);
-    ``pose_ids`` int64 (a, ≤pose_k), −1 pads. Returns ``Recall.search``'s four arrays.
-    """
-    cfg = lang.config
-    a = len(pose_ids)
-    lists = {}
-    if cfg.use_language:
-        sims = lang.language_similarity(anchor_emb)
-        lists = {u: lang._language(sims[u]) for u in np.unique(anchor_instr)}
-    out = [np.full((a, cfg.recall_k), v, dt) for v, dt in
-           ((-1, np.int64), (0.0, np.float32), (0, np.int64), (0, np.int64))]
-    for i in range(a):
-        p_ids = pose_ids[i][pose_ids[i] >= 0]
-        if cfg.use_language:
-            inst_rank, l_ids = lists[int(anchor_instr[i])]
-            ids = np.union1d(p_ids, l_ids)
-            lr = inst_rank[lang._sample_instr[ids]]
-        else:
-            ids, lr = np.sort(p_ids), np.zeros(len(p_ids), np.int64)
-        pr = np.zeros(len(ids), np.int64)
-        pr[np.searchsorted(ids, p_ids)] = np.arange(1, len(p_ids) + 1)
-        s = np.where(pr > 0, 1.0 / (cfg.rrf_k + pr), 0.0)
-        s = s + np.where(lr > 0, 1.0 / (cfg.rrf_k + lr), 0.0)
-        top = np.lexsort((lang._tie[ids], -s))[:cfg.recall_k]
-        m = len(top)
-        out[0][i, :m], out[1][i, :m] = ids[top], s[top]
-        out[2][i, :m], out[3][i, :m] = pr[top], lr[top]
-    return tuple(out)  # type: ignore[return-value]
-
-
 class ShardSet:
     """The shard actors of one run and the calls the driver makes to them."""
 
@@ -266,7 +231,7 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
             pose_ids = shards.search(pose_descriptors(robot, anchors), rc.pose_k or rc.recall_k)
         else:
             pose_ids = np.full((len(anchors), 0), -1, np.int64)
-        rec = fuse(lang, pose_ids, robot.sample_instruction(anchors), robot.embeddings)
+        rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     with meter("rank"):
@@ -296,10 +261,10 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     """
     from simdex.engine_ray import connect
     from simdex.io import atomic_write_parquet
-    from simdex.mine import MineConfig, _Meter, anchor_samples
+    from simdex.mine import MineConfig, _Meter, anchor_samples, finish_run, prepare_run
 
     cfg = config or MineConfig()
-    robot, pool, out, inputs = _prepare(robot, pool, Path(out), cfg)
+    robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
     work = out / "_work"
     meter = _Meter()
     anchors = anchor_samples(robot, cfg.anchor_stride)
@@ -332,71 +297,5 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
             ray_module().shutdown()
     engine = {"name": "ray", "address": address, "shards": shards, "shard_stats": stats,
               "shard_build_s": [s["build_s"] for s in shard_set.stats]}
-    return _finish(robot, pool, out, cfg, inputs, anchors, len(batches), lang, kind, meter,
-                   engine, progress)
-
-
-def _prepare(robot, pool, out: Path, cfg) -> tuple[Store, Store, Path, dict]:
-    """Open the stores and the run directory (``simdex.mine.mine``'s resume rule)."""
-    import json
-
-    from simdex.io import atomic_write_json, read_json
-    from simdex.mine import store_checksum
-    from simdex.pool import Pool
-    from simdex.robot.store import RobotStore
-
-    robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
-    pool = pool if isinstance(pool, Store) else Pool.open(pool)
-    work = out / "_work"
-    inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
-              "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
-    ident = {"config": cfg.to_dict(), "inputs": inputs}
-    if work.exists() and (not (work / "ident.json").exists()
-                          or read_json(work / "ident.json") != json.loads(json.dumps(ident))):
-        log.info("%s: earlier work used other inputs or settings; starting over", out)
-        shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(work / "ident.json", ident)
-    for f in ("run.json", "candidates.parquet", "mined.parquet"):
-        (out / f).unlink(missing_ok=True)
-    return robot, pool, out, inputs
-
-
-def _finish(robot: Store, pool: Store, out: Path, cfg, inputs: dict, anchors: np.ndarray,
-            n_batches: int, lang: Recall, kind: str, meter, engine: dict, progress) -> dict:
-    """Stage III, the run tables and ``run.json`` (as ``simdex.mine.mine`` writes them)."""
-    import json
-
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from simdex.io import atomic_write_json, atomic_write_parquet
-    from simdex.manifest import candidates_table, mined_table
-
-    work = out / "_work"
-    table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
-                              for b in range(n_batches)])
-    if "rerank" in cfg.stages:
-        from simdex.rerank_stage import rerank_table
-
-        with meter("rerank"):
-            table = rerank_table(table, robot, pool, cfg, work, progress)
-    cands = candidates_table(table, robot, pool, cfg)
-    mined = mined_table(table, pool, cfg)
-    atomic_write_parquet(out / "candidates.parquet", cands)
-    atomic_write_parquet(out / "mined.parquet", mined)
-    run = {
-        "format": "simdex-run", "version": 1, "kind": "mine",
-        "config": cfg.to_dict(), "inputs": inputs, "recall_index": kind,
-        "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
-                   "pool_samples": pool.n_samples, "pool_indexed": int(len(lang.indexed)),
-                   "candidate_rows": cands.num_rows, "mined": mined.num_rows},
-        "flagged_videos": json.loads((table.schema.metadata or {}).get(
-            b"flagged_videos", b"{}")),
-        "time_s": {k: round(v, 3) for k, v in meter.time.items()},
-        "peak_rss_bytes": meter.peak,
-        "engine": engine,
-    }
-    atomic_write_json(out / "run.json", run)
-    shutil.rmtree(work, ignore_errors=True)
-    return run
+    return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), lang, kind, meter,
+                      progress, extra={"engine": engine})

@@ -267,6 +267,15 @@ class Recall:
             pose_ids, _ = pose_topk(self.index, self.indexed, self.pool, anchor_desc, pose_k)
         else:
             pose_ids = np.full((a, 0), -1, np.int64)
+        return self.fuse(pose_ids, anchor_instr, anchor_emb)
+
+    def fuse(self, pose_ids: np.ndarray, anchor_instr: np.ndarray, anchor_emb: np.ndarray
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Reciprocal rank fusion of pose lists ``(a, ≤pose_k)`` (−1 pads, best first) with the
+        language lists; returns :meth:`search`'s four arrays. A sharded pose search (one
+        list per shard, merged) ends here too."""
+        cfg = self.config
+        a = len(pose_ids)
         lang = {}
         if cfg.use_language:
             sims = self.language_similarity(anchor_emb)
