@@ -36,6 +36,10 @@ def register(sub) -> None:
                    help="pool size of the side-by-side exhaustive comparison")
     p.add_argument("--sub-anchors", type=int, default=100)
     p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="ray: mine with the pool in shards held by Ray actors")
+    p.add_argument("--address", default=None, help="Ray cluster (default: start one here)")
+    p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
     p.add_argument("--work", default="out/bench/mine")
     p.add_argument("--no-write", action="store_true")
     p.set_defaults(func=_run)
@@ -150,7 +154,13 @@ def _run(args) -> int:
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
                      batch=512)
     t = time.perf_counter()
-    run = mine(robot, pool, work / "run", cfg)
+    if args.engine == "ray":
+        from simdex.mine_ray import mine_distributed
+
+        run = mine_distributed(robot, pool, work / "run", cfg, address=args.address,
+                               shards=args.shards)
+    else:
+        run = mine(robot, pool, work / "run", cfg)
     wall = time.perf_counter() - t
     st = run["time_s"]
     peak = max(run["peak_rss_bytes"].values())
@@ -169,7 +179,8 @@ def _run(args) -> int:
         {"measure": "pool / anchors", "value": f"{pool.n_samples:,} samples "
          f"({pool.n_episodes:,} episodes) / {run['counts']['anchors']:,} anchors",
          "target": "32,034,551 / 135,000", "met": ""},
-        {"measure": "Stage I index", "value": run["recall_index"], "target": "", "met": ""},
+        {"measure": "engine / Stage I index", "value": f"{args.engine} / {run['recall_index']}",
+         "target": "", "met": ""},
         {"measure": "Stage I time (index build + search)",
          "value": f"{st.get('index', 0) + st.get('recall', 0):,.0f} s "
                   f"(build {st.get('index', 0):,.0f} s)", "target": "", "met": ""},
