@@ -34,7 +34,7 @@ def register(sub) -> None:
     e.add_argument("--seed", type=int, default=0, help="picks samples and starting noise")
     e.add_argument("--json", action="store_true", help="machine-readable output")
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    e.set_defaults(func=_eval)
+    e.set_defaults(func=_evaluate)
 
 
 def _threads(n: int | None) -> None:
@@ -67,7 +67,7 @@ def _train(args) -> int:
     return 0
 
 
-def _eval(args) -> int:
+def _evaluate(args) -> int:
     from rich.console import Console
     from rich.table import Table
 
