@@ -310,5 +310,5 @@ def load_policy(model: str | Path):
     meta = read_model_json(model)
     policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
     policy.load_state_dict(_load_tensors(model, meta, "model"))
-    policy.train(False)  # inference mode (same as .eval())
+    policy.train(False)  # inference mode
     return policy, NormStats.from_dict(meta["norm"]), meta
