@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import SimdexError
-from simdex.recall import Recall, RecallConfig, pose_descriptors, pose_topk
+from simdex.recall import Recall, RecallConfig, ivf_plan, pose_descriptors, pose_topk
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -157,10 +157,8 @@ def train_ivf(pool: Store, indexed: np.ndarray, cfg: RecallConfig) -> tuple[np.n
         return None, "flat"
     import faiss
 
-    nlist = cfg.nlist or int(2 ** round(np.log2(4 * np.sqrt(n))))
+    nlist, sample = ivf_plan(indexed, cfg)
     index = faiss.IndexIVFFlat(faiss.IndexFlatIP(30), 30, nlist, faiss.METRIC_INNER_PRODUCT)
-    rng = np.random.default_rng(cfg.seed)
-    sample = np.sort(rng.choice(indexed, min(n, max(cfg.train_size, 39 * nlist)), replace=False))
     log.info("training the shared IVF%d on %d of %d descriptors", nlist, len(sample), n)
     index.train(pose_descriptors(pool, sample))
     return faiss.serialize_index(index), f"ivf{nlist},nprobe{cfg.nprobe}"

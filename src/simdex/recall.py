@@ -44,7 +44,7 @@ class RecallConfig:
     rrf_k : the reciprocal-rank-fusion constant
     use_pose, use_language : the ablations of RQ3 (at least one must be on)
     exact_max : largest pool searched exactly; above it an IVF index is used
-    nlist : IVF lists (0 = ``4·sqrt(n)`` rounded to a power of two)
+    nlist : IVF lists (0: :func:`ivf_plan`, ``sqrt(n)`` as a power of two)
     nprobe : IVF lists visited per query
     train_size : vectors sampled to train the IVF quantiser
     seed : sampling seed (IVF training sample, language tie order)
@@ -59,7 +59,7 @@ class RecallConfig:
     exact_max: int = 2_000_000
     nlist: int = 0
     nprobe: int = 32
-    train_size: int = 500_000
+    train_size: int = 200_000
     seed: int = 0
 
     def to_dict(self) -> dict:
@@ -153,6 +153,20 @@ def pose_topk(index, indexed: np.ndarray, store: Store, queries: np.ndarray, k: 
     return ids, score
 
 
+def ivf_plan(indexed: np.ndarray, cfg: RecallConfig) -> tuple[int, np.ndarray]:
+    """IVF list count and the seeded, sorted training sample of sample ids.
+
+    ``sqrt(n)`` lists rounded to a power of two (4096 for 32M): assigning 32M vectors to 16K
+    lists costs about 4× more than to 4K on 2 cores, while probing 32 of 4K lists still finds
+    ≥ 0.95 of exact search's neighbours (``simdex bench mine``).
+    """
+    n = len(indexed)
+    nlist = cfg.nlist or int(2 ** round(np.log2(np.sqrt(n))))
+    rng = np.random.default_rng(cfg.seed)
+    size = min(n, max(cfg.train_size, 39 * nlist))  # FAISS wants >= 39 points per list
+    return nlist, np.sort(rng.choice(indexed, size, replace=False))
+
+
 class Recall:
     """Stage I: ``Recall(config).build(pool)`` then ``.search(...)`` per batch of anchors."""
 
@@ -179,12 +193,9 @@ class Recall:
                 index = faiss.IndexFlatIP(30)
                 self.index_kind = "flat"
             else:
-                nlist = cfg.nlist or int(2 ** round(np.log2(4 * np.sqrt(n))))
+                nlist, sample = ivf_plan(self.indexed, cfg)
                 quant = faiss.IndexFlatIP(30)
                 index = faiss.IndexIVFFlat(quant, 30, nlist, faiss.METRIC_INNER_PRODUCT)
-                rng = np.random.default_rng(cfg.seed)
-                sample = np.sort(rng.choice(self.indexed, min(n, max(cfg.train_size, 39 * nlist)),
-                                            replace=False))
                 log.info("training IVF%d on %d of %d descriptors", nlist, len(sample), n)
                 index.train(pose_descriptors(pool, sample))
                 index.nprobe = cfg.nprobe
