@@ -92,7 +92,11 @@ def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray |
     return out
 
 
-POSE_EPS = 1e-4
+# A float32 inner product of two 30-D vectors of norm <= sqrt(2) is off by at most
+# ~30 * 2 * 2**-24 ~ 3.6e-6: a vector FAISS ranked below the list's end cannot beat the k-th
+# exact score by more than twice that. (1e-4 made dense 32M-sample pools search again and
+# again: there the 1000th and 1144th scores are often closer than 1e-4.)
+POSE_EPS = 8e-6
 """Bound on FAISS's float32 error of a 30-D inner product of unit vectors (pairs of hands)."""
 """Restarts of a dead shard actor, and retries of a call it was running."""
 
