@@ -41,6 +41,8 @@ def register(sub) -> None:
     p.add_argument("--address", default=None, help="Ray cluster (default: start one here)")
     p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
     p.add_argument("--work", default="out/bench/mine")
+    p.add_argument("--nprobe-sweep", default=None, metavar="N,N,...",
+                   help="only measure Stage I recall vs exact search and search time per nprobe")
     p.add_argument("--no-write", action="store_true")
     p.set_defaults(func=_run)
 
@@ -55,6 +57,50 @@ def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
     anchors = synth_pool(work / "anchors", max(anchor_frames - 30, 1), SynthConfig(seed=1),
                          workers=workers)
     return pool, Store.open(anchors.path), build_s
+
+
+def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
+    """Exact top-k sample ids ``(a, k)`` by inner product, in blocks of the pool."""
+    import faiss
+
+    from simdex.recall import pose_descriptors
+
+    exact = faiss.IndexFlatIP(30)
+    block = 1 << 22
+    best_d = np.full((len(q), k), -np.inf, np.float32)
+    best_i = np.full((len(q), k), -1, np.int64)
+    for i in range(0, len(indexed), block):
+        exact.reset()
+        exact.add(pose_descriptors(pool, indexed[i:i + block]))
+        D, I = exact.search(q, k)
+        D2 = np.concatenate([best_d, D], axis=1)
+        I2 = np.concatenate([best_i, np.where(I >= 0, indexed[i + np.maximum(I, 0)], -1)], axis=1)
+        top = np.argsort(-D2, axis=1, kind="stable")[:, :k]
+        best_d, best_i = np.take_along_axis(D2, top, 1), np.take_along_axis(I2, top, 1)
+    return best_i
+
+
+def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[dict]:
+    """Stage I pose recall against exact search, and FAISS search time, per ``nprobe``."""
+    from simdex.mine import anchor_samples
+    from simdex.recall import Recall, pose_descriptors, pose_topk
+
+    rec = Recall(cfg).build(pool)
+    a = anchor_samples(robot, 10)
+    a = a[np.linspace(0, len(a) - 1, min(n_queries, len(a))).astype(int)]
+    q = pose_descriptors(robot, a)
+    k = cfg.pose_k or cfg.recall_k
+    exact = _exact_topk(pool, rec.indexed, q, k)
+    rows = []
+    for nprobe in nprobes:
+        rec.index.nprobe = nprobe
+        t = time.perf_counter()
+        got, _ = pose_topk(rec.index, rec.indexed, pool, q, k)
+        ms = (time.perf_counter() - t) / len(q) * 1e3
+        hit = np.mean([len(np.intersect1d(g, e)) / k for g, e in zip(got, exact, strict=True)])
+        rows.append({"nprobe": nprobe, "recall vs exact": float(hit),
+                     "pose search ms/anchor": ms})
+    return rows
 
 
 def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
@@ -151,6 +197,18 @@ def _run(args) -> int:
     work = Path(args.work)
     pool, robot, build_s = _stores(work, args.samples, args.anchor_frames, args.workers)
     rcfg = RecallConfig(recall_k=args.recall_k, nprobe=args.nprobe)
+    if args.nprobe_sweep:
+        rows = nprobe_sweep(pool, robot, rcfg, [int(x) for x in args.nprobe_sweep.split(",")],
+                            args.exact_queries)
+        body = ("## Stage I recall against exact search, per nprobe (`simdex bench mine "
+                "--nprobe-sweep`)\n\n"
+                f"{pool.n_samples:,}-sample synthetic pool, IVF index as `simdex mine` builds it, "
+                f"{args.exact_queries} anchors, top {rcfg.pose_k or rcfg.recall_k}; search time "
+                "includes the exact re-scoring of `pose_topk`.\n\n" + table(rows))
+        print(body)
+        if not args.no_write:
+            print(f"written to {write_section('mine-nprobe', body)}")
+        return 0
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
                      batch=512)
     t = time.perf_counter()
