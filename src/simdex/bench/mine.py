@@ -60,24 +60,29 @@ def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
 
 
 def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
-    """Exact top-k sample ids ``(a, k)`` by inner product, in blocks of the pool."""
+    """Exact top-k sample ids ``(a, k)`` by (float64 inner product desc, sample id), in blocks.
+
+    A float32 reference would not do: in a 32M-sample pool the scores around rank 1000 are
+    closer together than float32 rounding, so a float32 "exact" list differs from the exact
+    one by near-ties alone.
+    """
     import faiss
 
-    from simdex.recall import pose_descriptors
+    from simdex.recall import pose_descriptors, pose_topk
 
-    exact = faiss.IndexFlatIP(30)
     block = 1 << 22
-    best_d = np.full((len(q), k), -np.inf, np.float32)
-    best_i = np.full((len(q), k), -1, np.int64)
+    ids, sc = [], []
     for i in range(0, len(indexed), block):
-        exact.reset()
-        exact.add(pose_descriptors(pool, indexed[i:i + block]))
-        D, I = exact.search(q, k)
-        D2 = np.concatenate([best_d, D], axis=1)
-        I2 = np.concatenate([best_i, np.where(I >= 0, indexed[i + np.maximum(I, 0)], -1)], axis=1)
-        top = np.argsort(-D2, axis=1, kind="stable")[:, :k]
-        best_d, best_i = np.take_along_axis(D2, top, 1), np.take_along_axis(I2, top, 1)
-    return best_i
+        flat = faiss.IndexFlatIP(30)
+        flat.add(pose_descriptors(pool, indexed[i:i + block]))
+        got, score = pose_topk(flat, indexed[i:i + block], pool, q, k)
+        ids.append(got)
+        sc.append(score)
+    ids, sc = np.concatenate(ids, axis=1), np.concatenate(sc, axis=1)
+    out = np.empty((len(q), k), np.int64)
+    for j in range(len(q)):
+        out[j] = ids[j][np.lexsort((ids[j], -sc[j]))[:k]]
+    return out
 
 
 def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[dict]:
@@ -105,34 +110,10 @@ def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[d
 
 def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
     """Share of exact search's pose top-k that the configured (IVF) index also returns."""
-    import faiss
-
-    from simdex.mine import anchor_samples
-    from simdex.recall import Recall, pose_descriptors
-
-    rec = Recall(cfg).build(pool)
-    if rec.index_kind == "flat":
-        return 1.0
-    a = anchor_samples(robot, 10)
-    a = a[np.linspace(0, len(a) - 1, min(n_queries, len(a))).astype(int)]
-    q = pose_descriptors(robot, a)
-    k = cfg.pose_k or cfg.recall_k
-    _, approx = rec.index.search(q, k)
-    exact = faiss.IndexFlatIP(30)
-    block = 1 << 22
-    # exact top-k in blocks (never the whole 32M x 30 matrix at once): merge per block
-    best_d = np.full((len(q), k), -np.inf, np.float32)
-    best_i = np.full((len(q), k), -1, np.int64)
-    for i in range(0, len(rec.indexed), block):
-        exact.reset()
-        exact.add(pose_descriptors(pool, rec.indexed[i:i + block]))
-        D, I = exact.search(q, k)
-        D2 = np.concatenate([best_d, D], axis=1)
-        I2 = np.concatenate([best_i, np.where(I >= 0, I + i, -1)], axis=1)
-        top = np.argsort(-D2, axis=1, kind="stable")[:, :k]
-        best_d, best_i = np.take_along_axis(D2, top, 1), np.take_along_axis(I2, top, 1)
-    hits = [len(np.intersect1d(a_, e_)) / k for a_, e_ in zip(approx, best_i, strict=True)]
-    return float(np.mean(hits))
+    if len(pool.sample_valid) <= cfg.exact_max:
+        return 1.0  # searched exactly
+    rows = nprobe_sweep(pool, robot, cfg, [cfg.nprobe], n_queries)
+    return rows[0]["recall vs exact"]
 
 
 def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200_000):
@@ -203,8 +184,10 @@ def _run(args) -> int:
         body = ("## Stage I recall against exact search, per nprobe (`simdex bench mine "
                 "--nprobe-sweep`)\n\n"
                 f"{pool.n_samples:,}-sample synthetic pool, IVF index as `simdex mine` builds it, "
-                f"{args.exact_queries} anchors, top {rcfg.pose_k or rcfg.recall_k}; search time "
-                "includes the exact re-scoring of `pose_topk`.\n\n" + table(rows))
+                f"{args.exact_queries} anchors, top {rcfg.pose_k or rcfg.recall_k}. Both lists "
+                "are ranked by exact float64 score then sample id (`pose_topk`); the reference "
+                "is an exhaustive flat search. Search time includes the exact re-scoring.\n\n"
+                + table(rows))
         print(body)
         if not args.no_write:
             print(f"written to {write_section('mine-nprobe', body)}")
