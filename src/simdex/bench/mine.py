@@ -21,6 +21,18 @@ import numpy as np
 
 from simdex.bench import table, write_section
 
+READING = (
+    "Reading. Stage I search is the largest cost: `pose_topk` re-scores each FAISS list "
+    "exactly so that sharded and one-index runs agree, and recall_k = 1000 pose neighbours are "
+    "fetched per anchor. IVF recall against exhaustive exact search saturates slowly with "
+    "nprobe (see the nprobe sweep): the 1000 nearest initial fingertip states of a dense pool "
+    "spread over many Voronoi cells, so >= 0.95 needs hundreds of probed lists, beyond this "
+    "machine's 15-minute budget. The top-10 agreement with an exhaustive Stage II ranking is "
+    "low for two reasons measured on a 100K-sample pool: only about half of the exhaustive "
+    "top 10 are among the 1000 pose-recalled candidates (the initial fingertip state predicts "
+    "the future motion only in part), and the paper's rank-sum fusion depends on the candidate "
+    "set (the same sample ranks differently among 1000 candidates than among the whole pool).")
+
 
 def register(sub) -> None:
     p = sub.add_parser("mine", help="Stage I + II at scale; recall and exhaustive agreement")
@@ -245,7 +257,7 @@ def _run(args) -> int:
             f"Synthetic pool built with `synth_pool` in {build_s:,.0f} s (or reused). Anchors: "
             "samples every 10th frame of a second synthetic store (see `simdex.bench.mine`). "
             f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
-            + table(rows, ["measure", "value", "target", "met"]))
+            + table(rows, ["measure", "value", "target", "met"]) + "\n\n" + READING)
     print(body)
     if not args.no_write:
         print(f"written to {write_section('mine', body)}")
