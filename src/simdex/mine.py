@@ -94,6 +94,14 @@ def anchor_samples(robot: Store, stride: int) -> np.ndarray:
     return ids[np.asarray(robot.sample_valid)[ids] > 0]
 
 
+def anchor_batches(robot: Store, cfg: MineConfig) -> tuple[np.ndarray, list[np.ndarray]]:
+    """The run's anchors and their batches (the units of work)."""
+    anchors = anchor_samples(robot, cfg.anchor_stride)
+    if len(anchors) == 0:
+        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
+    return anchors, [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+
+
 def store_checksum(store: Store) -> str:
     h = hashlib.sha256()
     for f in ("manifest.json", "episodes.parquet"):
@@ -279,10 +287,7 @@ def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
     robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
     work = out / "_work"
     meter = _Meter()
-    anchors = anchor_samples(robot, cfg.anchor_stride)
-    if len(anchors) == 0:
-        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
-    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+    anchors, batches = anchor_batches(robot, cfg)
     with meter("index"):
         recall = Recall(cfg.recall).build(pool)
     for b, ids in enumerate(batches):

@@ -259,16 +259,13 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     """
     from simdex.engine_ray import connect
     from simdex.io import atomic_write_parquet
-    from simdex.mine import MineConfig, _Meter, anchor_samples, finish_run, prepare_run
+    from simdex.mine import MineConfig, _Meter, anchor_batches, finish_run, prepare_run
 
     cfg = config or MineConfig()
     robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
     work = out / "_work"
     meter = _Meter()
-    anchors = anchor_samples(robot, cfg.anchor_stride)
-    if len(anchors) == 0:
-        raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
-    batches = [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+    anchors, batches = anchor_batches(robot, cfg)
     owns = connect(address)
     shard_set = None
     try:

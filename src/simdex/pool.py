@@ -113,7 +113,7 @@ class Pool(Store):
         progress : called as ``progress(done, total)`` in shards
         shard_episodes : episodes per shard (the unit of work)
         """
-        from simdex.engine import LocalEngine
+        from simdex.engine import run_shards
 
         root, out = Path(root).resolve(), Path(out)
         cfg = config or EgoDexConfig()
@@ -133,20 +133,8 @@ class Pool(Store):
         tasks = [ShardTask(str(root), tuple(paths[i:i + shard_episodes]),
                            str(shard_root / f"{k:06d}"), cfg)
                  for k, i in enumerate(range(0, len(paths), shard_episodes))]
-        todo = [t for t in tasks if not shard_done(Path(t.out))]
-        done = len(tasks) - len(todo)
-        log.info("pool build: %d episodes in %d shards (%d already done)", len(paths),
-                 len(tasks), done)
-        if progress:
-            progress(done, len(tasks))
-        counter = [done]
-
-        def tick(k: int) -> None:
-            counter[0] += k
-            if progress:
-                progress(counter[0], len(tasks))
-
-        (engine or LocalEngine(workers)).map(build_shard, todo, progress=tick)
+        log.info("pool build: %d episodes", len(paths))
+        run_shards(build_shard, tasks, "pool build", engine, workers, progress)
         assemble(out, [Path(t.out) for t in tasks], kind="pool", settings=settings, inputs={},
                  source_root=str(root))
         shutil.rmtree(shard_root, ignore_errors=True)

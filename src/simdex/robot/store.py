@@ -236,7 +236,7 @@ class RobotStore(Store):
         """
         import time
 
-        from simdex.engine import LocalEngine
+        from simdex.engine import run_shards
 
         t0 = time.perf_counter()
         _dataset.cache_clear()  # in-process units must see the files as they are now
@@ -260,19 +260,8 @@ class RobotStore(Store):
         tasks = [ImportTask(str(ds.root), str(emb.path), tuple(idx[i:i + shard_episodes]),
                             str(out / "_shards" / f"{k:06d}"))
                  for k, i in enumerate(range(0, len(idx), shard_episodes))]
-        todo = [t for t in tasks if not shard_done(Path(t.out))]
-        done = [len(tasks) - len(todo)]
-        log.info("robot import: %d episodes in %d shards (%d already done)", len(idx),
-                 len(tasks), done[0])
-        if progress:
-            progress(done[0], len(tasks))
-
-        def tick(k: int) -> None:
-            done[0] += k
-            if progress:
-                progress(done[0], len(tasks))
-
-        (engine or LocalEngine(workers)).map(import_shard, todo, progress=tick)
+        log.info("robot import: %d episodes", len(idx))
+        run_shards(import_shard, tasks, "robot import", engine, workers, progress)
         _check_any(tasks, ds)
         manifest = assemble(out, [Path(t.out) for t in tasks], kind="robot", settings=settings,
                             inputs=_inputs(ds, emb), source_root=str(ds.root))

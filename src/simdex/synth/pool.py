@@ -103,7 +103,7 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     simdex.pool.Pool
         Byte-for-byte the same for any worker count.
     """
-    from simdex.engine import LocalEngine
+    from simdex.engine import run_shards
     from simdex.pool import Pool
 
     cfg = config or SynthConfig()
@@ -125,19 +125,8 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     quotas = [shard_samples] * (n_samples // shard_samples)
     quotas += [n_samples % shard_samples] if n_samples % shard_samples else []
     tasks = [PoolShard(k, q, str(shard_root / f"{k:06d}"), cfg) for k, q in enumerate(quotas)]
-    todo = [t for t in tasks if not shard_done(Path(t.out))]
-    done = [len(tasks) - len(todo)]
-    log.info("synth pool: %d samples in %d shards (%d already done)", n_samples, len(tasks),
-             done[0])
-    if progress:
-        progress(done[0], len(tasks))
-
-    def tick(k: int) -> None:
-        done[0] += k
-        if progress:
-            progress(done[0], len(tasks))
-
-    (engine or LocalEngine(workers)).map(synth_shard, todo, progress=tick)
+    log.info("synth pool: %d samples", n_samples)
+    run_shards(synth_shard, tasks, "synth pool", engine, workers, progress)
     assemble(out, [Path(t.out) for t in tasks], kind="pool", settings=settings, inputs={},
              source_root="")
     shutil.rmtree(out / "_shards", ignore_errors=True)
