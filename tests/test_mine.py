@@ -21,7 +21,7 @@ from simdex.ranking import (
     fused_ranks,
     motion_features,
 )
-from simdex.recall import Recall, RecallConfig, pose_descriptors
+from simdex.recall import Recall, RecallConfig, pose_descriptors, query_hands
 
 FAST = dict(anchor_stride=60, batch=64)
 
@@ -144,16 +144,21 @@ def test_ivf_recall_against_exact_search(real_pool, g1_store):
     exact = Recall(RecallConfig(recall_k=50, use_language=False)).build(real_pool)
     ivf = Recall(RecallConfig(recall_k=50, use_language=False, exact_max=0, nlist=16,
                               nprobe=8, train_size=1000)).build(real_pool)
-    assert exact.index_kind == "flat" and ivf.index_kind.startswith("ivf16")
+    assert exact.index_kind == "flat" and ivf.index_kind.startswith("both=ivf16,left=ivf16")
     e = exact.search(queries, np.zeros(len(queries), int), g1_store.embeddings)[0]
     f = ivf.search(queries, np.zeros(len(queries), int), g1_store.embeddings)[0]
     overlap = np.mean([len(np.intersect1d(a, b)) / len(a) for a, b in zip(e, f, strict=True)])
     assert overlap >= 0.95
-    # and the flat index gives exactly brute force: score desc (float64), then sample id
+    # and the flat indexes give exactly brute force over the samples that have the anchor's
+    # hands: score desc (float64), then sample id
     desc = pose_descriptors(real_pool, exact.indexed).astype(np.float64)
-    for q, got in zip(queries.astype(np.float64), e, strict=True):
-        sc = desc @ q
-        want = exact.indexed[np.lexsort((exact.indexed, -sc))[:50]]
+    have = np.asarray(real_pool.sample_valid)[exact.indexed]
+    hands = query_hands(queries)
+    assert set(hands) >= {3}
+    for q, h, got in zip(queries.astype(np.float64), hands, e, strict=True):
+        m = (have & h) == h
+        sc, ids = desc[m] @ q, exact.indexed[m]
+        want = ids[np.lexsort((ids, -sc))[:50]]
         np.testing.assert_array_equal(got[:50], want)
 
 

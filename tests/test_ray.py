@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 # a loopback test cluster without token auth; Ray reads this when it is imported
@@ -151,7 +150,8 @@ def test_sharded_mining_equals_one_index(cluster, real_pool, g1_store, tmp_path,
                            cpus_per_shard=0.5)
     three = mine_distributed(g1_store, real_pool, tmp_path / "three", cfg, cluster, shards=3,
                              cpus_per_shard=0.5)
-    assert three["recall_index"] == ("flat" if not recall else "ivf8,nprobe3")
+    assert three["recall_index"] == ("flat" if not recall else
+                                    "both=ivf8,left=ivf8,right=ivf8,nprobe=3")
     assert [s["indexed"] for s in three["engine"]["shard_stats"]] and sum(
         s["indexed"] for s in three["engine"]["shard_stats"]) == one["counts"]["pool_indexed"]
     assert three["counts"]["mined"] > 0
@@ -169,30 +169,6 @@ def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path
                            cpus_per_shard=0.5)
     assert run["engine"]["shards"] == 3 and run["counts"]["candidate_rows"] > 0
     assert _same_run(tmp_path / "local", tmp_path / "ray")
-
-
-def test_pose_topk_is_exact_with_ties(real_pool):
-    import faiss
-
-    from simdex.mine_ray import merge_topk
-    from simdex.recall import exact_scores, pose_descriptors, pose_topk
-
-    ids = np.flatnonzero(np.asarray(real_pool.sample_valid) > 0).astype(np.int64)
-    desc = pose_descriptors(real_pool, ids)
-    q = np.concatenate([desc[:3], desc[500:503]])  # exact self-matches and near ties
-    index = faiss.IndexFlatIP(30)
-    index.add(desc)
-    got, score = pose_topk(index, ids, real_pool, q, 50)
-    for r in range(len(q)):
-        ex = exact_scores(desc, q[r])
-        assert np.array_equal(got[r], ids[np.lexsort((ids, -ex))[:50]])
-        assert np.all(np.diff(score[r]) <= 0)
-    halves = []
-    for part in np.array_split(np.arange(len(ids)), 2):
-        sub = faiss.IndexFlatIP(30)
-        sub.add(desc[part])
-        halves.append(pose_topk(sub, ids[part], real_pool, q, 50))
-    assert np.array_equal(merge_topk(halves, 50), got)
 
 
 def test_mining_survives_a_killed_shard_worker(cluster, real_pool, g1_store, tmp_path):

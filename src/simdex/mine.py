@@ -49,7 +49,7 @@ class MineConfig:
     per_anchor : mined samples kept per anchor (after deduplication by source episode)
     rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
     budget : cap on the mined subset's size (by best rank), None for no cap
-    batch : anchors per unit of work (the resume granularity)
+    batch : anchors per unit of work (the resume granularity; Stage I searches them at once)
     threads : threads for Stage II within a batch (0: all cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
@@ -61,7 +61,7 @@ class MineConfig:
     per_anchor: int = 10
     rerank_k: int = 30
     budget: int | None = None
-    batch: int = 256
+    batch: int = 2048
     threads: int = 0
     recall: RecallConfig = field(default_factory=RecallConfig)
     normalize_fingers: bool = True
@@ -195,22 +195,32 @@ def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) 
     return pa.table(rows)
 
 
+RANK_BATCH = 512
+"""Anchors whose Stage II features are held at once (about 1 GB for 512 × 1000 candidates)."""
+
+
 def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, cfg: MineConfig,
                meter: _Meter) -> pa.Table:
     with meter("recall"):
+        # one search for the whole batch: the index is scanned once per batch, not per anchor
         desc = pose_descriptors(robot, anchors)
         rec = recall.search(desc, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
-    with meter("rank"):
-        cand = rec[0]
-        threads = cfg.threads or default_workers()
-        a_feat = motion_features(robot, anchors, cfg.normalize_fingers)
-        # neighbouring anchors share most candidates: features once per distinct sample
-        uniq = np.unique(cand[cand >= 0])
-        c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
-        ranked = rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
-        return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
+    threads = cfg.threads or default_workers()
+    tables = []
+    for i in range(0, len(anchors), RANK_BATCH):
+        part = tuple(x[i:i + RANK_BATCH] for x in rec)
+        with meter("rank"):
+            cand = part[0]
+            a_feat = motion_features(robot, anchors[i:i + RANK_BATCH], cfg.normalize_fingers)
+            # neighbouring anchors share most candidates: features once per distinct sample
+            uniq = np.unique(cand[cand >= 0])
+            c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
+            ranked = rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
+            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], cand, part,
+                                       ranked, cfg.keep))
+    return pa.concat_tables(tables)
 
 
 def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,

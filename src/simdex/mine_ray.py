@@ -5,13 +5,13 @@
 
 The pool's sample ids are cut into ``shards`` contiguous ranges. Each range is held by one
 :class:`PoseShard` actor, which opens the pool from storage every node sees, indexes the range's
-pose descriptors in its own FAISS index and answers two calls per batch of anchors:
+pose descriptors in its own pose indexes and answers two calls per batch of anchors:
 
 - **Stage I, pose.** :meth:`PoseShard.search` returns the range's top ``pose_k`` by exact score
-  (``simdex.recall.pose_topk``); the driver merges the shard lists into the global top
+  (``simdex.recall.pose_search``); the driver merges the shard lists into the global top
   ``pose_k`` by (score desc, sample id): the list one index over the whole pool gives.
-  Above ``exact_max`` samples the shards share one IVF quantiser trained as the one-machine
-  index is, so every shard probes the same lists and the merge stays exact.
+  Above ``exact_max`` samples the shards share the IVF centroids trained as the one-machine
+  indexes are, so every shard probes the same lists and the merge stays exact.
 - **Stage II, next to the data.** :meth:`PoseShard.distances` computes the four component
   distances from each anchor to the fused candidates the shard holds; the driver puts them back
   in Stage I order and takes the ranks after the merge.
@@ -36,7 +36,15 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import SimdexError
-from simdex.recall import Recall, RecallConfig, ivf_plan, pose_descriptors, pose_topk
+from simdex.recall import (
+    Recall,
+    RecallConfig,
+    build_pose_indexes,
+    index_kind,
+    pose_descriptors,
+    pose_search,
+    train_pose_indexes,
+)
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -65,48 +73,43 @@ def merge_topk(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray
 class ShardSpec:
     """One shard: pool samples ``lo … hi-1`` of the pool at ``pool``.
 
-    ``trained`` is a serialised trained-and-empty FAISS IVF index (uint8) shared by every
-    shard, or None for an exact flat index; ``pose`` False builds no index (language only).
+    ``centroids`` are the pose indexes' IVF centroids shared by every shard
+    (:func:`simdex.recall.train_pose_indexes`); ``pose`` False builds no index (language only).
     """
 
     pool: str
     lo: int
     hi: int
     pose: bool = True
-    trained: np.ndarray | None = None
+    centroids: dict | None = None
     nprobe: int = 32
     normalize_fingers: bool = True
     threads: int = 1
 
 
 class PoseShard:
-    """A shard's FAISS index and its Stage II features (run as a Ray actor)."""
+    """A shard's pose indexes and its Stage II features (run as a Ray actor)."""
 
     def __init__(self, spec: ShardSpec, block: int = 1 << 20):
-        import faiss
+        from threadpoolctl import threadpool_limits
 
         from simdex.pool import Pool
 
         t0 = time.perf_counter()
-        faiss.omp_set_num_threads(max(1, spec.threads))
+        # the shard's share of the node's cores for its matrix products
+        self._limit = threadpool_limits(max(1, spec.threads))
         self.spec = spec
         self.pool = Pool.open(spec.pool)
         sv = np.asarray(self.pool.sample_valid[spec.lo:spec.hi])
         self.indexed = (spec.lo + np.flatnonzero(sv & (LEFT | RIGHT))).astype(np.int64)
-        self.index = None
+        self.indexes = None
         if spec.pose:
-            if spec.trained is None:
-                self.index = faiss.IndexFlatIP(30)
-            else:
-                self.index = faiss.deserialize_index(np.asarray(spec.trained, np.uint8))
-                self.index.nprobe = spec.nprobe
-            for i in range(0, len(self.indexed), block):
-                self.index.add(pose_descriptors(self.pool, self.indexed[i:i + block]))
+            self.indexes = build_pose_indexes(self.pool, self.indexed, spec.centroids, block)
         self.build_s = time.perf_counter() - t0
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """This shard's exact top ``k`` for each query (:func:`simdex.recall.pose_topk`)."""
-        return pose_topk(self.index, self.indexed, self.pool, queries, k)
+        """This shard's exact top ``k`` for each query (:func:`simdex.recall.pose_search`)."""
+        return pose_search(self.indexes, queries, k, self.spec.nprobe)
 
     def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, anchor_of: np.ndarray,
                   samples: np.ndarray) -> np.ndarray:
@@ -149,25 +152,21 @@ def shard_bounds(n_samples: int, shards: int) -> list[tuple[int, int]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
-def train_ivf(pool: Store, indexed: np.ndarray, cfg: RecallConfig) -> tuple[np.ndarray | None, str]:
-    """The shared IVF quantiser (serialised) trained as :meth:`Recall.build` trains its own,
-    or None with "flat" when the pool is searched exactly."""
-    n = len(indexed)
-    if n <= cfg.exact_max:
-        return None, "flat"
-    import faiss
+def train_shared(pool: Store, indexed: np.ndarray, cfg: RecallConfig
+                 ) -> tuple[dict[str, np.ndarray | None], str]:
+    """The pose indexes' centroids, trained as :meth:`Recall.build` trains them, and the
+    index description ``run.json`` records."""
+    cent = train_pose_indexes(pool, indexed, cfg)
+    from simdex.pose_index import PoseIndex
 
-    nlist, sample = ivf_plan(indexed, cfg)
-    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(30), 30, nlist, faiss.METRIC_INNER_PRODUCT)
-    log.info("training the shared IVF%d on %d of %d descriptors", nlist, len(sample), n)
-    index.train(pose_descriptors(pool, sample))
-    return faiss.serialize_index(index), f"ivf{nlist},nprobe{cfg.nprobe}"
+    kinds = {n: PoseIndex(30, c) for n, c in cent.items()}  # empty: only their kind is read
+    return cent, index_kind(kinds, cfg.nprobe)
 
 
 class ShardSet:
     """The shard actors of one run and the calls the driver makes to them."""
 
-    def __init__(self, pool: Store, shards: int, cfg, trained: np.ndarray | None,
+    def __init__(self, pool: Store, shards: int, cfg, trained: dict | None,
                  cpus_per_shard: float = 1.0):
         from simdex.engine_ray import ray_module
 
@@ -220,7 +219,7 @@ Progress = Callable[[str, int, int], None]
 def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray,
            cfg, meter):
     """One batch's wide rows (the table of ``simdex.mine._run_batch``)."""
-    from simdex.mine import _batch_table, _recall_only_table
+    from simdex.mine import RANK_BATCH, _batch_table, _recall_only_table
     from simdex.ranking import fused_ranks, motion_features
 
     rc = cfg.recall
@@ -232,12 +231,20 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
         rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
-    with meter("rank"):
-        cand = rec[0]
-        a_feat = motion_features(robot, anchors, cfg.normalize_fingers)
-        dists = shards.distances(a_feat.flat, a_feat.valid, cand)
-        ranked = [(np.flatnonzero(cand[i] >= 0), *fused_ranks(d)) for i, d in enumerate(dists)]
-        return _batch_table(robot, pool, anchors, cand, rec, ranked, cfg.keep)
+    tables = []
+    for i in range(0, len(anchors), RANK_BATCH):
+        part = tuple(x[i:i + RANK_BATCH] for x in rec)
+        with meter("rank"):
+            cand = part[0]
+            a_feat = motion_features(robot, anchors[i:i + RANK_BATCH], cfg.normalize_fingers)
+            dists = shards.distances(a_feat.flat, a_feat.valid, cand)
+            ranked = [(np.flatnonzero(cand[j] >= 0), *fused_ranks(d))
+                      for j, d in enumerate(dists)]
+            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], cand, part,
+                                       ranked, cfg.keep))
+    import pyarrow as pa
+
+    return pa.concat_tables(tables)
 
 
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
@@ -246,7 +253,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     """:func:`simdex.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
 
     ``candidates.parquet`` and ``mined.parquet`` equal the one-machine run's byte for byte
-    (both rank pose lists by the exact rule of ``simdex.recall.pose_topk``). ``run.json``
+    (both rank pose lists by the exact rule of ``simdex.recall.pose_search``). ``run.json``
     adds ``engine`` (name, shards, per-shard size, build time and resident memory).
 
     Parameters
@@ -255,7 +262,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     address : the Ray cluster (see :func:`simdex.engine_ray.connect`; None starts one here)
     shards : pool shards, one actor each (about ``n_samples / shards`` samples per actor)
     progress : called as ``progress(stage, done, total)`` after each batch
-    cpus_per_shard : CPUs each actor reserves (its FAISS threads)
+    cpus_per_shard : CPUs each actor reserves (its BLAS threads)
     """
     from simdex.engine_ray import connect
     from simdex.io import atomic_write_parquet
@@ -273,7 +280,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
             # language lists and the seeded tie order come from the one-machine code
             lang = Recall(replace(cfg.recall, use_pose=False, use_language=True)).build(pool)
             lang.config = cfg.recall
-            trained, kind = (train_ivf(pool, lang.indexed, cfg.recall) if cfg.recall.use_pose
+            trained, kind = (train_shared(pool, lang.indexed, cfg.recall) if cfg.recall.use_pose
                              else (None, "none"))
             shard_set = ShardSet(pool, shards, cfg, trained, cpus_per_shard)
         for b, ids in enumerate(batches):

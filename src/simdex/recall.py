@@ -1,13 +1,17 @@
 """Stage I of the cascade, recall (SiMDex §3.2): pose and language, fused by rank.
 
 **Pose.** A sample's descriptor is its initial fingertip state ``p_H`` (15-D per hand, frame
-``t``) l2-normalised per hand. The two hands are combined by concatenation into 30-D, with an
-invalid hand set to zero; the anchor's query zeroes a hand that is invalid in the anchor, so it
-does not vote. FAISS then searches by inner product: for unit vectors
-``‖a − b‖² = 2 − 2 a·b``, so the score is the sum over the anchor's valid hands of the per-hand
-Euclidean nearest-neighbour criterion of the paper, and a pool hand that is invalid scores 0
-(as far as an orthogonal posture). The index is exact (``IndexFlatIP``) up to
-``exact_max`` samples and IVF (``IndexIVFFlat``, trained on a seeded sample) above it.
+``t``) l2-normalised per hand; the pose score of a pool sample is the sum, over the hands valid
+in the anchor, of the per-hand cosine similarities (for unit vectors ``‖a − b‖² = 2 − 2 a·b``,
+so this is the per-hand Euclidean criterion of the paper, summed). A candidate must have every
+hand the anchor has: Stage II gives a candidate missing one of them an infinite distance, so
+recall does not spend its list on them. Hence three indexes (:mod:`simdex.pose_index`): the
+samples with both hands valid (30-D, the two descriptors concatenated) for bimanual anchors,
+and one per hand (15-D) for one-hand anchors. Searching one-hand anchors in a joint 30-D IVF
+index would miss most of their neighbours: the lists are cut in the space of both hands, so
+the samples close in one hand spread over lists of every posture of the other (recall 0.11 at
+``nprobe`` 32 on the 32M benchmark pool, against 0.94 for bimanual anchors). An index is exact
+(one list) up to ``exact_max`` samples and IVF (FAISS k-means on a seeded sample) above it.
 
 **Language.** Cosine similarity of the 384-D MiniLM embeddings of the anchor's and the sample's
 instructions, computed once per distinct (anchor instruction, pool instruction) pair. A sample's
@@ -28,6 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from simdex.layout import tips_slice
+from simdex.pose_index import IndexBuilder, PoseIndex
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -44,7 +49,7 @@ class RecallConfig:
     rrf_k : the reciprocal-rank-fusion constant
     use_pose, use_language : the ablations of RQ3 (at least one must be on)
     exact_max : largest pool searched exactly; above it an IVF index is used
-    nlist : IVF lists (0: :func:`ivf_plan`, ``sqrt(n)`` as a power of two)
+    nlist : IVF lists per index (0: :func:`ivf_nlist`, ``sqrt(n) / 2`` as a power of two)
     nprobe : IVF lists visited per query
     train_size : vectors sampled to train the IVF quantiser
     seed : sampling seed (IVF training sample, language tie order)
@@ -92,83 +97,104 @@ def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray |
     return out
 
 
-# A float32 inner product of two 30-D vectors of norm <= sqrt(2) is off by at most
-# ~30 * 2 * 2**-24 ~ 3.6e-6: a vector FAISS ranked below the list's end cannot beat the k-th
-# exact score by more than twice that. (1e-4 made dense 32M-sample pools search again and
-# again: there the 1000th and 1144th scores are often closer than 1e-4.)
-POSE_EPS = 8e-6
-"""Bound on FAISS's float32 error of a 30-D inner product of unit vectors (pairs of hands)."""
-"""Restarts of a dead shard actor, and retries of a call it was running."""
+PARTS = (("both", LEFT | RIGHT, slice(0, 30)), ("left", LEFT, slice(0, 15)),
+         ("right", RIGHT, slice(15, 30)))
+"""The pose indexes: name, the hands a member sample must have, its descriptor's columns."""
 
 
-def exact_scores(desc: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Inner products ``(m,)`` float64 of descriptors ``(m, 30)`` float32 with ``query (30,)``.
+def query_hands(desc: np.ndarray) -> np.ndarray:
+    """Validity bits ``(a,)`` of pose queries ``(a, 30)``: the hands whose half is not zero."""
+    desc = np.asarray(desc)
+    return (np.any(desc[:, :15] != 0, axis=1) * LEFT
+            | np.any(desc[:, 15:] != 0, axis=1) * RIGHT).astype(np.uint8)
 
-    Products of float32 are exact in float64 and the sum runs over the columns in a fixed
-    order, so a pair's score never depends on the index layout, the batch or the shard.
+
+def ivf_nlist(n: int) -> int:
+    """IVF lists for an index of ``n`` vectors: ``sqrt(n) / 2`` rounded to a power of two.
+
+    2048 for the 25M bimanual samples of a 32M pool. Building costs ``n · nlist`` products
+    (the assignment) and searching ``anchors · nprobe · n / nlist``; at the paper's scale,
+    nprobe 32 of 2048 lists finds 0.97 of exact search's neighbours (``simdex bench mine``).
     """
-    p = np.asarray(desc, np.float64) * np.asarray(query, np.float64)
-    acc = p[:, 0].copy()
-    for j in range(1, p.shape[1]):
-        acc += p[:, j]
-    return acc
+    return max(1, int(2 ** round(np.log2(np.sqrt(n) / 2))))
 
 
-def pose_topk(index, indexed: np.ndarray, store: Store, queries: np.ndarray, k: int,
-              eps: float = POSE_EPS) -> tuple[np.ndarray, np.ndarray]:
-    """The exact top ``k`` of a FAISS index by (exact score desc, sample id asc).
+def ivf_plan(members: np.ndarray, cfg: RecallConfig) -> tuple[int, np.ndarray]:
+    """IVF list count and the seeded, sorted training sample of an index's sample ids."""
+    n = len(members)
+    nlist = cfg.nlist or ivf_nlist(n)
+    rng = np.random.default_rng(cfg.seed)
+    size = min(n, max(cfg.train_size, 39 * nlist))  # FAISS wants >= 39 points per list
+    return nlist, np.sort(rng.choice(members, size, replace=False))
 
-    FAISS proposes a longer list; its members are re-scored with :func:`exact_scores`. A
-    vector FAISS left out scores at most (its last score + ``eps``), so while the k-th exact
-    score is not above that bound, the query is searched again with a list twice as long.
+
+def train_pose_indexes(pool: Store, indexed: np.ndarray, cfg: RecallConfig
+                       ) -> dict[str, np.ndarray | None]:
+    """Centroids of each pose index (None: exact), trained on seeded samples of its members.
+
+    Shared by every shard of a distributed run, so all shards probe the same lists.
+    """
+    sv = np.asarray(pool.sample_valid)[indexed]
+    out: dict[str, np.ndarray | None] = {}
+    for name, bits, cols in PARTS:
+        members = indexed[(sv & bits) == bits]
+        if len(members) <= cfg.exact_max:
+            out[name] = None
+            continue
+        nlist, sample = ivf_plan(members, cfg)
+        log.info("training %s pose IVF%d on %d of %d descriptors", name, nlist, len(sample),
+                 len(members))
+        out[name] = PoseIndex.train(pose_descriptors(pool, sample)[:, cols], nlist, cfg.seed)
+    return out
+
+
+def build_pose_indexes(pool: Store, indexed: np.ndarray,
+                       centroids: dict[str, np.ndarray | None], block: int = 1 << 20
+                       ) -> dict[str, PoseIndex]:
+    """The three pose indexes over ``indexed`` sample ids, one pass over the pool in blocks."""
+    builders = {name: IndexBuilder(PoseIndex(cols.stop - cols.start, centroids[name]))
+                for name, _, cols in PARTS}
+    sv = np.asarray(pool.sample_valid)
+    for i in range(0, len(indexed), block):
+        ids = indexed[i:i + block]
+        desc, bits = pose_descriptors(pool, ids), sv[ids]
+        for name, want, cols in PARTS:
+            m = (bits & want) == want
+            builders[name].add(ids[m], desc[m][:, cols])
+    return {name: b.finish() for name, b in builders.items()}
+
+
+def index_kind(indexes: dict[str, PoseIndex], nprobe: int) -> str:
+    """``"flat"`` if every pose index is exact, else e.g. ``"both=ivf2048,left=…,nprobe=32"``."""
+    kinds = [ix.kind for ix in indexes.values()]
+    if all(k == "flat" for k in kinds):
+        return "flat"
+    return ",".join(f"{n}={k}" for n, k in zip(indexes, kinds, strict=True)) + f",nprobe={nprobe}"
+
+
+def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, nprobe: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's exact top ``k`` pool samples by pose score (then sample id).
 
     Parameters
     ----------
-    index : a FAISS index whose vector ``i`` is the descriptor of sample ``indexed[i]``
-    indexed : int64 (n,) sample ids in index order
-    store : the store the descriptors come from (:func:`simdex.recall.pose_descriptors`)
-    queries : float32 (a, 30)
-    k : list length (shorter when the index holds fewer vectors)
+    indexes : from :func:`build_pose_indexes`
+    queries : float32 (a, 30), a hand invalid in the anchor zeroed (:func:`pose_descriptors`)
+    k : list length;  nprobe : IVF lists visited
 
     Returns
     -------
-    ids : int64 (a, min(k, n)), −1 pads;  score : float64 (a, min(k, n)), −inf pads
+    ids : int64 (a, k), −1 pads;  score : float64 (a, k), −inf pads
     """
-    n = int(index.ntotal)
-    k = min(k, n)
     a = len(queries)
-    ids = np.full((a, k), -1, np.int64)
-    score = np.full((a, k), -np.inf)
-    todo, kk = np.arange(a), min(n, k + max(16, k // 8))
-    while len(todo) and k:
-        D, I = index.search(np.ascontiguousarray(queries[todo], np.float32), kk)
-        uniq = np.unique(I[I >= 0])
-        desc = pose_descriptors(store, indexed[uniq])
-        again = []
-        for j, r in enumerate(todo):
-            ok = I[j] >= 0
-            rows = np.searchsorted(uniq, I[j][ok])
-            cand, ex = indexed[I[j][ok]], exact_scores(desc[rows], queries[r])
-            top = np.lexsort((cand, -ex))[:k]
-            ids[r, :len(top)], score[r, :len(top)] = cand[top], ex[top]
-            if ok.all() and kk < n and len(top) == k and ex[top[-1]] <= D[j, -1] + eps:
-                again.append(r)  # a vector beyond FAISS's list could still be in the top k
-        todo, kk = np.asarray(again, np.int64), min(n, 2 * kk)
+    ids, score = np.full((a, k), -1, np.int64), np.full((a, k), -np.inf)
+    hands = query_hands(queries)
+    for name, bits, cols in PARTS:
+        rows = np.flatnonzero(hands == bits)
+        if len(rows):
+            i, s = indexes[name].search(np.asarray(queries)[rows][:, cols], k, nprobe)
+            ids[rows], score[rows] = i, s
     return ids, score
-
-
-def ivf_plan(indexed: np.ndarray, cfg: RecallConfig) -> tuple[int, np.ndarray]:
-    """IVF list count and the seeded, sorted training sample of sample ids.
-
-    ``sqrt(n)`` lists rounded to a power of two (4096 for 32M): assigning 32M vectors to 16K
-    lists costs about 4× more than to 4K on 2 cores, while probing 32 of 4K lists still finds
-    ≥ 0.95 of exact search's neighbours (``simdex bench mine``).
-    """
-    n = len(indexed)
-    nlist = cfg.nlist or int(2 ** round(np.log2(np.sqrt(n))))
-    rng = np.random.default_rng(cfg.seed)
-    size = min(n, max(cfg.train_size, 39 * nlist))  # FAISS wants >= 39 points per list
-    return nlist, np.sort(rng.choice(indexed, size, replace=False))
 
 
 class Recall:
@@ -179,9 +205,7 @@ class Recall:
 
     # -- index ----------------------------------------------------------------------------
     def build(self, pool: Store, block: int = 1 << 20) -> Recall:
-        """Index every pool sample with at least one valid hand (in blocks; constant memory)."""
-        import faiss
-
+        """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)."""
         cfg = self.config
         if not (cfg.use_pose or cfg.use_language):
             from simdex.errors import SimdexError
@@ -192,21 +216,9 @@ class Recall:
         self.indexed = np.flatnonzero(sv & (LEFT | RIGHT)).astype(np.int64)
         self.index_kind = "none"
         if cfg.use_pose:
-            n = len(self.indexed)
-            if n <= cfg.exact_max:
-                index = faiss.IndexFlatIP(30)
-                self.index_kind = "flat"
-            else:
-                nlist, sample = ivf_plan(self.indexed, cfg)
-                quant = faiss.IndexFlatIP(30)
-                index = faiss.IndexIVFFlat(quant, 30, nlist, faiss.METRIC_INNER_PRODUCT)
-                log.info("training IVF%d on %d of %d descriptors", nlist, len(sample), n)
-                index.train(pose_descriptors(pool, sample))
-                index.nprobe = cfg.nprobe
-                self.index_kind = f"ivf{nlist},nprobe{cfg.nprobe}"
-            for i in range(0, n, block):
-                index.add(pose_descriptors(pool, self.indexed[i:i + block]))
-            self.index = index
+            self.indexes = build_pose_indexes(pool, self.indexed,
+                                              train_pose_indexes(pool, self.indexed, cfg), block)
+            self.index_kind = index_kind(self.indexes, cfg.nprobe)
         self._prepare_language()
         return self
 
@@ -279,7 +291,7 @@ class Recall:
         pose_k = cfg.pose_k or cfg.recall_k
         if cfg.use_pose:
             # exact scores decide the order, so sharded indexes give the same lists
-            pose_ids, _ = pose_topk(self.index, self.indexed, self.pool, anchor_desc, pose_k)
+            pose_ids, _ = pose_search(self.indexes, anchor_desc, pose_k, cfg.nprobe)
         else:
             pose_ids = np.full((a, 0), -1, np.int64)
         return self.fuse(pose_ids, anchor_instr, anchor_emb)

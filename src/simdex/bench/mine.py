@@ -71,59 +71,117 @@ def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
     return pool, Store.open(anchors.path), build_s
 
 
-def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int) -> np.ndarray:
-    """Exact top-k sample ids ``(a, k)`` by (float64 inner product desc, sample id), in blocks.
+def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int, block: int = 1 << 22
+                ) -> np.ndarray:
+    """Exact top-k sample ids ``(a, k)`` by (float64 pose score desc, sample id), no IVF.
 
-    A float32 reference would not do: in a 32M-sample pool the scores around rank 1000 are
-    closer together than float32 rounding, so a float32 "exact" list differs from the exact
-    one by near-ties alone.
+    An independent reference: FAISS's exhaustive float32 search (``IndexFlatIP``) proposes
+    each block's list, which is re-scored exactly and lengthened until no vector it left out
+    could still enter the top k. A float32 list alone would not do: in a 32M-sample pool the
+    scores around rank 1000 are closer together than float32 rounding.
     """
     import faiss
 
-    from simdex.recall import pose_descriptors, pose_topk
+    from simdex.mine_ray import merge_topk
+    from simdex.pose_index import SCORE_EPS, exact_scores
+    from simdex.recall import PARTS, pose_descriptors, query_hands
 
-    block = 1 << 22
-    ids, sc = [], []
-    for i in range(0, len(indexed), block):
-        flat = faiss.IndexFlatIP(30)
-        flat.add(pose_descriptors(pool, indexed[i:i + block]))
-        got, score = pose_topk(flat, indexed[i:i + block], pool, q, k)
-        ids.append(got)
-        sc.append(score)
-    ids, sc = np.concatenate(ids, axis=1), np.concatenate(sc, axis=1)
-    out = np.empty((len(q), k), np.int64)
-    for j in range(len(q)):
-        out[j] = ids[j][np.lexsort((ids[j], -sc[j]))[:k]]
+    sv = np.asarray(pool.sample_valid)[indexed]
+    hands = query_hands(q)
+    out = np.full((len(q), k), -1, np.int64)
+    for _, bits, cols in PARTS:
+        rows = np.flatnonzero(hands == bits)
+        if not len(rows):
+            continue
+        qq = np.ascontiguousarray(q[rows][:, cols])
+        members = indexed[(sv & bits) == bits]
+        parts = []
+        for i in range(0, len(members), block):
+            ids = members[i:i + block]
+            desc = pose_descriptors(pool, ids)[:, cols]
+            flat = faiss.IndexFlatIP(desc.shape[1])
+            flat.add(desc)
+            got = np.full((len(rows), k), -1, np.int64)
+            score = np.full((len(rows), k), -np.inf)
+            todo, kk = np.arange(len(rows)), min(len(ids), k + 256)
+            while len(todo):
+                D, I = flat.search(qq[todo], kk)
+                again = []
+                for j, r in enumerate(todo):
+                    ex = exact_scores(desc[I[j]], qq[r])
+                    top = np.lexsort((ids[I[j]], -ex))[:k]
+                    got[r, :len(top)], score[r, :len(top)] = ids[I[j]][top], ex[top]
+                    if kk < len(ids) and ex[top[-1]] <= D[j, -1] + SCORE_EPS:
+                        again.append(r)
+                todo, kk = np.asarray(again, np.int64), min(len(ids), 2 * kk)
+            parts.append((got, score))
+        out[rows] = merge_topk(parts, k)
     return out
 
 
 def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[dict]:
-    """Stage I pose recall against exact search, and FAISS search time, per ``nprobe``."""
+    """Stage I pose recall against exact search, and search time, per ``nprobe``.
+
+    Recall is reported for all sampled anchors and for the bimanual and one-hand ones apart;
+    the time is per anchor over a batch of the run's size (4,096 anchors).
+    """
     from simdex.mine import anchor_samples
-    from simdex.recall import Recall, pose_descriptors, pose_topk
+    from simdex.recall import Recall, pose_descriptors, pose_search, query_hands
 
     rec = Recall(cfg).build(pool)
-    a = anchor_samples(robot, 10)
-    a = a[np.linspace(0, len(a) - 1, min(n_queries, len(a))).astype(int)]
+    a_all = anchor_samples(robot, 10)
+    a = a_all[np.linspace(0, len(a_all) - 1, min(n_queries, len(a_all))).astype(int)]
     q = pose_descriptors(robot, a)
+    hands = query_hands(q)
     k = cfg.pose_k or cfg.recall_k
     exact = _exact_topk(pool, rec.indexed, q, k)
+    batch = pose_descriptors(robot, a_all[np.linspace(0, len(a_all) - 1, 4096).astype(int)])
     rows = []
     for nprobe in nprobes:
-        rec.index.nprobe = nprobe
+        got, _ = pose_search(rec.indexes, q, k, nprobe)
+        hit = np.array([len(np.intersect1d(g, e)) / k for g, e in zip(got, exact, strict=True)])
         t = time.perf_counter()
-        got, _ = pose_topk(rec.index, rec.indexed, pool, q, k)
-        ms = (time.perf_counter() - t) / len(q) * 1e3
-        hit = np.mean([len(np.intersect1d(g, e)) / k for g, e in zip(got, exact, strict=True)])
-        rows.append({"nprobe": nprobe, "recall vs exact": float(hit),
-                     "pose search ms/anchor": ms})
+        pose_search(rec.indexes, batch, k, nprobe)
+        ms = (time.perf_counter() - t) / len(batch) * 1e3
+        rows.append({"nprobe": nprobe, "recall vs exact": round(float(hit.mean()), 4),
+                     "bimanual": round(float(hit[hands == 3].mean()), 4),
+                     "one hand": round(float(hit[hands != 3].mean()), 4),
+                     "pose search ms/anchor": round(ms, 3)})
     return rows
 
 
+def faiss_baseline(pool, robot, cfg, nprobe: int, n: int = 2048) -> dict:
+    """FAISS's own IVF scan (``IndexIVFFlat``, one scan per query) over the bimanual index's
+    lists, for the same anchors: what :mod:`simdex.pose_index` replaces."""
+    import faiss
+
+    from simdex.mine import anchor_samples
+    from simdex.recall import PARTS, pose_descriptors, query_hands, train_pose_indexes
+
+    indexed = np.flatnonzero(np.asarray(pool.sample_valid) > 0).astype(np.int64)
+    cent = train_pose_indexes(pool, indexed, cfg)["both"]
+    if cent is None:
+        return {}
+    _, bits, cols = PARTS[0]
+    quant = faiss.IndexFlatL2(30)
+    quant.add(cent)
+    index = faiss.IndexIVFFlat(quant, 30, len(cent), faiss.METRIC_INNER_PRODUCT)
+    index.is_trained = True
+    members = indexed[(np.asarray(pool.sample_valid)[indexed] & bits) == bits]
+    for i in range(0, len(members), 1 << 20):
+        index.add(pose_descriptors(pool, members[i:i + (1 << 20)]))
+    index.nprobe = nprobe
+    a = anchor_samples(robot, 10)
+    q = pose_descriptors(robot, a)
+    q = q[query_hands(q) == bits][:n]
+    t = time.perf_counter()
+    index.search(q, cfg.pose_k or cfg.recall_k)
+    return {"nprobe": nprobe, "faiss ms/anchor": round((time.perf_counter() - t) / len(q) * 1e3,
+                                                       3)}
+
+
 def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
-    """Share of exact search's pose top-k that the configured (IVF) index also returns."""
-    if len(pool.sample_valid) <= cfg.exact_max:
-        return 1.0  # searched exactly
+    """Share of exact search's pose top-k that the configured (IVF) indexes also return."""
     rows = nprobe_sweep(pool, robot, cfg, [cfg.nprobe], n_queries)
     return rows[0]["recall vs exact"]
 
@@ -193,19 +251,26 @@ def _run(args) -> int:
     if args.nprobe_sweep:
         rows = nprobe_sweep(pool, robot, rcfg, [int(x) for x in args.nprobe_sweep.split(",")],
                             args.exact_queries)
+        base = faiss_baseline(pool, robot, rcfg, rcfg.nprobe)
         body = ("## Stage I recall against exact search, per nprobe (`simdex bench mine "
                 "--nprobe-sweep`)\n\n"
-                f"{pool.n_samples:,}-sample synthetic pool, IVF index as `simdex mine` builds it, "
-                f"{args.exact_queries} anchors, top {rcfg.pose_k or rcfg.recall_k}. Both lists "
-                "are ranked by exact float64 score then sample id (`pose_topk`); the reference "
-                "is an exhaustive flat search. Search time includes the exact re-scoring.\n\n"
-                + table(rows))
+                f"{pool.n_samples:,}-sample synthetic pool, pose indexes as `simdex mine` builds "
+                f"them, {args.exact_queries} anchors, top {rcfg.pose_k or rcfg.recall_k}. Both "
+                "lists are ranked by exact float64 score then sample id; the reference is "
+                "FAISS's exhaustive flat search, re-scored exactly (`_exact_topk`). Search time "
+                "is per anchor over a batch of 4,096 anchors and includes the exact re-scoring."
+                "\n\n" + table(rows))
+        if base:
+            body += ("\n\nFor comparison, FAISS's own IVF scan (`IndexIVFFlat`, the same "
+                     f"centroids and lists, nprobe {base['nprobe']}) takes "
+                     f"{base['faiss ms/anchor']} ms per bimanual anchor for the top "
+                     f"{rcfg.pose_k or rcfg.recall_k}, without the exact re-scoring.")
         print(body)
         if not args.no_write:
             print(f"written to {write_section('mine-nprobe', body)}")
         return 0
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
-                     batch=512)
+                     batch=4096)
     t = time.perf_counter()
     if args.engine == "ray":
         from simdex.mine_ray import mine_distributed

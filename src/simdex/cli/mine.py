@@ -22,7 +22,8 @@ def register(sub) -> None:
     p.add_argument("--budget", type=int, default=None, help="cap on the mined subset's size")
     p.add_argument("--rrf-k", type=float, default=60.0)
     p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited (large pools)")
-    p.add_argument("--batch", type=int, default=256, help="anchors per unit of work")
+    p.add_argument("--batch", type=int, default=2048,
+                   help="anchors per unit of work (searched at once; the resume step)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="ray: the pool in shards held by Ray actors (same output)")

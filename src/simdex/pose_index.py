@@ -1,0 +1,303 @@
+"""Stage I's pose index: descriptors in IVF lists, scanned a list at a time by matrix products.
+
+    >>> cent = PoseIndex.train(sample, nlist=1024, seed=0)           # doctest: +SKIP
+    >>> index = PoseIndex(30, cent).add(ids, vectors)                # doctest: +SKIP
+    >>> ids, score = index.search(queries, k=1000, nprobe=16)       # doctest: +SKIP
+
+FAISS trains the partition (k-means) and assigns every vector to its list. The search is a
+batched scan: for each list, the descriptors are multiplied in one BLAS product with every
+query of the batch that probes that list, not scanned once per query. With thousands of
+anchors per batch and 30-D vectors, this is much faster than FAISS's per-query IVF scan
+(``docs/benchmarks.md``, mine section). ``centroids=None`` gives one list: exact search.
+
+**What a search returns.** For each query, the exact top ``k`` of the vectors in its
+``nprobe`` probed lists, ordered by (exact score desc, sample id asc), where the exact score is
+the inner product of the float32 vectors summed in float64 in a fixed order
+(:func:`exact_scores`). The result depends only on the query, the centroids and the probed
+vectors, never on the batch, the scan order or how the pool is split into shards: a union of
+shard indexes that share the centroids returns, after merging, what one index would.
+
+**How it stays exact.** A float32 product of two vectors of norm ≤ √2 and dimension ≤ 30 is
+off by less than ``SCORE_EPS``. Each query's first probed list gives a threshold, the k-th
+best float32 score in it; every probed vector whose float32 score is within ``2·SCORE_EPS`` of
+it survives the scan (so does every vector of the exact top k), and the survivors are re-scored
+exactly. Should the survivors of a batch pile up past ``16k`` per query, each query's threshold
+is raised to the k-th best score it holds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SCORE_EPS = 8e-6
+"""Bound on the float32 error of a ≤ 30-D inner product of vectors of norm ≤ √2
+(``30 · 2⁻²⁴ · 2 ≈ 3.6e-6``, with a margin)."""
+
+CHUNK = 32768
+"""Longest run of a list's vectors scanned in one product (lists longer than this are split)."""
+MAX_ELEMS = 1 << 24
+"""Largest score matrix one product makes (64 MB of float32)."""
+
+
+def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Inner products ``(m,)`` float64 of ``vectors (m, d)`` float32 with ``query (d,)``.
+
+    Products of float32 are exact in float64 and the sum runs over the columns in a fixed
+    order, so a pair's score never depends on the index layout, the batch or the shard.
+    """
+    p = np.asarray(vectors, np.float64) * np.asarray(query, np.float64)
+    acc = p[:, 0].copy()
+    for j in range(1, p.shape[1]):
+        acc += p[:, j]
+    return acc
+
+
+class PoseIndex:
+    """Vectors ``(n, dim)`` float32 with int64 ids, in ``nlist`` lists.
+
+    Parameters
+    ----------
+    dim : vector dimension
+    centroids : float32 ``(nlist, dim)`` from :meth:`train`, or None for one list (exact)
+
+    Attributes
+    ----------
+    ids : int64 ``(n,)`` and vectors : float32 ``(n, dim)``, both in list order (each list
+        sorted by id); offsets : int64 ``(nlist + 1,)``, list ``l`` is ``offsets[l]:offsets[l+1]``
+    """
+
+    def __init__(self, dim: int, centroids: np.ndarray | None = None):
+        self.dim = dim
+        self.centroids = None if centroids is None else np.ascontiguousarray(centroids,
+                                                                             np.float32)
+        self.ids = np.zeros(0, np.int64)
+        self.vectors = np.zeros((0, dim), np.float32)
+        self.offsets = np.zeros(self.nlist + 1, np.int64)
+        self._quantizer = None
+
+    @property
+    def nlist(self) -> int:
+        return 1 if self.centroids is None else len(self.centroids)
+
+    @property
+    def ntotal(self) -> int:
+        return len(self.ids)
+
+    @property
+    def kind(self) -> str:
+        return "flat" if self.centroids is None else f"ivf{self.nlist}"
+
+    # -- building -------------------------------------------------------------------------
+    @staticmethod
+    def train(sample: np.ndarray, nlist: int, seed: int = 0, niter: int = 20) -> np.ndarray:
+        """k-means centroids ``(nlist, dim)`` float32 of a training ``sample (m, dim)`` (FAISS)."""
+        import faiss
+
+        sample = np.ascontiguousarray(sample, np.float32)
+        km = faiss.Kmeans(sample.shape[1], nlist, niter=niter, seed=seed, verbose=False,
+                          min_points_per_centroid=1, max_points_per_centroid=1 << 30)
+        km.train(sample)
+        return np.asarray(km.centroids, np.float32)
+
+    def assign(self, vectors: np.ndarray) -> np.ndarray:
+        """List of each vector ``(m,)`` int64: its nearest centroid (FAISS, L2)."""
+        if self.centroids is None:
+            return np.zeros(len(vectors), np.int64)
+        if self._quantizer is None:
+            import faiss
+
+            self._quantizer = faiss.IndexFlatL2(self.dim)
+            self._quantizer.add(self.centroids)
+        _, lst = self._quantizer.search(np.ascontiguousarray(vectors, np.float32), 1)
+        return lst[:, 0].astype(np.int64)
+
+    def add(self, ids: np.ndarray, vectors: np.ndarray, lists: np.ndarray | None = None
+            ) -> PoseIndex:
+        """Add vectors ``(m, dim)`` with their ids ``(m,)`` (precomputed ``lists`` optional).
+
+        Use :class:`IndexBuilder` to add many blocks without holding two copies of them.
+        """
+        b = IndexBuilder(self)
+        b.add(ids, vectors, lists)
+        if self.ntotal:
+            b.add(self.ids, self.vectors, np.repeat(np.arange(self.nlist),
+                                                    np.diff(self.offsets)))
+        return b.finish()
+
+    # -- search ---------------------------------------------------------------------------
+    def probe(self, queries: np.ndarray, nprobe: int) -> np.ndarray:
+        """The lists each query visits ``(a, nprobe)``, nearest centroid first (ties by list).
+
+        Distances are computed in float64 so the choice does not depend on the batch.
+        """
+        if self.centroids is None:
+            return np.zeros((len(queries), 1), np.int64)
+        nprobe = min(nprobe, self.nlist)
+        c = self.centroids.astype(np.float64)
+        d = (c * c).sum(1)[None, :] - 2.0 * (np.asarray(queries, np.float64) @ c.T)
+        if nprobe < self.nlist:
+            part = np.argpartition(d, nprobe - 1, axis=1)[:, :nprobe]
+        else:
+            part = np.broadcast_to(np.arange(self.nlist), d.shape)
+        dd = np.take_along_axis(d, part, axis=1)
+        order = np.lexsort((part, dd), axis=1)
+        return np.take_along_axis(part, order, axis=1).astype(np.int64)
+
+    def _chunks(self, lst: int) -> list[tuple[int, int]]:
+        lo, hi = int(self.offsets[lst]), int(self.offsets[lst + 1])
+        return [(s, min(s + CHUNK, hi)) for s in range(lo, hi, CHUNK)]
+
+    def search(self, queries: np.ndarray, k: int, nprobe: int = 1
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """The exact top ``k`` of each query's probed vectors (see the module docstring).
+
+        Parameters
+        ----------
+        queries : float32 ``(a, dim)``
+        k : list length (shorter where fewer vectors are probed)
+        nprobe : lists visited per query (ignored by a one-list index)
+
+        Returns
+        -------
+        ids : int64 ``(a, k)``, −1 pads;  score : float64 ``(a, k)``, −inf pads
+        """
+        q = np.ascontiguousarray(queries, np.float32)
+        a = len(q)
+        ids = np.full((a, k), -1, np.int64)
+        score = np.full((a, k), -np.inf)
+        if a == 0 or k == 0 or self.ntotal == 0:
+            return ids, score
+        probes = self.probe(q, nprobe)
+        # (query, chunk) work items: every chunk of every probed list
+        chunk_lo, chunk_hi, chunk_list = [], [], []
+        for lst in range(self.nlist):
+            for lo, hi in self._chunks(lst):
+                chunk_lo.append(lo)
+                chunk_hi.append(hi)
+                chunk_list.append(lst)
+        chunk_lo, chunk_hi = np.asarray(chunk_lo, np.int64), np.asarray(chunk_hi, np.int64)
+        first_chunk = np.searchsorted(chunk_list, np.arange(self.nlist))
+        n_chunks = np.diff(np.append(first_chunk, len(chunk_list)))
+        # each query's first chunk of its nearest list sets its threshold; the rest follow
+        qi = np.repeat(np.arange(a), probes.shape[1])
+        lists = probes.ravel()
+        reps = n_chunks[lists]
+        qi, lists = np.repeat(qi, reps), np.repeat(lists, reps)
+        within = np.arange(len(qi)) - np.repeat(np.cumsum(reps) - reps, reps)
+        chunk = first_chunk[lists] + within
+        per_query = np.bincount(qi, minlength=a)
+        is_first = np.zeros(len(qi), bool)
+        is_first[(np.cumsum(per_query) - per_query)[per_query > 0]] = True
+
+        thr = np.full(a, -np.inf, np.float32)
+        buf: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (query, position, score)
+        held = 0
+
+        def grouped() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+            """The survivors sorted by query, and each query's segment bounds (a + 1,)."""
+            bq, bp, bs = (np.concatenate([b[i] for b in buf]) for i in range(3))
+            o = np.argsort(bq, kind="stable")
+            bq, bp, bs = bq[o], bp[o], bs[o]
+            return bq, bp, bs, np.searchsorted(bq, np.arange(a + 1))
+
+        def kth(s: np.ndarray) -> float:
+            return float(np.partition(s, len(s) - k)[len(s) - k]) if len(s) >= k else -np.inf
+
+        def compact() -> None:
+            """Raise each query's threshold to the k-th best score it holds; drop the rest."""
+            nonlocal buf, held
+            bq, bp, bs, seg = grouped()
+            for j in range(a):
+                thr[j] = max(thr[j], kth(bs[seg[j]:seg[j + 1]]))
+            keep = bs >= thr[bq] - 2 * SCORE_EPS
+            buf, held = [(bq[keep], bp[keep], bs[keep])], int(keep.sum())
+
+        def scan(sel: np.ndarray, set_threshold: bool) -> None:
+            nonlocal held
+            if not len(sel):
+                return
+            sel = sel[np.argsort(chunk[sel], kind="stable")]
+            bounds = np.flatnonzero(np.diff(chunk[sel])) + 1
+            for grp in np.split(sel, bounds):
+                c = int(chunk[grp[0]])
+                lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
+                V = self.vectors[lo:hi]
+                step = max(1, MAX_ELEMS // max(1, hi - lo))
+                for g in range(0, len(grp), step):
+                    qs = qi[grp[g:g + step]]
+                    S = q[qs] @ V.T                                     # (|qs|, hi - lo)
+                    if set_threshold and hi - lo >= k:
+                        thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
+                    # (2-D np.nonzero is several times slower than flatnonzero + divmod)
+                    hit = np.flatnonzero(S >= (thr[qs] - 2 * SCORE_EPS)[:, None])
+                    r, col = np.divmod(hit, hi - lo)
+                    buf.append((qs[r], lo + col, S.ravel()[hit]))
+                    held += len(hit)
+                if held > 16 * k * a:  # memory stays bounded whatever the first lists gave
+                    compact()
+
+        scan(np.flatnonzero(is_first), True)
+        scan(np.flatnonzero(~is_first), False)
+        if not held:
+            return ids, score
+        bq, bp, bs, seg = grouped()
+        for j in range(a):
+            p, s = bp[seg[j]:seg[j + 1]], bs[seg[j]:seg[j + 1]]
+            if len(s) > k:  # only what can still be in the exact top k is re-scored
+                p = p[s >= kth(s) - 2 * SCORE_EPS]
+            if not len(p):
+                continue
+            ex = exact_scores(self.vectors[p], q[j])
+            cand = self.ids[p]
+            top = np.lexsort((cand, -ex))[:k]
+            ids[j, :len(top)], score[j, :len(top)] = cand[top], ex[top]
+        return ids, score
+
+
+class IndexBuilder:
+    """Adds blocks of vectors to an empty :class:`PoseIndex`, then lays them out by list.
+
+    Each block is assigned as it arrives; :meth:`finish` moves the blocks into list order one
+    at a time, freeing each as it goes (peak: the blocks plus the finished arrays).
+    """
+
+    def __init__(self, index: PoseIndex):
+        self.index = index
+        self.blocks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+
+    def add(self, ids: np.ndarray, vectors: np.ndarray, lists: np.ndarray | None = None
+            ) -> None:
+        vectors = np.ascontiguousarray(vectors, np.float32)
+        if vectors.ndim != 2 or vectors.shape[1] != self.index.dim:
+            raise ValueError(f"vectors of shape {vectors.shape}, index dim {self.index.dim}")
+        lists = self.index.assign(vectors) if lists is None else np.asarray(lists, np.int64)
+        self.blocks.append((np.asarray(ids, np.int64), vectors, lists))
+
+    def finish(self) -> PoseIndex:
+        ix = self.index
+        counts = np.zeros(ix.nlist, np.int64)
+        for _, _, lists in self.blocks:
+            counts += np.bincount(lists, minlength=ix.nlist)
+        offsets = np.concatenate([[0], np.cumsum(counts)])
+        n = int(offsets[-1])
+        ids = np.empty(n, np.int64)
+        vectors = np.empty((n, ix.dim), np.float32)
+        cursor = offsets[:-1].copy()
+        while self.blocks:
+            bid, bvec, blist = self.blocks.pop(0)
+            order = np.argsort(blist, kind="stable")
+            sl = blist[order]
+            start = np.searchsorted(sl, np.arange(ix.nlist))
+            per = np.bincount(sl, minlength=ix.nlist)
+            dest = cursor[sl] + (np.arange(len(sl)) - start[sl])
+            ids[dest], vectors[dest] = bid[order], bvec[order]
+            cursor += per
+            del bid, bvec, blist
+        # each list sorted by id: the layout depends on the set of vectors, not on block order
+        for lst in range(ix.nlist):
+            lo, hi = offsets[lst], offsets[lst + 1]
+            if np.any(np.diff(ids[lo:hi]) < 0):
+                o = np.argsort(ids[lo:hi], kind="stable")
+                ids[lo:hi], vectors[lo:hi] = ids[lo:hi][o], vectors[lo:hi][o]
+        ix.ids, ix.vectors, ix.offsets = ids, vectors, offsets
+        return ix

@@ -1,0 +1,98 @@
+"""The pose index (Stage I): exact top k of the probed lists, whatever the batch or the shards."""
+
+import numpy as np
+import pytest
+
+from simdex.mine_ray import merge_topk
+from simdex.pose_index import PoseIndex, exact_scores
+from simdex.recall import (
+    RecallConfig,
+    build_pose_indexes,
+    pose_descriptors,
+    pose_search,
+    query_hands,
+    train_pose_indexes,
+)
+
+
+def brute(vectors, ids, q, k):
+    ex = exact_scores(vectors, q)
+    return ids[np.lexsort((ids, -ex))[:k]]
+
+
+@pytest.fixture(scope="module")
+def real_desc(real_pool):
+    ids = np.flatnonzero(np.asarray(real_pool.sample_valid) == 3).astype(np.int64)
+    return ids, pose_descriptors(real_pool, ids)
+
+
+@pytest.mark.parametrize("nlist", [None, 12])
+def test_flat_and_ivf_return_the_exact_top_k_of_the_probed_lists(real_desc, nlist, monkeypatch):
+    import simdex.pose_index as pi
+
+    monkeypatch.setattr(pi, "CHUNK", 333)  # several chunks per list: the threshold path runs
+    ids, desc = real_desc
+    cent = None if nlist is None else PoseIndex.train(desc[::3], nlist, seed=0)
+    index = PoseIndex(30, cent).add(ids, desc)
+    q = np.concatenate([desc[:3], desc[500:503], desc[1000:1001] + 0.01])  # self-matches, ties
+    nprobe = 4
+    got, score = index.search(q, 50, nprobe)
+    for r in range(len(q)):
+        if nlist is None:
+            want = brute(desc, ids, q[r], 50)
+        else:
+            rows = np.concatenate([np.arange(index.offsets[lst], index.offsets[lst + 1])
+                                   for lst in index.probe(q[r:r + 1], nprobe)[0]])
+            want = brute(index.vectors[rows], index.ids[rows], q[r], 50)
+        np.testing.assert_array_equal(got[r], want)
+        assert np.all(np.diff(score[r]) <= 0)
+    # the batch does not change a query's list
+    one = np.concatenate([index.search(q[i:i + 2], 50, nprobe)[0] for i in range(0, len(q), 2)])
+    np.testing.assert_array_equal(one, got)
+    # nor does splitting the vectors into shards that share the centroids
+    halves = [PoseIndex(30, cent).add(ids[p], desc[p]).search(q, 50, nprobe)
+              for p in np.array_split(np.arange(len(ids)), 3)]
+    np.testing.assert_array_equal(merge_topk(halves, 50), got)
+
+
+def test_ivf_finds_most_of_exact_searchs_neighbours(real_desc):
+    ids, desc = real_desc
+    q = desc[::97]
+    exact = PoseIndex(30).add(ids, desc).search(q, 100)[0]
+    ivf = PoseIndex(30, PoseIndex.train(desc, 16, seed=0)).add(ids, desc)
+    few, _ = ivf.search(q, 100, nprobe=2)
+    most, _ = ivf.search(q, 100, nprobe=8)
+    hit = [np.mean([len(np.intersect1d(a, b)) / 100 for a, b in zip(x, exact, strict=True)])
+           for x in (few, most)]
+    assert hit[0] < hit[1] and hit[1] >= 0.95
+
+
+def test_one_hand_queries_search_the_samples_with_that_hand(real_pool):
+    sv = np.asarray(real_pool.sample_valid)
+    indexed = np.flatnonzero(sv > 0).astype(np.int64)
+    assert (sv[indexed] == 3).mean() < 1  # the real pool has one-hand samples
+    cfg = RecallConfig(exact_max=0, nlist=8, train_size=2000)
+    indexes = build_pose_indexes(real_pool, indexed, train_pose_indexes(real_pool, indexed, cfg))
+    assert {n: ix.kind for n, ix in indexes.items()} == dict.fromkeys(("both", "left", "right"),
+                                                                      "ivf8")
+    assert indexes["left"].ntotal == int(((sv[indexed] & 1) > 0).sum())
+    q = pose_descriptors(real_pool, indexed[::200])
+    q[::3, 15:] = 0   # left hand only
+    q[1::3, :15] = 0  # right hand only
+    hands = query_hands(q)
+    got, score = pose_search(indexes, q, 20, nprobe=8)  # every list: exact
+    all_desc = pose_descriptors(real_pool, indexed)
+    for r in range(len(q)):
+        m = (sv[indexed] & hands[r]) == hands[r]
+        np.testing.assert_array_equal(got[r], brute(all_desc[m], indexed[m], q[r], 20))
+        assert ((sv[got[r]] & hands[r]) == hands[r]).all()
+
+
+def test_centroids_and_layout_are_deterministic(real_desc):
+    ids, desc = real_desc
+    a = PoseIndex(30, PoseIndex.train(desc, 8, seed=3)).add(ids, desc)
+    order = np.random.default_rng(0).permutation(len(ids))
+    b = PoseIndex(30, PoseIndex.train(desc, 8, seed=3)).add(ids[order], desc[order])
+    np.testing.assert_array_equal(a.centroids, b.centroids)
+    np.testing.assert_array_equal(a.ids, b.ids)
+    np.testing.assert_array_equal(a.vectors, b.vectors)
