@@ -21,8 +21,8 @@ shard indexes that share the centroids returns, after merging, what one index wo
 off by less than ``SCORE_EPS``. Each query's first probed list gives a threshold, the k-th
 best float32 score in it; every probed vector whose float32 score is within ``2·SCORE_EPS`` of
 it survives the scan (so does every vector of the exact top k), and the survivors are re-scored
-exactly. Should the survivors of a batch pile up past ``16k`` per query, each query's threshold
-is raised to the k-th best score it holds.
+exactly. The other lists are scanned nearest first in rounds (probes 2–4, 5–16, 17–64, …);
+after each round every threshold is raised to the k-th best score its query holds.
 """
 
 from __future__ import annotations
@@ -182,6 +182,7 @@ class PoseIndex:
         qi = np.repeat(np.arange(a), probes.shape[1])
         lists = probes.ravel()
         reps = n_chunks[lists]
+        prank = np.repeat(np.tile(np.arange(probes.shape[1]), a), reps)
         qi, lists = np.repeat(qi, reps), np.repeat(lists, reps)
         within = np.arange(len(qi)) - np.repeat(np.cumsum(reps) - reps, reps)
         chunk = first_chunk[lists] + within
@@ -196,7 +197,8 @@ class PoseIndex:
         def grouped() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
             """The survivors sorted by query, and each query's segment bounds (a + 1,)."""
             bq, bp, bs = (np.concatenate([b[i] for b in buf]) for i in range(3))
-            o = np.argsort(bq, kind="stable")
+            # small integer keys sort by radix: linear in the survivors
+            o = np.argsort(bq.astype(np.uint16) if a <= 1 << 16 else bq, kind="stable")
             bq, bp, bs = bq[o], bp[o], bs[o]
             return bq, bp, bs, np.searchsorted(bq, np.arange(a + 1))
 
@@ -237,7 +239,16 @@ class PoseIndex:
                     compact()
 
         scan(np.flatnonzero(is_first), True)
-        scan(np.flatnonzero(~is_first), False)
+        # then the other probed lists, nearest first, in rounds of growing size; between
+        # rounds each threshold rises to the k-th best score its query holds, so the far lists
+        # leave few survivors
+        done = 0
+        while done < probes.shape[1]:
+            upto = max(1, min(probes.shape[1], 4 * done))
+            scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
+            if upto < probes.shape[1] and held:
+                compact()
+            done = upto
         if not held:
             return ids, score
         bq, bp, bs, seg = grouped()
