@@ -22,16 +22,28 @@ import numpy as np
 from simdex.bench import table, write_section
 
 READING = (
-    "Reading. Stage I search is the largest cost: `pose_topk` re-scores each FAISS list "
-    "exactly so that sharded and one-index runs agree, and recall_k = 1000 pose neighbours are "
-    "fetched per anchor. IVF recall against exhaustive exact search saturates slowly with "
-    "nprobe (see the nprobe sweep): the 1000 nearest initial fingertip states of a dense pool "
-    "spread over many Voronoi cells, so >= 0.95 needs hundreds of probed lists, beyond this "
-    "machine's 15-minute budget. The top-10 agreement with an exhaustive Stage II ranking is "
-    "low for two reasons measured on a 100K-sample pool: only about half of the exhaustive "
-    "top 10 are among the 1000 pose-recalled candidates (the initial fingertip state predicts "
-    "the future motion only in part), and the paper's rank-sum fusion depends on the candidate "
-    "set (the same sample ranks differently among 1000 candidates than among the whole pool).")
+    "Reading. Stage I holds three pose indexes (`simdex.recall`): the bimanual samples in 30-D "
+    "for bimanual anchors and one 15-D index per hand for one-hand anchors. With one joint "
+    "30-D index, as before, the one-hand anchors (19 % here) found 0.11 of their exact "
+    "neighbours at nprobe 32, which capped recall at 0.78: IVF lists cut in the space of both "
+    "hands scatter the samples close in one hand over lists of every posture of the other. "
+    "Each index is IVF with sqrt(n)/2 lists (2048 here), trained by FAISS k-means; nprobe 32 "
+    "finds 0.968 of exact search's top 1000 (sweep below). The lists are scanned for a batch "
+    "of 4,096 anchors at once (`simdex.pose_index`, about as fast as FAISS's own per-query "
+    "scan) and each anchor's list is exact among the probed vectors, so shards and batch "
+    "sizes give the same bytes. Peak memory is the three indexes' vectors (about 6.5 GB) "
+    "plus the pool's memory-mapped pages. "
+    "The top-10 agreement with an exhaustive Stage II ranking stays low, and it is a property "
+    "of the method rather than of the index: on the 500K-sample pool, the exhaustive top 10 "
+    "(rank sum over every sample) sit far down Stage I's pose order (row above: median exact "
+    "pose rank about 5,000; 15 % within the 1000 nearest initial fingertip states when this "
+    "was written). They are samples moderately close on all four components, not the "
+    "nearest in any (median component ranks 470-1,650 of 500K in a separate check), so a "
+    "recall by initial posture alone, the paper's, cannot hand most of them to Stage II; and "
+    "of those it does hand over, the rank sum among 1000 candidates keeps about half in its "
+    "top 10. A recall by motion would hand nearly all of them over (row above); it needs every "
+    "pool sample's future-window features at index time, which this machine's 15-minute and "
+    "16 GiB budgets do not leave room for at 32M, and it is not in the paper.")
 
 
 def register(sub) -> None:
@@ -186,10 +198,14 @@ def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
     return rows[0]["recall vs exact"]
 
 
-def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200_000):
+def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200_000,
+                   motion_k: tuple[int, ...] = ()):
     """What earlier retrieval tools do: Stage II against every pool sample, no index.
 
-    Returns the deduplicated top ``keep`` sample ids per anchor and the wall time.
+    Returns the deduplicated top ``keep`` sample ids per anchor and the wall time; with
+    ``motion_k``, also (outside the timing) the share of those top ``keep`` found among each
+    anchor's ``k`` nearest samples by a motion distance: the sum of the four component
+    distances, each divided by its median over all (anchor, sample) pairs.
     """
     from simdex.ranking import (
         component_distances,
@@ -212,7 +228,37 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
         _, rsum = fused_ranks(dist[j])
         order = stage2_order(rsum)
         tops.append(ids[dedup_by_episode(order, pool.sample_episode[ids], keep)])
-    return tops, time.perf_counter() - t
+    wall = time.perf_counter() - t
+    if not motion_k:
+        return tops, wall
+    scale = np.array([np.median(c[np.isfinite(c)]) for c in dist.transpose(1, 0, 2)])
+    motion = (dist / scale[None, :, None]).sum(axis=1)   # (anchors, samples), inf: a hand lacks
+    def nearest(j: int, k: int) -> np.ndarray:
+        return np.argpartition(motion[j], k)[:k] if k < len(ids) else np.arange(len(ids))
+
+    found = {k: float(np.mean([np.isin(np.searchsorted(ids, top), nearest(j, k))
+                               for j, top in enumerate(tops)])) for k in motion_k}
+    return tops, wall, found
+
+
+def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray]) -> np.ndarray:
+    """Exact Stage I pose rank (1 = nearest, among the samples with the anchor's hands) of
+    each anchor's ``samples``; returns them all, concatenated."""
+    from simdex.pose_index import exact_scores
+    from simdex.recall import pose_descriptors, query_hands
+
+    ids = np.flatnonzero(np.asarray(pool.sample_valid) > 0).astype(np.int64)
+    have = np.asarray(pool.sample_valid)[ids]
+    desc = pose_descriptors(pool, ids)
+    q = pose_descriptors(robot, anchors)
+    out = []
+    for j, h in enumerate(query_hands(q)):
+        m = (have & h) == h
+        sc, mid = exact_scores(desc[m], q[j]), ids[m]
+        for s in samples[j]:
+            mine = sc[np.searchsorted(mid, s)]
+            out.append(1 + int(np.sum(sc > mine) + np.sum((sc == mine) & (mid < s))))
+    return np.asarray(out)
 
 
 def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
@@ -290,9 +336,12 @@ def _run(args) -> int:
     a = a[np.linspace(0, len(a) - 1, min(args.sub_anchors, len(a))).astype(int)]
     sub_cfg = RecallConfig(recall_k=args.recall_k, use_language=False)
     c_top, c_s = cascade_top(sub, robot, a, sub_cfg, 10)
-    e_top, e_s = exhaustive_top(sub, robot, a, 10)
+    e_top, e_s, by_motion = exhaustive_top(sub, robot, a, 10, motion_k=(1000,))
     overlap = float(np.mean([len(np.intersect1d(c, e)) / 10 for c, e in
                              zip(c_top, e_top, strict=True)]))
+    # why the overlap is what it is: where the exhaustive top 10 sit in Stage I's pose order
+    pr = pose_ranks(sub, robot, a, e_top)
+    within = ", ".join(f"{np.mean(pr <= k):.2f} within {k:,}" for k in (1000, 5000, 20000))
     rows = [
         {"measure": "pool / anchors", "value": f"{pool.n_samples:,} samples "
          f"({pool.n_episodes:,} episodes) / {run['counts']['anchors']:,} anchors",
@@ -314,6 +363,11 @@ def _run(args) -> int:
         {"measure": f"top-10 overlap, cascade vs exhaustive ({len(a)} anchors, "
                     f"{sub.n_samples:,}-sample pool, pose-only recall)",
          "value": f"{overlap:.3f}", "target": "≥ 0.9", "met": "yes" if overlap >= 0.9 else "no"},
+        {"measure": "exhaustive top 10: exact pose rank (same subsample)",
+         "value": f"median {np.median(pr):,.0f}; {within}", "target": "", "met": ""},
+        {"measure": "exhaustive top 10 within the 1000 nearest by a motion distance "
+                    "(sum of the 4 component distances over their medians; not the paper's)",
+         "value": f"{by_motion[1000]:.2f}", "target": "", "met": ""},
         {"measure": "cascade vs exhaustive wall time (same subsample)",
          "value": f"{c_s:.1f} s vs {e_s:.1f} s: {e_s / c_s:.1f}× faster", "target": "",
          "met": ""},
