@@ -208,18 +208,31 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     threads = cfg.threads or default_workers()
+
+    def rank(a_feat, cand: np.ndarray) -> list:
+        # neighbouring anchors share most candidates: features once per distinct sample
+        uniq = np.unique(cand[cand >= 0])
+        c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
+        return rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
+
+    return ranked_table(robot, pool, anchors, rec, cfg, meter, rank)
+
+
+def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg: MineConfig,
+                 meter: _Meter, rank: Callable[..., list]) -> pa.Table:
+    """Stage II of a batch in parts of :data:`RANK_BATCH` anchors, as the batch's table.
+
+    ``rank(anchor_features, cand)`` returns per anchor ``(pos, ranks, rank_sum)`` for its
+    Stage I candidates ``cand (a, K)`` (:func:`simdex.ranking.rank_candidates`; the Ray engine
+    computes the distances next to the data).
+    """
     tables = []
     for i in range(0, len(anchors), RANK_BATCH):
         part = tuple(x[i:i + RANK_BATCH] for x in rec)
         with meter("rank"):
-            cand = part[0]
             a_feat = motion_features(robot, anchors[i:i + RANK_BATCH], cfg.normalize_fingers)
-            # neighbouring anchors share most candidates: features once per distinct sample
-            uniq = np.unique(cand[cand >= 0])
-            c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
-            ranked = rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
-            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], cand, part,
-                                       ranked, cfg.keep))
+            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], part[0], part,
+                                       rank(a_feat, part[0]), cfg.keep))
     return pa.concat_tables(tables)
 
 

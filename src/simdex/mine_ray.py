@@ -219,8 +219,8 @@ Progress = Callable[[str, int, int], None]
 def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray,
            cfg, meter):
     """One batch's wide rows (the table of ``simdex.mine._run_batch``)."""
-    from simdex.mine import RANK_BATCH, _batch_table, _recall_only_table
-    from simdex.ranking import fused_ranks, motion_features
+    from simdex.mine import _recall_only_table, ranked_table
+    from simdex.ranking import fused_ranks
 
     rc = cfg.recall
     with meter("recall"):
@@ -231,20 +231,11 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
         rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
-    tables = []
-    for i in range(0, len(anchors), RANK_BATCH):
-        part = tuple(x[i:i + RANK_BATCH] for x in rec)
-        with meter("rank"):
-            cand = part[0]
-            a_feat = motion_features(robot, anchors[i:i + RANK_BATCH], cfg.normalize_fingers)
-            dists = shards.distances(a_feat.flat, a_feat.valid, cand)
-            ranked = [(np.flatnonzero(cand[j] >= 0), *fused_ranks(d))
-                      for j, d in enumerate(dists)]
-            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], cand, part,
-                                       ranked, cfg.keep))
-    import pyarrow as pa
+    def rank(a_feat, cand: np.ndarray) -> list:
+        dists = shards.distances(a_feat.flat, a_feat.valid, cand)
+        return [(np.flatnonzero(cand[j] >= 0), *fused_ranks(d)) for j, d in enumerate(dists)]
 
-    return pa.concat_tables(tables)
+    return ranked_table(robot, pool, anchors, rec, cfg, meter, rank)
 
 
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,

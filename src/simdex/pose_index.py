@@ -6,9 +6,11 @@
 
 FAISS trains the partition (k-means) and assigns every vector to its list. The search is a
 batched scan: for each list, the descriptors are multiplied in one BLAS product with every
-query of the batch that probes that list, not scanned once per query. With thousands of
-anchors per batch and 30-D vectors, this is much faster than FAISS's per-query IVF scan
-(``docs/benchmarks.md``, mine section). ``centroids=None`` gives one list: exact search.
+query of the batch that probes that list, not scanned once per query. On the 32M benchmark
+pool this is about as fast as FAISS's own per-query scan of the same lists (``IndexIVFFlat``,
+``docs/benchmarks.md``), and it is what makes a list exact and the same whatever the batch or
+the shards (below), which FAISS's float32 heap does not promise. ``centroids=None`` gives one
+list: exact search.
 
 **What a search returns.** For each query, the exact top ``k`` of the vectors in its
 ``nprobe`` probed lists, ordered by (exact score desc, sample id asc), where the exact score is

@@ -111,14 +111,18 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
 
     ``rows`` selects the candidates among ``cand``'s samples (default: all of them).
     """
-    flat = cand.flat if rows is None else cand.flat[rows]
     valid = cand.valid if rows is None else cand.valid[rows]
     dist = np.zeros((4, len(valid)), dtype=np.float64)
     for h, bit in enumerate((LEFT, RIGHT)):
         if not anchor.valid[i] & bit:
             continue  # a hand invalid in the anchor does not vote
-        diff = flat[:, h] - anchor.flat[i, h]
-        sq = np.add.reduceat(diff * diff, BOUNDS, axis=1)  # (k, 4)
+        if rows is None:
+            diff = cand.flat[:, h] - anchor.flat[i, h]
+        else:  # the gathered copy of this hand's rows is worked on in place
+            diff = cand.flat[rows, h]
+            np.subtract(diff, anchor.flat[i, h], out=diff)
+        np.multiply(diff, diff, out=diff)
+        sq = np.add.reduceat(diff, BOUNDS, axis=1)  # (k, 4)
         miss = (valid & bit) == 0
         dist += np.where(miss[None], np.inf, np.sqrt(sq.T))
     return dist
@@ -169,7 +173,7 @@ def fused_ranks(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     k = dist.shape[1]
     ranks = np.empty(dist.shape, dtype=np.int64)
     for c in range(len(dist)):
-        order = np.lexsort((np.arange(k), dist[c]))
+        order = np.argsort(dist[c], kind="stable")  # a stable sort: ties keep Stage I order
         ranks[c, order] = np.arange(1, k + 1)
     return ranks, ranks.sum(axis=0)
 
