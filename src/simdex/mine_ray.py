@@ -50,6 +50,7 @@ from simdex.store import LEFT, RIGHT, Store
 log = logging.getLogger(__name__)
 
 ACTOR_RETRIES = 3
+"""Restarts of a dead shard actor, and retries of a call it was running."""
 
 
 def merge_topk(parts: list[tuple[np.ndarray, np.ndarray]], k: int) -> np.ndarray:
@@ -157,16 +158,13 @@ def train_shared(pool: Store, indexed: np.ndarray, cfg: RecallConfig
     """The pose indexes' centroids, trained as :meth:`Recall.build` trains them, and the
     index description ``run.json`` records."""
     cent = train_pose_indexes(pool, indexed, cfg)
-    from simdex.pose_index import PoseIndex
-
-    kinds = {n: PoseIndex(30, c) for n, c in cent.items()}  # empty: only their kind is read
-    return cent, index_kind(kinds, cfg.nprobe)
+    return cent, index_kind(cent, cfg.nprobe)
 
 
 class ShardSet:
     """The shard actors of one run and the calls the driver makes to them."""
 
-    def __init__(self, pool: Store, shards: int, cfg, trained: dict | None,
+    def __init__(self, pool: Store, shards: int, cfg, centroids: dict | None,
                  cpus_per_shard: float = 1.0):
         from simdex.engine_ray import ray_module
 
@@ -179,7 +177,7 @@ class ShardSet:
         self.actors = [cls.options(
             name=f"simdex-shard-{self.token}-{k:04d}", num_cpus=cpus_per_shard,
             max_restarts=ACTOR_RETRIES, max_task_retries=ACTOR_RETRIES).remote(ShardSpec(
-            str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, trained, cfg.recall.nprobe,
+            str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, centroids, cfg.recall.nprobe,
             cfg.normalize_fingers, threads)) for k, (lo, hi) in enumerate(self.bounds)]
         self.stats = self.ray.get([a.stats.remote() for a in self.actors])  # waits for builds
 
@@ -231,6 +229,7 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
         rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
+
     def rank(a_feat, cand: np.ndarray) -> list:
         dists = shards.distances(a_feat.flat, a_feat.valid, cand)
         return [(np.flatnonzero(cand[j] >= 0), *fused_ranks(d)) for j, d in enumerate(dists)]
@@ -271,9 +270,9 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
             # language lists and the seeded tie order come from the one-machine code
             lang = Recall(replace(cfg.recall, use_pose=False, use_language=True)).build(pool)
             lang.config = cfg.recall
-            trained, kind = (train_shared(pool, lang.indexed, cfg.recall) if cfg.recall.use_pose
-                             else (None, "none"))
-            shard_set = ShardSet(pool, shards, cfg, trained, cpus_per_shard)
+            centroids, kind = (train_shared(pool, lang.indexed, cfg.recall)
+                               if cfg.recall.use_pose else (None, "none"))
+            shard_set = ShardSet(pool, shards, cfg, centroids, cpus_per_shard)
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():

@@ -164,12 +164,14 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
     return {name: b.finish() for name, b in builders.items()}
 
 
-def index_kind(indexes: dict[str, PoseIndex], nprobe: int) -> str:
-    """``"flat"`` if every pose index is exact, else e.g. ``"both=ivf2048,left=…,nprobe=32"``."""
-    kinds = [ix.kind for ix in indexes.values()]
-    if all(k == "flat" for k in kinds):
+def index_kind(centroids: dict[str, np.ndarray | None], nprobe: int) -> str:
+    """What ``run.json`` records of the pose indexes trained with ``centroids``
+    (:func:`train_pose_indexes`): ``"flat"`` if every one is exact, else e.g.
+    ``"both=ivf2048,left=…,nprobe=32"``."""
+    if all(c is None for c in centroids.values()):
         return "flat"
-    return ",".join(f"{n}={k}" for n, k in zip(indexes, kinds, strict=True)) + f",nprobe={nprobe}"
+    return ",".join(f"{n}={'flat' if c is None else f'ivf{len(c)}'}"
+                    for n, c in centroids.items()) + f",nprobe={nprobe}"
 
 
 def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, nprobe: int
@@ -216,9 +218,9 @@ class Recall:
         self.indexed = np.flatnonzero(sv & (LEFT | RIGHT)).astype(np.int64)
         self.index_kind = "none"
         if cfg.use_pose:
-            self.indexes = build_pose_indexes(pool, self.indexed,
-                                              train_pose_indexes(pool, self.indexed, cfg), block)
-            self.index_kind = index_kind(self.indexes, cfg.nprobe)
+            centroids = train_pose_indexes(pool, self.indexed, cfg)
+            self.indexes = build_pose_indexes(pool, self.indexed, centroids, block)
+            self.index_kind = index_kind(centroids, cfg.nprobe)
         self._prepare_language()
         return self
 

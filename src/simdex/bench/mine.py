@@ -198,6 +198,15 @@ def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
     return rows[0]["recall vs exact"]
 
 
+def _stage2_top(pool, ids: np.ndarray, dist: np.ndarray, keep: int) -> np.ndarray:
+    """The deduplicated Stage II top ``keep`` of samples ``ids (k,)`` by their component
+    distances ``dist (4, k)`` (ids in that order break ties), as :mod:`simdex.mine` ranks."""
+    from simdex.ranking import dedup_by_episode, fused_ranks, stage2_order
+
+    order = stage2_order(fused_ranks(dist)[1])
+    return ids[dedup_by_episode(order, pool.sample_episode[ids], keep)]
+
+
 def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200_000,
                    motion_k: tuple[int, ...] = ()):
     """What earlier retrieval tools do: Stage II against every pool sample, no index.
@@ -207,13 +216,7 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
     anchor's ``k`` nearest samples by a motion distance: the sum of the four component
     distances, each divided by its median over all (anchor, sample) pairs.
     """
-    from simdex.ranking import (
-        component_distances,
-        dedup_by_episode,
-        fused_ranks,
-        motion_features,
-        stage2_order,
-    )
+    from simdex.ranking import component_distances, motion_features
 
     t = time.perf_counter()
     A = motion_features(robot, anchors)
@@ -223,16 +226,13 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
         C = motion_features(pool, ids[i:i + block])
         for j in range(len(anchors)):
             dist[j, :, i:i + block] = component_distances(A, j, C)
-    tops = []
-    for j in range(len(anchors)):
-        _, rsum = fused_ranks(dist[j])
-        order = stage2_order(rsum)
-        tops.append(ids[dedup_by_episode(order, pool.sample_episode[ids], keep)])
+    tops = [_stage2_top(pool, ids, dist[j], keep) for j in range(len(anchors))]
     wall = time.perf_counter() - t
     if not motion_k:
         return tops, wall
     scale = np.array([np.median(c[np.isfinite(c)]) for c in dist.transpose(1, 0, 2)])
     motion = (dist / scale[None, :, None]).sum(axis=1)   # (anchors, samples), inf: a hand lacks
+
     def nearest(j: int, k: int) -> np.ndarray:
         return np.argpartition(motion[j], k)[:k] if k < len(ids) else np.arange(len(ids))
 
@@ -263,13 +263,7 @@ def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray]) -> n
 
 def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
     """The cascade's deduplicated Stage II top ``keep`` per anchor, and its wall time."""
-    from simdex.ranking import (
-        component_distances,
-        dedup_by_episode,
-        fused_ranks,
-        motion_features,
-        stage2_order,
-    )
+    from simdex.ranking import component_distances, motion_features
     from simdex.recall import Recall, pose_descriptors
 
     t = time.perf_counter()
@@ -280,8 +274,8 @@ def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
     tops = []
     for j in range(len(anchors)):
         c = cand[j][cand[j] >= 0]
-        _, rsum = fused_ranks(component_distances(A, j, motion_features(pool, c)))
-        tops.append(c[dedup_by_episode(stage2_order(rsum), pool.sample_episode[c], keep)])
+        tops.append(_stage2_top(pool, c, component_distances(A, j, motion_features(pool, c)),
+                                keep))
     return tops, time.perf_counter() - t
 
 
