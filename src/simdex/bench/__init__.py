@@ -65,6 +65,40 @@ def write_section(name: str, body: str, command: str | None = None,
     return doc
 
 
+def add_result_args(p, work: str) -> None:
+    """The options of a benchmark that keeps its results in ``<work>/results.json``."""
+    p.add_argument("--work", default=work)
+    p.add_argument("--quick", action="store_true", help="CI-sized smoke run")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the section from <work>/results.json without rerunning")
+
+
+def run_and_publish(args, name: str, run, markdown, load=None) -> int:
+    """Run a benchmark (or, with ``--report-only``, reload ``<work>/results.json``), print its
+    section and write it to the benchmarks document under the command that measured it.
+
+    ``run()`` returns the results dict; ``markdown(res, figures=bool)`` renders it; ``load``
+    reads a results file (default: plain JSON).
+    """
+    import json
+
+    results = Path(args.work) / "results.json"
+    if args.report_only:
+        res = (load or (lambda f: json.loads(f.read_text())))(results)
+    else:
+        res = run()
+        res["command"] = "simdex " + " ".join(sys.argv[1:])
+        results.write_text(json.dumps(res, indent=1, default=str))
+    body = markdown(res, figures=not args.no_write)
+    print(body)
+    if not args.no_write:
+        cmd = res.get("command", f"simdex bench {name} --work {args.work}")
+        print(f"wrote {write_section(name, body, command=cmd)}")
+    return 0
+
+
 def table(rows: list[dict], cols: list[str] | None = None) -> str:
     """A markdown table from a list of dicts."""
     cols = cols or list(rows[0]) if rows else []

@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
 
 log = logging.getLogger(__name__)
@@ -237,35 +237,17 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 
 def register(sub) -> None:
     p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
-    p.add_argument("--work", default="out/bench/cotrain")
-    p.add_argument("--quick", action="store_true", help="CI-sized smoke run")
+    add_result_args(p, "out/bench/cotrain")
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
-    p.add_argument("--report-only", action="store_true",
-                   help="rewrite the section from <work>/results.json without rerunning")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    from simdex.bench import write_section
-
     cfg = replace(QUICK if args.quick else CotrainConfig(), workers=args.workers)
     if args.steps:
         cfg = replace(cfg, steps=args.steps)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))
-    results = Path(args.work) / "results.json"
-    if args.report_only:
-        res = json.loads(results.read_text())
-    else:
-        res = run_benchmark(args.work, cfg)
-        res["command"] = "simdex " + " ".join(sys.argv[1:])
-        results.write_text(json.dumps(res, indent=1))
-    body = cotrain_markdown(res, figures=not args.no_write)
-    print(body)
-    if not args.no_write:
-        cmd = res.get("command", f"simdex bench cotrain --work {args.work}")
-        print(f"wrote {write_section('cotrain', body, command=cmd)}")
-    return 0
+    return run_and_publish(args, "cotrain", lambda: run_benchmark(args.work, cfg),
+                           cotrain_markdown)

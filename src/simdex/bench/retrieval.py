@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import json
 import logging
-import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
 
 log = logging.getLogger(__name__)
@@ -337,34 +337,17 @@ def _load(path: Path) -> dict:
 
 def register(sub) -> None:
     p = sub.add_parser("retrieval", help="precision@k per cascade stage, peers, real episodes")
-    p.add_argument("--work", default="out/bench/retrieval")
-    p.add_argument("--quick", action="store_true", help="CI-sized smoke run")
+    add_result_args(p, "out/bench/retrieval")
     p.add_argument("--per-skill", type=int, default=None, help="synthetic episodes per skill")
     p.add_argument("--robot-episodes", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
-    p.add_argument("--report-only", action="store_true",
-                   help="rewrite the section from <work>/results.json without rerunning")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    from simdex.bench import write_section
-
     cfg = QUICK if args.quick else RetrievalConfig()
     changes = {k: v for k, v in (("per_skill", args.per_skill),
                                  ("robot_episodes", args.robot_episodes)) if v is not None}
     cfg = replace(cfg, seed=args.seed, workers=args.workers, **changes)
-    if args.report_only:
-        res = _load(Path(args.work) / "results.json")
-    else:
-        res = run_benchmark(args.work, cfg)
-        res["command"] = "simdex " + " ".join(sys.argv[1:])
-        (Path(args.work) / "results.json").write_text(json.dumps(res, indent=1, default=str))
-    body = retrieval_markdown(res, figures=not args.no_write)
-    print(body)
-    if not args.no_write:
-        cmd = res.get("command", f"simdex bench retrieval --work {args.work}")
-        print(f"wrote {write_section('retrieval', body, command=cmd)}")
-    return 0
+    return run_and_publish(args, "retrieval", lambda: run_benchmark(args.work, cfg),
+                           retrieval_markdown, load=_load)
