@@ -22,7 +22,7 @@ def egodex_root() -> Path:
 
 @pytest.fixture(scope="session")
 def real_pool(tmp_path_factory):
-    """A pool of all 18 bundled real episodes (built once per test session)."""
+    """A pool of all 13 bundled real episodes (built once per test session)."""
     from simdex.pool import Pool
 
     out = tmp_path_factory.mktemp("real_pool") / "pool"

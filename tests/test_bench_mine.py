@@ -3,8 +3,8 @@
 import numpy as np
 
 from simdex.bench.mine import _exact_topk, exhaustive_top, pose_ranks
-from simdex.mine import anchor_samples
-from simdex.recall import Recall, RecallConfig, pose_descriptors
+from simdex.cascade.mine import anchor_samples
+from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 
 
 def test_faiss_reference_equals_the_flat_pose_indexes(real_pool, g1_store):

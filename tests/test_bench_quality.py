@@ -67,14 +67,8 @@ def test_truth_and_wrong_wrist_offset(work, robot):
 
 
 def test_cascade_beats_random_and_lists_are_scored(work, pool, robot):
-    from simdex.bench.retrieval import (
-        RetrievalConfig,
-        mine_config,
-        random_baseline,
-        run_config,
-        score_runs,
-        slug,
-    )
+    from simdex.bench.retrieval import random_baseline
+    from simdex.bench.runs import RetrievalConfig, mine_config, run_config, score_runs, slug
 
     cfg = RetrievalConfig(recall_k=400)
     names = ["pose: recall", "pose: recall + rank", "pose: recall + rank + rerank"]
@@ -111,7 +105,7 @@ def test_subsequence_dtw_finds_an_embedded_query():
 
 def test_peers_return_one_entry_per_episode(pool, robot):
     from simdex.bench.peers import exhaustive_search, strap_search
-    from simdex.mine import anchor_samples
+    from simdex.cascade.mine import anchor_samples
 
     anchors = anchor_samples(robot, 40)
     for fn in (exhaustive_search, strap_search):

@@ -11,11 +11,11 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
+from simdex.cascade.mine import MineConfig, mine, sample_random
 from simdex.cli import main
 from simdex.errors import SimdexError
 from simdex.export import VIDEO_KEY, ExportConfig, export_lerobot, human_segments
 from simdex.layout import ROBOT, SHARED_DIM, WINDOW, delta_slice, tips_slice
-from simdex.mine import MineConfig, mine, sample_random
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 from simdex.store import LEFT, RIGHT
 from simdex.train.data import ChunkSource

@@ -11,17 +11,17 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from simdex.errors import SimdexError
-from simdex.manifest import Run
-from simdex.mine import MineConfig, anchor_samples, mine, sample_random
-from simdex.ranking import (
+from simdex.cascade.mine import MineConfig, anchor_samples, mine, sample_random
+from simdex.cascade.ranking import (
     COMPONENTS,
     component_distances,
     dedup_by_episode,
     fused_ranks,
     motion_features,
 )
-from simdex.recall import Recall, RecallConfig, pose_descriptors, query_hands
+from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors, query_hands
+from simdex.cascade.run import Run
+from simdex.errors import SimdexError
 
 FAST = dict(anchor_stride=60, batch=64)
 
@@ -78,7 +78,8 @@ def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path)
         assert filecmp.cmp(g1_run.path / f, again / f, shallow=False)
     # kill a run after some batches, then resume it
     killed = tmp_path / "killed"
-    code = ("from simdex.mine import mine, MineConfig; from simdex.recall import RecallConfig; "
+    code = ("from simdex.cascade.mine import mine, MineConfig; "
+            "from simdex.cascade.recall import RecallConfig; "
             f"mine({str(g1_store.path)!r}, {str(real_pool.path)!r}, {str(killed)!r}, "
             "MineConfig(anchor_stride=60, batch=8, recall=RecallConfig(recall_k=500)))")
     proc = subprocess.Popen([sys.executable, "-c", code])

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from simdex.mine_ray import merge_topk
-from simdex.pose_index import PoseIndex, exact_scores
-from simdex.recall import (
+from simdex.cascade.mine_ray import merge_topk
+from simdex.cascade.pose_index import PoseIndex, exact_scores
+from simdex.cascade.recall import (
     RecallConfig,
     build_pose_indexes,
     pose_descriptors,
@@ -28,7 +28,7 @@ def real_desc(real_pool):
 
 @pytest.mark.parametrize("nlist", [None, 12])
 def test_flat_and_ivf_return_the_exact_top_k_of_the_probed_lists(real_desc, nlist, monkeypatch):
-    import simdex.pose_index as pi
+    import simdex.cascade.pose_index as pi
 
     monkeypatch.setattr(pi, "CHUNK", 333)  # several chunks per list: the threshold path runs
     ids, desc = real_desc

@@ -68,8 +68,8 @@ def _same_tree(a: Path, b: Path) -> list[str]:
 
 
 def test_pool_build_on_ray_is_byte_identical(cluster, tmp_path):
-    from simdex.engine import LocalEngine
-    from simdex.engine_ray import RayEngine
+    from simdex.engines.local import LocalEngine
+    from simdex.engines.ray import RayEngine
     from simdex.pool import Pool
 
     rels = sorted(p.relative_to(EGODEX).as_posix() for p in EGODEX.rglob("*.hdf5"))[:6]
@@ -84,7 +84,7 @@ def test_pool_build_on_ray_is_byte_identical(cluster, tmp_path):
 
 
 def test_robot_import_on_ray_is_byte_identical(cluster, g1_store, tmp_path):
-    from simdex.engine_ray import RayEngine
+    from simdex.engines.ray import RayEngine
     from simdex.robot import RobotStore
 
     store = RobotStore.import_dataset(G1, "g1_inspire", tmp_path / "robot",
@@ -109,8 +109,8 @@ def _die_once(item: tuple[str, int]) -> int:
 def test_engine_map_keeps_order_and_retries_a_dead_worker(cluster, tmp_path):
     from ray import cloudpickle
 
-    from simdex.engine import LocalEngine
-    from simdex.engine_ray import RayEngine
+    from simdex.engines.local import LocalEngine
+    from simdex.engines.ray import RayEngine
     from simdex.errors import InputError
 
     cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers lack tests/ on path
@@ -127,8 +127,8 @@ def test_engine_map_keeps_order_and_retries_a_dead_worker(cluster, tmp_path):
 
 
 def _cfg(**recall):
-    from simdex.mine import MineConfig
-    from simdex.recall import RecallConfig
+    from simdex.cascade.mine import MineConfig
+    from simdex.cascade.recall import RecallConfig
 
     return MineConfig(stages=("recall", "rank"), anchor_stride=200, batch=64,
                       recall=RecallConfig(recall_k=200, **recall))
@@ -143,7 +143,7 @@ def _same_run(a: Path, b: Path) -> bool:
                          ids=["flat", "ivf"])
 def test_sharded_mining_equals_one_index(cluster, real_pool, g1_store, tmp_path, recall):
     """3 shards (each its own index, shared IVF quantiser) give the one-index run's bytes."""
-    from simdex.mine_ray import mine_distributed
+    from simdex.cascade.mine_ray import mine_distributed
 
     cfg = _cfg(**recall)
     one = mine_distributed(g1_store, real_pool, tmp_path / "one", cfg, cluster, shards=1,
@@ -159,9 +159,10 @@ def test_sharded_mining_equals_one_index(cluster, real_pool, g1_store, tmp_path,
 
 
 def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path):
-    """Pose and language recall, Stage II in the shards: the same bytes as ``simdex.mine.mine``."""
-    from simdex.mine import mine
-    from simdex.mine_ray import mine_distributed
+    """Pose and language recall, Stage II in the shards: the same bytes as
+    ``simdex.cascade.mine.mine``."""
+    from simdex.cascade.mine import mine
+    from simdex.cascade.mine_ray import mine_distributed
 
     cfg = _cfg()
     mine(g1_store, real_pool, tmp_path / "local", cfg)
@@ -172,7 +173,7 @@ def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path
 
 
 def test_mining_survives_a_killed_shard_worker(cluster, real_pool, g1_store, tmp_path):
-    from simdex.mine_ray import mine_distributed
+    from simdex.cascade.mine_ray import mine_distributed
 
     cfg = _cfg()
     mine_distributed(g1_store, real_pool, tmp_path / "calm", cfg, cluster, shards=2,

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from conftest import EGODEX
 
-from simdex.manifest import Run
-from simdex.mine import MineConfig, mine
+from simdex.cascade.mine import MineConfig, mine
+from simdex.cascade.run import Run
 from simdex.pool import Pool
 from simdex.robot import RobotStore
 from simdex.synth.robot import synth_robot

@@ -17,11 +17,11 @@ import cv2
 import numpy as np
 import pytest
 
+from simdex.cascade.mine import MineConfig, mine, sample_random
+from simdex.cascade.run import Run
 from simdex.cli import main
 from simdex.errors import SimdexError
-from simdex.manifest import Run
-from simdex.mine import MineConfig, mine, sample_random
-from simdex.report import choose_anchors, write_report
+from simdex.report.page import choose_anchors, write_report
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 VIEWPORT = (1366, 900)  # a laptop screen

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simdex.errors import InputError, SimdexError
-from simdex.rerank import (
+from simdex.cascade.flow import (
     DescriptorCache,
     FlowConfig,
     clip_descriptor,
@@ -18,6 +17,7 @@ from simdex.rerank import (
     rerank_order,
     window_descriptors,
 )
+from simdex.errors import InputError, SimdexError
 from simdex.video import read_clip, read_frames, video_info
 
 ROOT = Path(__file__).resolve().parents[1]

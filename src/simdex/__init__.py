@@ -19,11 +19,11 @@ _EXPORTS = {
     "Store": "simdex.store",
     "RobotStore": "simdex.robot.store",
     "Embodiment": "simdex.robot.embodiment",
-    "mine": "simdex.mine",
-    "sample_random": "simdex.mine",
-    "MineConfig": "simdex.mine",
-    "RecallConfig": "simdex.recall",
-    "Run": "simdex.manifest",
+    "mine": "simdex.cascade.mine",
+    "sample_random": "simdex.cascade.mine",
+    "MineConfig": "simdex.cascade.mine",
+    "RecallConfig": "simdex.cascade.recall",
+    "Run": "simdex.cascade.run",
     "EgoDexConfig": "simdex.sources.egodex",
 }
 

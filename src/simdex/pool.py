@@ -109,11 +109,11 @@ class Pool(Store):
         out : the store directory to write
         workers : processes for the local engine (default: all cores)
         config : quality settings; part of the manifest
-        engine : an engine from :func:`simdex.engine.get_engine` (default local)
+        engine : an engine from :func:`simdex.engines.local.get_engine` (default local)
         progress : called as ``progress(done, total)`` in shards
         shard_episodes : episodes per shard (the unit of work)
         """
-        from simdex.engine import run_shards
+        from simdex.engines.local import run_shards
 
         root, out = Path(root).resolve(), Path(out)
         cfg = config or EgoDexConfig()

@@ -60,8 +60,8 @@ def _episodes(cfg: CotrainConfig, scale: float) -> int:
 
 def prepare(work: Path, cfg: CotrainConfig) -> dict:
     """Pool, held-out store, and per scale the robot store and its mined and random runs."""
-    from simdex.manifest import Run
-    from simdex.mine import MineConfig, mine, sample_random
+    from simdex.cascade.mine import MineConfig, mine, sample_random
+    from simdex.cascade.run import Run
     from simdex.synth import SynthConfig, synth_pool
 
     pool = synth_pool(work / "pool", cfg.pool_samples, SynthConfig(seed=cfg.seed),

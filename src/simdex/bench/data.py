@@ -42,7 +42,7 @@ def write_human(root: Path, per_skill: int, seed: int, frames: tuple[int, int],
     An episode depends only on (seed, skill, number), so splitting the skills among workers
     does not change any file.
     """
-    from simdex.engine import LocalEngine
+    from simdex.engines.local import LocalEngine
     from simdex.synth import SKILLS
 
     names = tuple(SKILLS)

@@ -41,9 +41,9 @@ def task_shares(run_dir: Path, pool) -> tuple[dict[str, float], dict[str, float]
 
 
 def _run(args) -> int:
-    from simdex.mine import MineConfig, mine
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
     from simdex.pool import Pool
-    from simdex.recall import RecallConfig
     from simdex.robot import RobotStore
 
     data, work = Path(args.data), Path(args.work)

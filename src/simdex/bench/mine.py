@@ -22,14 +22,14 @@ import numpy as np
 from simdex.bench import table, write_section
 
 READING = (
-    "Reading. Stage I holds three pose indexes (`simdex.recall`): the bimanual samples in 30-D "
-    "for bimanual anchors and one 15-D index per hand for one-hand anchors. With one joint "
+    "Reading. Stage I holds three pose indexes (`simdex.cascade.recall`): the bimanual samples "
+    "in 30-D for bimanual anchors and one 15-D index per hand for one-hand anchors. With one joint "
     "30-D index, as before, the one-hand anchors (19 % here) found 0.11 of their exact "
     "neighbours at nprobe 32, which capped recall at 0.78: IVF lists cut in the space of both "
     "hands scatter the samples close in one hand over lists of every posture of the other. "
     "Each index is IVF with sqrt(n)/2 lists (2048 here), trained by FAISS k-means; nprobe 32 "
     "finds 0.968 of exact search's top 1000 (sweep below). The lists are scanned for a batch "
-    "of 4,096 anchors at once (`simdex.pose_index`, about as fast as FAISS's own per-query "
+    "of 4,096 anchors at once (`simdex.cascade.pose_index`, about as fast as FAISS's own per-query "
     "scan) and each anchor's list is exact among the probed vectors, so shards and batch "
     "sizes give the same bytes. Peak memory is the three indexes' vectors (about 6.5 GB) "
     "plus the pool's memory-mapped pages. "
@@ -94,9 +94,9 @@ def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int, block: int = 1
     """
     import faiss
 
-    from simdex.mine_ray import merge_topk
-    from simdex.pose_index import SCORE_EPS, exact_scores
-    from simdex.recall import PARTS, pose_descriptors, query_hands
+    from simdex.cascade.mine_ray import merge_topk
+    from simdex.cascade.pose_index import SCORE_EPS, exact_scores
+    from simdex.cascade.recall import PARTS, pose_descriptors, query_hands
 
     sv = np.asarray(pool.sample_valid)[indexed]
     hands = query_hands(q)
@@ -137,8 +137,8 @@ def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[d
     Recall is reported for all sampled anchors and for the bimanual and one-hand ones apart;
     the time is per anchor over a batch of the run's size (4,096 anchors).
     """
-    from simdex.mine import anchor_samples
-    from simdex.recall import Recall, pose_descriptors, pose_search, query_hands
+    from simdex.cascade.mine import anchor_samples
+    from simdex.cascade.recall import Recall, pose_descriptors, pose_search, query_hands
 
     rec = Recall(cfg).build(pool)
     a_all = anchor_samples(robot, 10)
@@ -164,11 +164,11 @@ def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[d
 
 def faiss_baseline(pool, robot, cfg, nprobe: int, n: int = 2048) -> dict:
     """FAISS's own IVF scan (``IndexIVFFlat``, one scan per query) over the bimanual index's
-    lists, for the same anchors: what :mod:`simdex.pose_index` replaces."""
+    lists, for the same anchors: what :mod:`simdex.cascade.pose_index` replaces."""
     import faiss
 
-    from simdex.mine import anchor_samples
-    from simdex.recall import PARTS, pose_descriptors, query_hands, train_pose_indexes
+    from simdex.cascade.mine import anchor_samples
+    from simdex.cascade.recall import PARTS, pose_descriptors, query_hands, train_pose_indexes
 
     indexed = np.flatnonzero(np.asarray(pool.sample_valid) > 0).astype(np.int64)
     cent = train_pose_indexes(pool, indexed, cfg)["both"]
@@ -200,8 +200,9 @@ def recall_vs_exact(pool, robot, cfg, n_queries: int) -> float:
 
 def _stage2_top(pool, ids: np.ndarray, dist: np.ndarray, keep: int) -> np.ndarray:
     """The deduplicated Stage II top ``keep`` of samples ``ids (k,)`` by their component
-    distances ``dist (4, k)`` (ids in that order break ties), as :mod:`simdex.mine` ranks."""
-    from simdex.ranking import dedup_by_episode, fused_ranks, stage2_order
+    distances ``dist (4, k)`` (ids in that order break ties), as :mod:`simdex.cascade.mine`
+    ranks."""
+    from simdex.cascade.ranking import dedup_by_episode, fused_ranks, stage2_order
 
     order = stage2_order(fused_ranks(dist)[1])
     return ids[dedup_by_episode(order, pool.sample_episode[ids], keep)]
@@ -216,7 +217,7 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
     anchor's ``k`` nearest samples by a motion distance: the sum of the four component
     distances, each divided by its median over all (anchor, sample) pairs.
     """
-    from simdex.ranking import component_distances, motion_features
+    from simdex.cascade.ranking import component_distances, motion_features
 
     t = time.perf_counter()
     A = motion_features(robot, anchors)
@@ -244,8 +245,8 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
 def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray]) -> np.ndarray:
     """Exact Stage I pose rank (1 = nearest, among the samples with the anchor's hands) of
     each anchor's ``samples``; returns them all, concatenated."""
-    from simdex.pose_index import exact_scores
-    from simdex.recall import pose_descriptors, query_hands
+    from simdex.cascade.pose_index import exact_scores
+    from simdex.cascade.recall import pose_descriptors, query_hands
 
     ids = np.flatnonzero(np.asarray(pool.sample_valid) > 0).astype(np.int64)
     have = np.asarray(pool.sample_valid)[ids]
@@ -263,8 +264,8 @@ def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray]) -> n
 
 def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
     """The cascade's deduplicated Stage II top ``keep`` per anchor, and its wall time."""
-    from simdex.ranking import component_distances, motion_features
-    from simdex.recall import Recall, pose_descriptors
+    from simdex.cascade.ranking import component_distances, motion_features
+    from simdex.cascade.recall import Recall, pose_descriptors
 
     t = time.perf_counter()
     rec = Recall(cfg).build(pool)
@@ -280,8 +281,8 @@ def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
 
 
 def _run(args) -> int:
-    from simdex.mine import MineConfig, anchor_samples, mine
-    from simdex.recall import RecallConfig
+    from simdex.cascade.mine import MineConfig, anchor_samples, mine
+    from simdex.cascade.recall import RecallConfig
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
@@ -313,7 +314,7 @@ def _run(args) -> int:
                      batch=4096)
     t = time.perf_counter()
     if args.engine == "ray":
-        from simdex.mine_ray import mine_distributed
+        from simdex.cascade.mine_ray import mine_distributed
 
         run = mine_distributed(robot, pool, work / "run", cfg, address=args.address,
                                shards=args.shards)

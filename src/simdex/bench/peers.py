@@ -2,9 +2,9 @@
 
 - **Behavior Retrieval-style exhaustive search** (:func:`exhaustive_search`): every anchor is
   compared with every pool sample by one distance over the Stage II features
-  (:func:`simdex.ranking.motion_features`, each component divided by its RMS over the pool so no
-  component dominates), the way Behavior Retrieval compares a task embedding with the embedding
-  of every prior sample. No recall stage, no rank fusion.
+  (:func:`simdex.cascade.ranking.motion_features`, each component divided by its RMS over the
+  pool so no component dominates), the way Behavior Retrieval compares a task embedding with
+  the embedding of every prior sample. No recall stage, no rank fusion.
 - **STRAP-style subsequence DTW** (:func:`strap_search`): every anchor window (31 frames) is
   aligned by subsequence dynamic time warping against every whole pool trajectory; each
   trajectory contributes its best-matching segment and trajectories are ranked by alignment
@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from simdex.cascade.ranking import BOUNDS, SIZES, dedup_by_episode, motion_features
 from simdex.layout import WINDOW, delta_slice, tips_slice
-from simdex.ranking import BOUNDS, SIZES, dedup_by_episode, motion_features
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -181,8 +181,8 @@ def _small_pool(work: Path, per_skill: int, workers: int) -> Store:
 def compare_peers(work: Path, robot: Store, cfg) -> dict:
     """precision@k and wall time of the cascade and both peers on a small pool."""
     from simdex.bench import data as bd
-    from simdex.bench.retrieval import mine_config, run_config, score_runs, slug
-    from simdex.mine import anchor_samples
+    from simdex.bench.runs import mine_config, run_config, score_runs, slug
+    from simdex.cascade.mine import anchor_samples
 
     pool = _small_pool(work, cfg.peer_per_skill, cfg.workers)
     anchors = anchor_samples(robot, cfg.peer_anchor_stride)

@@ -40,7 +40,7 @@ def _rss_self() -> int:
 
 def bench_pool(work: Path, episodes: int, workers: int | None, gather: int, seed: int) -> dict:
     """Run the benchmark; returns the measured figures."""
-    from simdex.engine import default_workers
+    from simdex.engines.local import default_workers
     from simdex.pool import Pool
     from simdex.synth import SynthConfig, write_egodex
 

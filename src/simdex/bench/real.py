@@ -40,8 +40,8 @@ def _loo_pool(work: Path, files: list[Path], leave: Path, workers: int):
 
 def real_table(work: Path, cfg) -> dict:
     """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
-    from simdex.bench.retrieval import mine_config, run_config, slug
-    from simdex.manifest import Run
+    from simdex.bench.runs import mine_config, run_config, slug
+    from simdex.cascade.run import Run
 
     work.mkdir(parents=True, exist_ok=True)
     files = sorted(bd.REAL.rglob("*.hdf5"))

@@ -31,6 +31,6 @@ def add_engine_args(p) -> None:
 
 
 def engine_from_args(args):
-    from simdex.engine import get_engine
+    from simdex.engines.local import get_engine
 
     return get_engine(args.engine, workers=args.workers, address=args.address)

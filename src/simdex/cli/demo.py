@@ -38,10 +38,10 @@ def _demo(args) -> int:
 
     from rich.console import Console
 
+    from simdex.cascade.mine import MineConfig, mine
     from simdex.cli.common import progress_bar
     from simdex.cli.mine import print_run
     from simdex.cli.pool import print_summary
-    from simdex.mine import MineConfig, mine
     from simdex.pool import Pool
     from simdex.robot import RobotStore
 
@@ -93,7 +93,7 @@ def _demo(args) -> int:
 
     _step(c, "5. report")
     try:
-        from simdex.report import write_report
+        from simdex.report.page import write_report
     except ImportError:
         c.print("(report module not available)")
         return 0

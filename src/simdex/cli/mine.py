@@ -41,8 +41,8 @@ def register(sub) -> None:
 
 
 def _mine(args) -> int:
-    from simdex.mine import MineConfig, mine
-    from simdex.recall import RecallConfig
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
 
     cfg = MineConfig(
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
@@ -56,7 +56,7 @@ def _mine(args) -> int:
             update(done, total)
 
         if args.engine == "ray":
-            from simdex.mine_ray import mine_distributed
+            from simdex.cascade.mine_ray import mine_distributed
 
             run = mine_distributed(args.robot, args.pool, args.out, cfg, address=args.address,
                                    shards=args.shards, progress=report)
@@ -67,7 +67,7 @@ def _mine(args) -> int:
 
 
 def _random(args) -> int:
-    from simdex.mine import sample_random
+    from simdex.cascade.mine import sample_random
 
     run = sample_random(args.pool, args.count, args.seed, args.out)
     print(f"{run['counts']['mined']:,} random samples written to {args.out}/mined.parquet")

@@ -19,7 +19,7 @@ def register(sub) -> None:
 
 def _report(args) -> int:
     from simdex.errors import SimdexError
-    from simdex.report import write_report
+    from simdex.report.page import write_report
 
     if args.anchors is not None and args.anchors < 1 or args.per_task < 1:
         raise SimdexError("--anchors and --per-task must be positive")

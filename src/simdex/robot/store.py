@@ -225,7 +225,7 @@ class RobotStore(Store):
         out : the store directory to write
         workers : processes for the local engine (default: all cores)
         progress : called as ``progress(done, total)`` in shards
-        engine : an engine from :func:`simdex.engine.get_engine` (default local)
+        engine : an engine from :func:`simdex.engines.local.get_engine` (default local)
         shard_episodes : episodes per shard (the unit of work; part of the settings)
 
         Raises
@@ -236,7 +236,7 @@ class RobotStore(Store):
         """
         import time
 
-        from simdex.engine import run_shards
+        from simdex.engines.local import run_shards
 
         t0 = time.perf_counter()
         _dataset.cache_clear()  # in-process units must see the files as they are now

@@ -65,7 +65,7 @@ EGODEX_AXES = np.stack([
 
 @dataclass(frozen=True)
 class EgoDexConfig:
-    """Quality settings. Defaults were chosen by looking at the 18 real episodes.
+    """Quality settings. Defaults were chosen by looking at the 13 real episodes.
 
     Attributes
     ----------

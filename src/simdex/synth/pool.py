@@ -94,7 +94,8 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     n_samples : exact number of 31-frame window samples in the result
     config : generator settings (``video`` is ignored: a pool has no videos)
     workers : processes for the local engine (default: all cores)
-    engine : an engine from :func:`simdex.engine.get_engine` (default ``LocalEngine(workers)``)
+    engine : an engine from :func:`simdex.engines.local.get_engine` (default
+        ``LocalEngine(workers)``)
     progress : called as ``progress(done, total)`` in shards
     shard_samples : samples per shard (part of the settings: it changes the episodes drawn)
 
@@ -103,7 +104,7 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     simdex.pool.Pool
         Byte-for-byte the same for any worker count.
     """
-    from simdex.engine import run_shards
+    from simdex.engines.local import run_shards
     from simdex.pool import Pool
 
     cfg = config or SynthConfig()

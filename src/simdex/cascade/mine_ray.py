@@ -8,7 +8,7 @@ The pool's sample ids are cut into ``shards`` contiguous ranges. Each range is h
 pose descriptors in its own pose indexes and answers two calls per batch of anchors:
 
 - **Stage I, pose.** :meth:`PoseShard.search` returns the range's top ``pose_k`` by exact score
-  (``simdex.recall.pose_search``); the driver merges the shard lists into the global top
+  (``simdex.cascade.recall.pose_search``); the driver merges the shard lists into the global top
   ``pose_k`` by (score desc, sample id): the list one index over the whole pool gives.
   Above ``exact_max`` samples the shards share the IVF centroids trained as the one-machine
   indexes are, so every shard probes the same lists and the merge stays exact.
@@ -17,7 +17,8 @@ pose descriptors in its own pose indexes and answers two calls per batch of anch
   in Stage I order and takes the ranks after the merge.
 
 Language recall, RRF fusion, ranks, deduplication, Stage III and the run tables are the
-one-machine code (:mod:`simdex.recall`, :mod:`simdex.ranking`, :mod:`simdex.mine`) on the driver.
+one-machine code (:mod:`simdex.cascade.recall`, :mod:`simdex.cascade.ranking`,
+:mod:`simdex.cascade.mine`) on the driver.
 Anchors go in batches of ``batch``; each finished batch is written to ``_work/`` (a killed run
 resumes). Actors are restartable and their calls are retried, so a batch whose worker died is
 computed again on the restarted actor, not lost.
@@ -35,8 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.errors import SimdexError
-from simdex.recall import (
+from simdex.cascade.recall import (
     Recall,
     RecallConfig,
     build_pose_indexes,
@@ -45,6 +45,7 @@ from simdex.recall import (
     pose_search,
     train_pose_indexes,
 )
+from simdex.errors import SimdexError
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -75,7 +76,8 @@ class ShardSpec:
     """One shard: pool samples ``lo … hi-1`` of the pool at ``pool``.
 
     ``centroids`` are the pose indexes' IVF centroids shared by every shard
-    (:func:`simdex.recall.train_pose_indexes`); ``pose`` False builds no index (language only).
+    (:func:`simdex.cascade.recall.train_pose_indexes`); ``pose`` False builds no index (language
+    only).
     """
 
     pool: str
@@ -109,14 +111,14 @@ class PoseShard:
         self.build_s = time.perf_counter() - t0
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """This shard's exact top ``k`` for each query (:func:`simdex.recall.pose_search`)."""
+        """This shard's exact top ``k`` per query (:func:`simdex.cascade.recall.pose_search`)."""
         return pose_search(self.indexes, queries, k, self.spec.nprobe)
 
     def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, anchor_of: np.ndarray,
                   samples: np.ndarray) -> np.ndarray:
         """Stage II distances ``(4, m)`` float64 of candidate ``samples (m,)`` of this shard
         to anchors ``anchor_of (m,)`` (rows of ``a_flat (a, 2, 603)`` float32)."""
-        from simdex.ranking import MotionFeatures, component_distances, motion_features
+        from simdex.cascade.ranking import MotionFeatures, component_distances, motion_features
 
         anchors = MotionFeatures(np.asarray(a_flat), np.asarray(a_valid))
         uniq = np.unique(samples)
@@ -166,7 +168,7 @@ class ShardSet:
 
     def __init__(self, pool: Store, shards: int, cfg, centroids: dict | None,
                  cpus_per_shard: float = 1.0):
-        from simdex.engine_ray import ray_module
+        from simdex.engines.ray import ray_module
 
         ray = ray_module()
         self.ray = ray
@@ -216,9 +218,9 @@ Progress = Callable[[str, int, int], None]
 
 def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray,
            cfg, meter):
-    """One batch's wide rows (the table of ``simdex.mine._run_batch``)."""
-    from simdex.mine import _recall_only_table, ranked_table
-    from simdex.ranking import fused_ranks
+    """One batch's wide rows (the table of ``simdex.cascade.mine._run_batch``)."""
+    from simdex.cascade.mine import _recall_only_table, ranked_table
+    from simdex.cascade.ranking import fused_ranks
 
     rc = cfg.recall
     with meter("recall"):
@@ -240,23 +242,23 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
                      config=None, address: str | None = None, shards: int = 2,
                      progress: Progress | None = None, cpus_per_shard: float = 1.0) -> dict:
-    """:func:`simdex.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
+    """:func:`simdex.cascade.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
 
     ``candidates.parquet`` and ``mined.parquet`` equal the one-machine run's byte for byte
-    (both rank pose lists by the exact rule of ``simdex.recall.pose_search``). ``run.json``
+    (both rank pose lists by the exact rule of ``simdex.cascade.recall.pose_search``). ``run.json``
     adds ``engine`` (name, shards, per-shard size, build time and resident memory).
 
     Parameters
     ----------
-    robot, pool, out, config : as :func:`simdex.mine.mine`
-    address : the Ray cluster (see :func:`simdex.engine_ray.connect`; None starts one here)
+    robot, pool, out, config : as :func:`simdex.cascade.mine.mine`
+    address : the Ray cluster (see :func:`simdex.engines.ray.connect`; None starts one here)
     shards : pool shards, one actor each (about ``n_samples / shards`` samples per actor)
     progress : called as ``progress(stage, done, total)`` after each batch
     cpus_per_shard : CPUs each actor reserves (its BLAS threads)
     """
-    from simdex.engine_ray import connect
+    from simdex.cascade.mine import MineConfig, _Meter, anchor_batches, finish_run, prepare_run
+    from simdex.engines.ray import connect
     from simdex.io import atomic_write_parquet
-    from simdex.mine import MineConfig, _Meter, anchor_batches, finish_run, prepare_run
 
     cfg = config or MineConfig()
     robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
@@ -284,7 +286,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
         if shard_set is not None:
             shard_set.close()
         if owns:
-            from simdex.engine_ray import ray_module
+            from simdex.engines.ray import ray_module
 
             ray_module().shutdown()
     engine = {"name": "ray", "address": address, "shards": shards, "shard_stats": stats,

@@ -1,6 +1,6 @@
-"""The Ray engine: the same units of work as :class:`simdex.engine.LocalEngine`, on a cluster.
+"""The Ray engine: the units of work of :class:`simdex.engines.local.LocalEngine`, on a cluster.
 
-    >>> from simdex.engine import get_engine                          # doctest: +SKIP
+    >>> from simdex.engines.local import get_engine                          # doctest: +SKIP
     >>> Pool.build(root, out, engine=get_engine("ray", address="head:6379"))
 
 Each item becomes one Ray task running ``fn(item)`` on any node. Units read their inputs from, and

@@ -25,11 +25,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from simdex.engine import default_workers
+from simdex.cascade.ranking import dedup_by_episode, motion_features, rank_candidates, stage2_order
+from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
+from simdex.engines.local import default_workers
 from simdex.errors import SimdexError
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
-from simdex.ranking import dedup_by_episode, motion_features, rank_candidates, stage2_order
-from simdex.recall import Recall, RecallConfig, pose_descriptors
 from simdex.store import Store
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ class MineConfig:
     threads : threads for Stage II within a batch (0: all cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
-    flow : Stage III settings (``simdex.rerank.FlowConfig`` fields), None for defaults
+    flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
     """
 
     stages: tuple[str, ...] = ("recall", "rank", "rerank")
@@ -223,8 +223,8 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
     """Stage II of a batch in parts of :data:`RANK_BATCH` anchors, as the batch's table.
 
     ``rank(anchor_features, cand)`` returns per anchor ``(pos, ranks, rank_sum)`` for its
-    Stage I candidates ``cand (a, K)`` (:func:`simdex.ranking.rank_candidates`; the Ray engine
-    computes the distances next to the data).
+    Stage I candidates ``cand (a, K)`` (:func:`simdex.cascade.ranking.rank_candidates`; the Ray
+    engine computes the distances next to the data).
     """
     tables = []
     for i in range(0, len(anchors), RANK_BATCH):
@@ -272,11 +272,11 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
                               for b in range(n_batches)])
     if "rerank" in cfg.stages:
-        from simdex.rerank_stage import rerank_table
+        from simdex.cascade.rerank import rerank_table
 
         with meter("rerank"):
             table = rerank_table(table, robot, pool, cfg, work, progress)
-    from simdex.manifest import candidates_table, mined_table
+    from simdex.cascade.run import candidates_table, mined_table
 
     cands = candidates_table(table, robot, pool, cfg)
     mined = mined_table(table, pool, cfg)

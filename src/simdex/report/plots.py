@@ -1,6 +1,6 @@
-"""Figures of the run report (:mod:`simdex.report`): matplotlib (Agg) PNGs and video frame strips.
+"""Figures of the run report (:mod:`simdex.report.page`): matplotlib (Agg) PNGs, video strips.
 
-Every function returns PNG bytes; :mod:`simdex.report` writes them. PNGs carry no timestamp or
+Every function returns PNG bytes; :mod:`simdex.report.page` writes them. PNGs carry no timestamp or
 version metadata, so the same run gives the same bytes.
 
 Motion of one window (31 frames), as drawn:

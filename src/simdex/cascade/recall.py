@@ -5,7 +5,7 @@
 in the anchor, of the per-hand cosine similarities (for unit vectors ``‖a − b‖² = 2 − 2 a·b``,
 so this is the per-hand Euclidean criterion of the paper, summed). A candidate must have every
 hand the anchor has: Stage II gives a candidate missing one of them an infinite distance, so
-recall does not spend its list on them. Hence three indexes (:mod:`simdex.pose_index`): the
+recall does not spend its list on them. Hence three indexes (:mod:`simdex.cascade.pose_index`): the
 samples with both hands valid (30-D, the two descriptors concatenated) for bimanual anchors,
 and one per hand (15-D) for one-hand anchors. Searching one-hand anchors in a joint 30-D IVF
 index would miss most of their neighbours: the lists are cut in the space of both hands, so
@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from simdex.cascade.pose_index import IndexBuilder, PoseIndex
 from simdex.layout import tips_slice
-from simdex.pose_index import IndexBuilder, PoseIndex
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)

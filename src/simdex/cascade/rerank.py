@@ -1,10 +1,10 @@
 """Stage III inside a mining run: flow descriptors for every kept (anchor, candidate) pair.
 
-Descriptors come from :class:`simdex.rerank.DescriptorCache`, one decode per video however many
-anchors ask for its windows. Each anchor's Stage II list (``rerank_k`` long) is re-ordered by
-:func:`simdex.rerank.rerank_order`: candidates with video take the positions held by candidates
-with video, sorted by flow similarity; the others keep their Stage II position and are marked
-``no_video``. A video that cannot be read is logged, treated as "no video" and listed in
+Descriptors come from :class:`simdex.cascade.flow.DescriptorCache`, one decode per video however
+many anchors ask for its windows. Each anchor's Stage II list (``rerank_k`` long) is re-ordered by
+:func:`simdex.cascade.flow.rerank_order`: candidates with video take the positions held by
+candidates with video, sorted by flow similarity; the others keep their Stage II position and are
+marked ``no_video``. A video that cannot be read is logged, treated as "no video" and listed in
 ``run.json`` (``flagged_videos``), never fatal.
 """
 
@@ -62,7 +62,7 @@ def _descriptors(store: Store, samples: np.ndarray, cache, flagged: dict[str, st
 def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
                  progress=None) -> pa.Table:
     """Add ``rerank_rank``, ``rerank_score`` and ``no_video`` to the kept candidate rows."""
-    from simdex.rerank import DescriptorCache, FlowConfig, rerank, rerank_order
+    from simdex.cascade.flow import DescriptorCache, FlowConfig, rerank, rerank_order
 
     flow_cfg = FlowConfig(**(cfg.flow or {}))
     cache = DescriptorCache(work.parent / "flow_cache", flow_cfg)

@@ -56,7 +56,7 @@ def get_engine(name: str = "local", workers: int | None = None, address: str | N
     if name == "local":
         return LocalEngine(workers)
     if name == "ray":
-        from simdex.engine_ray import RayEngine  # optional extra
+        from simdex.engines.ray import RayEngine  # optional extra
 
         return RayEngine(workers=workers, address=address)
     from simdex.errors import SimdexError

@@ -1,6 +1,6 @@
 """A static HTML report of a mining run: what was mined, and why (SiMDex Fig. 4).
 
-    >>> from simdex.report import write_report                         # doctest: +SKIP
+    >>> from simdex.report.page import write_report                         # doctest: +SKIP
     >>> write_report("out/run", "out/report")                          # → out/report/index.html
 
 The page needs no server and no network: inline CSS, no scripts, and every figure a PNG file
@@ -9,7 +9,7 @@ next to ``index.html`` (``fig-*.png``; stale ones from an earlier report are rem
 1. summary: pool, robot store, anchors, counts, time and peak memory per stage, the config;
 2. anchors: for a few anchors per robot task (preferring episodes with video) the anchor beside
    the top candidate after each stage that ran (recall, rank, rerank): wrist paths, fingertip
-   paths, speed waveforms (see :mod:`simdex.report_plots`), video frames, and every stage's rank
+   paths, speed waveforms (see :mod:`simdex.report.plots`), video frames, and every stage's rank
    and score of each shown candidate;
 3. composition of the mined subset: human tasks per robot task, episodes per task, how many
    anchors share a sample;
@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from simdex.cascade.run import Run
 from simdex.errors import InputError, SimdexError
 from simdex.io import atomic_write_bytes
 from simdex.layout import FPS
-from simdex.manifest import Run
-from simdex.report_plots import (
+from simdex.report.plots import (
     Panel,
     bar_figure,
     hist_figure,
