@@ -15,6 +15,7 @@ from simdex.cascade.mine import MineConfig, mine, sample_random
 from simdex.cli import main
 from simdex.errors import SimdexError
 from simdex.export import VIDEO_KEY, ExportConfig, export_lerobot, human_segments
+from simdex.io import sha256_file
 from simdex.layout import ROBOT, SHARED_DIM, WINDOW, delta_slice, tips_slice
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 from simdex.store import LEFT, RIGHT
@@ -283,6 +284,11 @@ def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run,
     video[10], video[13] = "videos/missing.mp4", str(tmp_path / "zeroed.mp4")
     t = t.set_column(t.column_names.index("video"), "video", pa.array(video, pa.string()))
     pq.write_table(t, broken / "episodes.parquet")
+    # the edit is deliberate: record it in the manifest, or the store refuses to open as tampered
+    man = json.loads((broken / "manifest.json").read_text())
+    man["files"]["episodes.parquet"] = {"bytes": (broken / "episodes.parquet").stat().st_size,
+                                        "sha256": sha256_file(broken / "episodes.parquet")}
+    (broken / "manifest.json").write_text(json.dumps(man))
     res = export_lerobot(broken, None, tmp_path / "broken",
                          config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13, 12)))
     ds = LeRobotDataset.open(tmp_path / "broken")

@@ -89,12 +89,13 @@ def test_killed_build_resumes_to_the_same_store(tmp_path):
             f"Pool.build({str(EGODEX)!r}, {str(out)!r}, workers=1, shard_episodes=2)")
     proc = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.time() + 120
-    while time.time() < deadline and len(list(out.glob("_shards/*/_DONE"))) < 2:
+    staging = tmp_path / ".killed.partial"  # shards are built beside the output
+    while time.time() < deadline and len(list(staging.glob("_shards/*/_DONE"))) < 2:
         time.sleep(0.05)
     proc.kill()
     proc.wait()
     assert not (out / "manifest.json").exists()
-    assert len(list(out.glob("_shards/*/_DONE"))) >= 2
+    assert len(list(staging.glob("_shards/*/_DONE"))) >= 2
     resumed = Pool.build(EGODEX, out, workers=1, shard_episodes=2)
     assert same_store(ref.path, resumed.path)
 
@@ -110,7 +111,7 @@ def _corrupt(root: Path) -> dict[str, str]:
         t = f["transforms/rightHand"][()]
         t[40:53, 0, 3] = np.nan
         f["transforms/rightHand"][...] = t
-    bad["open_close/1.hdf5"] = "NaN"
+    bad["open_close/1.hdf5"] = "13 frame(s) with non-finite"  # those frames invalid, file kept
     with h5py.File(root / "add_remove_lid/0.hdf5", "r+") as f:
         del f["transforms/leftIndexFingerTip"]
     bad["add_remove_lid/0.hdf5"] = "missing joint"
@@ -139,9 +140,11 @@ def test_bad_inputs_are_reported_and_skipped(tmp_path):
     assert set(errors) == set(bad)
     for path, fragment in bad.items():
         assert fragment in errors[path], (path, errors[path])
-    assert "frame" in errors["open_close/1.hdf5"] and "40" in errors["open_close/1.hdf5"]
     paths = pool.column("path").tolist()
-    assert paths == ["basic_pick_and_place/0.hdf5", "lock_unlock_key/9.hdf5"]
+    assert paths == ["basic_pick_and_place/0.hdf5", "lock_unlock_key/9.hdf5", "open_close/1.hdf5"]
+    first = int(pool.column("first_frame")[2])
+    right = (np.asarray(pool.valid[first:first + 60]) & 2) > 0
+    assert not right[40:53].any() and right[:40].any()  # exactly the NaN frames lost the hand
     assert not pool.column("has_video")[0]
     assert pq.read_table(pool.path / "errors.parquet").column_names == ["path", "reason"]
     assert len(pool.summary()["errors"]) == len(bad)
@@ -151,6 +154,9 @@ def test_empty_root_and_missing_store_are_clear_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(SimdexError, match="no EgoDex episodes"):
         Pool.build(tmp_path / "empty", tmp_path / "out")
+    with pytest.raises(StoreError, match="no such store directory"):
+        Pool.open(tmp_path / "nothing")
+    (tmp_path / "nothing").mkdir()
     with pytest.raises(StoreError, match="not a simdex store"):
         Pool.open(tmp_path / "nothing")
 
@@ -165,4 +171,4 @@ def test_cli_build_and_info(tmp_path):
     assert r.returncode == 0 and "samples" in r.stdout and "basic_pick_place" in r.stdout
     r = subprocess.run(run + ["pool", "info", str(tmp_path / "nope")], capture_output=True,
                        text=True)
-    assert r.returncode == 2 and "not a simdex store" in r.stderr
+    assert r.returncode == 2 and "no such store directory" in r.stderr

@@ -90,10 +90,11 @@ def test_byte_identical_for_any_workers_and_resumable(tmp_path):
     assert _store_bytes(tmp_path / "a") == _store_bytes(tmp_path / "b")
     # A killed run: shard 0 complete, shard 1 half-written, no manifest. Resume gives the same.
     c = tmp_path / "c"
-    import_shard(ImportTask(str(root.resolve()), str(G1_TOML), (0,), str(c / "_shards/000000")))
-    (c / "_shards/000001").mkdir(parents=True)
-    (c / "_shards/000001/action.npy").write_bytes(b"partial")
-    with pytest.raises(Exception, match="manifest"):
+    shards = tmp_path / ".c.partial" / "_shards"  # shards are built beside the output
+    import_shard(ImportTask(str(root.resolve()), str(G1_TOML), (0,), str(shards / "000000")))
+    (shards / "000001").mkdir(parents=True)
+    (shards / "000001/action.npy").write_bytes(b"partial")
+    with pytest.raises(Exception, match="no such store"):
         RobotStore.open(c)
     RobotStore.import_dataset(root, "g1_inspire", c, workers=1, shard_episodes=1)
     assert _store_bytes(c) == _store_bytes(tmp_path / "a")

@@ -12,7 +12,6 @@ point resumes from the shards already done.
 from __future__ import annotations
 
 import logging
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,9 +19,15 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import InputError, SimdexError
-from simdex.io import read_json, sha256_file
-from simdex.sources.egodex import EgoDexConfig, find_episodes, process_episode, read_raw
-from simdex.store import EpisodeRecord, Store, assemble, shard_done, write_shard
+from simdex.io import sha256_file
+from simdex.sources.egodex import (
+    POSITION_BOUND_M,
+    EgoDexConfig,
+    find_episodes,
+    process_episode,
+    read_raw,
+)
+from simdex.store import EpisodeRecord, Store, shard_done, write_shard
 
 log = logging.getLogger(__name__)
 
@@ -32,13 +37,15 @@ SHARD_EPISODES = 64
 
 @dataclass(frozen=True)
 class ShardTask:
-    """One unit of work: episodes ``paths`` of ``root`` → store shard ``out``."""
+    """One unit of work: episodes ``paths`` of ``root`` → store shard ``out``; ``key`` (settings
+    and the files' size and mtime) decides whether a finished shard can be reused."""
 
     root: str
     paths: tuple[str, ...]
     out: str
     config: EgoDexConfig
     checksums: bool = True
+    key: str = ""
 
 
 def _video_frames(path: Path) -> int:
@@ -54,6 +61,9 @@ def _video_frames(path: Path) -> int:
 def _one(root: Path, rel: str, cfg: EgoDexConfig) -> tuple[EpisodeRecord, list[tuple[str, str]]]:
     rec = process_episode(read_raw(root / rel, root), cfg)
     notes: list[tuple[str, str]] = []
+    if rec.metadata.get("untracked_frames"):
+        notes.append((rel, f"{rec.metadata['untracked_frames']} frame(s) with non-finite or "
+                           f"out-of-range joints (beyond {POSITION_BOUND_M:g} m) marked invalid"))
     if rec.video:
         nv = _video_frames(root / rec.video)
         if nv != rec.n_frames:
@@ -66,7 +76,7 @@ def _one(root: Path, rel: str, cfg: EgoDexConfig) -> tuple[EpisodeRecord, list[t
 def build_shard(task: ShardTask) -> str:
     """Process one shard of episodes and write it (skipped when already complete)."""
     out = Path(task.out)
-    if shard_done(out):
+    if shard_done(out, task.key):
         return task.out
     root = Path(task.root)
     records, errors, inputs = [], [], {}
@@ -85,9 +95,15 @@ def build_shard(task: ShardTask) -> str:
         except InputError as e:
             errors.append((e.path, e.reason))
             continue
+        except MemoryError:
+            raise
+        except Exception as e:  # one bad file never costs the rest of the build
+            log.warning("%s: unexpected %s while reading: %s", rel, type(e).__name__, e)
+            errors.append((rel, f"unreadable episode ({type(e).__name__}: {e}); skipped"))
+            continue
         records.append(rec)
         errors += notes
-    write_shard(out, records, errors, robot=False, inputs=inputs)
+    write_shard(out, records, errors, robot=False, inputs=inputs, key=task.key)
     return task.out
 
 
@@ -100,7 +116,7 @@ class Pool(Store):
     def build(cls, root: str | Path, out: str | Path, workers: int | None = None,
               config: EgoDexConfig | None = None, engine=None,
               progress: Callable[[int, int], None] | None = None,
-              shard_episodes: int = SHARD_EPISODES) -> Pool:
+              shard_episodes: int = SHARD_EPISODES, overwrite: bool = False) -> Pool:
         """Build (or resume building) a pool from every ``*.hdf5`` under ``root``.
 
         Parameters
@@ -112,32 +128,49 @@ class Pool(Store):
         engine : an engine from :func:`simdex.engines.local.get_engine` (default local)
         progress : called as ``progress(done, total)`` in shards
         shard_episodes : episodes per shard (the unit of work)
+        overwrite : replace whatever ``out`` holds (otherwise a directory holding anything but a
+            pool is refused); the new store always replaces the old one only once complete
         """
-        from simdex.engines.local import run_shards
+        from simdex.build import build_store, digest, file_stat
 
         root, out = Path(root).resolve(), Path(out)
         cfg = config or EgoDexConfig()
         if not root.is_dir():
             raise SimdexError(f"{root}: no such directory")
-        paths = [p.relative_to(root).as_posix() for p in find_episodes(root)]
+        if shard_episodes < 1:
+            raise SimdexError(f"shard_episodes must be at least 1, not {shard_episodes}")
+        rejected: list[tuple[str, str]] = []
+        paths = [p.relative_to(root).as_posix() for p in find_episodes(root, rejected)]
+        for rel, reason in rejected:
+            log.warning("skipped: %s: %s", rel, reason)
         if not paths:
-            raise SimdexError(f"{root}: no EgoDex episodes (*.hdf5) found")
+            first = f" ({rejected[0][0]}: {rejected[0][1]})" if rejected else ""
+            raise SimdexError(f"{root}: no EgoDex episodes (*.hdf5) found{first}")
         settings = {"egodex": cfg.to_dict(), "shard_episodes": shard_episodes,
                     "episode_paths_sha": _list_hash(paths)}
-        if (out / "manifest.json").exists():
-            if read_json(out / "manifest.json").get("settings") == settings:
-                log.info("%s is already built with these settings", out)
-                return cls.open(out)
-            (out / "manifest.json").unlink()  # a rebuild: never leave a stale complete marker
-        shard_root = out / "_shards"
-        tasks = [ShardTask(str(root), tuple(paths[i:i + shard_episodes]),
-                           str(shard_root / f"{k:06d}"), cfg)
-                 for k, i in enumerate(range(0, len(paths), shard_episodes))]
+        fingerprint = {}
+        for rel in paths:
+            fingerprint[rel] = file_stat(root / rel)
+            mp4 = Path(rel).with_suffix(".mp4").as_posix()
+            if (root / mp4).exists():
+                fingerprint[mp4] = file_stat(root / mp4)
+        shard_cfg = {"egodex": cfg.to_dict(), "checksums": True}
+
+        def make_tasks(shard_root: Path) -> list[ShardTask]:
+            out_tasks = []
+            for k, i in enumerate(range(0, len(paths), shard_episodes)):
+                part = tuple(paths[i:i + shard_episodes])
+                files = {r: fingerprint[r] for r in part}
+                files.update({m: fingerprint[m] for r in part
+                              if (m := Path(r).with_suffix(".mp4").as_posix()) in fingerprint})
+                out_tasks.append(ShardTask(str(root), part, str(shard_root / f"{k:06d}"), cfg,
+                                           key=digest([shard_cfg, files])))
+            return out_tasks
+
         log.info("pool build: %d episodes", len(paths))
-        run_shards(build_shard, tasks, "pool build", engine, workers, progress)
-        assemble(out, [Path(t.out) for t in tasks], kind="pool", settings=settings, inputs={},
-                 source_root=str(root))
-        shutil.rmtree(shard_root, ignore_errors=True)
+        build_store(out, "pool", settings, fingerprint, make_tasks, build_shard, "pool build",
+                    source_root=str(root), engine=engine, workers=workers, progress=progress,
+                    errors=rejected, overwrite=overwrite)
         return cls.open(out)
 
     def summary(self) -> dict:

@@ -105,18 +105,64 @@ class EpisodeRecord:
 
 _DONE = "_DONE"
 
+POSITION_BOUND = 1000.0
+"""Largest finite value accepted in a stored frame's action or wrist position (metres, radians);
+a frame beyond it (or one that would overflow float16) is made invalid and counted."""
 
-def shard_done(shard_dir: Path) -> bool:
-    return (Path(shard_dir) / _DONE).exists()
+
+def shard_done(shard_dir: Path, key: str = "") -> bool:
+    """True when the shard is complete and was made with ``key`` (its inputs and settings)."""
+    marker = Path(shard_dir) / _DONE
+    try:
+        return marker.read_text() == key
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def sanitize_frames(rec: EpisodeRecord) -> int:
+    """Make frames with non-finite or out-of-range values invalid (values zeroed), in place, so
+    the float16 store never holds ``inf`` on a valid frame. Returns how many frames it changed."""
+    a = np.asarray(rec.action, dtype=np.float64).reshape(rec.n_frames, -1)
+    w = np.asarray(rec.wrist, dtype=np.float64).reshape(rec.n_frames, -1)
+    bad = ~(np.isfinite(a).all(axis=1) & np.isfinite(w).all(axis=1)
+            & (np.abs(a).max(axis=1, initial=0.0) <= POSITION_BOUND)
+            & (np.abs(w).max(axis=1, initial=0.0) <= POSITION_BOUND))
+    if rec.robot is not None:
+        r = np.asarray(rec.robot, dtype=np.float64)
+        bad_r = ~np.isfinite(r).all(axis=1)
+        if bad_r.any():
+            rec.robot = np.where(bad_r[:, None], 0.0, r).astype(np.float32)
+            if rec.mask is not None:
+                rec.mask = rec.mask.copy()
+                rec.mask[bad_r, SHARED_DIM:] = False
+        bad |= bad_r
+    if not bad.any():
+        return 0
+    rec.action = np.where(bad[:, None], 0.0, a).astype(np.float32)
+    wr = np.asarray(rec.wrist, dtype=np.float32).copy()
+    wr[bad] = np.eye(3, 4, dtype=np.float32)
+    rec.wrist = wr
+    rec.valid = np.where(bad, rec.valid & ~np.uint8(LEFT | RIGHT), rec.valid).astype(np.uint8)
+    if rec.mask is not None:
+        rec.mask = rec.mask.copy()
+        rec.mask[bad, :SHARED_DIM] = False
+    return int(bad.sum())
 
 
 def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tuple[str, str]],
-                robot: bool, inputs: dict[str, str] | None = None) -> None:
-    """Write one shard's episodes, errors and input checksums; the completion marker is last."""
+                robot: bool, inputs: dict[str, str] | None = None, key: str = "") -> None:
+    """Write one shard's episodes, errors and input checksums; the completion marker is last
+    and holds ``key``, so a rerun reuses the shard only if its inputs and settings match."""
     shard_dir = Path(shard_dir)
     if shard_dir.exists():
-        shutil.rmtree(shard_dir)  # a half-written shard from a killed run
+        shutil.rmtree(shard_dir)  # a half-written shard from a killed run, or a stale one
     shard_dir.mkdir(parents=True)
+    errors = list(errors)
+    for r in records:
+        k = sanitize_frames(r)
+        if k:
+            errors.append((r.path, f"{k} frame(s) with non-finite or out-of-range values "
+                                   f"(beyond {POSITION_BOUND:g}) marked invalid"))
     n = [r.n_frames for r in records]
 
     def cat(get, shape, dtype):
@@ -142,7 +188,7 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
     atomic_write_json(shard_dir / "episodes.json", meta)
     atomic_write_json(shard_dir / "errors.json", [list(e) for e in errors])
     atomic_write_json(shard_dir / "inputs.json", inputs or {})
-    atomic_write_bytes(shard_dir / _DONE, b"")
+    atomic_write_bytes(shard_dir / _DONE, key.encode())
 
 
 _MIRROR = np.diag([1.0, 1.0, -1.0])
@@ -214,6 +260,7 @@ def _concat_npy(parts: list[Path], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(total,) + tail)
+    _reserve(tmp)
     i = 0
     for a in arrays:
         mm[i:i + len(a)] = a
@@ -223,19 +270,56 @@ def _concat_npy(parts: list[Path], out: Path) -> None:
     tmp.replace(out)
 
 
+def _reserve(path: Path) -> None:
+    """Allocate a memory-mapped file's blocks now: on a full disk this raises ``OSError``
+    (ENOSPC) here, instead of a SIGBUS at the first write into an unbacked page."""
+    import errno
+    import os
+
+    size = path.stat().st_size
+    fd = os.open(path, os.O_RDWR)
+    try:
+        os.posix_fallocate(fd, 0, size)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise StoreError(f"{path.parent}: disk full while writing {path.name} "
+                             f"({size:,} bytes) (stopped; free space and rerun)") from None
+        if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+            raise
+    finally:
+        os.close(fd)
+
+
+def file_checksums(root: Path) -> dict[str, dict]:
+    """``{relative path: {"bytes": n, "sha256": hex}}`` of every file of a store but the
+    manifest and the build record, sorted by path."""
+    from simdex.io import sha256_file
+
+    root = Path(root)
+    out = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if (not p.is_file() or rel in ("manifest.json", "build.json") or rel.startswith("_")
+                or p.name.startswith(".")):
+            continue
+        out[rel] = {"bytes": p.stat().st_size, "sha256": sha256_file(p)}
+    return out
+
+
 def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, inputs: dict[str, str],
-             source_root: str) -> dict:
+             source_root: str, extra_errors: list[tuple[str, str]] = ()) -> dict:
     """Put shards together into the store at ``out``; the manifest is written last.
 
     The result depends only on the shards' contents and order, never on how many workers wrote
-    them. ``inputs`` (path -> sha256) is merged with the shards' own. Returns the manifest.
+    them. ``inputs`` (path -> sha256) is merged with the shards' own; ``extra_errors`` are
+    inputs rejected before any shard (listed first in ``errors.parquet``). Returns the manifest.
     """
     from simdex.embed import embed_texts
 
     out = Path(out)
     robot = kind == "robot"
     metas: list[dict] = []
-    errors: list[list[str]] = []
+    errors: list[list[str]] = [list(e) for e in extra_errors]
     for d in shard_dirs:
         metas += read_json(d / "episodes.json")
         errors += read_json(d / "errors.json")
@@ -294,6 +378,7 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
         "n_errors": len(errors), "n_short_episodes": int((n_frames < WINDOW).sum()),
         "n_instructions": len(instructions), "source_root": source_root,
         "settings": settings, "inputs": dict(sorted(inputs.items())),
+        "files": file_checksums(out),
     }
     atomic_write_json(out / "manifest.json", manifest)
     return manifest
@@ -301,6 +386,27 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
 
 # ---------------------------------------------------------------------------------------------
 # Reading.
+
+
+def check_files(root: Path, files: dict[str, dict], checksums: bool) -> None:
+    """Every file listed exists with its size (and, if ``checksums``, its sha256); raises
+    :class:`StoreError` naming the first file that does not, and what is wrong with it."""
+    from simdex.io import sha256_file
+
+    root = Path(root)
+    for rel, want in files.items():
+        p = root / rel
+        if not p.is_file():
+            raise StoreError(f"{p}: missing (the store is incomplete; rebuild it)")
+        size = p.stat().st_size
+        if size != want.get("bytes"):
+            raise StoreError(f"{p}: {size:,} bytes, the manifest says {want.get('bytes'):,} "
+                             "(truncated or replaced; rebuild the store)")
+    if checksums:
+        for rel, want in files.items():
+            if sha256_file(root / rel) != want.get("sha256"):
+                raise StoreError(f"{root / rel}: checksum mismatch (the file was changed after "
+                                 "the store was written; rebuild the store)")
 
 
 class Store:
@@ -311,6 +417,10 @@ class Store:
     """
 
     kind: str | None = None
+
+    VERIFY_ON_OPEN_BYTES = 256 << 20
+    """Stores up to this size are checked against their checksums on every open (sha256 runs at
+    about 1.1 GB/s here, so 0.25 s at most); larger ones check sizes only unless ``verify``."""
 
     def __init__(self, path: Path, manifest: dict):
         self.path = Path(path)
@@ -330,18 +440,45 @@ class Store:
         self.mask = load_npy(f / "mask.npy") if (f / "mask.npy").exists() else None
 
     @classmethod
-    def open(cls, path: str | Path) -> Store:
+    def open(cls, path: str | Path, verify: bool | None = None) -> Store:
+        """Open a store. ``verify`` True checks every file's sha256, False only sizes; None
+        (default) checks checksums for stores up to :attr:`VERIFY_ON_OPEN_BYTES`.
+
+        Raises :class:`StoreError` (one line naming the file) for a missing, truncated,
+        tampered or foreign store."""
         path = Path(path)
         mpath = path / "manifest.json"
+        if not path.is_dir():
+            raise StoreError(f"{path}: no such store directory")
         if not mpath.exists():
             raise StoreError(f"{path}: not a simdex store (no manifest.json; unfinished build?)")
-        manifest = read_json(mpath)
+        try:
+            manifest = read_json(mpath)
+        except (OSError, ValueError) as e:
+            raise StoreError(f"{mpath}: unreadable manifest ({type(e).__name__}: {e})") from None
+        if not isinstance(manifest, dict):
+            raise StoreError(f"{mpath}: not a simdex manifest (a JSON {type(manifest).__name__})")
         if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
             raise StoreError(f"{path}: format {manifest.get('format')!r} version "
                              f"{manifest.get('version')!r}, expected {FORMAT!r} {VERSION}")
-        if cls.kind is not None and manifest["kind"] != cls.kind:
-            raise StoreError(f"{path}: a {manifest['kind']} store, expected a {cls.kind} store")
-        return cls(path, manifest)
+        if cls.kind is not None and manifest.get("kind") != cls.kind:
+            raise StoreError(f"{path}: a {manifest.get('kind')} store, expected a {cls.kind} "
+                             "store")
+        files = manifest.get("files")
+        if not isinstance(files, dict):
+            raise StoreError(f"{mpath}: no file checksums (a store from before checksums; "
+                             "rebuild it)")
+        total = sum(int(f.get("bytes", 0)) for f in files.values())
+        check_files(path, files, checksums=verify if verify is not None
+                    else total <= cls.VERIFY_ON_OPEN_BYTES)
+        try:
+            return cls(path, manifest)
+        except (OSError, ValueError, KeyError) as e:
+            raise StoreError(f"{path}: unreadable store ({type(e).__name__}: {e})") from None
+
+    def verify(self) -> None:
+        """Check every file against the sha256 written at assembly (:class:`StoreError` if not)."""
+        check_files(self.path, self.manifest["files"], checksums=True)
 
     # -- sizes ----------------------------------------------------------------------------
     @property

@@ -67,29 +67,3 @@ def get_engine(name: str = "local", workers: int | None = None, address: str | N
 def chunks(items: Iterable[Any], size: int) -> list[list[Any]]:
     items = list(items)
     return [items[i:i + size] for i in range(0, len(items), size)]
-
-
-def run_shards(fn: Callable[[Any], Any], tasks: Sequence[Any], name: str, engine=None,
-               workers: int | None = None,
-               progress: Callable[[int, int], None] | None = None) -> None:
-    """Run the shard tasks not yet complete (each task has an ``out`` shard directory).
-
-    The resume rule of every store build: a shard whose completion marker exists is skipped.
-    ``progress(done, total)`` counts shards, the skipped ones included.
-    """
-    from pathlib import Path
-
-    from simdex.store import shard_done
-
-    todo = [t for t in tasks if not shard_done(Path(t.out))]
-    done = [len(tasks) - len(todo)]
-    log.info("%s: %d shards (%d already done)", name, len(tasks), done[0])
-    if progress:
-        progress(done[0], len(tasks))
-
-    def tick(k: int) -> None:
-        done[0] += k
-        if progress:
-            progress(done[0], len(tasks))
-
-    (engine or LocalEngine(workers)).map(fn, todo, progress=tick)

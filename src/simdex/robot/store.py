@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import functools
 import logging
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +45,7 @@ from simdex.robot.kinematics import (
     resample_times,
 )
 from simdex.sources.lerobot import LeRobotDataset, feature_array
-from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, shard_done, write_shard
+from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, shard_done, write_shard
 
 log = logging.getLogger(__name__)
 
@@ -54,14 +53,22 @@ SHARD_EPISODES = 8
 """Episodes per shard (the unit of work)."""
 
 
+JOINT_BOUND = 1e4
+"""Largest |value| accepted in a feature the embodiment reads (radians, metres or the dataset's
+own units); beyond it the episode is rejected, naming the field, index, frame and value."""
+
+
 @dataclass(frozen=True)
 class ImportTask:
-    """One unit of work: episodes ``episodes`` of the dataset at ``root`` → shard ``out``."""
+    """One unit of work: episodes ``episodes`` of the dataset at ``root`` → shard ``out``;
+    ``key`` (settings and the input files' size and mtime) decides whether a finished shard is
+    reused."""
 
     root: str
     embodiment: str
     episodes: tuple[int, ...]
     out: str
+    key: str = ""
 
 
 @functools.lru_cache(maxsize=2)
@@ -99,6 +106,11 @@ def _columns(emb: Embodiment, table, where: str) -> dict[str, np.ndarray]:
             cols_bad = sorted({sorted(idx)[c] for c in np.flatnonzero(bad.any(axis=0))})
             raise InputError(where, f"field {f!r}: non-finite values (NaN/inf) in "
                                     f"{len(rows)} frames (first {rows[0]}), indices {cols_bad}")
+        big = np.abs(sub) > JOINT_BOUND
+        if big.any():
+            r, c = np.argwhere(big)[0]
+            raise InputError(where, f"field {f!r}[{sorted(idx)[c]}] = {sub[r, c]:g} in frame "
+                                    f"{r}: beyond ±{JOINT_BOUND:g} (not a joint value)")
     return cols
 
 
@@ -164,7 +176,7 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
 def import_shard(task: ImportTask) -> str:
     """Import one shard of episodes and write it (skipped when already complete)."""
     out = Path(task.out)
-    if shard_done(out):
+    if shard_done(out, task.key):
         return task.out
     ds = _dataset(task.root)
     emb, fk = _kinematics(task.embodiment)
@@ -175,7 +187,13 @@ def import_shard(task: ImportTask) -> str:
         except InputError as e:
             log.warning("skipped: %s", e)
             errors.append((e.path, e.reason))
-    write_shard(out, records, errors, robot=True)
+        except MemoryError:
+            raise
+        except Exception as e:  # one bad episode never costs the rest of the import
+            log.warning("skipped: episode %d: unexpected %s: %s", i, type(e).__name__, e)
+            errors.append((f"{ds.root}: episode {i}",
+                           f"unreadable episode ({type(e).__name__}: {e}); skipped"))
+    write_shard(out, records, errors, robot=True, key=task.key)
     return task.out
 
 
@@ -215,7 +233,8 @@ class RobotStore(Store):
     def import_dataset(cls, dataset: str | Path, embodiment: str | Path | Embodiment,
                        out: str | Path, workers: int | None = None,
                        progress: Callable[[int, int], None] | None = None, engine=None,
-                       shard_episodes: int = SHARD_EPISODES) -> RobotStore:
+                       shard_episodes: int = SHARD_EPISODES,
+                       overwrite: bool = False) -> RobotStore:
         """Import (or resume importing) a LeRobot dataset into a robot store.
 
         Parameters
@@ -227,6 +246,8 @@ class RobotStore(Store):
         progress : called as ``progress(done, total)`` in shards
         engine : an engine from :func:`simdex.engines.local.get_engine` (default local)
         shard_episodes : episodes per shard (the unit of work; part of the settings)
+        overwrite : replace whatever ``out`` holds (otherwise a directory holding anything but a
+            robot store is refused); the new store replaces the old one only once complete
 
         Raises
         ------
@@ -236,7 +257,7 @@ class RobotStore(Store):
         """
         import time
 
-        from simdex.engines.local import run_shards
+        from simdex.build import build_store, digest, file_stat
 
         t0 = time.perf_counter()
         _dataset.cache_clear()  # in-process units must see the files as they are now
@@ -248,24 +269,38 @@ class RobotStore(Store):
         out = Path(out)
         if not ds.episodes:
             raise SimdexError(f"{ds.root}: the dataset has no episodes")
+        if shard_episodes < 1:
+            raise SimdexError(f"shard_episodes must be at least 1, not {shard_episodes}")
         settings = {"embodiment": emb.name, "embodiment_sha256": emb.checksum(),
                     "dataset_version": ds.version, "fps_source": ds.fps,
                     "shard_episodes": shard_episodes}
-        if (out / "manifest.json").exists():
-            if read_json(out / "manifest.json").get("settings") == settings:
-                log.info("%s is already imported with these settings", out)
-                return cls.open(out)
-            (out / "manifest.json").unlink()  # a rebuild: never leave a stale complete marker
+        root = ds.root
+        meta_files = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
+        fingerprint = {p.relative_to(root).as_posix(): file_stat(p) for p in meta_files}
+        for e in ds.episodes:
+            fingerprint.setdefault(e.data_file, file_stat(root / e.data_file))
+        meta_fp = {k: v for k, v in fingerprint.items() if k.startswith("meta/")}
         idx = [e.index for e in ds.episodes]
-        tasks = [ImportTask(str(ds.root), str(emb.path), tuple(idx[i:i + shard_episodes]),
-                            str(out / "_shards" / f"{k:06d}"))
-                 for k, i in enumerate(range(0, len(idx), shard_episodes))]
+        data_of = {e.index: e.data_file for e in ds.episodes}
+
+        def make_tasks(shard_root: Path) -> list[ImportTask]:
+            tasks = []
+            for k, i in enumerate(range(0, len(idx), shard_episodes)):
+                part = tuple(idx[i:i + shard_episodes])
+                files = {data_of[j]: fingerprint[data_of[j]] for j in part}
+                tasks.append(ImportTask(str(ds.root), str(emb.path), part,
+                                        str(shard_root / f"{k:06d}"),
+                                        key=digest([settings, meta_fp, files])))
+            return tasks
+
         log.info("robot import: %d episodes", len(idx))
-        run_shards(import_shard, tasks, "robot import", engine, workers, progress)
-        _check_any(tasks, ds)
-        manifest = assemble(out, [Path(t.out) for t in tasks], kind="robot", settings=settings,
-                            inputs=_inputs(ds, emb), source_root=str(ds.root))
-        shutil.rmtree(out / "_shards", ignore_errors=True)
+        manifest = build_store(out, "robot", settings, fingerprint, make_tasks, import_shard,
+                               "robot import", source_root=str(ds.root),
+                               inputs=lambda: _inputs(ds, emb), engine=engine, workers=workers,
+                               progress=progress, check=lambda tasks: _check_any(tasks, ds),
+                               overwrite=overwrite)
+        if manifest is None:
+            return cls.open(out)
         dt = time.perf_counter() - t0
         store = cls.open(out)
         store.import_stats = {"episodes": manifest["n_episodes"], "frames": manifest["n_frames"],

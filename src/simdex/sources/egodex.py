@@ -124,14 +124,31 @@ class RawEpisode:
         return len(self.transforms["hip"])
 
 
+POSITION_BOUND_M = 100.0
+"""Largest |coordinate| (metres, ARKit world frame) of a tracked joint. A frame with a joint
+beyond it, or non-finite, is a tracking failure: that hand (for the hip: both) is invalid there."""
+
+
 def _attr(v: Any) -> Any:
+    """A file attribute as JSON-able data (str, number, bool, list); opaque or compound values
+    become a short description instead of failing the episode."""
     if isinstance(v, bytes):
         return v.decode("utf-8", "replace")
+    if isinstance(v, np.void):
+        return f"<opaque attribute, {v.nbytes} bytes>"
     if isinstance(v, np.ndarray):
+        if v.dtype.kind not in "biufSUO":
+            return f"<{v.dtype} attribute, shape {v.shape}>"
         return [_attr(x) for x in v.tolist()]
     if isinstance(v, np.generic):
-        return v.item()
-    return v
+        return _attr(v.item())
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, str | int | float | bool) or v is None:
+        return v
+    if isinstance(v, list | tuple):
+        return [_attr(x) for x in v]
+    return f"<{type(v).__name__} attribute>"
 
 
 def _read_all(f, group: str, names: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -168,6 +185,13 @@ def read_raw(path: Path, root: Path) -> RawEpisode:
             missing = [j for j in JOINTS if j not in transforms]
             if missing:
                 raise InputError(rel, f"missing joint(s) {', '.join(missing)} in transforms/")
+            n = transforms["hip"].shape[0] if transforms["hip"].ndim == 3 else -1
+            for j, T in transforms.items():
+                if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] != n:
+                    want = f"({n}, 4, 4)" if n >= 0 else "(n, 4, 4)"
+                    raise InputError(rel, f"transforms/{j} has shape {T.shape}, expected {want}")
+            if n == 0:
+                raise InputError(rel, "0 frames")
             conf = _read_all(f, "confidences", JOINTS) if "confidences" in f else None
             intr = None
             if "camera" in f and "intrinsic" in f["camera"]:
@@ -175,7 +199,7 @@ def read_raw(path: Path, root: Path) -> RawEpisode:
             attrs = {k: _attr(v) for k, v in f.attrs.items()}
     except InputError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as e:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as e:
         raise InputError(rel, f"unreadable HDF5 ({type(e).__name__}: {e})") from None
     mp4 = path.with_suffix(".mp4")
     video = ""
@@ -196,16 +220,29 @@ def instruction_of(attrs: dict[str, Any]) -> str:
     return "" if text == "None" else text
 
 
-def _check(raw: RawEpisode, cfg: EgoDexConfig) -> int:
+def _untracked(raw: RawEpisode) -> dict[str, np.ndarray]:
+    """Per joint, the frames ``(n,)`` whose transform is non-finite or beyond
+    :data:`POSITION_BOUND_M`; those transforms are replaced, in place, by the nearest good
+    frame's, so that the later maths stays finite (the frames are made invalid)."""
+    out = {}
+    for j, T in raw.transforms.items():
+        bad = ~np.isfinite(T).all(axis=(1, 2))
+        bad |= np.abs(np.nan_to_num(T[:, :3, 3], posinf=np.inf)).max(axis=1) > POSITION_BOUND_M
+        if bad.any():
+            good = np.flatnonzero(~bad)
+            if len(good) == 0:
+                raise InputError(raw.path, f"transforms/{j} is non-finite or beyond "
+                                           f"{POSITION_BOUND_M:g} m in every frame")
+            idx = np.flatnonzero(bad)
+            near = good[np.clip(np.searchsorted(good, idx), 0, len(good) - 1)]
+            T[idx] = T[near]
+            out[j] = bad
+    return out
+
+
+def _check(raw: RawEpisode, cfg: EgoDexConfig, untracked: dict[str, np.ndarray]) -> int:
     n = raw.n_frames
     for j, T in raw.transforms.items():
-        if T.shape != (n, 4, 4):
-            raise InputError(raw.path, f"transforms/{j} has shape {T.shape}, expected ({n}, 4, 4)")
-        bad = ~np.isfinite(T).all(axis=(1, 2))
-        if bad.any():
-            idx = np.flatnonzero(bad)
-            raise InputError(raw.path, f"transforms/{j} has NaN/inf in {len(idx)} frame(s), "
-                                       f"first {idx[0]}")
         if j != "camera" and (j == "hip" or j.endswith("Hand")):
             err = orthonormality_error(T[:, :3, :3])
             if err.max() > cfg.max_rotation_error:
@@ -213,8 +250,14 @@ def _check(raw: RawEpisode, cfg: EgoDexConfig) -> int:
                                            f"{int(err.argmax())} (|RᵀR−I| = {err.max():.3g})")
     if raw.confidences is not None:
         for j, c in raw.confidences.items():
-            if c.shape != (n,) or not np.isfinite(c).all():
-                raise InputError(raw.path, f"confidences/{j} has shape {c.shape} or NaN values")
+            if c.shape != (n,):
+                raise InputError(raw.path, f"confidences/{j} has shape {c.shape}, "
+                                           f"expected ({n},)")
+            bad = ~np.isfinite(c) | (c < -1e-3) | (c > 1 + 1e-3)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                raise InputError(raw.path, f"confidences/{j} = {c[i]:g} in frame {i}, "
+                                           "expected a value in [0, 1]")
     return n
 
 
@@ -332,7 +375,8 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     body frame. Raises :class:`InputError` for an unusable file.
     """
     cfg = config or EgoDexConfig()
-    n = _check(raw, cfg)
+    untracked = _untracked(raw)
+    n = _check(raw, cfg, untracked)
     instruction = instruction_of(raw.attrs)
     if not instruction:
         raise InputError(raw.path, "empty instruction (llm_description)")
@@ -347,6 +391,9 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
         R, o = T[:, :3, :3].copy(), T[:, :3, 3].copy()
         local = np.einsum("nji,nkj->nki", R, q - o[:, None])
         ok = _validity(raw, side, cfg) & _speed_ok(o, local, cfg)
+        for j in ("hip", f"{side}Hand") + tuple(f"{side}{t}" for t in TIP_JOINTS):
+            if j in untracked:
+                ok &= ~untracked[j]
         _smooth_hand(R, o, q, ok, cfg)
         wrist[:, h, :3, :3], wrist[:, h, :3, 3], wrist[:, h, 3, 3] = R, o, 1
         tips[:, h] = q
@@ -358,6 +405,9 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     meta = {k: a[k] for k in sorted(a) if k not in ("llm_description", "llm_description2")}
     meta = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
             for k, v in meta.items()}
+    lost = [m for j, m in untracked.items() if j != "camera"]
+    if lost:
+        meta["untracked_frames"] = int(np.any(lost, axis=0).sum())
     return EpisodeRecord(
         path=raw.path, task=str(a.get("task", "")), instruction=instruction,
         session=str(a.get("session_name", "")), action=out.action, valid=valid,
@@ -366,7 +416,64 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     )
 
 
-def find_episodes(root: Path) -> list[Path]:
-    """Every ``*.hdf5`` under ``root``, sorted by relative path (the episode order of a pool)."""
+def find_episodes(root: Path, errors: list[tuple[str, str]] | None = None) -> list[Path]:
+    """Every regular ``*.hdf5`` file under ``root`` (symlinks followed, loops cut), sorted by
+    relative path (the episode order of a pool).
+
+    What cannot be an episode is appended to ``errors`` as ``(path, reason)`` and skipped: a
+    folder that cannot be listed, a ``.hdf5`` that is not a regular file (a FIFO would hang the
+    reader), a name that is not valid UTF-8.
+    """
+    import os
+    import stat
+
     root = Path(root)
-    return sorted(root.rglob("*.hdf5"), key=lambda p: p.relative_to(root).as_posix())
+    errors = errors if errors is not None else []
+    found: list[Path] = []
+    seen: set[tuple[int, int]] = set()
+
+    def show(p: Path) -> str:
+        rel = os.fsencode(p.relative_to(root)) if p != root else b"."
+        return rel.decode("utf-8", "backslashreplace")
+
+    def walk(d: Path) -> None:
+        try:
+            st = d.stat()
+            if (st.st_dev, st.st_ino) in seen:
+                return  # a symlink loop, or the same folder reached twice
+            seen.add((st.st_dev, st.st_ino))
+            entries = sorted(os.scandir(d), key=lambda e: e.name)
+        except OSError as e:
+            errors.append((show(d), f"folder cannot be read ({e.strerror or e}); skipped"))
+            return
+        for e in entries:
+            p = Path(e.path)
+            try:
+                is_dir = e.is_dir()  # follows symlinks
+            except OSError:
+                is_dir = False
+            if is_dir:
+                walk(p)
+                continue
+            if not e.name.endswith(".hdf5"):
+                continue
+            try:
+                os.fsencode(e.name).decode("utf-8")
+            except UnicodeDecodeError:
+                errors.append((show(p), "file name is not valid UTF-8; skipped"))
+                continue
+            try:
+                mode = os.stat(p).st_mode
+            except OSError as err:
+                errors.append((show(p), f"cannot be read ({err.strerror or err}); skipped"))
+                continue
+            if not stat.S_ISREG(mode):
+                kind = "a FIFO" if stat.S_ISFIFO(mode) else "a socket" if stat.S_ISSOCK(mode) \
+                    else "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "special"
+                errors.append((show(p), f"not a regular file ({kind}); skipped"))
+                continue
+            found.append(p)
+
+    walk(root)
+    errors.sort()
+    return sorted(found, key=lambda p: p.relative_to(root).as_posix())

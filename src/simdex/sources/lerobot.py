@@ -35,6 +35,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -126,18 +127,34 @@ class LeRobotDataset:
         if not info_path.exists():
             raise InputError(str(root), "not a LeRobot dataset: meta/info.json is missing")
         try:
-            with open(info_path) as f:
+            with open(info_path, encoding="utf-8") as f:
                 info = json.load(f)
-        except (OSError, json.JSONDecodeError) as e:
-            raise InputError(str(info_path), f"unreadable: {e}") from e
+        except (OSError, ValueError) as e:
+            raise InputError(str(info_path), f"unreadable: {e}") from None
+        if not isinstance(info, dict):
+            raise InputError(str(info_path), f"expected a JSON object, found a "
+                                             f"{type(info).__name__}")
         version = str(info.get("codebase_version", ""))
-        if version in ("v2.0", "v2.1"):
-            episodes = _episodes_v21(root, info)
-        elif version.startswith("v3."):
-            episodes = _episodes_v30(root, info)
-        else:
-            raise InputError(str(info_path),
-                             f"codebase_version {version!r} is not supported (v2.1 or v3.0)")
+        fps = info.get("fps")
+        if isinstance(fps, bool) or not isinstance(fps, int | float) or not math.isfinite(fps) \
+                or not 0 < fps <= 10000:
+            raise InputError(str(info_path), f"fps = {fps!r}: expected a number in (0, 10000]")
+        if not isinstance(info.get("features", {}), dict):
+            raise InputError(str(info_path), "'features' is not a JSON object")
+        try:
+            if version in ("v2.0", "v2.1"):
+                episodes = _episodes_v21(root, info)
+            elif version.startswith("v3."):
+                episodes = _episodes_v30(root, info)
+            else:
+                raise InputError(str(info_path),
+                                 f"codebase_version {version!r} is not supported (v2.1 or v3.0)")
+        except InputError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError,
+                pa.ArrowException) as e:
+            raise InputError(str(root / "meta"), f"malformed episode metadata "
+                                                 f"({type(e).__name__}: {e})") from None
         episodes.sort(key=lambda e: e.index)
         return cls(root, info, episodes)
 

@@ -15,10 +15,8 @@ killed build resumes from its finished shards.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,10 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import InputError, SimdexError
-from simdex.io import read_json
 from simdex.layout import HORIZON
 from simdex.sources.egodex import EgoDexConfig, process_episode
-from simdex.store import assemble, shard_done, write_shard
+from simdex.store import shard_done, write_shard
 from simdex.synth.egodex import SynthConfig, generate_episode
 
 log = logging.getLogger(__name__)
@@ -47,12 +44,13 @@ class PoolShard:
     n_samples: int
     out: str
     config: SynthConfig
+    key: str = ""
 
 
 def synth_shard(task: PoolShard) -> str:
     """Generate and write one shard (skipped when already complete); returns its directory."""
     out = Path(task.out)
-    if shard_done(out):
+    if shard_done(out, task.key):
         return task.out
     cfg = task.config
     names = cfg.skill_names()
@@ -72,7 +70,7 @@ def synth_shard(task: PoolShard) -> str:
             errors.append((e.path, e.reason))
         left -= n - HORIZON
         j += 1
-    write_shard(out, records, errors, robot=False)
+    write_shard(out, records, errors, robot=False, key=task.key)
     return task.out
 
 
@@ -104,7 +102,7 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
     simdex.pool.Pool
         Byte-for-byte the same for any worker count.
     """
-    from simdex.engines.local import run_shards
+    from simdex.build import build_store, digest
     from simdex.pool import Pool
 
     cfg = config or SynthConfig()
@@ -114,21 +112,14 @@ def synth_pool(out: str | Path, n_samples: int, config: SynthConfig | None = Non
                           "at least 1")
     out = Path(out)
     settings = _settings(n_samples, cfg, shard_samples)
-    if (out / "manifest.json").exists():
-        if read_json(out / "manifest.json").get("settings") == settings:
-            log.info("%s is already built with these settings", out)
-            shutil.rmtree(out / "_shards", ignore_errors=True)  # killed just before the cleanup
-            return Pool.open(out)
-        (out / "manifest.json").unlink()  # different settings: rebuild, never keep a stale marker
-    # Shards live under a hash of the settings, so shards of other settings are never reused.
-    key = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-    shard_root = out / "_shards" / key
     quotas = [shard_samples] * (n_samples // shard_samples)
     quotas += [n_samples % shard_samples] if n_samples % shard_samples else []
-    tasks = [PoolShard(k, q, str(shard_root / f"{k:06d}"), cfg) for k, q in enumerate(quotas)]
+
+    def make_tasks(shard_root: Path) -> list[PoolShard]:
+        return [PoolShard(k, q, str(shard_root / f"{k:06d}"), cfg, key=digest([settings, k, q]))
+                for k, q in enumerate(quotas)]
+
     log.info("synth pool: %d samples", n_samples)
-    run_shards(synth_shard, tasks, "synth pool", engine, workers, progress)
-    assemble(out, [Path(t.out) for t in tasks], kind="pool", settings=settings, inputs={},
-             source_root="")
-    shutil.rmtree(out / "_shards", ignore_errors=True)
+    build_store(out, "pool", settings, {}, make_tasks, synth_shard, "synth pool", source_root="",
+                engine=engine, workers=workers, progress=progress)
     return Pool.open(out)
