@@ -22,3 +22,31 @@ class InputError(SimdexError):
 
 class StoreError(SimdexError):
     """A store directory is missing, incomplete, or of another format version."""
+
+
+def check_int(name: str, value, minimum: int = 1, none_ok: bool = False) -> None:
+    """Raise :class:`SimdexError` naming ``name`` and ``value`` unless it is an integer
+    ``>= minimum`` (or None, when ``none_ok``)."""
+    import numbers
+
+    if value is None and none_ok:
+        return
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise SimdexError(f"{name} = {value!r}: must be {what}" + (" or None" if none_ok else ""))
+
+
+def check_number(name: str, value, minimum: float | None = None,
+                 maximum: float | None = None) -> None:
+    """Raise :class:`SimdexError` unless ``value`` is a finite number within the bounds."""
+    import math
+    import numbers
+
+    ok = (not isinstance(value, bool) and isinstance(value, numbers.Real)
+          and math.isfinite(value) and (minimum is None or value >= minimum)
+          and (maximum is None or value <= maximum))
+    if not ok:
+        rng = (f" in [{minimum:g}, {maximum:g}]" if minimum is not None and maximum is not None
+               else f" >= {minimum:g}" if minimum is not None
+               else f" <= {maximum:g}" if maximum is not None else "")
+        raise SimdexError(f"{name} = {value!r}: must be a finite number{rng}")

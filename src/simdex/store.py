@@ -388,7 +388,8 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
 # Reading.
 
 
-def check_files(root: Path, files: dict[str, dict], checksums: bool) -> None:
+def check_files(root: Path, files: dict[str, dict], checksums: bool,
+                remedy: str = "rebuild the store") -> None:
     """Every file listed exists with its size (and, if ``checksums``, its sha256); raises
     :class:`StoreError` naming the first file that does not, and what is wrong with it."""
     from simdex.io import sha256_file
@@ -397,16 +398,16 @@ def check_files(root: Path, files: dict[str, dict], checksums: bool) -> None:
     for rel, want in files.items():
         p = root / rel
         if not p.is_file():
-            raise StoreError(f"{p}: missing (the store is incomplete; rebuild it)")
+            raise StoreError(f"{p}: missing (incomplete; {remedy})")
         size = p.stat().st_size
         if size != want.get("bytes"):
             raise StoreError(f"{p}: {size:,} bytes, the manifest says {want.get('bytes'):,} "
-                             "(truncated or replaced; rebuild the store)")
+                             f"(truncated or replaced; {remedy})")
     if checksums:
         for rel, want in files.items():
             if sha256_file(root / rel) != want.get("sha256"):
-                raise StoreError(f"{root / rel}: checksum mismatch (the file was changed after "
-                                 "the store was written; rebuild the store)")
+                raise StoreError(f"{root / rel}: checksum mismatch (changed after it was "
+                                 f"written; {remedy})")
 
 
 class Store:

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 from simdex.cascade.ranking import dedup_by_episode, motion_features, rank_candidates, stage2_order
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
-from simdex.errors import SimdexError
+from simdex.errors import SimdexError, check_int
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
 from simdex.store import Store
 
@@ -70,8 +70,10 @@ class MineConfig:
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
             raise SimdexError(f"stages must be a prefix of {STAGES}, not {self.stages}")
-        if self.per_anchor < 1 or self.anchor_stride < 1 or self.batch < 1:
-            raise SimdexError("per_anchor, anchor_stride and batch must be positive")
+        for name in ("per_anchor", "anchor_stride", "batch", "rerank_k"):
+            check_int(name, getattr(self, name))
+        check_int("budget", self.budget, none_ok=True)
+        check_int("threads", self.threads, minimum=0)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -237,30 +239,69 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
 
 
 def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
-                cfg: MineConfig) -> tuple[Store, Store, Path, dict]:
+                cfg: MineConfig) -> tuple[Store, Store, Path, dict, dict | None]:
     """Open the stores and the run directory; keep finished batches only if they were made
-    from the same inputs and config (else start over). Returns (robot, pool, out, inputs)."""
+    from the same inputs and config (else start over). Returns (robot, pool, out, inputs,
+    finished): ``finished`` is the ``run.json`` of a finished run with the same inputs and
+    config (nothing left to do), else None. A finished run of another config stays in place,
+    readable, until the new one replaces it (:func:`finish_run`)."""
+    from simdex.cascade.run import Run
     from simdex.pool import Pool
     from simdex.robot.store import RobotStore
 
     robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
+    if pool.n_samples == 0:
+        raise SimdexError(f"{pool.path}: the pool has no samples (stopped)")
     out = Path(out)
     work = out / "_work"
     inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
               "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
     # threads change speed, never results: a resumed run may use another count
-    ident = {"config": {k: v for k, v in cfg.to_dict().items() if k != "threads"},
-             "inputs": inputs}
+    ident = json.loads(json.dumps(
+        {"config": {k: v for k, v in cfg.to_dict().items() if k != "threads"},
+         "inputs": inputs}))
+    if (out / "run.json").exists() and not work.exists():
+        try:
+            info = Run.open(out).info
+            same = ({k: v for k, v in info.get("config", {}).items() if k != "threads"}
+                    == ident["config"] and info.get("inputs") == inputs)
+        except SimdexError as e:
+            log.warning("%s: the finished run there is unreadable (%s); mining again", out, e)
+            same = False
+        if same:
+            log.info("%s: already mined with these inputs and settings", out)
+            return robot, pool, out, inputs, info
     if work.exists() and (not (work / "ident.json").exists()
-                          or read_json(work / "ident.json") != json.loads(json.dumps(ident))):
+                          or read_json(work / "ident.json") != ident):
         log.info("%s: earlier work used other inputs or settings; starting over", out)
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_json(work / "ident.json", ident)
-    for f in ("run.json", "candidates.parquet", "mined.parquet"):
-        (out / f).unlink(missing_ok=True)
-    return robot, pool, out, inputs
+    return robot, pool, out, inputs, None
+
+
+def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
+    """Write a run's tables and ``run.json`` so that a reader sees the old run or the new one:
+    the tables are written under ``_work/``, ``run.json`` (the completion marker) is removed,
+    the tables are moved into place, and the new ``run.json`` lists their sizes and sha256."""
+    out = Path(out)
+    work = out / "_work"
+    work.mkdir(parents=True, exist_ok=True)
+    for name, table in tables.items():
+        atomic_write_parquet(work / name, table)
+    files = {name: {"bytes": (work / name).stat().st_size, "sha256": sha256_file(work / name)}
+             for name in tables}
+    (out / "run.json").unlink(missing_ok=True)
+    for name in ("candidates.parquet", "mined.parquet"):
+        if name not in tables:
+            (out / name).unlink(missing_ok=True)  # a stale table of an earlier kind of run
+    for name in tables:
+        (work / name).replace(out / name)
+    run = {**run, "files": files}
+    atomic_write_json(out / "run.json", run)
+    shutil.rmtree(work, ignore_errors=True)
+    return run
 
 
 def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
@@ -280,8 +321,6 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
 
     cands = candidates_table(table, robot, pool, cfg)
     mined = mined_table(table, pool, cfg)
-    atomic_write_parquet(out / "candidates.parquet", cands)
-    atomic_write_parquet(out / "mined.parquet", mined)
     run = {
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
@@ -295,19 +334,29 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "peak_rss_bytes": meter.peak,
         **(extra or {}),
     }
-    atomic_write_json(out / "run.json", run)
-    shutil.rmtree(work, ignore_errors=True)
-    return run
+    return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, run)
 
 
 def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
-         config: MineConfig | None = None, progress: Progress | None = None) -> dict:
+         config: MineConfig | None = None, progress: Progress | None = None,
+         overwrite: bool = False) -> dict:
     """Run the cascade for every anchor of ``robot`` against ``pool``; returns ``run.json``.
 
-    Resumes a killed run with the same inputs and config; a different config starts over.
+    Resumes a killed run with the same inputs and config, and returns a finished one as it is;
+    a different config starts over, and the finished run stays readable until it is replaced.
+    ``out`` is locked while mining; a directory holding anything but a run is refused unless
+    ``overwrite``.
     """
-    cfg = config or MineConfig()
-    robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
+    from simdex.outdir import claim
+
+    with claim(out, "run", overwrite):
+        return _mine(robot, pool, out, config or MineConfig(), progress)
+
+
+def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None) -> dict:
+    robot, pool, out, inputs, finished = prepare_run(robot, pool, out, cfg)
+    if finished is not None:
+        return finished
     work = out / "_work"
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)
@@ -328,17 +377,21 @@ def with_stages(cfg: MineConfig, stages: tuple[str, ...], **recall_changes) -> M
     return replace(cfg, stages=stages, recall=replace(cfg.recall, **recall_changes))
 
 
-def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Path) -> dict:
+def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Path,
+                  overwrite: bool = False) -> dict:
     """The equal-size random baseline: ``count`` pool samples (with a valid hand), seeded.
 
     Writes ``mined.parquet`` in the mined schema (``best_rank`` and ``n_anchors`` are 0,
     ``score`` 0.0) and ``run.json``; returns the latter.
     """
+    from simdex.outdir import claim
     from simdex.pool import Pool
 
+    check_int("count", count, minimum=0)
+    check_int("seed", seed, minimum=0)
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
     valid = np.flatnonzero(np.asarray(pool.sample_valid) > 0)
-    if count < 0 or count > len(valid):
+    if count > len(valid):
         raise SimdexError(f"{pool.path}: cannot draw {count} of {len(valid)} valid samples")
     rng = np.random.default_rng(seed)
     s = np.sort(rng.choice(valid, count, replace=False)).astype(np.int64)
@@ -354,10 +407,9 @@ def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Pa
         "score": pa.array(np.zeros(n), pa.float64()),
     })
     out = Path(out)
-    atomic_write_parquet(out / "mined.parquet", table)
     run = {"format": "simdex-run", "version": 1, "kind": "random", "config": {
         "count": count, "seed": seed},
         "inputs": {"pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}},
         "counts": {"mined": n, "pool_samples": pool.n_samples}}
-    atomic_write_json(out / "run.json", run)
-    return run
+    with claim(out, "run", overwrite):
+        return publish_run(out, {"mined.parquet": table}, run)

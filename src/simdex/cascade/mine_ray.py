@@ -241,7 +241,8 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
 
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
                      config=None, address: str | None = None, shards: int = 2,
-                     progress: Progress | None = None, cpus_per_shard: float = 1.0) -> dict:
+                     progress: Progress | None = None, cpus_per_shard: float = 1.0,
+                     overwrite: bool = False) -> dict:
     """:func:`simdex.cascade.mine.mine` with the pool sharded over Ray actors; returns ``run.json``.
 
     ``candidates.parquet`` and ``mined.parquet`` equal the one-machine run's byte for byte
@@ -256,12 +257,24 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
     progress : called as ``progress(stage, done, total)`` after each batch
     cpus_per_shard : CPUs each actor reserves (its BLAS threads)
     """
-    from simdex.cascade.mine import MineConfig, _Meter, anchor_batches, finish_run, prepare_run
+    from simdex.cascade.mine import MineConfig, prepare_run
+    from simdex.outdir import claim
+
+    cfg = config or MineConfig()
+    with claim(out, "run", overwrite):
+        robot, pool, out, inputs, finished = prepare_run(robot, pool, out, cfg)
+        if finished is not None:
+            return finished
+        return _mine_distributed(robot, pool, out, cfg, inputs, address, shards, progress,
+                                 cpus_per_shard)
+
+
+def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards: int,
+                      progress, cpus_per_shard) -> dict:
+    from simdex.cascade.mine import _Meter, anchor_batches, finish_run
     from simdex.engines.ray import connect
     from simdex.io import atomic_write_parquet
 
-    cfg = config or MineConfig()
-    robot, pool, out, inputs = prepare_run(robot, pool, out, cfg)
     work = out / "_work"
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from simdex.cascade.pose_index import IndexBuilder, PoseIndex
+from simdex.errors import SimdexError, check_int, check_number
 from simdex.layout import tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
@@ -66,6 +67,18 @@ class RecallConfig:
     nprobe: int = 32
     train_size: int = 200_000
     seed: int = 0
+
+    def __post_init__(self):
+        for name in ("recall_k", "nprobe", "train_size"):
+            check_int(name, getattr(self, name))
+        check_int("pose_k", self.pose_k, none_ok=True)
+        check_int("lang_k", self.lang_k, none_ok=True)
+        check_int("nlist", self.nlist, minimum=0)
+        check_int("exact_max", self.exact_max, minimum=0)
+        check_number("rrf_k", self.rrf_k, minimum=0)  # the paper's fusion uses 60
+        if not (self.use_pose or self.use_language):
+            raise SimdexError("recall needs pose or language (use_pose and use_language are "
+                              "both off)")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -210,8 +223,6 @@ class Recall:
         """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)."""
         cfg = self.config
         if not (cfg.use_pose or cfg.use_language):
-            from simdex.errors import SimdexError
-
             raise SimdexError("recall needs pose, language or both")
         self.pool = pool
         sv = np.asarray(pool.sample_valid)

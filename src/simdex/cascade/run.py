@@ -132,12 +132,44 @@ class Run:
         cpath = self.path / "candidates.parquet"
         self.candidates = pq.read_table(cpath) if cpath.exists() else None
 
+    VERIFY_ON_OPEN_BYTES = 256 << 20
+    """Runs up to this size have their tables checked against ``run.json``'s sha256 on open."""
+
     @classmethod
-    def open(cls, path: str | Path) -> Run:
+    def open(cls, path: str | Path, verify: bool | None = None) -> Run:
+        """Open a finished run; :class:`StoreError` (one line naming the file) if it is
+        unfinished, tampered, truncated or not a run. ``verify`` as in ``Store.open``."""
+        from simdex.store import check_files
+
         path = Path(path)
+        if not path.is_dir():
+            raise StoreError(f"{path}: no such run directory")
         if not (path / "run.json").exists() or not (path / "mined.parquet").exists():
             raise StoreError(f"{path}: not a finished simdex run (no run.json / mined.parquet)")
-        return cls(path, read_json(path / "run.json"))
+        try:
+            info = read_json(path / "run.json")
+        except (OSError, ValueError) as e:
+            raise StoreError(f"{path / 'run.json'}: unreadable ({type(e).__name__}: {e})"
+                             ) from None
+        if not isinstance(info, dict) or info.get("format") != "simdex-run":
+            raise StoreError(f"{path / 'run.json'}: not a simdex run description")
+        files = info.get("files")
+        if not isinstance(files, dict):
+            raise StoreError(f"{path / 'run.json'}: no table checksums (a run from before "
+                             "checksums; mine it again)")
+        total = sum(int(f.get("bytes", 0)) for f in files.values())
+        check_files(path, files, checksums=verify if verify is not None
+                    else total <= cls.VERIFY_ON_OPEN_BYTES, remedy="mine it again")
+        try:
+            return cls(path, info)
+        except (OSError, ValueError) as e:
+            raise StoreError(f"{path}: unreadable run table ({type(e).__name__}: {e})") from None
+
+    def verify(self) -> None:
+        """Check the run's tables against the sha256 in ``run.json``."""
+        from simdex.store import check_files
+
+        check_files(self.path, self.info["files"], checksums=True, remedy="mine it again")
 
     @property
     def pool_path(self) -> Path:

@@ -14,7 +14,8 @@ import sys
 from simdex.errors import SimdexError
 
 # Modules under simdex.cli that add verbs, in help order.
-VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "train", "export", "report", "bench")
+VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "train", "export", "report", "verify",
+                "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one verb. Every failure is one line on stderr (the file, the reason, what happened)
+    and exit code 2; ``-v`` adds the traceback. An unexpected internal error exits with 1."""
+    import errno
+
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -43,11 +48,36 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except SimdexError as e:
-        print(f"simdex: error: {e}", file=sys.stderr)
+        _fail(args, f"simdex: error: {e}")
+        return 2
+    except OSError as e:
+        where = e.filename or "simdex"
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            _fail(args, f"simdex: error: {where}: disk full (stopped; free space and run the "
+                        "same command again to resume)")
+        else:
+            _fail(args, f"simdex: error: {where}: {e.strerror or e} (stopped)")
         return 2
     except KeyboardInterrupt:
-        print("simdex: interrupted; run the same command again to resume", file=sys.stderr)
+        print("simdex: interrupted; finished work is kept (run the same command again to go "
+              "on where it can resume)", file=sys.stderr)
         return 130
+    except MemoryError:
+        _fail(args, "simdex: error: out of memory (stopped; try fewer --workers or a smaller "
+                    "--batch)")
+        return 2
+    except Exception as e:  # a bug: still one line, the traceback with -v
+        _fail(args, f"simdex: internal error: {type(e).__name__}: {e} (run with -v for the "
+                    "traceback, and please report it)")
+        return 1
+
+
+def _fail(args, line: str) -> None:
+    if getattr(args, "verbose", False):
+        import traceback
+
+        traceback.print_exc(file=sys.stderr)
+    print(line, file=sys.stderr)
 
 
 if __name__ == "__main__":

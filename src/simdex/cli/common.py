@@ -22,7 +22,7 @@ def progress_bar(description: str) -> Iterator[Callable[[int, int], None]]:
 
 
 def add_engine_args(p) -> None:
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: all cores)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="where units of work run (default local)")
@@ -34,3 +34,28 @@ def engine_from_args(args):
     from simdex.engines.local import get_engine
 
     return get_engine(args.engine, workers=args.workers, address=args.address)
+
+
+def _number(kind, minimum, name):
+    """An argparse type: ``kind`` (int or float), finite, at least ``minimum``; the message names
+    the value, so ``--budget -1`` is refused before any work."""
+    import argparse
+    import math
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {name}") from None
+        if (kind is float and not math.isfinite(v)) or v < minimum:
+            raise argparse.ArgumentTypeError(f"{text} is not {name}")
+        return v
+
+    parse.__name__ = name  # argparse names the type in its messages
+    return parse
+
+
+positive_int = _number(int, 1, "a positive integer")
+nonneg_int = _number(int, 0, "an integer >= 0")
+positive_float = _number(float, 1e-300, "a positive number")
+nonneg_float = _number(float, 0.0, "a number >= 0")

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from simdex.cli.common import positive_int
+
 REPO = Path(__file__).resolve().parents[3]
 SHADOW_SOURCES = ("basic_pick_and_place/2.hdf5", "open_close/2.hdf5")
 
@@ -24,8 +26,8 @@ def register(sub) -> None:
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     p.add_argument("--data", default=str(REPO / "data"),
                    help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
-    p.add_argument("--anchor-stride", type=int, default=10)
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--anchor-stride", type=positive_int, default=10)
+    p.add_argument("--workers", type=positive_int, default=None)
     p.set_defaults(func=_demo)
 
 

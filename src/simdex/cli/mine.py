@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import progress_bar
+from simdex.cli.common import nonneg_float, nonneg_int, positive_int, progress_bar
 
 
 def register(sub) -> None:
@@ -14,29 +14,37 @@ def register(sub) -> None:
                    help="comma-separated prefix of recall,rank,rerank (default: all three)")
     p.add_argument("--no-language", action="store_true", help="recall by pose only")
     p.add_argument("--no-pose", action="store_true", help="recall by language only")
-    p.add_argument("--anchor-stride", type=int, default=10)
-    p.add_argument("--recall-k", type=int, default=1000)
-    p.add_argument("--per-anchor", type=int, default=10)
-    p.add_argument("--rerank-k", type=int, default=30,
+    p.add_argument("--anchor-stride", type=positive_int, default=10)
+    p.add_argument("--recall-k", type=positive_int, default=1000)
+    p.add_argument("--per-anchor", type=positive_int, default=10)
+    p.add_argument("--rerank-k", type=positive_int, default=30,
                    help="Stage II list length handed to Stage III")
-    p.add_argument("--budget", type=int, default=None, help="cap on the mined subset's size")
-    p.add_argument("--rrf-k", type=float, default=60.0)
-    p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited (large pools)")
-    p.add_argument("--batch", type=int, default=2048,
+    p.add_argument("--budget", type=positive_int, default=None,
+                   help="cap on the mined subset's size")
+    p.add_argument("--rrf-k", type=nonneg_float, default=60.0)
+    p.add_argument("--nprobe", type=positive_int, default=32,
+                   help="IVF lists visited (large pools)")
+    p.add_argument("--batch", type=positive_int, default=2048,
                    help="anchors per unit of work (searched at once; the resume step)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=nonneg_int, default=0)
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="ray: the pool in shards held by Ray actors (same output)")
     p.add_argument("--address", default=None,
                    help="Ray cluster address (default: start a local instance)")
-    p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
+    p.add_argument("--shards", type=positive_int, default=2, help="pool shards for --engine ray")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace what --out holds even if it is not a run (the old contents "
+                        "stay readable until the new run is complete)")
     p.set_defaults(func=_mine)
 
     r = sub.add_parser("sample-random", help="an equal-size random baseline in the mined schema")
     r.add_argument("--pool", required=True)
-    r.add_argument("--count", type=int, required=True)
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--count", type=nonneg_int, required=True)
+    r.add_argument("--seed", type=nonneg_int, default=0)
     r.add_argument("--out", required=True)
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace what --out holds even if it is not a run (the old contents "
+                        "stay readable until the new run is complete)")
     r.set_defaults(func=_random)
 
 
@@ -59,9 +67,11 @@ def _mine(args) -> int:
             from simdex.cascade.mine_ray import mine_distributed
 
             run = mine_distributed(args.robot, args.pool, args.out, cfg, address=args.address,
-                                   shards=args.shards, progress=report)
+                                   shards=args.shards, progress=report,
+                                   overwrite=args.overwrite)
         else:
-            run = mine(args.robot, args.pool, args.out, cfg, progress=report)
+            run = mine(args.robot, args.pool, args.out, cfg, progress=report,
+                       overwrite=args.overwrite)
     print_run(args.out, run)
     return 0
 
@@ -69,7 +79,7 @@ def _mine(args) -> int:
 def _random(args) -> int:
     from simdex.cascade.mine import sample_random
 
-    run = sample_random(args.pool, args.count, args.seed, args.out)
+    run = sample_random(args.pool, args.count, args.seed, args.out, overwrite=args.overwrite)
     print(f"{run['counts']['mined']:,} random samples written to {args.out}/mined.parquet")
     return 0
 

@@ -14,6 +14,9 @@ def register(sub) -> None:
     b.add_argument("root", help="directory walked for <N>.hdf5 episodes")
     b.add_argument("--out", required=True, help="pool directory to write (resumes if present)")
     add_engine_args(b)
+    b.add_argument("--overwrite", action="store_true",
+                   help="replace what --out holds even if it is not a pool (the old contents "
+                        "stay readable until the new pool is complete)")
     b.set_defaults(func=_build)
     i = ps.add_parser("info", help="print a pool's summary")
     i.add_argument("pool")
@@ -25,7 +28,8 @@ def _build(args) -> int:
     from simdex.pool import Pool
 
     with progress_bar("pool build (shards)") as update:
-        pool = Pool.build(args.root, args.out, engine=engine_from_args(args), progress=update)
+        pool = Pool.build(args.root, args.out, engine=engine_from_args(args), progress=update,
+                          overwrite=args.overwrite)
     print_summary(pool.summary())
     return 0
 

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+from simdex.cli.common import positive_int
+
 
 def register(sub) -> None:
     p = sub.add_parser("report", help="write a static HTML report of a mining run")
     p.add_argument("run", help="run directory (simdex mine or sample-random)")
     p.add_argument("--out", required=True, help="report directory (index.html and PNGs)")
-    p.add_argument("--anchors", type=int, default=None,
+    p.add_argument("--anchors", type=positive_int, default=None,
                    help="anchors shown in detail, spread over the robot tasks "
                         "(default: --per-task per robot task)")
-    p.add_argument("--per-task", type=int, default=3,
+    p.add_argument("--per-task", type=positive_int, default=3,
                    help="anchors per robot task when --anchors is not given (default 3)")
     p.add_argument("--pool", default=None, help="pool store, if moved since the run")
     p.add_argument("--robot", default=None, help="robot store, if moved since the run")

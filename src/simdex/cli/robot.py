@@ -16,6 +16,9 @@ def register(sub) -> None:
                    help="built-in embodiment name (e.g. g1_inspire) or embodiment TOML file")
     b.add_argument("--out", required=True, help="robot store directory (resumes if present)")
     add_engine_args(b)
+    b.add_argument("--overwrite", action="store_true",
+                   help="replace what --out holds even if it is not a robot store (the old "
+                        "contents stay readable until the new store is complete)")
     b.set_defaults(func=_import)
     i = ps.add_parser("info", help="print a robot store's summary")
     i.add_argument("robot")
@@ -28,7 +31,8 @@ def _import(args) -> int:
 
     with progress_bar("robot import (shards)") as update:
         store = RobotStore.import_dataset(args.dataset, args.embodiment, args.out,
-                                          engine=engine_from_args(args), progress=update)
+                                          engine=engine_from_args(args), progress=update,
+                                          overwrite=args.overwrite)
     print_summary(store.summary())
     st = store.import_stats
     if st:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import progress_bar
+from simdex.cli.common import nonneg_int, positive_int, progress_bar
 
 
 def register(sub) -> None:
@@ -11,16 +11,17 @@ def register(sub) -> None:
 
     e = ps.add_parser("egodex", help="write synthetic episodes in the EgoDex HDF5 layout")
     e.add_argument("--out", required=True, help="directory for <skill>/<i>.hdf5 (+ .mp4)")
-    e.add_argument("--episodes", type=int, default=28,
+    e.add_argument("--episodes", type=positive_int, default=28,
                    help="episodes in all, shared round-robin among the skills (default 28)")
     _common(e)
     e.add_argument("--video", action="store_true", help="also render <i>.mp4 from the camera")
     e.set_defaults(func=_egodex)
 
     q = ps.add_parser("pool", help="write a pool store of synthetic episodes directly (no HDF5)")
-    q.add_argument("--samples", type=int, required=True, help="window samples in the pool")
+    q.add_argument("--samples", type=positive_int, required=True, help="window samples in the pool")
     q.add_argument("--out", required=True, help="pool directory to write (resumes if present)")
-    q.add_argument("--workers", type=int, default=None, help="worker processes (default: all)")
+    q.add_argument("--workers", type=positive_int, default=None,
+                   help="worker processes (default: all)")
     _common(q)
     q.set_defaults(func=_pool)
 
@@ -39,8 +40,9 @@ def register(sub) -> None:
 def _common(p) -> None:
     p.add_argument("--skills", nargs="+", default=None, metavar="SKILL",
                    help="skills to generate (default: all; see `simdex synth skills`)")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
-    p.add_argument("--frames", type=int, nargs=2, default=(90, 240), metavar=("MIN", "MAX"),
+    p.add_argument("--seed", type=nonneg_int, default=0, help="master seed (default 0)")
+    p.add_argument("--frames", type=positive_int, nargs=2, default=(90, 240),
+                   metavar=("MIN", "MAX"),
                    help="episode length range in frames at 30 Hz (default 90 240)")
 
 

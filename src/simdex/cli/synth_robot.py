@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 
-from simdex.cli.common import progress_bar
+from simdex.cli.common import nonneg_int, positive_int, progress_bar
 
 
 def register(synth_subparsers) -> None:
@@ -26,13 +26,13 @@ def register(synth_subparsers) -> None:
                    help="source root of the --from-egodex files (for relative names)")
     p.add_argument("--skills", nargs="+", default=[], metavar="NAME",
                    help="synthetic skills (see simdex.synth.skills.SKILLS)")
-    p.add_argument("--episodes", type=int, default=1,
+    p.add_argument("--episodes", type=positive_int, default=1,
                    help="synthetic episodes per skill (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic episodes")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the synthetic episodes")
     p.add_argument("--embodiment", default="shadow_bimanual",
                    help="built-in embodiment name or TOML file (default shadow_bimanual)")
     p.add_argument("--out", required=True, metavar="DATASET", help="dataset folder to write")
-    p.add_argument("--min-frames", type=int, default=31,
+    p.add_argument("--min-frames", type=positive_int, default=31,
                    help="skip human episodes shorter than this (default 31, one window)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     p.add_argument("--video", action="store_true",

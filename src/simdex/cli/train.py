@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+from simdex.cli.common import nonneg_float, nonneg_int, positive_float, positive_int
+
 
 def register(sub) -> None:
     p = sub.add_parser("train", help="co-train a flow-matching policy on robot + mined human data",
@@ -14,26 +16,30 @@ def register(sub) -> None:
     p.add_argument("--human", default=None, help="mined (or random) run directory")
     p.add_argument("--pool", default=None, help="pool of --human (default: the run's run.json)")
     p.add_argument("--out", required=True, help="model directory to write (resumes if present)")
-    p.add_argument("--human-weight", type=float, default=1.0,
+    p.add_argument("--human-weight", type=nonneg_float, default=1.0,
                    help="weight of the human stream against the robot stream's 1 (default 1)")
-    p.add_argument("--steps", type=int, default=2000, help="total optimiser steps (default 2000)")
-    p.add_argument("--batch-size", type=int, default=64, help="samples per step (default 64)")
-    p.add_argument("--lr", type=float, default=3e-4, help="peak learning rate (default 3e-4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of init, sampler and noise")
-    p.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints")
+    p.add_argument("--steps", type=positive_int, default=2000,
+                   help="total optimiser steps (default 2000)")
+    p.add_argument("--batch-size", type=positive_int, default=64,
+                   help="samples per step (default 64)")
+    p.add_argument("--lr", type=positive_float, default=3e-4,
+                   help="peak learning rate (default 3e-4)")
+    p.add_argument("--seed", type=nonneg_int, default=0, help="seed of init, sampler and noise")
+    p.add_argument("--checkpoint-every", type=positive_int, default=250,
+                   help="steps between checkpoints")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     p.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="action-chunk error of a trained model on held-out robot data")
     e.add_argument("--model", required=True, help="model directory written by simdex train")
     e.add_argument("--robot", required=True, help="held-out robot store directory")
-    e.add_argument("--samples", type=int, default=512,
+    e.add_argument("--samples", type=positive_int, default=512,
                    help="samples scored, drawn by --seed (default 512; 0 for all)")
-    e.add_argument("--seed", type=int, default=0, help="picks samples and starting noise")
+    e.add_argument("--seed", type=nonneg_int, default=0, help="picks samples and starting noise")
     e.add_argument("--json", action="store_true", help="machine-readable output")
-    e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    e.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     e.set_defaults(func=_evaluate)
 
 
