@@ -187,9 +187,8 @@ def test_ablations_budget_and_errors(g1_store, real_pool, tmp_path):
     assert run["counts"]["mined"] > 0 and "rank" not in run["time_s"]
     with pytest.raises(SimdexError, match="prefix"):
         MineConfig(stages=("rank",))
-    with pytest.raises(SimdexError, match="pose, language"):
-        mine(g1_store, real_pool, tmp_path / "none",
-             cfg(recall=RecallConfig(use_pose=False, use_language=False)))
+    with pytest.raises(SimdexError, match="recall needs pose or language"):  # refused up front
+        RecallConfig(use_pose=False, use_language=False)
 
 
 def test_sample_random_is_seeded_and_in_the_mined_schema(real_pool, tmp_path):

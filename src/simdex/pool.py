@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import InputError, SimdexError
-from simdex.io import sha256_file
+from simdex.io import read_json, sha256_file
 from simdex.sources.egodex import (
     POSITION_BOUND_M,
     EgoDexConfig,
@@ -170,7 +170,7 @@ class Pool(Store):
         log.info("pool build: %d episodes", len(paths))
         build_store(out, "pool", settings, fingerprint, make_tasks, build_shard, "pool build",
                     source_root=str(root), engine=engine, workers=workers, progress=progress,
-                    errors=rejected, overwrite=overwrite)
+                    check=_check_any, errors=rejected, overwrite=overwrite)
         return cls.open(out)
 
     def summary(self) -> dict:
@@ -198,6 +198,16 @@ class Pool(Store):
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
         }
+
+
+def _check_any(tasks: list[ShardTask]) -> None:
+    """Refuse to assemble a pool without a single readable episode, naming the first error."""
+    if any(read_json(Path(t.out) / "episodes.json") for t in tasks):
+        return
+    errors = [e for t in tasks for e in read_json(Path(t.out) / "errors.json")]
+    first = f"; first: {errors[0][0]}: {errors[0][1]}" if errors else ""
+    raise SimdexError(f"{tasks[0].root}: no episode could be read ({len(errors)} skipped)"
+                      f"{first} (stopped; nothing was replaced)")
 
 
 def _weighted(frac: np.ndarray, w: np.ndarray) -> float:

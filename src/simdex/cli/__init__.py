@@ -18,8 +18,15 @@ VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "train", "export", "re
                 "bench")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors in one line (the verb, the problem, where to look), exit code 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="simdex",
         description="Mine egocentric human data that resembles robot demonstrations (SiMDex).",
     )

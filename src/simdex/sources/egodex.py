@@ -450,8 +450,12 @@ def find_episodes(root: Path, errors: list[tuple[str, str]] | None = None) -> li
             p = Path(e.path)
             try:
                 is_dir = e.is_dir()  # follows symlinks
-            except OSError:
-                is_dir = False
+                if e.is_symlink():
+                    os.stat(p)  # a link to nowhere (an unmounted data drive, a loop)
+            except OSError as err:
+                errors.append((show(p), f"link cannot be followed ({err.strerror or err}); "
+                                        "skipped"))
+                continue
             if is_dir:
                 walk(p)
                 continue
