@@ -260,7 +260,7 @@ def _concat_npy(parts: list[Path], out: Path) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(total,) + tail)
-    _reserve(tmp)
+    _reserve(tmp, out)
     i = 0
     for a in arrays:
         mm[i:i + len(a)] = a
@@ -270,7 +270,7 @@ def _concat_npy(parts: list[Path], out: Path) -> None:
     tmp.replace(out)
 
 
-def _reserve(path: Path) -> None:
+def _reserve(path: Path, shown: Path) -> None:
     """Allocate a memory-mapped file's blocks now: on a full disk this raises ``OSError``
     (ENOSPC) here, instead of a SIGBUS at the first write into an unbacked page."""
     import errno
@@ -282,7 +282,7 @@ def _reserve(path: Path) -> None:
         os.posix_fallocate(fd, 0, size)
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise StoreError(f"{path.parent}: disk full while writing {path.name} "
+            raise StoreError(f"{shown.parent}: disk full while writing {shown.name} "
                              f"({size:,} bytes) (stopped; free space and rerun)") from None
         if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
             raise
