@@ -388,6 +388,17 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
 # Reading.
 
 
+def check_listed(root: Path, listing: Path, files, verify: bool | None, limit: int,
+                 remedy: str) -> None:
+    """:func:`check_files` for the ``files`` table of ``listing`` (a manifest or ``run.json``):
+    checksums when ``verify``, or, when ``verify`` is None, when the files total at most
+    ``limit`` bytes; sizes otherwise."""
+    if not isinstance(files, dict):
+        raise StoreError(f"{listing}: no file checksums (written before checksums; {remedy})")
+    total = sum(int(f.get("bytes", 0)) for f in files.values())
+    check_files(root, files, verify if verify is not None else total <= limit, remedy)
+
+
 def check_files(root: Path, files: dict[str, dict], checksums: bool,
                 remedy: str = "rebuild the store") -> None:
     """Every file listed exists with its size (and, if ``checksums``, its sha256); raises
@@ -465,13 +476,8 @@ class Store:
         if cls.kind is not None and manifest.get("kind") != cls.kind:
             raise StoreError(f"{path}: a {manifest.get('kind')} store, expected a {cls.kind} "
                              "store")
-        files = manifest.get("files")
-        if not isinstance(files, dict):
-            raise StoreError(f"{mpath}: no file checksums (a store from before checksums; "
-                             "rebuild it)")
-        total = sum(int(f.get("bytes", 0)) for f in files.values())
-        check_files(path, files, checksums=verify if verify is not None
-                    else total <= cls.VERIFY_ON_OPEN_BYTES)
+        check_listed(path, mpath, manifest.get("files"), verify, cls.VERIFY_ON_OPEN_BYTES,
+                     remedy="rebuild the store")
         try:
             return cls(path, manifest)
         except (OSError, ValueError, KeyError) as e:

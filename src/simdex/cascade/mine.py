@@ -140,16 +140,23 @@ def _reset_peak() -> None:
         pass
 
 
-def _peak_bytes() -> int:
+def proc_status_bytes(field: str) -> int:
+    """A memory figure of this process from ``/proc/self/status`` (``VmHWM``, ``VmRSS``), in
+    bytes; 0 where there is no ``/proc``."""
     try:
         for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
+            if line.startswith(f"{field}:"):
                 return int(line.split()[1]) * 1024
     except OSError:
         pass
+    return 0
+
+
+def _peak_bytes() -> int:
     import resource
 
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+    return (proc_status_bytes("VmHWM")
+            or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
 
 
 def _batch_table(robot: Store, pool: Store, anchors: np.ndarray, cand: np.ndarray,

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from simdex.cascade.mine import proc_status_bytes
 from simdex.cascade.recall import (
     Recall,
     RecallConfig,
@@ -134,17 +135,7 @@ class PoseShard:
         """Samples indexed, build seconds, the process id and its resident memory."""
         return {"lo": self.spec.lo, "hi": self.spec.hi, "indexed": int(len(self.indexed)),
                 "build_s": round(self.build_s, 3), "pid": os.getpid(),
-                "rss_bytes": _rss_bytes()}
-
-
-def _rss_bytes() -> int:
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
+                "rss_bytes": proc_status_bytes("VmRSS")}
 
 
 def shard_bounds(n_samples: int, shards: int) -> list[tuple[int, int]]:

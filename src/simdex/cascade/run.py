@@ -139,7 +139,7 @@ class Run:
     def open(cls, path: str | Path, verify: bool | None = None) -> Run:
         """Open a finished run; :class:`StoreError` (one line naming the file) if it is
         unfinished, tampered, truncated or not a run. ``verify`` as in ``Store.open``."""
-        from simdex.store import check_files
+        from simdex.store import check_listed
 
         path = Path(path)
         if not path.is_dir():
@@ -153,13 +153,8 @@ class Run:
                              ) from None
         if not isinstance(info, dict) or info.get("format") != "simdex-run":
             raise StoreError(f"{path / 'run.json'}: not a simdex run description")
-        files = info.get("files")
-        if not isinstance(files, dict):
-            raise StoreError(f"{path / 'run.json'}: no table checksums (a run from before "
-                             "checksums; mine it again)")
-        total = sum(int(f.get("bytes", 0)) for f in files.values())
-        check_files(path, files, checksums=verify if verify is not None
-                    else total <= cls.VERIFY_ON_OPEN_BYTES, remedy="mine it again")
+        check_listed(path, path / "run.json", info.get("files"), verify,
+                     cls.VERIFY_ON_OPEN_BYTES, remedy="mine it again")
         try:
             return cls(path, info)
         except (OSError, ValueError) as e:
