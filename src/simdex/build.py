@@ -87,7 +87,32 @@ def changed_inputs(old: dict[str, list[int]], new: dict[str, list[int]]) -> dict
             "changed": sorted(k for k in set(old) & set(new) if old[k] != new[k])}
 
 
-def _say_changes(out: Path, what: str, ch: dict[str, list[str]]) -> None:
+def _recorded(path: Path, key: str) -> Any:
+    """``key`` of the JSON object in ``path``; None when the file is missing or unreadable."""
+    try:
+        return read_json(path).get(key)
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def require_an_episode(tasks: Sequence[Any], where: str, verb: str) -> None:
+    """Refuse to assemble a store without a single episode, naming the first error (a shard's
+    ``errors.json``); ``verb`` says what failed ("read", "imported")."""
+    from simdex.errors import InputError
+
+    if any(read_json(Path(t.out) / "episodes.json") for t in tasks):
+        return
+    errors = [e for t in tasks for e in read_json(Path(t.out) / "errors.json")]
+    first = f"; first: {errors[0][0]}: {errors[0][1]}" if errors else ""
+    raise InputError(where, f"no episode could be {verb} ({len(errors)} skipped){first} "
+                            "(stopped; nothing was replaced)")
+
+
+def _say_changes(out: Path, what: str, old: dict | None, new: dict[str, list[int]]) -> None:
+    """Log which input files changed since ``what`` (nothing when ``old`` is unknown)."""
+    if old is None:
+        return
+    ch = changed_inputs(old, new)
     parts = [f"{len(v)} {k}" for k, v in ch.items() if v]
     if parts:
         first = next(v[0] for v in ch.values() if v)
@@ -121,30 +146,17 @@ def build_store(out: str | Path, kind: str, settings: dict, fingerprint: dict[st
     """
     out = Path(out)
     with claim(out, kind, overwrite) as staging:
-        build_file = out / "build.json"
-        if not overwrite and (out / "manifest.json").exists() and build_file.exists():
-            try:
-                same = (read_json(out / "manifest.json").get("settings") == settings
-                        and read_json(build_file).get("fingerprint") == fingerprint)
-            except (OSError, ValueError, AttributeError):
-                same = False
-            if same:
+        built = _recorded(out / "build.json", "fingerprint")
+        if not overwrite and built is not None:
+            if (built == fingerprint
+                    and _recorded(out / "manifest.json", "settings") == settings):
                 log.info("%s is already built from these inputs and settings", out)
                 shutil.rmtree(staging, ignore_errors=True)
                 return None
-            try:
-                _say_changes(out, "last build", changed_inputs(
-                    read_json(build_file).get("fingerprint", {}), fingerprint))
-            except (OSError, ValueError, AttributeError):
-                pass
+            _say_changes(out, "last build", built, fingerprint)
         shard_root = staging / "_shards"
         plan = staging / "_plan.json"
-        if plan.exists():
-            try:
-                _say_changes(out, "interrupted build",
-                             changed_inputs(read_json(plan).get("fingerprint", {}), fingerprint))
-            except (OSError, ValueError, AttributeError):
-                pass
+        _say_changes(out, "interrupted build", _recorded(plan, "fingerprint"), fingerprint)
         (staging / "manifest.json").unlink(missing_ok=True)
         atomic_write_json(plan, {"fingerprint": fingerprint})
         tasks = make_tasks(shard_root)

@@ -61,9 +61,7 @@ def describe(path: Path) -> str | None:
         except (OSError, ValueError, AttributeError):
             return "unreadable store"
         return str(kind) if kind in ("pool", "robot") else "unknown store"
-    if (path / "run.json").is_file() or (path / "_work" / "ident.json").is_file():
-        return "run"
-    if (path / "mined.parquet").is_file():
+    if any((path / f).is_file() for f in ("run.json", "_work/ident.json", "mined.parquet")):
         return "run"
     return None
 

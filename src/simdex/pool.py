@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.errors import InputError, SimdexError
-from simdex.io import read_json, sha256_file
+from simdex.errors import InputError, SimdexError, check_int
+from simdex.io import sha256_file
 from simdex.sources.egodex import (
     POSITION_BOUND_M,
     EgoDexConfig,
@@ -131,14 +131,13 @@ class Pool(Store):
         overwrite : replace whatever ``out`` holds (otherwise a directory holding anything but a
             pool is refused); the new store always replaces the old one only once complete
         """
-        from simdex.build import build_store, digest, file_stat
+        from simdex.build import build_store, digest, file_stat, require_an_episode
 
         root, out = Path(root).resolve(), Path(out)
         cfg = config or EgoDexConfig()
         if not root.is_dir():
             raise SimdexError(f"{root}: no such directory")
-        if shard_episodes < 1:
-            raise SimdexError(f"shard_episodes must be at least 1, not {shard_episodes}")
+        check_int("shard_episodes", shard_episodes)
         rejected: list[tuple[str, str]] = []
         paths = [p.relative_to(root).as_posix() for p in find_episodes(root, rejected)]
         for rel, reason in rejected:
@@ -148,21 +147,20 @@ class Pool(Store):
             raise SimdexError(f"{root}: no EgoDex episodes (*.hdf5) found{first}")
         settings = {"egodex": cfg.to_dict(), "shard_episodes": shard_episodes,
                     "episode_paths_sha": _list_hash(paths)}
-        fingerprint = {}
+        # each episode's files (the .hdf5 and, if present, its .mp4) with size and mtime
+        files_of = {}
         for rel in paths:
-            fingerprint[rel] = file_stat(root / rel)
             mp4 = Path(rel).with_suffix(".mp4").as_posix()
-            if (root / mp4).exists():
-                fingerprint[mp4] = file_stat(root / mp4)
+            files_of[rel] = {f: file_stat(root / f) for f in (rel, mp4)
+                             if f == rel or (root / mp4).exists()}
+        fingerprint = {f: st for files in files_of.values() for f, st in files.items()}
         shard_cfg = {"egodex": cfg.to_dict(), "checksums": True}
 
         def make_tasks(shard_root: Path) -> list[ShardTask]:
             out_tasks = []
             for k, i in enumerate(range(0, len(paths), shard_episodes)):
                 part = tuple(paths[i:i + shard_episodes])
-                files = {r: fingerprint[r] for r in part}
-                files.update({m: fingerprint[m] for r in part
-                              if (m := Path(r).with_suffix(".mp4").as_posix()) in fingerprint})
+                files = {f: st for r in part for f, st in files_of[r].items()}
                 out_tasks.append(ShardTask(str(root), part, str(shard_root / f"{k:06d}"), cfg,
                                            key=digest([shard_cfg, files])))
             return out_tasks
@@ -170,7 +168,8 @@ class Pool(Store):
         log.info("pool build: %d episodes", len(paths))
         build_store(out, "pool", settings, fingerprint, make_tasks, build_shard, "pool build",
                     source_root=str(root), engine=engine, workers=workers, progress=progress,
-                    check=_check_any, errors=rejected, overwrite=overwrite)
+                    check=lambda tasks: require_an_episode(tasks, str(root), "read"),
+                    errors=rejected, overwrite=overwrite)
         return cls.open(out)
 
     def summary(self) -> dict:
@@ -198,16 +197,6 @@ class Pool(Store):
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
         }
-
-
-def _check_any(tasks: list[ShardTask]) -> None:
-    """Refuse to assemble a pool without a single readable episode, naming the first error."""
-    if any(read_json(Path(t.out) / "episodes.json") for t in tasks):
-        return
-    errors = [e for t in tasks for e in read_json(Path(t.out) / "errors.json")]
-    first = f"; first: {errors[0][0]}: {errors[0][1]}" if errors else ""
-    raise SimdexError(f"{tasks[0].root}: no episode could be read ({len(errors)} skipped)"
-                      f"{first} (stopped; nothing was replaced)")
 
 
 def _weighted(frac: np.ndarray, w: np.ndarray) -> float:

@@ -245,6 +245,12 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
     return pa.concat_tables(tables)
 
 
+def _result_config(config: dict) -> dict:
+    """The settings that change a run's results: all but ``threads`` (speed only, so a resumed
+    or repeated run may use another count)."""
+    return {k: v for k, v in config.items() if k != "threads"}
+
+
 def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
                 cfg: MineConfig) -> tuple[Store, Store, Path, dict, dict | None]:
     """Open the stores and the run directory; keep finished batches only if they were made
@@ -264,15 +270,12 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
     work = out / "_work"
     inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
               "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
-    # threads change speed, never results: a resumed run may use another count
-    ident = json.loads(json.dumps(
-        {"config": {k: v for k, v in cfg.to_dict().items() if k != "threads"},
-         "inputs": inputs}))
+    ident = json.loads(json.dumps({"config": _result_config(cfg.to_dict()), "inputs": inputs}))
     if (out / "run.json").exists() and not work.exists():
         try:
             info = Run.open(out).info
-            same = ({k: v for k, v in info.get("config", {}).items() if k != "threads"}
-                    == ident["config"] and info.get("inputs") == inputs)
+            same = (_result_config(info.get("config", {})) == ident["config"]
+                    and info.get("inputs") == inputs)
         except SimdexError as e:
             log.warning("%s: the finished run there is unreadable (%s); mining again", out, e)
             same = False

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.errors import InputError, SimdexError
-from simdex.io import read_json, sha256_file
+from simdex.errors import InputError, SimdexError, check_int
+from simdex.io import sha256_file
 from simdex.layout import (
     ACTION_DIM,
     FINGERS,
@@ -208,16 +208,6 @@ def _inputs(ds: LeRobotDataset, emb: Embodiment) -> dict[str, str]:
     return out
 
 
-def _check_any(tasks: list[ImportTask], ds: LeRobotDataset) -> None:
-    """Refuse to assemble a store without a single episode, naming the first error."""
-    if any(read_json(Path(t.out) / "episodes.json") for t in tasks):
-        return
-    errors = [e for t in tasks for e in read_json(Path(t.out) / "errors.json")]
-    first = f"; first: {errors[0][0]}: {errors[0][1]}" if errors else ""
-    raise InputError(str(ds.root), f"no episode could be imported ({len(errors)} "
-                                   f"skipped){first}")
-
-
 class RobotStore(Store):
     """A robot store: the pool's arrays plus ``robot`` (n, 46) float32 and ``mask`` (n, 88) bool.
 
@@ -257,7 +247,7 @@ class RobotStore(Store):
         """
         import time
 
-        from simdex.build import build_store, digest, file_stat
+        from simdex.build import build_store, digest, file_stat, require_an_episode
 
         t0 = time.perf_counter()
         _dataset.cache_clear()  # in-process units must see the files as they are now
@@ -269,8 +259,7 @@ class RobotStore(Store):
         out = Path(out)
         if not ds.episodes:
             raise SimdexError(f"{ds.root}: the dataset has no episodes")
-        if shard_episodes < 1:
-            raise SimdexError(f"shard_episodes must be at least 1, not {shard_episodes}")
+        check_int("shard_episodes", shard_episodes)
         settings = {"embodiment": emb.name, "embodiment_sha256": emb.checksum(),
                     "dataset_version": ds.version, "fps_source": ds.fps,
                     "shard_episodes": shard_episodes}
@@ -297,8 +286,8 @@ class RobotStore(Store):
         manifest = build_store(out, "robot", settings, fingerprint, make_tasks, import_shard,
                                "robot import", source_root=str(ds.root),
                                inputs=lambda: _inputs(ds, emb), engine=engine, workers=workers,
-                               progress=progress, check=lambda tasks: _check_any(tasks, ds),
-                               overwrite=overwrite)
+                               progress=progress, overwrite=overwrite,
+                               check=lambda ts: require_an_episode(ts, str(ds.root), "imported"))
         if manifest is None:
             return cls.open(out)
         dt = time.perf_counter() - t0

@@ -240,7 +240,7 @@ def _untracked(raw: RawEpisode) -> dict[str, np.ndarray]:
     return out
 
 
-def _check(raw: RawEpisode, cfg: EgoDexConfig, untracked: dict[str, np.ndarray]) -> int:
+def _check(raw: RawEpisode, cfg: EgoDexConfig) -> int:
     n = raw.n_frames
     for j, T in raw.transforms.items():
         if j != "camera" and (j == "hip" or j.endswith("Hand")):
@@ -376,7 +376,7 @@ def process_episode(raw: RawEpisode, config: EgoDexConfig | None = None) -> Epis
     """
     cfg = config or EgoDexConfig()
     untracked = _untracked(raw)
-    n = _check(raw, cfg, untracked)
+    n = _check(raw, cfg)
     instruction = instruction_of(raw.attrs)
     if not instruction:
         raise InputError(raw.path, "empty instruction (llm_description)")
