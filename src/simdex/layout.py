@@ -21,6 +21,8 @@ units); human samples leave them masked.
 
 from __future__ import annotations
 
+import numpy as np
+
 HORIZON = 30
 """Future steps per sample (the action chunk length H)."""
 WINDOW = HORIZON + 1
@@ -54,6 +56,14 @@ def finger_slice(hand: int, finger: int) -> slice:
     """Columns of one fingertip's x, y, z."""
     start = tips_slice(hand).start + 3 * finger
     return slice(start, start + 3)
+
+
+def finger_columns(fingers) -> np.ndarray | None:
+    """Per-hand fingertip columns ``(2, 15)`` float32 (1 kept, 0 dropped) of a finger set
+    ``(2, 5)`` bool (a robot hand lacking fingers); None when every finger is there."""
+    if fingers is None or np.all(fingers):
+        return None
+    return np.repeat(np.asarray(fingers, np.float32), 3, axis=1)
 
 
 SHARED = slice(0, SHARED_DIM)

@@ -77,6 +77,40 @@ def scale_figure(cells: list[dict], path: str | Path) -> Path:
     return _save(fig, path)
 
 
+def robustness_figure(res: dict, path: str | Path) -> Path:
+    """Motion-only Stage II p@10 against the size of each corruption, as is and aligned
+    (``simdex bench robustness``); the clean value dashed."""
+    plt = _plt()
+    fams = [f for f in ("offset", "rotation", "scale", "slower")
+            if any(r["family"] == f for r in res["rows"])]
+    fig, axes = plt.subplots(1, len(fams), figsize=(3.6 * len(fams), 3.4), squeeze=False)
+    clean = next(r["p"]["rank"][10] for r in res["rows"] if r["corruption"] == "clean"
+                 and r["variant"] == "as is" and r["config"] == "motion only")
+    units = {"offset": "wrist offset (cm)", "rotation": "wrist rotation (°)",
+             "scale": "hand scale (×)", "slower": "demos slower (×)"}
+    for ax, fam in zip(axes[0], fams, strict=True):
+        for variant, style in (("as is", "o-"), ("aligned", "s-"),
+                               ("aligned + time scales", "^--")):
+            pts = sorted((r["size"], r["p"]["rank"][10]) for r in res["rows"]
+                         if r["family"] == fam and r["variant"] == variant
+                         and r["config"] == "motion only")
+            if fam == "offset":  # one point per size: the worst direction
+                worst: dict[float, float] = {}
+                for x, y in pts:
+                    worst[x] = min(worst.get(x, 1.0), y)
+                pts = sorted(worst.items())
+            if pts:
+                ax.plot(*zip(*pts, strict=True), style, label=variant, ms=4)
+        ax.axhline(clean, color="k", ls=":", lw=1, label="clean")
+        ax.axhline(0.9 * clean, color="r", ls=":", lw=0.8, label="0.9 × clean")
+        ax.set_xlabel(units[fam])
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("p@10, motion only, Stage II")
+    axes[0][0].legend(fontsize=7, loc="lower left")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def _save(fig, path: str | Path) -> Path:
     import io
 

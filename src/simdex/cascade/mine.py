@@ -25,7 +25,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from simdex.cascade.ranking import dedup_by_episode, motion_features, rank_candidates, stage2_order
+from simdex.cascade.ranking import (
+    best_time_scale,
+    candidate_distances,
+    dedup_by_episode,
+    motion_features,
+    stage2_order,
+)
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
 from simdex.errors import SimdexError, check_int
@@ -54,6 +60,10 @@ class MineConfig:
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
+    time_scales : playback rates at which each anchor's window is compared in Stage II (its
+        motion over ``30·r`` frames resampled to 30 steps); each candidate keeps its best rate
+        (:func:`simdex.cascade.ranking.best_time_scale`). ``(1.0,)`` compares as recorded
+    align : read the robot store through its alignment (``simdex robot align``) when it has one
     """
 
     stages: tuple[str, ...] = ("recall", "rank", "rerank")
@@ -66,6 +76,8 @@ class MineConfig:
     recall: RecallConfig = field(default_factory=RecallConfig)
     normalize_fingers: bool = True
     flow: dict | None = None
+    time_scales: tuple[float, ...] = (1.0,)
+    align: bool = True
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -74,10 +86,17 @@ class MineConfig:
             check_int(name, getattr(self, name))
         check_int("budget", self.budget, none_ok=True)
         check_int("threads", self.threads, minimum=0)
+        ts = tuple(self.time_scales)
+        if not ts or len(set(ts)) != len(ts) or not all(
+                isinstance(r, (int, float)) and not isinstance(r, bool) and 0.25 <= r <= 4
+                for r in ts):
+            raise SimdexError(f"time_scales must be distinct rates in [0.25, 4], not {ts}")
+        object.__setattr__(self, "time_scales", tuple(float(r) for r in ts))
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["stages"] = list(self.stages)
+        d["time_scales"] = list(self.time_scales)
         return d
 
     @property
@@ -94,6 +113,15 @@ def anchor_samples(robot: Store, stride: int) -> np.ndarray:
                          ) if len(n) else np.zeros(0, np.int64)
     ids = ids.astype(np.int64)
     return ids[np.asarray(robot.sample_valid)[ids] > 0]
+
+
+def robot_fingers(robot: Store) -> np.ndarray | None:
+    """The fingertips the robot's hands have, (2, 5) bool, or None when they have all five
+    (then every descriptor is the paper's, unchanged)."""
+    from simdex.robot.align import finger_set
+
+    f = finger_set(robot)
+    return None if f.all() else f
 
 
 def anchor_batches(robot: Store, cfg: MineConfig) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -165,8 +193,8 @@ def _batch_table(robot: Store, pool: Store, anchors: np.ndarray, cand: np.ndarra
     _, rscore, prank, lrank = rec
     cols: dict[str, list] = {k: [] for k in (
         "anchor", "sample", "recall_rank", "recall_score", "pose_rank", "lang_rank",
-        "rank_rank", "rank_score", "r_tr", "r_rot", "r_fg", "r_ee")}
-    for i, (pos, ranks, rsum) in enumerate(ranked):
+        "rank_rank", "rank_score", "r_tr", "r_rot", "r_fg", "r_ee", "time_scale")}
+    for i, (pos, ranks, rsum, scale) in enumerate(ranked):
         order = stage2_order(rsum)
         kept = dedup_by_episode(order, pool.sample_episode[cand[i][pos]], keep)
         stage2_rank = np.empty(len(order), np.int64)
@@ -184,6 +212,7 @@ def _batch_table(robot: Store, pool: Store, anchors: np.ndarray, cand: np.ndarra
             cols["rank_score"].append(float(rsum[c]))
             for n, r in zip(("r_tr", "r_rot", "r_fg", "r_ee"), ranks[:, c], strict=True):
                 cols[n].append(int(r))
+            cols["time_scale"].append(float(scale[c]))
     return pa.table(cols)
 
 
@@ -212,36 +241,47 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
                meter: _Meter) -> pa.Table:
     with meter("recall"):
         # one search for the whole batch: the index is scanned once per batch, not per anchor
-        desc = pose_descriptors(robot, anchors)
+        desc = pose_descriptors(robot, anchors, fingers=recall.fingers)
         rec = recall.search(desc, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     threads = cfg.threads or default_workers()
 
-    def rank(a_feat, cand: np.ndarray) -> list:
+    def distances(a_feats: list, cand: np.ndarray) -> list:
         # neighbouring anchors share most candidates: features once per distinct sample
         uniq = np.unique(cand[cand >= 0])
-        c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads)
-        return rank_candidates(a_feat, cand, uniq, c_feat, threads=threads)
+        c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads,
+                                 fingers=recall.fingers)
+        return [candidate_distances(a, cand, uniq, c_feat, threads=threads) for a in a_feats]
 
-    return ranked_table(robot, pool, anchors, rec, cfg, meter, rank)
+    return ranked_table(robot, pool, anchors, rec, cfg, meter, distances, recall.fingers)
 
 
 def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg: MineConfig,
-                 meter: _Meter, rank: Callable[..., list]) -> pa.Table:
+                 meter: _Meter, distances: Callable[..., list],
+                 fingers: np.ndarray | None = None) -> pa.Table:
     """Stage II of a batch in parts of :data:`RANK_BATCH` anchors, as the batch's table.
 
-    ``rank(anchor_features, cand)`` returns per anchor ``(pos, ranks, rank_sum)`` for its
-    Stage I candidates ``cand (a, K)`` (:func:`simdex.cascade.ranking.rank_candidates`; the Ray
-    engine computes the distances next to the data).
+    ``distances(anchor_features, cand)`` returns, per time scale of ``anchor_features`` and per
+    anchor, ``(pos, dist (4, k))`` for its Stage I candidates ``cand (a, K)``
+    (:func:`simdex.cascade.ranking.candidate_distances`; the Ray engine computes them next to
+    the data). Each candidate keeps its best time scale.
     """
     tables = []
+    scales = np.asarray(cfg.time_scales)
     for i in range(0, len(anchors), RANK_BATCH):
         part = tuple(x[i:i + RANK_BATCH] for x in rec)
+        ids = anchors[i:i + RANK_BATCH]
         with meter("rank"):
-            a_feat = motion_features(robot, anchors[i:i + RANK_BATCH], cfg.normalize_fingers)
-            tables.append(_batch_table(robot, pool, anchors[i:i + RANK_BATCH], part[0], part,
-                                       rank(a_feat, part[0]), cfg.keep))
+            a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
+                                       time_scale=r) for r in cfg.time_scales]
+            per_scale = distances(a_feats, part[0])
+            ranked = []
+            for j in range(len(ids)):
+                pos = per_scale[0][j][0]
+                ranks, rsum, which = best_time_scale([d[j][1] for d in per_scale])
+                ranked.append((pos, ranks, rsum, scales[which]))
+            tables.append(_batch_table(robot, pool, ids, part[0], part, ranked, cfg.keep))
     return pa.concat_tables(tables)
 
 
@@ -270,6 +310,7 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
     work = out / "_work"
     inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
               "pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}}
+    robot, inputs["robot"]["aligned_to"] = _aligned(robot, pool, inputs["pool"], cfg)
     ident = json.loads(json.dumps({"config": _result_config(cfg.to_dict()), "inputs": inputs}))
     if (out / "run.json").exists() and not work.exists():
         try:
@@ -289,6 +330,24 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_json(work / "ident.json", ident)
     return robot, pool, out, inputs, None
+
+
+def _aligned(robot: Store, pool: Store, pool_id: dict, cfg: MineConfig
+             ) -> tuple[Store, str | None]:
+    """The robot store as the cascade reads it, and the pool its alignment was fitted to (None:
+    not aligned). Warns when that pool is not the one being mined."""
+    from simdex.robot.store import RobotStore
+
+    if not (cfg.align and isinstance(robot, RobotStore)):
+        return robot, None
+    a = robot.alignment
+    if a is None:
+        return robot, None
+    if a.pool.get("sha256") != pool_id["sha256"]:
+        log.warning("%s was aligned to %s, not to the pool mined here (%s); the alignment is "
+                    "applied anyway (fit it to this pool: simdex robot align %s --pool %s)",
+                    robot.path, a.pool.get("path", "?"), pool.path, robot.path, pool.path)
+    return robot.aligned(), a.pool.get("path")
 
 
 def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
@@ -371,7 +430,7 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None) -> dict:
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)
     with meter("index"):
-        recall = Recall(cfg.recall).build(pool)
+        recall = Recall(cfg.recall, fingers=robot_fingers(robot)).build(pool)
     for b, ids in enumerate(batches):
         path = work / f"batch-{b:06d}.parquet"
         if not path.exists():

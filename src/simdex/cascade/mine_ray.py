@@ -89,6 +89,7 @@ class ShardSpec:
     nprobe: int = 32
     normalize_fingers: bool = True
     threads: int = 1
+    fingers: tuple | None = None  # (2, 5) bools: the robot's fingertips (None: all five)
 
 
 class PoseShard:
@@ -103,32 +104,37 @@ class PoseShard:
         # the shard's share of the node's cores for its matrix products
         self._limit = threadpool_limits(max(1, spec.threads))
         self.spec = spec
+        self._fingers = None if spec.fingers is None else np.asarray(spec.fingers, bool)
         self.pool = Pool.open(spec.pool)
         sv = np.asarray(self.pool.sample_valid[spec.lo:spec.hi])
         self.indexed = (spec.lo + np.flatnonzero(sv & (LEFT | RIGHT))).astype(np.int64)
         self.indexes = None
         if spec.pose:
-            self.indexes = build_pose_indexes(self.pool, self.indexed, spec.centroids, block)
+            self.indexes = build_pose_indexes(self.pool, self.indexed, spec.centroids, block,
+                                              self._fingers)
         self.build_s = time.perf_counter() - t0
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """This shard's exact top ``k`` per query (:func:`simdex.cascade.recall.pose_search`)."""
         return pose_search(self.indexes, queries, k, self.spec.nprobe)
 
-    def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, anchor_of: np.ndarray,
+    def distances(self, a_flats: list[np.ndarray], a_valid: np.ndarray, anchor_of: np.ndarray,
                   samples: np.ndarray) -> np.ndarray:
-        """Stage II distances ``(4, m)`` float64 of candidate ``samples (m,)`` of this shard
-        to anchors ``anchor_of (m,)`` (rows of ``a_flat (a, 2, 603)`` float32)."""
+        """Stage II distances ``(s, 4, m)`` float64 of candidate ``samples (m,)`` of this shard
+        to anchors ``anchor_of (m,)``, per time scale (rows of each ``a_flats[s]``,
+        ``(a, 2, 603)`` float32)."""
         from simdex.cascade.ranking import MotionFeatures, component_distances, motion_features
 
-        anchors = MotionFeatures(np.asarray(a_flat), np.asarray(a_valid))
         uniq = np.unique(samples)
-        feat = motion_features(self.pool, uniq, self.spec.normalize_fingers)
-        out = np.zeros((4, len(samples)))
-        for i in np.unique(anchor_of):
-            sel = np.flatnonzero(anchor_of == i)
-            out[:, sel] = component_distances(anchors, int(i), feat,
-                                              np.searchsorted(uniq, samples[sel]))
+        feat = motion_features(self.pool, uniq, self.spec.normalize_fingers,
+                               fingers=self._fingers)
+        out = np.zeros((len(a_flats), 4, len(samples)))
+        for s, a_flat in enumerate(a_flats):
+            anchors = MotionFeatures(np.asarray(a_flat), np.asarray(a_valid))
+            for i in np.unique(anchor_of):
+                sel = np.flatnonzero(anchor_of == i)
+                out[s][:, sel] = component_distances(anchors, int(i), feat,
+                                                     np.searchsorted(uniq, samples[sel]))
         return out
 
     def stats(self) -> dict:
@@ -146,11 +152,11 @@ def shard_bounds(n_samples: int, shards: int) -> list[tuple[int, int]]:
     return list(zip(edges[:-1], edges[1:], strict=True))
 
 
-def train_shared(pool: Store, indexed: np.ndarray, cfg: RecallConfig
-                 ) -> tuple[dict[str, np.ndarray | None], str]:
+def train_shared(pool: Store, indexed: np.ndarray, cfg: RecallConfig,
+                 fingers: np.ndarray | None = None) -> tuple[dict[str, np.ndarray | None], str]:
     """The pose indexes' centroids, trained as :meth:`Recall.build` trains them, and the
     index description ``run.json`` records."""
-    cent = train_pose_indexes(pool, indexed, cfg)
+    cent = train_pose_indexes(pool, indexed, cfg, fingers)
     return cent, index_kind(cent, cfg.nprobe)
 
 
@@ -158,7 +164,7 @@ class ShardSet:
     """The shard actors of one run and the calls the driver makes to them."""
 
     def __init__(self, pool: Store, shards: int, cfg, centroids: dict | None,
-                 cpus_per_shard: float = 1.0):
+                 cpus_per_shard: float = 1.0, fingers: np.ndarray | None = None):
         from simdex.engines.ray import ray_module
 
         ray = ray_module()
@@ -171,7 +177,9 @@ class ShardSet:
             name=f"simdex-shard-{self.token}-{k:04d}", num_cpus=cpus_per_shard,
             max_restarts=ACTOR_RETRIES, max_task_retries=ACTOR_RETRIES).remote(ShardSpec(
             str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, centroids, cfg.recall.nprobe,
-            cfg.normalize_fingers, threads)) for k, (lo, hi) in enumerate(self.bounds)]
+            cfg.normalize_fingers, threads,
+            None if fingers is None else tuple(map(tuple, np.asarray(fingers).tolist()))))
+            for k, (lo, hi) in enumerate(self.bounds)]
         self.stats = self.ray.get([a.stats.remote() for a in self.actors])  # waits for builds
 
     def search(self, queries: np.ndarray, k: int) -> np.ndarray:
@@ -180,24 +188,33 @@ class ShardSet:
         parts = self.ray.get([a.search.remote(q, k) for a in self.actors])
         return merge_topk(parts, k)
 
-    def distances(self, a_flat: np.ndarray, a_valid: np.ndarray, cand: np.ndarray
-                  ) -> list[np.ndarray]:
-        """Per anchor the distances ``(4, n_i)`` to its candidates ``cand[i] >= 0`` in order."""
+    def distances(self, a_feats: list, cand: np.ndarray) -> list[list[tuple]]:
+        """Per time scale (one :class:`MotionFeatures` of the anchors each) and anchor,
+        ``(pos, dist (4, n_i))`` for its candidates ``cand[i] >= 0`` in order (as
+        :func:`simdex.cascade.ranking.candidate_distances`)."""
         anchor_of, col = np.nonzero(cand >= 0)  # row-major: Stage I order within each anchor
         samples = cand[anchor_of, col]
         shard = np.searchsorted([hi for _, hi in self.bounds], samples, side="right")
-        af, av = self.ray.put(np.asarray(a_flat)), self.ray.put(np.asarray(a_valid))
+        af = self.ray.put([np.asarray(f.flat) for f in a_feats])
+        av = self.ray.put(np.asarray(a_feats[0].valid))
         refs, sels = [], []
         for k, actor in enumerate(self.actors):
             sel = np.flatnonzero(shard == k)
             if len(sel):
                 refs.append(actor.distances.remote(af, av, anchor_of[sel], samples[sel]))
                 sels.append(sel)
-        dist = np.zeros((4, len(samples)))
+        dist = np.zeros((len(a_feats), 4, len(samples)))
         for sel, d in zip(sels, self.ray.get(refs), strict=True):
-            dist[:, sel] = d
-        ends = np.cumsum(np.bincount(anchor_of, minlength=len(cand)))
-        return np.split(dist, ends[:-1], axis=1)
+            dist[:, :, sel] = d
+        ends = np.cumsum(np.bincount(anchor_of, minlength=len(cand)))[:-1]
+        out = []
+        for s, f in enumerate(a_feats):
+            parts = np.split(dist[s], ends, axis=1)
+            if f.available is not None:
+                parts = [p if f.available[j] else np.full_like(p, np.inf)
+                         for j, p in enumerate(parts)]
+            out.append([(np.flatnonzero(cand[j] >= 0), p) for j, p in enumerate(parts)])
+        return out
 
     def close(self) -> None:
         for a in self.actors:
@@ -211,23 +228,19 @@ def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: n
            cfg, meter):
     """One batch's wide rows (the table of ``simdex.cascade.mine._run_batch``)."""
     from simdex.cascade.mine import _recall_only_table, ranked_table
-    from simdex.cascade.ranking import fused_ranks
 
     rc = cfg.recall
     with meter("recall"):
         if rc.use_pose:
-            pose_ids = shards.search(pose_descriptors(robot, anchors), rc.pose_k or rc.recall_k)
+            pose_ids = shards.search(pose_descriptors(robot, anchors, fingers=lang.fingers),
+                                     rc.pose_k or rc.recall_k)
         else:
             pose_ids = np.full((len(anchors), 0), -1, np.int64)
         rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
 
-    def rank(a_feat, cand: np.ndarray) -> list:
-        dists = shards.distances(a_feat.flat, a_feat.valid, cand)
-        return [(np.flatnonzero(cand[j] >= 0), *fused_ranks(d)) for j, d in enumerate(dists)]
-
-    return ranked_table(robot, pool, anchors, rec, cfg, meter, rank)
+    return ranked_table(robot, pool, anchors, rec, cfg, meter, shards.distances, lang.fingers)
 
 
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
@@ -262,7 +275,7 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
 
 def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards: int,
                       progress, cpus_per_shard) -> dict:
-    from simdex.cascade.mine import _Meter, anchor_batches, finish_run
+    from simdex.cascade.mine import _Meter, anchor_batches, finish_run, robot_fingers
     from simdex.engines.ray import connect
     from simdex.io import atomic_write_parquet
 
@@ -274,11 +287,13 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
     try:
         with meter("index"):
             # language lists and the seeded tie order come from the one-machine code
-            lang = Recall(replace(cfg.recall, use_pose=False, use_language=True)).build(pool)
+            fingers = robot_fingers(robot)
+            lang = Recall(replace(cfg.recall, use_pose=False, use_language=True),
+                          fingers=fingers).build(pool)
             lang.config = cfg.recall
-            centroids, kind = (train_shared(pool, lang.indexed, cfg.recall)
+            centroids, kind = (train_shared(pool, lang.indexed, cfg.recall, fingers)
                                if cfg.recall.use_pose else (None, "none"))
-            shard_set = ShardSet(pool, shards, cfg, centroids, cpus_per_shard)
+            shard_set = ShardSet(pool, shards, cfg, centroids, cpus_per_shard, fingers)
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():

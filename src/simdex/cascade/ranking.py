@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simdex.layout import HORIZON, WINDOW, delta_slice, tips_slice
+from simdex.layout import HORIZON, WINDOW, delta_slice, finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
 COMPONENTS = ("tr", "rot", "fg", "ee")
@@ -46,10 +46,13 @@ class MotionFeatures:
         Per hand (left, right) the four components flattened and concatenated in the order
         of :data:`COMPONENTS`: tr (30), rot (30), fg (30 × 15), ee (31 × 3).
     valid : uint8 (k,) validity bits of the whole window
+    available : bool (k,) or None; False where a sample cannot be played at the requested
+        time scale (its stretched window leaves the episode or a valid stretch)
     """
 
     flat: np.ndarray
     valid: np.ndarray
+    available: np.ndarray | None = None
 
     def component(self, name: str) -> np.ndarray:
         """One component ``(k, 2, size)``."""
@@ -58,13 +61,27 @@ class MotionFeatures:
 
 
 def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool = True,
-                    block: int = 8192, threads: int = 1) -> MotionFeatures:
-    """Features of pool or robot samples ``(k,)`` — the same code for both sides."""
+                    block: int = 8192, threads: int = 1, fingers: np.ndarray | None = None,
+                    time_scale: float = 1.0) -> MotionFeatures:
+    """Features of pool or robot samples ``(k,)`` — the same code for both sides.
+
+    ``fingers`` (2, 5) bool compares only the fingertips a hand has (the others zeroed on
+    both sides, the normalisation over those kept). ``time_scale`` r > 1 plays the sample's
+    motion r times faster: its 31 frames are taken at ``t + r·k`` (interpolated), so a slow
+    robot demonstration is compared at a human's pace (``MineConfig.time_scales``).
+    """
     samples = np.asarray(samples, dtype=np.int64)
     flat = np.empty((len(samples), 2, FEATURE_DIM), np.float32)
+    cols = finger_columns(fingers)
+    available = None if time_scale == 1.0 else np.ones(len(samples), bool)
 
     def fill(i: int) -> None:
-        flat[i:i + block] = _flat(store, samples[i:i + block], normalize_fingers)
+        part = samples[i:i + block]
+        if time_scale == 1.0:
+            flat[i:i + block] = _flat(store, part, normalize_fingers, cols)
+        else:
+            flat[i:i + block], available[i:i + block] = _flat_scaled(
+                store, part, normalize_fingers, cols, time_scale)
 
     starts = range(0, len(samples), block)
     if threads <= 1 or len(samples) <= block:
@@ -75,7 +92,7 @@ def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool =
 
         with ThreadPoolExecutor(threads) as ex:
             list(ex.map(fill, starts))
-    return MotionFeatures(flat, np.asarray(store.sample_valid[samples]))
+    return MotionFeatures(flat, np.asarray(store.sample_valid[samples]), available)
 
 
 def _norm3(x: np.ndarray) -> np.ndarray:
@@ -83,7 +100,18 @@ def _norm3(x: np.ndarray) -> np.ndarray:
     return np.sqrt(x[..., 0] ** 2 + x[..., 1] ** 2 + x[..., 2] ** 2)
 
 
-def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool) -> np.ndarray:
+def _fingers(fg: np.ndarray, normalize: bool, cols: np.ndarray | None, h: int) -> np.ndarray:
+    """Finger trajectory ``(k, 30, 15)``: absent fingers zeroed, divided by the initial norm."""
+    if cols is not None:
+        fg = fg * cols[h]
+    if normalize:
+        scale = np.sqrt((fg[:, 0] ** 2).sum(axis=1))
+        fg = fg / np.maximum(scale, 1e-6)[:, None, None]
+    return fg
+
+
+def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool,
+          cols: np.ndarray | None = None) -> np.ndarray:
     w = store.windows(samples)  # (k, 31, 42)
     start = store.sample_start[samples]
     k = len(samples)
@@ -96,13 +124,55 @@ def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool) -> np.ndar
         d = w[:, :HORIZON, delta_slice(h)]
         out[:, h, BOUNDS[0]:BOUNDS[1]] = _norm3(d[..., :3])
         out[:, h, BOUNDS[1]:BOUNDS[2]] = _norm3(d[..., 3:])
-        fg = w[:, :HORIZON, tips_slice(h)]
-        if normalize_fingers:
-            scale = np.sqrt((fg[:, 0] ** 2).sum(axis=1))
-            fg = fg / np.maximum(scale, 1e-6)[:, None, None]
+        fg = _fingers(w[:, :HORIZON, tips_slice(h)], normalize_fingers, cols, h)
         out[:, h, BOUNDS[2]:BOUNDS[3]] = fg.reshape(k, -1)
         out[:, h, BOUNDS[3]:] = (rel[:, :, h] @ R0[:, h]).reshape(k, -1)  # R_tᵀ (o − o_t)
     return out
+
+
+def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
+                 cols: np.ndarray | None, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_flat` of windows played ``rate`` times faster, and which samples can be.
+
+    The wrist path over the ``ceil(30·rate) + 1`` source frames is integrated from the stored
+    deltas (in the frame of ``t``), then read at ``t + rate·k``: positions and fingertips
+    linearly, orientations along the geodesic between the two frames around.
+    """
+    from simdex.representation import integrate_deltas, rotvec, rotvec_to_matrix
+
+    k = len(samples)
+    span = int(np.ceil(HORIZON * rate))
+    start = np.asarray(store.sample_start[samples], np.int64)
+    ep = np.asarray(store.sample_episode[samples])
+    last = store.column("first_frame")[ep] + store.column("n_frames")[ep] - 1
+    ok = start + span <= last
+    start_c = np.where(ok, start, 0)
+    rows = np.minimum(start_c[:, None] + np.arange(span + 1), len(store.action) - 1)
+    a = np.asarray(store.action[rows], np.float32)                      # (k, span+1, 42)
+    v = np.asarray(store.valid[rows])
+    tq = rate * np.arange(WINDOW)
+    lo = np.minimum(np.floor(tq).astype(np.int64), span - 1)
+    f = (tq - lo).astype(np.float64)[None, :, None]
+    out = np.zeros((k, 2, FEATURE_DIM), np.float32)
+    sv = np.asarray(store.sample_valid[samples])
+    for h, bit in enumerate((1, 2)):
+        need = (sv & bit) > 0
+        ok &= ~need | ((v & bit) > 0).all(axis=1)
+        pos, rot = integrate_deltas(a[:, :span, delta_slice(h)])        # (k, span+1, …)
+        p = (1 - f) * pos[:, lo] + f * pos[:, lo + 1]                   # (k, 31, 3)
+        step = rotvec(np.swapaxes(rot[:, lo], -1, -2) @ rot[:, lo + 1])  # (k, 31, 3)
+        R = rot[:, lo] @ rotvec_to_matrix(step * f)
+        Rt = np.swapaxes(R[:, :-1], -1, -2)
+        d_tr = np.einsum("kjab,kjb->kja", Rt, p[:, 1:] - p[:, :-1])
+        d_rot = rotvec(Rt @ R[:, 1:])
+        tips = a[:, :, tips_slice(h)].astype(np.float64)
+        fg = (1 - f) * tips[:, lo] + f * tips[:, lo + 1]
+        out[:, h, BOUNDS[0]:BOUNDS[1]] = _norm3(d_tr)
+        out[:, h, BOUNDS[1]:BOUNDS[2]] = _norm3(d_rot)
+        out[:, h, BOUNDS[2]:BOUNDS[3]] = _fingers(fg[:, :HORIZON], normalize_fingers, cols,
+                                                  h).reshape(k, -1)
+        out[:, h, BOUNDS[3]:] = p.reshape(k, -1)  # already in the wrist frame of t
+    return out, ok
 
 
 def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
@@ -128,10 +198,10 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
     return dist
 
 
-def rank_candidates(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarray,
-                    feats: MotionFeatures, threads: int = 1
-                    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Stage II for a batch of anchors.
+def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarray,
+                        feats: MotionFeatures, threads: int = 1
+                        ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Stage II distances for a batch of anchors.
 
     Parameters
     ----------
@@ -142,14 +212,15 @@ def rank_candidates(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarr
 
     Returns
     -------
-    per anchor ``(pos, ranks, rank_sum)``: positions in its Stage I list of the real candidates,
-    component ranks (4, k) and their sums (k,).
+    per anchor ``(pos, dist)``: positions in its Stage I list of the real candidates, and the
+    component distances (4, k); all ``+inf`` where the anchor is not ``available``.
     """
     def one(i: int):
         pos = np.flatnonzero(cand_ids[i] >= 0)
         rows = np.searchsorted(uniq, cand_ids[i][pos])
-        ranks, rsum = fused_ranks(component_distances(anchor, i, feats, rows))
-        return pos, ranks, rsum
+        if anchor.available is not None and not anchor.available[i]:
+            return pos, np.full((4, len(pos)), np.inf)
+        return pos, component_distances(anchor, i, feats, rows)
 
     if threads <= 1:
         return [one(i) for i in range(len(cand_ids))]
@@ -157,6 +228,34 @@ def rank_candidates(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarr
 
     with ThreadPoolExecutor(threads) as ex:
         return list(ex.map(one, range(len(cand_ids))))
+
+
+def best_time_scale(dists: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Fuse one anchor's distances at several time scales: every (candidate, scale) pair is
+    ranked in one list per component, and each candidate keeps its best pair.
+
+    Parameters
+    ----------
+    dists : per time scale, float (4, k) distances (candidates in Stage I order)
+
+    Returns
+    -------
+    ranks : int64 (4, k) the kept pairs' component ranks;  rank_sum : int64 (k,);
+    scale : int64 (k,) index of the kept time scale (ties: the earlier scale)
+
+    With one time scale this is :func:`fused_ranks` exactly.
+    """
+    if len(dists) == 1:
+        ranks, rsum = fused_ranks(dists[0])
+        return ranks, rsum, np.zeros(len(rsum), np.int64)
+    k = dists[0].shape[1]
+    # pairs ordered candidate-major, so ties between pairs keep Stage I order, then scale order
+    joint = np.stack(dists, axis=2).reshape(4, k * len(dists))
+    ranks, rsum = fused_ranks(joint)
+    rsum = rsum.reshape(k, len(dists))
+    scale = np.argmin(rsum, axis=1)
+    pick = np.arange(k) * len(dists) + scale
+    return ranks[:, pick], rsum[np.arange(k), scale], scale
 
 
 def fused_ranks(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

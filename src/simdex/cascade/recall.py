@@ -33,7 +33,7 @@ import numpy as np
 
 from simdex.cascade.pose_index import IndexBuilder, PoseIndex
 from simdex.errors import SimdexError, check_int, check_number
-from simdex.layout import tips_slice
+from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
 log = logging.getLogger(__name__)
@@ -84,8 +84,8 @@ class RecallConfig:
         return asdict(self)
 
 
-def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray | None = None
-                     ) -> np.ndarray:
+def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray | None = None,
+                     fingers: np.ndarray | None = None) -> np.ndarray:
     """Per-hand l2-normalised initial fingertip states, concatenated.
 
     Parameters
@@ -93,6 +93,8 @@ def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray |
     store : the pool or robot store
     samples : int array of shape (k,)
     hand_valid : uint8 (k,) validity bits to use (default: the samples' own)
+    fingers : bool (2, 5) the fingertips to compare (a robot hand lacking a finger): the
+        others are zeroed and the norm taken over those kept; None: all five
 
     Returns
     -------
@@ -102,8 +104,9 @@ def pose_descriptors(store: Store, samples: np.ndarray, hand_valid: np.ndarray |
     a = np.asarray(store.action[store.sample_start[samples]], dtype=np.float32)
     v = store.sample_valid[samples] if hand_valid is None else hand_valid
     out = np.zeros((len(samples), 30), dtype=np.float32)
+    cols = finger_columns(fingers)
     for h, bit in enumerate((LEFT, RIGHT)):
-        p = a[:, tips_slice(h)]
+        p = a[:, tips_slice(h)] if cols is None else a[:, tips_slice(h)] * cols[h]
         norm = np.linalg.norm(p, axis=1, keepdims=True)
         ok = ((v & bit) > 0)[:, None] & (norm > 1e-9)
         out[:, 15 * h:15 * (h + 1)] = np.where(ok, p / np.maximum(norm, 1e-9), 0.0)
@@ -141,8 +144,8 @@ def ivf_plan(members: np.ndarray, cfg: RecallConfig) -> tuple[int, np.ndarray]:
     return nlist, np.sort(rng.choice(members, size, replace=False))
 
 
-def train_pose_indexes(pool: Store, indexed: np.ndarray, cfg: RecallConfig
-                       ) -> dict[str, np.ndarray | None]:
+def train_pose_indexes(pool: Store, indexed: np.ndarray, cfg: RecallConfig,
+                       fingers: np.ndarray | None = None) -> dict[str, np.ndarray | None]:
     """Centroids of each pose index (None: exact), trained on seeded samples of its members.
 
     Shared by every shard of a distributed run, so all shards probe the same lists.
@@ -157,20 +160,21 @@ def train_pose_indexes(pool: Store, indexed: np.ndarray, cfg: RecallConfig
         nlist, sample = ivf_plan(members, cfg)
         log.info("training %s pose IVF%d on %d of %d descriptors", name, nlist, len(sample),
                  len(members))
-        out[name] = PoseIndex.train(pose_descriptors(pool, sample)[:, cols], nlist, cfg.seed)
+        out[name] = PoseIndex.train(pose_descriptors(pool, sample, fingers=fingers)[:, cols],
+                                    nlist, cfg.seed)
     return out
 
 
 def build_pose_indexes(pool: Store, indexed: np.ndarray,
-                       centroids: dict[str, np.ndarray | None], block: int = 1 << 20
-                       ) -> dict[str, PoseIndex]:
+                       centroids: dict[str, np.ndarray | None], block: int = 1 << 20,
+                       fingers: np.ndarray | None = None) -> dict[str, PoseIndex]:
     """The three pose indexes over ``indexed`` sample ids, one pass over the pool in blocks."""
     builders = {name: IndexBuilder(PoseIndex(cols.stop - cols.start, centroids[name]))
                 for name, _, cols in PARTS}
     sv = np.asarray(pool.sample_valid)
     for i in range(0, len(indexed), block):
         ids = indexed[i:i + block]
-        desc, bits = pose_descriptors(pool, ids), sv[ids]
+        desc, bits = pose_descriptors(pool, ids, fingers=fingers), sv[ids]
         for name, want, cols in PARTS:
             m = (bits & want) == want
             builders[name].add(ids[m], desc[m][:, cols])
@@ -213,10 +217,16 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
 
 
 class Recall:
-    """Stage I: ``Recall(config).build(pool)`` then ``.search(...)`` per batch of anchors."""
+    """Stage I: ``Recall(config).build(pool)`` then ``.search(...)`` per batch of anchors.
 
-    def __init__(self, config: RecallConfig | None = None):
+    ``fingers`` (2, 5) bool: the fingertips the robot's hands have (None: all five); the pool's
+    descriptors are then built over the same fingers, and queries must be too
+    (``pose_descriptors(robot, anchors, fingers=recall.fingers)``).
+    """
+
+    def __init__(self, config: RecallConfig | None = None, fingers: np.ndarray | None = None):
         self.config = config or RecallConfig()
+        self.fingers = None if fingers is None or np.all(fingers) else np.asarray(fingers, bool)
 
     # -- index ----------------------------------------------------------------------------
     def build(self, pool: Store, block: int = 1 << 20) -> Recall:
@@ -229,8 +239,9 @@ class Recall:
         self.indexed = np.flatnonzero(sv & (LEFT | RIGHT)).astype(np.int64)
         self.index_kind = "none"
         if cfg.use_pose:
-            centroids = train_pose_indexes(pool, self.indexed, cfg)
-            self.indexes = build_pose_indexes(pool, self.indexed, centroids, block)
+            centroids = train_pose_indexes(pool, self.indexed, cfg, self.fingers)
+            self.indexes = build_pose_indexes(pool, self.indexed, centroids, block,
+                                              self.fingers)
             self.index_kind = index_kind(centroids, cfg.nprobe)
         self._prepare_language()
         return self

@@ -18,6 +18,8 @@ pose_rank          int32   recall rows: rank in the pose list (0 = absent)
 lang_rank          int32   recall rows: language rank (0 = language off)
 r_tr … r_ee        int32   rank rows: the four component ranks among the recall candidates
 no_video           bool    rerank rows: either clip had no video; the Stage II order is kept
+time_scale         float32 rank, rerank rows: the playback rate of the anchor at which the
+                           candidate matched best (``MineConfig.time_scales``); 1 otherwise
 =================  ======  ==========================================================
 
 Kept candidates are each anchor's deduplicated Stage II list (``per_anchor``, or ``rerank_k``
@@ -83,6 +85,8 @@ def candidates_table(table: pa.Table, robot: Store, pool: Store, cfg) -> pa.Tabl
         nv = _col(table, "no_video") if ("no_video" in table.column_names
                                           and stage == "rerank") else np.zeros(n, bool)
         cols["no_video"] = nv.astype(bool)
+        ts = "time_scale" in table.column_names and stage != "recall"
+        cols["time_scale"] = (_col(table, "time_scale") if ts else np.ones(n)).astype(np.float32)
         parts.append(pa.table(cols))
     out = pa.concat_tables(parts)
     keys = [(c, "ascending") for c in ("anchor_episode", "anchor_frame")]

@@ -27,6 +27,12 @@ def register(sub) -> None:
     p.add_argument("--batch", type=positive_int, default=2048,
                    help="anchors per unit of work (searched at once; the resume step)")
     p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--time-scales", default="1", type=time_scales,
+                   help="playback rates at which Stage II compares each anchor, e.g. 1,1.5,2 "
+                        "(a slow robot demo played faster); 'auto' picks them from the robot "
+                        "store's speed ratio (simdex robot align). Default 1: as recorded")
+    p.add_argument("--no-align", action="store_true",
+                   help="ignore the robot store's alignment (simdex robot align)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="ray: the pool in shards held by Ray actors (same output)")
     p.add_argument("--address", default=None,
@@ -48,11 +54,44 @@ def register(sub) -> None:
     r.set_defaults(func=_random)
 
 
+def time_scales(text: str):
+    """``auto`` or comma-separated rates in [0.25, 4] (an argparse type)."""
+    import argparse
+
+    if text.strip() == "auto":
+        return "auto"
+    try:
+        rates = tuple(float(x) for x in text.split(",") if x.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or rates like 1,1.5,2"
+                                         ) from None
+    if not rates or len(set(rates)) != len(rates) or not all(0.25 <= r <= 4 for r in rates):
+        raise argparse.ArgumentTypeError(f"{text!r}: rates must be distinct, in [0.25, 4]")
+    return rates
+
+
+def _scales(args) -> tuple[float, ...]:
+    if args.time_scales != "auto":
+        return args.time_scales
+    from simdex.robot import RobotStore
+    from simdex.robot.align import suggested_time_scales
+
+    a = RobotStore.open(args.robot).alignment
+    if a is None:
+        raise SystemExit(f"simdex: error: --time-scales auto: {args.robot} has no speed ratio "
+                         "(fit one: simdex robot align ROBOT --pool POOL)")
+    scales = suggested_time_scales(a.speed_ratio)
+    ratio = "unknown" if a.speed_ratio is None else f"{a.speed_ratio:.2f}"
+    print(f"time scales {', '.join(f'{r:g}' for r in scales)} (speed ratio {ratio})")
+    return scales
+
+
 def _mine(args) -> int:
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.recall import RecallConfig
 
     cfg = MineConfig(
+        time_scales=_scales(args), align=not args.no_align,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
         budget=args.budget, batch=args.batch,

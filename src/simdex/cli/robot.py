@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import json
 
-from simdex.cli.common import add_engine_args, engine_from_args, progress_bar
+from simdex.cli.common import (
+    add_engine_args,
+    engine_from_args,
+    nonneg_float,
+    nonneg_int,
+    progress_bar,
+)
 
 
 def register(sub) -> None:
@@ -19,7 +25,19 @@ def register(sub) -> None:
     b.add_argument("--overwrite", action="store_true",
                    help="replace what --out holds even if it is not a robot store (the old "
                         "contents stay readable until the new store is complete)")
+    b.add_argument("--align-to", metavar="POOL", default=None,
+                   help="then fit the alignment to this pool (as simdex robot align)")
     b.set_defaults(func=_import)
+    a = ps.add_parser("align", help="fit a robot store's hands to a pool's human hands "
+                                    "(wrist offset, rotation, scale; speed ratio)")
+    a.add_argument("robot", help="robot store (simdex robot import)")
+    a.add_argument("--pool", required=True, help="the pool it will be mined against")
+    a.add_argument("--rotation-limit", type=nonneg_float, default=None, metavar="DEG",
+                   help="largest wrist-frame rotation the fit may use (default 35)")
+    a.add_argument("--seed", type=nonneg_int, default=0, help="seed of the pool sample")
+    a.add_argument("--clear", action="store_true", help="remove the alignment instead")
+    a.add_argument("--json", action="store_true", help="machine-readable output")
+    a.set_defaults(func=_align)
     i = ps.add_parser("info", help="print a robot store's summary")
     i.add_argument("robot")
     i.add_argument("--json", action="store_true", help="machine-readable output")
@@ -33,12 +51,65 @@ def _import(args) -> int:
         store = RobotStore.import_dataset(args.dataset, args.embodiment, args.out,
                                           engine=engine_from_args(args), progress=update,
                                           overwrite=args.overwrite)
+    if args.align_to:
+        from simdex.robot.align import align
+
+        align(store, args.align_to)
     print_summary(store.summary())
     st = store.import_stats
     if st:
         print(f"imported {st['frames']:,} frames in {st['seconds']:.1f} s "
               f"({st['frames_per_s']:,.0f} frames/s)")
     return 0
+
+
+def _align(args) -> int:
+    from dataclasses import replace
+
+    from simdex.robot import RobotStore
+    from simdex.robot.align import AlignSettings, align
+
+    store = RobotStore.open(args.robot)
+    if args.clear:
+        store.set_alignment(None)
+        print(f"{args.robot}: alignment removed")
+        return 0
+    settings = AlignSettings(seed=args.seed)
+    if args.rotation_limit is not None:
+        settings = replace(settings, rotation_limit_deg=args.rotation_limit)
+    a = align(store, args.pool, settings)
+    if args.json:
+        print(json.dumps(a.to_dict(), indent=2))
+    else:
+        print_alignment(a.to_dict())
+    return 0
+
+
+def print_alignment(a: dict) -> None:
+    """The fitted transform per hand, the residuals and the speed ratio."""
+    import math
+
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"alignment to {a['pool'].get('path', '?')}")
+    for col in ("hand", "offset (cm)", "rotation", "scale", "fingertip residual",
+                "iterations", "notes"):
+        t.add_column(col)
+    for side, h in a["hands"].items():
+        notes = [n for n, bad in (("not converged", not h["converged"]),
+                                  ("at rotation limit", h["at_rotation_limit"]),
+                                  ("at scale bound", h["at_scale_limit"])) if bad]
+        deg = math.degrees(math.sqrt(sum(v * v for v in h["rotation"])))
+        t.add_row(side, ", ".join(f"{v * 100:.2f}" for v in h["offset"]), f"{deg:.1f}°",
+                  f"{h['scale']:.3f}", f"{h['residual_before'] * 1000:.1f} → "
+                  f"{h['residual_after'] * 1000:.1f} mm", str(h["iterations"]),
+                  ", ".join(notes) or "ok")
+    c = Console()
+    c.print(t)
+    r = a.get("speed_ratio")
+    c.print("speed ratio (human / robot moving wrist speed): "
+            + ("unknown (too few moving frames)" if r is None else f"{r:.2f}"))
 
 
 def _info(args) -> int:
@@ -68,5 +139,9 @@ def print_summary(s: dict) -> None:
     t.add_row("instructions", "; ".join(s["instructions"]))
     t.add_row("skipped episodes", str(len(s["errors"])))
     c.print(t)
+    if s.get("alignment"):
+        print_alignment(s["alignment"])
+    else:
+        c.print("alignment: none (simdex robot align ROBOT --pool POOL)")
     for e in s["errors"]:
         c.print(f"  [yellow]{e['path']}[/yellow]: {e['reason']}")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import InputError, SimdexError, check_int
-from simdex.io import sha256_file
+from simdex.io import read_json, sha256_file
 from simdex.layout import (
     ACTION_DIM,
     FINGERS,
@@ -283,6 +283,12 @@ class RobotStore(Store):
             return tasks
 
         log.info("robot import: %d episodes", len(idx))
+        old_alignment = None
+        if (out / "manifest.json").exists():
+            try:
+                old_alignment = read_json(out / "manifest.json").get("alignment")
+            except (OSError, ValueError, AttributeError):
+                pass
         manifest = build_store(out, "robot", settings, fingerprint, make_tasks, import_shard,
                                "robot import", source_root=str(ds.root),
                                inputs=lambda: _inputs(ds, emb), engine=engine, workers=workers,
@@ -290,6 +296,10 @@ class RobotStore(Store):
                                check=lambda ts: require_an_episode(ts, str(ds.root), "imported"))
         if manifest is None:
             return cls.open(out)
+        if old_alignment:
+            log.warning("%s: rebuilt, so its alignment to %s no longer applies and was dropped "
+                        "(fit it again: simdex robot align)", out,
+                        old_alignment.get("pool", {}).get("path", "?"))
         dt = time.perf_counter() - t0
         store = cls.open(out)
         store.import_stats = {"episodes": manifest["n_episodes"], "frames": manifest["n_frames"],
@@ -298,6 +308,42 @@ class RobotStore(Store):
         log.info("robot import: %(frames)d frames in %(seconds).1f s (%(frames_per_s).0f "
                  "frames/s)", store.import_stats)
         return store
+
+    # -- alignment (simdex.robot.align) --------------------------------------------------
+    @property
+    def alignment(self):
+        """The :class:`simdex.robot.align.Alignment` fitted to this store, or None."""
+        from simdex.robot.align import Alignment
+
+        d = self.manifest.get("alignment")
+        return Alignment.from_dict(d) if d else None
+
+    def set_alignment(self, alignment) -> None:
+        """Record ``alignment`` in the manifest (None removes it), replacing an earlier one and
+        saying so. The stored arrays are not touched: the raw action stays what export and
+        training read; the cascade reads :meth:`aligned`."""
+        from simdex.io import atomic_write_json
+        from simdex.outdir import claim
+
+        with claim(self.path, "robot"):
+            manifest = read_json(self.path / "manifest.json")
+            old = manifest.get("alignment")
+            if old is not None and alignment is not None:
+                log.warning("%s: replacing the alignment fitted to %s", self.path,
+                            old.get("pool", {}).get("path", "?"))
+            if alignment is None:
+                manifest.pop("alignment", None)
+            else:
+                manifest["alignment"] = alignment.to_dict()
+            atomic_write_json(self.path / "manifest.json", manifest)
+        self.manifest = manifest
+
+    def aligned(self) -> RobotStore:
+        """This store as the cascade reads it: with its alignment applied (itself if none)."""
+        from simdex.robot.align import aligned_view
+
+        a = self.alignment
+        return self if a is None else aligned_view(self, a)
 
     def summary(self) -> dict:
         """Counts for ``simdex robot info``."""
@@ -314,6 +360,7 @@ class RobotStore(Store):
             "instructions": self.instructions.column("instruction").to_pylist(),
             "with_video": int(self.column("has_video").sum()),
             "robot_dims": robot_dims,
+            "alignment": self.manifest.get("alignment"),
             "errors": [dict(path=p, reason=r) for p, r in zip(
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
