@@ -1,7 +1,8 @@
 """``simdex bench g1``: real G1 + Inspire anchors mined against the bundled real EgoDex episodes.
 
-Measures the robot import throughput, and which human tasks are mined and in what share, with
-and without language, after ranking and after re-ranking (issue 8).
+Measures the robot import throughput, the fitted alignment of the Inspire hand to the human
+hands, and which human tasks are mined and in what share, with and without language, after
+ranking and after re-ranking, without and with the alignment and time scales (issues 8, 15).
 """
 
 from __future__ import annotations
@@ -53,22 +54,39 @@ def _run(args) -> int:
                                       work / "robot", workers=args.workers)
     import_s = time.perf_counter() - t
     pool = Pool.build(data / "egodex_sample", work / "pool", workers=args.workers)
+    from simdex.robot.align import align, suggested_time_scales
+
+    t = time.perf_counter()
+    alignment = align(robot, pool)
+    align_s = time.perf_counter() - t
+    scales = suggested_time_scales(alignment.speed_ratio)
     rows, leads = [], []
-    for language in (True, False):
-        for stages in (("recall", "rank"), ("recall", "rank", "rerank")):
-            name = f"{'+'.join(stages)}{'' if language else '-nolang'}"
-            out = work / name
-            shutil.rmtree(out, ignore_errors=True)
-            cfg = MineConfig(stages=stages, per_anchor=3,
-                             recall=RecallConfig(use_language=language))
-            mine(robot, pool, out, cfg)
-            top, mined = task_shares(out, pool)
-            leads.append(next(iter(top), ""))
-            rows.append({"stages": " + ".join(stages), "language": "yes" if language else "no",
-                         "top-1 task share (per anchor)":
-                             ", ".join(f"{k} {v:.0%}" for k, v in top.items()),
-                         "mined subset task share":
-                             ", ".join(f"{k} {v:.0%}" for k, v in mined.items())})
+    for aligned in (False, True):
+        for language in (True, False):
+            for stages in (("recall", "rank"), ("recall", "rank", "rerank")):
+                name = (f"{'+'.join(stages)}{'' if language else '-nolang'}"
+                        f"{'-aligned' if aligned else ''}")
+                out = work / name
+                shutil.rmtree(out, ignore_errors=True)
+                cfg = MineConfig(stages=stages, per_anchor=3, align=aligned,
+                                 time_scales=scales if aligned else (1.0,),
+                                 recall=RecallConfig(use_language=language))
+                mine(robot, pool, out, cfg)
+                top, mined = task_shares(out, pool)
+                leads.append(next(iter(top), ""))
+                rows.append({"aligned": "yes" if aligned else "no",
+                             "stages": " + ".join(stages),
+                             "language": "yes" if language else "no",
+                             "top-1 task share (per anchor)":
+                                 ", ".join(f"{k} {v:.0%}" for k, v in top.items()),
+                             "mined subset task share":
+                                 ", ".join(f"{k} {v:.0%}" for k, v in mined.items())})
+    fit_rows = [{"hand": side, "offset (cm)": ", ".join(f"{v * 100:.2f}" for v in h.offset),
+                 "rotation (°)": h.rotation_deg, "scale": h.scale,
+                 "fingertip residual (mm)": f"{h.residual_before * 1000:.1f} → "
+                                            f"{h.residual_after * 1000:.1f}",
+                 "converged": "yes" if h.converged else "no"}
+                for side, h in alignment.hands.items()]
     pool_tasks = Counter(pool.column("task")[e] for e in range(pool.n_episodes)
                          if pool.column("n_samples")[e] > 0)
     body = (
@@ -81,6 +99,12 @@ def _run(args) -> int:
         f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
         "Pool episodes with at least one window, per task: "
         + ", ".join(f"{k} {v}" for k, v in sorted(pool_tasks.items())) + ".\n\n"
+        + f"**Alignment** (`simdex robot align`, {align_s:.1f} s): the Inspire hand in the "
+        "human wrist frame. Speed ratio (human / robot moving wrist speed): "
+        f"{alignment.speed_ratio or float('nan'):.2f}; the aligned rows compare anchors at "
+        "time scales "
+        f"{', '.join(f'{r:g}' for r in scales)} (`--time-scales auto`).\n\n"
+        + table(fit_rows) + "\n\n"
         + table(rows) + "\n\n"
         "Reading: the G1 task is \"Pick up the yellow bottle on the table.\" A pick-and-place "
         f"task leads the per-anchor top-1 in {sum('pick' in t.lower() for t in leads)} of "

@@ -21,6 +21,8 @@ import numpy as np
 from simdex.bench import data as bd
 
 NAMES = ("pose: recall + rank", "recall + rank", "recall + rank + rerank")
+ALIGNED = ("pose: recall + rank", "recall + rank")
+"""Configurations also run on the robot store aligned to each leave-one-out pool."""
 
 
 def _loo_pool(work: Path, files: list[Path], leave: Path, workers: int):
@@ -38,6 +40,24 @@ def _loo_pool(work: Path, files: list[Path], leave: Path, workers: int):
     return Pool.build(root, work / f"pool_{leave.parent.name}_{leave.stem}", workers=workers)
 
 
+def _aligned_copy(robot, pool, out: Path):
+    """A copy of the robot store aligned to ``pool`` (kept when already fitted to it)."""
+    from simdex.cascade.mine import store_checksum
+    from simdex.robot import RobotStore
+    from simdex.robot.align import align
+
+    if (out / "manifest.json").exists():
+        copy = RobotStore.open(out)
+        if copy.alignment is not None and copy.alignment.pool.get("sha256") == store_checksum(
+                pool):
+            return copy
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.copytree(robot.path, out)
+    copy = RobotStore.open(out)
+    align(copy, pool)
+    return RobotStore.open(out)
+
+
 def real_table(work: Path, cfg) -> dict:
     """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
     from simdex.bench.runs import mine_config, run_config, slug
@@ -51,7 +71,8 @@ def real_table(work: Path, cfg) -> dict:
     ep_path = [src[int(json.loads(m)["episode_index"])] for m in robot.column("metadata")]
     truth = bd.robot_truth(robot)
     counts = Counter(truth.tolist())
-    hits = {n: [] for n in NAMES}
+    names = NAMES + tuple(f"{n}, aligned" for n in ALIGNED)
+    hits = {n: [] for n in names}
     chance, rows = [], []
     for e, rel in enumerate(ep_path):
         if counts[truth[e]] < 2:
@@ -60,12 +81,15 @@ def real_table(work: Path, cfg) -> dict:
         pool_task = np.asarray(pool.column("task"))
         chance.append(float(np.mean(pool_task[pool.column("n_samples") > 0] == truth[e])))
         row = {"episode": rel, "task": truth[e]}
-        for name in NAMES:
-            mcfg = mine_config(name, cfg)
+        key = f"{Path(rel).parent.name}_{Path(rel).stem}"
+        aligned = _aligned_copy(robot, pool, work / "robot_aligned" / key)
+        for name in names:
+            base = name.removesuffix(", aligned")
+            mcfg = mine_config(base, cfg)
             mcfg = replace(mcfg, recall=replace(mcfg.recall, recall_k=min(cfg.recall_k,
                                                                           pool.n_samples)))
-            out = work / "runs" / f"{Path(rel).parent.name}_{Path(rel).stem}" / slug(name)
-            run_config(robot, pool, out, mcfg, work / "flow_cache")
+            out = work / "runs" / key / slug(name)
+            run_config(aligned if name != base else robot, pool, out, mcfg, work / "flow_cache")
             stage = mcfg.stages[-1]
             lists = [x for x in bd.stage_lists(Run.open(out).candidates, stage) if x[0] == e]
             h = [float(pool_task[ep[0]] == truth[e]) for _, _, ep, _ in lists if len(ep)]

@@ -229,6 +229,12 @@ def reading(res: dict) -> list[str]:
             f"{t['pose: recall + rank']:.2f} with pose alone (chance {res['real']['chance']:.2f}"
             f"); Stage III gives {t['recall + rank + rerank']:.2f} (few real episodes have "
             "video here; those without keep their Stage II place).")
+        if "pose: recall + rank, aligned" in t:
+            lines.append(
+                f"- Aligned to each leave-one-out pool (`simdex robot align`), pose-only top-1 "
+                f"is {t['pose: recall + rank, aligned']:.2f} (as is "
+                f"{t['pose: recall + rank']:.2f}) and with language "
+                f"{t['recall + rank, aligned']:.2f} (as is {t['recall + rank']:.2f}).")
     return lines
 
 

@@ -77,7 +77,10 @@ CORRUPTIONS = (
 )
 QUICK_CORRUPTIONS = ("clean", "offset 8 cm x", "rotation 20°", "scale 1.5x", "2x slower",
                      "no little finger")
-VARIANTS = ("as is", "aligned", "aligned + time scales")
+VARIANTS = ("as is", "aligned", "aligned + time scales", "aligned + fixed scales")
+FIXED_SCALES = (1.0, 1.5, 2.0, 2.5)
+"""The 'fixed scales' variant: time scales always on, whatever the speed ratio (what a default
+of 'on' would cost on data recorded at a human's pace)."""
 CONFIGS = {"motion only": False, "with language": True}
 
 
@@ -158,6 +161,7 @@ def _slow_video(src: Path, dst: Path, f: float, first: int, n_in: int) -> None:
 
 def corrupt_store(src: Store, out: Path, c: Corruption) -> Store:
     """A robot store with ``src``'s episodes under corruption ``c`` (see the module docstring).
+    ``src`` may be a pool: its human hands then play the robot, so the truth is exact.
 
     The order of the wrongs is physical: the hand is ``scale`` times larger about its true wrist,
     the wrist site is then named ``offset`` off and its axes turned by ``rotation``.
@@ -177,7 +181,11 @@ def corrupt_store(src: Store, out: Path, c: Corruption) -> Store:
     shutil.rmtree(out, ignore_errors=True)
     marker.unlink(missing_ok=True)
     action, wrist = np.asarray(src.action), np.asarray(src.wrist)
-    mask = np.asarray(src.mask).copy()
+    if src.mask is not None:
+        mask = np.asarray(src.mask).copy()
+    else:  # a pool as the "robot": its own hands, no robot dims
+        mask = np.zeros((src.n_frames, 88), bool)
+        mask[:, :42] = src.shared_mask(np.arange(src.n_frames))
     if c.scale != 1.0:
         action, wrist = transform((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), c.scale).apply(
             action, wrist, mask)
@@ -195,7 +203,9 @@ def corrupt_store(src: Store, out: Path, c: Corruption) -> Store:
         a = np.asarray(action[rows], np.float32)
         w = unpack_wrist(wrist[rows])
         v = np.asarray(src.valid[rows])
-        rob, msk = np.asarray(src.robot[rows]), mask[rows]
+        rob = (np.zeros((len(a), 46), np.float32) if src.robot is None
+               else np.asarray(src.robot[rows]))
+        msk = mask[rows]
         meta = json.loads(ep.column("metadata")[e].as_py() or "{}")
         video = ep.column("video")[e].as_py() or ""
         if c.slow != 1.0:
@@ -288,10 +298,11 @@ def run_benchmark(work: str | Path, cfg: RobustnessConfig) -> dict:
         scales = suggested_time_scales(fit.speed_ratio)
         for variant in VARIANTS:
             for cname, language in CONFIGS.items():
-                if variant == "aligned" and language:
+                if variant in ("aligned", "aligned + fixed scales") and language:
                     continue  # the language rows show the end points only
-                mcfg = _mine_cfg(cfg, language, scales if "time" in variant else (1.0,),
-                                 variant != "as is")
+                ts = {"aligned + time scales": scales,
+                      "aligned + fixed scales": FIXED_SCALES}.get(variant, (1.0,))
+                mcfg = _mine_cfg(cfg, language, ts, variant != "as is")
                 out = work / "runs" / _slug(c.name) / _slug(f"{variant} {cname}")
                 out.mkdir(parents=True, exist_ok=True)
                 link = out / "flow_cache"

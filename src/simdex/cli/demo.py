@@ -2,11 +2,13 @@
 
 1. Build the human pool from the bundled real EgoDex episodes (``data/egodex_sample``).
 2. Import the real Unitree G1 + Inspire teleoperation dataset as robot anchors (``g1_inspire``).
-3. Mine the pool for every G1 anchor (recall, ranking, re-ranking with real video on both sides)
-   and print per anchor the top human samples.
-4. Shadow-hand anchors made from two real EgoDex episodes (``simdex synth robot``: IK onto the
+3. Align the G1 hands to the human hands (``simdex robot align``: wrist offset, rotation and
+   scale of the Inspire hand in the human wrist frame, and the robot/human speed ratio).
+4. Mine the pool for every G1 anchor (recall, ranking, re-ranking with real video on both sides)
+   through that alignment and print per anchor the top human samples.
+5. Shadow-hand anchors made from two real EgoDex episodes (``simdex synth robot``: IK onto the
    robot), mined against a pool of the other episodes: the same-task episodes should come first.
-5. Write the HTML report of the G1 run and print its path.
+6. Write the HTML report of the G1 run and print its path.
 
 Every step is a call of the documented Python API; rerunning resumes finished steps.
 """
@@ -62,13 +64,19 @@ def _demo(args) -> int:
                                           workers=args.workers, progress=update)
     c.print(f"{robot}")
 
-    _step(c, "3. mining the pool for every G1 anchor")
+    _step(c, "3. the G1 hands measured in the human's frame (simdex robot align)")
+    from simdex.cli.robot import print_alignment
+    from simdex.robot.align import align
+
+    print_alignment(align(robot, pool, reuse=True).to_dict())
+
+    _step(c, "4. mining the pool for every G1 anchor")
     cfg = MineConfig(anchor_stride=args.anchor_stride)
     with progress_bar("mine (G1 anchors)") as update:
         run = mine(robot, pool, out / "run_g1", cfg, progress=lambda s, d, t: update(d, t))
     print_run(str(out / "run_g1"), run)
 
-    _step(c, "4. Shadow-hand anchors retargeted from real episodes, against the others")
+    _step(c, "5. Shadow-hand anchors retargeted from real episodes, against the others")
     from simdex.synth.robot import synth_robot
 
     held = out / "egodex_rest"
@@ -93,7 +101,7 @@ def _demo(args) -> int:
     _print_task_match(c, dataset, rest, out / "run_shadow")
     del srun
 
-    _step(c, "5. report")
+    _step(c, "6. report")
     try:
         from simdex.report.page import write_report
     except ImportError:

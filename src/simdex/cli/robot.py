@@ -31,7 +31,8 @@ def register(sub) -> None:
     a = ps.add_parser("align", help="fit a robot store's hands to a pool's human hands "
                                     "(wrist offset, rotation, scale; speed ratio)")
     a.add_argument("robot", help="robot store (simdex robot import)")
-    a.add_argument("--pool", required=True, help="the pool it will be mined against")
+    a.add_argument("--pool", default=None, help="the pool it will be mined against (required "
+                                                 "unless --clear)")
     a.add_argument("--rotation-limit", type=nonneg_float, default=None, metavar="DEG",
                    help="largest wrist-frame rotation the fit may use (default 35)")
     a.add_argument("--seed", type=nonneg_int, default=0, help="seed of the pool sample")
@@ -74,6 +75,10 @@ def _align(args) -> int:
         store.set_alignment(None)
         print(f"{args.robot}: alignment removed")
         return 0
+    if args.pool is None:
+        from simdex.errors import SimdexError
+
+        raise SimdexError("simdex robot align: --pool is required (the pool to align to)")
     settings = AlignSettings(seed=args.seed)
     if args.rotation_limit is not None:
         settings = replace(settings, rotation_limit_deg=args.rotation_limit)

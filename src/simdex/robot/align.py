@@ -443,14 +443,26 @@ def aligned_view(store: Store, alignment: Alignment):
     return view
 
 
-def align(robot, pool, settings: AlignSettings | None = None) -> Alignment:
+def align(robot, pool, settings: AlignSettings | None = None, reuse: bool = False
+          ) -> Alignment:
     """Fit ``robot`` (a robot store or its path) to ``pool`` and record the result in the robot
-    store's manifest (replacing an earlier fit, with a warning); returns the alignment."""
+    store's manifest (replacing an earlier fit, with a warning); returns the alignment.
+
+    ``reuse`` keeps an earlier fit to the same pool with the same settings instead (the fit is
+    deterministic, so it would come out the same)."""
+    from simdex.cascade.mine import store_checksum
     from simdex.pool import Pool
     from simdex.robot.store import RobotStore
 
     robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
-    alignment = fit_alignment(robot, pool, settings)
+    settings = settings or AlignSettings()
+    checksum = store_checksum(pool)
+    old = robot.alignment
+    if (reuse and old is not None and old.pool.get("sha256") == checksum
+            and old.settings == asdict(settings)):
+        log.info("%s: already aligned to %s with these settings", robot.path, pool.path)
+        return old
+    alignment = fit_alignment(robot, pool, settings, pool_checksum=checksum)
     robot.set_alignment(alignment)
     return alignment
