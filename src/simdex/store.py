@@ -48,7 +48,16 @@ from simdex.io import (
     load_npy,
     read_json,
 )
-from simdex.layout import ACTION_DIM, ROBOT_DIM, SHARED_DIM, WINDOW, delta_slice, tips_slice
+from simdex.layout import (
+    ACTION_DIM,
+    FPS,
+    HORIZON,
+    ROBOT_DIM,
+    SHARED_DIM,
+    WINDOW,
+    delta_slice,
+    tips_slice,
+)
 
 log = logging.getLogger(__name__)
 
@@ -252,6 +261,49 @@ def window_valid(valid: np.ndarray, n_frames: np.ndarray) -> tuple[np.ndarray, n
     return episode, start.astype(np.int64), out
 
 
+MOTION = ("wrist_m_s", "rotation_rad_s", "fingertip_m_s")
+"""The columns of ``samples/motion.npy``: a window's mean speeds over its 30 steps."""
+
+
+def window_motion(action: np.ndarray, start: np.ndarray, sample_valid: np.ndarray,
+                  block: int = 1 << 18) -> np.ndarray:
+    """Motion energy of every window: mean wrist translation speed (m/s), wrist rotation speed
+    (rad/s) and fingertip speed in the wrist frame (m/s, the mean over the five fingertips)
+    over its 30 steps, the larger of the hands valid in the window.
+
+    Parameters
+    ----------
+    action : (n_frames, 42) the shared action (float16 as stored)
+    start, sample_valid : (n_samples,) each window's first frame and validity bits
+
+    Returns
+    -------
+    float32 array of shape (n_samples, 3), columns :data:`MOTION`
+    """
+    start = np.asarray(start, np.int64)
+    sample_valid = np.asarray(sample_valid)
+    out = np.zeros((len(start), 3), np.float32)
+    # samples are sorted by start: each block reads the frames its windows span, once
+    for i in range(0, len(start), block):
+        st, sv = start[i:i + block], sample_valid[i:i + block]
+        lo, hi = int(st[0]), int(st[-1]) + HORIZON + 1
+        a = np.asarray(action[lo:hi], np.float32)
+        rel = st - lo
+        for h, bit in enumerate((LEFT, RIGHT)):
+            d = a[:, delta_slice(h)]
+            p = a[:, tips_slice(h)].reshape(len(a), 5, 3)
+            tip = np.zeros(len(a), np.float32)
+            tip[:-1] = np.sqrt(((p[1:] - p[:-1]) ** 2).sum(axis=2)).mean(axis=1)
+            speeds = np.stack([np.sqrt((d[:, :3] ** 2).sum(axis=1)),
+                               np.sqrt((d[:, 3:] ** 2).sum(axis=1)), tip], axis=1)
+            c = np.zeros((len(a) + 1, 3))
+            np.cumsum(speeds, axis=0, out=c[1:])
+            mean = ((c[rel + HORIZON] - c[rel]) * (FPS / HORIZON)).astype(np.float32)
+            mean[(sv & bit) == 0] = 0.0
+            np.maximum(out[i:i + block], mean, out=out[i:i + block])
+    return out
+
+
 def _concat_npy(parts: list[Path], out: Path) -> None:
     """Concatenate shard ``.npy`` files into one without holding them all in memory."""
     arrays = [load_npy(p) for p in parts]
@@ -334,6 +386,8 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
     atomic_save_npy(out / "samples" / "episode.npy", s_ep)
     atomic_save_npy(out / "samples" / "start.npy", s_start)
     atomic_save_npy(out / "samples" / "valid.npy", s_valid)
+    atomic_save_npy(out / "samples" / "motion.npy",
+                    window_motion(load_npy(out / "frames" / "action.npy"), s_start, s_valid))
 
     instructions = sorted({m["instruction"] for m in metas})
     instr_id = {s: i for i, s in enumerate(instructions)}
@@ -450,6 +504,7 @@ class Store:
         self.instructions = pq.read_table(self.path / "instructions.parquet")
         self.robot = load_npy(f / "robot.npy") if (f / "robot.npy").exists() else None
         self.mask = load_npy(f / "mask.npy") if (f / "mask.npy").exists() else None
+        self._motion: np.ndarray | None = None
 
     @classmethod
     def open(cls, path: str | Path, verify: bool | None = None) -> Store:
@@ -499,6 +554,16 @@ class Store:
     @property
     def n_samples(self) -> int:
         return self.manifest["n_samples"]
+
+    @property
+    def motion(self) -> np.ndarray:
+        """``(n_samples, 3)`` float32 motion energy of each window (:func:`window_motion`):
+        ``samples/motion.npy``, or computed once for a store written before it existed."""
+        if self._motion is None:
+            path = self.path / "samples" / "motion.npy"
+            self._motion = (load_npy(path) if path.exists() else
+                            window_motion(self.action, self.sample_start, self.sample_valid))
+        return self._motion
 
     def column(self, name: str) -> np.ndarray:
         """A column of ``episodes.parquet`` as a numpy array."""

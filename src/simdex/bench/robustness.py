@@ -277,7 +277,7 @@ def _relative(fit: dict, clean: dict) -> dict:
 
 
 def run_benchmark(work: str | Path, cfg: RobustnessConfig) -> dict:
-    from simdex.cascade.mine import mine
+    from simdex.cascade.mine import anchor_samples, mine
     from simdex.robot.align import AlignSettings, fit_alignment, suggested_time_scales
 
     work = Path(work)
@@ -320,7 +320,8 @@ def run_benchmark(work: str | Path, cfg: RobustnessConfig) -> dict:
                          p["rank"][10])
     res = {"config": asdict(cfg), "rows": rows, "fits": fits, "build_s": build_s,
            "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
-           "robot": {"episodes": clean.n_episodes, "frames": clean.n_frames},
+           "robot": {"episodes": clean.n_episodes, "frames": clean.n_frames,
+                     "anchors": int(len(anchor_samples(clean, cfg.anchor_stride)))},
            "align_timing": align_timing(pool, clean, work, cfg)}
     res["recovered"] = {n: _relative(f, fits["clean"]) for n, f in fits.items()}
     res["total_s"] = time.perf_counter() - t0
@@ -328,10 +329,17 @@ def run_benchmark(work: str | Path, cfg: RobustnessConfig) -> dict:
 
 
 def align_timing(pool: Store, robot: Store, work: Path, cfg: RobustnessConfig) -> dict:
-    """Seconds to fit a robot store of 35K frames to a pool of 1M samples (both synthetic; the
-    fit samples a fixed number of states, so it does not grow with either)."""
+    """Seconds to fit the real G1 + Inspire store (33K frames; the clean Shadow store in a quick
+    run) to a synthetic pool of 1M samples (the fit samples a fixed number of states, so it does
+    not grow with either)."""
+    from simdex.robot import RobotStore
     from simdex.robot.align import fit_alignment
     from simdex.synth.pool import synth_pool
+
+    g1 = bd.REAL.parent / "g1_inspire_pick_bottle"
+    if not cfg.quick and (g1 / "meta" / "info.json").exists():
+        robot = RobotStore.import_dataset(g1, "g1_inspire", work / "g1_robot",
+                                          workers=cfg.workers)
 
     big = work / "pool_1m"
     if not (big / "manifest.json").exists():
@@ -345,6 +353,7 @@ def align_timing(pool: Store, robot: Store, work: Path, cfg: RobustnessConfig) -
     t = time.perf_counter()
     fit_alignment(robot, p)
     return {"pool_samples": p.n_samples, "robot_frames": robot.n_frames,
+            "robot": robot.manifest.get("settings", {}).get("embodiment", ""),
             "seconds": time.perf_counter() - t}
 
 
@@ -412,7 +421,8 @@ def robustness_markdown(res: dict, figures: bool = True) -> str:
     out += [table(rows), ""]
     at = res["align_timing"]
     out += [f"Alignment time: {at['seconds']:.1f} s for a pool of {at['pool_samples']:,} samples "
-            f"and a robot store of {at['robot_frames']:,} frames (the fit samples "
+            f"and a {at.get('robot', '')} robot store of {at['robot_frames']:,} frames (target "
+            "≤ 60 s for 1M samples and 35K frames; the fit samples "
             "50,000 pool states and 3,000 robot states per hand, so its cost does not grow "
             "with either store beyond the gathers).", ""]
     out += ["**Reading.**", "", *reading(res), ""]
@@ -435,6 +445,14 @@ def reading(res: dict) -> list[str]:
              f"{_p(res, 'clean', 'aligned', cfg, 'rank', 10):.2f}; aligned with time scales "
              f"{_p(res, 'clean', 'aligned + time scales', cfg, 'rank', 1):.2f} / "
              f"{_p(res, 'clean', 'aligned + time scales', cfg, 'rank', 10):.2f}."]
+    for v in ("aligned", "aligned + time scales", "aligned + fixed scales"):
+        d1 = _p(res, "clean", v, cfg, "rank", 1) - clean1
+        d10 = _p(res, "clean", v, cfg, "rank", 10) - clean10
+        if not math.isnan(d1):
+            ok = abs(d1) <= 0.01 + 1e-9 and abs(d10) <= 0.01 + 1e-9
+            lines.append(f"- Clean data, {v}: p@1 {d1:+.2f}, p@10 {d10:+.2f} against as is "
+                         f"(target: within 0.01; {'met' if ok else 'not met'}; one anchor is "
+                         f"{1 / max(1, res['robot'].get('anchors', 0) or 1):.3f}).")
     fam = {"offset": [], "rotation": [], "scale": []}
     for n in names:
         r = next(x for x in res["rows"] if x["corruption"] == n)
