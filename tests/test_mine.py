@@ -39,7 +39,20 @@ def g1_run(g1_store, real_pool, tmp_path_factory):
 
 def test_run_outputs_and_schema(g1_run, g1_store, real_pool):
     info = g1_run.info
-    assert info["counts"]["anchors"] == len(anchor_samples(g1_store, 60))
+    from simdex.cascade.idle import is_idle
+
+    every = anchor_samples(g1_store, 60)
+    idle = is_idle(g1_store.motion[every])
+    assert 0 < idle.sum() < len(every) // 2  # the waits of the G1 demos
+    assert info["counts"]["anchors"] == len(every) - idle.sum()
+    assert info["idle"] == {"idle_anchors": int(idle.sum()), "anchors_total": len(every),
+                            "idle_pool_samples": int(is_idle(real_pool.motion).sum()),
+                            "skipped": True}
+    # no idle anchor is mined, and no idle human window is mined for the moving ones
+    a_ids = g1_store.sample_id(g1_run.candidates.column("anchor_episode").to_numpy(),
+                               g1_run.candidates.column("anchor_frame").to_numpy())
+    assert not is_idle(g1_store.motion[a_ids]).any()
+    assert not is_idle(real_pool.motion[g1_run.samples()]).any()
     assert set(info["time_s"]) >= {"index", "recall", "rank", "rerank"}
     assert all(v > 0 for v in info["peak_rss_bytes"].values())
     cand = g1_run.candidates

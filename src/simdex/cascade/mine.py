@@ -25,6 +25,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simdex.cascade.idle import IDLE_THRESHOLDS, is_idle
 from simdex.cascade.ranking import (
     best_time_scale,
     candidate_distances,
@@ -34,7 +35,7 @@ from simdex.cascade.ranking import (
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
-from simdex.errors import SimdexError, check_int
+from simdex.errors import SimdexError, check_int, check_number
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
 from simdex.store import Store
 
@@ -64,6 +65,11 @@ class MineConfig:
         motion over ``30·r`` frames resampled to 30 steps); each candidate keeps its best rate
         (:func:`simdex.cascade.ranking.best_time_scale`). ``(1.0,)`` compares as recorded
     align : read the robot store through its alignment (``simdex robot align``) when it has one
+    keep_idle : mine idle anchors and index idle pool windows too (:mod:`simdex.cascade.idle`);
+        by default neither is
+    idle_thresholds : wrist m/s, rotation rad/s, fingertip m/s below which a window is idle
+    max_anchor_share : no sample serves more than this share of the anchors in the mined subset
+        (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
     """
 
     stages: tuple[str, ...] = ("recall", "rank", "rerank")
@@ -78,6 +84,9 @@ class MineConfig:
     flow: dict | None = None
     time_scales: tuple[float, ...] = (1.0,)
     align: bool = True
+    keep_idle: bool = False
+    idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
+    max_anchor_share: float | None = 0.05
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -92,17 +101,31 @@ class MineConfig:
                 for r in ts):
             raise SimdexError(f"time_scales must be distinct rates in [0.25, 4], not {ts}")
         object.__setattr__(self, "time_scales", tuple(float(r) for r in ts))
+        th = tuple(self.idle_thresholds)
+        if len(th) != 3 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                   and 0 <= v < float("inf") for v in th):
+            raise SimdexError(f"idle_thresholds must be 3 numbers >= 0, not {th}")
+        object.__setattr__(self, "idle_thresholds", tuple(float(v) for v in th))
+        if self.max_anchor_share is not None:
+            check_number("max_anchor_share", self.max_anchor_share, minimum=1e-9)
+            if self.max_anchor_share > 1:
+                raise SimdexError(f"max_anchor_share must be in (0, 1], not "
+                                  f"{self.max_anchor_share}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["stages"] = list(self.stages)
         d["time_scales"] = list(self.time_scales)
+        d["idle_thresholds"] = list(self.idle_thresholds)
         return d
 
     @property
     def keep(self) -> int:
-        """Candidates each anchor keeps out of Stage II."""
-        return max(self.rerank_k, self.per_anchor) if "rerank" in self.stages else self.per_anchor
+        """Candidates each anchor keeps out of Stage II (twice ``per_anchor`` without Stage III
+        when hubs are capped, so capped places can be refilled)."""
+        if "rerank" in self.stages:
+            return max(self.rerank_k, self.per_anchor)
+        return self.per_anchor * (1 if self.max_anchor_share is None else 2)
 
 
 def anchor_samples(robot: Store, stride: int) -> np.ndarray:
@@ -125,11 +148,34 @@ def robot_fingers(robot: Store) -> np.ndarray | None:
 
 
 def anchor_batches(robot: Store, cfg: MineConfig) -> tuple[np.ndarray, list[np.ndarray]]:
-    """The run's anchors and their batches (the units of work)."""
+    """The run's anchors (idle ones left out unless ``keep_idle``) and their batches (the units
+    of work)."""
     anchors = anchor_samples(robot, cfg.anchor_stride)
     if len(anchors) == 0:
         raise SimdexError(f"{robot.path}: no anchors (no valid robot samples)")
+    if not cfg.keep_idle:
+        moving = anchors[~is_idle(robot.motion[anchors], cfg.idle_thresholds)]
+        if len(moving) == 0:
+            raise SimdexError(f"{robot.path}: every anchor is idle (below "
+                              f"{cfg.idle_thresholds}); nothing to mine (--keep-idle mines "
+                              "them anyway)")
+        anchors = moving
     return anchors, [anchors[i:i + cfg.batch] for i in range(0, len(anchors), cfg.batch)]
+
+
+def pool_include(pool: Store, cfg: MineConfig) -> np.ndarray | None:
+    """Which pool samples Stage I may return, bool ``(n_samples,)``: the moving ones, or None
+    (all) with ``keep_idle``."""
+    return None if cfg.keep_idle else ~is_idle(pool.motion, cfg.idle_thresholds)
+
+
+def idle_counts(robot: Store, pool: Store, cfg: MineConfig) -> dict:
+    """For ``run.json``: idle anchors left out and idle pool windows not indexed."""
+    all_anchors = anchor_samples(robot, cfg.anchor_stride)
+    idle_a = int(is_idle(robot.motion[all_anchors], cfg.idle_thresholds).sum())
+    idle_p = int(is_idle(pool.motion, cfg.idle_thresholds).sum())
+    return {"idle_anchors": idle_a, "anchors_total": int(len(all_anchors)),
+            "idle_pool_samples": idle_p, "skipped": not cfg.keep_idle}
 
 
 def store_checksum(store: Store) -> str:
@@ -386,8 +432,20 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
 
         with meter("rerank"):
             table = rerank_table(table, robot, pool, cfg, work, progress)
-    from simdex.cascade.run import candidates_table, mined_table
+    from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
+    from simdex.cascade.run import candidates_table, final_stage, mined_table
 
+    stage = final_stage(table)
+    a_col, s_col = table.column("anchor").to_numpy(), table.column("sample").to_numpy()
+    rank = table.column(f"{stage}_rank").to_numpy()
+    n_anchors = int(len(np.unique(a_col)))
+    cap = hub_cap(cfg.max_anchor_share, n_anchors)
+    chosen = cap_hubs(a_col, s_col, rank, cfg.per_anchor, cap)
+    table = table.append_column("mined", pa.array(chosen, pa.bool_()))
+    n_items = len(recall.indexed)
+    before = hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors)
+    hubs = {"k": cfg.per_anchor, "cap": cap, "before": before,
+            "after": hubness(s_col[chosen], n_items, n_anchors)}
     cands = candidates_table(table, robot, pool, cfg)
     mined = mined_table(table, pool, cfg)
     run = {
@@ -397,6 +455,8 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
                    "candidate_rows": cands.num_rows, "mined": mined.num_rows},
+        "idle": idle_counts(robot, pool, cfg),
+        "hubness": hubs,
         "flagged_videos": json.loads((table.schema.metadata or {}).get(
             b"flagged_videos", b"{}")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
@@ -430,7 +490,8 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None) -> dict:
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)
     with meter("index"):
-        recall = Recall(cfg.recall, fingers=robot_fingers(robot)).build(pool)
+        recall = Recall(cfg.recall, fingers=robot_fingers(robot)).build(
+            pool, include=pool_include(pool, cfg))
     for b, ids in enumerate(batches):
         path = work / f"batch-{b:06d}.parquet"
         if not path.exists():

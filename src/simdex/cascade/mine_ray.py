@@ -90,6 +90,7 @@ class ShardSpec:
     normalize_fingers: bool = True
     threads: int = 1
     fingers: tuple | None = None  # (2, 5) bools: the robot's fingertips (None: all five)
+    idle_thresholds: tuple | None = None  # leave idle samples out (None: index them all)
 
 
 class PoseShard:
@@ -107,7 +108,12 @@ class PoseShard:
         self._fingers = None if spec.fingers is None else np.asarray(spec.fingers, bool)
         self.pool = Pool.open(spec.pool)
         sv = np.asarray(self.pool.sample_valid[spec.lo:spec.hi])
-        self.indexed = (spec.lo + np.flatnonzero(sv & (LEFT | RIGHT))).astype(np.int64)
+        ok = (sv & (LEFT | RIGHT)) > 0
+        if spec.idle_thresholds is not None:
+            from simdex.cascade.idle import is_idle
+
+            ok &= ~is_idle(self.pool.motion[spec.lo:spec.hi], spec.idle_thresholds)
+        self.indexed = (spec.lo + np.flatnonzero(ok)).astype(np.int64)
         self.indexes = None
         if spec.pose:
             self.indexes = build_pose_indexes(self.pool, self.indexed, spec.centroids, block,
@@ -178,7 +184,8 @@ class ShardSet:
             max_restarts=ACTOR_RETRIES, max_task_retries=ACTOR_RETRIES).remote(ShardSpec(
             str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, centroids, cfg.recall.nprobe,
             cfg.normalize_fingers, threads,
-            None if fingers is None else tuple(map(tuple, np.asarray(fingers).tolist()))))
+            None if fingers is None else tuple(map(tuple, np.asarray(fingers).tolist())),
+            None if cfg.keep_idle else tuple(cfg.idle_thresholds)))
             for k, (lo, hi) in enumerate(self.bounds)]
         self.stats = self.ray.get([a.stats.remote() for a in self.actors])  # waits for builds
 
@@ -275,7 +282,13 @@ def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: s
 
 def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards: int,
                       progress, cpus_per_shard) -> dict:
-    from simdex.cascade.mine import _Meter, anchor_batches, finish_run, robot_fingers
+    from simdex.cascade.mine import (
+        _Meter,
+        anchor_batches,
+        finish_run,
+        pool_include,
+        robot_fingers,
+    )
     from simdex.engines.ray import connect
     from simdex.io import atomic_write_parquet
 
@@ -289,7 +302,7 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
             # language lists and the seeded tie order come from the one-machine code
             fingers = robot_fingers(robot)
             lang = Recall(replace(cfg.recall, use_pose=False, use_language=True),
-                          fingers=fingers).build(pool)
+                          fingers=fingers).build(pool, include=pool_include(pool, cfg))
             lang.config = cfg.recall
             centroids, kind = (train_shared(pool, lang.indexed, cfg.recall, fingers)
                                if cfg.recall.use_pose else (None, "none"))

@@ -229,14 +229,22 @@ class Recall:
         self.fingers = None if fingers is None or np.all(fingers) else np.asarray(fingers, bool)
 
     # -- index ----------------------------------------------------------------------------
-    def build(self, pool: Store, block: int = 1 << 20) -> Recall:
-        """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)."""
+    def build(self, pool: Store, block: int = 1 << 20, include: np.ndarray | None = None
+              ) -> Recall:
+        """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)
+        and, if given, ``include (n_samples,)`` True (e.g. not idle)."""
         cfg = self.config
         if not (cfg.use_pose or cfg.use_language):
             raise SimdexError("recall needs pose, language or both")
         self.pool = pool
         sv = np.asarray(pool.sample_valid)
-        self.indexed = np.flatnonzero(sv & (LEFT | RIGHT)).astype(np.int64)
+        ok = (sv & (LEFT | RIGHT)) > 0
+        if include is not None:
+            ok &= np.asarray(include, bool)
+        self.indexed = np.flatnonzero(ok).astype(np.int64)
+        if len(self.indexed) == 0:
+            raise SimdexError(f"{pool.path}: no pool sample to index (every valid window is "
+                              "excluded, e.g. idle; --keep-idle indexes them)")
         self.index_kind = "none"
         if cfg.use_pose:
             centroids = train_pose_indexes(pool, self.indexed, cfg, self.fingers)

@@ -18,6 +18,8 @@ pose_rank          int32   recall rows: rank in the pose list (0 = absent)
 lang_rank          int32   recall rows: language rank (0 = language off)
 r_tr … r_ee        int32   rank rows: the four component ranks among the recall candidates
 no_video           bool    rerank rows: either clip had no video; the Stage II order is kept
+mined              bool    final-stage rows: the pair is in the mined subset (its top
+                           ``per_anchor``, hubs capped: ``simdex.cascade.hubs``)
 time_scale         float32 rank, rerank rows: the playback rate of the anchor at which the
                            candidate matched best (``MineConfig.time_scales``); 1 otherwise
 =================  ======  ==========================================================
@@ -85,6 +87,8 @@ def candidates_table(table: pa.Table, robot: Store, pool: Store, cfg) -> pa.Tabl
         nv = _col(table, "no_video") if ("no_video" in table.column_names
                                           and stage == "rerank") else np.zeros(n, bool)
         cols["no_video"] = nv.astype(bool)
+        final = stage == cfg.stages[-1] and "mined" in table.column_names
+        cols["mined"] = (_col(table, "mined") if final else np.zeros(n, bool)).astype(bool)
         ts = "time_scale" in table.column_names and stage != "recall"
         cols["time_scale"] = (_col(table, "time_scale") if ts else np.ones(n)).astype(np.float32)
         parts.append(pa.table(cols))
@@ -98,10 +102,12 @@ def candidates_table(table: pa.Table, robot: Store, pool: Store, cfg) -> pa.Tabl
 
 
 def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
-    """The mined subset: each anchor's top ``per_anchor`` of its final stage, united."""
+    """The mined subset: each anchor's top ``per_anchor`` of its final stage (with hubs capped,
+    the ``mined`` rows of :func:`simdex.cascade.hubs.cap_hubs`), united."""
     stage = final_stage(table)
     rank = _col(table, f"{stage}_rank")
-    keep = rank <= cfg.per_anchor
+    keep = (_col(table, "mined").astype(bool) if "mined" in table.column_names
+            else rank <= cfg.per_anchor)
     sample = _col(table, "sample")[keep]
     rank = rank[keep].astype(np.int64)
     uniq, inv = np.unique(sample, return_inverse=True)
