@@ -218,6 +218,14 @@ def test_mining_with_time_scales_records_the_rate(real_pool, tmp_path):
     top = [r["time_scale"] for r in c if r["stage"] == "rank" and r["rank"] == 1]
     assert set(top) <= {1.0, 2.0} and np.mean(np.array(top) == 2.0) > 0.5
     assert all(r["time_scale"] == 1.0 for r in c if r["stage"] == "recall")
+    # the default, "auto": no alignment, no speed ratio, as recorded; aligned, the ratio's rates
+    auto = MineConfig(stages=("recall", "rank"), anchor_stride=20, per_anchor=5,
+                      recall=RecallConfig(recall_k=200))
+    assert mine(slow, real_pool, tmp_path / "plain", auto)["time_scales"] == [1.0]
+    a = align(slow, real_pool, _fast())
+    info = mine(RobotStore.open(slow.path), real_pool, tmp_path / "auto", auto)
+    assert info["time_scales"] == list(suggested_time_scales(a.speed_ratio))
+    assert len(info["time_scales"]) >= 2 and info["config"]["time_scales"] == "auto"
 
 
 @pytest.fixture(scope="module")

@@ -61,20 +61,20 @@ def _run(args) -> int:
     align_s = time.perf_counter() - t
     scales = suggested_time_scales(alignment.speed_ratio)
     rows, leads = [], []
-    for aligned in (False, True):
+    for aligned, rates in ((False, (1.0,)), (True, (1.0,)), (True, scales)):
         for language in (True, False):
             for stages in (("recall", "rank"), ("recall", "rank", "rerank")):
                 name = (f"{'+'.join(stages)}{'' if language else '-nolang'}"
-                        f"{'-aligned' if aligned else ''}")
+                        f"{'-aligned' if aligned else ''}{'-scales' if len(rates) > 1 else ''}")
                 out = work / name
                 shutil.rmtree(out, ignore_errors=True)
-                cfg = MineConfig(stages=stages, per_anchor=3, align=aligned,
-                                 time_scales=scales if aligned else (1.0,),
+                cfg = MineConfig(stages=stages, per_anchor=3, align=aligned, time_scales=rates,
                                  recall=RecallConfig(use_language=language))
                 mine(robot, pool, out, cfg)
                 top, mined = task_shares(out, pool)
                 leads.append(next(iter(top), ""))
                 rows.append({"aligned": "yes" if aligned else "no",
+                             "time scales": ", ".join(f"{r:g}" for r in rates),
                              "stages": " + ".join(stages),
                              "language": "yes" if language else "no",
                              "top-1 task share (per anchor)":
@@ -101,9 +101,8 @@ def _run(args) -> int:
         + ", ".join(f"{k} {v}" for k, v in sorted(pool_tasks.items())) + ".\n\n"
         + f"**Alignment** (`simdex robot align`, {align_s:.1f} s): the Inspire hand in the "
         "human wrist frame. Speed ratio (human / robot moving wrist speed): "
-        f"{alignment.speed_ratio or float('nan'):.2f}; the aligned rows compare anchors at "
-        "time scales "
-        f"{', '.join(f'{r:g}' for r in scales)} (`--time-scales auto`).\n\n"
+        f"{alignment.speed_ratio or float('nan'):.2f}, so `--time-scales auto` compares anchors "
+        f"at {', '.join(f'{r:g}' for r in scales)}.\n\n"
         + table(fit_rows) + "\n\n"
         + table(rows) + "\n\n"
         "Reading: the G1 task is \"Pick up the yellow bottle on the table.\" A pick-and-place "

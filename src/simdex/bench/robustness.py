@@ -466,6 +466,17 @@ def reading(res: dict) -> list[str]:
         lines.append(f"- {f}: aligned motion-only p@10 is at worst {worst[1]:.2f} ({worst[0]}), "
                      f"{worst[1] / clean10:.2f} of clean: target ≥ 0.9 × clean "
                      f"{'met' if met else 'not met'}.")
+    fixed = _p(res, "clean", "aligned + fixed scales", cfg, "rank", 10)
+    if not math.isnan(fixed):
+        gain = [(n, _p(res, n, "aligned + fixed scales", cfg, "rank", 10)
+                 - _p(res, n, "aligned", cfg, "rank", 10)) for n in names if n.endswith("slower")]
+        lines.append(
+            f"- Time scales always on ({', '.join(f'{r:g}' for r in FIXED_SCALES)}) change clean "
+            f"p@10 by {fixed - _p(res, 'clean', 'aligned', cfg, 'rank', 10):+.2f} and slowed "
+            "p@10 by "
+            + ", ".join(f"{g:+.2f} ({n})" for n, g in gain)
+            + ": they cost nothing measurable where the speeds already match, so `mine` defaults "
+              "to `--time-scales auto` (the fitted speed ratio's rates; none without a fit).")
     slow = [n for n in names if n.endswith("slower")]
     for n in slow:
         v = _p(res, n, "aligned + time scales", cfg, "rank", 10)

@@ -62,7 +62,9 @@ class MineConfig:
     flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
     time_scales : playback rates at which each anchor's window is compared in Stage II (its
         motion over ``30·r`` frames resampled to 30 steps); each candidate keeps its best rate
-        (:func:`simdex.cascade.ranking.best_time_scale`). ``(1.0,)`` compares as recorded
+        (:func:`simdex.cascade.ranking.best_time_scale`). ``(1.0,)`` compares as recorded;
+        ``"auto"`` (the default) the rates the robot store's fitted speed ratio suggests
+        (:func:`simdex.robot.align.suggested_time_scales`), ``(1.0,)`` when it has none
     align : read the robot store through its alignment (``simdex robot align``) when it has one
     """
 
@@ -76,7 +78,7 @@ class MineConfig:
     recall: RecallConfig = field(default_factory=RecallConfig)
     normalize_fingers: bool = True
     flow: dict | None = None
-    time_scales: tuple[float, ...] = (1.0,)
+    time_scales: tuple[float, ...] | str = "auto"
     align: bool = True
 
     def __post_init__(self):
@@ -86,17 +88,20 @@ class MineConfig:
             check_int(name, getattr(self, name))
         check_int("budget", self.budget, none_ok=True)
         check_int("threads", self.threads, minimum=0)
-        ts = tuple(self.time_scales)
-        if not ts or len(set(ts)) != len(ts) or not all(
-                isinstance(r, (int, float)) and not isinstance(r, bool) and 0.25 <= r <= 4
-                for r in ts):
-            raise SimdexError(f"time_scales must be distinct rates in [0.25, 4], not {ts}")
-        object.__setattr__(self, "time_scales", tuple(float(r) for r in ts))
+        if self.time_scales != "auto":
+            ts = tuple(self.time_scales) if not isinstance(self.time_scales, str) else ()
+            if not ts or len(set(ts)) != len(ts) or not all(
+                    isinstance(r, (int, float)) and not isinstance(r, bool) and 0.25 <= r <= 4
+                    for r in ts):
+                raise SimdexError(f"time_scales must be 'auto' or distinct rates in [0.25, 4], "
+                                  f"not {self.time_scales!r}")
+            object.__setattr__(self, "time_scales", tuple(float(r) for r in ts))
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["stages"] = list(self.stages)
-        d["time_scales"] = list(self.time_scales)
+        d["time_scales"] = (self.time_scales if self.time_scales == "auto"
+                            else list(self.time_scales))
         return d
 
     @property
@@ -268,13 +273,14 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
     the data). Each candidate keeps its best time scale.
     """
     tables = []
-    scales = np.asarray(cfg.time_scales)
+    rates = time_scales_of(robot, cfg)
+    scales = np.asarray(rates)
     for i in range(0, len(anchors), RANK_BATCH):
         part = tuple(x[i:i + RANK_BATCH] for x in rec)
         ids = anchors[i:i + RANK_BATCH]
         with meter("rank"):
             a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
-                                       time_scale=r) for r in cfg.time_scales]
+                                       time_scale=r) for r in rates]
             per_scale = distances(a_feats, part[0])
             ranked = []
             for j in range(len(ids)):
@@ -283,6 +289,18 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
                 ranked.append((pos, ranks, rsum, scales[which]))
             tables.append(_batch_table(robot, pool, ids, part[0], part, ranked, cfg.keep))
     return pa.concat_tables(tables)
+
+
+def time_scales_of(robot: Store, cfg: MineConfig) -> tuple[float, ...]:
+    """The rates Stage II compares anchors at: ``cfg.time_scales``, or for "auto" those of the
+    robot store's speed ratio (``(1.0,)`` without an alignment, or with ``align`` off)."""
+    if cfg.time_scales != "auto":
+        return tuple(cfg.time_scales)
+    from simdex.robot.align import suggested_time_scales
+    from simdex.robot.store import RobotStore
+
+    a = robot.alignment if cfg.align and isinstance(robot, RobotStore) else None
+    return (1.0,) if a is None else suggested_time_scales(a.speed_ratio)
 
 
 def _result_config(config: dict) -> dict:
@@ -394,6 +412,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
         "recall_index": index_kind,
+        "time_scales": list(time_scales_of(robot, cfg)) if "rank" in cfg.stages else [1.0],
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
                    "candidate_rows": cands.num_rows, "mined": mined.num_rows},

@@ -27,10 +27,10 @@ def register(sub) -> None:
     p.add_argument("--batch", type=positive_int, default=2048,
                    help="anchors per unit of work (searched at once; the resume step)")
     p.add_argument("--seed", type=nonneg_int, default=0)
-    p.add_argument("--time-scales", default="1", type=time_scales,
+    p.add_argument("--time-scales", default="auto", type=time_scales,
                    help="playback rates at which Stage II compares each anchor, e.g. 1,1.5,2 "
-                        "(a slow robot demo played faster); 'auto' picks them from the robot "
-                        "store's speed ratio (simdex robot align). Default 1: as recorded")
+                        "(a slow robot demo played faster). Default auto: the rates the robot "
+                        "store's speed ratio suggests (simdex robot align), 1 without one")
     p.add_argument("--no-align", action="store_true",
                    help="ignore the robot store's alignment (simdex robot align)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
@@ -70,28 +70,12 @@ def time_scales(text: str):
     return rates
 
 
-def _scales(args) -> tuple[float, ...]:
-    if args.time_scales != "auto":
-        return args.time_scales
-    from simdex.robot import RobotStore
-    from simdex.robot.align import suggested_time_scales
-
-    a = RobotStore.open(args.robot).alignment
-    if a is None:
-        raise SystemExit(f"simdex: error: --time-scales auto: {args.robot} has no speed ratio "
-                         "(fit one: simdex robot align ROBOT --pool POOL)")
-    scales = suggested_time_scales(a.speed_ratio)
-    ratio = "unknown" if a.speed_ratio is None else f"{a.speed_ratio:.2f}"
-    print(f"time scales {', '.join(f'{r:g}' for r in scales)} (speed ratio {ratio})")
-    return scales
-
-
 def _mine(args) -> int:
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.recall import RecallConfig
 
     cfg = MineConfig(
-        time_scales=_scales(args), align=not args.no_align,
+        time_scales=args.time_scales, align=not args.no_align,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
         budget=args.budget, batch=args.batch,
@@ -134,6 +118,9 @@ def print_run(out: str, run: dict, top: int = 3, anchors: int = 6) -> None:
     counts = run["counts"]
     c.print(f"[bold]{out}[/bold]: {counts['anchors']:,} anchors, {counts['mined']:,} mined "
             f"samples; time " + ", ".join(f"{k} {v:.1f}s" for k, v in run["time_s"].items()))
+    aligned = run["inputs"]["robot"].get("aligned_to")
+    c.print(f"robot store read {'aligned to ' + aligned if aligned else 'as imported'}; "
+            f"time scales {', '.join(f'{r:g}' for r in run.get('time_scales', [1.0]))}")
     cand = pq.read_table(f"{out}/candidates.parquet").to_pylist()
     tasks = pq.read_table(f"{run['inputs']['pool']['path']}/episodes.parquet",
                           columns=["task"]).column("task").to_pylist()
