@@ -111,8 +111,9 @@ def test_static_clip_gives_a_flagged_zero_descriptor(g1):
     moving = clip_descriptor(g1[200:231])
     assert not is_static(moving)
     scores = rerank(moving, np.stack([desc, moving]), np.array([True, True]))
-    assert scores[0] == 0.0 and scores[1] == pytest.approx(1.0, abs=1e-6)
-    assert np.isfinite(rerank(desc, moving[None], np.array([True]))).all()
+    # a static clip verifies nothing: unscored, like a missing video
+    assert np.isnan(scores[0]) and scores[1] == pytest.approx(1.0, abs=1e-6)
+    assert np.isnan(rerank(desc, moving[None], np.array([True]))).all()
 
 
 @pytest.mark.parametrize("which", ["pick", "g1"])
@@ -148,11 +149,30 @@ def test_rerank_scores_nan_without_video():
 def test_rerank_order_keeps_no_video_candidates_in_place():
     stage2 = np.array([3, 0, 1, 2, 4])  # Stage II order: 1, 2, 3, 0, 4
     flow = np.array([0.9, 0.1, np.nan, 0.5, 0.5])
-    order = rerank_order(stage2, flow)
-    # position 1 (candidate 2, no video) stays; 0 > 3 = 4 > 1 fill the others, tie by rank
-    assert order.tolist() == [0, 2, 3, 4, 1]
+    # flow alone (a huge weight): position 1 (candidate 2, no video) stays; 0 > 3 = 4 > 1 fill
+    # the others, tie by rank
+    assert rerank_order(stage2, flow, weight=1e9).tolist() == [0, 2, 3, 4, 1]
     assert rerank_order(stage2, np.full(5, np.nan)).tolist() == [1, 2, 3, 0, 4]
     assert rerank_order(stage2, np.zeros(5)).tolist() == [1, 2, 3, 0, 4]
+    assert rerank_order(stage2, flow, weight=0).tolist() == [1, 2, 3, 0, 4]
+
+
+def test_rerank_order_fuses_stage2_and_flow_ranks():
+    # Stage II order 1, 2, 3, 0, 4 (places 1..5); flow ranks 0 first, then 3 = 4, then 1
+    stage2 = np.array([3, 0, 1, 2, 4])
+    flow = np.array([0.9, 0.1, np.nan, 0.5, 0.5])
+    k = 60.0
+    # by hand: candidate 1: 1/61 + 1/64; 3: 1/63 + 1/62; 0: 1/64 + 1/61; 4: 1/65 + 1/63
+    fused = {1: 1 / 61 + 1 / 64, 3: 1 / 63 + 1 / 62, 0: 1 / 64 + 1 / 61, 4: 1 / 65 + 1 / 63}
+    movers = sorted(fused, key=lambda c: (-round(fused[c], 12), stage2[c]))
+    assert rerank_order(stage2, flow, weight=1.0, rrf_k=k).tolist() == [
+        movers[0], 2, *movers[1:]]
+    # a candidate Stage II put last but flow puts first rises only so far at equal weights
+    stage2 = np.arange(10)
+    flow = np.linspace(0, 1, 10)
+    order = rerank_order(stage2, flow)
+    assert order[0] != 9 and list(order).index(9) < 9
+    assert rerank_order(stage2, flow, weight=1e9)[0] == 9
 
 
 def test_cache_computes_once_and_returns_identical_bytes(tmp_path):

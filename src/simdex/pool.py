@@ -66,7 +66,11 @@ def _one(root: Path, rel: str, cfg: EgoDexConfig) -> tuple[EpisodeRecord, list[t
                            f"out-of-range joints (beyond {POSITION_BOUND_M:g} m) marked invalid"))
     if rec.video:
         nv = _video_frames(root / rec.video)
-        if nv != rec.n_frames:
+        if nv < 0:
+            notes.append((rec.video, f"video cannot be opened or decoded; {rel} is kept "
+                                     "without video"))
+            rec.video = ""
+        elif nv != rec.n_frames:
             notes.append((rec.video, f"video has {nv} frames, {rel} has {rec.n_frames}; "
                                      "video ignored"))
             rec.video = ""

@@ -70,6 +70,11 @@ class FlowConfig:
         Time segments of a window. Default 3.
     subtract_median : bool
         Subtract each pair's median flow (global camera motion). Default True.
+    ego_motion : str
+        How camera motion is removed before the histograms: ``"median"`` (the median vector,
+        when ``subtract_median``; the default), or ``"homography"``: a homography fitted to the
+        pair's flow (RANSAC on a grid of points) predicts the flow of a static scene under the
+        camera's rotation, and that is subtracted (a head camera turns as the person looks).
     min_magnitude : float
         Flow vectors shorter than this, in image widths per step, are ignored. Default 0.002
         (0.32 px at 160 px).
@@ -86,6 +91,7 @@ class FlowConfig:
     grid: tuple[int, int] = (3, 3)
     segments: int = 3
     subtract_median: bool = True
+    ego_motion: str = "median"
     min_magnitude: float = 0.002
     power: float = 0.5
     window: int = WINDOW
@@ -100,6 +106,9 @@ class FlowConfig:
             raise SimdexError(f"FlowConfig.step: {self.step} not in 1..{self.window - 1}")
         if not 1 <= self.segments <= self.n_pairs:
             raise SimdexError(f"FlowConfig.segments: {self.segments} not in 1..{self.n_pairs}")
+        if self.ego_motion not in ("median", "homography"):
+            raise SimdexError(f"FlowConfig.ego_motion: {self.ego_motion!r} is not 'median' or "
+                              "'homography'")
         if self.width < 16 or self.bins < 1 or min(self.grid) < 1 or self.power <= 0:
             raise SimdexError(f"FlowConfig: bad width, bins, grid or power in {self}")
 
@@ -114,8 +123,12 @@ class FlowConfig:
         return self.segments * self.grid[0] * self.grid[1] * self.bins
 
     def key(self) -> str:
-        """A short hash of every setting: equal keys, equal descriptors."""
-        text = json.dumps(asdict(self), sort_keys=True)
+        """A short hash of every setting: equal keys, equal descriptors. (Settings added after
+        the first caches were written leave the key unchanged at their defaults.)"""
+        d = asdict(self)
+        if d["ego_motion"] == "median":
+            d.pop("ego_motion")
+        text = json.dumps(d, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
 
@@ -143,6 +156,28 @@ def _cells(h: int, w: int, grid: tuple[int, int]) -> np.ndarray:
     return (rows[:, None] * grid[1] + cols[None, :]).ravel()
 
 
+def _homography_flow(field: np.ndarray, step: int = 8) -> np.ndarray:
+    """The flow ``(H, W, 2)`` a homography fitted to ``field`` predicts (RANSAC over a grid of
+    points every ``step`` pixels); zero when the fit fails."""
+    import cv2
+
+    h, w = field.shape[:2]
+    ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    src = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
+    dst = src + field[ys.ravel(), xs.ravel()]
+    if len(src) < 8:
+        return np.zeros_like(field)
+    cv2.setRNGSeed(0)  # RANSAC samples: the same pair gives the same fit in any process
+    H, _ = cv2.findHomography(src, dst, cv2.RANSAC, 1.0)
+    if H is None:
+        return np.zeros_like(field)
+    yy, xx = np.mgrid[0:h, 0:w]
+    pts = np.stack([xx.ravel(), yy.ravel(), np.ones(h * w)], axis=1) @ H.T
+    pred = pts[:, :2] / np.where(np.abs(pts[:, 2:]) > 1e-9, pts[:, 2:], 1e-9)
+    return (pred - np.stack([xx.ravel(), yy.ravel()], axis=1)).reshape(h, w, 2).astype(
+        field.dtype)
+
+
 def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) -> np.ndarray:
     """Orientation histograms of the flow between frames ``i`` and ``i+step``, ``i`` in firsts.
 
@@ -167,9 +202,11 @@ def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) 
     size = config.grid[0] * config.grid[1] * config.bins
     out = np.zeros((len(firsts), size), np.float64)
     for row, i in enumerate(np.asarray(firsts, np.int64)):
-        flow = dis.calc(frames[i], frames[i + config.step], None).reshape(-1, 2)
-        flow = flow.astype(np.float64) / w
-        if config.subtract_median:
+        field = dis.calc(frames[i], frames[i + config.step], None)
+        if config.ego_motion == "homography":
+            field = field - _homography_flow(field)
+        flow = field.reshape(-1, 2).astype(np.float64) / w
+        if config.subtract_median and config.ego_motion == "median":
             flow -= np.median(flow, axis=0)
         mag = np.hypot(flow[:, 0], flow[:, 1])
         mag[mag < config.min_magnitude] = 0.0
@@ -267,8 +304,8 @@ def rerank(anchor_desc: np.ndarray | None, cand_descs: np.ndarray,
     Returns
     -------
     float64 array of shape (k,)
-        Cosine similarity in [-1, 1]; 0 where either clip is static (no motion to compare);
-        NaN where the candidate (or the anchor) has no video.
+        Cosine similarity in [-1, 1]; NaN where the candidate (or the anchor) has no video or
+        a static clip (no motion to compare): nothing verified, so nothing to reorder by.
     """
     cand = np.asarray(cand_descs, np.float64)
     has_video = np.asarray(has_video, bool).reshape(-1)
@@ -283,26 +320,35 @@ def rerank(anchor_desc: np.ndarray | None, cand_descs: np.ndarray,
                           f"{cand.shape[1]}")
     norms = np.linalg.norm(cand, axis=1) * np.linalg.norm(anchor)
     dots = cand @ anchor
-    cos = np.divide(dots, norms, out=np.zeros_like(dots), where=norms > 0)
+    cos = np.divide(dots, norms, out=np.full_like(dots, np.nan), where=norms > 0)
     scores[has_video] = np.clip(cos[has_video], -1.0, 1.0)
     return scores
 
 
-def rerank_order(stage2_rank: np.ndarray, flow_score: np.ndarray) -> np.ndarray:
-    """The Stage III order of an anchor's candidates.
+RERANK_RRF_K = 60.0
+"""The rank-fusion constant of Stage III (the paper's recall fusion uses 60 too)."""
 
-    Merge rule: sort the candidates by Stage II rank (ties by index); that fixes a list of
-    positions. Candidates without a flow score (NaN: no video) keep their positions and are
-    reported as ``no_video``. The positions held by candidates with a score are given back to
-    those same candidates sorted by flow score, highest first, ties broken by Stage II rank and
-    then by index. With no video anywhere the order is the Stage II order.
+
+def rerank_order(stage2_rank: np.ndarray, flow_score: np.ndarray, weight: float = 1.0,
+                 rrf_k: float = RERANK_RRF_K) -> np.ndarray:
+    """The Stage III order of an anchor's candidates: Stage II's rank fused with flow's.
+
+    Sort the candidates by Stage II rank (ties by index); that fixes a list of positions.
+    Candidates without a flow score (NaN: no video or a static clip, on either side) keep their
+    positions, so an unverified candidate never moves up or down on a missing score. The
+    positions held by scored candidates go back to them in the order of the weighted
+    reciprocal-rank fusion ``1 / (rrf_k + r2) + weight / (rrf_k + r3)``, where ``r2`` is the
+    candidate's place in the Stage II list and ``r3`` its place among the scored candidates by
+    flow similarity (ties by Stage II rank, then index). ``weight`` 0 keeps the Stage II order;
+    ``inf`` orders the scored candidates by flow alone.
 
     Parameters
     ----------
     stage2_rank : int or float array of shape (k,)
         Stage II rank (lower is better).
     flow_score : float array of shape (k,)
-        From :func:`rerank`; NaN for no video.
+        From :func:`rerank`; NaN where unverified.
+    weight, rrf_k : the fusion's Stage III weight (Stage II's is 1) and constant
 
     Returns
     -------
@@ -317,7 +363,16 @@ def rerank_order(stage2_rank: np.ndarray, flow_score: np.ndarray) -> np.ndarray:
     order = np.lexsort((idx, rank))  # Stage II order
     video = ~np.isnan(score[order])
     movers = order[video]
-    movers = movers[np.lexsort((movers, rank[movers], -score[movers]))]
+    if len(movers) and weight > 0:
+        r2 = np.flatnonzero(video) + 1.0                      # places in the Stage II list
+        by_flow = np.lexsort((movers, rank[movers], -score[movers]))
+        r3 = np.empty(len(movers))
+        r3[by_flow] = np.arange(1, len(movers) + 1)
+        if np.isinf(weight):
+            fused = -r3
+        else:
+            fused = 1.0 / (rrf_k + r2) + weight / (rrf_k + r3)
+        movers = movers[np.lexsort((movers, rank[movers], -fused))]
     out = order.copy()
     out[video] = movers
     return out.astype(np.int64)

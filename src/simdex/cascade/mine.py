@@ -70,6 +70,9 @@ class MineConfig:
     keep_idle : mine idle anchors and index idle pool windows too (:mod:`simdex.cascade.idle`);
         by default neither is
     idle_thresholds : wrist m/s, rotation rad/s, fingertip m/s below which a window is idle
+    rerank_weight : Stage III's weight in its fusion with Stage II's rank (Stage II's is 1; a
+        large one, e.g. 1e6, lets flow alone reorder, the first wave's rule); see
+        :func:`simdex.cascade.flow.rerank_order`
     max_anchor_share : no sample serves more than this share of the anchors in the mined subset
         (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
     """
@@ -89,6 +92,7 @@ class MineConfig:
     keep_idle: bool = False
     idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
     max_anchor_share: float | None = 0.05
+    rerank_weight: float = 1.0
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -110,6 +114,7 @@ class MineConfig:
                                    and 0 <= v < float("inf") for v in th):
             raise SimdexError(f"idle_thresholds must be 3 numbers >= 0, not {th}")
         object.__setattr__(self, "idle_thresholds", tuple(float(v) for v in th))
+        check_number("rerank_weight", self.rerank_weight, minimum=0)
         if self.max_anchor_share is not None:
             check_number("max_anchor_share", self.max_anchor_share, minimum=1e-9)
             if self.max_anchor_share > 1:

@@ -2,9 +2,10 @@
 
 Descriptors come from :class:`simdex.cascade.flow.DescriptorCache`, one decode per video however
 many anchors ask for its windows. Each anchor's Stage II list (``rerank_k`` long) is re-ordered by
-:func:`simdex.cascade.flow.rerank_order`: candidates with video take the positions held by
-candidates with video, sorted by flow similarity; the others keep their Stage II position and are
-marked ``no_video``. A video that cannot be read is logged, treated as "no video" and listed in
+:func:`simdex.cascade.flow.rerank_order`: candidates verified by flow (video on both sides, not
+static) take the positions held by verified candidates, in the order of Stage II's rank fused
+with flow similarity's; the others keep their Stage II position and are marked ``no_video``.
+A video that cannot be read is logged, treated as "no video" and listed in
 ``run.json`` (``flagged_videos``), never fatal.
 """
 
@@ -83,7 +84,7 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
         has = np.array([d is not None for d in cd])
         mat = np.stack([d if d is not None else np.zeros(dim, np.float32) for d in cd])
         s = rerank(ad, mat, has)
-        order = rerank_order(stage2[a:b], s)
+        order = rerank_order(stage2[a:b], s, cfg.rerank_weight)
         rr[a + order] = np.arange(1, b - a + 1)
         score[a:b] = s
         if progress and (j % 64 == 0 or j == len(starts) - 1):

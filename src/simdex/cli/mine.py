@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import nonneg_float, nonneg_int, positive_int, progress_bar
+from simdex.cli.common import (
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+    progress_bar,
+)
 
 
 def register(sub) -> None:
@@ -31,6 +37,13 @@ def register(sub) -> None:
                    help="playback rates at which Stage II compares each anchor, e.g. 1,1.5,2 "
                         "(a slow robot demo played faster). Default auto: the rates the robot "
                         "store's speed ratio suggests (simdex robot align), 1 without one")
+    p.add_argument("--keep-idle", action="store_true",
+                   help="also mine idle anchors and idle human windows (hands barely moving; "
+                        "left out by default, see simdex.cascade.idle)")
+    p.add_argument("--max-anchor-share", type=positive_float, default=0.05, metavar="SHARE",
+                   help="no mined sample serves more than this share of the anchors (hubs); "
+                        "their places go to the next candidates. 1 turns the cap off "
+                        "(default 0.05)")
     p.add_argument("--no-align", action="store_true",
                    help="ignore the robot store's alignment (simdex robot align)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
@@ -75,7 +88,8 @@ def _mine(args) -> int:
     from simdex.cascade.recall import RecallConfig
 
     cfg = MineConfig(
-        time_scales=args.time_scales, align=not args.no_align,
+        time_scales=args.time_scales, align=not args.no_align, keep_idle=args.keep_idle,
+        max_anchor_share=None if args.max_anchor_share >= 1 else args.max_anchor_share,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
         budget=args.budget, batch=args.batch,
@@ -118,6 +132,16 @@ def print_run(out: str, run: dict, top: int = 3, anchors: int = 6) -> None:
     counts = run["counts"]
     c.print(f"[bold]{out}[/bold]: {counts['anchors']:,} anchors, {counts['mined']:,} mined "
             f"samples; time " + ", ".join(f"{k} {v:.1f}s" for k, v in run["time_s"].items()))
+    idle, hubs = run.get("idle"), run.get("hubness")
+    if idle:
+        c.print(f"idle anchors {'left out' if idle['skipped'] else 'kept'}: "
+                f"{idle['idle_anchors']:,} of {idle['anchors_total']:,}; idle pool windows "
+                f"{'not indexed' if idle['skipped'] else 'indexed'}: {idle['idle_pool_samples']:,}")
+    if hubs:
+        b, a = hubs["before"], hubs["after"]
+        c.print(f"hubs: the most-chosen sample served {b['max_share']:.1%} of the anchors "
+                f"(k-occurrence skewness {b['skewness']:.1f}); mined with a cap of "
+                f"{hubs['cap'] or 'no'} anchors: {a['max_share']:.1%} ({a['skewness']:.1f})")
     aligned = run["inputs"]["robot"].get("aligned_to")
     c.print(f"robot store read {'aligned to ' + aligned if aligned else 'as imported'}; "
             f"time scales {', '.join(f'{r:g}' for r in run.get('time_scales', [1.0]))}")

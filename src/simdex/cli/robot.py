@@ -142,7 +142,7 @@ def print_summary(s: dict) -> None:
     t.add_row("robot-specific dims", f"{s['robot_dims']} of 46")
     t.add_row("with video", str(s["with_video"]))
     t.add_row("instructions", "; ".join(s["instructions"]))
-    t.add_row("skipped episodes", str(len(s["errors"])))
+    t.add_row("skipped or flagged inputs", str(len(s["errors"])))
     c.print(t)
     if s.get("alignment"):
         print_alignment(s["alignment"])

@@ -129,6 +129,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     if cand is not None and r is not None:
         chosen = choose_anchors(cand, r, anchors, per_task)
         body.append(_anchor_section(ctx, chosen))
+        body.append(_anchor_index(ctx))
         body.append(_composition(ctx))
         body.append(_scores(ctx))
     else:
@@ -177,9 +178,54 @@ def _summary(ctx: _Ctx) -> str:
             [[s, f"{times[s]:.2f}", f"{peaks.get(s, 0) / 2**20:,.0f}"] for s in order]
             + [["total", f"{sum(times.values()):.2f}",
                 f"{max(peaks.values(), default=0) / 2**20:,.0f}"]])
-    cfg = json.dumps(info.get("config", {}), indent=2, sort_keys=True)
-    html += f"<h3>Config</h3><pre>{escape(cfg)}</pre>"
+    html += _cascade_facts(ctx)
+    html += "<h3>Config</h3>" + kv_table(_flat_config(info.get("config", {})))
+    import os
+
+    links = []
+    for name in ("mined.parquet", "candidates.parquet", "run.json"):
+        if (ctx.run.path / name).exists():
+            rel = os.path.relpath(ctx.run.path / name, ctx.out)
+            links.append(f'<a href="{escape(rel)}">{escape(name)}</a>')
+    html += "<p>Run files: " + " · ".join(links) + "</p>"
     return section("summary", "Summary", html)
+
+
+def _flat_config(cfg: dict, prefix: str = "") -> list[tuple[str, str]]:
+    """The run's config as (key, value) rows, nested settings as ``recall.recall_k``."""
+    rows: list[tuple[str, str]] = []
+    for k in sorted(cfg):
+        v = cfg[k]
+        if isinstance(v, dict):
+            rows += _flat_config(v, f"{prefix}{k}.")
+        else:
+            rows.append((f"{prefix}{k}", json.dumps(v) if not isinstance(v, str) else v))
+    return rows
+
+
+def _cascade_facts(ctx: _Ctx) -> str:
+    """Idle anchors, hubs, alignment and time scales of a mining run, as rows."""
+    info = ctx.run.info
+    rows = []
+    idle = info.get("idle")
+    if idle:
+        rows.append(("idle anchors", f"{idle['idle_anchors']:,} of {idle['anchors_total']:,} "
+                     + ("left out" if idle["skipped"] else "mined (--keep-idle)")))
+        rows.append(("idle pool windows", f"{idle['idle_pool_samples']:,} "
+                     + ("not indexed" if idle["skipped"] else "indexed")))
+    hubs = info.get("hubness")
+    if hubs:
+        b, a = hubs["before"], hubs["after"]
+        rows.append((f"hubs (top {hubs['k']} lists)",
+                     f"most-chosen sample {b['top_sample']} served {b['top_anchors']:,} anchors "
+                     f"({b['max_share']:.1%}), k-occurrence skewness {b['skewness']:.2f}; in the "
+                     f"mined subset (cap {hubs['cap'] or 'none'}): {a['max_share']:.1%}, "
+                     f"skewness {a['skewness']:.2f}"))
+    aligned = info.get("inputs", {}).get("robot", {}).get("aligned_to")
+    rows.append(("robot store read", f"aligned to {aligned}" if aligned else "as imported"))
+    if "time_scales" in info:
+        rows.append(("time scales", ", ".join(f"{r:g}" for r in info["time_scales"])))
+    return "<h3>What the cascade did</h3>" + kv_table(rows) if rows else ""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -301,9 +347,106 @@ def _one_anchor(ctx: _Ctx, k: int, episode: int, frame: int) -> str:
                              f"{stage} top, human {ep}:{fr}"))
     head = ["", "episode:frame", "task", "instruction",
             *[f"{s} rank / score" for s in ctx.stages]]
+    chosen, chosen_strips = _mined_list(ctx, k, episode, frame)
     return (f'<h3 id="anchor-{k}">Anchor {k + 1}: robot episode {episode}, frame {frame} '
             f'— {escape(r_task)}</h3>{fig}' + table(head, rows, raw=True)
-            + "<h4>Video frames +0, +10, +20, +30 of each window</h4>" + "".join(strips))
+            + "<h4>What was mined for this anchor (final stage, in order)</h4>" + chosen
+            + "<h4>Video frames +0, +10, +20, +30 of each window: the anchor, each stage's top, "
+              "then the mined samples</h4>" + "".join(strips) + "".join(chosen_strips))
+
+
+MINED_SHOWN = 3
+"""Mined samples of each detailed anchor shown with their clips."""
+
+
+def _clip_source(store: Store, episode: int, frame: int) -> str:
+    """Source file and frame range of a window, and of its clip in the video."""
+    path = str(store.column("path")[episode])
+    video, offset = _video_of(store, episode)
+    clip = (f"; video {video.name} frames {offset + frame}–{offset + frame + 30}" if video
+            else "; no video")
+    return f"{path} frames {frame}–{frame + 30}{clip}"
+
+
+def _mined_list(ctx: _Ctx, k: int, episode: int, frame: int) -> tuple[str, list[str]]:
+    """The anchor's mined samples: a table (rank, sample, task, source, flags) and the clips of
+    the first :data:`MINED_SHOWN`."""
+    c = ctx.cand
+    rows = _anchor_rows(c, episode, frame)
+    final = rows[c["stage"][rows] == ctx.stages[-1]]
+    if "mined" in c:
+        final = final[c["mined"][final]]
+    else:
+        final = final[c["rank"][final] <= int(ctx.run.info["config"].get("per_anchor", 10))]
+    final = final[np.argsort(c["rank"][final], kind="stable")]
+    hubs = set(_hub_samples(ctx))
+    out, strips = [], []
+    for j, i in enumerate(final):
+        ep, fr = int(c["episode"][i]), int(c["start_frame"][i])
+        sample = int(ctx.pool.sample_id(np.array([ep]), np.array([fr]))[0])
+        flags = []
+        if sample in hubs:
+            flags.append("hub")
+        if "no_video" in c and ctx.stages[-1] == "rerank" and c["no_video"][i]:
+            flags.append("not verified by flow")
+        out.append([str(int(c["rank"][i])), f"human {ep}:{fr}",
+                    str(ctx.pool.column("task")[ep]), _clip_source(ctx.pool, ep, fr),
+                    ", ".join(flags)])
+        if j < MINED_SHOWN:
+            strips.append(_strip(ctx, ctx.pool, ep, fr, f"anchor{k:02d}-video-mined{j}",
+                                 f"mined #{int(c['rank'][i])}, human {ep}:{fr}"))
+    head = ["rank", "episode:frame", "task", "source and frames", "flags"]
+    anchor_src = ("<p>Anchor source: " + escape(_clip_source(ctx.robot, episode, frame))
+                  + "</p>")
+    return anchor_src + (table(head, out) if out else "<p>nothing mined</p>"), strips
+
+
+def _hub_samples(ctx: _Ctx) -> list[int]:
+    """Pool samples that would have served more anchors than the run's cap allows."""
+    hubs = ctx.run.info.get("hubness") or {}
+    cap = hubs.get("cap")
+    if not cap or ctx.cand is None:
+        return []
+    c = ctx.cand
+    rows = np.flatnonzero((c["stage"] == ctx.stages[-1])
+                          & (c["rank"] <= int(hubs.get("k", 10))))
+    s = ctx.pool.sample_id(c["episode"][rows], c["start_frame"][rows])
+    uniq, n = np.unique(s, return_counts=True)
+    return uniq[n > cap].tolist()
+
+
+def _anchor_index(ctx: _Ctx) -> str:
+    """Every anchor of the run by robot episode: its frame and its first mined sample."""
+    c = ctx.cand
+    rows_all = np.flatnonzero(c["stage"] == ctx.stages[-1])
+    if "mined" in c:
+        rows_all = rows_all[c["mined"][rows_all]]
+    best: dict[tuple[int, int], int] = {}
+    for i in rows_all[np.lexsort((c["rank"][rows_all], c["anchor_frame"][rows_all],
+                                  c["anchor_episode"][rows_all]))]:
+        best.setdefault((int(c["anchor_episode"][i]), int(c["anchor_frame"][i])), int(i))
+    by_ep: dict[int, list[str]] = {}
+    for (e, f), i in sorted(best.items()):
+        by_ep.setdefault(e, []).append(
+            f"{f}→{escape(str(ctx.pool.column('task')[int(c['episode'][i])]))} "
+            f"({int(c['episode'][i])}:{int(c['start_frame'][i])})")
+    tasks = ctx.robot.column("task")
+    rows = [[str(e), escape(str(tasks[e])), str(len(v)), "; ".join(v)]
+            for e, v in sorted(by_ep.items())]
+    hubs = _hub_samples(ctx)
+    hub_html = ""
+    if hubs:
+        p = ctx.pool
+        hub_html = "<h3>Flagged hubs (capped in the mined subset)</h3>" + table(
+            ["pool sample", "episode:frame", "task"],
+            [[str(s), f"{int(p.sample_episode[s])}:{int(p.sample_frame(np.array([s]))[0])}",
+              str(p.column("task")[int(p.sample_episode[s])])] for s in hubs], limit=50)
+    idle = ctx.run.info.get("idle") or {}
+    note = (f"<p>{idle['idle_anchors']:,} idle anchors were left out and appear nowhere "
+            "below.</p>" if idle.get("skipped") and idle.get("idle_anchors") else "")
+    return section("index", f"All anchors ({len(best):,}) by robot episode", note + table(
+        ["robot episode", "task", "anchors", "anchor frame → task of its first mined sample "
+         "(episode:frame)"], rows, raw=True) + hub_html)
 
 
 def _score_cell(rank_score: tuple[int, float] | None) -> str:
@@ -336,7 +479,8 @@ def _anchor_section(ctx: _Ctx, chosen: list[tuple[int, int]]) -> str:
 def _final_choices(ctx: _Ctx) -> tuple[np.ndarray, np.ndarray]:
     """(anchor episode, pool sample) of every choice that made the mined subset."""
     c, per = ctx.cand, int(ctx.run.info["config"]["per_anchor"])
-    rows = np.flatnonzero((c["stage"] == ctx.stages[-1]) & (c["rank"] <= per))
+    rows = np.flatnonzero((c["stage"] == ctx.stages[-1]) & (
+        c["mined"] if "mined" in c else c["rank"] <= per))
     sample = ctx.pool.sample_id(c["episode"][rows], c["start_frame"][rows])
     keep = np.isin(sample, ctx.run.samples())  # a budget can cut the union
     return c["anchor_episode"][rows][keep], sample[keep]
@@ -395,7 +539,8 @@ def _scores(ctx: _Ctx) -> str:
                      *[f"{x:.4g}" for x in q], SCORE_MEANING[s]])
     return section("scores", "Score distributions per stage", fig + table(
         ["stage", "kept candidates", "no score (NaN)", "min", "median", "max", "meaning"], rows)
-        + "<p>Rerank scores are NaN where the anchor or the candidate has no video.</p>")
+        + "<p>Rerank scores are NaN where the anchor or the candidate has no video or a static "
+          "clip: those candidates keep their Stage II place.</p>")
 
 
 def _skipped(ctx: _Ctx) -> str:
@@ -438,7 +583,7 @@ h4 {{ margin: 1em 0 .2em; }} p.strip {{ margin: .6em 0 .2em; font-weight: 600; }
 </style></head><body>
 <h1>{title}</h1>
 <nav><a href="#summary">Summary</a><a href="#anchors">Anchors</a>
-<a href="#composition">Composition</a><a href="#scores">Scores</a>
+<a href="#index">All anchors</a><a href="#composition">Composition</a><a href="#scores">Scores</a>
 <a href="#skipped">Skipped inputs</a></nav>
 {body}
 </body></html>

@@ -130,9 +130,37 @@ def _mask(emb: Embodiment, n: int, tip_mask: np.ndarray) -> tuple[np.ndarray, np
     return valid, mask
 
 
+@functools.lru_cache(maxsize=64)
+def _video_info(path: str):
+    """(n_frames, fps) of a video, or the reason it cannot be read (one open per file, however
+    many episodes share it)."""
+    from simdex.video import video_info
+
+    try:
+        info = video_info(path)
+    except InputError as e:
+        return e.reason
+    return info.n_frames, info.fps
+
+
+def _video_problem(path: str, v_from: float, v_to: float) -> str | None:
+    """Why an episode's clip ``[v_from, v_to)`` s of ``path`` cannot be used, or None."""
+    info = _video_info(path)
+    if isinstance(info, str):
+        return f"video cannot be read ({info})"
+    n, fps = info
+    if fps <= 0 or n <= 0:
+        return f"video reports {n} frames at {fps:g} fps"
+    if v_to * fps > n + 1:  # one frame of rounding
+        return (f"video has {n} frames ({n / fps:.2f} s), the episode's clip ends at "
+                f"{v_to:.2f} s")
+    return None
+
+
 def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | None,
-                   index: int) -> EpisodeRecord:
+                   index: int, notes: list | None = None) -> EpisodeRecord:
     """One episode → its record with the 42-D shared action, robot dims and 88-D mask.
+    ``notes`` collects (path, reason) of inputs flagged but kept (a video that does not fit).
 
     Raises
     ------
@@ -140,6 +168,7 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
         Naming the dataset, the episode and the field for any bad input.
     """
     info = ds.episode(index)
+    notes = [] if notes is None else notes
     where = f"{ds.root}: episode {index}"
     cols = _columns(emb, ds.episode_table(index), where)
     n_in = len(next(iter(cols.values())))
@@ -164,6 +193,12 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
     robot[:, :len(emb.robot_indices)] = resample_linear(
         cols[emb.robot_feature][:, list(emb.robot_indices)], at)
     video, v_from, v_to = ds.video(index)
+    if video:
+        reason = _video_problem(str(ds.root / video), v_from, v_to)
+        if reason:
+            notes.append((f"{ds.root / video}", f"{reason}; episode {index} is kept without "
+                                                "video"))
+            video, v_from, v_to = "", 0.0, 0.0
     meta = {"episode_index": index, "data_file": info.data_file, "fps_source": ds.fps,
             "n_frames_source": n_in, "video_from": v_from, "video_to": v_to,
             "embodiment": emb.name}
@@ -183,7 +218,7 @@ def import_shard(task: ImportTask) -> str:
     records, errors = [], []
     for i in task.episodes:
         try:
-            records.append(episode_record(ds, emb, fk, i))
+            records.append(episode_record(ds, emb, fk, i, notes=errors))
         except InputError as e:
             log.warning("skipped: %s", e)
             errors.append((e.path, e.reason))
@@ -252,6 +287,7 @@ class RobotStore(Store):
         t0 = time.perf_counter()
         _dataset.cache_clear()  # in-process units must see the files as they are now
         _kinematics.cache_clear()
+        _video_info.cache_clear()
         ds = LeRobotDataset.open(Path(dataset).resolve())
         emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
         if emb.kinematics == "mujoco":
