@@ -71,10 +71,15 @@ class FlowConfig:
     subtract_median : bool
         Subtract each pair's median flow (global camera motion). Default True.
     ego_motion : str
-        How camera motion is removed before the histograms: ``"median"`` (the median vector,
-        when ``subtract_median``; the default), or ``"homography"``: a homography fitted to the
-        pair's flow (RANSAC on a grid of points) predicts the flow of a static scene under the
-        camera's rotation, and that is subtracted (a head camera turns as the person looks).
+        How camera motion is removed before the histograms: ``"homography"`` (the default): a
+        homography fitted to the pair's flow (RANSAC on a grid of points) predicts the flow of a
+        static scene under the camera's rotation, and that is subtracted (a head camera turns as
+        the person looks); or ``"median"``: the median vector, when ``subtract_median`` (the
+        first wave's rule). Measured side by side in ``docs/benchmarks.md`` ("stage3").
+    homography_min_px : float
+        With ``"homography"``: a pair whose fitted camera flow averages less than this (pixels at
+        the flow width) is treated as a still camera, and the median rule applies (on a robot's
+        head camera the fit only adds noise). Default 0.5.
     min_magnitude : float
         Flow vectors shorter than this, in image widths per step, are ignored. Default 0.002
         (0.32 px at 160 px).
@@ -91,7 +96,8 @@ class FlowConfig:
     grid: tuple[int, int] = (3, 3)
     segments: int = 3
     subtract_median: bool = True
-    ego_motion: str = "median"
+    ego_motion: str = "homography"
+    homography_min_px: float = 0.5
     min_magnitude: float = 0.002
     power: float = 0.5
     window: int = WINDOW
@@ -128,6 +134,7 @@ class FlowConfig:
         d = asdict(self)
         if d["ego_motion"] == "median":
             d.pop("ego_motion")
+            d.pop("homography_min_px")
         text = json.dumps(d, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
@@ -158,11 +165,16 @@ def _cells(h: int, w: int, grid: tuple[int, int]) -> np.ndarray:
 
 def _homography_flow(field: np.ndarray, step: int = 8) -> np.ndarray:
     """The flow ``(H, W, 2)`` a homography fitted to ``field`` predicts (RANSAC over a grid of
-    points every ``step`` pixels); zero when the fit fails."""
+    points every ``step`` pixels on the image's top and side borders); zero when the fit
+    fails."""
     import cv2
 
     h, w = field.shape[:2]
     ys, xs = np.mgrid[step // 2:h:step, step // 2:w:step]
+    # the image's border: in an egocentric view the hands work in the middle and below, and a
+    # fit over the whole frame would take a large moving arm for the camera's motion
+    border = (ys < h / 4) | (xs < w / 6) | (xs > w * 5 / 6)
+    ys, xs = ys[border], xs[border]
     src = np.stack([xs.ravel(), ys.ravel()], axis=1).astype(np.float32)
     dst = src + field[ys.ravel(), xs.ravel()]
     if len(src) < 8:
@@ -203,10 +215,14 @@ def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) 
     out = np.zeros((len(firsts), size), np.float64)
     for row, i in enumerate(np.asarray(firsts, np.int64)):
         field = dis.calc(frames[i], frames[i + config.step], None)
+        moved = False
         if config.ego_motion == "homography":
-            field = field - _homography_flow(field)
+            pred = _homography_flow(field)
+            # a camera that barely moves (a robot's head camera): the fit would only add noise
+            if np.abs(pred).mean() > config.homography_min_px:
+                field, moved = field - pred, True
         flow = field.reshape(-1, 2).astype(np.float64) / w
-        if config.subtract_median and config.ego_motion == "median":
+        if config.subtract_median and not moved:
             flow -= np.median(flow, axis=0)
         mag = np.hypot(flow[:, 0], flow[:, 1])
         mag[mag < config.min_magnitude] = 0.0

@@ -71,7 +71,8 @@ class MineConfig:
         by default neither is
     idle_thresholds : wrist m/s, rotation rad/s, fingertip m/s below which a window is idle
     rerank_weight : Stage III's weight in its fusion with Stage II's rank (Stage II's is 1; a
-        large one, e.g. 1e6, lets flow alone reorder, the first wave's rule); see
+        large one, e.g. 1e6, lets flow alone reorder, the first wave's rule). 0.25 by
+        measurement (``docs/benchmarks.md``, "stage3"); see
         :func:`simdex.cascade.flow.rerank_order`
     max_anchor_share : no sample serves more than this share of the anchors in the mined subset
         (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
@@ -92,7 +93,7 @@ class MineConfig:
     keep_idle: bool = False
     idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
     max_anchor_share: float | None = 0.05
-    rerank_weight: float = 1.0
+    rerank_weight: float = 0.25
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -483,6 +484,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "hubness": hubs,
         "flagged_videos": json.loads((table.schema.metadata or {}).get(
             b"flagged_videos", b"{}")),
+        "flow_cache": json.loads((table.schema.metadata or {}).get(b"flow_cache", b"null")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
         "peak_rss_bytes": meter.peak,
         **(extra or {}),

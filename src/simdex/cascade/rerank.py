@@ -92,5 +92,11 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
     table = table.append_column("rerank_rank", pa.array(rr, pa.int32()))
     table = table.append_column("rerank_score", pa.array(score, pa.float64()))
     table = table.append_column("no_video", pa.array(np.isnan(score), pa.bool_()))
-    table = table.replace_schema_metadata({"flagged_videos": json.dumps(flagged, sort_keys=True)})
+    windows = sum(d is not None for d in a_desc.values()) + sum(
+        d is not None for d in c_desc.values())
+    stats = {"windows": int(windows), "computed": int(cache.computed),
+             "videos_decoded": int(cache.decoded),
+             "hit_rate": round(1 - cache.computed / windows, 4) if windows else None}
+    table = table.replace_schema_metadata({"flagged_videos": json.dumps(flagged, sort_keys=True),
+                                           "flow_cache": json.dumps(stats, sort_keys=True)})
     return table

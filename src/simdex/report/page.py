@@ -418,16 +418,19 @@ def _hub_samples(ctx: _Ctx) -> list[int]:
 def _anchor_index(ctx: _Ctx) -> str:
     """Every anchor of the run by robot episode: its frame and its first mined sample."""
     c = ctx.cand
-    rows_all = np.flatnonzero(c["stage"] == ctx.stages[-1])
-    if "mined" in c:
-        rows_all = rows_all[c["mined"][rows_all]]
+    final = np.flatnonzero(c["stage"] == ctx.stages[-1])
+    every = sorted(set(zip(c["anchor_episode"][final].tolist(),
+                           c["anchor_frame"][final].tolist(), strict=True)))
+    rows_all = final[c["mined"][final]] if "mined" in c else final
     best: dict[tuple[int, int], int] = {}
     for i in rows_all[np.lexsort((c["rank"][rows_all], c["anchor_frame"][rows_all],
                                   c["anchor_episode"][rows_all]))]:
         best.setdefault((int(c["anchor_episode"][i]), int(c["anchor_frame"][i])), int(i))
     by_ep: dict[int, list[str]] = {}
-    for (e, f), i in sorted(best.items()):
+    for e, f in every:
+        i = best.get((e, f))
         by_ep.setdefault(e, []).append(
+            f"{f}→nothing mined" if i is None else
             f"{f}→{escape(str(ctx.pool.column('task')[int(c['episode'][i])]))} "
             f"({int(c['episode'][i])}:{int(c['start_frame'][i])})")
     tasks = ctx.robot.column("task")
@@ -444,7 +447,7 @@ def _anchor_index(ctx: _Ctx) -> str:
     idle = ctx.run.info.get("idle") or {}
     note = (f"<p>{idle['idle_anchors']:,} idle anchors were left out and appear nowhere "
             "below.</p>" if idle.get("skipped") and idle.get("idle_anchors") else "")
-    return section("index", f"All anchors ({len(best):,}) by robot episode", note + table(
+    return section("index", f"All anchors ({len(every):,}) by robot episode", note + table(
         ["robot episode", "task", "anchors", "anchor frame → task of its first mined sample "
          "(episode:frame)"], rows, raw=True) + hub_html)
 

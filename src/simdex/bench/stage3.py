@@ -1,0 +1,114 @@
+"""``simdex bench stage3``: does Stage III verify? Flow descriptors and fusion side by side.
+
+On the robustness benchmark's synthetic pool and clean Shadow-hand robot store
+(:mod:`simdex.bench.robustness`), and on the same store with a wrong wrist site (6.7 cm, as
+``bench retrieval``'s corrupted rows), motion only:
+
+- the flow descriptor alone (``rerank_weight`` 1e6: flow alone reorders each anchor's Stage II
+  top 30, the first wave's rule), with camera motion removed by the median vector (the first
+  wave's descriptor) or by a homography (the default);
+- Stage III fused with Stage II's rank at weights 0.25 (the default), 0.5 and 1.
+
+Scored like ``bench retrieval``: precision of the anchor's skill at 1 and 10 after Stage II and
+after Stage III, from the same run.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from simdex.bench import add_result_args, run_and_publish, table
+from simdex.bench import data as bd
+
+DESCRIPTORS = {"median (first wave)": {"ego_motion": "median"},
+               "homography (default)": {}}
+WEIGHTS = (1e6, 1.0, 0.5, 0.25)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("stage3", help="Stage III on its own and fused: flow descriptors side "
+                                      "by side")
+    add_result_args(p, "out/bench/stage3")
+    p.set_defaults(func=_run)
+
+
+def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
+    from simdex.bench.robustness import QUICK, Corruption, RobustnessConfig, _score, corrupt_store
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
+
+    cfg = replace(QUICK if quick else RobustnessConfig(), workers=workers)
+    work = Path(work)
+    t0 = time.perf_counter()
+    pool = bd.human_pool(work, cfg.per_skill, cfg.seed, cfg.frames, cfg.workers, real=False)
+    clean = bd.robot_store(work, "robot", bd.TARGETS, cfg.robot_episodes, cfg.seed + 1)
+    bad = corrupt_store(clean, work / "robot_offset", Corruption(
+        "offset 6.7 cm x-y", "offset", 6.7, offset=(0.0474, -0.0474, 0.0)))
+    rows = []
+    for store_name, store in (("clean", clean), ("wrong wrist site 6.7 cm", bad)):
+        for dname, flow in DESCRIPTORS.items():
+            for w in WEIGHTS:
+                out = work / "runs" / store.path.name / f"{dname.split()[0]}_w{w:g}"
+                out.mkdir(parents=True, exist_ok=True)
+                cache = work / "flow_cache"
+                cache.mkdir(exist_ok=True)
+                if not (out / "flow_cache").exists():
+                    (out / "flow_cache").symlink_to(cache.resolve(), target_is_directory=True)
+                t = time.perf_counter()
+                mcfg = MineConfig(stages=("recall", "rank", "rerank"), rerank_k=cfg.rerank_k,
+                                  rerank_weight=w, flow=flow or None, time_scales=(1.0,),
+                                  align=False, recall=RecallConfig(recall_k=cfg.recall_k,
+                                                                   use_language=False))
+                info = mine(store, pool, out, mcfg)
+                p = _score(store, pool, out)
+                rows.append({"robot": store_name, "descriptor": dname,
+                             "weight": "flow alone" if w >= 1e6 else f"{w:g}",
+                             "p": p, "rerank_s": info["time_s"].get("rerank", 0.0),
+                             "wall_s": time.perf_counter() - t})
+    return {"rows": rows, "total_s": time.perf_counter() - t0,
+            "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
+            "anchors": rows and info["counts"]["anchors"]}
+
+
+def stage3_markdown(res: dict, figures: bool = True) -> str:
+    out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
+           f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only, "
+           f"rerank_k 30. Whole benchmark {res['total_s']:.0f} s.", ""]
+    rows = [{"robot": r["robot"], "descriptor": r["descriptor"], "Stage III weight": r["weight"],
+             "Stage II p@1": r["p"]["rank"][1], "Stage III p@1": r["p"]["rerank"][1],
+             "Stage II p@10": r["p"]["rank"][10], "Stage III p@10": r["p"]["rerank"][10],
+             "Stage III s": r["rerank_s"]} for r in res["rows"]]
+    out += [table(rows), "", "**Reading.**", ""]
+    for robot in dict.fromkeys(r["robot"] for r in res["rows"]):
+        mine = [r for r in res["rows"] if r["robot"] == robot]
+        alone = {r["descriptor"]: r["p"]["rerank"][1] for r in mine if r["weight"] == "flow alone"}
+        base = mine[0]["p"]["rank"]
+        default = next(r for r in mine if r["descriptor"].startswith("homography")
+                       and r["weight"] == "0.25")["p"]["rerank"]
+        ok = default[1] >= base[1] - 1e-9 and default[10] >= base[10] - 1e-9
+        out.append(f"- {robot}: flow alone reorders the Stage II top 30 to p@1 "
+                   + ", ".join(f"{v:.2f} ({k})" for k, v in alone.items())
+                   + f" against Stage II's {base[1]:.2f}. The default (homography, weight 0.25) "
+                   f"gives p@1 {default[1]:.2f} and p@10 {default[10]:.2f} against "
+                   f"{base[1]:.2f} / {base[10]:.2f}: "
+                   + ("Stage III ≥ Stage II." if ok else "below Stage II."))
+    out.append("- The flow descriptor on these skeleton renderings is a weak signal on its own; "
+               "fused with a small weight it only breaks Stage II's near-ties, which is why the "
+               "default weight is 0.25.")
+    return "\n".join(out)
+
+
+def _run(args) -> int:
+    return run_and_publish(args, "stage3",
+                           lambda: run_benchmark(Path(args.work), args.quick, args.workers),
+                           stage3_markdown, load=_load)
+
+
+def _load(path: Path) -> dict:
+    res = json.loads(path.read_text())
+    for r in res["rows"]:
+        r["p"] = {s: {int(k): v for k, v in d.items()} for s, d in r["p"].items()}
+    return res
