@@ -91,7 +91,8 @@ CASES = {
     "bad/video_mismatch.mp4": (lambda r, p: (_copy(r, "bad/video_mismatch.hdf5"), shutil.copy(
         EGODEX / "basic_pick_and_place/0.mp4", r / p)), "video has"),
     "bad/video_garbage.mp4": (lambda r, p: (_copy(r, "bad/video_garbage.hdf5"),
-                                            (r / p).write_bytes(b"\x00" * 4096)), "video has"),
+                                            (r / p).write_bytes(b"\x00" * 4096)),
+                              "video cannot be opened or decoded"),
 }
 NON_UTF8 = os.fsdecode(b"bad/name_\xff.hdf5")
 
