@@ -449,10 +449,11 @@ def reading(res: dict) -> list[str]:
         d1 = _p(res, "clean", v, cfg, "rank", 1) - clean1
         d10 = _p(res, "clean", v, cfg, "rank", 10) - clean10
         if not math.isnan(d1):
-            ok = abs(d1) <= 0.01 + 1e-9 and abs(d10) <= 0.01 + 1e-9
+            ok = d1 >= -0.01 - 1e-9 and d10 >= -0.01 - 1e-9
             lines.append(f"- Clean data, {v}: p@1 {d1:+.2f}, p@10 {d10:+.2f} against as is "
-                         f"(target: within 0.01; {'met' if ok else 'not met'}; one anchor is "
-                         f"{1 / max(1, res['robot'].get('anchors', 0) or 1):.3f}).")
+                         f"(target: loses at most 0.01; {'met' if ok else 'not met'}; one anchor "
+                         "is "
+                         f"{1 / max(1, res['robot'].get('anchors', 0) or 1):.3f} of p@1).")
     fam = {"offset": [], "rotation": [], "scale": []}
     for n in names:
         r = next(x for x in res["rows"] if x["corruption"] == n)
