@@ -1,13 +1,14 @@
 """``simdex bench stage3``: does Stage III verify? Flow descriptors and fusion side by side.
 
 On the robustness benchmark's synthetic pool and clean Shadow-hand robot store
-(:mod:`simdex.bench.robustness`), and on the same store with a wrong wrist site (6.7 cm, as
-``bench retrieval``'s corrupted rows), motion only:
+(:mod:`simdex.bench.robustness`), and on the same store with a wrong wrist site (4 cm along x:
+Stage II's p@10 falls from 0.77 to 0.59, so there is a loss to recover), motion only:
 
 - the flow descriptor alone (``rerank_weight`` 1e6: flow alone reorders each anchor's Stage II
   top 30, the first wave's rule), with camera motion removed by the median vector (the first
   wave's descriptor) or by a homography (the default);
-- Stage III fused with Stage II's rank at weights 0.25 (the default), 0.5 and 1.
+- Stage III fused with Stage II's rank at weights 1, 0.25 and 0.05 (the default);
+- the default at ``rerank_k`` 200, a list wide enough to pull up what Stage II placed lower.
 
 Scored like ``bench retrieval``: precision of the anchor's skill at 1 and 10 after Stage II and
 after Stage III, from the same run.
@@ -25,7 +26,7 @@ from simdex.bench import data as bd
 
 DESCRIPTORS = {"median (first wave)": {"ego_motion": "median"},
                "homography (default)": {}}
-WEIGHTS = (1e6, 1.0, 0.5, 0.25)
+WEIGHTS = (1e6, 1.0, 0.25, 0.05)
 
 
 def register(sub) -> None:
@@ -45,29 +46,30 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
     t0 = time.perf_counter()
     pool = bd.human_pool(work, cfg.per_skill, cfg.seed, cfg.frames, cfg.workers, real=False)
     clean = bd.robot_store(work, "robot", bd.TARGETS, cfg.robot_episodes, cfg.seed + 1)
-    bad = corrupt_store(clean, work / "robot_offset", Corruption(
-        "offset 6.7 cm x-y", "offset", 6.7, offset=(0.0474, -0.0474, 0.0)))
+    bad = corrupt_store(clean, work / "robot_offset4", Corruption(
+        "offset 4 cm x", "offset", 4.0, offset=(0.04, 0.0, 0.0)))
     rows = []
-    for store_name, store in (("clean", clean), ("wrong wrist site 6.7 cm", bad)):
-        for dname, flow in DESCRIPTORS.items():
-            for w in WEIGHTS:
-                out = work / "runs" / store.path.name / f"{dname.split()[0]}_w{w:g}"
-                out.mkdir(parents=True, exist_ok=True)
-                cache = work / "flow_cache"
-                cache.mkdir(exist_ok=True)
-                if not (out / "flow_cache").exists():
-                    (out / "flow_cache").symlink_to(cache.resolve(), target_is_directory=True)
-                t = time.perf_counter()
-                mcfg = MineConfig(stages=("recall", "rank", "rerank"), rerank_k=cfg.rerank_k,
-                                  rerank_weight=w, flow=flow or None, time_scales=(1.0,),
-                                  align=False, recall=RecallConfig(recall_k=cfg.recall_k,
-                                                                   use_language=False))
-                info = mine(store, pool, out, mcfg)
-                p = _score(store, pool, out)
-                rows.append({"robot": store_name, "descriptor": dname,
-                             "weight": "flow alone" if w >= 1e6 else f"{w:g}",
-                             "p": p, "rerank_s": info["time_s"].get("rerank", 0.0),
-                             "wall_s": time.perf_counter() - t})
+    for store_name, store in (("clean", clean), ("wrong wrist site 4 cm", bad)):
+        plan = [(d, f, w, cfg.rerank_k) for d, f in DESCRIPTORS.items() for w in WEIGHTS]
+        plan.append(("homography (default)", {}, 0.05, 200))
+        for dname, flow, w, rk in plan:
+            out = work / "stage3_runs" / store.path.name / f"{dname.split()[0]}_w{w:g}_k{rk}"
+            out.mkdir(parents=True, exist_ok=True)
+            cache = work / "flow_cache"
+            cache.mkdir(exist_ok=True)
+            if not (out / "flow_cache").exists():
+                (out / "flow_cache").symlink_to(cache.resolve(), target_is_directory=True)
+            t = time.perf_counter()
+            mcfg = MineConfig(stages=("recall", "rank", "rerank"), rerank_k=rk,
+                              rerank_weight=w, flow=flow or None, time_scales=(1.0,),
+                              align=False, recall=RecallConfig(recall_k=cfg.recall_k,
+                                                               use_language=False))
+            info = mine(store, pool, out, mcfg)
+            p = _score(store, pool, out)
+            rows.append({"robot": store_name, "descriptor": dname, "rerank_k": rk,
+                         "weight": "flow alone" if w >= 1e6 else f"{w:g}",
+                         "p": p, "rerank_s": info["time_s"].get("rerank", 0.0),
+                         "wall_s": time.perf_counter() - t})
     return {"rows": rows, "total_s": time.perf_counter() - t0,
             "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
             "anchors": rows and info["counts"]["anchors"]}
@@ -75,9 +77,10 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
 
 def stage3_markdown(res: dict, figures: bool = True) -> str:
     out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
-           f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only, "
-           f"rerank_k 30. Whole benchmark {res['total_s']:.0f} s.", ""]
-    rows = [{"robot": r["robot"], "descriptor": r["descriptor"], "Stage III weight": r["weight"],
+           f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only. Whole "
+           f"benchmark {res['total_s']:.0f} s.", ""]
+    rows = [{"robot": r["robot"], "descriptor": r["descriptor"], "rerank_k": r["rerank_k"],
+             "Stage III weight": r["weight"],
              "Stage II p@1": r["p"]["rank"][1], "Stage III p@1": r["p"]["rerank"][1],
              "Stage II p@10": r["p"]["rank"][10], "Stage III p@10": r["p"]["rerank"][10],
              "Stage III s": r["rerank_s"]} for r in res["rows"]]
@@ -87,17 +90,22 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
         alone = {r["descriptor"]: r["p"]["rerank"][1] for r in mine if r["weight"] == "flow alone"}
         base = mine[0]["p"]["rank"]
         default = next(r for r in mine if r["descriptor"].startswith("homography")
-                       and r["weight"] == "0.25")["p"]["rerank"]
+                       and r["weight"] == "0.05" and r["rerank_k"] == 30)["p"]["rerank"]
         ok = default[1] >= base[1] - 1e-9 and default[10] >= base[10] - 1e-9
         out.append(f"- {robot}: flow alone reorders the Stage II top 30 to p@1 "
                    + ", ".join(f"{v:.2f} ({k})" for k, v in alone.items())
-                   + f" against Stage II's {base[1]:.2f}. The default (homography, weight 0.25) "
+                   + f" against Stage II's {base[1]:.2f}. The default (homography, weight 0.05) "
                    f"gives p@1 {default[1]:.2f} and p@10 {default[10]:.2f} against "
                    f"{base[1]:.2f} / {base[10]:.2f}: "
                    + ("Stage III ≥ Stage II." if ok else "below Stage II."))
-    out.append("- The flow descriptor on these skeleton renderings is a weak signal on its own; "
-               "fused with a small weight it only breaks Stage II's near-ties, which is why the "
-               "default weight is 0.25.")
+    out.append("- On these skeleton renderings the flow descriptor does not tell the skills "
+               "apart within Stage II's top list (flow alone is far below Stage II), with either "
+               "camera-motion rule. Any weight that lets it move candidates costs precision, so "
+               "the default weight, 0.05, makes Stage III a tie-breaker: it moves a candidate "
+               "only past Stage II neighbours it nearly tied with. It cannot recover what a wrong "
+               "wrist site cost Stage II; alignment does (`bench robustness`). The paper's "
+               "Stage III gain needs clips where appearance carries the task; `--rerank-weight` "
+               "raises its say there.")
     return "\n".join(out)
 
 

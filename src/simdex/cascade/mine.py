@@ -71,8 +71,9 @@ class MineConfig:
         by default neither is
     idle_thresholds : wrist m/s, rotation rad/s, fingertip m/s below which a window is idle
     rerank_weight : Stage III's weight in its fusion with Stage II's rank (Stage II's is 1; a
-        large one, e.g. 1e6, lets flow alone reorder, the first wave's rule). 0.25 by
-        measurement (``docs/benchmarks.md``, "stage3"); see
+        large one, e.g. 1e6, lets flow alone reorder, the first wave's rule). 0.05 by
+        measurement: on the benchmarks' clips flow is a weak signal, so it breaks Stage II's
+        near-ties and moves nothing else (``docs/benchmarks.md``, "stage3"); see
         :func:`simdex.cascade.flow.rerank_order`
     max_anchor_share : no sample serves more than this share of the anchors in the mined subset
         (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
@@ -93,7 +94,7 @@ class MineConfig:
     keep_idle: bool = False
     idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
     max_anchor_share: float | None = 0.05
-    rerank_weight: float = 0.25
+    rerank_weight: float = 0.05
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:

@@ -37,6 +37,10 @@ def register(sub) -> None:
                    help="playback rates at which Stage II compares each anchor, e.g. 1,1.5,2 "
                         "(a slow robot demo played faster). Default auto: the rates the robot "
                         "store's speed ratio suggests (simdex robot align), 1 without one")
+    p.add_argument("--rerank-weight", type=nonneg_float, default=0.05,
+                   help="Stage III's weight when its flow rank is fused with Stage II's rank "
+                        "(Stage II's is 1; default 0.05: flow breaks near-ties; raise it when "
+                        "clips carry the task, e.g. real video on both sides)")
     p.add_argument("--keep-idle", action="store_true",
                    help="also mine idle anchors and idle human windows (hands barely moving; "
                         "left out by default, see simdex.cascade.idle)")
@@ -89,6 +93,7 @@ def _mine(args) -> int:
 
     cfg = MineConfig(
         time_scales=args.time_scales, align=not args.no_align, keep_idle=args.keep_idle,
+        rerank_weight=args.rerank_weight,
         max_anchor_share=None if args.max_anchor_share >= 1 else args.max_anchor_share,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
