@@ -382,8 +382,8 @@ rows never supervise the 46 robot dims (42-87). Train with a masked loss
 
 
 def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str | Path,
-                   pool: str | Path | None = None,
-                   config: ExportConfig | None = None) -> ExportResult:
+                   pool: str | Path | None = None, config: ExportConfig | None = None,
+                   progress=None) -> ExportResult:
     """Write robot episodes and a run's mined human windows as one LeRobot v3.0 dataset.
 
     Parameters
@@ -393,6 +393,7 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
     out : the dataset folder to create
     pool : the run's pool (default: the pool named in the run's ``run.json``)
     config : settings (:class:`ExportConfig`)
+    progress : called as ``progress(episodes_done, episodes)`` while episodes are written
 
     Returns
     -------
@@ -440,7 +441,8 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
             info = write_lerobot_v30(out, episodes, features(key, cfg.video_size), FPS, tasks,
                                      videos=videos, robot_type=robot.manifest.get(
                                          "settings", {}).get("embodiment"),
-                                     extra_files=extra, overwrite=cfg.overwrite)
+                                     extra_files=extra, overwrite=cfg.overwrite,
+                                     progress=progress)
             break
         except _VideoFailed as e:  # rare: the container opened but decoding failed
             log.warning("%s; episode %d exported without video", e.error, e.index)

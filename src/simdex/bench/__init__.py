@@ -67,9 +67,10 @@ def write_section(name: str, body: str, command: str | None = None,
 
 def add_result_args(p, work: str) -> None:
     """The options of a benchmark that keeps its results in ``<work>/results.json``."""
-    p.add_argument("--work", default=work)
+    p.add_argument("--work", default=work,
+                   help="working directory for inputs, runs and results (reused when present)")
     p.add_argument("--quick", action="store_true", help="CI-sized smoke run")
-    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default: all cores)")
     p.add_argument("--no-write", action="store_true", help="do not touch docs/benchmarks.md")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite the section from <work>/results.json without rerunning")

@@ -238,7 +238,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 def register(sub) -> None:
     p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
     add_result_args(p, "out/bench/cotrain")
-    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps per trained model")
     p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
     p.set_defaults(func=_run)
 

@@ -20,10 +20,14 @@ REPO = Path(__file__).resolve().parents[3]
 
 def register(sub) -> None:
     p = sub.add_parser("g1", help="real G1 anchors vs the real EgoDex pool: task shares")
-    p.add_argument("--data", default=str(REPO / "data"))
-    p.add_argument("--work", default="out/bench/g1")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--no-write", action="store_true")
+    p.add_argument("--data", default=str(REPO / "data"),
+                   help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
+    p.add_argument("--work", default="out/bench/g1",
+                   help="working directory for inputs, runs and results (reused when present)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
+    p.add_argument("--no-write", action="store_true",
+                   help="print the section, do not touch docs/benchmarks.md")
     p.set_defaults(func=_run)
 
 

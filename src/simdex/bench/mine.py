@@ -51,23 +51,28 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int, default=32_034_551, help="pool samples")
     p.add_argument("--anchor-frames", type=int, default=1_350_000,
                    help="frames of the anchor store (anchors = frames / stride)")
-    p.add_argument("--stride", type=int, default=10)
-    p.add_argument("--recall-k", type=int, default=1000)
-    p.add_argument("--nprobe", type=int, default=32)
+    p.add_argument("--stride", type=int, default=10, help="anchor stride in robot frames")
+    p.add_argument("--recall-k", type=int, default=1000,
+                   help="Stage I candidates kept per anchor after fusion")
+    p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited per query")
     p.add_argument("--exact-queries", type=int, default=500,
                    help="anchors whose IVF candidates are checked against exact search")
     p.add_argument("--sub-samples", type=int, default=500_000,
                    help="pool size of the side-by-side exhaustive comparison")
-    p.add_argument("--sub-anchors", type=int, default=100)
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--sub-anchors", type=int, default=100,
+                   help="anchors used for the recall measurement against exact search")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="ray: mine with the pool in shards held by Ray actors")
     p.add_argument("--address", default=None, help="Ray cluster (default: start one here)")
     p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
-    p.add_argument("--work", default="out/bench/mine")
+    p.add_argument("--work", default="out/bench/mine",
+                   help="working directory for inputs, runs and results (reused when present)")
     p.add_argument("--nprobe-sweep", default=None, metavar="N,N,...",
                    help="only measure Stage I recall vs exact search and search time per nprobe")
-    p.add_argument("--no-write", action="store_true")
+    p.add_argument("--no-write", action="store_true",
+                   help="print the section, do not touch docs/benchmarks.md")
     p.set_defaults(func=_run)
 
 

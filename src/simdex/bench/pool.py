@@ -22,10 +22,12 @@ RANKING_ARRAYS = ("frames/action.npy", "frames/valid.npy", "frames/wrist.npy")
 def register(sub) -> None:
     p = sub.add_parser("pool", help="pool build throughput and window gathers")
     p.add_argument("--episodes", type=int, default=2000, help="synthetic HDF5 episodes")
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
     p.add_argument("--work", default="out/bench/pool", help="scratch directory")
     p.add_argument("--gather", type=int, default=100_000, help="random windows to gather")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the generated data and sampling (default 0)")
     p.add_argument("--no-write", action="store_true", help="print, do not touch the doc")
     p.set_defaults(func=_run)
 

@@ -256,8 +256,10 @@ def register(sub) -> None:
     p = sub.add_parser("retrieval", help="precision@k per cascade stage, peers, real episodes")
     add_result_args(p, "out/bench/retrieval")
     p.add_argument("--per-skill", type=int, default=None, help="synthetic episodes per skill")
-    p.add_argument("--robot-episodes", type=int, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--robot-episodes", type=int, default=None,
+                   help="robot demonstrations per target skill")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the generated data and sampling (default 0)")
     p.set_defaults(func=_run)
 
 

@@ -504,7 +504,8 @@ def register(sub) -> None:
     p = sub.add_parser("robustness", help="retrieval under a wrong wrist site, rotation, hand "
                                           "scale, speed or finger count; with alignment")
     add_result_args(p, "out/bench/robustness")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the generated data and sampling (default 0)")
     p.set_defaults(func=_run)
 
 

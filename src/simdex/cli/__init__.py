@@ -25,12 +25,33 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see '{self.prog} --help')\n")
 
 
+def _global_options(p: argparse.ArgumentParser, top: bool) -> None:
+    """-v and -q, accepted before or after any verb (a verb's copy does not reset the top's)."""
+    default = False if top else argparse.SUPPRESS
+    p.add_argument("-v", "--verbose", action="store_true", default=default,
+                   help="log at INFO level; tracebacks with errors")
+    p.add_argument("-q", "--quiet", action="store_true", default=default,
+                   help="only errors: no progress, warnings or summary")
+
+
+def _subparsers(p: argparse.ArgumentParser):
+    for action in p._actions:  # argparse keeps sub-commands here
+        if isinstance(action, argparse._SubParsersAction):
+            for child in dict.fromkeys(action.choices.values()):
+                yield child
+                yield from _subparsers(child)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from simdex import __version__
+
     parser = _Parser(
         prog="simdex",
         description="Mine egocentric human data that resembles robot demonstrations (SiMDex).",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+    _global_options(parser, top=True)
+    parser.add_argument("--version", action="version", version=f"simdex {__version__}",
+                        help="print the version and exit")
     sub = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
     for name in VERB_MODULES:
         try:
@@ -40,6 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # verb not shipped yet
             raise
         mod.register(sub)
+    for child in _subparsers(parser):
+        _global_options(child, top=False)
     return parser
 
 
@@ -48,10 +71,13 @@ def main(argv: list[str] | None = None) -> int:
     and exit code 2; ``-v`` adds the traceback. An unexpected internal error exits with 1."""
     import errno
 
+    from simdex.cli import common
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    common.QUIET = bool(args.quiet)
+    level = logging.INFO if args.verbose else logging.ERROR if args.quiet else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
     except SimdexError as e:
@@ -66,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
             _fail(args, f"simdex: error: {where}: {e.strerror or e} (stopped)")
         return 2
     except KeyboardInterrupt:
-        print("simdex: interrupted; finished work is kept (run the same command again to go "
-              "on where it can resume)", file=sys.stderr)
+        print(f"simdex: interrupted; {INTERRUPTED[getattr(args, 'interrupt', 'resume')]}",
+              file=sys.stderr)
         return 130
     except MemoryError:
         _fail(args, "simdex: error: out of memory (stopped; try fewer --workers or a smaller "
@@ -77,6 +103,16 @@ def main(argv: list[str] | None = None) -> int:
         _fail(args, f"simdex: internal error: {type(e).__name__}: {e} (run with -v for the "
                     "traceback, and please report it)")
         return 1
+
+
+INTERRUPTED = {
+    "resume": "finished work is kept: run the same command again to resume",
+    "atomic": "nothing was written or replaced (the output is built beside --out and moved in "
+              "only when complete); run the same command again to start over",
+    "none": "nothing was written",
+    "rerun": "what was written may be incomplete; run the same command again to redo it",
+}
+"""What an interrupt leaves, per verb (``set_defaults(interrupt=...)``; default "resume")."""
 
 
 def _fail(args, line: str) -> None:

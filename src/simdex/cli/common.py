@@ -1,24 +1,56 @@
-"""Helpers shared by CLI verbs: progress bars and tables (only the CLI prints)."""
+"""Helpers shared by CLI verbs: progress bars, results and tables (only the CLI prints).
+
+Conventions every verb follows: progress goes to stderr, so stdout holds only results; ``-q``
+silences progress, warnings and the human-readable summary (errors still print); ``--json``
+prints the verb's result as one JSON document on stdout instead of the summary.
+"""
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+
+QUIET = False
+"""Set by ``simdex -q``: no progress, no summary tables."""
+
+
+def stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
 
 
 @contextmanager
 def progress_bar(description: str) -> Iterator[Callable[[int, int], None]]:
-    """A rich progress bar; yields ``update(done, total)``."""
+    """A rich progress bar on stderr (nothing with ``-q``); yields ``update(done, total)``."""
+    if QUIET:
+        yield lambda done, total: None
+        return
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), transient=False) as prog:
+                  TimeElapsedColumn(), transient=False, console=stderr_console()) as prog:
         task = prog.add_task(description, total=None)
 
         def update(done: int, total: int) -> None:
             prog.update(task, completed=done, total=total)
 
         yield update
+
+
+def add_json(p, what: str = "the result") -> None:
+    """``--json``: print ``what`` as JSON on stdout instead of the summary."""
+    p.add_argument("--json", action="store_true",
+                   help=f"print {what} as one JSON document on stdout (no summary)")
+
+
+def emit(args, data, human: Callable[[], None]) -> None:
+    """The verb's result: JSON with ``--json``, else ``human()`` unless ``-q``."""
+    if getattr(args, "json", False):
+        print(json.dumps(data, indent=2, sort_keys=True, default=str))
+    elif not QUIET:
+        human()
 
 
 def add_engine_args(p) -> None:

@@ -28,8 +28,10 @@ def register(sub) -> None:
     p.add_argument("--out", default="out/demo", help="output directory (default out/demo)")
     p.add_argument("--data", default=str(REPO / "data"),
                    help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
-    p.add_argument("--anchor-stride", type=positive_int, default=10)
-    p.add_argument("--workers", type=positive_int, default=None)
+    p.add_argument("--anchor-stride", type=positive_int, default=10,
+                   help="one anchor every this many frames of each robot episode (default 10)")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="worker processes (default: all cores)")
     p.set_defaults(func=_demo)
 
 

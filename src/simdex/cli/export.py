@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from simdex.cli.common import add_json, emit, progress_bar
+
 
 def _size(text: str) -> tuple[int, int]:
     try:
@@ -40,8 +42,11 @@ def register(sub) -> None:
                     help="exported frame size WIDTHxHEIGHT, letterboxed (default 640x480)")
     le.add_argument("--video-key", default="observation.images.head",
                     help="name of the video feature (default observation.images.head)")
-    le.add_argument("--overwrite", action="store_true", help="replace an existing --out")
-    le.set_defaults(func=_lerobot)
+    le.add_argument("--overwrite", action="store_true",
+                    help="replace an existing --out (the new dataset is built beside it and "
+                         "moved in only when complete)")
+    add_json(le, "the export's counts and info.json")
+    le.set_defaults(func=_lerobot, interrupt="atomic")
 
 
 def _lerobot(args) -> int:
@@ -50,8 +55,14 @@ def _lerobot(args) -> int:
     cfg = ExportConfig(video=not args.no_video, video_size=args.video_size,
                        video_key=args.video_key, robot_episodes=args.robot_episodes,
                        overwrite=args.overwrite)
-    r = export_lerobot(args.robot, args.human, args.out, pool=args.pool, config=cfg)
+    with progress_bar("export (episodes encoded)") as update:
+        r = export_lerobot(args.robot, args.human, args.out, pool=args.pool, config=cfg,
+                           progress=update)
     video = f", {r.n_with_video} with video" if r.n_with_video else ", no video"
-    print(f"{r.root}: {r.n_robot_episodes} robot + {r.n_human_episodes} human episodes "
-          f"({r.n_human_windows} mined windows), {r.n_frames} frames{video}")
+    data = {"root": str(r.root), "robot_episodes": r.n_robot_episodes,
+            "human_episodes": r.n_human_episodes, "human_windows": r.n_human_windows,
+            "frames": r.n_frames, "with_video": r.n_with_video, "info": r.info}
+    emit(args, data, lambda: print(
+        f"{r.root}: {r.n_robot_episodes} robot + {r.n_human_episodes} human episodes "
+        f"({r.n_human_windows} mined windows), {r.n_frames} frames{video}"))
     return 0

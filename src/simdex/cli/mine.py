@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 from simdex.cli.common import (
+    add_json,
+    emit,
     nonneg_float,
     nonneg_int,
     positive_float,
@@ -20,19 +22,24 @@ def register(sub) -> None:
                    help="comma-separated prefix of recall,rank,rerank (default: all three)")
     p.add_argument("--no-language", action="store_true", help="recall by pose only")
     p.add_argument("--no-pose", action="store_true", help="recall by language only")
-    p.add_argument("--anchor-stride", type=positive_int, default=10)
-    p.add_argument("--recall-k", type=positive_int, default=1000)
-    p.add_argument("--per-anchor", type=positive_int, default=10)
+    p.add_argument("--anchor-stride", type=positive_int, default=10,
+                   help="one anchor every this many frames of each robot episode (default 10)")
+    p.add_argument("--recall-k", type=positive_int, default=1000,
+                   help="Stage I candidates kept per anchor after fusion")
+    p.add_argument("--per-anchor", type=positive_int, default=10,
+                   help="mined samples kept per anchor, one per source episode (default 10)")
     p.add_argument("--rerank-k", type=positive_int, default=30,
                    help="Stage II list length handed to Stage III")
     p.add_argument("--budget", type=positive_int, default=None,
                    help="cap on the mined subset's size")
-    p.add_argument("--rrf-k", type=nonneg_float, default=60.0)
+    p.add_argument("--rrf-k", type=nonneg_float, default=60.0,
+                   help="reciprocal-rank-fusion constant of Stage I (default 60)")
     p.add_argument("--nprobe", type=positive_int, default=32,
                    help="IVF lists visited (large pools)")
     p.add_argument("--batch", type=positive_int, default=2048,
                    help="anchors per unit of work (searched at once; the resume step)")
-    p.add_argument("--seed", type=nonneg_int, default=0)
+    p.add_argument("--seed", type=nonneg_int, default=0,
+                   help="seed of the generated data and sampling (default 0)")
     p.add_argument("--time-scales", default="auto", type=time_scales,
                    help="playback rates at which Stage II compares each anchor, e.g. 1,1.5,2 "
                         "(a slow robot demo played faster). Default auto: the rates the robot "
@@ -58,17 +65,20 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace what --out holds even if it is not a run (the old contents "
                         "stay readable until the new run is complete)")
+    add_json(p, "run.json")
     p.set_defaults(func=_mine)
 
     r = sub.add_parser("sample-random", help="an equal-size random baseline in the mined schema")
-    r.add_argument("--pool", required=True)
-    r.add_argument("--count", type=nonneg_int, required=True)
-    r.add_argument("--seed", type=nonneg_int, default=0)
-    r.add_argument("--out", required=True)
+    r.add_argument("--pool", required=True, help="human pool store")
+    r.add_argument("--count", type=nonneg_int, required=True,
+                   help="samples to draw (e.g. the size of a mined subset)")
+    r.add_argument("--seed", type=nonneg_int, default=0, help="sampling seed (default 0)")
+    r.add_argument("--out", required=True, help="run directory to write")
     r.add_argument("--overwrite", action="store_true",
                    help="replace what --out holds even if it is not a run (the old contents "
                         "stay readable until the new run is complete)")
-    r.set_defaults(func=_random)
+    add_json(r, "run.json")
+    r.set_defaults(func=_random, interrupt="none")
 
 
 def time_scales(text: str):
@@ -114,7 +124,7 @@ def _mine(args) -> int:
         else:
             run = mine(args.robot, args.pool, args.out, cfg, progress=report,
                        overwrite=args.overwrite)
-    print_run(args.out, run)
+    emit(args, run, lambda: print_run(args.out, run))
     return 0
 
 
@@ -122,7 +132,8 @@ def _random(args) -> int:
     from simdex.cascade.mine import sample_random
 
     run = sample_random(args.pool, args.count, args.seed, args.out, overwrite=args.overwrite)
-    print(f"{run['counts']['mined']:,} random samples written to {args.out}/mined.parquet")
+    emit(args, run, lambda: print(f"{run['counts']['mined']:,} random samples written to "
+                                  f"{args.out}/mined.parquet"))
     return 0
 
 

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import json
-
-from simdex.cli.common import add_engine_args, engine_from_args, progress_bar
+from simdex.cli.common import add_engine_args, add_json, emit, engine_from_args, progress_bar
 
 
 def register(sub) -> None:
@@ -17,11 +15,12 @@ def register(sub) -> None:
     b.add_argument("--overwrite", action="store_true",
                    help="replace what --out holds even if it is not a pool (the old contents "
                         "stay readable until the new pool is complete)")
+    add_json(b, "the pool's summary")
     b.set_defaults(func=_build)
     i = ps.add_parser("info", help="print a pool's summary")
-    i.add_argument("pool")
-    i.add_argument("--json", action="store_true", help="machine-readable output")
-    i.set_defaults(func=_info)
+    i.add_argument("pool", help="pool store directory")
+    add_json(i, "the pool's summary")
+    i.set_defaults(func=_info, interrupt="none")
 
 
 def _build(args) -> int:
@@ -30,7 +29,7 @@ def _build(args) -> int:
     with progress_bar("pool build (shards)") as update:
         pool = Pool.build(args.root, args.out, engine=engine_from_args(args), progress=update,
                           overwrite=args.overwrite)
-    print_summary(pool.summary())
+    emit(args, pool.summary(), lambda: print_summary(pool.summary()))
     return 0
 
 
@@ -38,10 +37,7 @@ def _info(args) -> int:
     from simdex.pool import Pool
 
     s = Pool.open(args.pool).summary()
-    if args.json:
-        print(json.dumps(s, indent=2))
-    else:
-        print_summary(s)
+    emit(args, s, lambda: print_summary(s))
     return 0
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import positive_int
+from simdex.cli.common import add_json, emit, positive_int, progress_bar
 
 
 def register(sub) -> None:
@@ -16,7 +16,8 @@ def register(sub) -> None:
                    help="anchors per robot task when --anchors is not given (default 3)")
     p.add_argument("--pool", default=None, help="pool store, if moved since the run")
     p.add_argument("--robot", default=None, help="robot store, if moved since the run")
-    p.set_defaults(func=_report)
+    add_json(p, "the page's path and figure count")
+    p.set_defaults(func=_report, interrupt="rerun")
 
 
 def _report(args) -> int:
@@ -25,7 +26,9 @@ def _report(args) -> int:
 
     if args.anchors is not None and args.anchors < 1 or args.per_task < 1:
         raise SimdexError("--anchors and --per-task must be positive")
-    index = write_report(args.run, args.out, anchors=args.anchors, per_task=args.per_task,
-                         pool=args.pool, robot=args.robot)
-    print(index)
+    with progress_bar("report (anchors drawn)") as update:
+        index = write_report(args.run, args.out, anchors=args.anchors, per_task=args.per_task,
+                             pool=args.pool, robot=args.robot, progress=update)
+    figures = len(list(index.parent.glob("fig-*.png")))
+    emit(args, {"index": str(index), "figures": figures}, lambda: print(index))
     return 0

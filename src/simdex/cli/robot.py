@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-import json
-
 from simdex.cli.common import (
     add_engine_args,
+    add_json,
+    emit,
     engine_from_args,
     nonneg_float,
     nonneg_int,
@@ -27,6 +27,7 @@ def register(sub) -> None:
                         "contents stay readable until the new store is complete)")
     b.add_argument("--align-to", metavar="POOL", default=None,
                    help="then fit the alignment to this pool (as simdex robot align)")
+    add_json(b, "the store's summary and import figures")
     b.set_defaults(func=_import)
     a = ps.add_parser("align", help="fit a robot store's hands to a pool's human hands "
                                     "(wrist offset, rotation, scale; speed ratio)")
@@ -37,12 +38,12 @@ def register(sub) -> None:
                    help="largest wrist-frame rotation the fit may use (default 35)")
     a.add_argument("--seed", type=nonneg_int, default=0, help="seed of the pool sample")
     a.add_argument("--clear", action="store_true", help="remove the alignment instead")
-    a.add_argument("--json", action="store_true", help="machine-readable output")
-    a.set_defaults(func=_align)
+    add_json(a, "the fitted alignment")
+    a.set_defaults(func=_align, interrupt="none")
     i = ps.add_parser("info", help="print a robot store's summary")
-    i.add_argument("robot")
-    i.add_argument("--json", action="store_true", help="machine-readable output")
-    i.set_defaults(func=_info)
+    i.add_argument("robot", help="robot store directory")
+    add_json(i, "the store's summary")
+    i.set_defaults(func=_info, interrupt="none")
 
 
 def _import(args) -> int:
@@ -56,11 +57,15 @@ def _import(args) -> int:
         from simdex.robot.align import align
 
         align(store, args.align_to)
-    print_summary(store.summary())
     st = store.import_stats
-    if st:
-        print(f"imported {st['frames']:,} frames in {st['seconds']:.1f} s "
-              f"({st['frames_per_s']:,.0f} frames/s)")
+
+    def human() -> None:
+        print_summary(store.summary())
+        if st:
+            print(f"imported {st['frames']:,} frames in {st['seconds']:.1f} s "
+                  f"({st['frames_per_s']:,.0f} frames/s)")
+
+    emit(args, {**store.summary(), "import": st}, human)
     return 0
 
 
@@ -83,10 +88,7 @@ def _align(args) -> int:
     if args.rotation_limit is not None:
         settings = replace(settings, rotation_limit_deg=args.rotation_limit)
     a = align(store, args.pool, settings)
-    if args.json:
-        print(json.dumps(a.to_dict(), indent=2))
-    else:
-        print_alignment(a.to_dict())
+    emit(args, a.to_dict(), lambda: print_alignment(a.to_dict()))
     return 0
 
 
@@ -121,10 +123,7 @@ def _info(args) -> int:
     from simdex.robot import RobotStore
 
     s = RobotStore.open(args.robot).summary()
-    if args.json:
-        print(json.dumps(s, indent=2))
-    else:
-        print_summary(s)
+    emit(args, s, lambda: print_summary(s))
     return 0
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import nonneg_int, positive_int, progress_bar
+from simdex.cli.common import add_json, emit, nonneg_int, positive_int, progress_bar
 
 
 def register(sub) -> None:
@@ -15,7 +15,8 @@ def register(sub) -> None:
                    help="episodes in all, shared round-robin among the skills (default 28)")
     _common(e)
     e.add_argument("--video", action="store_true", help="also render <i>.mp4 from the camera")
-    e.set_defaults(func=_egodex)
+    add_json(e, "the files written")
+    e.set_defaults(func=_egodex, interrupt="rerun")
 
     q = ps.add_parser("pool", help="write a pool store of synthetic episodes directly (no HDF5)")
     q.add_argument("--samples", type=positive_int, required=True, help="window samples in the pool")
@@ -23,10 +24,11 @@ def register(sub) -> None:
     q.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: all)")
     _common(q)
+    add_json(q, "the pool's summary")
     q.set_defaults(func=_pool)
 
     k = ps.add_parser("skills", help="list the skill library")
-    k.set_defaults(func=_skills)
+    k.set_defaults(func=_skills, interrupt="none")
 
     try:
         from simdex.cli import synth_robot
@@ -59,7 +61,8 @@ def _egodex(args) -> int:
     cfg = _config(args, episodes=args.episodes, video=args.video)
     with progress_bar("synth egodex (episodes)") as update:
         files = write_egodex(args.out, cfg, progress=update)
-    print(f"wrote {len(files)} episodes under {args.out}")
+    emit(args, {"out": str(args.out), "episodes": [str(f) for f in files]},
+         lambda: print(f"wrote {len(files)} episodes under {args.out}"))
     return 0
 
 
@@ -70,7 +73,7 @@ def _pool(args) -> int:
     with progress_bar("synth pool (shards)") as update:
         pool = synth_pool(args.out, args.samples, _config(args), workers=args.workers,
                           progress=update)
-    print_summary(pool.summary())
+    emit(args, pool.summary(), lambda: print_summary(pool.summary()))
     return 0
 
 

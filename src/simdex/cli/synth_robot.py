@@ -38,7 +38,7 @@ def register(synth_subparsers) -> None:
     p.add_argument("--video", action="store_true",
                    help="render each episode's clip (the robot skeleton from a head camera)")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
-    p.set_defaults(func=_run)
+    p.set_defaults(func=_run, interrupt="rerun")
 
 
 def _run(args) -> int:

@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
-import json
-
-from simdex.cli.common import nonneg_float, nonneg_int, positive_float, positive_int
+from simdex.cli import common
+from simdex.cli.common import (
+    add_json,
+    emit,
+    nonneg_float,
+    nonneg_int,
+    positive_float,
+    positive_int,
+)
 
 
 def register(sub) -> None:
@@ -30,6 +36,7 @@ def register(sub) -> None:
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
+    add_json(p, "the final step, loss and speed")
     p.set_defaults(func=_train)
 
     e = sub.add_parser("eval", help="action-chunk error of a trained model on held-out robot data")
@@ -38,9 +45,9 @@ def register(sub) -> None:
     e.add_argument("--samples", type=positive_int, default=512,
                    help="samples scored, drawn by --seed (default 512; 0 for all)")
     e.add_argument("--seed", type=nonneg_int, default=0, help="picks samples and starting noise")
-    e.add_argument("--json", action="store_true", help="machine-readable output")
+    add_json(e, "the scores")
     e.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
-    e.set_defaults(func=_evaluate)
+    e.set_defaults(func=_evaluate, interrupt="none")
 
 
 def _threads(n: int | None) -> None:
@@ -61,7 +68,7 @@ def _train(args) -> int:
                          checkpoint_every=args.checkpoint_every, images=args.images)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
-                  ) as prog:
+                  console=common.stderr_console(), disable=common.QUIET) as prog:
         task = prog.add_task("train", total=args.steps, loss=float("nan"), lr=0.0)
 
         def on_step(step: int, loss: float, lr: float) -> None:
@@ -69,7 +76,10 @@ def _train(args) -> int:
 
         res = train(args.robot, args.out, human=args.human, pool=args.pool, config=config,
                     on_step=on_step)
-    print(f"{res.model}: step {res.step}, loss {res.loss:.4f}, {res.steps_per_s:.1f} steps/s")
+    emit(args, {"model": str(res.model), "step": res.step, "loss": res.loss,
+                "steps_per_s": res.steps_per_s},
+         lambda: print(f"{res.model}: step {res.step}, loss {res.loss:.4f}, "
+                       f"{res.steps_per_s:.1f} steps/s"))
     return 0
 
 
@@ -81,8 +91,8 @@ def _evaluate(args) -> int:
 
     _threads(args.threads)
     r = evaluate(args.model, args.robot, n_samples=args.samples or None, seed=args.seed)
-    if args.json:
-        print(json.dumps(r.to_dict(), indent=2))
+    if args.json or common.QUIET:
+        emit(args, r.to_dict(), lambda: None)
         return 0
     t = Table(title=f"{args.model} on {args.robot} ({r.n_samples} samples, seed {r.seed})")
     for col in ("action-chunk MSE", "normalised", "original units", "entries"):

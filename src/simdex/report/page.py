@@ -96,7 +96,8 @@ def _columns(run: Run) -> dict[str, np.ndarray] | None:
 
 def write_report(run_dir: str | Path, out_dir: str | Path,
                  anchors: int | Sequence[tuple[int, int]] | None = None, per_task: int = 3, *,
-                 pool: str | Path | None = None, robot: str | Path | None = None) -> Path:
+                 pool: str | Path | None = None, robot: str | Path | None = None,
+                 progress=None) -> Path:
     """Write the HTML report of the run at ``run_dir`` into ``out_dir``.
 
     Parameters
@@ -112,6 +113,8 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
         Anchors per robot task when ``anchors`` is None.
     pool, robot : str or Path, optional
         The stores, when they moved since the run (default: the paths in ``run.json``).
+    progress : callable, optional
+        Called as ``progress(anchors_drawn, anchors)`` while the detailed anchors are drawn.
 
     Returns
     -------
@@ -128,7 +131,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     body = [_summary(ctx)]
     if cand is not None and r is not None:
         chosen = choose_anchors(cand, r, anchors, per_task)
-        body.append(_anchor_section(ctx, chosen))
+        body.append(_anchor_section(ctx, chosen, progress))
         body.append(_anchor_index(ctx))
         body.append(_composition(ctx))
         body.append(_scores(ctx))
@@ -459,7 +462,7 @@ def _score_cell(rank_score: tuple[int, float] | None) -> str:
     return f"{rank} / {score:.4g}" if np.isfinite(score) else f"{rank} / no video"
 
 
-def _anchor_section(ctx: _Ctx, chosen: list[tuple[int, int]]) -> str:
+def _anchor_section(ctx: _Ctx, chosen: list[tuple[int, int]], progress=None) -> str:
     intro = (
         "<p>Each anchor beside the top candidate after each stage. Wrist paths are drawn in the "
         "canonical wrist frame of the window's first frame (each hand its own; left hands "
@@ -469,7 +472,11 @@ def _anchor_section(ctx: _Ctx, chosen: list[tuple[int, int]]) -> str:
         "the <em>recall top</em> is the best recall-ranked of those; its rank is its place in "
         "the full recall list. Scores: " + "; ".join(
             f"{s}: {SCORE_MEANING[s]}" for s in ctx.stages) + ".</p>")
-    parts = [_one_anchor(ctx, k, e, f) for k, (e, f) in enumerate(chosen)]
+    parts = []
+    for k, (e, f) in enumerate(chosen):
+        parts.append(_one_anchor(ctx, k, e, f))
+        if progress:
+            progress(k + 1, len(chosen))
     toc = " · ".join(f'<a href="#anchor-{k}">{e}:{f}</a>' for k, (e, f) in enumerate(chosen))
     return section("anchors", f"Anchors ({len(chosen)} shown)",
                    intro + f"<p>{toc}</p>" + "".join(parts))

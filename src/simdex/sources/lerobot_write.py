@@ -197,8 +197,8 @@ def _frames_of(item: Any, where: str):
         cap.release()
 
 
-def _write_video(path: Path, items: Sequence[Any], lengths: list[int], fps: int, key: str
-                 ) -> tuple[dict, list[dict]]:
+def _write_video(path: Path, items: Sequence[Any], lengths: list[int], fps: int, key: str,
+                 progress=None) -> tuple[dict, list[dict]]:
     """Encode every episode's frames into one mp4; returns (video info, per-episode stats)."""
     import cv2
 
@@ -224,6 +224,8 @@ def _write_video(path: Path, items: Sequence[Any], lengths: list[int], fps: int,
             if count != n:
                 raise SimdexError(f"videos[{key!r}][{e}]: {count} frames, the episode has {n}")
             stats.append(_video_stats(np.stack(sample)))
+            if progress:
+                progress(e + 1, len(lengths))
     finally:
         if writer is not None:
             writer.release()
@@ -271,7 +273,7 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
                       videos: Mapping[str, Sequence[Any]] | None = None,
                       robot_type: str | None = None,
                       extra_files: Mapping[str, bytes] | None = None,
-                      overwrite: bool = False) -> dict:
+                      overwrite: bool = False, progress=None) -> dict:
     """Write a LeRobot v3.0 dataset.
 
     Parameters
@@ -289,6 +291,7 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
     robot_type : ``info.json`` robot_type
     extra_files : relative path -> bytes, written inside the dataset (e.g. an embodiment file)
     overwrite : replace an existing dataset at ``root``
+    progress : called as ``progress(episodes_done, episodes)`` while the video is encoded
 
     Returns
     -------
@@ -310,7 +313,7 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
     tmp.mkdir(parents=True)
     try:
         info = _write_all(tmp, episodes, dict(features), fps, list(tasks), lengths,
-                          dict(videos or {}), robot_type)
+                          dict(videos or {}), robot_type, progress)
         for rel, data in (extra_files or {}).items():
             atomic_write_bytes(tmp / rel, data)
         if root.exists():
@@ -325,7 +328,7 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
 
 
 def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
-               lengths: list[int], videos: dict, robot_type: str | None) -> dict:
+               lengths: list[int], videos: dict, robot_type: str | None, progress=None) -> dict:
     task_list = list(dict.fromkeys(tasks))  # first-seen order, like LeRobot
     task_id = {t: i for i, t in enumerate(task_list)}
     all_ft = {**features, **DEFAULT_FEATURES}
@@ -344,7 +347,7 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
         "dataset_to_index": (starts + np.asarray(lengths)).tolist()}
     for key in [k for k, f in features.items() if f["dtype"] == "video"]:
         path = out / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
-        vinfo, vstats = _write_video(path, videos[key], lengths, fps, key)
+        vinfo, vstats = _write_video(path, videos[key], lengths, fps, key, progress)
         h, w = vinfo["video.height"], vinfo["video.width"]
         all_ft[key] = {**features[key], "shape": [h, w, 3],
                        "names": features[key].get("names") or ["height", "width", "channels"],

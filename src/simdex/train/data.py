@@ -415,7 +415,10 @@ def _pool_from_run(run: Path) -> Path:
     meta_path = run / "run.json"
     if not meta_path.exists():
         raise InputError(str(meta_path), "no run.json to name the pool; pass the pool explicitly")
-    meta = read_json(meta_path)
+    try:
+        meta = read_json(meta_path)
+    except (OSError, ValueError) as e:
+        raise InputError(str(meta_path), f"unreadable ({type(e).__name__}: {e})") from None
     try:
         path = Path(meta["inputs"]["pool"]["path"])
     except (KeyError, TypeError) as e:
