@@ -68,7 +68,7 @@ def test_layout_follows_lerobot_rules(exported):
     assert info["codebase_version"] == "v3.0" and info["fps"] == 30
     assert info["robot_type"] == "g1_inspire" and info["splits"] == {"train": "0:19"}
     assert ft["action"] == {"dtype": "float32", "shape": [88], "names": ft["action"]["names"]}
-    assert len(ft["action"]["names"]) == 88 and ft["action_mask"]["dtype"] == "bool"
+    assert len(ft["action"]["names"]) == 88 and ft["mask.action"]["dtype"] == "bool"
     assert ft[VIDEO_KEY]["shape"] == [SIZE[1], SIZE[0], 3]
     assert ft[VIDEO_KEY]["names"] == ["height", "width", "channels"]
     assert all("/" not in k and {"dtype", "shape", "names"} <= set(f) for k, f in ft.items())
@@ -83,7 +83,7 @@ def test_layout_follows_lerobot_rules(exported):
             assert pa.types.is_fixed_size_list(typ) and typ.list_size == f["shape"][0], k
     # dataset_to_policy_features: only the real inputs and the action carry its prefixes.
     assert sorted(k for k in ft if k.startswith(("observation", "action"))) == \
-        ["action", "action_mask", "observation.images.head", "observation.state"]
+        ["action", "observation.images.head", "observation.state"]
 
     n = info["total_frames"]
     assert n == res.n_frames == len(cols["index"]) and np.array_equal(cols["index"][:, 0],
@@ -108,9 +108,31 @@ def test_layout_follows_lerobot_rules(exported):
         assert all(f"stats/{k}/{s}" in e for k in ft for s in STATS)
     stats = json.loads((out / "meta/stats.json").read_text())
     assert set(stats) == set(ft)
+    camera = int((cols["mask.camera"][:, 0] > 0).sum())
     for k, s in stats.items():
-        assert {*STATS, "q01", "q50", "q99"} <= set(s) and s["count"] == [n], k
-    assert np.allclose(stats["action"]["mean"], cols["action"].mean(0), atol=1e-5)
+        want = [camera] if k == VIDEO_KEY else [n]  # placeholders are not counted
+        assert {*STATS, "q01", "q50", "q99"} <= set(s) and s["count"] == want, k
+    # over valid entries only: a masked dim's zeros never count
+    m = cols["mask.action"].astype(bool)
+    a = cols["action"].astype(np.float64)
+    for d in (0, 20, 50, 87):
+        want = a[m[:, d], d]
+        if len(want):
+            assert stats["action"]["mean"][d] == pytest.approx(want.mean(), abs=1e-5)
+            assert stats["action"]["std"][d] == pytest.approx(want.std(), abs=1e-5)
+        else:
+            assert stats["action"]["mean"][d] == 0 and stats["action"]["std"][d] == 1
+    assert m[:, 50].any() and not m[:, 50].all()  # human rows mask the robot dims
+    sm = cols["mask.state"].astype(bool)
+    st = cols["observation.state"].astype(np.float64)
+    assert stats["observation.state"]["mean"][20] == pytest.approx(st[sm[:, 20], 20].mean(),
+                                                                  abs=1e-5)
+    # the video's statistics leave the black placeholder episodes out
+    vid = stats[VIDEO_KEY]["mean"]
+    assert min(np.ravel(vid)) > 0.05
+    # lerobot's conventions: no extra key looks like an output or a camera
+    extra = [k for k in ft if k not in ("action", "observation.state", VIDEO_KEY)]
+    assert not [k for k in extra if k.startswith(("action", "observation")) or "image" in k]
 
 
 def test_robot_episodes_equal_the_store_frames(exported, g1_store):
@@ -123,7 +145,7 @@ def test_robot_episodes_equal_the_store_frames(exported, g1_store):
     assert len(g) == sum(int(g1_store.column("n_frames")[e]) for e in ROBOT_EPISODES)
     mask = np.asarray(g1_store.mask[g])
     want = np.concatenate([g1_store.action[g].astype(np.float32), g1_store.robot[g]], axis=1)
-    assert np.array_equal(cols["action_mask"][rows].astype(bool), mask)
+    assert np.array_equal(cols["mask.action"][rows].astype(bool), mask)
     assert np.array_equal(cols["action"][rows], np.where(mask, want, 0.0).astype(np.float32))
     assert mask[:, ROBOT].any() and mask[:, :SHARED_DIM].any()
     # observation.state is exactly ChunkSource.gather's state at every sample start.
@@ -133,9 +155,9 @@ def test_robot_episodes_equal_the_store_frames(exported, g1_store):
                              cols["source_frame"][starts, 0].astype(int))
     batch = ChunkSource(g1_store).gather(sid)
     assert np.array_equal(cols["observation.state"][starts], batch.state)
-    assert np.array_equal(cols["state_mask"][starts].astype(bool), batch.state_mask)
-    assert not cols["state_mask"][:, delta_slice(0)].any()
-    assert not cols["state_mask"][:, delta_slice(1)].any()
+    assert np.array_equal(cols["mask.state"][starts].astype(bool), batch.state_mask)
+    assert not cols["mask.state"][:, delta_slice(0)].any()
+    assert not cols["mask.state"][:, delta_slice(1)].any()
 
 
 def _check_human_masks(cols: dict, pool) -> int:
@@ -144,7 +166,7 @@ def _check_human_masks(cols: dict, pool) -> int:
     rows = _rows(cols, 1)
     g = (pool.column("first_frame")[cols["source_episode"][rows, 0].astype(int)]
          + cols["source_frame"][rows, 0]).astype(np.int64)
-    mask = cols["action_mask"][rows].astype(bool)
+    mask = cols["mask.action"][rows].astype(bool)
     assert not mask[:, ROBOT].any() and not cols["action"][rows][:, ROBOT].any()
     valid = np.asarray(pool.valid[g])
     for h, bit in enumerate((LEFT, RIGHT)):
@@ -154,7 +176,7 @@ def _check_human_masks(cols: dict, pool) -> int:
     a = np.asarray(pool.action[g], dtype=np.float32)
     assert np.array_equal(cols["action"][rows][:, :SHARED_DIM],
                           np.where(mask[:, :SHARED_DIM], a, 0))
-    assert np.array_equal(cols["state_mask"][rows].astype(bool)[:, :SHARED_DIM],
+    assert np.array_equal(cols["mask.state"][rows].astype(bool)[:, :SHARED_DIM],
                           mask[:, :SHARED_DIM] & ~_delta_dims())
     return int(((valid & (LEFT | RIGHT)) != (LEFT | RIGHT)).sum())
 
@@ -214,7 +236,7 @@ def test_video_frames_match_the_episodes(exported, real_pool):
     cap.release()
     frames = np.stack(frames)
     assert frames.shape == (res.n_frames, SIZE[1], SIZE[0], 3)
-    valid = cols["image_valid"][:, 0] > 0
+    valid = cols["mask.camera"][:, 0] > 0
     src, ep = cols["source"][:, 0], cols["source_episode"][:, 0].astype(int)
     human_video = real_pool.column("has_video")[ep[src == 1]]
     assert np.array_equal(valid[src == 1], human_video) and human_video.any()
@@ -269,7 +291,7 @@ def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run,
                          config=ExportConfig(video=False, robot_episodes=(10,)))
     info = json.loads((tmp_path / "novideo/meta/info.json").read_text())
     assert info["video_path"] is None and VIDEO_KEY not in info["features"]
-    assert "image_valid" not in info["features"] and not (tmp_path / "novideo/videos").exists()
+    assert "mask.camera" not in info["features"] and not (tmp_path / "novideo/videos").exists()
     assert res.n_with_video == 0 and LeRobotDataset.open(tmp_path / "novideo").video_keys == []
 
     # A copy of the store whose episode 10 names a missing video and 13 an undecodable one
@@ -293,7 +315,7 @@ def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run,
                          config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13, 12)))
     ds = LeRobotDataset.open(tmp_path / "broken")
     assert res.n_with_video == 1 and res.n_human_episodes == 0 and len(ds.episodes) == 3
-    valid = [_array(ds.episode_table(i), "image_valid") for i in range(3)]
+    valid = [_array(ds.episode_table(i), "mask.camera") for i in range(3)]
     assert not valid[0].any() and not valid[1].any() and valid[2].all()
 
 

@@ -13,26 +13,27 @@ action              f32 (88)   the 88-D action frame (:meth:`ChunkSource.frames_
                                42 dims (deltas ``t → t+1``, fingertips), then the 46 robot
                                dims; 0 where masked. A chunk is rows ``t … t+29`` (LeRobot:
                                ``delta_timestamps={"action": [k / 30 for k in range(30)]}``)
-action_mask         bool (88)  which action dims are real. Human rows: False on the 46 robot
+mask.action         bool (88)  which action dims are real. Human rows: False on the 46 robot
                                dims, on an invalid hand, and on non-finite values
 observation.state   f32 (88)   the action frame at ``t`` with the 12 wrist-delta dims zeroed
                                (they are row 0 of the chunk to predict); the state of
                                :meth:`ChunkSource.gather`. Human rows hold fingertips only
-state_mask          bool (88)  the mask of ``observation.state``
+mask.state          bool (88)  the mask of ``observation.state``
 source              int64      0 robot, 1 human (:data:`simdex.train.data.STREAM_NAMES`)
 source_episode      int64      episode id in the robot store or the pool
 source_frame        int64      frame index in that source episode
 sample_start        bool       a simdex sample starts here: robot, every frame with a full
                                31-frame window; human, the mined window starts
-image_valid         bool       the video frame is real (False: a black placeholder)
+mask.camera         bool       the video frame is real (False: a black placeholder)
 ``<video_key>``     video      optional: one camera key for both sources (below)
 ==================  =========  ==============================================================
 
 Masked dims hold 0. Only ``action``, ``observation.*`` and the video key carry LeRobot's
-prefixes: LeRobot's ``dataset_to_policy_features`` turns every ``observation*`` key into a
-policy input and every ``action*`` key into an output, so the other fields are kept out of them
-(``action_mask`` keeps the name users ask for; a LeRobot policy config should list only
-``action`` as its output). ``task`` is the episode's instruction (``meta/tasks.parquet``).
+prefixes: LeRobot's ``dataset_to_policy_features`` turns every key starting with
+``observation`` into a policy input and every key starting with ``action`` into an output, and
+its image handling catches every key containing ``image``; so the masks are named ``mask.*``
+(neither trained on nor mistaken for a camera). ``task`` is the episode's instruction
+(``meta/tasks.parquet``).
 
 **Human episodes.** Mined windows of the same pool episode that overlap or touch are merged into
 one episode covering their union, so no frame is stored twice: duplicated frames would weight
@@ -49,11 +50,16 @@ are both egocentric) with every episode's frames, letterboxed (aspect kept, blac
 size and re-encoded (mp4v). Robot frames are taken at the store's 30 Hz frame times from the
 source video (v2.1 per-episode files or v3.0 shared files at ``from_timestamp``); human frames
 are the pool's frames cut to the episode. An episode without a usable video gets black frames
-with ``image_valid`` False; with no video anywhere there is no video key.
+with ``mask.camera`` False (LeRobot decodes a key for every episode, so a frame cannot be
+absent); with no video anywhere there is no video key.
 
-``meta/simdex.json`` records the inputs (paths, checksums), these conventions and the per-dim
-normalisation statistics over valid entries only (:class:`simdex.train.data.NormStats`, what
-``simdex train`` uses); LeRobot's own ``meta/stats.json`` counts the placeholder zeros too.
+**Statistics.** ``meta/stats.json`` (what LeRobot normalises with) is computed over valid
+entries only: ``action`` and ``observation.state`` per dim over the rows where ``mask.action``
+/ ``mask.state`` is True (a dim valid nowhere gets mean 0, std 1: normalising leaves it as is),
+and the video key over the episodes whose ``mask.camera`` is True, so black placeholders count
+nowhere. ``meta/simdex.json`` records the inputs (paths, checksums), these conventions and the
+same valid-only statistics in :class:`simdex.train.data.NormStats` form (what ``simdex train``
+uses).
 """
 
 from __future__ import annotations
@@ -192,13 +198,17 @@ def robot_segments(robot: Store, episodes: Sequence[int] | None = None) -> list[
     return out
 
 
+MASKS = {"action": "mask.action", "observation.state": "mask.state", "video": "mask.camera"}
+"""Which mask feature says where each feature is valid (``meta/stats.json`` counts only those)."""
+
+
 def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     """The non-video features of one segment's frames (names and meaning: module docstring).
 
     Returns
     -------
-    dict of feature name -> array with ``seg.length`` rows: ``action``, ``action_mask``,
-    ``observation.state``, ``state_mask`` (n, 88); ``source``, ``source_episode``,
+    dict of feature name -> array with ``seg.length`` rows: ``action``, ``mask.action``,
+    ``observation.state``, ``mask.state`` (n, 88); ``source``, ``source_episode``,
     ``source_frame`` int64 (n,); ``sample_start`` bool (n,)
     """
     frame = seg.start + np.arange(seg.length, dtype=np.int64)
@@ -207,8 +217,8 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     state = np.where(state_mask, action, 0.0).astype(np.float32)
     start = np.zeros(seg.length, dtype=bool)
     start[list(seg.starts)] = True
-    return {"action": action, "action_mask": mask, "observation.state": state,
-            "state_mask": state_mask, "source": np.full(seg.length, seg.source, np.int64),
+    return {"action": action, "mask.action": mask, "observation.state": state,
+            "mask.state": state_mask, "source": np.full(seg.length, seg.source, np.int64),
             "source_episode": np.full(seg.length, seg.episode, np.int64),
             "source_frame": frame, "sample_start": start}
 
@@ -218,9 +228,9 @@ def features(video_key: str | None, video_size: tuple[int, int]) -> dict[str, di
     names = list(ACTION_NAMES)
     ft: dict[str, dict] = {
         "action": {"dtype": "float32", "shape": [88], "names": names},
-        "action_mask": {"dtype": "bool", "shape": [88], "names": names},
+        "mask.action": {"dtype": "bool", "shape": [88], "names": names},
         "observation.state": {"dtype": "float32", "shape": [88], "names": names},
-        "state_mask": {"dtype": "bool", "shape": [88], "names": names},
+        "mask.state": {"dtype": "bool", "shape": [88], "names": names},
         "source": {"dtype": "int64", "shape": [1], "names": None},
         "source_episode": {"dtype": "int64", "shape": [1], "names": None},
         "source_frame": {"dtype": "int64", "shape": [1], "names": None},
@@ -228,7 +238,7 @@ def features(video_key: str | None, video_size: tuple[int, int]) -> dict[str, di
     }
     if video_key:
         w, h = video_size
-        ft["image_valid"] = {"dtype": "bool", "shape": [1], "names": None}
+        ft["mask.camera"] = {"dtype": "bool", "shape": [1], "names": None}
         ft[video_key] = {"dtype": "video", "shape": [h, w, 3],
                          "names": ["height", "width", "channels"]}
     return ft
@@ -357,12 +367,16 @@ def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportCon
         "source_codes": {name: i for i, name in enumerate(STREAM_NAMES)},
         "action_names": list(ACTION_NAMES), "shared_dims": [0, 42], "robot_dims": [42, 88],
         "state": "observation.state = action at t with the 12 wrist-delta dims masked; "
-                 "state_mask its mask",
+                 "mask.state its mask",
+        "masks": {"action": "mask.action", "observation.state": "mask.state",
+                  "camera": "mask.camera"},
+        "stats": "meta/stats.json over valid entries only (masked dims and placeholder "
+                 "frames excluded)",
         "placeholder": "masked dims hold 0",
         "human_episodes": "mined windows (31 frames t..t+30) of one pool episode that overlap "
                           "or touch, merged into one episode; sample_start marks mined starts",
         "video": {"key": video_key, "size": list(cfg.video_size), "fit": "letterbox",
-                  "missing": "black frames with image_valid False"},
+                  "missing": "black frames with mask.camera False"},
         "counts": {"robot_episodes": len(segs) - len(human), "human_episodes": len(human),
                    "human_windows": sum(len(s.starts) for s in human),
                    "frames": sum(s.length for s in segs)},
@@ -373,7 +387,7 @@ def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportCon
 _README = """# simdex export: robot episodes + mined human windows (LeRobot v3.0)
 
 Written by `simdex export lerobot`. Every row is one 30 Hz frame. `action` and
-`observation.state` are 88-D (names in `meta/info.json`); `action_mask` / `state_mask` say which
+`observation.state` are 88-D (names in `meta/info.json`); `mask.action` / `mask.state` say which
 dims are real (masked dims hold 0). `source` is 0 for robot rows and 1 for human rows; human
 rows never supervise the 46 robot dims (42-87). Train with a masked loss
 `sum(m * err) / sum(m)`. Conventions, inputs and valid-only normalisation statistics:
@@ -432,7 +446,7 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
         key = cfg.video_key if any(c is not None for c in clips) else None
         for ep, c in zip(episodes, clips, strict=True):
             if key:
-                ep["image_valid"] = np.full(len(ep["action"]), c is not None)
+                ep["mask.camera"] = np.full(len(ep["action"]), c is not None)
         meta = _metadata(robot, run, pool_store, cfg, segs, key, norm)
         extra = {"meta/simdex.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
                  "README.md": _README.encode()}
@@ -442,7 +456,7 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
                                      videos=videos, robot_type=robot.manifest.get(
                                          "settings", {}).get("embodiment"),
                                      extra_files=extra, overwrite=cfg.overwrite,
-                                     progress=progress)
+                                     progress=progress, masks=MASKS)
             break
         except _VideoFailed as e:  # rare: the container opened but decoding failed
             log.warning("%s; episode %d exported without video", e.error, e.index)

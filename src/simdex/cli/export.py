@@ -29,7 +29,7 @@ def register(sub) -> None:
         "lerobot", help="robot episodes + mined human windows as one LeRobot v3.0 dataset",
         description="Write one LeRobot v3.0 dataset: every robot episode and the mined human "
         "windows (overlapping windows of a pool episode merged), with the 88-D action, "
-        "action_mask, observation.state, task, source (0 robot, 1 human) and one video key. "
+        "mask.action, observation.state, task, source (0 robot, 1 human) and one video key. "
         "Conventions: the dataset's meta/simdex.json and README.md.")
     le.add_argument("--robot", required=True, help="robot store directory")
     le.add_argument("--human", required=True, help="mined (or random) run directory")

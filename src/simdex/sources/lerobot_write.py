@@ -62,12 +62,14 @@ QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 _DTYPES = {"float32", "float64", "int64", "int32", "int16", "int8", "uint8", "bool"}
 
 
-def feature_stats(x: np.ndarray) -> dict[str, list]:
+def feature_stats(x: np.ndarray, valid: np.ndarray | None = None) -> dict[str, list]:
     """LeRobot statistics of one numeric feature.
 
     Parameters
     ----------
     x : array of shape (n_frames,) or (n_frames, dim)
+    valid : bool array of the same shape, optional: only those entries count; a dim with none
+        gets min = max = mean = quantiles = 0 and std = 1 (normalising leaves it as is)
 
     Returns
     -------
@@ -76,9 +78,22 @@ def feature_stats(x: np.ndarray) -> dict[str, list]:
     """
     a = np.asarray(x, dtype=np.float64)
     a = a.reshape(len(a), -1)
-    out = {"min": a.min(0), "max": a.max(0), "mean": a.mean(0), "std": a.std(0)}
-    for q in QUANTILES:
-        out[f"q{round(q * 100):02d}"] = np.quantile(a, q, axis=0)
+    if valid is None:
+        out = {"min": a.min(0), "max": a.max(0), "mean": a.mean(0), "std": a.std(0)}
+        for q in QUANTILES:
+            out[f"q{round(q * 100):02d}"] = np.quantile(a, q, axis=0)
+    else:
+        v = np.asarray(valid, bool).reshape(a.shape)
+        keys = ["min", "max", "mean", "std"] + [f"q{round(q * 100):02d}" for q in QUANTILES]
+        out = {k: np.zeros(a.shape[1]) for k in keys}
+        out["std"][:] = 1.0
+        for d in range(a.shape[1]):
+            col = a[v[:, d], d]
+            if len(col):
+                out["min"][d], out["max"][d] = col.min(), col.max()
+                out["mean"][d], out["std"][d] = col.mean(), col.std()
+                for q in QUANTILES:
+                    out[f"q{round(q * 100):02d}"][d] = np.quantile(col, q)
     stats = {k: v.tolist() for k, v in out.items()}
     stats["count"] = [int(len(a))]
     return stats
@@ -273,7 +288,8 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
                       videos: Mapping[str, Sequence[Any]] | None = None,
                       robot_type: str | None = None,
                       extra_files: Mapping[str, bytes] | None = None,
-                      overwrite: bool = False, progress=None) -> dict:
+                      overwrite: bool = False, progress=None,
+                      masks: Mapping[str, str] | None = None) -> dict:
     """Write a LeRobot v3.0 dataset.
 
     Parameters
@@ -292,6 +308,9 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
     extra_files : relative path -> bytes, written inside the dataset (e.g. an embodiment file)
     overwrite : replace an existing dataset at ``root``
     progress : called as ``progress(episodes_done, episodes)`` while the video is encoded
+    masks : feature -> the bool feature saying where it is valid; statistics count only valid
+        entries (a numeric feature per dim; ``"video"``: every video key, per episode by the
+        mask's first frame)
 
     Returns
     -------
@@ -313,7 +332,7 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
     tmp.mkdir(parents=True)
     try:
         info = _write_all(tmp, episodes, dict(features), fps, list(tasks), lengths,
-                          dict(videos or {}), robot_type, progress)
+                          dict(videos or {}), robot_type, progress, dict(masks or {}))
         for rel, data in (extra_files or {}).items():
             atomic_write_bytes(tmp / rel, data)
         if root.exists():
@@ -328,7 +347,8 @@ def write_lerobot_v30(root: str | Path, episodes: Sequence[Mapping[str, np.ndarr
 
 
 def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
-               lengths: list[int], videos: dict, robot_type: str | None, progress=None) -> dict:
+               lengths: list[int], videos: dict, robot_type: str | None, progress=None,
+               masks: dict | None = None) -> dict:
     task_list = list(dict.fromkeys(tasks))  # first-seen order, like LeRobot
     task_id = {t: i for i, t in enumerate(task_list)}
     all_ft = {**features, **DEFAULT_FEATURES}
@@ -339,7 +359,9 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
     data = {k: pa.concat_arrays([_column(fr[k], all_ft[k]) for fr in frames]) for k in numeric}
     atomic_write_parquet(out / DATA_PATH.format(chunk_index=0, file_index=0), pa.table(data))
 
-    ep_stats = [{k: feature_stats(fr[k]) for k in numeric} for fr in frames]
+    masks = masks or {}
+    ep_stats = [{k: feature_stats(fr[k], fr[masks[k]] if k in masks else None) for k in numeric}
+                for fr in frames]
     rows: dict[str, list] = {
         "episode_index": list(range(len(lengths))), "tasks": [[t] for t in tasks],
         "length": lengths, "data/chunk_index": [0] * len(lengths),
@@ -368,6 +390,20 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
     atomic_write_parquet(out / EPISODES_PATH.format(chunk_index=0, file_index=0), pa.table(rows))
     atomic_write_parquet(out / "meta" / "tasks.parquet", _tasks_table(task_list))
     stats = {k: _merge_stats([s[k] for s in ep_stats], lengths) for k in ep_stats[0]}
+    # valid-only dataset statistics: masked numeric features straight from the valid entries
+    # (per-episode merging would weight a dim by rows where it is masked)
+    for k, m in masks.items():
+        if k in data:
+            stats[k] = feature_stats(np.concatenate([fr[k] for fr in frames]),
+                                     np.concatenate([fr[m] for fr in frames]))
+    video_mask = masks.get("video")
+    if video_mask and video_mask in frames[0]:
+        seen = [bool(np.asarray(fr[video_mask]).reshape(-1)[0]) for fr in frames]
+        for key in [k for k, f in features.items() if f["dtype"] == "video"]:
+            keep = [i for i, ok in enumerate(seen) if ok]
+            if keep:
+                stats[key] = _merge_stats([ep_stats[i][key] for i in keep],
+                                          [lengths[i] for i in keep])
     atomic_write_json(out / "meta" / "stats.json", stats)
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
