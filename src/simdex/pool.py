@@ -49,13 +49,13 @@ class ShardTask:
 
 
 def _video_frames(path: Path) -> int:
-    import cv2
+    """The video's frame count from its container, -1 if it cannot be opened."""
+    from simdex.video import video_info
 
-    cap = cv2.VideoCapture(str(path))
     try:
-        return int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) if cap.isOpened() else -1
-    finally:
-        cap.release()
+        return video_info(path).n_frames
+    except InputError:
+        return -1
 
 
 def _one(root: Path, rel: str, cfg: EgoDexConfig) -> tuple[EpisodeRecord, list[tuple[str, str]]]:

@@ -1,13 +1,14 @@
 """Reading frames from episode videos: EgoDex MP4 (1920x1080; H.264 or MPEG-4 Part 2 in the
 bundled sample) and LeRobot AV1 (the Unitree G1 head camera, 640x480).
 
-OpenCV's FFmpeg backend decodes all three. AV1 needs an OpenCV wheel that bundles libdav1d:
-``opencv-python-headless`` 5.1 does (checked on the G1 videos); the Linux wheels up to 4.11 do
-not (they open the file and then decode no frame, reported here as an ``InputError`` that names
-the codec), so no other video library is needed with a recent wheel.
+Decoding is PyAV's (FFmpeg, with libdav1d for AV1 in its wheels): the library LeRobot itself
+decodes with, so simdex and ``lerobot`` share one environment. OpenCV's Linux wheels decode AV1
+only from 5.1, a version every LeRobot release rules out; OpenCV stays for optical flow,
+resizing and writing mp4v.
 
-Seeking with ``CAP_PROP_POS_FRAMES`` was checked to be frame-accurate on all three codecs; it is
-used when the clip starts far enough into the video, otherwise frames are read sequentially.
+Seeking goes to the keyframe before the clip and decodes forward to its first frame, counted
+from each frame's timestamp (frame-accurate on all three codecs); clips that start early are
+read from the beginning.
 
 Frames come back as uint8 arrays, grey by default, resized with ``INTER_AREA`` (the right filter
 for shrinking: it averages, so fine texture does not alias into false motion). Code that needs
@@ -17,6 +18,7 @@ many windows of one episode should decode it once with :func:`read_frames` and s
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from pathlib import Path
 from typing import NamedTuple
 
@@ -43,39 +45,67 @@ Size = tuple[int, int] | int | None
 """Output size: ``(width, height)``, a width (height keeps the aspect ratio) or None (native)."""
 
 
-def _open(path: str | Path):
-    import cv2
+class _Video:
+    """An open video: the container, its first video stream and what it says about itself."""
 
-    if not Path(path).is_file():
-        raise InputError(str(path), "video file does not exist")
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        cap.release()
-        raise InputError(str(path), "cannot open video (unknown container or codec)")
-    return cap
+    def __init__(self, path: str | Path):
+        import av
 
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError(str(path), "video file does not exist")
+        try:
+            self.container = av.open(str(path))
+        except (av.FFmpegError, OSError, ValueError) as e:
+            raise InputError(str(path), f"cannot open video ({type(e).__name__}: {e})") from None
+        if not self.container.streams.video:
+            self.container.close()
+            raise InputError(str(path), "no video stream")
+        self.stream = self.container.streams.video[0]
+        self.stream.thread_type = "AUTO"
+        self.codec = self.stream.codec_context.name or "unknown"
 
-def _codec(cap) -> str:
-    import cv2
+    def info(self) -> VideoInfo:
+        s = self.stream
+        rate = s.average_rate or s.guessed_rate or 0
+        w, h = s.codec_context.width, s.codec_context.height
+        if w <= 0 or h <= 0:
+            raise InputError(str(self.path), f"video reports no frame size ({w}x{h})")
+        n = int(s.frames or 0)
+        if n <= 0:  # the container does not say: count the packets that carry a frame
+            n = sum(1 for p in self.container.demux(s) if p.size)
+            self.container.seek(0)
+        return VideoInfo(n_frames=n, fps=float(rate), width=int(w), height=int(h))
 
-    fourcc = int(cap.get(cv2.CAP_PROP_FOURCC))
-    name = fourcc.to_bytes(4, "little").decode("latin-1").strip("\0 ")
-    hint = " (this OpenCV build may lack an AV1 decoder)" if name.lower() == "av01" else ""
-    return f"codec {name or 'unknown'}{hint}"
+    def frames(self, start: int = 0) -> Iterator[tuple[int, np.ndarray]]:
+        """(index, RGB frame) from frame ``start`` on."""
+        import av
 
+        s = self.stream
+        rate = float(s.average_rate or s.guessed_rate or 30)
+        t0 = s.start_time or 0
+        if start >= SEEK_MIN and s.time_base:
+            self.container.seek(int(t0 + start / rate / s.time_base), stream=s, backward=True)
+            counted = False  # indices from timestamps
+        else:
+            counted = True
+        k = 0
+        try:
+            for frame in self.container.decode(s):
+                if counted or frame.pts is None:
+                    i = k
+                else:
+                    i = int(round(float((frame.pts - t0) * s.time_base) * rate))
+                k += 1
+                if i < start:
+                    continue
+                yield i, frame.to_ndarray(format="rgb24")
+        except av.FFmpegError as e:
+            raise InputError(str(self.path), f"decoding failed after frame {k} ({self.codec}: "
+                             f"{e})") from None
 
-def _info(cap, path: str | Path) -> VideoInfo:
-    import cv2
-
-    info = VideoInfo(
-        n_frames=int(cap.get(cv2.CAP_PROP_FRAME_COUNT)),
-        fps=float(cap.get(cv2.CAP_PROP_FPS)),
-        width=int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)),
-        height=int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)),
-    )
-    if info.width <= 0 or info.height <= 0:
-        raise InputError(str(path), f"video reports no frame size ({info.width}x{info.height})")
-    return info
+    def close(self) -> None:
+        self.container.close()
 
 
 def video_info(path: str | Path) -> VideoInfo:
@@ -96,11 +126,11 @@ def video_info(path: str | Path) -> VideoInfo:
     InputError
         The file is missing or cannot be opened.
     """
-    cap = _open(path)
+    v = _Video(path)
     try:
-        return _info(cap, path)
+        return v.info()
     finally:
-        cap.release()
+        v.close()
 
 
 def output_size(size: Size, width: int, height: int) -> tuple[int, int]:
@@ -127,22 +157,10 @@ def _convert(frame: np.ndarray, out: tuple[int, int], gray: bool) -> np.ndarray:
     import cv2
 
     # Grey before resizing: a third of the pixels to filter.
-    img = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY if gray else cv2.COLOR_BGR2RGB)
+    img = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY) if gray else frame
     if (img.shape[1], img.shape[0]) != out:
         img = cv2.resize(img, out, interpolation=cv2.INTER_AREA)
     return img
-
-
-def _read_n(cap, path: str | Path, first: int, count: int, out: tuple[int, int],
-            gray: bool) -> list[np.ndarray]:
-    frames = []
-    for k in range(count):
-        ok, frame = cap.read()
-        if not ok:
-            raise InputError(str(path), f"decoding stopped at frame {first + k} (wanted "
-                             f"frames {first}-{first + count - 1}; {_codec(cap)})")
-        frames.append(_convert(frame, out, gray))
-    return frames
 
 
 def _stack(frames: list[np.ndarray], out: tuple[int, int], gray: bool) -> np.ndarray:
@@ -174,26 +192,30 @@ def read_clip(path: str | Path, start: int, length: int, size: Size = None,
     InputError
         The file is missing or undecodable, or the clip runs past the end of the video.
     """
-    import cv2
-
     if start < 0 or length < 0:
         raise InputError(str(path), f"bad clip start={start} length={length}")
-    cap = _open(path)
+    v = _Video(path)
     try:
-        info = _info(cap, path)
+        info = v.info()
         if start + length > info.n_frames:
             raise InputError(str(path), f"clip frames {start}-{start + length - 1} run past the "
                              f"end of the video ({info.n_frames} frames)")
         out = output_size(size, info.width, info.height)
-        if start >= SEEK_MIN:
-            cap.set(cv2.CAP_PROP_POS_FRAMES, start)
-        else:
-            for k in range(start):  # grab() decodes but skips the colour conversion
-                if not cap.grab():
-                    raise InputError(str(path), f"decoding stopped at frame {k}; {_codec(cap)}")
-        return _stack(_read_n(cap, path, start, length, out, gray), out, gray)
+        frames = []
+        if length:
+            for i, rgb in v.frames(start):
+                if i != start + len(frames):
+                    raise InputError(str(path), f"frame {start + len(frames)} missing (got "
+                                     f"{i}; {v.codec})")
+                frames.append(_convert(rgb, out, gray))
+                if len(frames) == length:
+                    break
+        if len(frames) < length:
+            raise InputError(str(path), f"decoding stopped at frame {start + len(frames)} "
+                             f"(wanted frames {start}-{start + length - 1}; codec {v.codec})")
+        return _stack(frames, out, gray)
     finally:
-        cap.release()
+        v.close()
 
 
 def read_frames(path: str | Path, size: Size = None, gray: bool = True) -> np.ndarray:
@@ -218,20 +240,15 @@ def read_frames(path: str | Path, size: Size = None, gray: bool = True) -> np.nd
     InputError
         The file is missing, cannot be opened, or no frame decodes.
     """
-    cap = _open(path)
+    v = _Video(path)
     try:
-        info = _info(cap, path)
+        info = v.info()
         out = output_size(size, info.width, info.height)
-        frames = []
-        while True:
-            ok, frame = cap.read()
-            if not ok:
-                break
-            frames.append(_convert(frame, out, gray))
+        frames = [_convert(rgb, out, gray) for _, rgb in v.frames(0)]
         if not frames:
-            raise InputError(str(path), f"no frame decodes; {_codec(cap)}")
+            raise InputError(str(path), f"no frame decodes (codec {v.codec})")
     finally:
-        cap.release()
+        v.close()
     if len(frames) != info.n_frames:
         log.warning("%s: decoded %d frames, container says %d", path, len(frames), info.n_frames)
     return _stack(frames, out, gray)

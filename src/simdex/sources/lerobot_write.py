@@ -197,19 +197,18 @@ def _frames_of(item: Any, where: str):
                               f"{item.shape}")
         yield from item
         return
-    import cv2
+    from simdex.errors import InputError
+    from simdex.video import _Video
 
-    cap = cv2.VideoCapture(str(item))
-    if not cap.isOpened():
-        raise SimdexError(f"{where}: cannot open video {item}")
     try:
-        while True:
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            yield bgr[:, :, ::-1]
+        v = _Video(item)
+    except InputError as e:
+        raise SimdexError(f"{where}: cannot open video {item} ({e.reason})") from None
+    try:
+        for _, rgb in v.frames(0):
+            yield rgb
     finally:
-        cap.release()
+        v.close()
 
 
 def _write_video(path: Path, items: Sequence[Any], lengths: list[int], fps: int, key: str,

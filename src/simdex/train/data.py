@@ -162,17 +162,20 @@ class ChunkDataset:
 
 
 class VideoFrames:
-    """Camera frames of a store's episodes, read with OpenCV, as small square RGB images.
+    """Camera frames of a store's episodes as small square RGB images.
 
-    Video paths are relative to the store's ``source_root``. An episode without video, or whose
-    video cannot be read, gives a black frame with ``valid`` False (logged once per file).
+    Video paths are relative to the store's ``source_root``. Each episode's video is decoded
+    once at the small size (PyAV, :func:`simdex.video.read_frames`) and the last ``max_open``
+    episodes are kept. An episode without video, or whose video cannot be read, gives a black
+    frame with ``valid`` False (logged once per file).
     """
 
     def __init__(self, store: Store, size: int, max_open: int = 8):
         self.store, self.size, self.max_open = store, size, max_open
         self.video = store.column("video")
         self.root = Path(store.manifest.get("source_root") or store.path)
-        self._open: dict[int, Any] = {}
+        self._open: dict[int, np.ndarray] = {}
+        self._fps: dict[int, float] = {}
         self._bad: set[int] = set()
 
     def read(self, episodes: np.ndarray, frames: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,22 +189,17 @@ class VideoFrames:
         return out, valid
 
     def _frame(self, e: int, t: int) -> np.ndarray | None:
-        import cv2
-
-        cap = self._capture(e)
-        if cap is None:
+        frames = self._episode(e)
+        if frames is None:
             return None
-        fps = cap.get(cv2.CAP_PROP_FPS) or FPS
-        cap.set(cv2.CAP_PROP_POS_FRAMES, round(t * fps / FPS))  # stores are 30 Hz
-        ok, bgr = cap.read()
-        if not ok:
-            return None
-        rgb = cv2.cvtColor(cv2.resize(bgr, (self.size, self.size),
-                                      interpolation=cv2.INTER_AREA), cv2.COLOR_BGR2RGB)
-        return rgb.transpose(2, 0, 1)
+        fps = self._fps.get(e) or FPS
+        i = round(t * fps / FPS)  # stores are 30 Hz
+        return frames[i].transpose(2, 0, 1) if 0 <= i < len(frames) else None
 
-    def _capture(self, e: int) -> Any:
-        import cv2
+    def _episode(self, e: int) -> np.ndarray | None:
+        """(n, S, S, 3) uint8 frames of episode ``e``'s video, or None."""
+        from simdex.errors import InputError
+        from simdex.video import read_frames, video_info
 
         if e in self._open:
             return self._open[e]
@@ -209,15 +207,18 @@ class VideoFrames:
             return None
         path = Path(self.video[e])
         path = path if path.is_absolute() else self.root / path
-        cap = cv2.VideoCapture(str(path))
-        if not cap.isOpened():
-            log.warning("%s: cannot open video of episode %d; its frames are masked", path, e)
+        try:
+            self._fps[e] = video_info(path).fps
+            frames = read_frames(path, (self.size, self.size), gray=False)
+        except InputError as err:
+            log.warning("%s: cannot read video of episode %d (%s); its frames are masked",
+                        path, e, err.reason)
             self._bad.add(e)
             return None
         if len(self._open) >= self.max_open:
-            self._open.pop(next(iter(self._open))).release()
-        self._open[e] = cap
-        return cap
+            self._open.pop(next(iter(self._open)))
+        self._open[e] = frames
+        return frames
 
 
 # ---------------------------------------------------------------------------------------------
