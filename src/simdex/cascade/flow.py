@@ -71,11 +71,14 @@ class FlowConfig:
     subtract_median : bool
         Subtract each pair's median flow (global camera motion). Default True.
     ego_motion : str
-        How camera motion is removed before the histograms: ``"homography"`` (the default): a
-        homography fitted to the pair's flow (RANSAC on a grid of points) predicts the flow of a
-        static scene under the camera's rotation, and that is subtracted (a head camera turns as
-        the person looks); or ``"median"``: the median vector, when ``subtract_median`` (the
-        first wave's rule). Measured side by side in ``docs/benchmarks.md`` ("stage3").
+        How camera motion is removed before the histograms: ``"median"`` (the default): the
+        pair's median flow vector, when ``subtract_median``; or ``"homography"``: a homography
+        fitted to the flow on the image's border (RANSAC) predicts a static scene's flow under
+        the camera's motion, and that is subtracted. Measured side by side in
+        ``docs/benchmarks.md`` ("stage3"): on real clips (G1 head camera against EgoDex) the
+        median rule finds pick-and-place for 72 % of G1 windows, the homography for 38 %
+        (chance 33 %): a still robot camera and a moving head camera are then treated
+        differently, which the descriptor cannot afford across domains.
     homography_min_px : float
         With ``"homography"``: a pair whose fitted camera flow averages less than this (pixels at
         the flow width) is treated as a still camera, and the median rule applies (on a robot's
@@ -96,7 +99,7 @@ class FlowConfig:
     grid: tuple[int, int] = (3, 3)
     segments: int = 3
     subtract_median: bool = True
-    ego_motion: str = "homography"
+    ego_motion: str = "median"
     homography_min_px: float = 0.5
     min_magnitude: float = 0.002
     power: float = 0.5
