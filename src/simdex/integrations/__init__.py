@@ -1,0 +1,1 @@
+"""Bridges to other libraries' training code (imported only when used)."""
