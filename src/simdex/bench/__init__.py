@@ -76,6 +76,32 @@ def add_result_args(p, work: str) -> None:
                    help="rewrite the section from <work>/results.json without rerunning")
 
 
+def add_real_data_args(p, work: str) -> None:
+    """The options of a benchmark on the bundled real data (``g1``, ``mined``)."""
+    p.add_argument("--data", default=str(DOC.parents[1] / "data"),
+                   help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
+    p.add_argument("--work", default=work,
+                   help="working directory for inputs, runs and results (reused when present)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes (default: all cores)")
+    p.add_argument("--no-write", action="store_true",
+                   help="print the section, do not touch docs/benchmarks.md")
+
+
+def load_results(path: Path) -> dict:
+    """A benchmark's ``results.json`` with its numeric keys (precision@k) back to ints."""
+    import json
+
+    def fix(d):
+        if isinstance(d, dict):
+            return {(int(k) if k.isdigit() else k): fix(v) for k, v in d.items()}
+        if isinstance(d, list):
+            return [fix(v) for v in d]
+        return d
+
+    return fix(json.loads(Path(path).read_text()))
+
+
 def run_and_publish(args, name: str, run, markdown, load=None) -> int:
     """Run a benchmark (or, with ``--report-only``, reload ``<work>/results.json``), print its
     section and write it to the benchmarks document under the command that measured it.

@@ -13,21 +13,14 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from simdex.bench import table, write_section
+from simdex.bench import add_real_data_args, table, write_section
 
 REPO = Path(__file__).resolve().parents[3]
 
 
 def register(sub) -> None:
     p = sub.add_parser("g1", help="real G1 anchors vs the real EgoDex pool: task shares")
-    p.add_argument("--data", default=str(REPO / "data"),
-                   help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
-    p.add_argument("--work", default="out/bench/g1",
-                   help="working directory for inputs, runs and results (reused when present)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes (default: all cores)")
-    p.add_argument("--no-write", action="store_true",
-                   help="print the section, do not touch docs/benchmarks.md")
+    add_real_data_args(p, "out/bench/g1")
     p.set_defaults(func=_run)
 
 

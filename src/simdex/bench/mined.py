@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.bench import table, write_section
+from simdex.bench import add_real_data_args, table, write_section
 
 REPO = Path(__file__).resolve().parents[3]
 PICK = ("basic_pick_place", "Vertical Pick & Place")
@@ -30,14 +30,7 @@ PICK = ("basic_pick_place", "Vertical Pick & Place")
 
 def register(sub) -> None:
     p = sub.add_parser("mined", help="real G1 run: idle anchors, hubs, Stage III cost")
-    p.add_argument("--data", default=str(REPO / "data"),
-                   help="folder with egodex_sample/ and g1_inspire_pick_bottle/")
-    p.add_argument("--work", default="out/bench/mined",
-                   help="working directory for inputs, runs and results (reused when present)")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes (default: all cores)")
-    p.add_argument("--no-write", action="store_true",
-                   help="print the section, do not touch docs/benchmarks.md")
+    add_real_data_args(p, "out/bench/mined")
     p.set_defaults(func=_run)
 
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.bench import add_result_args, run_and_publish
+from simdex.bench import add_result_args, load_results, run_and_publish
 from simdex.bench import data as bd
 from simdex.bench.runs import (
     CONFIGS,
@@ -238,20 +238,6 @@ def reading(res: dict) -> list[str]:
     return lines
 
 
-def _load(path: Path) -> dict:
-    """results.json with precision keys back to ints."""
-    res = json.loads(path.read_text())
-
-    def fix(d):
-        if isinstance(d, dict):
-            return {(int(k) if k.isdigit() else k): fix(v) for k, v in d.items()}
-        if isinstance(d, list):
-            return [fix(v) for v in d]
-        return d
-
-    return fix(res)
-
-
 def register(sub) -> None:
     p = sub.add_parser("retrieval", help="precision@k per cascade stage, peers, real episodes")
     add_result_args(p, "out/bench/retrieval")
@@ -269,4 +255,4 @@ def _run(args) -> int:
                                  ("robot_episodes", args.robot_episodes)) if v is not None}
     cfg = replace(cfg, seed=args.seed, workers=args.workers, **changes)
     return run_and_publish(args, "retrieval", lambda: run_benchmark(args.work, cfg),
-                           retrieval_markdown, load=_load)
+                           retrieval_markdown, load=load_results)

@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.bench import add_result_args, run_and_publish, table
+from simdex.bench import add_result_args, load_results, run_and_publish, table
 from simdex.bench import data as bd
+from simdex.bench.runs import share_flow_cache
 from simdex.layout import finger_slice
 from simdex.store import Store
 
@@ -304,11 +305,7 @@ def run_benchmark(work: str | Path, cfg: RobustnessConfig) -> dict:
                       "aligned + fixed scales": FIXED_SCALES}.get(variant, (1.0,))
                 mcfg = _mine_cfg(cfg, language, ts, variant != "as is")
                 out = work / "runs" / _slug(c.name) / _slug(f"{variant} {cname}")
-                out.mkdir(parents=True, exist_ok=True)
-                link = out / "flow_cache"
-                cache.mkdir(parents=True, exist_ok=True)
-                if not link.exists():
-                    link.symlink_to(cache.resolve(), target_is_directory=True)
+                share_flow_cache(out, cache)
                 t = time.perf_counter()
                 mine(store, pool, out, mcfg)
                 p = _score(store, pool, out)
@@ -513,11 +510,4 @@ def _run(args) -> int:
     cfg = replace(QUICK if args.quick else RobustnessConfig(), seed=args.seed,
                   workers=args.workers)
     return run_and_publish(args, "robustness", lambda: run_benchmark(args.work, cfg),
-                           robustness_markdown, load=_load)
-
-
-def _load(path: Path) -> dict:
-    res = json.loads(path.read_text())
-    for r in res["rows"]:
-        r["p"] = {s: {int(k): v for k, v in d.items()} for s, d in r["p"].items()}
-    return res
+                           robustness_markdown, load=load_results)

@@ -63,6 +63,16 @@ def mine_config(name: str, cfg: RetrievalConfig, stride: int | None = None):
                       recall=replace(RecallConfig(recall_k=cfg.recall_k), **changes))
 
 
+def share_flow_cache(out: Path, cache: Path) -> None:
+    """Point run directory ``out``'s ``flow_cache`` at one cache shared by a benchmark's runs
+    (descriptors depend on the clip and the flow settings only)."""
+    out.mkdir(parents=True, exist_ok=True)
+    cache.mkdir(parents=True, exist_ok=True)
+    link = out / "flow_cache"
+    if not link.exists():
+        link.symlink_to(cache.resolve(), target_is_directory=True)
+
+
 def run_config(robot, pool, out: Path, mcfg, flow_cache: Path) -> dict:
     """Mine into ``out`` (kept if already finished with the same config), sharing one flow
     descriptor cache between runs."""
@@ -73,11 +83,7 @@ def run_config(robot, pool, out: Path, mcfg, flow_cache: Path) -> dict:
         info = json.loads((out / "run.json").read_text())
         if info.get("config") == json.loads(json.dumps(mcfg.to_dict())):
             return info
-    out.mkdir(parents=True, exist_ok=True)
-    flow_cache.mkdir(parents=True, exist_ok=True)
-    link = out / "flow_cache"
-    if not link.exists():
-        link.symlink_to(flow_cache.resolve(), target_is_directory=True)
+    share_flow_cache(out, flow_cache)
     t = time.perf_counter()
     info = mine(robot, pool, out, mcfg)
     info["wall_s"] = time.perf_counter() - t

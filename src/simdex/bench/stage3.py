@@ -23,13 +23,13 @@ measured here.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from simdex.bench import add_result_args, run_and_publish, table
+from simdex.bench import add_result_args, load_results, run_and_publish, table
 from simdex.bench import data as bd
+from simdex.bench.runs import share_flow_cache
 
 DESCRIPTORS = {"median (default)": {},
                "homography": {"ego_motion": "homography"}}
@@ -61,11 +61,7 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
         plan.append(("median (default)", {}, 0.05, 200))
         for dname, flow, w, rk in plan:
             out = work / "stage3_runs" / store.path.name / f"{dname.split()[0]}_w{w:g}_k{rk}"
-            out.mkdir(parents=True, exist_ok=True)
-            cache = work / "flow_cache"
-            cache.mkdir(exist_ok=True)
-            if not (out / "flow_cache").exists():
-                (out / "flow_cache").symlink_to(cache.resolve(), target_is_directory=True)
+            share_flow_cache(out, work / "flow_cache")
             t = time.perf_counter()
             mcfg = MineConfig(stages=("recall", "rank", "rerank"), rerank_k=rk,
                               rerank_weight=w, flow=flow or None, time_scales=(1.0,),
@@ -175,11 +171,4 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
 def _run(args) -> int:
     return run_and_publish(args, "stage3",
                            lambda: run_benchmark(Path(args.work), args.quick, args.workers),
-                           stage3_markdown, load=_load)
-
-
-def _load(path: Path) -> dict:
-    res = json.loads(path.read_text())
-    for r in res["rows"]:
-        r["p"] = {s: {int(k): v for k, v in d.items()} for s, d in r["p"].items()}
-    return res
+                           stage3_markdown, load=load_results)
