@@ -15,9 +15,12 @@ action              f32 (88)   the 88-D action frame (:meth:`ChunkSource.frames_
                                ``delta_timestamps={"action": [k / 30 for k in range(30)]}``)
 mask.action         bool (88)  which action dims are real. Human rows: False on the 46 robot
                                dims, on an invalid hand, and on non-finite values
-observation.state   f32 (88)   the action frame at ``t`` with the 12 wrist-delta dims zeroed
-                               (they are row 0 of the chunk to predict); the state of
-                               :meth:`ChunkSource.gather`. Human rows hold fingertips only
+observation.state   f32 (88)   the frame at ``t`` as the policy sees it: the shared dims with
+                               the 12 wrist deltas zeroed (they are row 0 of the chunk to
+                               predict), and the robot dims as *measured* (the dataset's
+                               ``observation.state``), where ``action`` holds the commanded
+                               joints; the state of :meth:`ChunkSource.gather`. Human rows
+                               hold fingertips only
 mask.state          bool (88)  the mask of ``observation.state``
 source              int64      0 robot, 1 human (:data:`simdex.train.data.STREAM_NAMES`)
 source_episode      int64      episode id in the robot store or the pool
@@ -214,7 +217,8 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     frame = seg.start + np.arange(seg.length, dtype=np.int64)
     action, mask = src.frames_88(seg.row - seg.start + frame)         # (n, 88) each
     state_mask = mask & ~train_data.STATE_HIDDEN                     # as ChunkSource.gather
-    state = np.where(state_mask, action, 0.0).astype(np.float32)
+    rows = seg.row - seg.start + frame
+    state = np.where(state_mask, src.state_88(rows, action), 0.0).astype(np.float32)
     start = np.zeros(seg.length, dtype=bool)
     start[list(seg.starts)] = True
     return {"action": action, "mask.action": mask, "observation.state": state,

@@ -87,8 +87,10 @@ class EpisodeRecord:
     video : str                           video path relative to the source root, "" if none
     confidence_known : bool               False when the source had no confidences
     metadata : dict                       everything else the source knows (JSON-serialisable)
-    robot : float32 array of shape (n, 46), robot stores only
+    robot : float32 array of shape (n, 46), robot stores only: the commanded joints (target)
     mask : bool array of shape (n, 88), robot stores only
+    robot_state : float32 array of shape (n, 46), robot stores only: the same joints as measured
+        (the policy's input; None: the store was written before it existed)
     """
 
     path: str
@@ -103,6 +105,7 @@ class EpisodeRecord:
     metadata: dict[str, Any] = field(default_factory=dict)
     robot: np.ndarray | None = None
     mask: np.ndarray | None = None
+    robot_state: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -136,11 +139,13 @@ def sanitize_frames(rec: EpisodeRecord) -> int:
     bad = ~(np.isfinite(a).all(axis=1) & np.isfinite(w).all(axis=1)
             & (np.abs(a).max(axis=1, initial=0.0) <= POSITION_BOUND)
             & (np.abs(w).max(axis=1, initial=0.0) <= POSITION_BOUND))
-    if rec.robot is not None:
-        r = np.asarray(rec.robot, dtype=np.float64)
+    for name in ("robot", "robot_state"):
+        if getattr(rec, name) is None:
+            continue
+        r = np.asarray(getattr(rec, name), dtype=np.float64)
         bad_r = ~np.isfinite(r).all(axis=1)
         if bad_r.any():
-            rec.robot = np.where(bad_r[:, None], 0.0, r).astype(np.float32)
+            setattr(rec, name, np.where(bad_r[:, None], 0.0, r).astype(np.float32))
             if rec.mask is not None:
                 rec.mask = rec.mask.copy()
                 rec.mask[bad_r, SHARED_DIM:] = False
@@ -188,6 +193,9 @@ def write_shard(shard_dir: Path, records: list[EpisodeRecord], errors: list[tupl
                         cat(lambda r: r.robot.astype(np.float32), (0, ROBOT_DIM), np.float32))
         atomic_save_npy(shard_dir / "mask.npy",
                         cat(lambda r: r.mask.astype(bool), (0, ACTION_DIM), bool))
+        atomic_save_npy(shard_dir / "robot_state.npy",
+                        cat(lambda r: (r.robot if r.robot_state is None else r.robot_state)
+                            .astype(np.float32), (0, ROBOT_DIM), np.float32))
     meta = [
         dict(path=r.path, task=r.task, instruction=r.instruction, session=r.session,
              n_frames=n_i, video=r.video, confidence_known=r.confidence_known,
@@ -376,7 +384,7 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
         metas += read_json(d / "episodes.json")
         errors += read_json(d / "errors.json")
         inputs = {**inputs, **read_json(d / "inputs.json")}
-    names = ["action", "valid", "wrist"] + (["robot", "mask"] if robot else [])
+    names = ["action", "valid", "wrist"] + (["robot", "mask", "robot_state"] if robot else [])
     for name in names:
         _concat_npy([d / f"{name}.npy" for d in shard_dirs], out / "frames" / f"{name}.npy")
 
@@ -504,6 +512,8 @@ class Store:
         self.instructions = pq.read_table(self.path / "instructions.parquet")
         self.robot = load_npy(f / "robot.npy") if (f / "robot.npy").exists() else None
         self.mask = load_npy(f / "mask.npy") if (f / "mask.npy").exists() else None
+        self.robot_state = (load_npy(f / "robot_state.npy")
+                            if (f / "robot_state.npy").exists() else None)
         self._motion: np.ndarray | None = None
 
     @classmethod

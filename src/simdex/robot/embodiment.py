@@ -107,8 +107,12 @@ class Embodiment:
     model : Path | None           main model file (mujoco)
     base : str                    body whose frame is the body-centred frame ("world" allowed)
     hands : dict                  "left"/"right" -> Hand; a missing hand is masked
-    robot_feature : str           feature holding the robot-specific dims
+    robot_feature : str           feature holding the robot-specific dims of the *target*: the
+                                  commanded arm and hand joints (a dataset's ``action``)
     robot_indices : tuple of int  its columns, at most 46
+    state_feature : str           feature holding the same joints as *measured* (the policy's
+                                  input; a dataset's ``observation.state``)
+    state_indices : tuple of int  its columns, as many as ``robot_indices``
     attach : tuple of Attachment
     """
 
@@ -120,6 +124,8 @@ class Embodiment:
     hands: dict[str, Hand]
     robot_feature: str
     robot_indices: tuple[int, ...]
+    state_feature: str = ""
+    state_indices: tuple[int, ...] = ()
     attach: tuple[Attachment, ...] = ()
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
@@ -153,7 +159,7 @@ class Embodiment:
 
     def features(self) -> set[str]:
         """Every dataset feature the embodiment reads."""
-        out = {self.robot_feature}
+        out = {self.robot_feature, self.state_feature or self.robot_feature}
         for hand in self.hands.values():
             out |= {j.feature for j in hand.joints}
             refs = [hand.wrist, hand.wrist_rotation, *hand.tips.values(), *hand.knuckles.values()]
@@ -302,14 +308,36 @@ def _parse(raw: dict, path: Path) -> Embodiment:
                                     f"{sorted(hands_d)}")
     hands = {s: _hand(s, hands_d[s], path, poses) for s in HANDS if s in hands_d}
     rd = _get(raw, "robot_dims", "", path, dict)
-    indices = _get(rd, "indices", "robot_dims.", path, list)
-    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in indices):
-        raise InputError(str(path), "field robot_dims.indices: expected non-negative integers")
-    if len(indices) > ROBOT_DIM:
-        raise InputError(str(path), f"field robot_dims.indices: {len(indices)} robot dims, at "
-                                    f"most {ROBOT_DIM} fit the 88-D action")
+    if "action" in rd or "state" in rd:
+        a_feat, a_idx = _dims(rd, "action", path)
+        s_feat, s_idx = _dims(rd, "state", path)
+        if len(a_idx) != len(s_idx):
+            raise InputError(str(path), f"field robot_dims: {len(a_idx)} action and "
+                                        f"{len(s_idx)} state indices; they name the same joints")
+    else:  # the first schema: one source serves as target and input (states, not actions)
+        a_feat, a_idx = _dims({"": rd}, "", path)
+        s_feat, s_idx = a_feat, a_idx
+        import logging
+
+        logging.getLogger(__name__).warning(
+            "%s: robot_dims names one source (%s) for both the target and the input; name the "
+            "commanded joints as robot_dims.action and the measured ones as robot_dims.state",
+            path, a_feat)
     return Embodiment(
         name=str(raw.get("name", path.stem)), kinematics=kin, path=path, model=model,
         base=str(raw.get("base", "world")), hands=hands,
-        robot_feature=_get(rd, "feature", "robot_dims.", path, str),
-        robot_indices=tuple(indices), attach=_attach(raw.get("attach", []), path), raw=raw)
+        robot_feature=a_feat, robot_indices=a_idx, state_feature=s_feat, state_indices=s_idx,
+        attach=_attach(raw.get("attach", []), path), raw=raw)
+
+
+def _dims(rd: dict, key: str, path: Path) -> tuple[str, tuple[int, ...]]:
+    """(feature, indices) of ``robot_dims.<key>``, checked."""
+    d = _get(rd, key, "robot_dims.", path, dict)
+    where = f"robot_dims.{key}." if key else "robot_dims."
+    indices = _get(d, "indices", where, path, list)
+    if not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in indices):
+        raise InputError(str(path), f"field {where}indices: expected non-negative integers")
+    if len(indices) > ROBOT_DIM:
+        raise InputError(str(path), f"field {where}indices: {len(indices)} robot dims, at most "
+                                    f"{ROBOT_DIM} fit the 88-D action")
+    return _get(d, "feature", where, path, str), tuple(indices)

@@ -87,6 +87,7 @@ def _columns(emb: Embodiment, table, where: str) -> dict[str, np.ndarray]:
     cols = {f: feature_array(table, f, where) for f in sorted(emb.features())}
     used: dict[str, set[int]] = {f: set() for f in cols}
     used[emb.robot_feature] |= set(emb.robot_indices)
+    used[emb.state_feature or emb.robot_feature] |= set(emb.state_indices or emb.robot_indices)
     for hand in emb.hands.values():
         for j in hand.joints:
             used[j.feature].add(j.index)
@@ -191,7 +192,11 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
     action[~mask[:, :SHARED_DIM]] = 0.0
     robot = np.zeros((n, ACTION_DIM - SHARED_DIM), dtype=np.float32)
     robot[:, :len(emb.robot_indices)] = resample_linear(
-        cols[emb.robot_feature][:, list(emb.robot_indices)], at)
+        cols[emb.robot_feature][:, list(emb.robot_indices)], at)  # commanded: the target
+    state = np.zeros_like(robot)
+    s_idx = list(emb.state_indices or emb.robot_indices)
+    state[:, :len(s_idx)] = resample_linear(cols[emb.state_feature or emb.robot_feature][:, s_idx],
+                                            at)  # measured: the input
     video, v_from, v_to = ds.video(index)
     if video:
         reason = _video_problem(str(ds.root / video), v_from, v_to)
@@ -205,7 +210,7 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
     return EpisodeRecord(path=f"episode_{index:06d}", task=info.task, instruction=info.task,
                          session=ds.name, action=action, valid=valid, wrist=ret.wrist,
                          video=video, confidence_known=False, metadata=meta, robot=robot,
-                         mask=mask)
+                         mask=mask, robot_state=state)
 
 
 def import_shard(task: ImportTask) -> str:
@@ -244,7 +249,9 @@ def _inputs(ds: LeRobotDataset, emb: Embodiment) -> dict[str, str]:
 
 
 class RobotStore(Store):
-    """A robot store: the pool's arrays plus ``robot`` (n, 46) float32 and ``mask`` (n, 88) bool.
+    """A robot store: the pool's arrays plus ``robot`` (n, 46) float32 (the commanded joints,
+    the target's robot dims), ``robot_state`` (n, 46) float32 (the same joints as measured, the
+    policy's input) and ``mask`` (n, 88) bool.
 
     Attributes
     ----------

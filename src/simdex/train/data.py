@@ -122,13 +122,25 @@ class ChunkSource:
         a[~m] = 0.0
         return a, m
 
+    def state_88(self, rows: np.ndarray, frame_88: np.ndarray) -> np.ndarray:
+        """The 88-D state ``(k, 88)`` of frames ``rows (k,)`` from their 88-D action frames:
+        the shared dims as they are (fingertips; the deltas are hidden by ``STATE_HIDDEN``) and,
+        for a robot, the robot dims as *measured* (``robot_state``), never the commanded joints
+        the chunk's first row holds. Stores written before ``robot_state`` keep the action."""
+        st = self.store
+        out = np.array(frame_88, dtype=np.float32, copy=True)
+        if self.is_robot and st.robot_state is not None:
+            out[:, SHARED_DIM:] = np.nan_to_num(np.asarray(st.robot_state[rows], np.float32))
+        return out
+
     def gather(self, idx: np.ndarray) -> Batch:
         """Items ``idx`` ``(k,)`` (positions in this source, not sample ids) as a :class:`Batch`."""
         samples = self.samples[np.asarray(idx, dtype=np.int64)]
         rows = self.store.sample_start[samples][:, None] + np.arange(HORIZON)  # (k, 30)
         actions, mask = self.frames_88(rows)                                    # (k, 30, 88)
         state_mask = mask[:, 0] & ~STATE_HIDDEN                                # (k, 88)
-        state = np.where(state_mask, actions[:, 0], 0.0).astype(np.float32)
+        state = np.where(state_mask, self.state_88(rows[:, 0], actions[:, 0]), 0.0
+                         ).astype(np.float32)
         lang = self.store.embeddings[self.store.sample_instruction(samples)]   # (k, 384)
         batch = Batch(actions, mask, state, state_mask, np.asarray(lang, dtype=np.float32),
                       np.full(len(samples), self.stream, dtype=np.uint8))

@@ -238,8 +238,11 @@ def build_toml() -> str:
     # Robot-specific dims: the 22 finger joints per hand (44 <= 46). The wrist motion is already
     # in the shared action; the mount chain and WRJ1/WRJ0 (held at 0 by retargeting) are left out.
     fingers = [i for i, n in enumerate(names) if n[3:] in HAND_JOINTS[2:]]
-    lines += ["", "[robot_dims]", f'feature = "{STATE_FEATURE}"',
-              "indices = [" + ", ".join(map(str, fingers)) + "]", ""]
+    idx = "[" + ", ".join(map(str, fingers)) + "]"
+    lines += ["", "[robot_dims]",
+              "# target: the commanded joints (action = the next state); input: the measured ones",
+              f'action = {{ feature = "action", indices = {idx} }}',
+              f'state = {{ feature = "{STATE_FEATURE}", indices = {idx} }}', ""]
     return "\n".join(lines)
 
 
