@@ -317,17 +317,22 @@ def _parse(raw: dict, path: Path) -> Embodiment:
     else:  # the first schema: one source serves as target and input (states, not actions)
         a_feat, a_idx = _dims({"": rd}, "", path)
         s_feat, s_idx = a_feat, a_idx
-        import logging
+        if str(path) not in _WARNED:  # once per file and process, however often it is loaded
+            import logging
 
-        logging.getLogger(__name__).warning(
-            "%s: robot_dims names one source (%s) for both the target and the input; name the "
-            "commanded joints as robot_dims.action and the measured ones as robot_dims.state",
-            path, a_feat)
+            _WARNED.add(str(path))
+            logging.getLogger(__name__).warning(
+                "%s: robot_dims names one source (%s) for both the target and the input; name "
+                "the commanded joints as robot_dims.action and the measured ones as "
+                "robot_dims.state", path, a_feat)
     return Embodiment(
         name=str(raw.get("name", path.stem)), kinematics=kin, path=path, model=model,
         base=str(raw.get("base", "world")), hands=hands,
         robot_feature=a_feat, robot_indices=a_idx, state_feature=s_feat, state_indices=s_idx,
         attach=_attach(raw.get("attach", []), path), raw=raw)
+
+
+_WARNED: set[str] = set()
 
 
 def _dims(rd: dict, key: str, path: Path) -> tuple[str, tuple[int, ...]]:
