@@ -135,6 +135,11 @@ def test_cotrain_smoke(work, tmp_path):
     assert "robot + mined" in md and "±" in md
     again = run_benchmark(tmp_path / "cotrain", cfg)  # cached cells: same numbers
     assert json.dumps(again["cells"]) == json.dumps(res["cells"])
+    # other settings are other cells, never the cached ones under a new caption
+    cells = sorted(p.name for p in (tmp_path / "cotrain" / "cells").glob("*.json"))
+    longer = run_benchmark(tmp_path / "cotrain", replace(cfg, steps=6))
+    assert len(list((tmp_path / "cotrain" / "cells").glob("*.json"))) == 2 * len(cells)
+    assert json.dumps(longer["cells"]) != json.dumps(res["cells"])
 
 
 def test_cli_registers_both_benchmarks():

@@ -87,6 +87,23 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
     return out
 
 
+TRAIN_SETTINGS = ("steps", "batch_size", "d_model", "n_layers", "d_ff", "eval_samples")
+"""The :class:`CotrainConfig` fields that change a trained cell's result."""
+
+
+def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout) -> str:
+    """A short digest of everything a cell's result depends on: its training settings, seed,
+    and the robot, human and held-out inputs (store checksums; the mined table's sha256)."""
+    from simdex.build import digest
+    from simdex.cascade.mine import store_checksum
+    from simdex.io import sha256_file
+
+    parts = [{k: getattr(cfg, k) for k in TRAIN_SETTINGS}, seed, store_checksum(robot),
+             store_checksum(heldout),
+             sha256_file(Path(human) / "mined.parquet") if human is not None else None]
+    return digest(parts)[:12]
+
+
 def train_cell(work: Path, cfg: CotrainConfig, robot, human: Path | None, heldout, seed: int,
                name: str) -> dict:
     """Train one model and score it on the held-out store (cached as ``<name>.json``)."""
@@ -96,7 +113,8 @@ def train_cell(work: Path, cfg: CotrainConfig, robot, human: Path | None, heldou
     from simdex.train.loop import TrainConfig, train
     from simdex.train.model import PolicyConfig
 
-    res_file = work / "cells" / f"{name}.json"
+    key = cell_key(cfg, seed, robot, human, heldout)
+    res_file = work / "cells" / f"{name}-{key}.json"
     if res_file.exists():
         return json.loads(res_file.read_text())
     torch.set_num_threads(1)
@@ -104,7 +122,7 @@ def train_cell(work: Path, cfg: CotrainConfig, robot, human: Path | None, heldou
     tc = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=seed, policy=policy,
                      warmup=min(100, cfg.steps // 4), checkpoint_every=cfg.steps)
     t = time.perf_counter()
-    model = work / "models" / name
+    model = work / "models" / f"{name}-{key}"  # a model of other settings is never resumed
     train(robot.path, model, human=human, config=tc)
     ev = evaluate(model, heldout.path, n_samples=cfg.eval_samples, seed=0)
     res = ev.to_dict() | {"train_s": time.perf_counter() - t}
@@ -134,7 +152,8 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig) -> dict:
                    "robot_samples": d["robot_samples"], "target_share": d["target_share"]}
             for key in ("mse_shared", "mse_all", "mse_all_norm"):
                 v = np.array([r[key] for r in res])
-                row[key] = (float(v.mean()), float(v.std()))
+                # the sample std over seeds (ddof 1): these are a sample of seeds
+                row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
             row["train_s"] = float(np.mean([r["train_s"] for r in res]))
             cells.append(row)
     out = {"config": asdict(cfg), "prep_s": prep_s, "cells": cells,
