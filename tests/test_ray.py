@@ -172,6 +172,27 @@ def test_sharded_mining_equals_local_mine(cluster, real_pool, g1_store, tmp_path
     assert _same_run(tmp_path / "local", tmp_path / "ray")
 
 
+def test_sharded_mining_equals_local_with_time_scales_and_four_fingers(cluster, real_pool,
+                                                                        g1_store, tmp_path):
+    """Rates compared in the shards and a hand without its little fingertip (descriptors over
+    four fingers in every shard's index): still the local run's bytes."""
+    from dataclasses import replace
+
+    from simdex.bench.robustness import Corruption, corrupt_store
+    from simdex.cascade.mine import mine, robot_fingers
+    from simdex.cascade.mine_ray import mine_distributed
+
+    four = corrupt_store(g1_store, tmp_path / "four", Corruption("f", "finger", 1,
+                                                                 drop_little=True))
+    assert robot_fingers(four) is not None
+    cfg = replace(_cfg(), time_scales=(1.0, 2.0))
+    mine(four, real_pool, tmp_path / "local", cfg)
+    run = mine_distributed(four, real_pool, tmp_path / "ray", cfg, cluster, shards=2,
+                           cpus_per_shard=0.5)
+    assert run["time_scales"] == [1.0, 2.0]
+    assert _same_run(tmp_path / "local", tmp_path / "ray")
+
+
 def test_mining_survives_a_killed_shard_worker(cluster, real_pool, g1_store, tmp_path):
     from simdex.cascade.mine_ray import mine_distributed
 
