@@ -322,3 +322,22 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["n_samples"] == 4 and np.isfinite(result["mse_shared"])
     assert main(["train", "--robot", str(data["pool"]), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_every_arm_of_a_comparison_shares_the_robot_statistics(data, tmp_path):
+    from dataclasses import replace
+
+    from simdex.errors import SimdexError
+
+    cfg = replace(_cfg(), steps=1)
+    _, n_robot, _ = load_policy(train(data["robot"], tmp_path / "r", config=cfg).model)
+    _, n_mixed, _ = load_policy(train(data["robot"], tmp_path / "m", human=data["run"],
+                                      config=cfg).model)
+    assert np.array_equal(n_robot.mean, n_mixed.mean) and np.array_equal(n_robot.std,
+                                                                          n_mixed.std)
+    pooled = replace(cfg, norm="pooled")
+    _, n_pooled, _ = load_policy(train(data["robot"], tmp_path / "p", human=data["run"],
+                                       config=pooled).model)
+    assert not np.array_equal(n_pooled.mean[:SHARED_DIM], n_robot.mean[:SHARED_DIM])
+    with pytest.raises(SimdexError):
+        replace(cfg, norm="arm")

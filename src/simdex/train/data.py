@@ -241,8 +241,10 @@ class VideoFrames:
 class NormStats:
     """Per-dim mean and std of the 88-D action over valid entries only.
 
-    Pooled over every stream's distinct chunk frames, unweighted by the stream weights (a shared
-    dim mixes robot and human frames; robot-specific dims see robot frames only). Dims with no
+    Over the distinct chunk frames of the sources given: ``simdex train`` passes the robot
+    stream only (``TrainConfig.norm = "robot"``), so every arm of a comparison that shares the
+    robot data (robot only, + random, + mined) is normalised alike; ``"pooled"`` passes every
+    stream, unweighted by the stream weights (the first wave's rule). Dims with no
     valid entries get mean 0 and std 1; so do (std only) constant dims, which would otherwise be
     divided by ~0.
 

@@ -66,7 +66,14 @@ class TrainConfig:
     human_weight: float = 1.0    # robot stream weight is 1
     checkpoint_every: int = 250
     images: bool = False
+    norm: str = "robot"          # normalisation statistics from "robot" data only, or "pooled"
     policy: PolicyConfig = field(default_factory=PolicyConfig)
+
+    def __post_init__(self):
+        if self.norm not in ("robot", "pooled"):
+            from simdex.errors import SimdexError
+
+            raise SimdexError(f"norm must be 'robot' or 'pooled', not {self.norm!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
@@ -163,7 +170,11 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                               betas=(0.9, 0.95))
     meta = _resume_meta(out, c, inputs)
     if meta is None:
-        norm = NormStats.compute([s for s in sources if s is not None])
+        # "robot": one set of statistics for every arm of a comparison that shares the robot
+        # data (robot only, + random, + mined), so no arm wins by its own normalisation
+        stats_from = ([sources[0]] if c.norm == "robot" and sources[0] is not None
+                      else [s for s in sources if s is not None])
+        norm = NormStats.compute(stats_from)
         meta = {"step": 0, "history": []}
         log.info("%s: new run, %d robot and %d human samples", out, *sampler.sizes)
     else:
