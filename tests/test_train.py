@@ -341,3 +341,24 @@ def test_every_arm_of_a_comparison_shares_the_robot_statistics(data, tmp_path):
     assert not np.array_equal(n_pooled.mean[:SHARED_DIM], n_robot.mean[:SHARED_DIM])
     with pytest.raises(SimdexError):
         replace(cfg, norm="arm")
+
+
+def test_trivial_baselines_are_scored_on_the_same_entries(data, tmp_path):
+    from dataclasses import replace
+
+    from simdex.train.data import ChunkSource
+    from simdex.train.evaluate import evaluate
+    from simdex.train.loop import open_robot
+
+    model = train(data["robot"], tmp_path / "m", config=replace(_cfg(), steps=2)).model
+    r = evaluate(model, data["heldout"], n_samples=None)
+    _, norm, _ = load_policy(model)
+    src = ChunkSource(open_robot(data["heldout"]))
+    b = src.gather(np.arange(len(src)))
+    m = b.mask[..., :SHARED_DIM]
+    mean = (np.where(m, norm.mean[:SHARED_DIM] - b.actions[..., :SHARED_DIM], 0) ** 2).sum()
+    hold = (np.where(m, b.state[:, None, :SHARED_DIM] - b.actions[..., :SHARED_DIM], 0) ** 2
+            ).sum()
+    assert r.baseline_mean_shared == pytest.approx(mean / m.sum(), rel=1e-5)
+    assert r.baseline_hold_shared == pytest.approx(hold / m.sum(), rel=1e-5)
+    assert np.isfinite([r.baseline_mean_all, r.baseline_hold_all]).all()

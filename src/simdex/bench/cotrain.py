@@ -150,8 +150,9 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig) -> dict:
             row = {"scale": scale, "episodes": d["episodes"], "stream": stream,
                    "human_samples": 0 if human is None else d["count"],
                    "robot_samples": d["robot_samples"], "target_share": d["target_share"]}
-            for key in ("mse_shared", "mse_all", "mse_all_norm"):
-                v = np.array([r[key] for r in res])
+            for key in ("mse_shared", "mse_all", "mse_all_norm", "baseline_mean_shared",
+                        "baseline_hold_shared"):
+                v = np.array([r.get(key, np.nan) for r in res])
                 # the sample std over seeds (ddof 1): these are a sample of seeds
                 row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
             row["train_s"] = float(np.mean([r["train_s"] for r in res]))
@@ -229,6 +230,10 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
         rows.append({"robot eps/skill": r["episodes"], "scale": f"{r['scale']:g}x",
                      "stream": r["stream"], "human samples": r["human_samples"],
                      "42-D MSE (x1e3)": _pm(r["mse_shared"], 1e3),
+                     "42-D constant mean / held state (x1e3)": (
+                         f"{r['baseline_mean_shared'][0] * 1e3:.3g} / "
+                         f"{r['baseline_hold_shared'][0] * 1e3:.3g}"
+                         if "baseline_mean_shared" in r else "not measured"),
                      "88-D MSE (x1e3)": _pm(r["mse_all"], 1e3)})
     gain_rows = [{"scale": f"{s:g}x", "gain 42-D (%)": g42[s], "gain 88-D (%)": g88[s],
                   "mined share of target skills": next(
@@ -240,7 +245,9 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"samples (seed {c['seed']}). Policy d_model {c['d_model']}, {c['n_layers']} layers, "
            f"{c['steps']} steps of batch {c['batch_size']}, seeds {list(c['seeds'])}, one torch "
            f"thread per run; mined = Stage I + II, top {c['per_anchor']} per anchor; random = "
-           f"equal count. Held-out action-chunk MSE in original units, mean ± std over seeds. "
+           f"equal count. Held-out action-chunk MSE in original units, mean ± sample std (ddof "
+           f"1) over seeds; beside it the trivial predictors on the same entries (the constant "
+           f"training mean; the held input state). "
            f"Inputs {res['prep_s']:.0f} s, whole benchmark {res['total_s']:.0f} s.", "",
            table(rows), "", "**Relative gain of mined over random** ((random − mined) / random;"
            " positive = mined better):", "", table(gain_rows), "", "**Reading.**", "",

@@ -100,5 +100,7 @@ def _evaluate(args) -> int:
     t.add_row("all 88 dims", f"{r.mse_all_norm:.5f}", f"{r.mse_all:.6g}", f"{r.n_entries_all:,}")
     t.add_row("42 shared dims", f"{r.mse_shared_norm:.5f}", f"{r.mse_shared:.6g}",
               f"{r.n_entries_shared:,}")
+    t.add_row("  constant mean (baseline)", "", f"{r.baseline_mean_shared:.6g}", "")
+    t.add_row("  held state (baseline)", "", f"{r.baseline_hold_shared:.6g}", "")
     Console().print(t)
     return 0

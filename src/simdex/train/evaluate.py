@@ -3,6 +3,11 @@
 For each sample the policy integrates a chunk from noise in 10 Euler steps; the error is the masked
 MSE ``Σ m (â − a)² / Σ m`` against the ground-truth chunk, in normalised units (the training
 statistics) and in original units, on all 88 dims and on the 42 shared dims.
+
+Two trivial predictors are scored on the same samples and entries, in original units, so that a
+gain is read only against a model that beats them: the **constant mean** (the training
+statistics' per-dim mean for every row) and the **held state** (every row of the chunk equal to
+the input state: the fingertips and measured joints held, the wrist still).
 """
 
 from __future__ import annotations
@@ -31,6 +36,10 @@ class EvalResult:
     n_entries_all: int      # valid (row, dim) entries scored
     n_entries_shared: int
     seed: int
+    baseline_mean_all: float = float("nan")
+    baseline_mean_shared: float = float("nan")
+    baseline_hold_all: float = float("nan")
+    baseline_hold_shared: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -59,7 +68,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
     if n_samples is not None and n_samples < len(idx):
         idx = np.sort(rng.choice(len(idx), size=n_samples, replace=False))
     gen = torch.Generator().manual_seed(seed)
-    sums = np.zeros((2, 2))  # [normalised, original] x [all, shared]
+    sums = np.zeros((4, 2))  # [normalised, original, mean, hold] x [all, shared]
     counts = np.zeros(2, dtype=np.int64)
     for i in range(0, len(idx), batch_size):
         batch = source.gather(idx[i:i + batch_size])
@@ -68,12 +77,15 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
         m = batch.mask                                                        # (b, 30, 88)
         err_n = np.where(m, pred - actions.numpy(), 0.0) ** 2
         err_o = np.where(m, norm.denormalize(pred) - batch.actions, 0.0) ** 2
-        for j, err in enumerate((err_n, err_o)):
+        err_mean = np.where(m, norm.mean - batch.actions, 0.0) ** 2
+        err_hold = np.where(m, batch.state[:, None, :] - batch.actions, 0.0) ** 2
+        for j, err in enumerate((err_n, err_o, err_mean, err_hold)):
             sums[j] += err.sum(), err[..., :SHARED_DIM].sum()
         counts += m.sum(), m[..., :SHARED_DIM].sum()
     mse = sums / np.maximum(counts, 1)
     return EvalResult(float(mse[0, 0]), float(mse[0, 1]), float(mse[1, 0]), float(mse[1, 1]),
-                      len(idx), int(counts[0]), int(counts[1]), seed)
+                      len(idx), int(counts[0]), int(counts[1]), seed,
+                      float(mse[2, 0]), float(mse[2, 1]), float(mse[3, 0]), float(mse[3, 1]))
 
 
 def evaluate(model: str | Path, robot: str | Path, n_samples: int | None = 512,
