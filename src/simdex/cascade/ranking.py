@@ -155,7 +155,7 @@ def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
     f = (tq - lo).astype(np.float64)[None, :, None]
     out = np.zeros((k, 2, FEATURE_DIM), np.float32)
     sv = np.asarray(store.sample_valid[samples])
-    for h, bit in enumerate((1, 2)):
+    for h, bit in enumerate((LEFT, RIGHT)):
         need = (sv & bit) > 0
         ok &= ~need | ((v & bit) > 0).all(axis=1)
         pos, rot = integrate_deltas(a[:, :span, delta_slice(h)])        # (k, span+1, …)

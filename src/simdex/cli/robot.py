@@ -94,24 +94,20 @@ def _align(args) -> int:
 
 def print_alignment(a: dict) -> None:
     """The fitted transform per hand, the residuals and the speed ratio."""
-    import math
-
     from rich.console import Console
     from rich.table import Table
+
+    from simdex.robot.align import Alignment
 
     t = Table(title=f"alignment to {a['pool'].get('path', '?')}")
     for col in ("hand", "offset (cm)", "rotation", "scale", "fingertip residual",
                 "iterations", "notes"):
         t.add_column(col)
-    for side, h in a["hands"].items():
-        notes = [n for n, bad in (("not converged", not h["converged"]),
-                                  ("at rotation limit", h["at_rotation_limit"]),
-                                  ("at scale bound", h["at_scale_limit"])) if bad]
-        deg = math.degrees(math.sqrt(sum(v * v for v in h["rotation"])))
-        t.add_row(side, ", ".join(f"{v * 100:.2f}" for v in h["offset"]), f"{deg:.1f}°",
-                  f"{h['scale']:.3f}", f"{h['residual_before'] * 1000:.1f} → "
-                  f"{h['residual_after'] * 1000:.1f} mm", str(h["iterations"]),
-                  ", ".join(notes) or "ok")
+    for side, h in Alignment.from_dict(a).hands.items():
+        t.add_row(side, ", ".join(f"{v * 100:.2f}" for v in h.offset), f"{h.rotation_deg:.1f}°",
+                  f"{h.scale:.3f}", f"{h.residual_before * 1000:.1f} → "
+                  f"{h.residual_after * 1000:.1f} mm", str(h.iterations),
+                  ", ".join(h.problems()) or "ok")
     c = Console()
     c.print(t)
     r = a.get("speed_ratio")

@@ -91,16 +91,18 @@ def _evaluate(args) -> int:
 
     _threads(args.threads)
     r = evaluate(args.model, args.robot, n_samples=args.samples or None, seed=args.seed)
-    if args.json or common.QUIET:
-        emit(args, r.to_dict(), lambda: None)
-        return 0
-    t = Table(title=f"{args.model} on {args.robot} ({r.n_samples} samples, seed {r.seed})")
-    for col in ("action-chunk MSE", "normalised", "original units", "entries"):
-        t.add_column(col)
-    t.add_row("all 88 dims", f"{r.mse_all_norm:.5f}", f"{r.mse_all:.6g}", f"{r.n_entries_all:,}")
-    t.add_row("42 shared dims", f"{r.mse_shared_norm:.5f}", f"{r.mse_shared:.6g}",
-              f"{r.n_entries_shared:,}")
-    t.add_row("  constant mean (baseline)", "", f"{r.baseline_mean_shared:.6g}", "")
-    t.add_row("  held state (baseline)", "", f"{r.baseline_hold_shared:.6g}", "")
-    Console().print(t)
+
+    def human() -> None:
+        t = Table(title=f"{args.model} on {args.robot} ({r.n_samples} samples, seed {r.seed})")
+        for col in ("action-chunk MSE", "normalised", "original units", "entries"):
+            t.add_column(col)
+        t.add_row("all 88 dims", f"{r.mse_all_norm:.5f}", f"{r.mse_all:.6g}",
+                  f"{r.n_entries_all:,}")
+        t.add_row("42 shared dims", f"{r.mse_shared_norm:.5f}", f"{r.mse_shared:.6g}",
+                  f"{r.n_entries_shared:,}")
+        t.add_row("  constant mean (baseline)", "", f"{r.baseline_mean_shared:.6g}", "")
+        t.add_row("  held state (baseline)", "", f"{r.baseline_hold_shared:.6g}", "")
+        Console().print(t)
+
+    emit(args, r.to_dict(), human)
     return 0

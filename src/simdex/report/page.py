@@ -68,6 +68,16 @@ class _Ctx:
     stages: list[str]
     images: dict[str, bytes] = field(default_factory=dict)
     unreadable: dict[str, str] = field(default_factory=dict)
+    hubs: list[int] = field(default_factory=list)  # :func:`_hub_samples`, found once
+
+    def mined_rows(self, rows: np.ndarray) -> np.ndarray:
+        """The final-stage rows among ``rows`` that made the mined subset: the run's ``mined``
+        flags (hubs capped), or, for runs written before them, the top ``per_anchor``."""
+        c = self.cand
+        rows = rows[c["stage"][rows] == self.stages[-1]]
+        if "mined" in c:
+            return rows[c["mined"][rows]]
+        return rows[c["rank"][rows] <= int(self.run.info["config"].get("per_anchor", 10))]
 
     def image(self, name: str, png: bytes, alt: str) -> str:
         """Keep ``png`` as ``fig-<name>.png``; the ``<img>`` tag that shows it."""
@@ -126,6 +136,7 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     cand = _columns(run)
     stages = [s for s in STAGE_ORDER if cand is not None and s in set(cand["stage"])]
     ctx = _Ctx(run, p, r, Path(out_dir), cand, stages)
+    ctx.hubs = _hub_samples(ctx)
     ctx.out.mkdir(parents=True, exist_ok=True)
     log.info("report of %s: %d stages, writing %s", run.path, len(stages), ctx.out)
     body = [_summary(ctx)]
@@ -376,13 +387,9 @@ def _mined_list(ctx: _Ctx, k: int, episode: int, frame: int) -> tuple[str, list[
     the first :data:`MINED_SHOWN`."""
     c = ctx.cand
     rows = _anchor_rows(c, episode, frame)
-    final = rows[c["stage"][rows] == ctx.stages[-1]]
-    if "mined" in c:
-        final = final[c["mined"][final]]
-    else:
-        final = final[c["rank"][final] <= int(ctx.run.info["config"].get("per_anchor", 10))]
+    final = ctx.mined_rows(rows)
     final = final[np.argsort(c["rank"][final], kind="stable")]
-    hubs = set(_hub_samples(ctx))
+    hubs = set(ctx.hubs)
     out, strips = [], []
     for j, i in enumerate(final):
         ep, fr = int(c["episode"][i]), int(c["start_frame"][i])
@@ -424,7 +431,7 @@ def _anchor_index(ctx: _Ctx) -> str:
     final = np.flatnonzero(c["stage"] == ctx.stages[-1])
     every = sorted(set(zip(c["anchor_episode"][final].tolist(),
                            c["anchor_frame"][final].tolist(), strict=True)))
-    rows_all = final[c["mined"][final]] if "mined" in c else final
+    rows_all = ctx.mined_rows(final)
     best: dict[tuple[int, int], int] = {}
     for i in rows_all[np.lexsort((c["rank"][rows_all], c["anchor_frame"][rows_all],
                                   c["anchor_episode"][rows_all]))]:
@@ -439,7 +446,7 @@ def _anchor_index(ctx: _Ctx) -> str:
     tasks = ctx.robot.column("task")
     rows = [[str(e), escape(str(tasks[e])), str(len(v)), "; ".join(v)]
             for e, v in sorted(by_ep.items())]
-    hubs = _hub_samples(ctx)
+    hubs = ctx.hubs
     hub_html = ""
     if hubs:
         p = ctx.pool
@@ -488,9 +495,8 @@ def _anchor_section(ctx: _Ctx, chosen: list[tuple[int, int]], progress=None) -> 
 
 def _final_choices(ctx: _Ctx) -> tuple[np.ndarray, np.ndarray]:
     """(anchor episode, pool sample) of every choice that made the mined subset."""
-    c, per = ctx.cand, int(ctx.run.info["config"]["per_anchor"])
-    rows = np.flatnonzero((c["stage"] == ctx.stages[-1]) & (
-        c["mined"] if "mined" in c else c["rank"] <= per))
+    c = ctx.cand
+    rows = ctx.mined_rows(np.arange(len(c["stage"])))
     sample = ctx.pool.sample_id(c["episode"][rows], c["start_frame"][rows])
     keep = np.isin(sample, ctx.run.samples())  # a budget can cut the union
     return c["anchor_episode"][rows][keep], sample[keep]

@@ -116,6 +116,12 @@ class HandAlignment:
     def rotation_deg(self) -> float:
         return math.degrees(float(np.linalg.norm(self.rotation)))
 
+    def problems(self) -> list[str]:
+        """What to warn about: not converged, on the rotation limit, on a scale bound."""
+        return [w for w, bad in (("did not converge", not self.converged),
+                                 ("reached the rotation limit", self.at_rotation_limit),
+                                 ("reached a scale bound", self.at_scale_limit)) if bad]
+
     def matrix(self) -> np.ndarray:
         """Q (3, 3)."""
         return rotvec_to_matrix(np.asarray(self.rotation, np.float64))
@@ -418,9 +424,7 @@ def fit_alignment(robot: Store, pool: Store, settings: AlignSettings | None = No
         msg = (f"{side} hand: offset {np.round(np.asarray(a.offset) * 100, 2).tolist()} cm, "
                f"rotation {a.rotation_deg:.1f}°, scale {a.scale:.3f}; fingertip residual "
                f"{a.residual_before * 1000:.1f} → {a.residual_after * 1000:.1f} mm")
-        problems = [w for w, bad in (("did not converge", not a.converged),
-                                     ("reached the rotation limit", a.at_rotation_limit),
-                                     ("reached a scale bound", a.at_scale_limit)) if bad]
+        problems = a.problems()
         if problems:
             log.warning("alignment of %s to %s: %s %s; the transform is kept, check the "
                         "embodiment file", robot.path, pool.path, msg, " and ".join(problems))

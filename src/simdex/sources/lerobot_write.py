@@ -388,13 +388,12 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
             rows[f"stats/{k}/{stat}"] = [s[k][stat] for s in ep_stats]
     atomic_write_parquet(out / EPISODES_PATH.format(chunk_index=0, file_index=0), pa.table(rows))
     atomic_write_parquet(out / "meta" / "tasks.parquet", _tasks_table(task_list))
-    stats = {k: _merge_stats([s[k] for s in ep_stats], lengths) for k in ep_stats[0]}
     # valid-only dataset statistics: masked numeric features straight from the valid entries
-    # (per-episode merging would weight a dim by rows where it is masked)
-    for k, m in masks.items():
-        if k in data:
-            stats[k] = feature_stats(np.concatenate([fr[k] for fr in frames]),
-                                     np.concatenate([fr[m] for fr in frames]))
+    # (per-episode merging would weight a dim by rows where it is masked); the rest merged
+    stats = {k: feature_stats(np.concatenate([fr[k] for fr in frames]),
+                              np.concatenate([fr[masks[k]] for fr in frames]))
+             if k in masks and k in data else _merge_stats([s[k] for s in ep_stats], lengths)
+             for k in ep_stats[0]}
     video_mask = masks.get("video")
     if video_mask and video_mask in frames[0]:
         seen = [bool(np.asarray(fr[video_mask]).reshape(-1)[0]) for fr in frames]
