@@ -165,7 +165,7 @@ def test_ivf_recall_against_exact_search(real_pool, g1_store):
     assert overlap >= 0.95
     # and the flat indexes give exactly brute force over the samples that have the anchor's
     # hands: score desc (float64), then sample id
-    desc = pose_descriptors(real_pool, exact.indexed).astype(np.float64)
+    desc = pose_descriptors(real_pool, exact.indexed).astype(np.float16).astype(np.float64)
     have = np.asarray(real_pool.sample_valid)[exact.indexed]
     hands = query_hands(queries)
     assert set(hands) >= {3}

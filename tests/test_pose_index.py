@@ -81,7 +81,7 @@ def test_one_hand_queries_search_the_samples_with_that_hand(real_pool):
     q[1::3, :15] = 0  # right hand only
     hands = query_hands(q)
     got, score = pose_search(indexes, q, 20, nprobe=8)  # every list: exact
-    all_desc = pose_descriptors(real_pool, indexed)
+    all_desc = pose_descriptors(real_pool, indexed).astype(np.float16)  # the stored codes
     for r in range(len(q)):
         m = (sv[indexed] & hands[r]) == hands[r]
         np.testing.assert_array_equal(got[r], brute(all_desc[m], indexed[m], q[r], 20))

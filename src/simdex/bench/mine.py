@@ -88,9 +88,10 @@ def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
     return pool, Store.open(anchors.path), build_s
 
 
-def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int, block: int = 1 << 22
-                ) -> np.ndarray:
-    """Exact top-k sample ids ``(a, k)`` by (float64 pose score desc, sample id), no IVF.
+def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int, block: int = 1 << 22,
+                codes: str = "float16") -> np.ndarray:
+    """Exact top-k sample ids ``(a, k)`` by (float64 pose score desc, sample id), no IVF,
+    over the descriptors stored as ``codes`` (``RecallConfig.codes``).
 
     An independent reference: FAISS's exhaustive float32 search (``IndexFlatIP``) proposes
     each block's list, which is re-scored exactly and lengthened until no vector it left out
@@ -115,9 +116,9 @@ def _exact_topk(pool, indexed: np.ndarray, q: np.ndarray, k: int, block: int = 1
         parts = []
         for i in range(0, len(members), block):
             ids = members[i:i + block]
-            desc = pose_descriptors(pool, ids)[:, cols]
+            desc = pose_descriptors(pool, ids)[:, cols].astype(codes)
             flat = faiss.IndexFlatIP(desc.shape[1])
-            flat.add(desc)
+            flat.add(np.asarray(desc, np.float32))
             got = np.full((len(rows), k), -1, np.int64)
             score = np.full((len(rows), k), -np.inf)
             todo, kk = np.arange(len(rows)), min(len(ids), k + 256)
@@ -151,7 +152,7 @@ def nprobe_sweep(pool, robot, cfg, nprobes: list[int], n_queries: int) -> list[d
     q = pose_descriptors(robot, a)
     hands = query_hands(q)
     k = cfg.pose_k or cfg.recall_k
-    exact = _exact_topk(pool, rec.indexed, q, k)
+    exact = _exact_topk(pool, rec.indexed, q, k, codes=cfg.codes)
     batch = pose_descriptors(robot, a_all[np.linspace(0, len(a_all) - 1, 4096).astype(int)])
     rows = []
     for nprobe in nprobes:
@@ -247,15 +248,17 @@ def exhaustive_top(pool, robot, anchors: np.ndarray, keep: int, block: int = 200
     return tops, wall, found
 
 
-def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray]) -> np.ndarray:
+def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray],
+               codes: str = "float16") -> np.ndarray:
     """Exact Stage I pose rank (1 = nearest, among the samples with the anchor's hands) of
-    each anchor's ``samples``; returns them all, concatenated."""
+    each anchor's ``samples`` (descriptors stored as ``codes``); returns them all,
+    concatenated."""
     from simdex.cascade.pose_index import exact_scores
     from simdex.cascade.recall import pose_descriptors, query_hands
 
     ids = np.flatnonzero(np.asarray(pool.sample_valid) > 0).astype(np.int64)
     have = np.asarray(pool.sample_valid)[ids]
-    desc = pose_descriptors(pool, ids)
+    desc = pose_descriptors(pool, ids).astype(codes)
     q = pose_descriptors(robot, anchors)
     out = []
     for j, h in enumerate(query_hands(q)):

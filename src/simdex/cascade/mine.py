@@ -477,6 +477,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
         "recall_index": index_kind,
+        "index_status": getattr(recall, "index_status", "memory"),
         "time_scales": list(time_scales_of(robot, cfg)) if "rank" in cfg.stages else [1.0],
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
@@ -495,21 +496,36 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
 
 def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
          config: MineConfig | None = None, progress: Progress | None = None,
-         overwrite: bool = False) -> dict:
+         overwrite: bool = False, index_dir: str | Path | None = "pool",
+         rebuild_index: bool = False) -> dict:
     """Run the cascade for every anchor of ``robot`` against ``pool``; returns ``run.json``.
 
     Resumes a killed run with the same inputs and config, and returns a finished one as it is;
     a different config starts over, and the finished run stays readable until it is replaced.
     ``out`` is locked while mining; a directory holding anything but a run is refused unless
     ``overwrite``.
+
+    ``index_dir``: where Stage I's pose indexes are kept between runs
+    (:mod:`simdex.cascade.index_cache`): "pool" (the default) is ``<pool>/indexes``, None
+    builds them in memory every time; ``rebuild_index`` builds them anew even if a valid set
+    is there. Neither changes a result.
     """
     from simdex.outdir import claim
 
     with claim(out, "run", overwrite):
-        return _mine(robot, pool, out, config or MineConfig(), progress)
+        return _mine(robot, pool, out, config or MineConfig(), progress, index_dir,
+                     rebuild_index)
 
 
-def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None) -> dict:
+def resolve_index_dir(pool: Store, index_dir: str | Path | None) -> Path | None:
+    """``mine``'s ``index_dir`` as a directory: "pool" is ``<pool>/indexes``."""
+    if index_dir is None:
+        return None
+    return pool.path / "indexes" if str(index_dir) == "pool" else Path(index_dir)
+
+
+def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
+          index_dir: str | Path | None = "pool", rebuild_index: bool = False) -> dict:
     robot, pool, out, inputs, finished = prepare_run(robot, pool, out, cfg)
     if finished is not None:
         return finished
@@ -518,7 +534,8 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None) -> dict:
     anchors, batches = anchor_batches(robot, cfg)
     with meter("index"):
         recall = Recall(cfg.recall, fingers=robot_fingers(robot)).build(
-            pool, include=pool_include(pool, cfg))
+            pool, include=pool_include(pool, cfg),
+            index_dir=resolve_index_dir(pool, index_dir), rebuild_index=rebuild_index)
     for b, ids in enumerate(batches):
         path = work / f"batch-{b:06d}.parquet"
         if not path.exists():

@@ -91,6 +91,7 @@ class ShardSpec:
     threads: int = 1
     fingers: tuple | None = None  # (2, 5) bools: the robot's fingertips (None: all five)
     idle_thresholds: tuple | None = None  # leave idle samples out (None: index them all)
+    codes: str = "float16"  # how the pose indexes store descriptors (RecallConfig.codes)
 
 
 class PoseShard:
@@ -117,7 +118,7 @@ class PoseShard:
         self.indexes = None
         if spec.pose:
             self.indexes = build_pose_indexes(self.pool, self.indexed, spec.centroids, block,
-                                              self._fingers)
+                                              self._fingers, spec.codes)
         self.build_s = time.perf_counter() - t0
 
     def search(self, queries: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -185,7 +186,7 @@ class ShardSet:
             str(pool.path.resolve()), lo, hi, cfg.recall.use_pose, centroids, cfg.recall.nprobe,
             cfg.normalize_fingers, threads,
             None if fingers is None else tuple(map(tuple, np.asarray(fingers).tolist())),
-            None if cfg.keep_idle else tuple(cfg.idle_thresholds)))
+            None if cfg.keep_idle else tuple(cfg.idle_thresholds), cfg.recall.codes))
             for k, (lo, hi) in enumerate(self.bounds)]
         self.stats = self.ray.get([a.stats.remote() for a in self.actors])  # waits for builds
 

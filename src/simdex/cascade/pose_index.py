@@ -14,8 +14,8 @@ list: exact search.
 
 **What a search returns.** For each query, the exact top ``k`` of the vectors in its
 ``nprobe`` probed lists, ordered by (exact score desc, sample id asc), where the exact score is
-the inner product of the float32 vectors summed in float64 in a fixed order
-(:func:`exact_scores`). The result depends only on the query, the centroids and the probed
+the inner product of the stored vector (float32, or the float16 codes of :data:`CODES`) with
+the float32 query, summed in float64 in a fixed order (:func:`exact_scores`). The result depends only on the query, the centroids and the probed
 vectors, never on the batch, the scan order or how the pool is split into shards: a union of
 shard indexes that share the centroids returns, after merging, what one index would.
 
@@ -42,7 +42,8 @@ MAX_ELEMS = 1 << 24
 
 
 def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Inner products ``(m,)`` float64 of ``vectors (m, d)`` float32 with ``query (d,)``.
+    """Inner products ``(m,)`` float64 of ``vectors (m, d)`` (float16 or float32) with
+    ``query (d,)`` float32.
 
     Products of float32 are exact in float64 and the sum runs over the columns in a fixed
     order, so a pair's score never depends on the index layout, the batch or the shard.
@@ -54,26 +55,37 @@ def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     return acc
 
 
+CODES = ("float16", "float32")
+"""How a pose index stores its vectors. float16 halves the memory; its rounding (≤ 2⁻¹¹
+relative) is below that of the float16 positions the descriptors are computed from, and the
+exact score is defined on the stored codes, so every guarantee below holds for either."""
+
+
 class PoseIndex:
-    """Vectors ``(n, dim)`` float32 with int64 ids, in ``nlist`` lists.
+    """Vectors ``(n, dim)`` with int64 ids, in ``nlist`` lists.
 
     Parameters
     ----------
     dim : vector dimension
     centroids : float32 ``(nlist, dim)`` from :meth:`train`, or None for one list (exact)
+    codes : how the vectors are stored, one of :data:`CODES` (queries stay float32)
 
     Attributes
     ----------
-    ids : int64 ``(n,)`` and vectors : float32 ``(n, dim)``, both in list order (each list
-        sorted by id); offsets : int64 ``(nlist + 1,)``, list ``l`` is ``offsets[l]:offsets[l+1]``
+    ids : int64 ``(n,)`` and vectors : ``codes`` ``(n, dim)``, both in list order (each list
+        sorted by id), in memory or memory-mapped (:func:`simdex.cascade.index_cache.load`);
+        offsets : int64 ``(nlist + 1,)``, list ``l`` is ``offsets[l]:offsets[l+1]``
     """
 
-    def __init__(self, dim: int, centroids: np.ndarray | None = None):
+    def __init__(self, dim: int, centroids: np.ndarray | None = None, codes: str = "float32"):
+        if codes not in CODES:
+            raise ValueError(f"codes must be one of {CODES}, not {codes!r}")
         self.dim = dim
+        self.codes = codes
         self.centroids = None if centroids is None else np.ascontiguousarray(centroids,
                                                                              np.float32)
         self.ids = np.zeros(0, np.int64)
-        self.vectors = np.zeros((0, dim), np.float32)
+        self.vectors = np.zeros((0, dim), codes)
         self.offsets = np.zeros(self.nlist + 1, np.int64)
         self._quantizer = None
 
@@ -225,7 +237,7 @@ class PoseIndex:
             for grp in np.split(sel, bounds):
                 c = int(chunk[grp[0]])
                 lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
-                V = self.vectors[lo:hi]
+                V = np.asarray(self.vectors[lo:hi], np.float32)  # float16 codes: exact
                 step = max(1, MAX_ELEMS // max(1, hi - lo))
                 for g in range(0, len(grp), step):
                     qs = qi[grp[g:g + step]]
@@ -280,7 +292,7 @@ class IndexBuilder:
 
     def add(self, ids: np.ndarray, vectors: np.ndarray, lists: np.ndarray | None = None
             ) -> None:
-        vectors = np.ascontiguousarray(vectors, np.float32)
+        vectors = np.ascontiguousarray(vectors, self.index.codes)
         if vectors.ndim != 2 or vectors.shape[1] != self.index.dim:
             raise ValueError(f"vectors of shape {vectors.shape}, index dim {self.index.dim}")
         lists = self.index.assign(vectors) if lists is None else np.asarray(lists, np.int64)
@@ -294,7 +306,7 @@ class IndexBuilder:
         offsets = np.concatenate([[0], np.cumsum(counts)])
         n = int(offsets[-1])
         ids = np.empty(n, np.int64)
-        vectors = np.empty((n, ix.dim), np.float32)
+        vectors = np.empty((n, ix.dim), ix.codes)
         cursor = offsets[:-1].copy()
         while self.blocks:
             bid, bvec, blist = self.blocks.pop(0)

@@ -28,10 +28,11 @@ from __future__ import annotations
 
 import logging
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 
-from simdex.cascade.pose_index import IndexBuilder, PoseIndex
+from simdex.cascade.pose_index import CODES, IndexBuilder, PoseIndex
 from simdex.errors import SimdexError, check_int, check_number
 from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
@@ -54,6 +55,8 @@ class RecallConfig:
     nprobe : IVF lists visited per query
     train_size : vectors sampled to train the IVF quantiser
     seed : sampling seed (IVF training sample, language tie order)
+    codes : how the indexes store the pool's descriptors, "float16" (half the memory; see
+        :data:`simdex.cascade.pose_index.CODES`) or "float32"
     """
 
     recall_k: int = 1000
@@ -67,6 +70,7 @@ class RecallConfig:
     nprobe: int = 32
     train_size: int = 200_000
     seed: int = 0
+    codes: str = "float16"
 
     def __post_init__(self):
         for name in ("recall_k", "nprobe", "train_size"):
@@ -79,6 +83,8 @@ class RecallConfig:
         if not (self.use_pose or self.use_language):
             raise SimdexError("recall needs pose or language (use_pose and use_language are "
                               "both off)")
+        if self.codes not in CODES:
+            raise SimdexError(f"codes must be one of {CODES}, not {self.codes!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -167,18 +173,71 @@ def train_pose_indexes(pool: Store, indexed: np.ndarray, cfg: RecallConfig,
 
 def build_pose_indexes(pool: Store, indexed: np.ndarray,
                        centroids: dict[str, np.ndarray | None], block: int = 1 << 20,
-                       fingers: np.ndarray | None = None) -> dict[str, PoseIndex]:
-    """The three pose indexes over ``indexed`` sample ids, one pass over the pool in blocks."""
-    builders = {name: IndexBuilder(PoseIndex(cols.stop - cols.start, centroids[name]))
-                for name, _, cols in PARTS}
+                       fingers: np.ndarray | None = None, codes: str = "float16",
+                       out: Path | None = None) -> dict[str, PoseIndex]:
+    """The three pose indexes over ``indexed`` sample ids, in blocks of the pool.
+
+    In memory (``out`` None), or written into the directory ``out`` in two passes (the lists
+    first, then the vectors scattered into memory-mapped files), so that the pool's vectors are
+    never held twice; the files are then memory-mapped (:mod:`simdex.cascade.index_cache`).
+    """
+    if out is None:
+        builders = {name: IndexBuilder(PoseIndex(cols.stop - cols.start, centroids[name],
+                                                 codes)) for name, _, cols in PARTS}
+        for ids, desc, m in _descriptor_blocks(pool, indexed, block, fingers, codes):
+            for name, _, cols in PARTS:
+                builders[name].add(ids[m[name]], desc[m[name]][:, cols])
+        return {name: b.finish() for name, b in builders.items()}
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    empty = {name: PoseIndex(cols.stop - cols.start, centroids[name], codes)
+             for name, _, cols in PARTS}
+    lists: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in PARTS}
+    for _, desc, m in _descriptor_blocks(pool, indexed, block, fingers, codes):
+        for name, _, cols in PARTS:
+            lists[name].append(empty[name].assign(desc[m[name]][:, cols]).astype(np.int32))
+    files = {}
+    for name, _, cols in PARTS:
+        ix = empty[name]
+        counts = sum((np.bincount(b, minlength=ix.nlist) for b in lists[name]),
+                     np.zeros(ix.nlist, np.int64))
+        ix.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        n = int(ix.offsets[-1])
+        np.save(out / f"{name}.offsets.npy", ix.offsets, allow_pickle=False)
+        if ix.centroids is not None:
+            np.save(out / f"{name}.centroids.npy", ix.centroids, allow_pickle=False)
+        files[name] = (
+            np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,)),
+            np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", codes,
+                                      (n, ix.dim)))
+    cursor = {name: empty[name].offsets[:-1].copy() for name in empty}
+    # blocks come in id order, so every list is filled in id order: sorted, as in memory
+    for b, (ids, desc, m) in enumerate(_descriptor_blocks(pool, indexed, block, fingers, codes)):
+        for name, _, cols in PARTS:
+            lst = lists[name][b].astype(np.int64)
+            order = np.argsort(lst, kind="stable")
+            sl = lst[order]
+            start = np.searchsorted(sl, np.arange(empty[name].nlist))
+            dest = cursor[name][sl] + (np.arange(len(sl)) - start[sl])
+            f_ids, f_vec = files[name]
+            f_ids[dest] = ids[m[name]][order]
+            f_vec[dest] = desc[m[name]][:, cols][order]
+            cursor[name] += np.bincount(sl, minlength=empty[name].nlist)
+    for name, (f_ids, f_vec) in files.items():
+        f_ids.flush()
+        f_vec.flush()
+        empty[name].ids, empty[name].vectors = f_ids, f_vec
+    return empty
+
+
+def _descriptor_blocks(pool: Store, indexed: np.ndarray, block: int,
+                       fingers: np.ndarray | None, codes: str):
+    """``(ids, descriptors as codes, {index name: member mask})`` per block of ``indexed``."""
     sv = np.asarray(pool.sample_valid)
     for i in range(0, len(indexed), block):
         ids = indexed[i:i + block]
-        desc, bits = pose_descriptors(pool, ids, fingers=fingers), sv[ids]
-        for name, want, cols in PARTS:
-            m = (bits & want) == want
-            builders[name].add(ids[m], desc[m][:, cols])
-    return {name: b.finish() for name, b in builders.items()}
+        desc, bits = pose_descriptors(pool, ids, fingers=fingers).astype(codes), sv[ids]
+        yield ids, desc, {name: (bits & want) == want for name, want, _ in PARTS}
 
 
 def index_kind(centroids: dict[str, np.ndarray | None], nprobe: int) -> str:
@@ -229,10 +288,16 @@ class Recall:
         self.fingers = None if fingers is None or np.all(fingers) else np.asarray(fingers, bool)
 
     # -- index ----------------------------------------------------------------------------
-    def build(self, pool: Store, block: int = 1 << 20, include: np.ndarray | None = None
-              ) -> Recall:
+    def build(self, pool: Store, block: int = 1 << 20, include: np.ndarray | None = None,
+              index_dir: str | Path | None = None, rebuild_index: bool = False) -> Recall:
         """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)
-        and, if given, ``include (n_samples,)`` True (e.g. not idle)."""
+        and, if given, ``include (n_samples,)`` True (e.g. not idle).
+
+        ``index_dir``: where the pose indexes are persisted and looked up
+        (:mod:`simdex.cascade.index_cache`; ``simdex mine`` uses ``<pool>/indexes``); None
+        builds them in memory. ``index_status`` says "loaded", "extended", "built" or
+        "memory"; the results are the same whichever it is.
+        """
         cfg = self.config
         if not (cfg.use_pose or cfg.use_language):
             raise SimdexError("recall needs pose, language or both")
@@ -245,12 +310,21 @@ class Recall:
         if len(self.indexed) == 0:
             raise SimdexError(f"{pool.path}: no pool sample to index (every valid window is "
                               "excluded, e.g. idle; --keep-idle indexes them)")
-        self.index_kind = "none"
+        self.index_kind, self.index_status = "none", "none"
         if cfg.use_pose:
-            centroids = train_pose_indexes(pool, self.indexed, cfg, self.fingers)
-            self.indexes = build_pose_indexes(pool, self.indexed, centroids, block,
-                                              self.fingers)
-            self.index_kind = index_kind(centroids, cfg.nprobe)
+            if index_dir is None:
+                centroids = train_pose_indexes(pool, self.indexed, cfg, self.fingers)
+                self.indexes = build_pose_indexes(pool, self.indexed, centroids, block,
+                                                  self.fingers, cfg.codes)
+                self.index_status = "memory"
+            else:
+                from simdex.cascade.index_cache import open_or_build
+
+                self.indexes, self.index_status = open_or_build(
+                    pool, self.indexed, cfg, self.fingers, Path(index_dir), block,
+                    rebuild_index)
+            self.index_kind = index_kind({n: ix.centroids for n, ix in self.indexes.items()},
+                                         cfg.nprobe)
         self._prepare_language()
         return self
 

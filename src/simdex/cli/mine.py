@@ -65,6 +65,14 @@ def register(sub) -> None:
     p.add_argument("--overwrite", action="store_true",
                    help="replace what --out holds even if it is not a run (the old contents "
                         "stay readable until the new run is complete)")
+    p.add_argument("--index-dir", default="pool", metavar="DIR",
+                   help="where Stage I's pose indexes are kept between runs (default: "
+                        "POOL/indexes; 'none' builds them in memory each time)")
+    p.add_argument("--rebuild-index", action="store_true",
+                   help="build the pose indexes anew even if a valid saved set exists")
+    p.add_argument("--codes", choices=["float16", "float32"], default="float16",
+                   help="how the pose indexes store the pool's descriptors (float16: half "
+                        "the memory; default float16)")
     add_json(p, "run.json")
     p.set_defaults(func=_mine)
 
@@ -110,7 +118,8 @@ def _mine(args) -> int:
         budget=args.budget, batch=args.batch,
         recall=RecallConfig(recall_k=args.recall_k, rrf_k=args.rrf_k, nprobe=args.nprobe,
                             use_pose=not args.no_pose, use_language=not args.no_language,
-                            seed=args.seed))
+                            seed=args.seed, codes=args.codes))
+    index_dir = None if args.index_dir == "none" else args.index_dir
     with progress_bar("mine") as update:
         def report(stage: str, done: int, total: int) -> None:
             update(done, total)
@@ -123,7 +132,8 @@ def _mine(args) -> int:
                                    overwrite=args.overwrite)
         else:
             run = mine(args.robot, args.pool, args.out, cfg, progress=report,
-                       overwrite=args.overwrite)
+                       overwrite=args.overwrite, index_dir=index_dir,
+                       rebuild_index=args.rebuild_index)
     emit(args, run, lambda: print_run(args.out, run))
     return 0
 

@@ -1,0 +1,129 @@
+"""Persisted pose indexes: built once beside the pool, loaded after, never used when wrong."""
+
+import logging
+import shutil
+
+import numpy as np
+import pytest
+
+from simdex.cascade.index_cache import find_set, index_settings, settings_key
+from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
+
+IVF = RecallConfig(recall_k=60, use_language=False, exact_max=0, nlist=8, train_size=2000)
+
+
+def queries(store):
+    return pose_descriptors(store, np.arange(0, store.n_samples, 150))
+
+
+def search(rec, store):
+    q = queries(store)
+    return rec.search(q, np.zeros(len(q), int), store.embeddings)[0]
+
+
+@pytest.fixture
+def pool_copy(real_pool, tmp_path):
+    """A private copy of the real pool (tests write indexes beside it)."""
+    from simdex.pool import Pool
+
+    shutil.copytree(real_pool.path, tmp_path / "pool")
+    return Pool.open(tmp_path / "pool")
+
+
+@pytest.mark.parametrize("cfg", [RecallConfig(recall_k=60, use_language=False), IVF],
+                         ids=["flat", "ivf"])
+def test_saved_index_equals_the_in_memory_one_and_is_loaded_next_time(pool_copy, g1_store, cfg):
+    memory = Recall(cfg).build(pool_copy)
+    first = Recall(cfg).build(pool_copy, index_dir=pool_copy.path / "indexes")
+    second = Recall(cfg).build(pool_copy, index_dir=pool_copy.path / "indexes")
+    assert (memory.index_status, first.index_status, second.index_status) == (
+        "memory", "built", "loaded")
+    for name, ix in memory.indexes.items():
+        got = second.indexes[name]
+        assert isinstance(got.vectors, np.memmap) and got.vectors.dtype == np.float16
+        np.testing.assert_array_equal(got.ids, ix.ids)
+        np.testing.assert_array_equal(got.vectors, ix.vectors)
+        np.testing.assert_array_equal(got.offsets, ix.offsets)
+        if ix.centroids is not None:
+            np.testing.assert_array_equal(got.centroids, ix.centroids)
+    want = search(memory, g1_store)
+    np.testing.assert_array_equal(search(first, g1_store), want)
+    np.testing.assert_array_equal(search(second, g1_store), want)
+    assert second.index_kind == memory.index_kind
+
+
+def _only_set(root):
+    sets = sorted(root.glob("pose-*"))
+    assert len(sets) == 1
+    return sets[0]
+
+
+@pytest.mark.parametrize("damage", ["flip", "truncate", "index.json", "missing"])
+def test_a_damaged_index_is_reported_and_rebuilt(pool_copy, g1_store, caplog, damage):
+    root = pool_copy.path / "indexes"
+    want = search(Recall(IVF).build(pool_copy, index_dir=root), g1_store)
+    d = _only_set(root)
+    f = d / "both.vectors.npy"
+    if damage == "flip":  # one byte in the middle: the probes or the full sha256 see it
+        data = bytearray(f.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        f.write_bytes(bytes(data))
+    elif damage == "truncate":
+        f.write_bytes(f.read_bytes()[:-100])
+    elif damage == "index.json":
+        (d / "index.json").write_text("{not json")
+    else:
+        (d / "left.ids.npy").unlink()
+    with caplog.at_level(logging.WARNING, logger="simdex.cascade.index_cache"):
+        rec = Recall(IVF).build(pool_copy, index_dir=root)
+    assert rec.index_status == "built"
+    assert "rebuilding the index" in caplog.text and str(d) in caplog.text
+    np.testing.assert_array_equal(search(rec, g1_store), want)
+    assert Recall(IVF).build(pool_copy, index_dir=root).index_status == "loaded"
+
+
+def test_an_index_of_another_pool_or_other_settings_is_never_used(pool_copy, g1_store,
+                                                                  tmp_path, caplog):
+    import json
+
+    root = pool_copy.path / "indexes"
+    Recall(IVF).build(pool_copy, index_dir=root)
+    other = RecallConfig(**{**IVF.to_dict(), "nlist": 4})
+    Recall(other).build(pool_copy, index_dir=root)
+    assert len(list(root.glob("pose-*"))) == 2  # one set per settings; nprobe is not one
+    nprobe = RecallConfig(**{**IVF.to_dict(), "nprobe": 2})
+    assert Recall(nprobe).build(pool_copy, index_dir=root).index_status == "loaded"
+    # the pool's set copied in under the name another store's set would have
+    target = Recall(IVF).build(g1_store)
+    key = settings_key(index_settings(g1_store, target.indexed, IVF, None))
+    src = sorted(root.glob("pose-*"))[0]
+    shutil.copytree(src, find_set(tmp_path / "elsewhere", key))
+    # and a set whose index.json was edited to claim this pool's settings
+    d = find_set(tmp_path / "edited", key)
+    shutil.copytree(src, d)
+    info = json.loads((d / "index.json").read_text())
+    info["key"] = key
+    (d / "index.json").write_text(json.dumps(info))
+    for where in ("elsewhere", "edited"):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="simdex.cascade.index_cache"):
+            got = Recall(IVF).build(g1_store, index_dir=tmp_path / where)
+        assert got.index_status == "built" and "built for other inputs" in caplog.text
+        np.testing.assert_array_equal(search(got, pool_copy), search(target, pool_copy))
+
+
+def test_mine_keeps_the_index_beside_the_pool_and_says_how_it_got_it(pool_copy, g1_store,
+                                                                     tmp_path):
+    from simdex.cascade.mine import MineConfig, mine
+
+    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=40,
+                     recall=RecallConfig(recall_k=100))
+    a = mine(g1_store, pool_copy, tmp_path / "a", cfg)
+    b = mine(g1_store, pool_copy, tmp_path / "b", cfg)
+    c = mine(g1_store, pool_copy, tmp_path / "c", cfg, index_dir=None)
+    assert (a["index_status"], b["index_status"], c["index_status"]) == (
+        "built", "loaded", "memory")
+    assert (pool_copy.path / "indexes").is_dir()
+    for name in ("candidates.parquet", "mined.parquet"):
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes() \
+            == (tmp_path / "c" / name).read_bytes()
