@@ -15,9 +15,10 @@ list: exact search.
 **What a search returns.** For each query, the exact top ``k`` of the vectors in its
 ``nprobe`` probed lists, ordered by (exact score desc, sample id asc), where the exact score is
 the inner product of the stored vector (float32, or the float16 codes of :data:`CODES`) with
-the float32 query, summed in float64 in a fixed order (:func:`exact_scores`). The result depends only on the query, the centroids and the probed
-vectors, never on the batch, the scan order or how the pool is split into shards: a union of
-shard indexes that share the centroids returns, after merging, what one index would.
+the float32 query, summed in float64 in a fixed order (:func:`exact_scores`). The result
+depends only on the query, the centroids and the probed vectors, never on the batch, the
+scan order or how the pool is split into shards: a union of shard indexes that share the
+centroids returns, after merging, what one index would.
 
 **How it stays exact.** A float32 product of two vectors of norm ≤ √2 and dimension ≤ 30 is
 off by less than ``SCORE_EPS``. Each query's first probed list gives a threshold, the k-th

@@ -197,7 +197,7 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
         for name, _, cols in PARTS:
             lists[name].append(empty[name].assign(desc[m[name]][:, cols]).astype(np.int32))
     files = {}
-    for name, _, cols in PARTS:
+    for name, _, _ in PARTS:
         ix = empty[name]
         counts = sum((np.bincount(b, minlength=ix.nlist) for b in lists[name]),
                      np.zeros(ix.nlist, np.int64))
