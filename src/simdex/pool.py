@@ -12,6 +12,7 @@ point resumes from the shards already done.
 from __future__ import annotations
 
 import logging
+import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import InputError, SimdexError, check_int
-from simdex.io import sha256_file
+from simdex.io import atomic_write_json, read_json, sha256_file
 from simdex.sources.egodex import (
     POSITION_BOUND_M,
     EgoDexConfig,
@@ -176,6 +177,105 @@ class Pool(Store):
                     errors=rejected, overwrite=overwrite)
         return cls.open(out)
 
+    @classmethod
+    def add(cls, pool: str | Path, roots: list[str | Path], workers: int | None = None,
+            engine=None, progress: Callable[[int, int], None] | None = None,
+            shard_episodes: int = SHARD_EPISODES) -> tuple[Pool, dict]:
+        """Append the EgoDex episodes under ``roots`` to the pool at ``pool``.
+
+        An episode already in the pool (the same file, by resolved path) is skipped and
+        reported; one whose file changed since it was added is an error naming it (rebuild the
+        pool to take the new bytes). The new episodes are read in shards, as by :meth:`build`
+        (resumable after a kill), and appended after the pool's own: every existing sample
+        keeps its id, so the persisted pose indexes are extended, not rebuilt
+        (:mod:`simdex.cascade.index_cache`). The grown pool equals a pool built from the same
+        episodes in the same order, up to MiniLM's batch rounding of the new instructions'
+        embeddings (see ``docs/formats.md``). The old pool stays readable until the grown one
+        replaces it.
+
+        Returns the grown pool and ``{"added": [...], "skipped": [(path, reason)], ...}``.
+        """
+        from simdex.build import digest, file_stat, run_shards
+        from simdex.cascade.mine import store_checksum
+        from simdex.outdir import claim, ensure_free_space, swap_into_place
+        from simdex.store import assemble
+
+        pool = Path(pool)
+        base = cls.open(pool)
+        src_root = Path(base.manifest.get("source_root") or pool).resolve()
+        cfg = EgoDexConfig(**base.manifest["settings"]["egodex"])
+        have = {(src_root / p).resolve() for p in base.column("path")}
+        built = _read_json_or(pool / "build.json", {}).get("fingerprint", {})
+        inputs = base.manifest.get("inputs", {})
+        skipped: list[tuple[str, str]] = []
+        new: list[tuple[Path, str]] = []  # (root, path relative to it)
+        seen: set[Path] = set()
+        rejected: list[tuple[str, str]] = []
+        for root in roots:
+            root = Path(root).resolve()
+            if not root.is_dir():
+                raise SimdexError(f"{root}: no such directory")
+            for ep in find_episodes(root, rejected):
+                absolute = (root / ep.relative_to(root)).resolve()
+                stored = _stored_path(absolute, src_root)
+                if absolute in have:
+                    _check_unchanged(absolute, stored, built, inputs)
+                    skipped.append((stored, "already in the pool"))
+                    continue
+                if absolute in seen:
+                    skipped.append((stored, "given twice"))
+                    continue
+                seen.add(absolute)
+                new.append((root, ep.relative_to(root).as_posix()))
+        for rel, reason in rejected:
+            log.warning("skipped: %s: %s", rel, reason)
+        for path, reason in skipped:
+            log.info("skipped: %s: %s", path, reason)
+        report = {"added": [], "skipped": skipped, "rejected": rejected,
+                  "episodes_before": base.n_episodes}
+        if not new:
+            log.info("%s: nothing to add (%d already in the pool)", pool, len(skipped))
+            return base, report
+        with claim(pool, "pool") as staging:
+            shard_root = staging / "_add"
+            tasks = []
+            for root in dict.fromkeys(r for r, _ in new):
+                rels = [q for r, q in new if r == root]
+                for k, i in enumerate(range(0, len(rels), shard_episodes)):
+                    part = tuple(rels[i:i + shard_episodes])
+                    files = {f: file_stat(root / f) for f in part}
+                    tasks.append(ShardTask(str(root), part,
+                                           str(shard_root / f"{digest(str(root))[:12]}-{k:06d}"),
+                                           cfg, key=digest([{"egodex": cfg.to_dict()}, files])))
+            run_shards(build_shard, tasks, "pool add", engine, workers, progress)
+            for t in tasks:
+                _rebase_shard(Path(t.out), Path(t.root), src_root)
+            need = sum(f.stat().st_size for f in (pool / "frames").glob("*.npy"))
+            need += sum(f.stat().st_size for t in tasks for f in Path(t.out).glob("*.npy"))
+            ensure_free_space(staging, 2 * need, "growing the pool")
+            for d in ("frames", "samples"):
+                shutil.rmtree(staging / d, ignore_errors=True)
+            settings = {**base.manifest["settings"]}
+            paths = base.column("path").tolist() + [
+                _stored_path((r / q).resolve(), src_root) for r, q in new]
+            settings["episode_paths_sha"] = _list_hash(paths)
+            manifest = assemble(staging, [Path(t.out) for t in tasks], kind="pool",
+                                settings=settings, inputs={},
+                                source_root=base.manifest.get("source_root", ""), base=base)
+            manifest["grown_from"] = {"sha256": store_checksum(base),
+                                      "n_samples": base.n_samples,
+                                      "n_episodes": base.n_episodes}
+            atomic_write_json(staging / "manifest.json", manifest)
+            fingerprint = {**built, **{_stored_path((r / q).resolve(), src_root):
+                                       file_stat(r / q) for r, q in new}}
+            atomic_write_json(staging / "build.json", {"fingerprint": fingerprint})
+            shutil.rmtree(shard_root, ignore_errors=True)
+            del base
+            swap_into_place(staging, pool, keep=("indexes",))
+        grown = cls.open(pool)
+        report["added"] = paths[report["episodes_before"]:]
+        return grown, report
+
     def summary(self) -> dict:
         """Counts for ``simdex pool info``: episodes, samples, hours, tasks, errors, validity."""
         n_frames = self.column("n_frames")
@@ -201,6 +301,57 @@ class Pool(Store):
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
         }
+
+
+def _stored_path(absolute: Path, src_root: Path) -> str:
+    """How a pool records an episode's file: relative to its source root when under it, else
+    absolute (an episode added from another root)."""
+    try:
+        return absolute.relative_to(src_root).as_posix()
+    except ValueError:
+        return absolute.as_posix()
+
+
+def _check_unchanged(absolute: Path, stored: str, built: dict, inputs: dict) -> None:
+    """An episode already in the pool must still be the file it was: an error naming it if
+    its bytes changed (size and mtime first; the sha256 only when those moved)."""
+    from simdex.build import file_stat
+
+    if built.get(stored) == file_stat(absolute):
+        return
+    want = inputs.get(stored)
+    if want is not None and sha256_file(absolute) == want:
+        return
+    raise SimdexError(f"{absolute}: already in the pool, but its bytes changed since it was "
+                      "added (stopped; rebuild the pool with simdex pool build to take the new "
+                      "file)")
+
+
+def _rebase_shard(shard: Path, root: Path, src_root: Path) -> None:
+    """Rewrite a shard's paths (episodes, videos, errors, inputs), relative to ``root``, as the
+    pool records them (:func:`_stored_path`)."""
+    if (shard / "_REBASED").exists():  # a resumed add: this shard's paths are final already
+        return
+
+    def fix(rel: str) -> str:
+        return _stored_path((root / rel).resolve(), src_root) if rel else rel
+
+    metas = read_json(shard / "episodes.json")
+    for m in metas:
+        m["path"], m["video"] = fix(m["path"]), fix(m["video"])
+    atomic_write_json(shard / "episodes.json", metas)
+    atomic_write_json(shard / "errors.json", [[fix(p), r] for p, r in
+                                              read_json(shard / "errors.json")])
+    atomic_write_json(shard / "inputs.json", {fix(p): h for p, h in
+                                              read_json(shard / "inputs.json").items()})
+    (shard / "_REBASED").write_text("")
+
+
+def _read_json_or(path: Path, default):
+    try:
+        return read_json(path)
+    except (OSError, ValueError):
+        return default
 
 
 def _weighted(frac: np.ndarray, w: np.ndarray) -> float:

@@ -366,43 +366,83 @@ def file_checksums(root: Path) -> dict[str, dict]:
     return out
 
 
+def base_metas(store: Store) -> list[dict]:
+    """A store's episodes as the ``episodes.json`` records of a shard (for :func:`assemble`)."""
+    e = store.episodes
+    cols = {c: e.column(c).to_pylist() for c in (
+        "path", "task", "instruction", "session", "n_frames", "video", "confidence_known",
+        "metadata")}
+    return [dict(path=cols["path"][i], task=cols["task"][i], instruction=cols["instruction"][i],
+                 session=cols["session"][i], n_frames=int(cols["n_frames"][i]),
+                 video=cols["video"][i], confidence_known=bool(cols["confidence_known"][i]),
+                 metadata=json.loads(cols["metadata"][i] or "{}"))
+            for i in range(store.n_episodes)]
+
+
 def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, inputs: dict[str, str],
-             source_root: str, extra_errors: list[tuple[str, str]] = ()) -> dict:
+             source_root: str, extra_errors: list[tuple[str, str]] = (),
+             base: Store | None = None) -> dict:
     """Put shards together into the store at ``out``; the manifest is written last.
 
     The result depends only on the shards' contents and order, never on how many workers wrote
     them. ``inputs`` (path -> sha256) is merged with the shards' own; ``extra_errors`` are
-    inputs rejected before any shard (listed first in ``errors.parquet``). Returns the manifest.
+    inputs rejected before any shard (listed first in ``errors.parquet``). With ``base``, a
+    store whose episodes come first (``simdex pool add``): its arrays are copied, its samples,
+    motion and embeddings reused, and the result is the store that assembling its shards and
+    these would give. Returns the manifest.
     """
     from simdex.embed import embed_texts
 
     out = Path(out)
     robot = kind == "robot"
-    metas: list[dict] = []
-    errors: list[list[str]] = [list(e) for e in extra_errors]
+    metas: list[dict] = base_metas(base) if base is not None else []
+    errors: list[list[str]] = ([[p, r] for p, r in zip(
+        base.errors.column("path").to_pylist(), base.errors.column("reason").to_pylist(),
+        strict=True)] if base is not None else [])
+    errors += [list(e) for e in extra_errors]
+    if base is not None:
+        inputs = {**base.manifest.get("inputs", {}), **inputs}
     for d in shard_dirs:
         metas += read_json(d / "episodes.json")
         errors += read_json(d / "errors.json")
         inputs = {**inputs, **read_json(d / "inputs.json")}
     names = ["action", "valid", "wrist"] + (["robot", "mask", "robot_state"] if robot else [])
     for name in names:
-        _concat_npy([d / f"{name}.npy" for d in shard_dirs], out / "frames" / f"{name}.npy")
+        first = [base.path / "frames" / f"{name}.npy"] if base is not None else []
+        _concat_npy(first + [d / f"{name}.npy" for d in shard_dirs],
+                    out / "frames" / f"{name}.npy")
 
     n_frames = np.array([m["n_frames"] for m in metas], dtype=np.int64)
+    e0, f0 = (base.n_episodes, base.n_frames) if base is not None else (0, 0)
     valid = load_npy(out / "frames" / "valid.npy", mmap=False)
-    s_ep, s_start, s_valid = window_valid(valid, n_frames)
+    s_ep, s_start, s_valid = window_valid(valid[f0:], n_frames[e0:])
+    s_ep, s_start = (s_ep + e0).astype(np.int32), s_start + f0
+    motion = window_motion(load_npy(out / "frames" / "action.npy"), s_start, s_valid)
+    if base is not None:  # windows never cross episodes: the base's samples stay as they are
+        s_ep = np.concatenate([np.asarray(base.sample_episode), s_ep])
+        s_start = np.concatenate([np.asarray(base.sample_start), s_start])
+        s_valid = np.concatenate([np.asarray(base.sample_valid), s_valid])
+        motion = np.concatenate([np.asarray(base.motion), motion])
     atomic_save_npy(out / "samples" / "episode.npy", s_ep)
     atomic_save_npy(out / "samples" / "start.npy", s_start)
     atomic_save_npy(out / "samples" / "valid.npy", s_valid)
-    atomic_save_npy(out / "samples" / "motion.npy",
-                    window_motion(load_npy(out / "frames" / "action.npy"), s_start, s_valid))
+    atomic_save_npy(out / "samples" / "motion.npy", motion)
 
     instructions = sorted({m["instruction"] for m in metas})
     instr_id = {s: i for i, s in enumerate(instructions)}
     atomic_write_parquet(out / "instructions.parquet", pa.table({
         "instruction_id": pa.array(range(len(instructions)), pa.int32()),
         "instruction": pa.array(instructions, pa.string())}))
-    atomic_save_npy(out / "embeddings.npy", embed_texts(instructions))
+    known = {}
+    if base is not None:  # the model is loaded only for instructions the base lacks
+        known = dict(zip(base.instructions.column("instruction").to_pylist(),
+                         np.asarray(base.embeddings), strict=True))
+    new = [t for t in instructions if t not in known]
+    if new or not instructions:
+        known.update(zip(new, embed_texts(new), strict=True))
+    atomic_save_npy(out / "embeddings.npy",
+                    np.stack([known[t] for t in instructions]).astype(np.float32)
+                    if instructions else embed_texts([]))
 
     first_frame = np.cumsum(n_frames) - n_frames
     n_samples = np.bincount(s_ep, minlength=len(metas)).astype(np.int64)

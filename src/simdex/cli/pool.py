@@ -17,6 +17,14 @@ def register(sub) -> None:
                         "stay readable until the new pool is complete)")
     add_json(b, "the pool's summary")
     b.set_defaults(func=_build)
+    a = ps.add_parser("add", help="append the EgoDex episodes under ROOT... to a pool (those "
+                                  "already in it are skipped)")
+    a.add_argument("pool", help="pool store directory to grow")
+    a.add_argument("roots", nargs="+", metavar="ROOT",
+                   help="directories walked for <N>.hdf5 episodes")
+    add_engine_args(a)
+    add_json(a, "what was added and skipped, and the grown pool's summary")
+    a.set_defaults(func=_add)  # the pool is unchanged until the end; read shards are kept
     i = ps.add_parser("info", help="print a pool's summary")
     i.add_argument("pool", help="pool store directory")
     add_json(i, "the pool's summary")
@@ -30,6 +38,27 @@ def _build(args) -> int:
         pool = Pool.build(args.root, args.out, engine=engine_from_args(args), progress=update,
                           overwrite=args.overwrite)
     emit(args, pool.summary(), lambda: print_summary(pool.summary()))
+    return 0
+
+
+def _add(args) -> int:
+    from simdex.pool import Pool
+
+    with progress_bar("pool add (shards)") as update:
+        pool, rep = Pool.add(args.pool, args.roots, engine=engine_from_args(args),
+                             progress=update)
+    out = {"added": rep["added"], "skipped": [dict(path=p, reason=r) for p, r in rep["skipped"]],
+           "rejected": [dict(path=p, reason=r) for p, r in rep["rejected"]],
+           "summary": pool.summary()}
+
+    def show() -> None:
+        print(f"{pool.path}: {len(rep['added'])} episode(s) added, {len(rep['skipped'])} "
+              f"skipped (already in the pool), {len(rep['rejected'])} rejected")
+        for p, r in rep["skipped"][:10]:
+            print(f"  skipped: {p}: {r}")
+        print_summary(out["summary"])
+
+    emit(args, out, show)
     return 0
 
 
