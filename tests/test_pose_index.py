@@ -96,3 +96,17 @@ def test_centroids_and_layout_are_deterministic(real_desc):
     np.testing.assert_array_equal(a.centroids, b.centroids)
     np.testing.assert_array_equal(a.ids, b.ids)
     np.testing.assert_array_equal(a.vectors, b.vectors)
+
+
+def test_threads_split_the_queries_without_changing_a_list(real_pool):
+    sv = np.asarray(real_pool.sample_valid)
+    indexed = np.flatnonzero(sv > 0).astype(np.int64)
+    cfg = RecallConfig(exact_max=0, nlist=8, train_size=2000)
+    indexes = build_pose_indexes(real_pool, indexed, train_pose_indexes(real_pool, indexed, cfg))
+    q = pose_descriptors(real_pool, indexed[::5])
+    q[::4, 15:] = 0  # some one-hand queries too
+    assert (query_hands(q) == 3).sum() >= 512  # enough for the bimanual queries to be split
+    one = pose_search(indexes, q, 50, nprobe=2)
+    two = pose_search(indexes, q, 50, nprobe=2, threads=2)
+    np.testing.assert_array_equal(one[0], two[0])
+    np.testing.assert_array_equal(one[1], two[1])

@@ -533,7 +533,8 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)
     with meter("index"):
-        recall = Recall(cfg.recall, fingers=robot_fingers(robot)).build(
+        recall = Recall(cfg.recall, fingers=robot_fingers(robot),
+                        threads=cfg.threads or default_workers()).build(
             pool, include=pool_include(pool, cfg),
             index_dir=resolve_index_dir(pool, index_dir), rebuild_index=rebuild_index)
     for b, ids in enumerate(batches):

@@ -250,8 +250,8 @@ def index_kind(centroids: dict[str, np.ndarray | None], nprobe: int) -> str:
                     for n, c in centroids.items()) + f",nprobe={nprobe}"
 
 
-def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, nprobe: int
-                ) -> tuple[np.ndarray, np.ndarray]:
+def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, nprobe: int,
+                threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Each query's exact top ``k`` pool samples by pose score (then sample id).
 
     Parameters
@@ -259,6 +259,8 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     indexes : from :func:`build_pose_indexes`
     queries : float32 (a, 30), a hand invalid in the anchor zeroed (:func:`pose_descriptors`)
     k : list length;  nprobe : IVF lists visited
+    threads : the queries are split into this many parts searched at once (one BLAS thread
+        each); a query's list never depends on the others, so neither does the result
 
     Returns
     -------
@@ -267,11 +269,27 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     a = len(queries)
     ids, score = np.full((a, k), -1, np.int64), np.full((a, k), -np.inf)
     hands = query_hands(queries)
+    jobs = []
     for name, bits, cols in PARTS:
         rows = np.flatnonzero(hands == bits)
-        if len(rows):
-            i, s = indexes[name].search(np.asarray(queries)[rows][:, cols], k, nprobe)
-            ids[rows], score[rows] = i, s
+        parts = max(1, min(threads, len(rows) // 256))  # small parts scan lists too often
+        jobs += [(name, r, cols) for r in np.array_split(rows, parts) if len(r)]
+
+    def run(job):
+        name, rows, cols = job
+        return rows, indexes[name].search(np.asarray(queries)[rows][:, cols], k, nprobe)
+
+    if threads > 1 and len(jobs) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1), ThreadPoolExecutor(threads) as ex:
+            done = list(ex.map(run, jobs))
+    else:
+        done = [run(j) for j in jobs]
+    for rows, (i, s) in done:
+        ids[rows], score[rows] = i, s
     return ids, score
 
 
@@ -283,8 +301,10 @@ class Recall:
     (``pose_descriptors(robot, anchors, fingers=recall.fingers)``).
     """
 
-    def __init__(self, config: RecallConfig | None = None, fingers: np.ndarray | None = None):
+    def __init__(self, config: RecallConfig | None = None, fingers: np.ndarray | None = None,
+                 threads: int = 1):
         self.config = config or RecallConfig()
+        self.threads = threads  # pose search threads (speed only; see pose_search)
         self.fingers = None if fingers is None or np.all(fingers) else np.asarray(fingers, bool)
 
     # -- index ----------------------------------------------------------------------------
@@ -397,7 +417,8 @@ class Recall:
         pose_k = cfg.pose_k or cfg.recall_k
         if cfg.use_pose:
             # exact scores decide the order, so sharded indexes give the same lists
-            pose_ids, _ = pose_search(self.indexes, anchor_desc, pose_k, cfg.nprobe)
+            pose_ids, _ = pose_search(self.indexes, anchor_desc, pose_k, cfg.nprobe,
+                                      self.threads)
         else:
             pose_ids = np.full((a, 0), -1, np.int64)
         return self.fuse(pose_ids, anchor_instr, anchor_emb)
