@@ -103,7 +103,7 @@ def test_threads_split_the_queries_without_changing_a_list(real_pool):
     indexed = np.flatnonzero(sv > 0).astype(np.int64)
     cfg = RecallConfig(exact_max=0, nlist=8, train_size=2000)
     indexes = build_pose_indexes(real_pool, indexed, train_pose_indexes(real_pool, indexed, cfg))
-    q = pose_descriptors(real_pool, indexed[::5])
+    q = pose_descriptors(real_pool, np.resize(indexed, 1400))  # (repeats are fine)
     q[::4, 15:] = 0  # some one-hand queries too
     assert (query_hands(q) == 3).sum() >= 512  # enough for the bimanual queries to be split
     one = pose_search(indexes, q, 50, nprobe=2)
