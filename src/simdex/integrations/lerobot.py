@@ -89,8 +89,8 @@ def stream_sampler(export: str | Path, human_weight: float = 1.0, num_samples: i
 
 
 def masked_loss(pred, batch: dict, key: str = "action", mask_key: str = "mask.action",
-                pad_key: str = "action_is_pad"):
-    """Mean squared error over real, unpadded entries.
+                pad_key: str = "action_is_pad", error: str = "mse"):
+    """Mean squared (or absolute, ``error="l1"``, ACT's loss) error over real, unpadded entries.
 
     Parameters
     ----------
@@ -98,12 +98,17 @@ def masked_loss(pred, batch: dict, key: str = "action", mask_key: str = "mask.ac
     batch : a LeRobot batch with ``key`` and ``mask_key`` of the same shape, and optionally
         ``pad_key`` (B, T) (LeRobot's padding past an episode's end)
 
+    error : "mse" (squared error) or "l1" (absolute error)
+
     Returns
     -------
-    A scalar tensor: ``sum(m · (pred − target)²) / sum(m)``; masked entries contribute nothing
-    and get no gradient.
+    A scalar tensor: ``sum(m · (pred − target)²) / sum(m)`` (``|pred − target|`` for l1);
+    masked entries contribute nothing and get no gradient.
     """
     import torch
+
+    if error not in ("mse", "l1"):
+        raise ValueError(f"error={error!r}: 'mse' or 'l1'")
 
     target = batch[key].to(pred.dtype)
     m = batch[mask_key].to(torch.bool)
@@ -111,4 +116,5 @@ def masked_loss(pred, batch: dict, key: str = "action", mask_key: str = "mask.ac
         m = m & ~batch[pad_key].to(torch.bool)[..., None]
     m = m.to(pred.dtype)
     err = torch.where(m > 0, pred - target, torch.zeros_like(pred))
-    return (err * err * m).sum() / m.sum().clamp_min(1.0)
+    err = err * err if error == "mse" else err.abs()
+    return (err * m).sum() / m.sum().clamp_min(1.0)
