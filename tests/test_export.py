@@ -108,9 +108,12 @@ def test_layout_follows_lerobot_rules(exported):
         assert all(f"stats/{k}/{s}" in e for k in ft for s in STATS)
     stats = json.loads((out / "meta/stats.json").read_text())
     assert set(stats) == set(ft)
-    camera = int((cols["mask.camera"][:, 0] > 0).sum())
+    # a video counts its sampled frames (as LeRobot's), the placeholders' nowhere
+    seen = {int(e) for e in cols["episode_index"][cols["mask.camera"][:, 0] > 0, 0]}
+    camera = sum(e[f"stats/{VIDEO_KEY}/count"][0] for e in eps if e["episode_index"] in seen)
+    assert 0 < camera <= int((cols["mask.camera"][:, 0] > 0).sum())
     for k, s in stats.items():
-        want = [camera] if k == VIDEO_KEY else [n]  # placeholders are not counted
+        want = [camera] if k == VIDEO_KEY else [n]
         assert {*STATS, "q01", "q50", "q99"} <= set(s) and s["count"] == want, k
     # over valid entries only: a masked dim's zeros never count
     m = cols["mask.action"].astype(bool)
@@ -133,6 +136,43 @@ def test_layout_follows_lerobot_rules(exported):
     # lerobot's conventions: no extra key looks like an output or a camera
     extra = [k for k in ft if k not in ("action", "observation.state", VIDEO_KEY)]
     assert not [k for k in extra if k.startswith(("action", "observation")) or "image" in k]
+
+
+def _lerobot_aggregate(parts: list[dict]) -> dict:
+    """LeRobot's ``aggregate_feature_stats`` (compute_stats.py, 0.4): what split, merge and
+    delete_episodes write as the new stats.json, from the episodes' stats and counts."""
+    mean = np.stack([np.asarray(p["mean"], np.float64) for p in parts])
+    var = np.stack([np.asarray(p["std"], np.float64) ** 2 for p in parts])
+    n = np.stack([np.asarray(p["count"], np.float64) for p in parts])
+    total = n.sum(0)
+    while n.ndim < mean.ndim:
+        n = n[..., None]
+    m = (mean * n).sum(0) / total
+    v = ((var + (mean - m) ** 2) * n).sum(0) / total
+    return {"mean": m, "std": np.sqrt(v),
+            "min": np.min([np.asarray(p["min"]) for p in parts], 0),
+            "max": np.max([np.asarray(p["max"]) for p in parts], 0)}
+
+
+def test_lerobot_merging_episode_stats_gives_back_valid_only_stats(exported):
+    """After lerobot-edit-dataset (split / merge / delete_episodes) LeRobot rebuilds stats.json
+    from the episodes' stats weighted by count: that must stay valid-only, not fall back toward
+    the placeholder zeros of masked dims and black frames."""
+    res, out, cols = exported
+    stats = json.loads((out / "meta/stats.json").read_text())
+    eps = _episodes(out).to_pylist()
+    for key in ("action", "observation.state", VIDEO_KEY):
+        parts = [{s: e[f"stats/{key}/{s}"] for s in STATS} for e in eps]
+        got = _lerobot_aggregate(parts)
+        for s in ("mean", "std", "min", "max"):
+            assert np.allclose(got[s], np.asarray(stats[key][s]), rtol=1e-6, atol=1e-7), (key, s)
+    # a subset (what split and delete_episodes keep): human episodes only. Their robot dims are
+    # masked everywhere, so those dims keep the dataset's valid-only statistics, not 0 and 1
+    human = sorted({int(e) for e in cols["episode_index"][_rows(cols, 1), 0]})
+    got = _lerobot_aggregate([{s: eps[i][f"stats/action/{s}"] for s in STATS} for i in human])
+    want = np.asarray(stats["action"]["std"])[ROBOT]
+    assert np.allclose(got["std"][ROBOT], want) and np.ptp(want) > 0
+    assert np.allclose(got["mean"][ROBOT], np.asarray(stats["action"]["mean"])[ROBOT])
 
 
 def test_robot_episodes_equal_the_store_frames(exported, g1_store):

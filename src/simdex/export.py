@@ -60,7 +60,12 @@ absent); with no video anywhere there is no video key.
 entries only: ``action`` and ``observation.state`` per dim over the rows where ``mask.action``
 / ``mask.state`` is True (a dim valid nowhere gets mean 0, std 1: normalising leaves it as is),
 and the video key over the episodes whose ``mask.camera`` is True, so black placeholders count
-nowhere. ``meta/simdex.json`` records the inputs (paths, checksums), these conventions and the
+nowhere. The per-episode statistics (``meta/episodes``) count an episode's masked entries as
+draws from those valid-only statistics, so LeRobot's count-weighted re-aggregation after
+``lerobot-edit-dataset`` split, merge or delete_episodes keeps ``stats.json`` valid-only (exactly,
+for a merge of every episode; a subset's statistics are pulled toward the whole export's by its
+masked share, never toward the zeros; :func:`simdex.sources.lerobot_write._fill_masked`).
+``meta/simdex.json`` records the inputs (paths, checksums), these conventions and the
 same valid-only statistics in :class:`simdex.train.data.NormStats` form (what ``simdex train``
 uses).
 """

@@ -16,7 +16,8 @@ changes two things:
 - **Loss.** :func:`policy_loss` is the policy's own loss with ``mask.action`` applied (human
   rows never supervise the 46 robot dims): ACT's masked L1 plus its KL term; diffusion's masked
   MSE on its target (noise or sample). LeRobot's preprocessor drops keys it does not know, so the
-  mask is taken from the raw batch, with ``delta_timestamps`` equal to the action's.
+  mask is taken from the raw batch, with ``delta_timestamps`` equal to the action's; masked
+  entries are set to 0 after normalising (:func:`prepare`).
 
 pi0 is not supported: its processor loads the PaliGemma tokenizer (and its training the 3B
 weights) from the Hugging Face hub, so it cannot run offline.
@@ -48,6 +49,7 @@ POLICIES = ("act", "diffusion")
 ACT_DEFAULTS = {"chunk_size": 30, "n_action_steps": 30,  # the paper's 30-step chunks
                 "pretrained_backbone_weights": None}     # ImageNet weights need a download
 MASK = "mask.action"
+MASKED = {"action": MASK, "observation.state": "mask.state"}  # feature -> its mask
 
 
 @dataclass(frozen=True)
@@ -153,6 +155,23 @@ def _diffusion_pred(model, batch: dict) -> tuple:
     return pred, (eps if kind == "epsilon" else trajectory)
 
 
+def prepare(pre, raw: dict, device) -> tuple[dict, object]:
+    """LeRobot's preprocessing of a raw batch, then masked entries set to 0 (the valid mean).
+
+    Masked dims hold 0 in the export, which normalising moves to ``-mean / std`` of the robot's
+    values (tens of stds on some dims); after this they sit at the mean, so human rows do not
+    feed the policy extreme robot-state inputs. Returns (batch, mask.action (B, T, 88) bool).
+    """
+    import torch
+
+    batch = pre(raw)
+    for key, mask in MASKED.items():
+        if key in batch and mask in raw:
+            m = raw[mask].to(device=batch[key].device, dtype=torch.bool)
+            batch[key] = torch.where(m, batch[key], torch.zeros_like(batch[key]))
+    return batch, raw[MASK].to(device=batch["action"].device, dtype=torch.bool)
+
+
 def make_policy_and_data(dataset: str | Path, cfg: TrainConfig):
     """LeRobot's policy, processors and dataset for an export (delta timestamps from the policy,
     ``mask.action`` given the action's). Returns (policy, preprocessor, postprocessor, ds)."""
@@ -173,7 +192,9 @@ def make_policy_and_data(dataset: str | Path, cfg: TrainConfig):
     policy = make_policy(pcfg, ds_meta=meta)
     pre, post = make_pre_post_processors(pcfg, dataset_stats=meta.stats)
     delta = resolve_delta_timestamps(pcfg, meta) or {}
-    delta[MASK] = delta["action"]
+    for key, mask in MASKED.items():
+        if key in delta:
+            delta[mask] = delta[key]
     ds = LeRobotDataset(root.name, root=root, delta_timestamps=delta,
                         video_backend=cfg.video_backend)
     return policy, pre, post, ds
@@ -217,10 +238,9 @@ def train(dataset: str | Path, out: str | Path, cfg: TrainConfig | None = None,
     policy.train()
     losses, human, drawn, t0 = [], 0, 0, time.perf_counter()
     for step, raw in enumerate(loader, 1):
-        mask = raw[MASK].to(pcfg.device)                                # (B, T, 88)
         human += int((raw["source"] == HUMAN).sum())
         drawn += len(raw["source"])
-        loss, info = policy_loss(policy, pre(raw), mask)
+        loss, info = policy_loss(policy, *prepare(pre, raw, pcfg.device))
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), opt_cfg.grad_clip_norm)

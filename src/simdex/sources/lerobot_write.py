@@ -254,9 +254,11 @@ def _write_video(path: Path, items: Sequence[Any], lengths: list[int], fps: int,
 # The writer.
 
 
-def _merge_stats(parts: list[dict], weights: list[int]) -> dict:
-    """Dataset statistics from per-episode ones (exact min/max/mean/std; weighted quantiles)."""
-    w = np.asarray(weights, dtype=np.float64)
+def _merge_stats(parts: list[dict]) -> dict:
+    """Dataset statistics from per-episode ones weighted by their ``count`` (frames; for a video
+    the sampled frames), as LeRobot's ``aggregate_stats`` does: exact min/max/mean/std of the
+    counted values, weighted quantiles."""
+    w = np.asarray([p["count"][0] for p in parts], dtype=np.float64)
     arr = {k: np.asarray([p[k] for p in parts], dtype=np.float64) for k in parts[0]}
     wb = w.reshape((-1,) + (1,) * (arr["mean"].ndim - 1))
     mean = (arr["mean"] * wb).sum(0) / w.sum()
@@ -268,6 +270,49 @@ def _merge_stats(parts: list[dict], weights: list[int]) -> dict:
     res = {k: v.tolist() for k, v in out.items()}
     res["count"] = [int(w.sum())]
     return res
+
+
+def _fill_masked(ep_stats: list[dict], frames: list[dict], masks: Mapping[str, str],
+                 stats: dict, seen: list[bool] | None, video_keys: list[str]) -> None:
+    """Episode statistics that LeRobot's merging turns back into the valid-only ones.
+
+    LeRobot recomputes ``stats.json`` after ``split``, ``merge`` and ``delete_episodes`` by
+    weighting each episode's mean and variance by its frame ``count`` (which must be one number
+    per feature). So an episode's statistics of a masked feature count its masked entries as
+    draws from the dataset's valid-only distribution (mean ``M``, variance ``V``): with ``v``
+    valid of ``n`` entries, mean ``(v·m + (n−v)·M) / n`` and the matching pooled variance.
+    Merging every episode then gives back exactly ``M`` and ``V``; a subset gets its own valid
+    entries' statistics pulled toward the dataset's by its masked share, never toward the
+    placeholder zeros. min / max are the valid entries' (the dataset's where none is valid);
+    quantiles mix like means. A placeholder video episode (``seen`` False) takes the dataset's
+    video statistics. Modifies ``ep_stats`` in place (counts unchanged).
+    """
+    for k, mk in masks.items():
+        if k not in stats or mk not in frames[0] or k in video_keys:
+            continue
+        ds = {q: np.asarray(v, np.float64) for q, v in stats[k].items() if q != "count"}
+        for fr, es in zip(frames, ep_stats, strict=True):
+            n = len(fr[k])
+            valid = np.asarray(fr[mk], bool).reshape(n, -1).sum(0).astype(np.float64)  # (dim,)
+            if valid.min() == n:
+                continue
+            e = {q: np.asarray(v, np.float64) for q, v in es[k].items() if q != "count"}
+            u = n - valid
+            mean = (valid * e["mean"] + u * ds["mean"]) / n
+            var = (valid * (e["std"] ** 2 + (e["mean"] - mean) ** 2)
+                   + u * (ds["std"] ** 2 + (ds["mean"] - mean) ** 2)) / n
+            none = valid == 0
+            out = {"mean": mean, "std": np.sqrt(var),
+                   "min": np.where(none, ds["min"], e["min"]),
+                   "max": np.where(none, ds["max"], e["max"])}
+            for q in e:
+                if q.startswith("q"):
+                    out[q] = (valid * e[q] + u * ds[q]) / n
+            es[k].update({q: v.tolist() for q, v in out.items()})
+    for key in video_keys if seen is not None else ():
+        for ok, es in zip(seen, ep_stats, strict=True):
+            if not ok and key in es:
+                es[key].update({q: v for q, v in stats[key].items() if q != "count"})
 
 
 def _frame_columns(ep: Mapping[str, np.ndarray], features: Mapping[str, dict], e: int, n: int,
@@ -381,6 +426,22 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
                                                                           strict=True)]
         for s, vs in zip(ep_stats, vstats, strict=True):
             s[key] = vs
+    # valid-only dataset statistics: masked numeric features straight from the valid entries
+    # (per-episode merging would weight a dim by rows where it is masked); the rest merged
+    stats = {k: feature_stats(np.concatenate([fr[k] for fr in frames]),
+                              np.concatenate([fr[masks[k]] for fr in frames]))
+             if k in masks and k in data else _merge_stats([s[k] for s in ep_stats])
+             for k in ep_stats[0]}
+    video_mask = masks.get("video")
+    seen = None
+    if video_mask and video_mask in frames[0]:
+        seen = [bool(np.asarray(fr[video_mask]).reshape(-1)[0]) for fr in frames]
+        for key in [k for k, f in features.items() if f["dtype"] == "video"]:
+            keep = [i for i, ok in enumerate(seen) if ok]
+            if keep:
+                stats[key] = _merge_stats([ep_stats[i][key] for i in keep])
+    _fill_masked(ep_stats, frames, masks, stats, seen,
+                 [k for k, f in features.items() if f["dtype"] == "video"])
     rows["meta/episodes/chunk_index"] = [0] * len(lengths)
     rows["meta/episodes/file_index"] = [0] * len(lengths)
     for k in ep_stats[0]:
@@ -388,20 +449,6 @@ def _write_all(out: Path, episodes, features: dict, fps: int, tasks: list[str],
             rows[f"stats/{k}/{stat}"] = [s[k][stat] for s in ep_stats]
     atomic_write_parquet(out / EPISODES_PATH.format(chunk_index=0, file_index=0), pa.table(rows))
     atomic_write_parquet(out / "meta" / "tasks.parquet", _tasks_table(task_list))
-    # valid-only dataset statistics: masked numeric features straight from the valid entries
-    # (per-episode merging would weight a dim by rows where it is masked); the rest merged
-    stats = {k: feature_stats(np.concatenate([fr[k] for fr in frames]),
-                              np.concatenate([fr[masks[k]] for fr in frames]))
-             if k in masks and k in data else _merge_stats([s[k] for s in ep_stats], lengths)
-             for k in ep_stats[0]}
-    video_mask = masks.get("video")
-    if video_mask and video_mask in frames[0]:
-        seen = [bool(np.asarray(fr[video_mask]).reshape(-1)[0]) for fr in frames]
-        for key in [k for k, f in features.items() if f["dtype"] == "video"]:
-            keep = [i for i, ok in enumerate(seen) if ok]
-            if keep:
-                stats[key] = _merge_stats([ep_stats[i][key] for i in keep],
-                                          [lengths[i] for i in keep])
     atomic_write_json(out / "meta" / "stats.json", stats)
     info = {
         "codebase_version": CODEBASE_VERSION, "robot_type": robot_type,
