@@ -28,7 +28,7 @@ test: venv chromium
 	$(BIN)/pytest -q -n 2 --durations=15
 
 lint: venv
-	$(BIN)/ruff check src tests
+	$(BIN)/ruff check src tests tests_lerobot
 
 # A second environment with the real lerobot 0.4.4 and simdex side by side (Python 3.11).
 # lerobot 0.4.4 needs torch < 2.11, so this one takes torch 2.9.1 from PyPI (a CUDA build on
