@@ -148,6 +148,9 @@ def test_train_command(export, tmp_path):
     # an existing output is refused with one line, no traceback
     res = subprocess.run(args, capture_output=True, text=True, env=env, timeout=600)
     assert res.returncode == 2 and "exists" in res.stderr and "Traceback" not in res.stderr
+    bad = [*args[:6], str(tmp_path / "bad"), *args[7:], "--set", "no_such_field=1"]
+    res = subprocess.run(bad, capture_output=True, text=True, env=env, timeout=600)
+    assert res.returncode == 2 and "no_such_field" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_lerobot_train_itself_reads_the_export(export, tmp_path):

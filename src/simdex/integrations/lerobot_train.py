@@ -188,7 +188,10 @@ def make_policy_and_data(dataset: str | Path, cfg: TrainConfig):
     if MASK not in meta.features:
         raise SimdexError(f"{root}: no {MASK} feature (not a simdex export)")
     options = {**(ACT_DEFAULTS if cfg.policy == "act" else {}), **cfg.overrides}
-    pcfg = make_policy_config(cfg.policy, device=cfg.device, push_to_hub=False, **options)
+    try:
+        pcfg = make_policy_config(cfg.policy, device=cfg.device, push_to_hub=False, **options)
+    except TypeError as e:  # an unknown --set field
+        raise SimdexError(f"{cfg.policy} policy config: {e}") from e
     policy = make_policy(pcfg, ds_meta=meta)
     pre, post = make_pre_post_processors(pcfg, dataset_stats=meta.stats)
     delta = resolve_delta_timestamps(pcfg, meta) or {}
@@ -277,18 +280,23 @@ def _override(text: str) -> tuple[str, object]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from simdex.cli.common import nonneg_float, nonneg_int, positive_int
+
     p = argparse.ArgumentParser(prog="python -m simdex.integrations.lerobot_train",
                                 description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", required=True, help="the simdex export (LeRobot v3.0 folder)")
     p.add_argument("--out", required=True, help="output folder (pretrained_model/, train.json)")
     p.add_argument("--policy", choices=POLICIES, default="act", help="LeRobot policy type")
-    p.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
-    p.add_argument("--batch-size", type=int, default=8, help="frames per batch (default 8)")
-    p.add_argument("--human-weight", type=float, default=1.0,
+    p.add_argument("--steps", type=positive_int, default=1000,
+                   help="optimiser steps (default 1000)")
+    p.add_argument("--batch-size", type=positive_int, default=8,
+                   help="frames per batch (default 8)")
+    p.add_argument("--human-weight", type=nonneg_float, default=1.0,
                    help="human stream weight against the robot stream's 1 (default 1: 1:1)")
     p.add_argument("--seed", type=int, default=0, help="seed of torch and the sampler")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
-    p.add_argument("--num-workers", type=int, default=0, help="DataLoader workers (default 0)")
+    p.add_argument("--num-workers", type=nonneg_int, default=0,
+                   help="DataLoader workers (default 0)")
     p.add_argument("--video-backend", default="pyav",
                    help="LeRobot video decoder: pyav (default) or torchcodec")
     p.add_argument("--set", dest="overrides", action="append", type=_override, default=[],
