@@ -23,27 +23,22 @@ from simdex.bench import table, write_section
 
 READING = (
     "Reading. Stage I holds three pose indexes (`simdex.cascade.recall`): the bimanual samples "
-    "in 30-D for bimanual anchors and one 15-D index per hand for one-hand anchors. With one joint "
-    "30-D index, as before, the one-hand anchors (19 % here) found 0.11 of their exact "
-    "neighbours at nprobe 32, which capped recall at 0.78: IVF lists cut in the space of both "
-    "hands scatter the samples close in one hand over lists of every posture of the other. "
-    "Each index is IVF with sqrt(n)/2 lists (2048 here), trained by FAISS k-means; nprobe 32 "
-    "finds 0.968 of exact search's top 1000 (sweep below). The lists are scanned for a batch "
-    "of 4,096 anchors at once (`simdex.cascade.pose_index`, about as fast as FAISS's own per-query "
-    "scan) and each anchor's list is exact among the probed vectors, so shards and batch "
-    "sizes give the same bytes. Peak memory is the three indexes' vectors (about 6.5 GB) "
-    "plus the pool's memory-mapped pages. "
-    "The top-10 agreement with an exhaustive Stage II ranking stays low, and it is a property "
-    "of the method rather than of the index: on the 500K-sample pool, the exhaustive top 10 "
-    "(rank sum over every sample) sit far down Stage I's pose order (row above: median exact "
-    "pose rank about 5,000; 15 % within the 1000 nearest initial fingertip states when this "
-    "was written). They are samples moderately close on all four components, not the "
-    "nearest in any (median component ranks 470-1,650 of 500K in a separate check), so a "
-    "recall by initial posture alone, the paper's, cannot hand most of them to Stage II; and "
-    "of those it does hand over, the rank sum among 1000 candidates keeps about half in its "
-    "top 10. A recall by motion would hand nearly all of them over (row above); it needs every "
-    "pool sample's future-window features at index time, which this machine's 15-minute and "
-    "16 GiB budgets do not leave room for at 32M, and it is not in the paper.")
+    "in 30-D for bimanual anchors and one 15-D index per hand for one-hand anchors (one joint "
+    "30-D index scattered the samples close in one hand over lists of every posture of the "
+    "other). Each is IVF with sqrt(n)/2 lists, trained by FAISS k-means, and stores the pool's "
+    "descriptors as float16 codes (`RecallConfig.codes`): half the memory of float32, with a "
+    "rounding below that of the float16 positions they come from; the exact score is defined "
+    "on the codes, so each anchor's list is still exact among its probed vectors and shards, "
+    "threads and batch sizes give the same bytes. The indexes are built once, in two passes "
+    "(lists, then vectors scattered into memory-mapped files, so the vectors are never held "
+    "twice), written beside the pool under a key of the pool's checksum and the index "
+    "settings (`simdex.cascade.index_cache`), and memory-mapped by every later run after a "
+    "size and probe-checksum check. Stage I splits each batch of 4,096 anchors over the "
+    "cores, one BLAS thread each. The top-10 agreement with an exhaustive Stage II ranking "
+    "(information rows) is a property of the paper's Stage I, not of the index: the "
+    "exhaustive top 10 sit far down the initial-posture order, so a recall by posture cannot "
+    "hand them over; that target is retired (issue 18) for fidelity to the method, the "
+    "cascade with IVF Stage I against the same cascade with exact Stage I.")
 
 
 def register(sub) -> None:
@@ -51,7 +46,12 @@ def register(sub) -> None:
     p.add_argument("--samples", type=int, default=32_034_551, help="pool samples")
     p.add_argument("--anchor-frames", type=int, default=1_350_000,
                    help="frames of the anchor store (anchors = frames / stride)")
-    p.add_argument("--stride", type=int, default=10, help="anchor stride in robot frames")
+    p.add_argument("--stride", type=int, default=1, help="anchor stride in robot frames")
+    p.add_argument("--sub-anchor-frames", type=int, default=135_000,
+                   help="frames of the anchor store the measured run mines (its time per "
+                        "anchor is projected to --anchor-frames; 0: mine the whole store)")
+    p.add_argument("--overlap-anchors", type=int, default=200,
+                   help="anchors of the IVF-vs-exact Stage I cascade comparison")
     p.add_argument("--recall-k", type=int, default=1000,
                    help="Stage I candidates kept per anchor after fusion")
     p.add_argument("--nprobe", type=int, default=32, help="IVF lists visited per query")
@@ -288,9 +288,66 @@ def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
     return tops, time.perf_counter() - t
 
 
+def gemm_rate(seconds: float = 2.0) -> float:
+    """This machine's float32 matrix-product rate (FLOP/s) on Stage I's shapes: a batch of
+    queries (4096, 30) against a list chunk (30, 32768), all cores."""
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(4096, 30)).astype(np.float32)
+    v = rng.normal(size=(32768, 30)).astype(np.float32)
+    q @ v.T
+    n, t = 0, time.perf_counter()
+    while time.perf_counter() - t < seconds:
+        q @ v.T
+        n += 1
+    return n * 2 * 4096 * 30 * 32768 / (time.perf_counter() - t)
+
+
+def probed_flops(indexes, queries: np.ndarray, nprobe: int) -> float:
+    """FLOPs of scoring every vector of each query's probed lists once (the compute floor)."""
+    from simdex.cascade.recall import PARTS, query_hands
+
+    hands = query_hands(queries)
+    total = 0.0
+    for name, bits, cols in PARTS:
+        rows = np.flatnonzero(hands == bits)
+        if not len(rows):
+            continue
+        ix = indexes[name]
+        sizes = np.diff(ix.offsets)
+        probes = ix.probe(np.asarray(queries)[rows][:, cols], nprobe)
+        total += float(sizes[probes].sum()) * 2 * ix.dim
+    return total
+
+
+def cascade_vs_exact_stage1(pool, robot, anchors: np.ndarray, rec, keep: int = 10) -> float:
+    """Mean top-``keep`` overlap of the cascade (recall + rank) with its IVF Stage I against the
+    same cascade with exact Stage I (FAISS exhaustive search re-scored exactly, fused with the
+    same language list, ranked by the same Stage II)."""
+    from simdex.cascade.ranking import component_distances, motion_features
+    from simdex.cascade.recall import pose_descriptors, pose_search
+
+    cfg = rec.config
+    k = cfg.pose_k or cfg.recall_k
+    q = pose_descriptors(robot, anchors, fingers=rec.fingers)
+    instr, emb = robot.sample_instruction(anchors), robot.embeddings
+    lists = {"ivf": pose_search(rec.indexes, q, k, cfg.nprobe, rec.threads)[0],
+             "exact": _exact_topk(pool, rec.indexed, q, k, codes=cfg.codes)}
+    A = motion_features(robot, anchors)
+    tops = {}
+    for name, pose_ids in lists.items():
+        cand = rec.fuse(pose_ids, instr, emb)[0]
+        tops[name] = []
+        for j in range(len(anchors)):
+            c = cand[j][cand[j] >= 0]
+            tops[name].append(_stage2_top(pool, c, component_distances(
+                A, j, motion_features(pool, c)), keep))
+    return float(np.mean([len(np.intersect1d(a, b)) / max(1, len(b)) for a, b in
+                          zip(tops["ivf"], tops["exact"], strict=True)]))
+
+
 def _run(args) -> int:
     from simdex.cascade.mine import MineConfig, anchor_samples, mine
-    from simdex.cascade.recall import RecallConfig
+    from simdex.cascade.recall import Recall, RecallConfig
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
@@ -320,52 +377,104 @@ def _run(args) -> int:
         return 0
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
                      batch=4096)
+    ix_dir = work / "indexes"
+    # the measured run: every frame of a part of the anchor store an anchor (stride 1)
+    if args.sub_anchor_frames and args.engine == "local":
+        robot_run = Store.open(synth_pool(work / f"anchors-{args.sub_anchor_frames}",
+                                          max(args.sub_anchor_frames - 30, 1),
+                                          SynthConfig(seed=1), workers=args.workers).path)
+    else:
+        robot_run = robot
     t = time.perf_counter()
     if args.engine == "ray":
         from simdex.cascade.mine_ray import mine_distributed
 
-        run = mine_distributed(robot, pool, work / "run", cfg, address=args.address,
+        run = mine_distributed(robot_run, pool, work / "run", cfg, address=args.address,
                                shards=args.shards)
     else:
-        run = mine(robot, pool, work / "run", cfg)
+        run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir, rebuild_index=True,
+                   overwrite=True)
     wall = time.perf_counter() - t
     st = run["time_s"]
     peak = max(run["peak_rss_bytes"].values())
-    rec = recall_vs_exact(pool, robot, rcfg, args.exact_queries)
+    n_run = run["counts"]["anchors"]
+    all_anchors = len(anchor_samples(robot, args.stride))
+    per_anchor = (st.get("recall", 0) + st.get("rank", 0)) / max(1, n_run)
+    projected = st.get("index", 0) + per_anchor * all_anchors
+    rows = [
+        {"measure": "pool / anchors of the measured run",
+         "value": f"{pool.n_samples:,} samples ({pool.n_episodes:,} episodes) / {n_run:,} "
+                  f"anchors (stride {args.stride})", "target": "", "met": ""},
+        {"measure": "engine / Stage I index", "value": f"{args.engine} / {run['recall_index']}, "
+                    f"codes {rcfg.codes}", "target": "", "met": ""},
+        {"measure": "index build (train, assign, write; first run)",
+         "value": f"{st.get('index', 0):,.0f} s", "target": "", "met": ""},
+        {"measure": "Stage I search / Stage II, per anchor",
+         "value": f"{st.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
+                  f"{st.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms", "target": "", "met": ""},
+        {"measure": "measured run wall time (whole `mine` call)", "value": f"{wall:,.0f} s",
+         "target": "", "met": ""},
+        {"measure": f"projected: {all_anchors:,} anchors (every frame of the "
+                    f"{robot.n_frames:,}-frame anchor store), Stage I + II",
+         "value": f"{projected / 60:,.1f} min (index build + measured time per anchor × "
+                  "anchors)", "target": "≤ 60 min", "met": "yes" if projected <= 3600 else "no"},
+        {"measure": "peak memory (resident, file pages of the memory-mapped index and pool "
+                    "included)", "value": f"{peak / 2**30:.2f} GiB", "target": "≤ 8 GiB",
+         "met": "yes" if peak <= 8 * 2**30 else "no"},
+    ]
+    if args.engine == "local":
+        t = time.perf_counter()
+        again = mine(robot_run, pool, work / "run2", replace_stride(cfg, 1000),
+                     index_dir=ix_dir, overwrite=True)
+        rows.append({"measure": "second `mine` on the same pool: index time (loaded, checked)",
+                     "value": f"{again['time_s'].get('index', 0):.1f} s "
+                              f"({again['index_status']}; whole call "
+                              f"{time.perf_counter() - t:.0f} s)", "target": "≤ 10 s",
+                     "met": "yes" if again["time_s"].get("index", 99) <= 10 else "no"})
+        rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,
+                                            include=_include(pool, cfg))
+        a = anchor_samples(robot, 10)
+        batch = a[np.linspace(0, len(a) - 1, 4096).astype(int)]
+        from simdex.cascade.recall import pose_descriptors, pose_search
+
+        qb = pose_descriptors(robot, batch)
+        t = time.perf_counter()
+        pose_search(rec.indexes, qb, rcfg.pose_k or rcfg.recall_k, rcfg.nprobe, 2)
+        search_s = time.perf_counter() - t
+        flops = probed_flops(rec.indexes, qb, rcfg.nprobe)
+        rate = gemm_rate()
+        rows.append({"measure": "compute floor of Stage I (FLOPs of the probed lists at this "
+                                "machine's GEMM rate) vs achieved, per anchor",
+                     "value": f"{flops / len(qb) / 1e6:.1f} MFLOP: floor "
+                              f"{flops / rate / len(qb) * 1e3:.3f} ms at {rate / 1e9:.0f} "
+                              f"GFLOP/s; achieved {search_s / len(qb) * 1e3:.3f} ms "
+                              f"({flops / search_s / 1e9:.0f} GFLOP/s)", "target": "",
+                     "met": ""})
+        ov_a = a[np.linspace(0, len(a) - 1, min(args.overlap_anchors, len(a))).astype(int)]
+        ov = cascade_vs_exact_stage1(pool, robot, ov_a, rec)
+        rows.append({"measure": f"cascade with IVF Stage I vs with exact Stage I, final top-10 "
+                                f"overlap ({len(ov_a)} anchors)", "value": f"{ov:.3f}",
+                     "target": "≥ 0.95", "met": "yes" if ov >= 0.95 else "no"})
+    rec_v = recall_vs_exact(pool, robot, rcfg, args.exact_queries)
+    rows.append({"measure": f"Stage I recall vs exact search ({args.exact_queries} anchors, "
+                            f"top {rcfg.recall_k})", "value": f"{rec_v:.3f}",
+                 "target": "≥ 0.95", "met": "yes" if rec_v >= 0.95 else "no"})
 
     sub = synth_pool(work / "sub", args.sub_samples, SynthConfig(seed=2), workers=args.workers)
     sub = Store.open(sub.path)
-    a = anchor_samples(robot, args.stride)
+    a = anchor_samples(robot, 10)
     a = a[np.linspace(0, len(a) - 1, min(args.sub_anchors, len(a))).astype(int)]
     sub_cfg = RecallConfig(recall_k=args.recall_k, use_language=False)
     c_top, c_s = cascade_top(sub, robot, a, sub_cfg, 10)
     e_top, e_s, by_motion = exhaustive_top(sub, robot, a, 10, motion_k=(1000,))
     overlap = float(np.mean([len(np.intersect1d(c, e)) / 10 for c, e in
                              zip(c_top, e_top, strict=True)]))
-    # why the overlap is what it is: where the exhaustive top 10 sit in Stage I's pose order
     pr = pose_ranks(sub, robot, a, e_top)
     within = ", ".join(f"{np.mean(pr <= k):.2f} within {k:,}" for k in (1000, 5000, 20000))
-    rows = [
-        {"measure": "pool / anchors", "value": f"{pool.n_samples:,} samples "
-         f"({pool.n_episodes:,} episodes) / {run['counts']['anchors']:,} anchors",
-         "target": "32,034,551 / 135,000", "met": ""},
-        {"measure": "engine / Stage I index", "value": f"{args.engine} / {run['recall_index']}",
-         "target": "", "met": ""},
-        {"measure": "Stage I time (index build + search)",
-         "value": f"{st.get('index', 0) + st.get('recall', 0):,.0f} s "
-                  f"(build {st.get('index', 0):,.0f} s)", "target": "", "met": ""},
-        {"measure": "Stage II time", "value": f"{st.get('rank', 0):,.0f} s", "target": "",
-         "met": ""},
-        {"measure": "Stage I + II wall time (whole `mine` call)", "value": f"{wall:,.0f} s",
-         "target": "≤ 900 s", "met": "yes" if wall <= 900 else "no"},
-        {"measure": "peak memory (resident)", "value": f"{peak / 2**30:.2f} GiB",
-         "target": "≤ 16 GiB", "met": "yes" if peak <= 16 * 2**30 else "no"},
-        {"measure": f"Stage I recall vs exact search ({args.exact_queries} anchors, "
-                    f"top {rcfg.recall_k})", "value": f"{rec:.3f}", "target": "≥ 0.95",
-         "met": "yes" if rec >= 0.95 else "no"},
-        {"measure": f"top-10 overlap, cascade vs exhaustive ({len(a)} anchors, "
-                    f"{sub.n_samples:,}-sample pool, pose-only recall)",
-         "value": f"{overlap:.3f}", "target": "≥ 0.9", "met": "yes" if overlap >= 0.9 else "no"},
+    rows += [
+        {"measure": f"information: top-10 overlap, cascade vs exhaustive Stage II ({len(a)} "
+                    f"anchors, {sub.n_samples:,}-sample pool, pose-only recall; the retired "
+                    "target)", "value": f"{overlap:.3f}", "target": "", "met": ""},
         {"measure": "exhaustive top 10: exact pose rank (same subsample)",
          "value": f"median {np.median(pr):,.0f}; {within}", "target": "", "met": ""},
         {"measure": "exhaustive top 10 within the 1000 nearest by a motion distance "
@@ -376,11 +485,27 @@ def _run(args) -> int:
          "met": ""},
     ]
     body = ("## Mining at scale (`simdex bench mine`)\n\n"
-            f"Synthetic pool built with `synth_pool` in {build_s:,.0f} s (or reused). Anchors: "
-            "samples every 10th frame of a second synthetic store (see `simdex.bench.mine`). "
+            f"Synthetic pool built with `synth_pool` in {build_s:,.0f} s (or reused). The "
+            f"measured run mines every frame (stride {args.stride}) of a "
+            f"{robot_run.n_frames:,}-frame synthetic anchor store; the projection scales its "
+            f"time per anchor to the {robot.n_frames:,}-frame store (1.35M robot frames, the "
+            "paper's robot data). The index is built (and written beside the pool) by that "
+            "run, and loaded by the second. "
             f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
             + table(rows, ["measure", "value", "target", "met"]) + "\n\n" + READING)
     print(body)
     if not args.no_write:
         print(f"written to {write_section('mine', body)}")
     return 0
+
+
+def replace_stride(cfg, stride: int):
+    from dataclasses import replace
+
+    return replace(cfg, anchor_stride=stride)
+
+
+def _include(pool, cfg):
+    from simdex.cascade.mine import pool_include
+
+    return pool_include(pool, cfg)
