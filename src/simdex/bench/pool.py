@@ -77,6 +77,8 @@ def bench_pool(work: Path, episodes: int, workers: int | None, gather: int, seed
     t = time.perf_counter()
     pool = Pool.open(work / "pool")
     open_s = time.perf_counter() - t
+    base_episodes, base_samples = pool.n_episodes, pool.n_samples
+    grow = grow_pool(work, pool, max(1, episodes // 100), seed, workers)
     rng = np.random.default_rng(seed)
     ids = rng.integers(0, pool.n_samples, gather)
     pool.windows(ids, dtype=np.float16)  # warm the page cache
@@ -88,7 +90,7 @@ def bench_pool(work: Path, episodes: int, workers: int | None, gather: int, seed
     gather32_s = time.perf_counter() - t
     assert w.shape == w32.shape == (gather, 31, 42)
     return {
-        "episodes": pool.n_episodes, "frames": frames, "samples": pool.n_samples,
+        "episodes": base_episodes, "frames": frames, "samples": base_samples,
         "workers": workers, "generate_s": gen_s, "build_s": build_s,
         "frames_per_s": frames / build_s, "shard_s": shard_s,
         "shard_frames_per_s": frames / shard_s, "peak_rss_main": _rss_self(),
@@ -98,8 +100,29 @@ def bench_pool(work: Path, episodes: int, workers: int | None, gather: int, seed
         "input_bytes_per_frame": input_bytes / frames,
         "open_s": open_s, "gather": gather, "gather_s": gather_s,
         "windows_per_s": gather / gather_s, "windows32_per_s": gather / gather32_s,
-        "load": os.getloadavg()[0],
+        "load": os.getloadavg()[0], **grow,
     }
+
+
+def grow_pool(work: Path, pool, episodes: int, seed: int, workers: int) -> dict:
+    """Time ``Pool.add`` of ``episodes`` new synthetic episodes (another seed, another root)."""
+    from simdex.pool import Pool
+    from simdex.synth import SynthConfig, write_egodex
+
+    root = work / "egodex_add"
+    if not (root / ".complete").exists():
+        shutil.rmtree(root, ignore_errors=True)
+        write_egodex(root, SynthConfig(seed=seed + 1, episodes=episodes))
+        (root / ".complete").touch()
+    before = pool.n_episodes
+    t = time.perf_counter()
+    grown, rep = Pool.add(pool.path, [root], workers=workers)
+    add_s = time.perf_counter() - t
+    t = time.perf_counter()
+    _, again = Pool.add(pool.path, [root], workers=workers)
+    return {"add_episodes": grown.n_episodes - before, "add_s": add_s,
+            "add_frames": grown.n_frames - pool.n_frames,
+            "readd_s": time.perf_counter() - t, "readd_skipped": len(again["skipped"])}
 
 
 def _run(args) -> int:
@@ -127,6 +150,13 @@ def _run(args) -> int:
                   f"(input HDF5: {r['input_bytes_per_frame']:,.0f} B/frame)",
          "target": "", "met": ""},
         {"measure": "open the store", "value": f"{r['open_s'] * 1e3:.1f} ms", "target": "",
+         "met": ""},
+        {"measure": f"`pool add` of {r['add_episodes']:,} more episodes (1 %, "
+                    f"{r['add_frames']:,} frames) against the build's time",
+         "value": f"{r['add_s']:.2f} s = {r['add_s'] / r['build_s']:.1%}",
+         "target": "≤ 5 %", "met": "yes" if r["add_s"] <= 0.05 * r["build_s"] else "no"},
+        {"measure": "the same `pool add` again (every episode already in the pool)",
+         "value": f"{r['readd_s']:.2f} s, {r['readd_skipped']:,} skipped", "target": "",
          "met": ""},
         {"measure": f"gather {r['gather']:,} random 31-frame windows (warm cache, float16 "
                     "as stored)",
