@@ -124,6 +124,9 @@ def test_mine_keeps_the_index_beside_the_pool_and_says_how_it_got_it(pool_copy, 
     assert (a["index_status"], b["index_status"], c["index_status"]) == (
         "built", "loaded", "memory")
     assert (pool_copy.path / "indexes").is_dir()
+    [saved] = pool_copy.summary()["indexes"]  # simdex pool info lists it
+    assert saved["parts"] == {"both": "flat", "left": "flat", "right": "flat"}
+    assert saved["bytes"] > 0
     for name in ("candidates.parquet", "mined.parquet"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes() \
             == (tmp_path / "c" / name).read_bytes()

@@ -297,6 +297,8 @@ class Pool(Store):
             if self.n_samples else 0.0,
             "samples_valid_right": float(((np.asarray(self.sample_valid) & 2) > 0).mean())
             if self.n_samples else 0.0,
+            "indexes": _index_sets(self.path / "indexes"),
+            "grown_from": self.manifest.get("grown_from"),
             "errors": [dict(path=p, reason=r) for p, r in zip(
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
@@ -345,6 +347,15 @@ def _rebase_shard(shard: Path, root: Path, src_root: Path) -> None:
     atomic_write_json(shard / "inputs.json", {fix(p): h for p, h in
                                               read_json(shard / "inputs.json").items()})
     (shard / "_REBASED").write_text("")
+
+
+def _index_sets(root: Path) -> list[dict]:
+    """The persisted pose index sets beside a pool (:mod:`simdex.cascade.index_cache`)."""
+    from simdex.cascade.index_cache import sets_of
+
+    return [{"dir": d.name, "parts": {n: p.get("kind") for n, p in info.get("parts", {}).items()},
+             "bytes": sum(int(f.get("bytes", 0)) for f in info.get("files", {}).values())}
+            for d, info in sets_of(root)]
 
 
 def _read_json_or(path: Path, default):

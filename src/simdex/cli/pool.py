@@ -86,6 +86,11 @@ def print_summary(s: dict) -> None:
     t.add_row("without confidences (flagged)", str(s["without_confidences"]))
     t.add_row("tasks", ", ".join(f"{k} ({v})" for k, v in s["tasks"].items()))
     t.add_row("skipped or flagged inputs", str(len(s["errors"])))
+    if s.get("grown_from"):
+        t.add_row("grown by pool add from", f"{s['grown_from']['n_episodes']:,} episodes")
+    for ix in s.get("indexes", []):
+        kinds = ", ".join(f"{n} {k}" for n, k in ix["parts"].items())
+        t.add_row("saved pose index", f"{ix['dir']}: {kinds} ({ix['bytes'] / 2**20:,.1f} MiB)")
     c.print(t)
     for e in s["errors"]:
         c.print(f"  [yellow]{e['path']}[/yellow]: {e['reason']}")
