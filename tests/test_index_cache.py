@@ -26,7 +26,8 @@ def pool_copy(real_pool, tmp_path):
     """A private copy of the real pool (tests write indexes beside it)."""
     from simdex.pool import Pool
 
-    shutil.copytree(real_pool.path, tmp_path / "pool")
+    shutil.copytree(real_pool.path, tmp_path / "pool",
+                    ignore=shutil.ignore_patterns("indexes"))  # other tests' saved indexes
     return Pool.open(tmp_path / "pool")
 
 
@@ -74,7 +75,7 @@ def test_a_damaged_index_is_reported_and_rebuilt(pool_copy, g1_store, caplog, da
         (d / "index.json").write_text("{not json")
     else:
         (d / "left.ids.npy").unlink()
-    with caplog.at_level(logging.WARNING, logger="simdex.cascade.index_cache"):
+    with caplog.at_level(logging.WARNING, logger="simdex.cascade.recall"):
         rec = Recall(IVF).build(pool_copy, index_dir=root)
     assert rec.index_status == "built"
     assert "rebuilding the index" in caplog.text and str(d) in caplog.text
@@ -106,7 +107,7 @@ def test_an_index_of_another_pool_or_other_settings_is_never_used(pool_copy, g1_
     (d / "index.json").write_text(json.dumps(info))
     for where in ("elsewhere", "edited"):
         caplog.clear()
-        with caplog.at_level(logging.WARNING, logger="simdex.cascade.index_cache"):
+        with caplog.at_level(logging.WARNING, logger="simdex.cascade.recall"):
             got = Recall(IVF).build(g1_store, index_dir=tmp_path / where)
         assert got.index_status == "built" and "built for other inputs" in caplog.text
         np.testing.assert_array_equal(search(got, pool_copy), search(target, pool_copy))

@@ -196,9 +196,8 @@ class Pool(Store):
         Returns the grown pool and ``{"added": [...], "skipped": [(path, reason)], ...}``.
         """
         from simdex.build import digest, file_stat, run_shards
-        from simdex.cascade.mine import store_checksum
         from simdex.outdir import claim, ensure_free_space, swap_into_place
-        from simdex.store import assemble
+        from simdex.store import assemble, store_checksum
 
         pool = Path(pool)
         base = cls.open(pool)

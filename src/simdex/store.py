@@ -678,3 +678,16 @@ class Store:
     def __repr__(self) -> str:
         return (f"{type(self).__name__}({str(self.path)!r}: {self.n_episodes} episodes, "
                 f"{self.n_frames} frames, {self.n_samples} samples)")
+
+
+def store_checksum(store: Store) -> str:
+    """sha256 of a store's manifest and episode table: its identity in ``run.json`` and in the
+    persisted indexes' keys."""
+    import hashlib
+
+    from simdex.io import sha256_file
+
+    h = hashlib.sha256()
+    for f in ("manifest.json", "episodes.parquet"):
+        h.update(sha256_file(store.path / f).encode())
+    return h.hexdigest()

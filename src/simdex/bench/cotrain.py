@@ -95,8 +95,8 @@ def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout) 
     """A short digest of everything a cell's result depends on: its training settings, seed,
     and the robot, human and held-out inputs (store checksums; the mined table's sha256)."""
     from simdex.build import digest
-    from simdex.cascade.mine import store_checksum
     from simdex.io import sha256_file
+    from simdex.store import store_checksum
 
     parts = [{k: getattr(cfg, k) for k in TRAIN_SETTINGS}, seed, store_checksum(robot),
              store_checksum(heldout),

@@ -42,9 +42,9 @@ def _loo_pool(work: Path, files: list[Path], leave: Path, workers: int):
 
 def _aligned_copy(robot, pool, out: Path):
     """A copy of the robot store aligned to ``pool`` (kept when already fitted to it)."""
-    from simdex.cascade.mine import store_checksum
     from simdex.robot import RobotStore
     from simdex.robot.align import align
+    from simdex.store import store_checksum
 
     if (out / "manifest.json").exists():
         copy = RobotStore.open(out)

@@ -1,7 +1,10 @@
 """Stage I's pose indexes persisted beside the pool: built once, memory-mapped by later runs.
 
-    >>> indexes, status = open_or_build(pool, indexed, cfg, fingers, pool.path / "indexes")
-    ...                                                            # doctest: +SKIP
+    >>> rec = Recall(cfg).build(pool, index_dir=pool.path / "indexes")   # doctest: +SKIP
+    >>> rec.index_status              # "built", later "loaded"  # doctest: +SKIP
+
+This module stores, checks and extends index sets; :meth:`simdex.cascade.recall.Recall.build`
+decides which to load, extend or build (``cached_pose_indexes``).
 
 An index set lives in ``<pool>/indexes/pose-<key>/`` (layout in ``docs/formats.md``)::
 
@@ -107,7 +110,7 @@ def check(d: Path, info: dict, full: bool | None = None) -> None:
 
 def save(indexes: dict[str, PoseIndex], d: Path, settings: dict, key: str) -> None:
     """Write in-memory ``indexes`` as the set ``d`` (atomically: a temporary directory renamed)."""
-    tmp = _tmp_dir(d)
+    tmp = tmp_dir(d)
     for name, ix in indexes.items():
         arrays = {"offsets": ix.offsets, "ids": ix.ids, "vectors": ix.vectors}
         if ix.centroids is not None:
@@ -115,17 +118,17 @@ def save(indexes: dict[str, PoseIndex], d: Path, settings: dict, key: str) -> No
         for what, arr in arrays.items():
             with open(tmp / f"{name}.{what}.npy", "wb") as f:
                 np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-    _publish(tmp, d, indexes, settings, key)
+    publish(tmp, d, indexes, settings, key)
 
 
-def _tmp_dir(d: Path) -> Path:
+def tmp_dir(d: Path) -> Path:
     tmp = Path(d).with_name(f".{Path(d).name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     return tmp
 
 
-def _publish(tmp: Path, d: Path, indexes: dict[str, PoseIndex], settings: dict, key: str
+def publish(tmp: Path, d: Path, indexes: dict[str, PoseIndex], settings: dict, key: str
              ) -> None:
     """Checksum the files written in ``tmp``, write ``index.json`` last, rename to ``d``."""
     for p in tmp.glob("*.npy"):
@@ -211,7 +214,7 @@ def prune(root: Path, keep: Path, pool_sha: str) -> None:
 
 def index_settings(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | None) -> dict:
     """Everything that changes a pool's pose indexes (hashed into the set's key)."""
-    from simdex.cascade.mine import store_checksum
+    from simdex.store import store_checksum
 
     return {"pool_sha256": store_checksum(pool), "n_samples": int(pool.n_samples),
             "indexed_sha256": indexed_digest(indexed, pool.n_samples),
@@ -219,91 +222,3 @@ def index_settings(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | None) -
             "fingers": None if fingers is None else np.asarray(fingers, bool).tolist(),
             "codes": cfg.codes, "exact_max": cfg.exact_max, "nlist": cfg.nlist,
             "train_size": cfg.train_size, "seed": cfg.seed}
-
-
-def open_or_build(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | None, root: Path,
-                  block: int = 1 << 20, rebuild: bool = False
-                  ) -> tuple[dict[str, PoseIndex], str]:
-    """The pose indexes of ``pool`` over ``indexed`` for ``cfg`` (a
-    :class:`~simdex.cascade.recall.RecallConfig`), and how they were had: "loaded", "extended"
-    (from the pool this one grew from) or "built". Writes a new set under ``root``; where
-    ``root`` is not writable, builds in memory and says so."""
-    from simdex.cascade.recall import build_pose_indexes, train_pose_indexes
-
-    root = Path(root)
-    settings = index_settings(pool, indexed, cfg, fingers)
-    key = settings_key(settings)
-    d = find_set(root, key)
-    if d.exists() and not rebuild:
-        try:
-            return load(d, key), "loaded"
-        except StoreError as e:
-            log.warning("%s; rebuilding the index", e)
-            shutil.rmtree(d, ignore_errors=True)
-    if not rebuild:
-        got = _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block)
-        if got is not None:
-            return got, "extended"
-    centroids = train_pose_indexes(pool, indexed, cfg, fingers)
-    try:
-        tmp = _tmp_dir(d)
-        built = build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes, tmp)
-        _publish(tmp, d, built, settings, key)
-        del built
-    except OSError as e:
-        log.warning("%s: cannot write the pose index there (%s); building it in memory, and "
-                    "the next run builds it again", root, e.strerror or e)
-        return build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes), "built"
-    prune(root, d, settings["pool_sha256"])
-    return load(d, key, full=False), "built"
-
-
-def _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block
-                        ) -> dict[str, PoseIndex] | None:
-    """Extend the index set of the pool this one grew from (``simdex pool add``), if there is
-    one for the same settings and its samples are this pool's first ones, unchanged."""
-    from simdex.cascade.recall import PARTS, _descriptor_blocks
-
-    parent = pool.manifest.get("grown_from") or {}
-    n_old = parent.get("n_samples")
-    if not parent.get("sha256") or not isinstance(n_old, int):
-        return None
-    old_idx = indexed[indexed < n_old]
-    want = {**settings, "pool_sha256": parent["sha256"], "n_samples": n_old,
-            "indexed_sha256": indexed_digest(old_idx, n_old), "n_indexed": int(len(old_idx))}
-    for d_old, info in sets_of(root):
-        if info.get("settings") != want:
-            continue
-        try:
-            old = load(d_old, settings_key(want))
-        except StoreError as e:
-            log.warning("%s; not extending it", e)
-            return None
-        log.info("%s: extending the pose index of the pool it grew from (%d new samples)",
-                 pool.path, len(indexed) - len(old_idx))
-        new_ids = indexed[indexed >= n_old]
-        sv = np.asarray(pool.sample_valid)[indexed]
-        for name, bits, _ in PARTS:  # an exact index that outgrew exact_max is rebuilt as IVF
-            if old[name].centroids is None and int(((sv & bits) == bits).sum()) > cfg.exact_max:
-                return None
-        adds: dict[str, list] = {name: [[], []] for name, _, _ in PARTS}
-        for ids, desc, m in _descriptor_blocks(pool, new_ids, block, fingers, cfg.codes):
-            for name, _, cols in PARTS:
-                adds[name][0].append(ids[m[name]])
-                adds[name][1].append(desc[m[name]][:, cols])
-        grown = {}
-        for name, _, cols in PARTS:
-            dim = cols.stop - cols.start
-            ids = np.concatenate(adds[name][0]) if adds[name][0] else np.zeros(0, np.int64)
-            vec = (np.concatenate(adds[name][1]) if adds[name][1]
-                   else np.zeros((0, dim), cfg.codes))
-            grown[name] = extend(old[name], ids, vec)
-        d = find_set(root, key)
-        try:
-            save(grown, d, settings, key)
-        except OSError as e:
-            log.warning("%s: cannot write the pose index there (%s)", root, e.strerror or e)
-            return grown
-        prune(root, d, settings["pool_sha256"])
-        return load(d, key, full=False)
-    return None

@@ -12,7 +12,6 @@ processed in batches; each finished batch is written to ``_work/`` so a killed r
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import shutil
@@ -37,7 +36,7 @@ from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
 from simdex.errors import SimdexError, check_int, check_number
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
-from simdex.store import Store
+from simdex.store import Store, store_checksum  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -188,13 +187,6 @@ def idle_counts(robot: Store, pool: Store, cfg: MineConfig) -> dict:
     idle_p = int(is_idle(pool.motion, cfg.idle_thresholds).sum())
     return {"idle_anchors": idle_a, "anchors_total": int(len(all_anchors)),
             "idle_pool_samples": idle_p, "skipped": not cfg.keep_idle}
-
-
-def store_checksum(store: Store) -> str:
-    h = hashlib.sha256()
-    for f in ("manifest.json", "episodes.parquet"):
-        h.update(sha256_file(store.path / f).encode())
-    return h.hexdigest()
 
 
 class _Meter:

@@ -27,13 +27,15 @@ the most similar instructions' samples, ties in a fixed seeded order, up to ``la
 from __future__ import annotations
 
 import logging
+import shutil
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from simdex.cascade import index_cache as ic
 from simdex.cascade.pose_index import CODES, IndexBuilder, PoseIndex
-from simdex.errors import SimdexError, check_int, check_number
+from simdex.errors import SimdexError, StoreError, check_int, check_number
 from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
@@ -338,9 +340,7 @@ class Recall:
                                                   self.fingers, cfg.codes)
                 self.index_status = "memory"
             else:
-                from simdex.cascade.index_cache import open_or_build
-
-                self.indexes, self.index_status = open_or_build(
+                self.indexes, self.index_status = cached_pose_indexes(
                     pool, self.indexed, cfg, self.fingers, Path(index_dir), block,
                     rebuild_index)
             self.index_kind = index_kind({n: ix.centroids for n, ix in self.indexes.items()},
@@ -454,3 +454,87 @@ class Recall:
             out[0][i, :m], out[1][i, :m] = ids[top], s[top]
             out[2][i, :m], out[3][i, :m] = pr[top], lr[top]
         return tuple(out)  # type: ignore[return-value]
+
+
+def cached_pose_indexes(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | None, root: Path,
+                  block: int = 1 << 20, rebuild: bool = False
+                  ) -> tuple[dict[str, PoseIndex], str]:
+    """The pose indexes of ``pool`` over ``indexed`` for ``cfg`` (a
+    :class:`~simdex.cascade.recall.RecallConfig`), and how they were had: "loaded", "extended"
+    (from the pool this one grew from) or "built". Writes a new set under ``root``; where
+    ``root`` is not writable, builds in memory and says so."""
+    root = Path(root)
+    settings = ic.index_settings(pool, indexed, cfg, fingers)
+    key = ic.settings_key(settings)
+    d = ic.find_set(root, key)
+    if d.exists() and not rebuild:
+        try:
+            return ic.load(d, key), "loaded"
+        except StoreError as e:
+            log.warning("%s; rebuilding the index", e)
+            shutil.rmtree(d, ignore_errors=True)
+    if not rebuild:
+        got = _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block)
+        if got is not None:
+            return got, "extended"
+    centroids = train_pose_indexes(pool, indexed, cfg, fingers)
+    try:
+        tmp = ic.tmp_dir(d)
+        built = build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes, tmp)
+        ic.publish(tmp, d, built, settings, key)
+        del built
+    except OSError as e:
+        log.warning("%s: cannot write the pose index there (%s); building it in memory, and "
+                    "the next run builds it again", root, e.strerror or e)
+        return build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes), "built"
+    ic.prune(root, d, settings["pool_sha256"])
+    return ic.load(d, key, full=False), "built"
+
+
+def _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block
+                        ) -> dict[str, PoseIndex] | None:
+    """Extend the index set of the pool this one grew from (``simdex pool add``), if there is
+    one for the same settings and its samples are this pool's first ones, unchanged."""
+    parent = pool.manifest.get("grown_from") or {}
+    n_old = parent.get("n_samples")
+    if not parent.get("sha256") or not isinstance(n_old, int):
+        return None
+    old_idx = indexed[indexed < n_old]
+    want = {**settings, "pool_sha256": parent["sha256"], "n_samples": n_old,
+            "indexed_sha256": ic.indexed_digest(old_idx, n_old), "n_indexed": int(len(old_idx))}
+    for d_old, info in ic.sets_of(root):
+        if info.get("settings") != want:
+            continue
+        try:
+            old = ic.load(d_old, ic.settings_key(want))
+        except StoreError as e:
+            log.warning("%s; not extending it", e)
+            return None
+        log.info("%s: extending the pose index of the pool it grew from (%d new samples)",
+                 pool.path, len(indexed) - len(old_idx))
+        new_ids = indexed[indexed >= n_old]
+        sv = np.asarray(pool.sample_valid)[indexed]
+        for name, bits, _ in PARTS:  # an exact index that outgrew exact_max is rebuilt as IVF
+            if old[name].centroids is None and int(((sv & bits) == bits).sum()) > cfg.exact_max:
+                return None
+        adds: dict[str, list] = {name: [[], []] for name, _, _ in PARTS}
+        for ids, desc, m in _descriptor_blocks(pool, new_ids, block, fingers, cfg.codes):
+            for name, _, cols in PARTS:
+                adds[name][0].append(ids[m[name]])
+                adds[name][1].append(desc[m[name]][:, cols])
+        grown = {}
+        for name, _, cols in PARTS:
+            dim = cols.stop - cols.start
+            ids = np.concatenate(adds[name][0]) if adds[name][0] else np.zeros(0, np.int64)
+            vec = (np.concatenate(adds[name][1]) if adds[name][1]
+                   else np.zeros((0, dim), cfg.codes))
+            grown[name] = ic.extend(old[name], ids, vec)
+        d = ic.find_set(root, key)
+        try:
+            ic.save(grown, d, settings, key)
+        except OSError as e:
+            log.warning("%s: cannot write the pose index there (%s)", root, e.strerror or e)
+            return grown
+        ic.prune(root, d, settings["pool_sha256"])
+        return ic.load(d, key, full=False)
+    return None

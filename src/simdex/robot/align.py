@@ -404,7 +404,7 @@ def fit_alignment(robot: Store, pool: Store, settings: AlignSettings | None = No
     """
     settings = settings or AlignSettings()
     if pool_checksum is None:
-        from simdex.cascade.mine import store_checksum
+        from simdex.store import store_checksum
 
         pool_checksum = store_checksum(pool)
     fingers = finger_set(robot)
@@ -454,9 +454,9 @@ def align(robot, pool, settings: AlignSettings | None = None, reuse: bool = Fals
 
     ``reuse`` keeps an earlier fit to the same pool with the same settings instead (the fit is
     deterministic, so it would come out the same)."""
-    from simdex.cascade.mine import store_checksum
     from simdex.pool import Pool
     from simdex.robot.store import RobotStore
+    from simdex.store import store_checksum
 
     robot = robot if isinstance(robot, Store) else RobotStore.open(robot)
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
