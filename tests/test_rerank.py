@@ -177,20 +177,112 @@ def test_rerank_order_fuses_stage2_and_flow_ranks():
 
 def test_cache_computes_once_and_returns_identical_bytes(tmp_path):
     config = FlowConfig(preset="ultrafast")
+    frames = read_frames(G1_VIDEO, config.width)
     cache = DescriptorCache(tmp_path, config)
     first = cache.descriptors(G1_VIDEO, [300, 0, 150])
-    assert (cache.computed, cache.decoded) == (3, 1)
-    npy = next(cache.root.glob("*.npy"))
+    # one pass: every pair of the video computed once, the windows summed from them
+    assert (cache.computed, cache.decoded, cache.pairs) == (3, 1, 393 - config.step)
+    assert first.tobytes() == window_descriptors(frames, [300, 0, 150], config).tobytes()
+    npy = next(cache.root.glob("*.pairs.npy"))
     stored = npy.read_bytes()
     again = DescriptorCache(tmp_path, config)  # a new process: reads the disk
+    assert again.cached(G1_VIDEO, [300, 0, 150, 7]) and not again.cached(tmp_path / "x.mp4", [0])
     second = again.descriptors(G1_VIDEO, [300, 0, 150])
     assert second.tobytes() == first.tobytes()
     assert (again.computed, again.decoded) == (0, 0) and npy.read_bytes() == stored
-    # a new start is added to the same file; the old ones are not recomputed
-    third = again.descriptors(G1_VIDEO, [0, 10])
-    assert again.computed == 1 and third[0].tobytes() == first[1].tobytes()
+    # any other window of the episode (odd starts too) comes from the stored pairs
+    third = again.descriptors(G1_VIDEO, [0, 11])
+    assert (again.computed, again.decoded) == (0, 0) and third[0].tobytes() == first[1].tobytes()
+    assert third[1].tobytes() == window_descriptors(frames, [11], config)[0].tobytes()
     index = json.loads((cache.root / "index.json").read_text())
-    assert index[npy.stem]["n_windows"] == 4 and index[npy.stem]["n_frames"] == 393
+    assert index[npy.name.split(".")[0]]["n_pairs"] == 391
+    assert index[npy.name.split(".")[0]]["n_frames"] == 393
     with pytest.raises(InputError, match="do not fit"):
         again.descriptors(G1_VIDEO, [380])
+    # without the full pass only the asked windows' pairs are computed, and added to later
+    part = DescriptorCache(tmp_path / "part", config, full_pass=False)
+    assert part.descriptors(G1_VIDEO, [0, 150]).tobytes() == first[[1, 2]].tobytes()
+    assert part.pairs == 30
+    assert part.descriptors(G1_VIDEO, [2]).tobytes() == window_descriptors(
+        frames, [2], config).tobytes() and part.pairs == 31
     assert DescriptorCache(tmp_path, FlowConfig(step=3)).root != cache.root
+
+
+def test_egodex_hands_project_into_their_video(tmp_path):
+    """Real joints land in the 1080p frame; on a synthetic render they land on drawn pixels."""
+    from simdex.cascade.flow import egodex_hand_track, hand_track
+    from simdex.synth.egodex import SynthConfig, write_egodex
+
+    track, src = hand_track(PICK)
+    assert src == PICK.with_suffix(".hdf5") and track.shape == (126, 12, 2)
+    ok = np.isfinite(track).all(axis=2)
+    assert ok.mean() > 0.5  # both hands tracked most of the time
+    inside = ((track[ok] > 0) & (track[ok] < 1)).all(axis=1)
+    assert inside.mean() > 0.75  # in the picture (a hand at rest can be just out of it)
+    assert hand_track(G1_VIDEO) == (None, None)  # the G1 head camera's pose is not recorded
+    files = write_egodex(tmp_path / "synth", SynthConfig(seed=2, episodes=1, skills=("pour",),
+                                                         frames=(40, 40), video=True))
+    video = files[0].with_suffix(".mp4")
+    rgb = read_frames(video, gray=False)
+    xy = egodex_hand_track(files[0])
+    h, w = rgb.shape[1:3]
+    wrist = xy[:, [0, 6]]  # left and right wrists
+    hits, seen = 0, 0
+    for t in range(len(rgb)):
+        for x, y in wrist[t]:
+            if np.isfinite(x) and 2 <= x * w < w - 2 and 2 <= y * h < h - 2:
+                seen += 1
+                patch = rgb[t, int(y * h) - 2:int(y * h) + 3, int(x * w) - 2:int(x * w) + 3]
+                hits += int(np.abs(patch.astype(int) - 40).max() > 60)  # a drawn bone
+    assert seen >= 30 and hits / seen > 0.9
+
+
+def test_hand_weighting_and_pyramid(pick, g1):
+    from simdex.cascade.flow import hand_track
+
+    starts = [0, 40, 90]
+    base = window_descriptors(pick, starts)
+    track, _ = hand_track(PICK)
+    hands = window_descriptors(pick, starts, FlowConfig(hands=0.1), track)
+    assert np.linalg.norm(hands, axis=1) == pytest.approx([1, 1, 1], abs=1e-5)
+    assert np.abs(hands - base).max() > 0.05  # the weighting changes what is counted
+    # without a track (the G1 camera) the weighted config counts the whole frame, as before
+    assert window_descriptors(g1, [0, 100], FlowConfig(hands=0.1)).tobytes() == \
+        window_descriptors(g1, [0, 100]).tobytes()
+    assert FlowConfig(hands=0.1).key() != FlowConfig().key()
+    # the pyramid: whole window, halves, quarters, each level a third of the norm
+    cfg = FlowConfig(pyramid=True)
+    pyr = window_descriptors(pick, starts, cfg)
+    assert pyr.shape == (3, 7 * 72) and cfg.dim == 504
+    assert np.linalg.norm(pyr, axis=1) == pytest.approx([1, 1, 1], abs=1e-5)
+    cells = 72
+    one = window_descriptors(pick, starts, FlowConfig(segments=1))
+    four = window_descriptors(pick, starts, FlowConfig(segments=4))
+    assert pyr[:, :cells] * np.sqrt(3) == pytest.approx(one, abs=1e-6)
+    assert pyr[:, 3 * cells:] * np.sqrt(3) == pytest.approx(four, abs=1e-6)
+    with pytest.raises(SimdexError, match="pyramid"):
+        FlowConfig(pyramid=True, step=10)
+
+
+def test_robot_render_writes_its_hands_beside_the_video(tmp_path):
+    from simdex.cascade.flow import hand_track
+    from simdex.sources.lerobot_write import VIDEO_PATH
+    from simdex.synth.robot import synth_robot
+    from simdex.synth.robot_video import ClipWriter
+
+    ds = tmp_path / "ds"
+    synth_robot(ds, skills=["flick"], episodes=2, seed=3, video=True, video_size=(160, 90))
+    video = ds / VIDEO_PATH.format(video_key=ClipWriter.KEY, chunk_index=0, file_index=0)
+    track, src = hand_track(video)
+    rgb = read_frames(video, gray=False)
+    assert src == video.with_name("file-000.hands.npy") and track.shape[0] == len(rgb)
+    assert track.shape[1:] == (12, 2)
+    h, w = rgb.shape[1:3]
+    hits = seen = 0
+    for t in range(0, len(rgb), 3):
+        for x, y in track[t, :2]:  # the wrist sites
+            if np.isfinite(x) and 2 <= x * w < w - 2 and 2 <= y * h < h - 2:
+                seen += 1
+                patch = rgb[t, int(y * h) - 2:int(y * h) + 3, int(x * w) - 2:int(x * w) + 3]
+                hits += int(np.abs(patch.astype(int) - 40).max() > 60)
+    assert seen > 20 and hits / seen > 0.9

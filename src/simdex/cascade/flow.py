@@ -46,6 +46,11 @@ log = logging.getLogger(__name__)
 
 PRESETS = {"ultrafast": 0, "fast": 1, "medium": 2}
 """DIS presets by name (cv2.DISOPTICAL_FLOW_PRESET_*)."""
+PYRAMID = (1, 2, 4)
+"""Segments of the temporal pyramid's levels: the whole window, halves, quarters."""
+HAND_POINTS = ("Hand", "ThumbTip", "IndexFingerTip", "MiddleFingerTip", "RingFingerTip",
+               "LittleFingerTip")
+"""EgoDex joints per hand projected for :func:`hand_track`: the wrist and the fingertips."""
 
 
 @dataclass(frozen=True)
@@ -88,6 +93,16 @@ class FlowConfig:
         (0.32 px at 160 px).
     power : float
         Exponent applied to the summed histograms before normalising. Default 0.5.
+    hands : float
+        Flow weighted around the hands: each pixel's magnitude is multiplied by a gaussian of
+        this width (image widths) around the nearest projected hand point of the pair's two
+        frames (:func:`hand_track`: EgoDex's joints through the episode's camera; a
+        ``<video>.hands.npy`` track where a robot's camera is known). A pair without a known
+        hand point, or a video without a track (the G1 head camera), keeps the whole frame.
+        0 (the default) weights every pixel alike.
+    pyramid : bool
+        A temporal pyramid instead of ``segments``: the whole window, its halves and its
+        quarters (7 segments), each level l2-normalised and weighted alike. Default False.
     window : int
         Frames per clip. Default :data:`simdex.layout.WINDOW` (31).
     """
@@ -103,6 +118,8 @@ class FlowConfig:
     homography_min_px: float = 0.5
     min_magnitude: float = 0.002
     power: float = 0.5
+    hands: float = 0.0
+    pyramid: bool = False
     window: int = WINDOW
 
     def __post_init__(self) -> None:
@@ -118,6 +135,10 @@ class FlowConfig:
         if self.ego_motion not in ("median", "homography"):
             raise SimdexError(f"FlowConfig.ego_motion: {self.ego_motion!r} is not 'median' or "
                               "'homography'")
+        if self.pyramid and self.n_pairs < 4:
+            raise SimdexError(f"FlowConfig.pyramid: needs 4 frame pairs, has {self.n_pairs}")
+        if not 0 <= self.hands < float("inf"):
+            raise SimdexError(f"FlowConfig.hands: {self.hands} is not a width >= 0")
         if self.width < 16 or self.bins < 1 or min(self.grid) < 1 or self.power <= 0:
             raise SimdexError(f"FlowConfig: bad width, bins, grid or power in {self}")
 
@@ -127,9 +148,14 @@ class FlowConfig:
         return (self.window - 1) // self.step
 
     @property
+    def levels(self) -> tuple[int, ...]:
+        """Segments per pyramid level: ``(1, 2, 4)`` with ``pyramid``, else ``(segments,)``."""
+        return PYRAMID if self.pyramid else (self.segments,)
+
+    @property
     def dim(self) -> int:
         """Descriptor length D."""
-        return self.segments * self.grid[0] * self.grid[1] * self.bins
+        return sum(self.levels) * self.grid[0] * self.grid[1] * self.bins
 
     def key(self) -> str:
         """A short hash of every setting: equal keys, equal descriptors. (Settings added after
@@ -138,6 +164,9 @@ class FlowConfig:
         if d["ego_motion"] == "median":
             d.pop("ego_motion")
             d.pop("homography_min_px")
+        for name in ("hands", "pyramid"):
+            if not d[name]:
+                d.pop(name)
         text = json.dumps(d, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
@@ -193,7 +222,109 @@ def _homography_flow(field: np.ndarray, step: int = 8) -> np.ndarray:
         field.dtype)
 
 
-def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) -> np.ndarray:
+def egodex_hand_track(path: str | Path, min_conf: float = 0.5) -> np.ndarray:
+    """The hands of an EgoDex episode projected into its video.
+
+    Each wrist and fingertip (:data:`HAND_POINTS`) goes through ``transforms/camera``
+    (camera-to-world, OpenCV axes) and ``camera/intrinsic`` (the constant when the file's is
+    empty). Image coordinates are divided by twice the principal point (the intrinsics are for
+    1920x1080 with the principal point at the centre), so they hold at any video size.
+
+    Parameters
+    ----------
+    path : the episode's ``N.hdf5``
+    min_conf : a hand whose wrist confidence is below this is unknown in that frame (a lost
+        hand's transforms still drift plausibly); a file without confidences trusts every frame
+
+    Returns
+    -------
+    float32 array of shape (n, 12, 2)
+        ``(x / W, y / H)`` per frame and point (left hand first); NaN where unknown or behind
+        the camera.
+
+    Raises
+    ------
+    InputError
+        The file cannot be read or lacks the camera or a hand joint.
+    """
+    import h5py
+
+    from simdex.sources.egodex import DEFAULT_INTRINSIC
+
+    names = [f"{side}{j}" for side in ("left", "right") for j in HAND_POINTS]
+    try:
+        with h5py.File(path, "r") as f:
+            cam = np.asarray(f["transforms/camera"][()], np.float64)
+            pts = np.stack([np.asarray(f[f"transforms/{j}"][()], np.float64)[:, :3, 3]
+                            for j in names], axis=1)                    # (n, 12, 3)
+            conf = None
+            if "confidences" in f:
+                conf = np.stack([np.asarray(f[f"confidences/{side}Hand"][()], np.float64)
+                                 for side in ("left", "right")], axis=1)  # (n, 2)
+            K = DEFAULT_INTRINSIC.astype(np.float64)
+            if "camera/intrinsic" in f and f["camera/intrinsic"].shape == (3, 3):
+                K = np.asarray(f["camera/intrinsic"][()], np.float64)
+    except (OSError, KeyError, ValueError, TypeError) as e:
+        raise InputError(str(path), f"no hand track ({type(e).__name__}: {e})") from None
+    if cam.ndim != 3 or cam.shape[1:] != (4, 4) or len(cam) != len(pts):
+        raise InputError(str(path), f"transforms/camera has shape {cam.shape}")
+    inv = np.linalg.inv(cam)
+    c = np.einsum("nij,nkj->nki", inv[:, :3, :3], pts) + inv[:, None, :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (c @ K.T)[..., :2] / c[..., 2:3]
+    uv /= 2 * K[[0, 1], [2, 2]]
+    bad = ~(c[..., 2] > 0.05) | ~np.isfinite(uv).all(axis=-1)
+    if conf is not None:
+        bad |= np.repeat(conf < min_conf, len(HAND_POINTS), axis=1)
+    uv[bad] = np.nan
+    return uv.astype(np.float32)
+
+
+def hand_track(video: str | Path) -> tuple[np.ndarray | None, Path | None]:
+    """The projected hands of a video's frames, where its camera is known.
+
+    Looked for beside the video: ``<video stem>.hands.npy`` (float32 ``(n, k, 2)``, the same
+    normalised coordinates, NaN where unknown; what a renderer or a robot's calibrated camera
+    writes), else the EgoDex ``<video stem>.hdf5`` (:func:`egodex_hand_track`).
+
+    Returns
+    -------
+    (float32 array of shape (n, k, 2), the file it came from), or (None, None): no known
+    camera (a LeRobot robot video: the G1 head camera's pose is not recorded), or the file is
+    unusable (logged).
+    """
+    video = Path(video)
+    side = video.with_name(video.stem + ".hands.npy")
+    try:
+        if side.is_file():
+            track = load_npy(side, mmap=False)
+            if track.ndim != 3 or track.shape[2] != 2:
+                raise InputError(str(side), f"hand track has shape {track.shape}, want (n, k, 2)")
+            return track.astype(np.float32), side
+        h5 = video.with_suffix(".hdf5")
+        if h5.is_file():
+            return egodex_hand_track(h5), h5
+    except (InputError, ValueError, OSError) as e:
+        log.warning("no hand weighting for %s: %s", video, getattr(e, "reason", e))
+    return None, None
+
+
+def _hand_weights(points: np.ndarray, h: int, w: int, sigma: float) -> np.ndarray | None:
+    """float64 (h*w,): a gaussian of ``sigma`` image widths around the nearest of ``points``
+    ``(k, 2)`` (normalised, NaN unknown); None when no point is known."""
+    pts = points[np.isfinite(points).all(axis=1)]
+    if not len(pts):
+        return None
+    ys = (np.arange(h) + 0.5) / w          # in image widths, like sigma
+    xs = (np.arange(w) + 0.5) / w
+    px, py = pts[:, 0].astype(np.float64), pts[:, 1].astype(np.float64) * h / w
+    d2 = ((xs[None, None, :] - px[:, None, None]) ** 2
+          + (ys[None, :, None] - py[:, None, None]) ** 2).min(axis=0)
+    return np.exp(-d2 / (2 * sigma * sigma)).ravel()
+
+
+def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig,
+                    track: np.ndarray | None = None) -> np.ndarray:
     """Orientation histograms of the flow between frames ``i`` and ``i+step``, ``i`` in firsts.
 
     Parameters
@@ -203,6 +334,8 @@ def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) 
     firsts : int array of shape (m,)
         First frame of each pair; ``firsts + step < n``.
     config : FlowConfig
+    track : float array of shape (n, k, 2), optional
+        With ``config.hands``: the projected hands per frame (:func:`hand_track`).
 
     Returns
     -------
@@ -229,6 +362,11 @@ def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) 
             flow -= np.median(flow, axis=0)
         mag = np.hypot(flow[:, 0], flow[:, 1])
         mag[mag < config.min_magnitude] = 0.0
+        if config.hands and track is not None:
+            weight = _hand_weights(np.concatenate([track[i], track[i + config.step]]), h, w,
+                                   config.hands)
+            if weight is not None:
+                mag *= weight
         pos = np.mod(np.arctan2(flow[:, 1], flow[:, 0]), 2 * np.pi) * (config.bins / (2 * np.pi))
         lo = np.floor(pos)
         frac = pos - lo
@@ -241,15 +379,29 @@ def pair_histograms(frames: np.ndarray, firsts: np.ndarray, config: FlowConfig) 
 
 
 def _finish(summed: np.ndarray, config: FlowConfig) -> np.ndarray:
-    """(k, segments, cells, bins) sums -> (k, D) float32, powered and l2-normalised."""
+    """(k, segments, cells, bins) sums -> (k, D) float32, powered and l2-normalised (per
+    pyramid level, each level then weighted 1/sqrt(levels), so a row's norm is 1 or 0)."""
     flat = np.power(summed.reshape(len(summed), -1), config.power)
-    norm = np.linalg.norm(flat, axis=1, keepdims=True)
-    flat = np.divide(flat, norm, out=np.zeros_like(flat), where=norm > 0)
+    levels = np.cumsum((0,) + config.levels) * (flat.shape[1] // sum(config.levels))
+    for a, b in zip(levels[:-1], levels[1:], strict=True):
+        norm = np.linalg.norm(flat[:, a:b], axis=1, keepdims=True) * np.sqrt(len(config.levels))
+        flat[:, a:b] = np.divide(flat[:, a:b], norm, out=np.zeros_like(flat[:, a:b]),
+                                 where=norm > 0)
     return flat.astype(np.float32)
 
 
+def _segment_bounds(config: FlowConfig) -> list[tuple[int, int]]:
+    """Pair ranges ``[a, b)`` of the window's segments, level after level."""
+    out = []
+    for segs in config.levels:
+        bounds = np.linspace(0, config.n_pairs, segs + 1).round().astype(int)
+        out += list(zip(bounds[:-1].tolist(), bounds[1:].tolist(), strict=True))
+    return out
+
+
 def window_descriptors(frames: np.ndarray, starts: Sequence[int] | np.ndarray,
-                       config: FlowConfig | None = None) -> np.ndarray:
+                       config: FlowConfig | None = None, track: np.ndarray | None = None
+                       ) -> np.ndarray:
     """Descriptors of the windows ``s … s+window-1`` of one episode's frames.
 
     Parameters
@@ -260,6 +412,9 @@ def window_descriptors(frames: np.ndarray, starts: Sequence[int] | np.ndarray,
     starts : int array of shape (k,)
         Window start frames, ``0 <= s`` and ``s + window <= n``.
     config : FlowConfig, optional
+    track : float array of shape (n, k, 2), optional
+        The projected hands (:func:`hand_track`), used with ``config.hands``; a track whose
+        length is not ``n`` is ignored (logged).
 
     Returns
     -------
@@ -276,13 +431,34 @@ def window_descriptors(frames: np.ndarray, starts: Sequence[int] | np.ndarray,
                           f"(window {config.window})")
     if not len(starts):
         return np.zeros((0, config.dim), np.float32)
+    if track is not None and len(track) != n:
+        log.warning("hand track has %d frames, the video %d: whole frames", len(track), n)
+        track = None
     firsts = starts[:, None] + config.step * np.arange(config.n_pairs)[None, :]  # (k, n_pairs)
     unique, inverse = np.unique(firsts, return_inverse=True)
-    hists = pair_histograms(frames, unique, config)  # each pair's flow computed once
-    per_window = hists[inverse.reshape(firsts.shape)]  # (k, n_pairs, cells, bins)
-    bounds = np.linspace(0, config.n_pairs, config.segments + 1).round().astype(int)
-    summed = np.stack([per_window[:, a:b].sum(axis=1) for a, b in zip(bounds[:-1], bounds[1:],
-                                                                       strict=True)], axis=1)
+    hists = pair_histograms(frames, unique, config, track)  # each pair's flow computed once
+    return windows_from_pairs(hists, inverse.reshape(firsts.shape), config)
+
+
+def windows_from_pairs(hists: np.ndarray, pairs: np.ndarray, config: FlowConfig) -> np.ndarray:
+    """Window descriptors from pair histograms.
+
+    Parameters
+    ----------
+    hists : float64 array of shape (m, cells, bins)
+        From :func:`pair_histograms`.
+    pairs : int array of shape (k, n_pairs)
+        Per window, the rows of ``hists`` of its pairs in time order.
+    config : FlowConfig
+
+    Returns
+    -------
+    float32 array of shape (k, D)
+    """
+    per_window = hists[pairs]  # (k, n_pairs, cells, bins)
+    # summed pair by pair in a fixed order: the same bytes however the pairs were gathered
+    summed = np.stack([per_window[:, a:b].sum(axis=1) for a, b in _segment_bounds(config)],
+                      axis=1)
     return _finish(summed, config)
 
 
@@ -398,30 +574,43 @@ def rerank_order(stage2_rank: np.ndarray, flow_score: np.ndarray, weight: float 
 
 
 class DescriptorCache:
-    """Flow descriptors on disk, per (video file, window start, config); computed once.
+    """Flow descriptors on disk, per (video file, config): one decode and flow pass per video.
+
+    What is stored is each video's *pair histograms* (:func:`pair_histograms`), not window
+    descriptors: a window's descriptor is the fixed-order sum of its pairs'
+    (:func:`windows_from_pairs`), the same bytes as :func:`window_descriptors` of the clip.
+    With ``full_pass`` (the default) the first request for any window of a video decodes it
+    once and computes every pair of it, so every later window of that episode, from this run
+    or a later one, costs no decoding and no flow: at scale an episode is asked for many
+    windows (``docs/benchmarks.md``, "stage3-scale", measures the trade). Without it only the
+    pairs of the requested windows are computed (still one decode per call), and later calls
+    add the pairs they miss.
 
     Layout under ``directory``::
 
-        flow-<config key>/config.json   the FlowConfig
-        flow-<config key>/<video>.npy   per video, rows (start int64, desc float32 (D,))
-        flow-<config key>/index.json    <video> -> path, size, mtime_ns, n_frames, n_windows
+        flow-<config key>/config.json          the FlowConfig
+        flow-<config key>/<video>.pairs.npy    per video, rows (first int64, hist float64
+                                               (cells*bins,)), sorted by first frame
+        flow-<config key>/index.json           <video> -> path, size, mtime_ns, n_frames, n_pairs
 
-    ``<video>`` hashes the video's resolved path, size and modification time, so a changed video
-    gets a new file. Each ``.npy`` holds its own start frames and is replaced atomically, so a
-    killed job leaves a consistent cache and a rerun computes only what is missing. The index
-    is a listing for people and tools; nothing depends on it (two processes writing it at once
-    can lose an entry, never a descriptor).
+    ``<video>`` hashes the video's resolved path, size and modification time (and, with
+    ``config.hands``, its hand track's), so a changed file gets a new entry. Each ``.npy`` is
+    replaced atomically, so a killed job leaves a consistent cache and a rerun computes only
+    what is missing; two processes filling one video at once both write a complete file. The
+    index is a listing for people and tools; nothing depends on it.
 
-    Call :meth:`descriptors` once per video with every start you need: each call that misses
-    decodes the video once. ``computed`` and ``decoded`` count windows computed and videos
-    decoded by this object.
+    ``computed`` counts windows whose pairs were not all cached (a miss), ``decoded`` videos
+    decoded and ``pairs`` pairs computed, by this object.
     """
 
-    def __init__(self, directory: str | Path, config: FlowConfig | None = None):
+    def __init__(self, directory: str | Path, config: FlowConfig | None = None,
+                 full_pass: bool = True):
         self.directory = Path(directory)
         self.config = config or FlowConfig()
+        self.full_pass = full_pass
         self.computed = 0
         self.decoded = 0
+        self.pairs = 0
 
     @property
     def root(self) -> Path:
@@ -429,18 +618,26 @@ class DescriptorCache:
         return self.directory / f"flow-{self.config.key()}"
 
     def _dtype(self) -> np.dtype:
-        return np.dtype([("start", "<i8"), ("desc", "<f4", (self.config.dim,))])
+        c = self.config
+        return np.dtype([("first", "<i8"), ("hist", "<f8", (c.grid[0] * c.grid[1] * c.bins,))])
 
-    def _video_key(self, path: Path) -> tuple[str, dict]:
+    def _video_key(self, path: Path) -> tuple[str, dict, np.ndarray | None]:
         if not path.is_file():
             raise InputError(str(path), "video file does not exist")
         st = path.stat()
         meta = {"path": str(path.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
         text = f"{meta['path']}\0{meta['size']}\0{meta['mtime_ns']}"
-        return hashlib.sha256(text.encode()).hexdigest()[:20], meta
+        track = None
+        if self.config.hands:
+            track, src = hand_track(path)
+            if src is not None:
+                tst = src.stat()
+                meta["hands"] = str(src.resolve())
+                text += f"\0{meta['hands']}\0{tst.st_size}\0{tst.st_mtime_ns}"
+        return hashlib.sha256(text.encode()).hexdigest()[:20], meta, track
 
     def _load(self, key: str) -> np.ndarray:
-        file = self.root / f"{key}.npy"
+        file = self.root / f"{key}.pairs.npy"
         if file.is_file():
             try:
                 rows = load_npy(file, mmap=False)
@@ -450,6 +647,16 @@ class DescriptorCache:
             except (ValueError, OSError) as err:
                 log.warning("%s: unreadable (%s), recomputing", file, err)
         return np.zeros(0, self._dtype())
+
+    def cached(self, path: str | Path, starts: Sequence[int] | np.ndarray) -> bool:
+        """Whether every pair of these windows is on disk (False for a missing video)."""
+        path = Path(path)
+        if not path.is_file():
+            return False
+        c = self.config
+        starts = np.asarray(starts, np.int64).reshape(-1)
+        firsts = starts[:, None] + c.step * np.arange(c.n_pairs)[None, :]
+        return bool(np.isin(firsts, self._load(self._video_key(path)[0])["first"]).all())
 
     def descriptors(self, path: str | Path, starts: Sequence[int] | np.ndarray) -> np.ndarray:
         """Descriptors of the windows of a video starting at ``starts`` (frame indices in it).
@@ -469,34 +676,48 @@ class DescriptorCache:
         InputError
             The video is missing or undecodable, or a window runs past its end.
         """
+        c = self.config
         path = Path(path)
         starts = np.asarray(starts, np.int64).reshape(-1)
-        key, meta = self._video_key(path)
+        if len(starts) and starts.min() < 0:
+            raise InputError(str(path), f"window start {starts.min()} is negative")
+        key, meta, track = self._video_key(path)
         rows = self._load(key)
-        missing = np.setdiff1d(starts, rows["start"])
-        if len(missing):
-            rows = self._compute(path, key, meta, rows, missing)
-        pos = np.searchsorted(rows["start"], starts)
-        return np.ascontiguousarray(rows["desc"][pos])
+        firsts = starts[:, None] + c.step * np.arange(c.n_pairs)[None, :]  # (k, n_pairs)
+        have = np.isin(firsts, rows["first"])
+        if not have.all():
+            self.computed += int((~have.all(axis=1)).sum())
+            rows = self._compute(path, key, meta, track, rows, firsts)
+        pos = np.searchsorted(rows["first"], firsts)
+        hists = rows["hist"].reshape(len(rows), c.grid[0] * c.grid[1], c.bins)
+        return windows_from_pairs(hists, pos, c)
 
-    def _compute(self, path: Path, key: str, meta: dict, rows: np.ndarray,
-                 missing: np.ndarray) -> np.ndarray:
-        frames = read_frames(path, self.config.width)
+    def _compute(self, path: Path, key: str, meta: dict, track: np.ndarray | None,
+                 rows: np.ndarray, firsts: np.ndarray) -> np.ndarray:
+        c = self.config
+        frames = read_frames(path, c.width)
         self.decoded += 1
         n = len(frames)
-        if missing[0] < 0 or missing[-1] + self.config.window > n:
-            raise InputError(str(path), f"window starts {missing[0]}..{missing[-1]} do not fit "
-                             f"its {n} frames (window {self.config.window})")
+        if firsts[:, 0].max() + c.window > n:
+            s = firsts[:, 0]
+            raise InputError(str(path), f"window starts {s.min()}..{s.max()} do not fit its {n} "
+                             f"frames (window {c.window})")
+        if track is not None and len(track) != n:
+            log.warning("%s: hand track has %d frames, the video %d: whole frames", path,
+                        len(track), n)
+            track = None
+        want = np.arange(n - c.step) if self.full_pass else np.unique(firsts)
+        missing = np.setdiff1d(want, rows["first"])
         new = np.zeros(len(missing), self._dtype())
-        new["start"] = missing
-        new["desc"] = window_descriptors(frames, missing, self.config)
-        self.computed += len(missing)
+        new["first"] = missing
+        new["hist"] = pair_histograms(frames, missing, c, track).reshape(len(missing), -1)
+        self.pairs += len(missing)
         merged = np.concatenate([rows, new])
-        merged = merged[np.argsort(merged["start"], kind="stable")]
+        merged = merged[np.argsort(merged["first"], kind="stable")]
         if not (self.root / "config.json").is_file():
-            atomic_write_json(self.root / "config.json", asdict(self.config))
-        atomic_save_npy(self.root / f"{key}.npy", merged)
-        self._index(key, {**meta, "n_frames": n, "n_windows": len(merged)})
+            atomic_write_json(self.root / "config.json", asdict(c))
+        atomic_save_npy(self.root / f"{key}.pairs.npy", merged)
+        self._index(key, {**meta, "n_frames": n, "n_pairs": len(merged)})
         return merged
 
     def _index(self, key: str, entry: dict) -> None:

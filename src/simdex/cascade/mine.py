@@ -446,9 +446,12 @@ def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
 
 def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
                anchors: np.ndarray, n_batches: int, recall: Recall, index_kind: str,
-               meter: _Meter, progress: Progress | None = None, extra: dict | None = None
-               ) -> dict:
-    """Stage III over the finished batches, the run tables and ``run.json``; returns the latter."""
+               meter: _Meter, progress: Progress | None = None, extra: dict | None = None,
+               engine=None) -> dict:
+    """Stage III over the finished batches, the run tables and ``run.json``; returns the latter.
+
+    ``engine`` computes Stage III's descriptors (:func:`simdex.cascade.rerank.rerank_table`;
+    None: local processes)."""
     work = out / "_work"
     table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
                               for b in range(n_batches)])
@@ -456,7 +459,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         from simdex.cascade.rerank import rerank_table
 
         with meter("rerank"):
-            table = rerank_table(table, robot, pool, cfg, work, progress)
+            table = rerank_table(table, robot, pool, cfg, work, progress, engine)
     from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
     from simdex.cascade.run import candidates_table, final_stage, mined_table
 

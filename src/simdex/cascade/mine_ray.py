@@ -16,9 +16,11 @@ pose descriptors in its own pose indexes and answers two calls per batch of anch
   distances from each anchor to the fused candidates the shard holds; the driver puts them back
   in Stage I order and takes the ranks after the merge.
 
-Language recall, RRF fusion, ranks, deduplication, Stage III and the run tables are the
-one-machine code (:mod:`simdex.cascade.recall`, :mod:`simdex.cascade.ranking`,
-:mod:`simdex.cascade.mine`) on the driver.
+Language recall, RRF fusion, ranks, deduplication and the run tables are the one-machine code
+(:mod:`simdex.cascade.recall`, :mod:`simdex.cascade.ranking`, :mod:`simdex.cascade.mine`) on
+the driver. Stage III's flow descriptors are Ray tasks, one per video not yet in the run's
+flow cache (:func:`simdex.cascade.rerank.video_descriptors`); the cache is on storage every
+node sees, so the descriptors are the one-machine run's bytes.
 Anchors go in batches of ``batch``; each finished batch is written to ``_work/`` (a killed run
 resumes). Actors are restartable and their calls are retried, so a batch whose worker died is
 computed again on the restarted actor, not lost.
@@ -314,6 +316,17 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
             if progress:
                 progress("recall+rank", b + 1, len(batches))
         stats = shard_set.ray.get([a.stats.remote() for a in shard_set.actors])
+        build_s = [s["build_s"] for s in shard_set.stats]
+        shard_set.close()  # the shards' memory back before Stage III
+        shard_set = None
+        engine = {"name": "ray", "address": address, "shards": shards, "shard_stats": stats,
+                  "shard_build_s": build_s}
+        # Stage III: one Ray task per video not yet in the flow cache, which every node sees
+        from simdex.engines.ray import RayEngine
+
+        return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), lang, kind,
+                          meter, progress, extra={"engine": engine},
+                          engine=RayEngine(address=address))
     finally:
         if shard_set is not None:
             shard_set.close()
@@ -321,7 +334,3 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
             from simdex.engines.ray import ray_module
 
             ray_module().shutdown()
-    engine = {"name": "ray", "address": address, "shards": shards, "shard_stats": stats,
-              "shard_build_s": [s["build_s"] for s in shard_set.stats]}
-    return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), lang, kind, meter,
-                      progress, extra={"engine": engine})

@@ -428,6 +428,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     try:
         if clips is not None:
             features[clips.KEY] = clips.feature_info()
+            rel, data = clips.hands_file()
+            files[rel] = data
         write_lerobot_v30(out, eps, features, FPS, tasks, robot_type=rt.emb.name,
                           extra_files=files, overwrite=overwrite,
                           videos={clips.KEY: clips.paths} if clips is not None else None)

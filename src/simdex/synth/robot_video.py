@@ -155,7 +155,7 @@ def _grid(eye: np.ndarray, height: float, fwd: np.ndarray, left: np.ndarray) -> 
 def render_robot_video(skel: RobotSkeleton, columns: dict[str, np.ndarray], path: str | Path,
                        body_to_base: np.ndarray, offset: np.ndarray,
                        size: tuple[int, int] = (320, 180), camera: str = "head",
-                       seed: int = 0) -> int:
+                       seed: int = 0, track: list | None = None) -> int:
     """Draw one episode into an mp4 (30 fps, mp4v) with exactly one frame per state row.
 
     Parameters
@@ -167,6 +167,9 @@ def render_robot_video(skel: RobotSkeleton, columns: dict[str, np.ndarray], path
     size : (width, height) in pixels
     camera : ``"head"`` (follows the hands) or ``"fixed"``, see the module docstring
     seed : the head's jitter
+    track : when a list, the hands' projection is appended to it: float32 ``(n, k, 2)``, the
+        wrist and fingertip sites in image coordinates over the frame size, NaN behind the
+        camera (what :func:`simdex.cascade.flow.hand_track` reads from ``<video>.hands.npy``)
 
     Returns
     -------
@@ -192,6 +195,11 @@ def render_robot_video(skel: RobotSkeleton, columns: dict[str, np.ndarray], path
     uv = np.clip((c @ K.T)[..., :2] / np.maximum(c[..., 2:3], 1e-6), -1e4, 1e4).astype(np.int32)
     ok = c[..., 2] > 0.05
     k = pts.shape[1]
+    if track is not None:
+        hand = skel.wrists + skel.tips
+        xy = (c[:, hand] @ K.T)[..., :2] / np.maximum(c[:, hand, 2:3], 1e-6) / np.array([w, h])
+        xy[~ok[:, hand]] = np.nan
+        track.append(xy.astype(np.float32))
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}.mp4")
     writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (w, h))
@@ -219,7 +227,9 @@ class ClipWriter:
 
     ``add(state)`` renders the next episode; ``paths`` go to
     :func:`simdex.sources.lerobot_write.write_lerobot_v30` as the video feature :attr:`KEY`;
-    ``close()`` removes the scratch folder.
+    :meth:`hands_file` is the hands' projection of the concatenated video (the rendering camera
+    is known, so Stage III can weight flow around the hands); ``close()`` removes the scratch
+    folder.
     """
 
     KEY = "observation.images.head"
@@ -235,13 +245,27 @@ class ClipWriter:
         out.parent.mkdir(parents=True, exist_ok=True)
         self.dir = Path(tempfile.mkdtemp(prefix=f".{out.name}.clips-", dir=out.parent))
         self.paths: list[Path] = []
+        self.tracks: list[np.ndarray] = []
 
     def add(self, state: np.ndarray) -> None:
         """Render one episode's states ``(n, D)``."""
         path = self.dir / f"{len(self.paths):06d}.mp4"
         render_robot_video(self.skel, {self.feature: state}, path, self.body_to_base,
-                           self.offset, self.size, self.camera, seed=len(self.paths))
+                           self.offset, self.size, self.camera, seed=len(self.paths),
+                           track=self.tracks)
         self.paths.append(path)
+
+    def hands_file(self) -> tuple[str, bytes]:
+        """(path inside the dataset, ``.npy`` bytes) of the hands' projection, float32
+        ``(frames, k, 2)``, beside the one video file the episodes are written to."""
+        import io
+
+        from simdex.sources.lerobot_write import VIDEO_PATH
+
+        buf = io.BytesIO()
+        np.save(buf, np.concatenate(self.tracks), allow_pickle=False)
+        rel = VIDEO_PATH.format(video_key=self.KEY, chunk_index=0, file_index=0)
+        return rel[:-len(".mp4")] + ".hands.npy", buf.getvalue()
 
     def feature_info(self) -> dict:
         """The LeRobot feature entry of the clips."""
