@@ -214,3 +214,28 @@ def test_mining_survives_a_killed_shard_worker(cluster, real_pool, g1_store, tmp
     assert killed and run["counts"]["anchors"] > cfg.batch  # the kill left batches to do
     assert killed[0] not in [s["pid"] for s in run["engine"]["shard_stats"]]  # restarted
     assert _same_run(tmp_path / "calm", tmp_path / "killed")
+
+
+def test_stage3_on_ray_equals_local_and_shares_the_cache(cluster, real_pool, g1_store,
+                                                           tmp_path):
+    """Stage III's descriptors as Ray tasks: the local run's bytes; a run pointed at the same
+    on-disk cache decodes nothing."""
+    from dataclasses import replace
+
+    from simdex.bench.runs import share_flow_cache
+    from simdex.cascade.mine import mine
+    from simdex.cascade.mine_ray import mine_distributed
+
+    cfg = replace(_cfg(), stages=("recall", "rank", "rerank"), rerank_k=10, per_anchor=3,
+                  flow={"width": 64, "preset": "ultrafast"})
+    run = mine_distributed(g1_store, real_pool, tmp_path / "ray", cfg, cluster, shards=2,
+                           cpus_per_shard=0.5)
+    fc = run["flow_cache"]
+    assert fc["videos_decoded"] >= 2 and fc["hit_rate"] == 0 and fc["pairs_computed"] > 0
+    local = mine(g1_store, real_pool, tmp_path / "local", cfg)
+    assert local["flow_cache"]["pairs_computed"] == fc["pairs_computed"]
+    assert _same_run(tmp_path / "local", tmp_path / "ray")
+    share_flow_cache(tmp_path / "shared", tmp_path / "ray" / "flow_cache")
+    again = mine(g1_store, real_pool, tmp_path / "shared", cfg)["flow_cache"]
+    assert again["videos_decoded"] == 0 and again["hit_rate"] == 1.0
+    assert _same_run(tmp_path / "local", tmp_path / "shared")

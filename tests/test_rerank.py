@@ -206,6 +206,11 @@ def test_cache_computes_once_and_returns_identical_bytes(tmp_path):
     assert part.descriptors(G1_VIDEO, [2]).tobytes() == window_descriptors(
         frames, [2], config).tobytes() and part.pairs == 31
     assert DescriptorCache(tmp_path, FlowConfig(step=3)).root != cache.root
+    # a pyramid sums the same pairs: one cache, other windows
+    pyr = DescriptorCache(tmp_path, FlowConfig(preset="ultrafast", pyramid=True))
+    assert pyr.root == cache.root
+    assert pyr.descriptors(G1_VIDEO, [5]).tobytes() == window_descriptors(
+        frames, [5], pyr.config).tobytes() and pyr.decoded == 0
 
 
 def test_egodex_hands_project_into_their_video(tmp_path):

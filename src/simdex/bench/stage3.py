@@ -1,24 +1,26 @@
 """``simdex bench stage3``: does Stage III verify? Flow descriptors and fusion side by side.
 
-On the robustness benchmark's synthetic pool and clean Shadow-hand robot store
-(:mod:`simdex.bench.robustness`), and on the same store with a wrong wrist site (4 cm along x:
-Stage II's p@10 falls from 0.77 to 0.59, so there is a loss to recover), motion only:
+Descriptor variants (:data:`DESCRIPTORS`, :class:`simdex.cascade.flow.FlowConfig`): camera
+motion removed by the median vector (the default) or by a homography; flow weighted around the
+projected hands (``hands``: EgoDex's joints through its camera, the rendered robot's through the
+camera it was drawn with; the G1 head camera's pose is unknown, so its clips keep the whole
+frame); a temporal pyramid (whole window, halves, quarters); and combinations.
 
-- the flow descriptor alone (``rerank_weight`` 1e6: flow alone reorders each anchor's Stage II
-  top 30, the first wave's rule), with camera motion removed by the median vector (the first
-  wave's descriptor and the default) or by a homography;
-- Stage III fused with Stage II's rank at weights 1, 0.25 and 0.05 (the default);
-- the default at ``rerank_k`` 200, a list wide enough to pull up what Stage II placed lower.
+Three measurements, one run:
 
-Scored like ``bench retrieval``: precision of the anchor's skill at 1 and 10 after Stage II and
-after Stage III, from the same run.
-
-On real video, flow alone (:func:`real_flow`): every window (every 30th frame) of the G1 head
-camera clips against every window (every 5th frame) of the bundled EgoDex clips, both camera
-rules; the share of G1 windows whose nearest EgoDex windows come from a pick-and-place task,
-against that share among the EgoDex windows (chance). The bundled sample has no two EgoDex
-episodes of one task that both have video, so EgoDex-to-EgoDex same-task retrieval cannot be
-measured here.
+1. **Flow alone on real clips** (:func:`real_flow`): every window (every 30th frame) of the G1
+   head-camera clips against every window (every 5th frame) of the bundled EgoDex clips; the
+   share of G1 windows whose nearest EgoDex windows come from a pick-and-place task, against
+   that share among the EgoDex windows (chance). The bundled sample has no two EgoDex episodes
+   of one task that both have video, so EgoDex-to-EgoDex same-task retrieval cannot be measured.
+2. **Synthetic renders** (the robustness benchmark's pool and clean Shadow-hand store,
+   :mod:`simdex.bench.robustness`, and the same store with a wrong wrist site, 4 cm along x),
+   motion only: flow alone (``rerank_weight`` 1e6 reorders each anchor's Stage II top 30) and
+   Stage III fused with Stage II's rank at weights 1, 0.25 and 0.05 (the default), at
+   ``rerank_k`` 30 and, for weights 0.25 and 1, 200. Precision of the anchor's skill at 1 and
+   10 after Stage II and after Stage III, from the same run.
+3. **Real leave-one-out** (:func:`real_loo`, the episodes of ``bench retrieval``'s real table):
+   top-1 same-task after Stage II and after Stage III per variant, weights 0.05 and 1.
 """
 
 from __future__ import annotations
@@ -27,13 +29,24 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import pyarrow.compute as pc
+
 from simdex.bench import add_result_args, load_results, run_and_publish, table
 from simdex.bench import data as bd
 from simdex.bench.runs import share_flow_cache
 
+HANDS_SIGMA = 0.1
+"""Width of the gaussian around the hands (image widths) of the hand-weighted variants."""
 DESCRIPTORS = {"median (default)": {},
-               "homography": {"ego_motion": "homography"}}
+               "homography": {"ego_motion": "homography"},
+               "hands": {"hands": HANDS_SIGMA},
+               "pyramid": {"pyramid": True},
+               "hands + pyramid": {"hands": HANDS_SIGMA, "pyramid": True},
+               "hands + homography": {"hands": HANDS_SIGMA, "ego_motion": "homography"}}
 WEIGHTS = (1e6, 1.0, 0.25, 0.05)
+WIDE = (200, (0.25, 1.0))
+"""The wide list: ``rerank_k`` and the weights run at it."""
+LOO_WEIGHTS = (0.05, 1.0)
 
 
 def register(sub) -> None:
@@ -58,15 +71,15 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
     rows = []
     for store_name, store in (("clean", clean), ("wrong wrist site 4 cm", bad)):
         plan = [(d, f, w, cfg.rerank_k) for d, f in DESCRIPTORS.items() for w in WEIGHTS]
-        plan.append(("median (default)", {}, 0.05, 200))
+        plan += [(d, f, w, WIDE[0]) for d, f in DESCRIPTORS.items() for w in WIDE[1]]
         for dname, flow, w, rk in plan:
-            out = work / "stage3_runs" / store.path.name / f"{dname.split()[0]}_w{w:g}_k{rk}"
+            out = work / "stage3_runs" / store.path.name / f"{_slug(dname)}_w{w:g}_k{rk}"
             share_flow_cache(out, work / "flow_cache")
             t = time.perf_counter()
             mcfg = MineConfig(stages=("recall", "rank", "rerank"), rerank_k=rk,
                               rerank_weight=w, flow=flow or None, time_scales=(1.0,),
-                              align=False, recall=RecallConfig(recall_k=cfg.recall_k,
-                                                               use_language=False))
+                              align=False, threads=workers,
+                              recall=RecallConfig(recall_k=cfg.recall_k, use_language=False))
             info = mine(store, pool, out, mcfg)
             p = _score(store, pool, out)
             rows.append({"robot": store_name, "descriptor": dname, "rerank_k": rk,
@@ -74,9 +87,14 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
                          "p": p, "rerank_s": info["time_s"].get("rerank", 0.0),
                          "wall_s": time.perf_counter() - t})
     real = real_flow(bd.REAL.parent)
-    return {"rows": rows, "real": real, "total_s": time.perf_counter() - t0,
+    loo = real_loo(work / "real", workers)
+    return {"rows": rows, "real": real, "loo": loo, "total_s": time.perf_counter() - t0,
             "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
             "anchors": rows and info["counts"]["anchors"]}
+
+
+def _slug(name: str) -> str:
+    return name.split(" (")[0].replace(" + ", "+").replace(" ", "_")
 
 
 PICK = ("basic_pick_and_place", "vertical_pick_place")
@@ -84,24 +102,28 @@ PICK = ("basic_pick_and_place", "vertical_pick_place")
 
 
 def real_flow(data: Path) -> list[dict]:
-    """Flow-only retrieval on real clips: G1 head camera windows against EgoDex windows."""
+    """Flow-only retrieval on real clips: G1 head camera windows against EgoDex windows, each
+    descriptor variant."""
     import numpy as np
 
-    from simdex.cascade.flow import FlowConfig, is_static, window_descriptors
+    from simdex.cascade.flow import FlowConfig, hand_track, is_static, window_descriptors
     from simdex.video import read_frames
 
     g1 = sorted((data / "g1_inspire_pick_bottle" / "videos").rglob("*.mp4"))
     ego = sorted((data / "egodex_sample").rglob("*.mp4"))
+    frames = {p: read_frames(p, FlowConfig().width) for p in g1 + ego}  # decoded once
     rows = []
-    for name, cfg in (("median (default)", FlowConfig()),
-                      ("homography", FlowConfig(ego_motion="homography"))):
+    for name, flow in DESCRIPTORS.items():
+        cfg = FlowConfig(**flow)
+
         def descs(paths, step, cfg=cfg):
             out, tasks = [], []
             for p in paths:
-                frames = read_frames(p, cfg.width)
-                starts = np.arange(0, len(frames) - cfg.window + 1, step)
+                fr = frames[p]
+                starts = np.arange(0, len(fr) - cfg.window + 1, step)
                 if len(starts):
-                    d = window_descriptors(frames, starts, cfg)
+                    track = hand_track(p)[0] if cfg.hands else None
+                    d = window_descriptors(fr, starts, cfg, track)
                     keep = ~is_static(d)
                     out.append(d[keep])
                     tasks += [p.parent.name] * int(keep.sum())
@@ -119,52 +141,147 @@ def real_flow(data: Path) -> list[dict]:
     return rows
 
 
+def real_loo(work: Path, workers: int) -> dict:
+    """Top-1 same-task of the real leave-one-out (``bench retrieval``'s real table), after
+    Stage II (recall + rank) and after Stage III with each descriptor variant."""
+    import json
+    from collections import Counter
+
+    import numpy as np
+
+    from simdex.bench.real import _loo_pool
+    from simdex.bench.runs import RetrievalConfig, mine_config, run_config
+    from simdex.cascade.run import Run
+
+    cfg = RetrievalConfig(workers=workers)
+    work.mkdir(parents=True, exist_ok=True)
+    files = sorted(bd.REAL.rglob("*.hdf5"))
+    robot = bd.robot_store(work, "robot", (), 0, 0, egodex=files, root=bd.REAL)
+    prov = json.loads((Path(robot.manifest["source_root"]) / "simdex_synth.json").read_text())
+    src = {int(e["episode_index"]): e["path"] for e in prov["episodes"]}
+    ep_path = [src[int(json.loads(m)["episode_index"])] for m in robot.column("metadata")]
+    truth = bd.robot_truth(robot)
+    counts = Counter(truth.tolist())
+    plan = [("Stage II", None, 0.0)] + [(d, f, w) for d, f in DESCRIPTORS.items()
+                                        for w in LOO_WEIGHTS]
+    hits: dict[str, list[float]] = {f"{d} w{w:g}" if f is not None else d: [] for d, f, w in plan}
+    verified = []
+    for e, rel in enumerate(ep_path):
+        if counts[truth[e]] < 2:
+            continue  # no other episode of this task to find
+        pool = _loo_pool(work, files, bd.REAL / rel, workers)
+        pool_task = np.asarray(pool.column("task"))
+        key = f"{Path(rel).parent.name}_{Path(rel).stem}"
+        for dname, flow, w in plan:
+            name = f"{dname} w{w:g}" if flow is not None else dname
+            base = mine_config("recall + rank + rerank", cfg)
+            mcfg = replace(base, rerank_weight=w, flow=flow or None, threads=workers,
+                           recall=replace(base.recall, recall_k=min(cfg.recall_k,
+                                                                    pool.n_samples)))
+            out = work / "runs" / key / f"{_slug(dname)}_w{w:g}"
+            run_config(robot, pool, out, mcfg, work / "flow_cache")
+            cands = Run.open(out).candidates
+            stage = "rank" if flow is None else "rerank"
+            lists = [x for x in bd.stage_lists(cands, stage) if x[0] == e]
+            hits[name] += [float(pool_task[ep[0]] == truth[e]) for _, _, ep, _ in lists
+                           if len(ep)]
+            if flow is None:
+                t = cands.filter(pc.equal(cands["stage"], "rerank")).to_pydict()
+                mine_rows = [not nv for a, nv in zip(t["anchor_episode"], t["no_video"],
+                                                     strict=True) if a == e]
+                verified += mine_rows
+    return {"top1": {n: float(np.mean(v)) if v else float("nan") for n, v in hits.items()},
+            "anchors": len(hits["Stage II"]),
+            "verified_share": float(np.mean(verified)) if verified else float("nan")}
+
+
+def targets(res: dict) -> dict:
+    """The issue's Stage III targets per configuration of the synthetic runs: ``clean_ok``
+    (Stage III ≥ Stage II at p@1 and p@10 on the clean store), ``recovered`` (the share of
+    Stage II's clean-to-corrupted p@10 loss Stage III wins back on the corrupted store)."""
+    by = {(r["robot"], r["descriptor"], r["rerank_k"], r["weight"]): r["p"] for r in res["rows"]}
+    robots = list(dict.fromkeys(r["robot"] for r in res["rows"]))
+    clean, bad = robots[0], robots[1]
+    out = {}
+    for (robot, d, k, w), p in by.items():
+        if robot != clean or (bad, d, k, w) not in by:
+            continue
+        q = by[(bad, d, k, w)]
+        loss = p["rank"][10] - q["rank"][10]
+        out[(d, k, w)] = {
+            "clean_ok": p["rerank"][1] >= p["rank"][1] - 1e-9
+            and p["rerank"][10] >= p["rank"][10] - 1e-9,
+            "clean": (p["rerank"][1] - p["rank"][1], p["rerank"][10] - p["rank"][10]),
+            "recovered": (q["rerank"][10] - q["rank"][10]) / loss if loss > 0 else float("nan")}
+    return out
+
+
 def stage3_markdown(res: dict, figures: bool = True) -> str:
     out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
            f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only. Whole "
-           f"benchmark {res['total_s']:.0f} s.", ""]
+           f"benchmark {res['total_s']:.0f} s. Hand-weighted variants: a gaussian of "
+           f"{HANDS_SIGMA} image widths around the projected wrists and fingertips.", ""]
+    if res.get("real"):
+        out += ["**Flow alone on real clips**: each G1 head-camera window (every 30th frame, "
+                "static ones left out) against every EgoDex window (every 5th frame); the share "
+                "of the nearest EgoDex windows that come from a pick-and-place episode (G1 "
+                "clips keep the whole frame in every variant: the head camera's pose is not "
+                "recorded; EgoDex clips are weighted around their projected hands):", "",
+                table(res["real"]), ""]
     rows = [{"robot": r["robot"], "descriptor": r["descriptor"], "rerank_k": r["rerank_k"],
              "Stage III weight": r["weight"],
              "Stage II p@1": r["p"]["rank"][1], "Stage III p@1": r["p"]["rerank"][1],
              "Stage II p@10": r["p"]["rank"][10], "Stage III p@10": r["p"]["rerank"][10],
              "Stage III s": r["rerank_s"]} for r in res["rows"]]
-    out += [table(rows), ""]
-    if res.get("real"):
-        out += ["**Flow alone on real clips**: each G1 head-camera window (every 30th frame, "
-                "static ones left out) against every EgoDex window (every 5th frame); the share "
-                "of the nearest EgoDex windows that come from a pick-and-place episode:", "",
-                table(res["real"]), ""]
+    out += ["**Synthetic renders**, Stage II and Stage III from the same run:", "",
+            table(rows), ""]
+    tg = targets(res)
+    trows = [{"descriptor": d, "rerank_k": k, "Stage III weight": w,
+              "clean: Δp@1": v["clean"][0], "clean: Δp@10": v["clean"][1],
+              "clean ≥ Stage II": "yes" if v["clean_ok"] else "no",
+              "corrupted: share of p@10 loss recovered": v["recovered"]}
+             for (d, k, w), v in tg.items() if w != "flow alone"]
+    out += ["**Targets on the synthetic renders** (Δ: Stage III − Stage II; recovered: "
+            "(Stage III − Stage II p@10 on the corrupted store) / (Stage II's clean − "
+            "corrupted p@10); the target is ≥ 0.5):", "", table(trows), ""]
+    loo = res.get("loo")
+    if loo:
+        lrows = [{"configuration": n, "top-1 same task": v} for n, v in loo["top1"].items()]
+        out += [f"**Real leave-one-out** ({loo['anchors']} anchors of the real episodes "
+                f"retargeted onto the Shadow hand, rendered head camera; pools of the other "
+                f"real episodes; {loo['verified_share']:.0%} of the Stage III rows have video on "
+                "both sides, the rest keep their Stage II place):", "", table(lrows), ""]
     out += ["**Reading.**", ""]
-    for robot in dict.fromkeys(r["robot"] for r in res["rows"]):
-        mine = [r for r in res["rows"] if r["robot"] == robot]
-        alone = {r["descriptor"]: r["p"]["rerank"][1] for r in mine if r["weight"] == "flow alone"}
-        base = mine[0]["p"]["rank"]
-        default = next(r for r in mine if r["descriptor"].startswith("median")
-                       and r["weight"] == "0.05" and r["rerank_k"] == 30)["p"]["rerank"]
-        ok = default[1] >= base[1] - 1e-9 and default[10] >= base[10] - 1e-9
-        out.append(f"- {robot}: flow alone reorders the Stage II top 30 to p@1 "
-                   + ", ".join(f"{v:.2f} ({k})" for k, v in alone.items())
-                   + f" against Stage II's {base[1]:.2f}. The default (median, weight 0.05) "
-                   f"gives p@1 {default[1]:.2f} and p@10 {default[10]:.2f} against "
-                   f"{base[1]:.2f} / {base[10]:.2f}: "
-                   + ("Stage III ≥ Stage II." if ok else "below Stage II."))
+    default = tg.get(("median (default)", 30, "0.05"))
+    best_clean = [k for k, v in tg.items() if v["clean_ok"] and k[2] != "flow alone"]
+    best_rec = max((k for k in tg if k[2] != "flow alone"),
+                   key=lambda k: (tg[k]["recovered"], tg[k]["clean"][1]))
+    if default:
+        out.append(f"- Clean synthetic, the default (median, weight 0.05, rerank_k 30): Δp@1 "
+                   f"{default['clean'][0]:+.3f}, Δp@10 {default['clean'][1]:+.3f}: "
+                   + ("met (Stage III ≥ Stage II)." if default["clean_ok"] else "not met.")
+                   + f" {len(best_clean)} of {len(tg) - len(DESCRIPTORS)} fused "
+                   "configurations meet it.")
+    v = tg[best_rec]
+    out.append(f"- Corrupted retargeting: the most any configuration recovers of Stage II's "
+               f"p@10 loss is {v['recovered']:.2f} ({best_rec[0]}, rerank_k {best_rec[1]}, "
+               f"weight {best_rec[2]}; clean Δp@10 {v['clean'][1]:+.3f}): "
+               + ("met (≥ 0.5)." if v["recovered"] >= 0.5 else
+                  "not met (< 0.5). Flow alone on these renders ranks the skill below Stage "
+                  "II (the 'flow alone' rows), so a weight large enough to move candidates "
+                  "moves wrong ones as often as right ones."))
+    if loo:
+        s2 = loo["top1"]["Stage II"]
+        best = max((n for n in loo["top1"] if n != "Stage II"), key=lambda n: loo["top1"][n])
+        d0 = loo["top1"].get("median (default) w0.05", float("nan"))
+        out.append(f"- Real leave-one-out: Stage II {s2:.3f}; the default Stage III {d0:.3f} "
+                   + ("(met: ≥ Stage II)" if d0 >= s2 - 1e-9 else "(not met)")
+                   + f"; the best variant {best} {loo['top1'][best]:.3f}.")
     for r in res.get("real", []):
         out.append(f"- Real clips, {r['descriptor']}: the nearest EgoDex window of a G1 window is "
                    f"pick-and-place for {r['pick share, top 1']:.0%} of them (top 10: "
                    f"{r['pick share, top 10']:.0%}) against {r['chance (EgoDex windows)']:.0%} "
                    "by chance.")
-    out.append("- On these skeleton renderings the flow descriptor does not tell the skills "
-               "apart within Stage II's top list (flow alone is far below Stage II), with either "
-               "camera-motion rule. Any weight that lets it move candidates costs precision, so "
-               "the default weight, 0.05, makes Stage III a tie-breaker: it moves a candidate "
-               "only past Stage II neighbours it nearly tied with. It cannot recover what a wrong "
-               "wrist site cost Stage II; alignment does (`bench robustness`).")
-    out.append("- On real clips flow alone does carry the task (above), with the median rule; "
-               "the homography rule, which treats a still robot camera and a moving head camera "
-               "differently, loses it. So the default is the median rule, and with real video "
-               "on both sides `--rerank-weight` can give Stage III more say; the bundled data "
-               "has too few clips with video (10 G1 episodes, 8 EgoDex episodes, no two of one "
-               "EgoDex task) to measure precision at that weight.")
     return "\n".join(out)
 
 

@@ -170,6 +170,18 @@ class FlowConfig:
         text = json.dumps(d, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
+    def pair_key(self) -> str:
+        """A short hash of the settings a pair histogram depends on (not ``segments``,
+        ``pyramid``, ``power`` or ``window``, which only sum pairs into windows): equal keys,
+        equal pair histograms, one cache (:class:`DescriptorCache`)."""
+        d = asdict(self)
+        for name in ("segments", "pyramid", "power", "window"):
+            d.pop(name)
+        if d["ego_motion"] == "median":
+            d.pop("homography_min_px")
+        text = json.dumps({"pairs": 1, **d}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
 
 def _flow_frames(frames: np.ndarray, config: FlowConfig) -> np.ndarray:
     """Grey uint8 frames at the configured width (converted only if they are not already)."""
@@ -588,10 +600,10 @@ class DescriptorCache:
 
     Layout under ``directory``::
 
-        flow-<config key>/config.json          the FlowConfig
-        flow-<config key>/<video>.pairs.npy    per video, rows (first int64, hist float64
-                                               (cells*bins,)), sorted by first frame
-        flow-<config key>/index.json           <video> -> path, size, mtime_ns, n_frames, n_pairs
+        pairs-<pair key>/config.json          the FlowConfig that first wrote it
+        pairs-<pair key>/<video>.pairs.npy    per video, rows (first int64, hist float64
+                                              (cells*bins,)), sorted by first frame
+        pairs-<pair key>/index.json           <video> -> path, size, mtime_ns, n_frames, n_pairs
 
     ``<video>`` hashes the video's resolved path, size and modification time (and, with
     ``config.hands``, its hand track's), so a changed file gets a new entry. Each ``.npy`` is
@@ -614,8 +626,9 @@ class DescriptorCache:
 
     @property
     def root(self) -> Path:
-        """The folder of this config's descriptors."""
-        return self.directory / f"flow-{self.config.key()}"
+        """The folder of this config's pair histograms (shared by configs that differ only in
+        how pairs are summed into windows, :meth:`FlowConfig.pair_key`)."""
+        return self.directory / f"pairs-{self.config.pair_key()}"
 
     def _dtype(self) -> np.dtype:
         c = self.config
