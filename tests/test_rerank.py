@@ -291,3 +291,22 @@ def test_robot_render_writes_its_hands_beside_the_video(tmp_path):
                 patch = rgb[t, int(y * h) - 2:int(y * h) + 3, int(x * w) - 2:int(x * w) + 3]
                 hits += int(np.abs(patch.astype(int) - 40).max() > 60)
     assert seen > 20 and hits / seen > 0.9
+
+
+def test_mine_cli_takes_flow_settings():
+    import argparse
+
+    from simdex.cascade.mine import MineConfig
+    from simdex.cli.mine import flow_setting
+
+    assert flow_setting("hands=0.1") == ("hands", 0.1)
+    assert flow_setting("pyramid=true") == ("pyramid", True)
+    assert flow_setting("grid=2,4") == ("grid", (2, 4))
+    assert flow_setting("ego_motion=homography") == ("ego_motion", "homography")
+    for bad in ("hands", "colour=red", "pyramid=maybe", "width=wide"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            flow_setting(bad)
+    with pytest.raises(SimdexError, match="flow"):
+        MineConfig(flow={"colour": 1})
+    with pytest.raises(SimdexError, match="ego_motion"):
+        MineConfig(flow={"ego_motion": "affine"})

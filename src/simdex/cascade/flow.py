@@ -9,13 +9,17 @@ descriptor of a clip is built as follows (settings in :class:`FlowConfig`):
 3. Camera motion is removed: the robot's head camera and the human's headset differ in how and
    how much they move, so the median flow vector of each pair (the dominant, global motion) is
    subtracted. Flow is measured in image widths per step, so frame size does not matter, and
-   vectors shorter than ``min_magnitude`` (decoder and flow noise) are dropped.
+   vectors shorter than ``min_magnitude`` (decoder and flow noise) are dropped. With
+   ``hands`` > 0 each vector's magnitude is weighted by a gaussian around the hands projected
+   into the frame (:func:`hand_track`: EgoDex's joints through the episode's camera; a robot
+   whose camera is known writes its own track), so the hands' motion counts, not the scene's.
 4. Each pair gives a magnitude-weighted orientation histogram (``bins`` bins, soft-assigned to
    the two nearest bins) per cell of a ``grid`` over the image, divided by the pixel count.
-5. The window's pairs are split into ``segments`` consecutive time segments; the histograms of
-   each segment's pairs are summed. Segment by cell by bin gives ``D = segments·rows·cols·bins``
+5. The window's pairs are split into ``segments`` consecutive time segments (or, with
+   ``pyramid``, the whole window, its halves and its quarters); the histograms of each
+   segment's pairs are summed. Segment by cell by bin gives ``D = segments·rows·cols·bins``
    values (216 by default), raised to ``power`` (0.5: a square root, so one fast-moving region
-   does not outweigh the rest) and l2-normalised.
+   does not outweigh the rest) and l2-normalised (per pyramid level).
 
 A clip without motion (every vector below ``min_magnitude``) has the zero descriptor;
 :func:`is_static` flags it and :func:`rerank` scores it 0, never NaN.
@@ -23,7 +27,9 @@ A clip without motion (every vector below ``min_magnitude``) has the zero descri
 Windows of one episode share frame pairs, so :func:`window_descriptors` computes each pair's
 histogram once and sums per window. The sum is taken pair by pair in a fixed order (not as a
 difference of cumulative sums), so a window's descriptor has the same bytes whichever other
-windows are computed with it, and equals :func:`clip_descriptor` of the clip alone.
+windows are computed with it, and equals :func:`clip_descriptor` of the clip alone. The same
+holds for :class:`DescriptorCache`, which stores pair histograms and computes every pair of a
+video in one decode and flow pass.
 """
 
 from __future__ import annotations

@@ -57,7 +57,8 @@ class MineConfig:
     rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
     budget : cap on the mined subset's size (by best rank), None for no cap
     batch : anchors per unit of work (the resume granularity; Stage I searches them at once)
-    threads : threads for Stage II within a batch (0: all cores); results do not depend on it
+    threads : threads for Stage II within a batch, and processes computing Stage III's flow
+        descriptors (0: all cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
@@ -117,6 +118,13 @@ class MineConfig:
             raise SimdexError(f"idle_thresholds must be 3 numbers >= 0, not {th}")
         object.__setattr__(self, "idle_thresholds", tuple(float(v) for v in th))
         check_number("rerank_weight", self.rerank_weight, minimum=0)
+        if self.flow:  # a bad Stage III setting fails here, not after Stages I and II
+            from simdex.cascade.flow import FlowConfig
+
+            try:
+                FlowConfig(**self.flow)
+            except TypeError as e:
+                raise SimdexError(f"flow: {e}") from None
         if self.max_anchor_share is not None:
             check_number("max_anchor_share", self.max_anchor_share, minimum=1e-9)
             if self.max_anchor_share > 1:

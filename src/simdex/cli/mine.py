@@ -48,6 +48,10 @@ def register(sub) -> None:
                    help="Stage III's weight when its flow rank is fused with Stage II's rank "
                         "(Stage II's is 1; default 0.05: flow breaks near-ties; raise it when "
                         "clips carry the task, e.g. real video on both sides)")
+    p.add_argument("--flow", type=flow_setting, action="append", default=[], metavar="NAME=VALUE",
+                   help="a Stage III descriptor setting (simdex.cascade.flow.FlowConfig), "
+                        "repeatable: e.g. --flow hands=0.1 --flow pyramid=true "
+                        "--flow ego_motion=homography")
     p.add_argument("--keep-idle", action="store_true",
                    help="also mine idle anchors and idle human windows (hands barely moving; "
                         "left out by default, see simdex.cascade.idle)")
@@ -81,6 +85,32 @@ def register(sub) -> None:
     r.set_defaults(func=_random, interrupt="none")
 
 
+def flow_setting(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of a FlowConfig field, the value typed like the field (an argparse type)."""
+    import argparse
+    import dataclasses
+
+    from simdex.cascade.flow import FlowConfig
+
+    name, sep, value = text.partition("=")
+    types = {f.name: type(getattr(FlowConfig(), f.name)) for f in dataclasses.fields(FlowConfig)}
+    if not sep or name not in types:
+        raise argparse.ArgumentTypeError(f"{text!r}: want NAME=VALUE with NAME one of "
+                                         f"{', '.join(types)}")
+    kind = types[name]
+    try:
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError
+            return name, value.lower() in ("true", "1")
+        if kind is tuple:
+            return name, tuple(int(v) for v in value.split(","))
+        return name, kind(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a {kind.__name__}"
+                                         ) from None
+
+
 def time_scales(text: str):
     """``auto`` or comma-separated rates in [0.25, 4] (an argparse type)."""
     import argparse
@@ -103,7 +133,7 @@ def _mine(args) -> int:
 
     cfg = MineConfig(
         time_scales=args.time_scales, align=not args.no_align, keep_idle=args.keep_idle,
-        rerank_weight=args.rerank_weight,
+        rerank_weight=args.rerank_weight, flow=dict(args.flow) or None,
         max_anchor_share=None if args.max_anchor_share >= 1 else args.max_anchor_share,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
