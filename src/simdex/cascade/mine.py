@@ -459,7 +459,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     """Stage III over the finished batches, the run tables and ``run.json``; returns the latter.
 
     ``engine`` computes Stage III's descriptors (:func:`simdex.cascade.rerank.rerank_table`;
-    None: local processes)."""
+    None: local processes, ``cfg.threads`` of them, all cores at 0)."""
     work = out / "_work"
     table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
                               for b in range(n_batches)])
@@ -467,6 +467,10 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         from simdex.cascade.rerank import rerank_table
 
         with meter("rerank"):
+            if engine is None:
+                from simdex.engines.local import LocalEngine
+
+                engine = LocalEngine(cfg.threads or None)
             table = rerank_table(table, robot, pool, cfg, work, progress, engine)
     from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
     from simdex.cascade.run import candidates_table, final_stage, mined_table

@@ -153,7 +153,7 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
     """Add ``rerank_rank``, ``rerank_score`` and ``no_video`` to the kept candidate rows.
 
     ``engine`` computes the descriptors of videos not yet cached (see :func:`descriptors_of`;
-    None: a local process pool of ``cfg.threads`` workers, all cores at 0).
+    None: in this process). The run layer passes its engine.
     """
     from dataclasses import asdict
 
@@ -163,10 +163,6 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
     anchor = table.column("anchor").to_numpy()
     sample = table.column("sample").to_numpy()
     stage2 = table.column("rank_rank").to_numpy()
-    if engine is None:
-        from simdex.engines.local import LocalEngine
-
-        engine = LocalEngine(cfg.threads or None)
     (a_desc, c_desc), flagged, counts = descriptors_of(
         [(robot, anchor), (pool, sample)], work.parent / "flow_cache", asdict(flow_cfg), engine,
         progress)
