@@ -246,15 +246,16 @@ def test_hand_weighting_and_pyramid(pick, g1):
     from simdex.cascade.flow import hand_track
 
     starts = [0, 40, 90]
-    base = window_descriptors(pick, starts)
+    base = window_descriptors(pick, starts, FlowConfig(hands=0))
     track, _ = hand_track(PICK)
     hands = window_descriptors(pick, starts, FlowConfig(hands=0.1), track)
     assert np.linalg.norm(hands, axis=1) == pytest.approx([1, 1, 1], abs=1e-5)
     assert np.abs(hands - base).max() > 0.05  # the weighting changes what is counted
     # without a track (the G1 camera) the weighted config counts the whole frame, as before
     assert window_descriptors(g1, [0, 100], FlowConfig(hands=0.1)).tobytes() == \
-        window_descriptors(g1, [0, 100]).tobytes()
-    assert FlowConfig(hands=0.1).key() != FlowConfig().key()
+        window_descriptors(g1, [0, 100], FlowConfig(hands=0)).tobytes()
+    assert FlowConfig(hands=0.1).key() == FlowConfig().key() != FlowConfig(hands=0).key()
+    assert FlowConfig(hands=0.1).pair_key() != FlowConfig(hands=0).pair_key()
     # the pyramid: whole window, halves, quarters, each level a third of the norm
     cfg = FlowConfig(pyramid=True)
     pyr = window_descriptors(pick, starts, cfg)

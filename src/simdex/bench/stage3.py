@@ -37,12 +37,17 @@ from simdex.bench.runs import share_flow_cache
 
 HANDS_SIGMA = 0.1
 """Width of the gaussian around the hands (image widths) of the hand-weighted variants."""
-DESCRIPTORS = {"median (default)": {},
-               "homography": {"ego_motion": "homography"},
-               "hands": {"hands": HANDS_SIGMA},
-               "pyramid": {"pyramid": True},
-               "hands + pyramid": {"hands": HANDS_SIGMA, "pyramid": True},
-               "hands + homography": {"hands": HANDS_SIGMA, "ego_motion": "homography"}}
+DEFAULT = "hands (default)"
+DESCRIPTORS = {"median": {"hands": 0.0},
+               "homography": {"hands": 0.0, "ego_motion": "homography"},
+               DEFAULT: {},
+               "pyramid": {"hands": 0.0, "pyramid": True},
+               "hands + pyramid": {"pyramid": True},
+               "hands + homography": {"ego_motion": "homography"}}
+"""Each variant's settings over the defaults (``FlowConfig.hands`` is 0.1 by default)."""
+RENAMED = {"median (default)": "median", "hands": DEFAULT}
+"""Labels of results measured before the hand-weighted descriptor became the default (the same
+settings: the median rule over the whole frame, and hands at 0.1)."""
 WEIGHTS = (1e6, 1.0, 0.25, 0.05)
 WIDE = (200, (0.25, 1.0))
 """The wide list: ``rerank_k`` and the weights run at it."""
@@ -216,7 +221,24 @@ def targets(res: dict) -> dict:
     return out
 
 
+def _relabel(res: dict) -> dict:
+    """Results with the variants under their current labels (:data:`RENAMED`)."""
+    def name(n: str) -> str:
+        for old, new in RENAMED.items():
+            if n == old or n.startswith(old + " w"):
+                return new + n[len(old):]
+        return n
+
+    res = dict(res)
+    res["rows"] = [{**r, "descriptor": name(r["descriptor"])} for r in res["rows"]]
+    res["real"] = [{**r, "descriptor": name(r["descriptor"])} for r in res.get("real", [])]
+    if res.get("loo"):
+        res["loo"] = {**res["loo"], "top1": {name(k): v for k, v in res["loo"]["top1"].items()}}
+    return res
+
+
 def stage3_markdown(res: dict, figures: bool = True) -> str:
+    res = _relabel(res)
     out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
            f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only. Whole "
            f"benchmark {res['total_s']:.0f} s. Hand-weighted variants: a gaussian of "
@@ -237,9 +259,10 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
             table(rows), ""]
     tg = targets(res)
     trows = [{"descriptor": d, "rerank_k": k, "Stage III weight": w,
-              "clean: Δp@1": v["clean"][0], "clean: Δp@10": v["clean"][1],
+              "clean: Δp@1": round(v["clean"][0], 3) + 0.0,
+              "clean: Δp@10": round(v["clean"][1], 3) + 0.0,
               "clean ≥ Stage II": "yes" if v["clean_ok"] else "no",
-              "corrupted: share of p@10 loss recovered": v["recovered"]}
+              "corrupted: share of p@10 loss recovered": round(v["recovered"], 2) + 0.0}
              for (d, k, w), v in tg.items() if w != "flow alone"]
     out += ["**Targets on the synthetic renders** (Δ: Stage III − Stage II; recovered: "
             "(Stage III − Stage II p@10 on the corrupted store) / (Stage II's clean − "
@@ -252,12 +275,12 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
                 f"real episodes; {loo['verified_share']:.0%} of the Stage III rows have video on "
                 "both sides, the rest keep their Stage II place):", "", table(lrows), ""]
     out += ["**Reading.**", ""]
-    default = tg.get(("median (default)", 30, "0.05"))
+    default = tg.get((DEFAULT, 30, "0.05"))
     best_clean = [k for k, v in tg.items() if v["clean_ok"] and k[2] != "flow alone"]
     best_rec = max((k for k in tg if k[2] != "flow alone"),
                    key=lambda k: (tg[k]["recovered"], tg[k]["clean"][1]))
     if default:
-        out.append(f"- Clean synthetic, the default (median, weight 0.05, rerank_k 30): Δp@1 "
+        out.append(f"- Clean synthetic, the default ({DEFAULT}, weight 0.05, rerank_k 30): Δp@1 "
                    f"{default['clean'][0]:+.3f}, Δp@10 {default['clean'][1]:+.3f}: "
                    + ("met (Stage III ≥ Stage II)." if default["clean_ok"] else "not met.")
                    + f" {len(best_clean)} of {len(tg) - len(DESCRIPTORS)} fused "
@@ -273,7 +296,7 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
     if loo:
         s2 = loo["top1"]["Stage II"]
         best = max((n for n in loo["top1"] if n != "Stage II"), key=lambda n: loo["top1"][n])
-        d0 = loo["top1"].get("median (default) w0.05", float("nan"))
+        d0 = loo["top1"].get(f"{DEFAULT} w0.05", float("nan"))
         out.append(f"- Real leave-one-out: Stage II {s2:.3f}; the default Stage III {d0:.3f} "
                    + ("(met: ≥ Stage II)" if d0 >= s2 - 1e-9 else "(not met)")
                    + f"; the best variant {best} {loo['top1'][best]:.3f}.")

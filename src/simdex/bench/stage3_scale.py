@@ -40,6 +40,7 @@ class PaperScale:
     windows: int = 32_034_551        # their window samples (one per frame but the last 30)
     anchors: int = 1_350_000         # robot frame-level samples, every one an anchor
     mined: int = 1_490_000           # the mined subset
+    per_anchor: int = 10             # mined per anchor before deduplication
     rerank_k: int = 30
 
     @property
@@ -67,6 +68,7 @@ H264_KIND = "EgoDex 1920x1080 h264, 171 frames re-encoded"
 def h264_copy(src: Path, dst: Path, bit_rate: int = 4_000_000) -> Path:
     """``src`` re-encoded with libx264 (High profile, ``bit_rate``, x264's default keyframe
     interval: the bundled H.264 clips run at about 4 Mb/s with one keyframe), written once."""
+    import shutil
     from fractions import Fraction
 
     import av
@@ -74,6 +76,7 @@ def h264_copy(src: Path, dst: Path, bit_rate: int = 4_000_000) -> Path:
     if dst.is_file():
         return dst
     dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy(src.with_suffix(".hdf5"), dst.with_suffix(".hdf5"))  # its hands, for the track
     tmp = dst.with_name(f".{dst.name}.tmp-{os.getpid()}.mp4")
     with av.open(str(src)) as inp, av.open(str(tmp), "w") as out:
         vin = inp.streams.video[0]
@@ -161,7 +164,7 @@ def pass_vs_clips(videos: dict[str, list[Path]], work: Path) -> list[dict]:
     one clip per candidate (the first, middle and last windows of each file)."""
     import shutil
 
-    from simdex.cascade.flow import DescriptorCache, FlowConfig, window_descriptors
+    from simdex.cascade.flow import DescriptorCache, FlowConfig, hand_track, window_descriptors
     from simdex.video import read_clip, video_info
 
     cfg = FlowConfig()
@@ -183,7 +186,10 @@ def pass_vs_clips(videos: dict[str, list[Path]], work: Path) -> list[dict]:
             some = np.unique([0, len(starts) // 2, len(starts) - 1])
             t0 = time.perf_counter()
             for s in some:
-                d = window_descriptors(read_clip(p, int(s), cfg.window, cfg.width), [0], cfg)
+                track = hand_track(p)[0] if cfg.hands else None
+                clip = track[s:s + cfg.window] if track is not None else None
+                d = window_descriptors(read_clip(p, int(s), cfg.window, cfg.width), [0], cfg,
+                                       clip)
                 assert d.tobytes() == pass_desc[s:s + 1].tobytes()  # the same descriptor
             t_clip += time.perf_counter() - t0
             clips += len(some)
@@ -257,47 +263,48 @@ def fusion_rate(anchors: int, k: int, dim: int) -> float:
 
 
 def project(res: dict, scale: PaperScale = PAPER) -> list[dict]:
-    """Hours of Stage III at ``scale`` on this machine and per worker, from measured rates.
+    """Hours of Stage III at ``scale``, per worker (one process, one core) and on this machine
+    (its workers in parallel), from the one-process rates of :func:`pass_vs_clips`.
 
-    Human side: one pass per episode decodes and flows every frame of every episode touched;
-    at most all of them (the bound used). Per-candidate clips cost one clip per distinct
-    candidate window: at least the mined subset's, at most ``anchors · rerank_k`` (no two
-    anchors sharing a candidate) or the pool's windows, whichever is less. Robot side: one
-    pass over every robot frame (the anchors). Plus the fusion per anchor.
+    Human side, one pass per episode: every frame of every episode touched, at most all of
+    them (the bound used). Per-candidate clips: one clip per distinct candidate window, at
+    least the mined subset's, at most ``anchors · rerank_k`` (no sharing) or the pool's
+    windows; the estimate applies the mined subset's sharing (``mined`` distinct of
+    ``anchors · per_anchor`` top-10 rows) to the top-``rerank_k`` rows. Robot side: one pass
+    over every robot frame (every frame an anchor). Plus the fusion per anchor.
     """
-    thr = {r["video"]: r for r in res["throughput"]}
     clip = {r["video"]: r for r in res["pass_vs_clips"]}
-    h264 = H264_KIND  # the release's codec, on a clip longer than a window
-    g1 = next(k for k in thr if "av1" in k)
-    workers = thr[h264]["workers"]
-    human_fps = thr[h264]["frames/s, machine"]
-    robot_fps = thr[g1]["frames/s, machine"]
-    clip_s = clip[h264]["per-candidate clip: ms per clip"] / 1000 / workers  # machine-wide
-    fuse_h = scale.anchors * res["fusion_s_per_anchor"] / 3600
-    robot_h = scale.anchors / robot_fps / 3600
-    rows = [{"part": "robot clips: one pass over every anchor frame (AV1 640x480 rate)",
-             "count": scale.anchors, "hours, this machine": robot_h},
-            {"part": "fusion (score + rank fusion), per anchor", "count": scale.anchors,
-             "hours, this machine": fuse_h}]
+    workers = res["throughput"][0]["workers"]
+    h = clip[H264_KIND]
+    pass_s_frame = h["one pass: s per episode"] / h["frames per episode"]
+    clip_s = h["per-candidate clip: ms per clip"] / 1000
+    g = next(r for k, r in clip.items() if "av1" in k)
+    robot_s_frame = g["one pass: s per episode"] / g["frames per episode"]
+    shared = scale.mined / (scale.anchors * scale.per_anchor)
+    est = round(shared * scale.anchors * scale.rerank_k)
     most = min(scale.anchors * scale.rerank_k, scale.windows)
-    for label, n in (("human clips, per candidate: the mined subset's windows (lower bound)",
-                      scale.mined),
-                     (f"human clips, per candidate: anchors x rerank_k {scale.rerank_k} "
-                      "(upper bound, no sharing)", most)):
-        rows.append({"part": label, "count": n, "hours, this machine": n * clip_s / 3600})
-    rows.append({"part": "human clips, one pass per episode: every frame of every episode "
-                         "(upper bound)", "count": scale.frames,
-                 "hours, this machine": scale.frames / human_fps / 3600})
-    for r in rows:
-        r["hours per worker"] = r["hours, this machine"] * workers
-    total = robot_h + fuse_h + rows[-1]["hours, this machine"]
-    rows.append({"part": "Stage III total (one pass per episode, upper bound)", "count": "",
-                 "hours, this machine": total, "hours per worker": total * workers})
-    return rows
+    rows = [("robot clips: one pass over every anchor frame (AV1 640x480)", scale.anchors,
+             scale.anchors * robot_s_frame),
+            ("fusion (score + rank fusion), per anchor", scale.anchors,
+             scale.anchors * res["fusion_s_per_anchor"]),
+            ("human clips, per candidate: the mined subset's windows (lower bound)",
+             scale.mined, scale.mined * clip_s),
+            (f"human clips, per candidate: estimate ({shared:.0%} of the rows distinct, as in "
+             "the mined subset)", est, est * clip_s),
+            (f"human clips, per candidate: anchors x rerank_k {scale.rerank_k} (upper bound)",
+             most, most * clip_s),
+            ("human clips, one pass per episode: every frame of every episode (upper bound)",
+             scale.frames, scale.frames * pass_s_frame)]
+    out = [{"part": a, "count": n, "hours per worker": sec / 3600,
+            "hours, this machine": sec / 3600 / workers} for a, n, sec in rows]
+    total = sum(sec for a, _, sec in rows if not a.startswith("human clips, per"))
+    out.append({"part": "Stage III total (one pass per episode, upper bound)", "count": "",
+                "hours per worker": total / 3600, "hours, this machine": total / 3600 / workers})
+    return out
 
 
 def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
-    from simdex.bench.stage3 import DESCRIPTORS
+    from simdex.bench.stage3 import DEFAULT, DESCRIPTORS
 
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
@@ -305,7 +312,7 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
 
     t0 = time.perf_counter()
     videos = _videos(work)
-    flows = {k: DESCRIPTORS[k] for k in ("median (default)", "homography", "hands")}
+    flows = {k: DESCRIPTORS[k] for k in ("median", "homography", DEFAULT)}
     res = {
         "decode": decode_rates(videos, FlowConfig().width, 1 if quick else 3),
         "flow": flow_rates(videos, flows, 60 if quick else 300),
@@ -323,8 +330,9 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
 def scale_markdown(res: dict, figures: bool = True) -> str:
     p = res["paper"]
     out = [f"Real clips bundled in `data/`; the default descriptor (160 px wide, DIS fast, step "
-           f"2). Load average at the end: {res['load_avg']:.1f} (other jobs shared the 2 cores; "
-           f"rates are lower bounds). Whole benchmark {res['total_s']:.0f} s.", "",
+           f"2, flow weighted around the hands where the camera is known: EgoDex). Load "
+           f"average at the end: {res['load_avg']:.1f} (other jobs shared the 2 cores; rates "
+           "are lower bounds). Whole benchmark {res['total_s']:.0f} s.", "",
            "**Decoding** (PyAV/FFmpeg with its own threads, grey, resized to 160 px):", "",
            table(res["decode"]), "",
            "**Flow** (one process; DIS at the descriptor's frame size, then camera motion "
@@ -339,22 +347,27 @@ def scale_markdown(res: dict, figures: bool = True) -> str:
            f"(score and fuse {p['rerank_k']} candidates).", "",
            f"**Projection to the paper's scale** ({p['episodes']:,} EgoDex episodes, "
            f"{p['windows']:,} windows, {p['anchors']:,} anchors, {p['mined']:,} mined, "
-           f"rerank_k {p['rerank_k']}). Human clips at the rate of the re-encoded H.264 1080p "
-           "clip (the release's codec); hours per worker = hours on this machine x its "
-           "workers (one core each):",
-           "", table(res["projection"]), ""]
+           f"rerank_k {p['rerank_k']}), from the one-process rates above (the re-encoded "
+           "H.264 1080p clip: the release's codec; a worker is one process on one core; this "
+           f"machine runs {res['throughput'][0]['workers']}):",
+           "", table(project(res)), ""]
     clip = {r["video"]: r for r in res["pass_vs_clips"]}
     h264 = H264_KIND
     be = clip[h264]["break-even candidate windows per episode"]
-    per_ep = p["anchors"] * p["rerank_k"] / p["episodes"]
+    one = next(r for r in project(res) if "one pass per episode" in r["part"])
+    per = [r for r in project(res) if "per candidate" in r["part"]]
     out += ["**Reading.**", "",
             f"- One pass per episode costs as much as {be:.1f} per-candidate clips of an "
             f"episode of this length ({clip[h264]['frames per episode']:.0f} frames; EgoDex "
-            f"averages {p['windows'] / p['episodes'] + 30:.0f}). At the paper's scale the "
-            f"{p['anchors']:,} x {p['rerank_k']} candidate rows fall on {p['episodes']:,} "
-            f"episodes, {per_ep:.0f} rows per episode on average, and a window's descriptor is "
-            "then reused by every later run: one pass per episode is how Stage III computes "
-            "descriptors (`DescriptorCache`, full pass).",
+            f"averages {p['windows'] / p['episodes'] + 30:.0f}). At the paper's scale, every "
+            f"episode in one pass takes {one['hours, this machine']:,.0f} h on this machine; "
+            "one clip per distinct candidate takes "
+            + ", ".join(f"{r['hours, this machine']:,.0f} h" for r in per)
+            + " (lower bound, estimate, upper bound). One pass is the cheaper unless fewer "
+            f"than {one['hours, this machine'] / per[0]['hours, this machine'] * p['mined']:,.0f}"
+            " distinct candidate windows need a descriptor, and its descriptors serve every "
+            "later run with any anchors: it is how Stage III computes descriptors "
+            "(`DescriptorCache`, full pass).",
             _bound(res, h264)]
     return "\n".join(out)
 
@@ -363,7 +376,9 @@ def _bound(res: dict, kind: str) -> str:
     """Which of decoding and flow bounds the human side, from the measured rates."""
     dec = next(r for r in res["decode"] if r["video"] == kind)
     dec = dec["decode + grey + resize, frames/s"]
-    flow = next(r for r in res["flow"] if r["video"] == kind)["median (default), pairs/s"]
+    from simdex.bench.stage3 import DEFAULT
+
+    flow = next(r for r in res["flow"] if r["video"] == kind)[f"{DEFAULT}, pairs/s"]
     share = (1 / dec) / (1 / dec + 1 / flow)  # a pass has about one pair per frame
     return (f"- On {kind} a frame costs {1000 / dec:.1f} ms to decode and a pair "
             f"{1000 / flow:.1f} ms of flow and histograms: decoding is {share:.0%} of a pass.")

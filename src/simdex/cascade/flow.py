@@ -105,7 +105,10 @@ class FlowConfig:
         frames (:func:`hand_track`: EgoDex's joints through the episode's camera; a
         ``<video>.hands.npy`` track where a robot's camera is known). A pair without a known
         hand point, or a video without a track (the G1 head camera), keeps the whole frame.
-        0 (the default) weights every pixel alike.
+        0 weights every pixel alike. Default 0.1, by measurement (``docs/benchmarks.md``,
+        "stage3"): flow alone finds the task more often on real clips (G1 against EgoDex) and
+        on the synthetic renders than over the whole frame, and fused at the default weight it
+        is at least as good as Stage II.
     pyramid : bool
         A temporal pyramid instead of ``segments``: the whole window, its halves and its
         quarters (7 segments), each level l2-normalised and weighted alike. Default False.
@@ -124,7 +127,7 @@ class FlowConfig:
     homography_min_px: float = 0.5
     min_magnitude: float = 0.002
     power: float = 0.5
-    hands: float = 0.0
+    hands: float = 0.1
     pyramid: bool = False
     window: int = WINDOW
 
