@@ -289,23 +289,78 @@ def stage3_markdown(res: dict, figures: bool = True) -> str:
     out.append(f"- Corrupted retargeting: the most any configuration recovers of Stage II's "
                f"p@10 loss is {v['recovered']:.2f} ({best_rec[0]}, rerank_k {best_rec[1]}, "
                f"weight {best_rec[2]}; clean Δp@10 {v['clean'][1]:+.3f}): "
-               + ("met (≥ 0.5)." if v["recovered"] >= 0.5 else
-                  "not met (< 0.5). Flow alone on these renders ranks the skill below Stage "
-                  "II (the 'flow alone' rows), so a weight large enough to move candidates "
-                  "moves wrong ones as often as right ones."))
+               + ("met (≥ 0.5)." if v["recovered"] >= 0.5 else "not met (< 0.5)."))
     if loo:
         s2 = loo["top1"]["Stage II"]
         best = max((n for n in loo["top1"] if n != "Stage II"), key=lambda n: loo["top1"][n])
         d0 = loo["top1"].get(f"{DEFAULT} w0.05", float("nan"))
         out.append(f"- Real leave-one-out: Stage II {s2:.3f}; the default Stage III {d0:.3f} "
                    + ("(met: ≥ Stage II)" if d0 >= s2 - 1e-9 else "(not met)")
-                   + f"; the best variant {best} {loo['top1'][best]:.3f}.")
+                   + (f"; the best variant: {best}, {loo['top1'][best]:.3f}."
+                      if loo["top1"][best] > s2 + 1e-9 else
+                      "; no variant or weight is above Stage II (at 0.05 all equal it: with "
+                      f"video on both sides for {loo['verified_share']:.0%} of the rows, flow "
+                      "breaks few ties)."))
+    out += _choice(res)
+    out.append("- 'Stage III s' is the run's Stage III time; the first run of each pair setting "
+               "(camera rule, hand weighting) computes every pair of the pool's videos in one "
+               "pass per episode, later runs read them from the shared cache.")
+    return "\n".join(out)
+
+
+def _choice(res: dict) -> list[str]:
+    """Why the default is what it is, from the measurements."""
+    real = {r["descriptor"]: r for r in res.get("real", [])}
+    alone = {(r["robot"], r["descriptor"]): r["p"] for r in res["rows"]
+             if r["weight"] == "flow alone"}
+    robots = list(dict.fromkeys(r["robot"] for r in res["rows"]))
+    out = []
+    if "median" in real and DEFAULT in real:
+        m, h = real["median"], real[DEFAULT]
+        syn = "; ".join(f"{robot}: p@1 {alone[(robot, DEFAULT)]['rerank'][1]:.2f} against "
+                        f"{alone[(robot, 'median')]['rerank'][1]:.2f}, p@10 "
+                        f"{alone[(robot, DEFAULT)]['rerank'][10]:.2f} against "
+                        f"{alone[(robot, 'median')]['rerank'][10]:.2f}" for robot in robots)
+        out.append(f"- The default descriptor is the hand-weighted one: flow alone finds "
+                   f"pick-and-place for {h['pick share, top 1']:.0%} of the G1 windows against "
+                   f"{m['pick share, top 1']:.0%} over the whole frame, and on the synthetic "
+                   f"renders it reorders Stage II's top 30 better ({syn}); fused at the default "
+                   "weight it keeps Stage II's precision (table above). The G1 clips keep the "
+                   "whole frame (no camera pose), so on real clips only the EgoDex side is "
+                   "weighted.")
+    if "hands + pyramid" in real:
+        hp = real["hands + pyramid"]
+        out.append(f"- The temporal pyramid is not the default: with hand weighting it is the "
+                   f"best on real clips ({hp['pick share, top 1']:.0%}), but on the synthetic "
+                   f"renders flow alone with it is below the hand-weighted descriptor (p@1 "
+                   + ", ".join(f"{alone[(r, 'hands + pyramid')]['rerank'][1]:.2f}"
+                               for r in robots)
+                   + ") and fused at 0.25 it loses p@1 on the clean store; the bundled real "
+                   "clips (113 G1 and 63 EgoDex windows) are too few to outweigh that.")
+    loo = res.get("loo")
+    if loo:
+        w1 = loo["top1"].get(f"{DEFAULT} w1", float("nan"))
+        out.append(f"- The default weight stays 0.05. At 0.25 the hand-weighted descriptor "
+                   "also meets the clean target and recovers the most of the corrupted loss "
+                   "(targets table), but the real leave-one-out was measured at 0.05 and 1 "
+                   f"only, and at 1 it falls to {w1:.3f} against Stage II's "
+                   f"{loo['top1']['Stage II']:.3f}.")
+    if len(robots) > 1:
+        bad = robots[1]
+        a = alone.get((bad, DEFAULT))
+        if a:
+            out.append(f"- Why the corrupted-retargeting target is not met: on the corrupted "
+                       f"store flow alone reaches p@10 {a['rerank'][10]:.2f} against Stage "
+                       f"II's {a['rank'][10]:.2f}: even a degraded Stage II ranks the skill "
+                       "better than the flow descriptor of these skeleton renderings, so "
+                       "fusing them can only break near-ties; a wrong wrist site is undone "
+                       "by alignment (`bench robustness`), not by Stage III.")
     for r in res.get("real", []):
         out.append(f"- Real clips, {r['descriptor']}: the nearest EgoDex window of a G1 window is "
                    f"pick-and-place for {r['pick share, top 1']:.0%} of them (top 10: "
                    f"{r['pick share, top 10']:.0%}) against {r['chance (EgoDex windows)']:.0%} "
                    "by chance.")
-    return "\n".join(out)
+    return out
 
 
 def _run(args) -> int:
