@@ -25,6 +25,7 @@ Three measurements, one run:
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -94,6 +95,7 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
     real = real_flow(bd.REAL.parent)
     loo = real_loo(work / "real", workers)
     return {"rows": rows, "real": real, "loo": loo, "total_s": time.perf_counter() - t0,
+            "load_avg": os.getloadavg()[0],
             "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
             "anchors": rows and info["counts"]["anchors"]}
 
@@ -239,9 +241,12 @@ def _relabel(res: dict) -> dict:
 
 def stage3_markdown(res: dict, figures: bool = True) -> str:
     res = _relabel(res)
-    out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
+    out = ["## Stage III: flow descriptors side by side (`simdex bench stage3`)", "",
+           f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
            f"samples, rendered video); {res['anchors']} Shadow-hand anchors; motion only. Whole "
-           f"benchmark {res['total_s']:.0f} s. Hand-weighted variants: a gaussian of "
+           f"benchmark {res['total_s']:.0f} s"
+           + (f", load average at the end {res['load_avg']:.1f} (other jobs shared the 2 cores)"
+              if "load_avg" in res else "") + ". Hand-weighted variants: a gaussian of "
            f"{HANDS_SIGMA} image widths around the projected wrists and fingertips.", ""]
     if res.get("real"):
         out += ["**Flow alone on real clips**: each G1 head-camera window (every 30th frame, "

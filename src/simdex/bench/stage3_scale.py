@@ -329,10 +329,12 @@ def run_benchmark(work: Path, quick: bool, workers: int) -> dict:
 
 def scale_markdown(res: dict, figures: bool = True) -> str:
     p = res["paper"]
-    out = [f"Real clips bundled in `data/`; the default descriptor (160 px wide, DIS fast, step "
+    out = ["## Stage III at scale: real video, projected to the paper's scale "
+           "(`simdex bench stage3-scale`)", "",
+           f"Real clips bundled in `data/`; the default descriptor (160 px wide, DIS fast, step "
            f"2, flow weighted around the hands where the camera is known: EgoDex). Load "
            f"average at the end: {res['load_avg']:.1f} (other jobs shared the 2 cores; rates "
-           "are lower bounds). Whole benchmark {res['total_s']:.0f} s.", "",
+           f"are lower bounds). Whole benchmark {res['total_s']:.0f} s.", "",
            "**Decoding** (PyAV/FFmpeg with its own threads, grey, resized to 160 px):", "",
            table(res["decode"]), "",
            "**Flow** (one process; DIS at the descriptor's frame size, then camera motion "
