@@ -56,7 +56,8 @@ class MineConfig:
     rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
     budget : cap on the mined subset's size (by best rank), None for no cap
     batch : anchors per unit of work (the resume granularity; Stage I searches them at once)
-    threads : threads for Stage II within a batch (0: all cores); results do not depend on it
+    threads : threads for Stage II within a batch, and processes computing Stage III's flow
+        descriptors (0: all cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
@@ -116,6 +117,13 @@ class MineConfig:
             raise SimdexError(f"idle_thresholds must be 3 numbers >= 0, not {th}")
         object.__setattr__(self, "idle_thresholds", tuple(float(v) for v in th))
         check_number("rerank_weight", self.rerank_weight, minimum=0)
+        if self.flow:  # a bad Stage III setting fails here, not after Stages I and II
+            from simdex.cascade.flow import FlowConfig
+
+            try:
+                FlowConfig(**self.flow)
+            except TypeError as e:
+                raise SimdexError(f"flow: {e}") from None
         if self.max_anchor_share is not None:
             check_number("max_anchor_share", self.max_anchor_share, minimum=1e-9)
             if self.max_anchor_share > 1:
@@ -438,9 +446,12 @@ def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
 
 def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
                anchors: np.ndarray, n_batches: int, recall: Recall, index_kind: str,
-               meter: _Meter, progress: Progress | None = None, extra: dict | None = None
-               ) -> dict:
-    """Stage III over the finished batches, the run tables and ``run.json``; returns the latter."""
+               meter: _Meter, progress: Progress | None = None, extra: dict | None = None,
+               engine=None) -> dict:
+    """Stage III over the finished batches, the run tables and ``run.json``; returns the latter.
+
+    ``engine`` computes Stage III's descriptors (:func:`simdex.cascade.rerank.rerank_table`;
+    None: local processes, ``cfg.threads`` of them, all cores at 0)."""
     work = out / "_work"
     table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
                               for b in range(n_batches)])
@@ -448,7 +459,11 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         from simdex.cascade.rerank import rerank_table
 
         with meter("rerank"):
-            table = rerank_table(table, robot, pool, cfg, work, progress)
+            if engine is None:
+                from simdex.engines.local import LocalEngine
+
+                engine = LocalEngine(cfg.threads or None)
+            table = rerank_table(table, robot, pool, cfg, work, progress, engine)
     from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
     from simdex.cascade.run import candidates_table, final_stage, mined_table
 
