@@ -10,8 +10,8 @@ from simdex.synth import SynthConfig, synth_pool
 
 
 def test_bench_shard_tiny(tmp_path):
-    robot = Store.open(synth_pool(tmp_path / "anchors", 400, SynthConfig(seed=1),
-                                  workers=1).path)
+    # the pool's own samples as anchors (bench_shard reuses the pool written here)
+    robot = Store.open(synth_pool(tmp_path / "pool", 3000, SynthConfig(seed=0), workers=1).path)
     r = bench_shard(tmp_path, samples=3000, robot=robot, nlists=(8, 16), probe_nlists=(64,),
                     batches=(48, 16), merge_shards=(3, 5), k=40, nprobe=4, workers=1,
                     merge_anchors=4)
@@ -29,6 +29,7 @@ def test_bench_shard_tiny(tmp_path):
         assert run["vectors"] == 2 * (30 * members["both"] + 15 * members["left"]
                                       + 15 * members["right"])
         assert run["members"] == members
+        assert run["peak_bytes"] >= run["rss_bytes"]  # the peak is at least the end
     assert flat["centroids"] == 0 and ivf16["centroids"] == 4 * 16 * (30 + 15 + 15)
     assert ivf8["train_s"] > 0 and ivf8["probe_s"] > 0
     s2 = r["stage2"]

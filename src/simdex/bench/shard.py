@@ -52,6 +52,8 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, default=None,
                    help="processes writing the pool (default: all cores)")
     p.add_argument("--no-write", action="store_true", help="print, do not touch the doc")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the section from <work>/results.json without rerunning")
     p.set_defaults(func=_run)
 
 
@@ -102,22 +104,63 @@ def time_search(shard, queries: np.ndarray, k: int, batch: int) -> tuple[float, 
     return (time.perf_counter() - t) / len(queries), first
 
 
-def probe_cost(queries: np.ndarray, nlist: int, nprobe: int, seed: int = 0) -> float:
+def probe_cost(queries: np.ndarray, nlist: int, nprobe: int, seed: int = 0,
+               repeats: int = 3) -> float:
     """Seconds per query of :meth:`PoseIndex.probe` over ``nlist`` centroids (random unit
-    vectors: the scan's cost does not depend on their values)."""
+    vectors: the scan's cost does not depend on their values), the best of ``repeats``."""
     from simdex.cascade.pose_index import PoseIndex
 
     rng = np.random.default_rng(seed)
     c = rng.standard_normal((nlist, queries.shape[1])).astype(np.float32)
     ix = PoseIndex(queries.shape[1], c / np.linalg.norm(c, axis=1, keepdims=True))
-    t = time.perf_counter()
-    ix.probe(queries, nprobe)
-    return (time.perf_counter() - t) / len(queries)
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        ix.probe(queries, nprobe)
+        best = min(best, time.perf_counter() - t)
+    return best / len(queries)
 
 
-def merge_cost(shards: int, k: int, anchors: int, seed: int = 0) -> float:
+def shard_figures(pool: str, n_samples: int, centroids: dict, nprobe: int, normalize: bool,
+                  idle: tuple, queries: np.ndarray, batches: tuple[int, ...], k: int,
+                  stage2: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+    """Build one :class:`PoseShard` over pool samples ``0 … n_samples-1`` in this process and
+    measure it: memory before and after the build (and the peak), build seconds, the indexes'
+    bytes, the seconds per query of ``shard.search`` per batch size and, with ``stage2`` (the
+    anchors' Stage II features ``(a, 2, 603)`` and validity ``(a,)``), the Stage II distances
+    to the top ``k`` of the first ``a`` queries."""
+    from simdex.cascade.mine import proc_status_bytes
+    from simdex.cascade.mine_ray import PoseShard, ShardSpec
+
+    spec = ShardSpec(pool, 0, n_samples, True, centroids, nprobe, normalize, 1, None, idle,
+                     "float16")
+    before = _mem()
+    shard = PoseShard(spec)
+    out = {"build_s": shard.build_s, **_delta(before, _mem()),
+           "peak_bytes": proc_status_bytes("VmHWM") - before["rss"],
+           **index_bytes(shard.indexes), "search_s": {}, "stage2": None}
+    first = None
+    for b in batches:
+        per_q, ids = time_search(shard, queries, k, b)
+        out["search_s"][str(b)] = per_q
+        if b == min(batches):
+            first = ids
+    if stage2 is not None:
+        a_flat, a_valid = stage2
+        anchor_of, col = np.nonzero(first[:len(a_flat)] >= 0)
+        cand = first[anchor_of, col]
+        t = time.perf_counter()
+        d = shard.distances([a_flat], a_valid, anchor_of, cand)
+        s2 = time.perf_counter() - t
+        assert d.shape == (1, 4, len(cand)) and np.isfinite(d).any()
+        out["stage2"] = {"pairs": int(len(cand)), "anchors": int(len(a_flat)), "s": s2,
+                         "unique": int(len(np.unique(cand)))}
+    return out
+
+
+def merge_cost(shards: int, k: int, anchors: int, seed: int = 0, repeats: int = 3) -> float:
     """Seconds per anchor of :func:`merge_topk` of ``shards`` lists of ``k`` (random scores,
-    each list sorted as a shard returns it)."""
+    each list sorted as a shard returns it), the best of ``repeats``."""
     from simdex.cascade.mine_ray import merge_topk
 
     rng = np.random.default_rng(seed)
@@ -125,11 +168,13 @@ def merge_cost(shards: int, k: int, anchors: int, seed: int = 0) -> float:
     for s in range(shards):
         sc = -np.sort(-rng.random((anchors, k)), axis=1)
         parts.append((s * k + np.arange(k)[None, :].repeat(anchors, 0), sc))
-    t = time.perf_counter()
-    out = merge_topk(parts, k)
-    dt = time.perf_counter() - t
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = merge_topk(parts, k)
+        best = min(best, time.perf_counter() - t)
     assert out.shape == (anchors, k) and (out >= 0).all()
-    return dt / anchors
+    return best / anchors
 
 
 def bench_shard(work: Path, samples: int = 1_000_000, robot=None, data: Path | None = None,
@@ -145,8 +190,10 @@ def bench_shard(work: Path, samples: int = 1_000_000, robot=None, data: Path | N
     (``work/robot``, reused). The searches use ``max(batches)`` anchors; the Stage II pairs are
     the IVF top ``k`` of the first batch of ``min(batches)`` anchors, at time scale 1.
     """
+    from threadpoolctl import threadpool_limits
+
     from simdex.cascade.mine import MineConfig, pool_include
-    from simdex.cascade.mine_ray import PoseShard, ShardSpec, train_shared
+    from simdex.cascade.mine_ray import train_shared
     from simdex.cascade.ranking import motion_features
     from simdex.cascade.recall import PARTS, Recall, RecallConfig, pose_descriptors, query_hands
     from simdex.pool import Pool
@@ -195,53 +242,38 @@ def bench_shard(work: Path, samples: int = 1_000_000, robot=None, data: Path | N
     res["anchors"] = {"n": int(len(q_ids)), "bimanual": int((hands == 3).sum()),
                       "one_hand": int((hands != 3).sum())}
 
-    def build(centroids: dict) -> tuple[PoseShard, dict]:
-        spec = ShardSpec(str(pool.path.resolve()), 0, pool.n_samples, True, centroids, nprobe,
-                         cfg.normalize_fingers, 1, None, tuple(cfg.idle_thresholds), "float16")
-        before = _mem()
-        shard = PoseShard(spec)
-        return shard, {"build_s": shard.build_s, **_delta(before, _mem()),
-                       **index_bytes(shard.indexes)}
+    anchors2 = q_ids[:min(batches)]
+    f = motion_features(robot, anchors2, cfg.normalize_fingers, time_scale=1.0)
+    idle = tuple(cfg.idle_thresholds)
 
-    def searches(shard) -> tuple[dict, np.ndarray]:
-        out, first = {}, None
-        for b in batches:
-            per_q, ids = time_search(shard, queries, k, b)
-            out[str(b)] = per_q
-            if b == min(batches):
-                first = ids
-        return out, first
+    def actor(centroids: dict, stage2: bool) -> dict:
+        # a fresh process, as a Ray actor is: its memory is the shard's alone
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
 
-    runs = []
-    shard, mem = build({name: None for name, _, _ in PARTS})
-    sec, _ = searches(shard)
-    runs.append({"kind": "flat", "nlist": 1, "train_s": 0.0, **mem, "search_s": sec})
-    del shard
+        with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as ex:
+            return ex.submit(shard_figures, str(pool.path.resolve()), pool.n_samples, centroids,
+                             nprobe, cfg.normalize_fingers, idle, queries, batches, k,
+                             (np.asarray(f.flat), np.asarray(f.valid)) if stage2 else None
+                             ).result()
+
+    runs = [{"kind": "flat", "nlist": 1, "train_s": 0.0,
+             **actor({name: None for name, _, _ in PARTS}, False)}]
     stage2 = None
     for nl in nlists:
         t = time.perf_counter()
         centroids, kind = train_shared(pool, indexed, RecallConfig(exact_max=0, nlist=nl))
         train_s = time.perf_counter() - t
-        shard, mem = build(centroids)
-        sec, first = searches(shard)
-        runs.append({"kind": kind, "nlist": nl, "train_s": train_s, **mem, "search_s": sec,
-                     "probe_s": probe_cost(queries, nl, nprobe)})
-        if stage2 is None:  # Stage II on the first IVF shard's candidates
-            anchors = q_ids[:min(batches)]
-            anchor_of, col = np.nonzero(first >= 0)
-            cand = first[anchor_of, col]
-            f = motion_features(robot, anchors, cfg.normalize_fingers, time_scale=1.0)
-            t = time.perf_counter()
-            d = shard.distances([np.asarray(f.flat)], np.asarray(f.valid), anchor_of, cand)
-            s2 = time.perf_counter() - t
-            assert d.shape == (1, 4, len(cand))
-            stage2 = {"pairs": int(len(cand)), "anchors": int(len(anchors)), "s": s2,
-                      "unique": int(len(np.unique(cand)))}
-        del shard
+        run = actor(centroids, stage2 is None)  # Stage II on the first IVF shard's candidates
+        stage2 = run.pop("stage2") or stage2
+        with threadpool_limits(1):
+            run["probe_s"] = probe_cost(queries, nl, nprobe)
+        runs.append({"kind": kind, "nlist": nl, "train_s": train_s, **run})
     res["runs"], res["stage2"] = runs, stage2
-    res["probe_s"] = {str(n): probe_cost(queries, n, nprobe) for n in probe_nlists}
-    res["merge_s"] = {str(s): merge_cost(s, k, max(4, merge_anchors * 125 // max(s, 125)))
-                      for s in merge_shards}
+    with threadpool_limits(1):  # the driver's and actors' single thread
+        res["probe_s"] = {str(n): probe_cost(queries, n, nprobe) for n in probe_nlists}
+        res["merge_s"] = {str(s): merge_cost(s, k, max(4, merge_anchors * 125 // max(s, 125)))
+                          for s in merge_shards}
     # the share of each index's members in the pool, for the sizing
     res["members"] = runs[0]["members"]
     res["load_end"] = os.getloadavg()[0]
@@ -305,9 +337,11 @@ def markdown(r: dict) -> str:
         name = "flat" if run["kind"] == "flat" else f"IVF{run['nlist']}"
         rows.append({"figure": f"actor memory, {name}",
                      "per million pool samples":
-                         f"{run['rss_bytes'] * per_m / mb:,.0f} MB VmRSS, "
-                         f"{run['anon_bytes'] * per_m / mb:,.0f} MB anonymous",
-                     "note": f"index arrays {(run['vectors'] + run['ids']) * per_m / mb:,.0f} MB "
+                         f"{run['anon_bytes'] * per_m / mb:,.0f} MB anonymous, "
+                         f"{run['rss_bytes'] * per_m / mb:,.0f} MB VmRSS",
+                     "note": f"growth of the actor process over the build, peak "
+                             f"{run['peak_bytes'] * per_m / mb:,.0f} MB; index arrays "
+                             f"{(run['vectors'] + run['ids']) * per_m / mb:,.0f} MB "
                              f"(float16 vectors {run['vectors'] * per_m / mb:,.0f} MB, ids and "
                              "offsets the rest); VmRSS also counts the pool pages read"})
         rows.append({"figure": f"actor build, {name}",
@@ -362,8 +396,9 @@ def markdown(r: dict) -> str:
                           "driver merge, 100K anchors":
                               "" if z["merge_s"] is None else f"{z['merge_s'] / 60:.1f} min"})
     return (
-        "## One Ray pose shard in-process (`simdex bench shard`)\n\n"
-        f"One `PoseShard` (`simdex.cascade.mine_ray`) built in this process, no Ray, over a "
+        "## One Ray pose shard, measured without Ray (`simdex bench shard`)\n\n"
+        f"One `PoseShard` (`simdex.cascade.mine_ray`) built in a fresh process of its own, no Ray, "
+        f"over a "
         f"{r['samples']:,}-sample synthetic pool (`simdex.synth.synth_pool`, seed 0); three "
         f"pose indexes (both hands 30-D: {r['members']['both']:,} samples, left 15-D: "
         f"{r['members']['left']:,}, right 15-D: {r['members']['right']:,}), float16 codes, "
@@ -384,9 +419,20 @@ def markdown(r: dict) -> str:
 
 def _run(args) -> int:
     import json
+    import shlex
+    import sys
 
-    robot = None
     work = Path(args.work)
+    results = work / "results.json"
+    if args.report_only:
+        r = json.loads(results.read_text())
+        body = markdown(r)
+        print(body)
+        if not args.no_write:
+            cmd = r.get("command", f"simdex bench shard --work {args.work}")
+            print(f"written to {write_section('shard', body, command=cmd)}")
+        return 0
+    robot = None
     if args.synthetic_anchors:
         from simdex.store import Store
         from simdex.synth import SynthConfig, synth_pool
@@ -396,9 +442,10 @@ def _run(args) -> int:
     r = bench_shard(work, args.samples, robot, Path(args.data), _ints(args.nlists),
                     _ints(args.probe_nlists), _ints(args.batches), _ints(args.merge_shards),
                     args.k, args.nprobe, args.workers)
-    (work / "results.json").write_text(json.dumps(r, indent=1, default=str))
+    r["command"] = "simdex " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    results.write_text(json.dumps(r, indent=1, default=str))
     body = markdown(r)
     print(body)
     if not args.no_write:
-        print(f"written to {write_section('shard', body)}")
+        print(f"written to {write_section('shard', body, command=r['command'])}")
     return 0
