@@ -43,4 +43,4 @@ def test_bench_shard_tiny(tmp_path):
     assert z["search_per_anchor_s"] > z["probe_per_anchor_s"] > 0
     assert z["store_bytes"] == pytest.approx(r["store_bytes"] / 3000 * 1e9)
     text = markdown(r)
-    assert "| store on disk |" in text and "Stage II distances" in text and "1e+10" in text
+    assert "| store on disk |" in text and "Stage II distances" in text and "| 10B |" in text

@@ -308,6 +308,12 @@ def sizing(res: dict, pool_samples: float, shard_samples: float = 8e6, anchors: 
         n0, p0 = max((int(n), p) for n, p in res["probe_s"].items())
         probe = p0 * nlist / n0
     search = scan + probe
+    # k-means costs (training vectors × lists) per iteration: from the largest measured run
+    from simdex.cascade.recall import RecallConfig
+
+    big = max(ivfs, key=lambda r: r["nlist"])
+    size = lambda n: max(RecallConfig().train_size, 39 * n)  # noqa: E731 (ivf_plan's rule)
+    train = big["train_s"] * size(nlist) * nlist / (size(big["nlist"]) * big["nlist"])
     lists_bytes = anchors * shards * res["k"] * 16
     merge = res["merge_s"].get(str(shards))
     return {
@@ -323,6 +329,8 @@ def sizing(res: dict, pool_samples: float, shard_samples: float = 8e6, anchors: 
         "merge_s": None if merge is None else merge * anchors,
         "stage2_s": res["stage2"]["s"] / res["stage2"]["pairs"] * anchors * res["k"],
         "language_bytes": res["language"]["array_bytes"] * per_m * pool_samples / 1e6,
+        "language_s": res["language"]["s"] * per_m * pool_samples / 1e6,
+        "train_s": train,
     }
 
 
@@ -383,18 +391,23 @@ def markdown(r: dict) -> str:
                      "note": "driver, random scores (not per million)"})
     a = r["anchors"]
     anchors = r["anchor_source"]
+    unsearched = ("; the one-hand indexes are built but these anchors do not search them"
+                  if not a["one_hand"] else "")
     size_rows = []
     for n in (1e9, 1e10):
         z = sizing(r, n)
-        size_rows.append({"pool": f"{n:.0e}", "shards of 8M": z["shards"],
-                          "IVF lists": f"{z['nlist']:,} (scan from IVF{z['ivf_run']:,})",
+        size_rows.append({"pool": f"{n / 1e9:.0f}B", "shards of 8M": z["shards"],
+                          "IVF lists": f"{z['nlist']:,} (scan from IVF{z['ivf_run']})",
                           "actor memory (anonymous)": f"{z['actor_anon_bytes'] / 1e9:,.0f} GB",
                           "store": f"{z['store_bytes'] / 1e9:,.0f} GB",
                           "actor build": f"{z['actor_build_s']:.0f} s",
                           "pose search / anchor / shard":
                               f"{z['search_per_anchor_s'] * 1e3:.2f} ms",
                           "driver merge, 100K anchors":
-                              "" if z["merge_s"] is None else f"{z['merge_s'] / 60:.1f} min"})
+                              "" if z["merge_s"] is None else f"{z['merge_s'] / 60:.1f} min",
+                          "driver language lists": f"{z['language_bytes'] / 1e9:,.0f} GB, "
+                                                   f"{z['language_s'] / 60:.0f} min",
+                          "IVF training": f"{z['train_s'] / 60:.0f} min"})
     return (
         "## One Ray pose shard, measured without Ray (`simdex bench shard`)\n\n"
         f"One `PoseShard` (`simdex.cascade.mine_ray`) built in a fresh process of its own, no Ray, "
@@ -404,7 +417,8 @@ def markdown(r: dict) -> str:
         f"{r['members']['left']:,}, right 15-D: {r['members']['right']:,}), float16 codes, "
         f"one BLAS thread; IVF centroids trained on the driver (`train_shared`) and shared. "
         f"Anchors: {a['n']:,} {anchors} ({a['bimanual']:,} bimanual, {a['one_hand']:,} one "
-        f"hand); `pose_k` = {r['k']:,}. The IVF list counts give each list as many vectors as "
+        f"hand{unsearched}); "
+        f"`pose_k` = {r['k']:,}. The IVF list counts give each list as many vectors as "
         "a shard of 8M samples has in a 1B (2,048 → 16,384 lists) and a 10B (4,096 → 32,768) "
         "pool; the centroid scan at the real list counts is timed alone. "
         f"Load average {r['load_start']:.1f} at the start, {r['load_end']:.1f} at the end: "
@@ -413,7 +427,8 @@ def markdown(r: dict) -> str:
         + "\n\nDerived (`simdex.bench.shard.sizing`: 8M-sample shards, 100,000 anchors, "
           "batches of 4,096; per-shard pose search = the scan of the IVF run with lists of "
           "the shard's size (its search less its centroid scan) plus the centroid scan at the "
-          "pool's list count):\n\n"
+          "pool's list count; IVF training scaled by training vectors × lists from the "
+          "largest measured run; the rest per million samples or per anchor):\n\n"
         + table(size_rows))
 
 
