@@ -33,6 +33,12 @@ def register(sub) -> None:
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of init, sampler and noise")
     p.add_argument("--checkpoint-every", type=positive_int, default=250,
                    help="steps between checkpoints")
+    p.add_argument("--patience", type=nonneg_int, default=0,
+                   help="early stopping: stop after this many validation checks without "
+                   "improvement on a held-out part of the robot store (0 = off, default); "
+                   "--steps is then a cap")
+    p.add_argument("--val-every", type=positive_int, default=100,
+                   help="steps between validation checks (default 100)")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
@@ -45,6 +51,9 @@ def register(sub) -> None:
     e.add_argument("--samples", type=positive_int, default=512,
                    help="samples scored, drawn by --seed (default 512; 0 for all)")
     e.add_argument("--seed", type=nonneg_int, default=0, help="picks samples and starting noise")
+    e.add_argument("--k-samples", type=positive_int, default=8,
+                   help="chunks sampled per item for the mean-of-K error and the energy score "
+                   "(default 8)")
     add_json(e, "the scores")
     e.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     e.set_defaults(func=_evaluate, interrupt="none")
@@ -65,7 +74,8 @@ def _train(args) -> int:
     _threads(args.threads)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          seed=args.seed, human_weight=args.human_weight,
-                         checkpoint_every=args.checkpoint_every, images=args.images)
+                         checkpoint_every=args.checkpoint_every, images=args.images,
+                         patience=args.patience, val_every=args.val_every)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
                   console=common.stderr_console(), disable=common.QUIET) as prog:
@@ -76,10 +86,15 @@ def _train(args) -> int:
 
         res = train(args.robot, args.out, human=args.human, pool=args.pool, config=config,
                     on_step=on_step)
+    stop = ("" if res.best_step is None else
+            f" ({'early stop' if res.stopped_early else 'step cap'}; kept step {res.best_step}, "
+            f"validation loss {res.val_loss:.4f}, split by {res.validation['rule']})")
     emit(args, {"model": str(res.model), "step": res.step, "loss": res.loss,
-                "steps_per_s": res.steps_per_s},
+                "steps_per_s": res.steps_per_s, "stopped_early": res.stopped_early,
+                "best_step": res.best_step, "val_loss": res.val_loss,
+                "validation": res.validation},
          lambda: print(f"{res.model}: step {res.step}, loss {res.loss:.4f}, "
-                       f"{res.steps_per_s:.1f} steps/s"))
+                       f"{res.steps_per_s:.1f} steps/s{stop}"))
     return 0
 
 
@@ -90,18 +105,26 @@ def _evaluate(args) -> int:
     from simdex.train.evaluate import evaluate
 
     _threads(args.threads)
-    r = evaluate(args.model, args.robot, n_samples=args.samples or None, seed=args.seed)
+    r = evaluate(args.model, args.robot, n_samples=args.samples or None, seed=args.seed,
+                 k_samples=args.k_samples)
 
     def human() -> None:
         t = Table(title=f"{args.model} on {args.robot} ({r.n_samples} samples, seed {r.seed})")
-        for col in ("action-chunk MSE", "normalised", "original units", "entries"):
+        for col in ("action-chunk score", "normalised", "original units", "entries"):
             t.add_column(col)
-        t.add_row("all 88 dims", f"{r.mse_all_norm:.5f}", f"{r.mse_all:.6g}",
-                  f"{r.n_entries_all:,}")
-        t.add_row("42 shared dims", f"{r.mse_shared_norm:.5f}", f"{r.mse_shared:.6g}",
-                  f"{r.n_entries_shared:,}")
-        t.add_row("  constant mean (baseline)", "", f"{r.baseline_mean_shared:.6g}", "")
-        t.add_row("  held state (baseline)", "", f"{r.baseline_hold_shared:.6g}", "")
+        for dims, sfx, n in (("all 88 dims", "all", r.n_entries_all),
+                             ("42 shared dims", "shared", r.n_entries_shared)):
+
+            def g(key: str, sfx: str = sfx) -> float:
+                return getattr(r, f"{key}_{sfx}")
+
+            t.add_row(f"{dims}: MSE, 1 sample", f"{g('mse', sfx + '_norm'):.5f}",
+                      f"{g('mse'):.6g}", f"{n:,}")
+            t.add_row(f"  MSE of the mean of {r.k_samples}", "", f"{g('mse_mean'):.6g}", "")
+            t.add_row(f"  energy score ({r.k_samples} samples)", f"{g('es', sfx + '_norm'):.5f}",
+                      f"{g('es'):.6g}", "")
+            t.add_row("  constant mean (baseline MSE)", "", f"{g('baseline_mean'):.6g}", "")
+            t.add_row("  held state (baseline MSE)", "", f"{g('baseline_hold'):.6g}", "")
         Console().print(t)
 
     emit(args, r.to_dict(), human)

@@ -442,3 +442,80 @@ def _pool_from_run(run: Path) -> Path:
     if not path.is_absolute() and not path.exists() and (run / path).exists():
         path = run / path  # a run directory that names its pool relative to itself
     return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation split of the robot training data (early stopping).
+
+
+@dataclass
+class ValidationSplit:
+    """Robot training samples split into a training and a validation part.
+
+    Attributes
+    ----------
+    train : int64 array of shape (n_train,), sample ids trained on
+    val : int64 array of shape (n_val,), sample ids held out for early stopping
+    rule : "episodes" (whole episodes of every task held out) or "windows" (the fallback: the
+        last windows of every episode)
+    reason : why the fallback was taken ("" for "episodes")
+    """
+
+    train: np.ndarray
+    val: np.ndarray
+    rule: str
+    reason: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rule": self.rule, "reason": self.reason, "train_samples": int(len(self.train)),
+                "val_samples": int(len(self.val))}
+
+
+def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
+    """Hold out part of a robot store's own training data (never any test data).
+
+    The rule: every task (the ``task`` column) gives ``floor(frac · n)`` of its ``n`` episodes
+    (the last ones, by episode id) to validation, so each task is seen in both parts. When that
+    is 0 for some task (fewer than ``1 / frac`` episodes, e.g. a single episode), the split
+    would leave a task unvalidated or untrained, so the **fallback** holds out the last
+    ``frac / 2`` (at least one) windows of every episode instead, and drops the training windows
+    whose chunks overlap them (the ``HORIZON`` windows before), so no validated frame is trained
+    on. The fallback is logged as a warning and named in :attr:`ValidationSplit.rule`.
+    """
+    if not 0.0 < frac < 1.0:
+        raise SimdexError(f"validation fraction must be in (0, 1), not {frac}")
+    ep_of = store.sample_episode                                            # (n_samples,)
+    tasks = store.column("task")
+    by_task: dict[str, list[int]] = {}
+    for e in np.unique(ep_of).tolist():
+        by_task.setdefault(str(tasks[e]), []).append(e)
+    held = {t: int(np.floor(frac * len(eps))) for t, eps in by_task.items()}
+    if all(h > 0 for h in held.values()):
+        val_eps = np.array(sorted(e for t, eps in by_task.items() for e in eps[-held[t]:]))
+        is_val = np.isin(ep_of, val_eps)
+        return ValidationSplit(np.flatnonzero(~is_val).astype(np.int64),
+                               np.flatnonzero(is_val).astype(np.int64), "episodes")
+    few = min(len(eps) for eps in by_task.values())
+    reason = (f"a task has {few} episode{'s' if few != 1 else ''} (< {int(np.ceil(1 / frac))}), "
+              f"so no whole episode can be held out; holding out the last {frac / 2:.0%} of "
+              "each episode's windows instead")
+    log.warning("%s: validation split: %s", store.path, reason)
+    train, val = [], []
+    start = store.sample_start
+    for e in np.unique(ep_of).tolist():
+        ids = np.flatnonzero(ep_of == e)
+        ids = ids[np.argsort(start[ids], kind="stable")]
+        k = max(1, int(round(frac / 2 * len(ids))))
+        if len(ids) <= k:  # too short to split: the episode trains
+            train.append(ids)
+            continue
+        v = ids[-k:]
+        first = start[v].min()
+        train.append(ids[:-k][start[ids[:-k]] + HORIZON <= first])  # no shared frame
+        val.append(v)
+
+    def cat(parts: list[np.ndarray]) -> np.ndarray:
+        return (np.sort(np.concatenate(parts)).astype(np.int64) if parts
+                else np.zeros(0, np.int64))
+
+    return ValidationSplit(cat(train), cat(val), "windows", reason)

@@ -1,8 +1,16 @@
 """Action-chunk error of a policy on held-out robot samples, sampled through the flow.
 
-For each sample the policy integrates a chunk from noise in 10 Euler steps; the error is the masked
-MSE ``Σ m (â − a)² / Σ m`` against the ground-truth chunk, in normalised units (the training
-statistics) and in original units, on all 88 dims and on the 42 shared dims.
+For each sample the policy integrates ``K`` chunks (default 8) from independent noise in 10 Euler
+steps. Three scores, each on all 88 dims and on the 42 shared dims:
+
+- **single-sample MSE** ``Σ m (â₁ − a)² / Σ m`` of the first chunk against the ground truth, in
+  normalised units (the training statistics) and in original units. It also counts the spread of
+  the samples: a policy that samples widely scores worse even when its mean is right.
+- **mean-of-K MSE**: the same error of the mean of the ``K`` chunks (the point prediction).
+- **energy score** (original and normalised units), a proper scoring rule for samples: per item
+  ``ES = (1/K) Σ_k ‖x_k − y‖ − 1/(2K(K−1)) Σ_{k≠l} ‖x_k − x_l‖`` over the item's valid entries
+  (:func:`energy_score`), averaged over items; lower is better, and it is minimised in
+  expectation only by sampling from the true conditional distribution.
 
 Two trivial predictors are scored on the same samples and entries, in original units, so that a
 gain is read only against a model that beats them: the **constant mean** (the training
@@ -40,13 +48,51 @@ class EvalResult:
     baseline_mean_shared: float = float("nan")
     baseline_hold_all: float = float("nan")
     baseline_hold_shared: float = float("nan")
+    k_samples: int = 1
+    mse_mean_all: float = float("nan")        # error of the mean of the K samples
+    mse_mean_shared: float = float("nan")
+    es_all: float = float("nan")              # energy score, original units
+    es_shared: float = float("nan")
+    es_all_norm: float = float("nan")         # energy score, normalised units
+    es_shared_norm: float = float("nan")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
+def energy_score(samples: np.ndarray, target: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Energy score of each item's samples against its target, over its valid entries.
+
+    ``ES = (1/K) Σ_k ‖x_k − y‖ − 1/(2K(K−1)) Σ_{k≠l} ‖x_k − x_l‖`` (the unbiased form; with
+    ``K = 1`` the second term is 0 and ES is the error's norm).
+
+    Parameters
+    ----------
+    samples : float array of shape (K, n, ...) — K samples of n items
+    target : float array of shape (n, ...)
+    mask : bool array of shape (n, ...); entries outside it count in no norm
+
+    Returns
+    -------
+    float64 array of shape (n,)
+    """
+    x = np.asarray(samples, dtype=np.float64)
+    k, n = x.shape[:2]
+    m = np.asarray(mask, dtype=bool).reshape(n, -1)
+    x = np.where(m, x.reshape(k, n, -1), 0.0)                          # (K, n, E)
+    y = np.where(m, np.asarray(target, dtype=np.float64).reshape(n, -1), 0.0)
+    fit = np.sqrt(((x - y) ** 2).sum(-1)).mean(0)                      # (n,)
+    if k < 2:
+        return fit
+    spread = np.zeros(n)
+    for a in range(k):
+        for b in range(a + 1, k):
+            spread += np.sqrt(((x[a] - x[b]) ** 2).sum(-1))
+    return fit - spread / (k * (k - 1))  # Σ_{k≠l} counts each pair twice: 2·spread / (2K(K−1))
+
+
 def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int | None = 512,
-                    batch_size: int = 128, seed: int = 0) -> EvalResult:
+                    batch_size: int = 128, seed: int = 0, k_samples: int = 8) -> EvalResult:
     """Score ``policy`` on (a seeded subset of) ``source``.
 
     Parameters
@@ -57,6 +103,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
     n_samples : score this many samples, drawn without replacement by ``seed``; None for all
     batch_size : samples per forward pass
     seed : picks the samples and the starting noise
+    k_samples : chunks sampled per item (the first gives the single-sample MSE)
     """
     import torch
 
@@ -68,28 +115,41 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
     if n_samples is not None and n_samples < len(idx):
         idx = np.sort(rng.choice(len(idx), size=n_samples, replace=False))
     gen = torch.Generator().manual_seed(seed)
-    sums = np.zeros((4, 2))  # [normalised, original, mean, hold] x [all, shared]
+    k_samples = max(1, int(k_samples))
+    sums = np.zeros((5, 2))  # [normalised, original, mean, hold, mean of K] x [all, shared]
+    es = np.zeros((2, 2))    # [original, normalised] x [all, shared], summed over items
     counts = np.zeros(2, dtype=np.int64)
+    shared = np.zeros(ACTION_DIM, dtype=bool)
+    shared[:SHARED_DIM] = True
     for i in range(0, len(idx), batch_size):
         batch = source.gather(idx[i:i + batch_size])
         actions, mask, obs = batch_tensors(batch, norm)
-        pred = sample_chunk(policy, obs, (len(batch), HORIZON, ACTION_DIM), gen).numpy()
+        shape = (len(batch), HORIZON, ACTION_DIM)
+        preds = np.stack([sample_chunk(policy, obs, shape, gen).numpy()
+                          for _ in range(k_samples)])                        # (K, b, 30, 88)
         m = batch.mask                                                        # (b, 30, 88)
-        err_n = np.where(m, pred - actions.numpy(), 0.0) ** 2
-        err_o = np.where(m, norm.denormalize(pred) - batch.actions, 0.0) ** 2
+        orig = norm.denormalize(preds)                                        # (K, b, 30, 88)
+        err_n = np.where(m, preds[0] - actions.numpy(), 0.0) ** 2
+        err_o = np.where(m, orig[0] - batch.actions, 0.0) ** 2
         err_mean = np.where(m, norm.mean - batch.actions, 0.0) ** 2
         err_hold = np.where(m, batch.state[:, None, :] - batch.actions, 0.0) ** 2
-        for j, err in enumerate((err_n, err_o, err_mean, err_hold)):
+        err_k = np.where(m, orig.mean(0) - batch.actions, 0.0) ** 2
+        for j, err in enumerate((err_n, err_o, err_mean, err_hold, err_k)):
             sums[j] += err.sum(), err[..., :SHARED_DIM].sum()
         counts += m.sum(), m[..., :SHARED_DIM].sum()
+        for j, (x, y) in enumerate(((orig, batch.actions), (preds, actions.numpy()))):
+            es[j] += (energy_score(x, y, m).sum(),
+                      energy_score(x, y, m & shared).sum())
     mse = sums / np.maximum(counts, 1)
+    es /= max(len(idx), 1)
     return EvalResult(float(mse[0, 0]), float(mse[0, 1]), float(mse[1, 0]), float(mse[1, 1]),
                       len(idx), int(counts[0]), int(counts[1]), seed,
-                      float(mse[2, 0]), float(mse[2, 1]), float(mse[3, 0]), float(mse[3, 1]))
-
+                      float(mse[2, 0]), float(mse[2, 1]), float(mse[3, 0]), float(mse[3, 1]),
+                      k_samples, float(mse[4, 0]), float(mse[4, 1]),
+                      float(es[0, 0]), float(es[0, 1]), float(es[1, 0]), float(es[1, 1]))
 
 def evaluate(model: str | Path, robot: str | Path, n_samples: int | None = 512,
-             batch_size: int = 128, seed: int = 0) -> EvalResult:
+             batch_size: int = 128, seed: int = 0, k_samples: int = 8) -> EvalResult:
     """Score a trained model directory on a held-out robot store (see :func:`evaluate_policy`)."""
     import torch
 
@@ -100,6 +160,6 @@ def evaluate(model: str | Path, robot: str | Path, n_samples: int | None = 512,
     source = ChunkSource(open_robot(robot), images=bool(cfg.get("image")),
                          image_size=int(cfg.get("image_size", 64)))
     with torch.no_grad():
-        result = evaluate_policy(policy, norm, source, n_samples, batch_size, seed)
+        result = evaluate_policy(policy, norm, source, n_samples, batch_size, seed, k_samples)
     log.info("%s on %s: %s", model, robot, result)
     return result

@@ -12,6 +12,13 @@ A model directory describes itself::
 No pickles: tensors are safetensors, everything else JSON. Running :func:`train` again on the
 same directory resumes from the last checkpoint; the sampler state and per-step seeds make the
 resumed run bitwise identical to an uninterrupted one.
+
+**Early stopping** (``TrainConfig.patience > 0``): part of the robot store's own training data is
+held out (:func:`simdex.train.data.validation_split`: whole episodes per task, or the documented
+fallback of each episode's last windows), the flow-matching loss on it is measured every
+``val_every`` steps with fixed τ and ε, and training stops after ``patience`` checks without
+improvement; ``steps`` is then only a cap. The best-scoring parameters are kept in
+``best/model.safetensors`` and are what :func:`load_policy` returns. Test data is never seen.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from simdex.train.data import (
     StreamSampler,
     draw_batch,
     load_mined,
+    validation_split,
 )
 from simdex.train.model import PolicyConfig
 
@@ -67,6 +75,11 @@ class TrainConfig:
     checkpoint_every: int = 250
     images: bool = False
     norm: str = "robot"          # normalisation statistics from "robot" data only, or "pooled"
+    patience: int = 0            # early stopping: validation checks without improvement; 0 = off
+    val_every: int = 100         # steps between validation checks
+    val_frac: float = 0.2        # share of the robot training data held out for validation
+    val_samples: int = 256       # validation windows scored per check (seeded subset)
+    val_draws: int = 4           # (τ, ε) draws per validation window
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self):
@@ -89,6 +102,10 @@ class TrainResult:
     step: int
     loss: float              # mean loss over the last logged interval
     steps_per_s: float       # this call's throughput
+    stopped_early: bool = False   # early stopping (not the step cap) ended training
+    best_step: int | None = None  # step of the kept parameters (early stopping on)
+    val_loss: float | None = None  # their validation loss
+    validation: dict | None = None  # the split's rule and sizes (ValidationSplit.to_dict)
 
 
 def lr_at(step: int, c: TrainConfig) -> float:
@@ -163,6 +180,16 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     c, out = config or TrainConfig(), Path(out)
     c = replace(c, policy=replace(c.policy, image=c.images))
     sources, inputs = _open_sources(robot, human, pool, c)
+    split = val = None
+    if c.patience > 0:
+        split = validation_split(sources[ROBOT_STREAM].store, c.val_frac)
+        if len(split.val) == 0 or len(split.train) == 0:
+            raise InputError(str(robot), "too few windows to hold out a validation split; "
+                             "train without early stopping (patience 0)")
+        val = ChunkSource(sources[ROBOT_STREAM].store, split.val, images=c.images,
+                          image_size=c.policy.image_size)
+        sources[ROBOT_STREAM] = ChunkSource(sources[ROBOT_STREAM].store, split.train,
+                                            images=c.images, image_size=c.policy.image_size)
     sampler = StreamSampler([len(s) if s else 0 for s in sources], [1.0, c.human_weight], c.seed)
     torch.manual_seed(c.seed)  # parameter init
     policy = build_policy(c.policy)
@@ -176,6 +203,9 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                       else [s for s in sources if s is not None])
         norm = NormStats.compute(stats_from)
         meta = {"step": 0, "history": []}
+        if split is not None:
+            meta["val"] = {**split.to_dict(), "history": [], "best_step": None,
+                           "best_loss": None, "bad": 0, "stopped": False}
         log.info("%s: new run, %d robot and %d human samples", out, *sampler.sizes)
     else:
         norm = NormStats.from_dict(meta["norm"])
@@ -184,11 +214,20 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
         log.info("%s: resuming at step %d", out, meta["step"])
 
     step, history, window = meta["step"], meta["history"], []
+    vstate = meta.get("val")
+    best = None  # the best parameters so far (early stopping)
+    if vstate is not None and vstate["best_step"] is not None:
+        best = _load_tensors(out, meta, "best")
+    val_batch = _val_tensors(val, norm, c) if val is not None else None
     start_step, t0 = step, time.perf_counter()
     policy.train()
     between_steps = True  # params, optimiser and sampler all agree with ``step``
+
+    def save() -> None:  # reads step and best when called
+        _save(out, policy, optim, c, norm, sampler, inputs, step, history, vstate, best)
+
     try:
-        while step < c.steps:
+        while step < c.steps and not (vstate and vstate["stopped"]):
             between_steps = False
             for group in optim.param_groups:
                 group["lr"] = lr_at(step, c)
@@ -206,17 +245,61 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             if step % 50 == 0 or step == c.steps:
                 history.append([step, float(np.mean(window))])
                 window = []
+            if vstate is not None and (step % c.val_every == 0 or step == c.steps):
+                v = _val_loss(policy, val_batch, c)
+                vstate["history"].append([step, v])
+                if vstate["best_loss"] is None or v < vstate["best_loss"]:
+                    vstate.update(best_step=step, best_loss=v, bad=0)
+                    best = {k: t.detach().clone() for k, t in policy.state_dict().items()}
+                else:
+                    vstate["bad"] += 1
+                    vstate["stopped"] = vstate["bad"] >= c.patience
+                if vstate["stopped"]:
+                    log.info("%s: early stop at step %d (best %d, validation loss %.4f)",
+                             out, step, vstate["best_step"], vstate["best_loss"])
+                    save()
             if step % c.checkpoint_every == 0 or step == c.steps:
-                _save(out, policy, optim, c, norm, sampler, inputs, step, history)
+                save()
             if on_step is not None:
                 on_step(step, loss_value, lr_at(step - 1, c))
     except KeyboardInterrupt:
         if between_steps:  # else a half-done step: the last periodic checkpoint stands
-            _save(out, policy, optim, c, norm, sampler, inputs, step, history)
+            save()
         raise
     rate = (step - start_step) / max(time.perf_counter() - t0, 1e-9)
     last = history[-1][1] if history else float("nan")
-    return TrainResult(out, step, last, rate)
+    if vstate is None:
+        return TrainResult(out, step, last, rate)
+    return TrainResult(out, step, last, rate, bool(vstate["stopped"]), vstate["best_step"],
+                       vstate["best_loss"], {k: vstate[k] for k in
+                                             ("rule", "reason", "train_samples", "val_samples")})
+
+
+def _val_tensors(val: ChunkSource, norm: NormStats, c: TrainConfig):
+    """The fixed validation batch: a seeded subset of ``val`` as normalised tensors."""
+    rng = np.random.default_rng([c.seed, 15485863])
+    idx = np.arange(len(val))
+    if len(idx) > c.val_samples:
+        idx = np.sort(rng.choice(len(idx), c.val_samples, replace=False))
+    return batch_tensors(val.gather(idx), norm)
+
+
+def _val_loss(policy, val_batch, c: TrainConfig) -> float:
+    """Flow-matching loss on the validation batch, averaged over ``val_draws`` fixed (τ, ε)
+    draws (the same at every check, so checks differ only by the parameters)."""
+    import torch
+
+    from simdex.train.flow import flow_loss
+
+    actions, mask, obs = val_batch
+    gen = torch.Generator().manual_seed(int(np.random.SeedSequence([c.seed, 32452843])
+                                            .generate_state(1, np.uint64)[0]))
+    policy.train(False)
+    with torch.no_grad():
+        v = float(np.mean([flow_loss(policy, actions, mask, obs, gen).item()
+                           for _ in range(c.val_draws)]))
+    policy.train(True)
+    return v
 
 
 def _open_sources(robot: str | Path, human: str | Path | None, pool: str | Path | None,
@@ -260,7 +343,8 @@ def read_model_json(model: str | Path) -> dict:
 
 
 def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: StreamSampler,
-          inputs: dict, step: int, history: list) -> None:
+          inputs: dict, step: int, history: list, val: dict | None = None,
+          best: dict | None = None) -> None:
     """Write a checkpoint; model.json last, then remove older checkpoints."""
     from safetensors.torch import save_file
 
@@ -271,7 +355,12 @@ def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: St
     moments = {f"{i}.{k}": v.contiguous() for i, st in opt["state"].items()
                for k, v in st.items()}
     files = {"model": rel / "model.safetensors", "optimizer": rel / "optimizer.safetensors"}
-    for name, tensors in (("model", policy.state_dict()), ("optimizer", moments)):
+    parts = [("model", policy.state_dict()), ("optimizer", moments)]
+    if best is not None:  # early stopping: the parameters of the best validation check
+        files["best"] = Path("best") / "model.safetensors"
+        (out / "best").mkdir(parents=True, exist_ok=True)
+        parts.append(("best", best))
+    for name, tensors in parts:
         tmp = out / files[name].with_name(f".{files[name].name}.tmp")
         save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp))
         os.replace(tmp, out / files[name])
@@ -279,7 +368,7 @@ def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: St
         "format": FORMAT, "version": VERSION, "step": step, "policy": c.policy.to_dict(),
         "train": c.to_dict(), "norm": norm.to_dict(), "sampler": sampler.state_dict(),
         "inputs": inputs, "history": history, "param_groups": opt["param_groups"],
-        "files": {k: str(v) for k, v in files.items()},
+        "files": {k: str(v) for k, v in files.items()}, **({"val": val} if val else {}),
         "sha256": {k: sha256_file(out / v) for k, v in files.items()},
     })
     for old in (out / "checkpoints").iterdir():
@@ -320,6 +409,8 @@ def load_policy(model: str | Path):
     model = Path(model)
     meta = read_model_json(model)
     policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
-    policy.load_state_dict(_load_tensors(model, meta, "model"))
+    # with early stopping, the parameters of the best validation check
+    policy.load_state_dict(_load_tensors(model, meta, "best" if "best" in meta["files"]
+                                         else "model"))
     policy.train(False)  # inference mode
     return policy, NormStats.from_dict(meta["norm"]), meta

@@ -1,0 +1,113 @@
+"""Training to convergence and the scores of sampled chunks (issue 19): early stopping on a
+validation split of the robot training data, its fallback rule, and the energy score."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from test_train import TINY, _store
+
+from simdex.layout import HORIZON
+from simdex.store import Store
+from simdex.train.data import ChunkSource, validation_split
+from simdex.train.evaluate import energy_score, evaluate
+from simdex.train.loop import TrainConfig, load_policy, train
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    root = tmp_path_factory.mktemp("conv")
+    return {"many": _store(root, "many", "robot", 10, 45, 4),   # 5 episodes per task
+            "one": _store(root, "one", "robot", 1, 120, 5),      # a single episode
+            "heldout": _store(root, "heldout", "robot", 2, 45, 6)}
+
+
+def test_energy_score_matches_a_direct_computation():
+    rng = np.random.default_rng(0)
+    k, n = 5, 4
+    x = rng.normal(size=(k, n, 3, 6))
+    y = rng.normal(size=(n, 3, 6))
+    m = rng.random((n, 3, 6)) > 0.3
+    got = energy_score(x, y, m)
+    for i in range(n):
+        xs = [x[a, i][m[i]] for a in range(k)]
+        fit = np.mean([np.linalg.norm(v - y[i][m[i]]) for v in xs])
+        spread = sum(np.linalg.norm(xs[a] - xs[b]) for a in range(k) for b in range(k) if a != b)
+        assert got[i] == pytest.approx(fit - spread / (2 * k * (k - 1)), rel=1e-12)
+    # one sample: the error's norm; a point mass on the target scores 0
+    assert energy_score(x[:1], y, m) == pytest.approx(
+        np.sqrt((np.where(m, x[0] - y, 0) ** 2).reshape(n, -1).sum(1)))
+    assert np.allclose(energy_score(np.stack([y] * 3), y, m), 0.0)
+    # spread that misses the target scores worse than the same spread around it
+    around = np.stack([y + 0.1, y - 0.1])
+    assert (energy_score(around + 1.0, y, m) > energy_score(around, y, m)).all()
+
+
+def test_validation_split_holds_out_whole_episodes_per_task(stores):
+    st = Store.open(stores["many"])
+    split = validation_split(st, 0.2)
+    assert split.rule == "episodes" and split.reason == ""
+    val_eps = np.unique(st.sample_episode[split.val])
+    tasks = st.column("task")
+    assert sorted(tasks[val_eps].tolist()) == ["pour", "stack"]  # one of 5 per task
+    assert not set(st.sample_episode[split.train]) & set(val_eps)
+    assert len(split.train) + len(split.val) == st.n_samples
+
+
+def test_a_single_episode_falls_back_to_its_last_windows_and_warns(stores, caplog):
+    st = Store.open(stores["one"])
+    with caplog.at_level(logging.WARNING):
+        split = validation_split(st, 0.2)
+    assert split.rule == "windows" and "1 episode" in split.reason
+    assert any("validation split" in r.getMessage() for r in caplog.records)
+    starts = st.sample_start
+    assert len(split.val) >= 1 and len(split.train) >= 1
+    # no frame of a validation window is in a training chunk
+    assert (starts[split.train] + HORIZON).max() <= starts[split.val].min()
+
+
+def test_early_stopping_stops_before_the_cap_and_keeps_the_best(stores, tmp_path):
+    cfg = TrainConfig(steps=5000, batch_size=8, warmup=5, lr=3e-3, policy=TINY, seed=1,
+                      checkpoint_every=5000, patience=2, val_every=10, val_samples=32)
+    res = train(stores["many"], tmp_path / "m", config=cfg)
+    assert res.stopped_early and res.step < cfg.steps
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    hist = meta["val"]["history"]
+    assert res.step == hist[-1][0] and len(hist) >= 3
+    best = min(hist, key=lambda h: h[1])
+    assert res.best_step == best[0] and res.val_loss == best[1]
+    assert all(h[1] >= best[1] for h in hist if h[0] > best[0])  # the patience ran out
+    assert res.validation["rule"] == "episodes"
+    # the kept parameters are the best check's, not the last step's
+    policy, _, _ = load_policy(tmp_path / "m")
+    from safetensors.torch import load_file
+    last = load_file(str(tmp_path / "m" / meta["files"]["model"]))
+    if res.best_step != res.step:
+        assert any(not torch.equal(v, last[k]) for k, v in policy.state_dict().items())
+    # a stopped run run again trains no further
+    again = train(stores["many"], tmp_path / "m", config=cfg)
+    assert again.step == res.step and again.stopped_early
+    assert np.isfinite(evaluate(tmp_path / "m", stores["heldout"], n_samples=8,
+                                k_samples=2).es_shared)
+
+
+def test_training_on_a_single_episode_names_the_fallback(stores, tmp_path, caplog):
+    cfg = TrainConfig(steps=30, batch_size=8, warmup=2, policy=TINY, seed=0,
+                      checkpoint_every=30, patience=50, val_every=10, val_samples=16)
+    with caplog.at_level(logging.WARNING):
+        res = train(stores["one"], tmp_path / "m", config=cfg)
+    assert res.validation["rule"] == "windows" and not res.stopped_early and res.step == 30
+    assert any("holding out the last" in r.getMessage() for r in caplog.records)
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["val"]["rule"] == "windows"
+    n_train = len(ChunkSource(Store.open(stores["one"]),
+                              validation_split(Store.open(stores["one"])).train))
+    assert meta["sampler"]["sizes"][0] == n_train  # the robot stream trains on the rest only
+    assert replace(cfg, patience=0).patience == 0
