@@ -167,3 +167,32 @@ def skill_shares(episodes: np.ndarray, pool_task: np.ndarray, skills: tuple[str,
     out = {s: float(np.sum(task == s)) / n for s in skills}
     out["other"] = 1.0 - sum(out.values()) if len(task) else 0.0
     return out
+
+
+def lerobot_subset(src: Path, out: Path, episodes: list[int]) -> Path:
+    """A LeRobot v2.1 dataset ``out`` holding only ``episodes`` of ``src`` (frames and videos
+    linked, not copied; the episode metadata filtered), for robot stores of a few episodes.
+    Made once: an ``out`` with the same episodes is reused."""
+    keep = sorted(int(e) for e in episodes)
+    marker = out / "meta" / "simdex_subset.json"
+    if marker.exists() and json.loads(marker.read_text()) == {"src": str(src), "episodes": keep}:
+        return out
+    shutil.rmtree(out, ignore_errors=True)
+    (out / "meta").mkdir(parents=True)
+    for sub in ("data", "videos"):
+        if (src / sub).exists():
+            (out / sub).symlink_to((src / sub).resolve(), target_is_directory=True)
+    wanted = set(keep)
+    for name in sorted(p.name for p in (src / "meta").iterdir()):
+        text = (src / "meta" / name).read_text()
+        if name in ("episodes.jsonl", "episodes_stats.jsonl"):
+            lines = [ln for ln in text.splitlines()
+                     if ln.strip() and json.loads(ln)["episode_index"] in wanted]
+            text = "\n".join(lines) + "\n"
+        elif name == "info.json":
+            info = json.loads(text)
+            info["total_episodes"] = len(keep)
+            text = json.dumps(info, indent=4)
+        (out / "meta" / name).write_text(text)
+    marker.write_text(json.dumps({"src": str(src), "episodes": keep}))
+    return out

@@ -6,7 +6,10 @@
 - :mod:`simdex.train.model`: the :class:`~simdex.train.model.Policy` interface and a small
   reference transformer.
 - :mod:`simdex.train.loop`: :func:`~simdex.train.loop.train`, checkpoints, resume.
-- :mod:`simdex.train.evaluate`: ``evaluate.evaluate(model, robot)`` on held-out robot data.
+- :mod:`simdex.train.evaluate`: ``evaluate.evaluate(model, robot)`` on held-out robot data
+  (single-sample and mean-of-K MSE, energy score, trivial baselines).
+- :mod:`simdex.train.flywheel`: :func:`~simdex.train.flywheel.flywheel`, closed-loop adaptive
+  mining (mine, train, score on held-out robot windows, re-mine by error).
 
 Importing this package imports no torch; the submodules that need it import it themselves.
 """
@@ -20,6 +23,8 @@ _EXPORTS = {
     "train": "loop", "TrainConfig": "loop", "TrainResult": "loop", "load_policy": "loop",
     "evaluate_policy": "evaluate", "EvalResult": "evaluate",  # evaluate() is in .evaluate
     "PolicyConfig": "model", "Policy": "model", "Observation": "model",
+    "flywheel": "flywheel", "FlywheelConfig": "flywheel", "FlywheelResult": "flywheel",
+    "validation_split": "data",
     "NormStats": "data", "StreamSampler": "data", "ChunkSource": "data", "load_mined": "data",
 }
 __all__ = sorted(_EXPORTS)

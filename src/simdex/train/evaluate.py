@@ -163,3 +163,36 @@ def evaluate(model: str | Path, robot: str | Path, n_samples: int | None = 512,
         result = evaluate_policy(policy, norm, source, n_samples, batch_size, seed, k_samples)
     log.info("%s on %s: %s", model, robot, result)
     return result
+
+
+def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8,
+                batch_size: int = 128, seed: int = 0, shared_only: bool = True) -> np.ndarray:
+    """Per-item error of the mean of ``k_samples`` sampled chunks, in normalised units.
+
+    Returns
+    -------
+    float64 array of shape (len(source),): masked MSE of each item over the 42 shared dims
+    (``shared_only``) or all 88; NaN where an item has no valid entry
+    """
+    import torch
+
+    from simdex.train.flow import sample_chunk
+    from simdex.train.loop import batch_tensors
+
+    gen = torch.Generator().manual_seed(seed)
+    out = np.full(len(source), np.nan)
+    dims = SHARED_DIM if shared_only else ACTION_DIM
+    with torch.no_grad():
+        for i in range(0, len(source), batch_size):
+            idx = np.arange(i, min(i + batch_size, len(source)))
+            batch = source.gather(idx)
+            actions, mask, obs = batch_tensors(batch, norm)
+            shape = (len(idx), HORIZON, ACTION_DIM)
+            pred = np.mean([sample_chunk(policy, obs, shape, gen).numpy()
+                            for _ in range(k_samples)], axis=0)                 # (b, 30, 88)
+            m = batch.mask[..., :dims]
+            err = np.where(m, pred[..., :dims] - actions.numpy()[..., :dims], 0.0) ** 2
+            n = m.reshape(len(idx), -1).sum(1)
+            out[idx] = np.where(n > 0, err.reshape(len(idx), -1).sum(1) / np.maximum(n, 1),
+                                np.nan)
+    return out

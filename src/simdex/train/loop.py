@@ -160,7 +160,8 @@ def open_robot(path: str | Path) -> Store:
 
 def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
           pool: str | Path | None = None, config: TrainConfig | None = None,
-          on_step: Callable[[int, float, float], None] | None = None) -> TrainResult:
+          on_step: Callable[[int, float, float], None] | None = None,
+          lineage: dict | None = None) -> TrainResult:
     """Train (or resume training) a policy on a robot store and, optionally, a mined run.
 
     Parameters
@@ -171,6 +172,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     pool : the pool of ``human``; default the run's ``run.json`` ``inputs.pool.path``
     config : :class:`TrainConfig` (defaults if None)
     on_step : called as ``on_step(step, loss, lr)`` after every step (progress bars)
+    lineage : JSON-able provenance kept in ``model.json`` (``simdex.train.flywheel``: the round,
+        the run that fed this model and the model whose errors chose that run)
     """
     import torch
 
@@ -203,6 +206,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                       else [s for s in sources if s is not None])
         norm = NormStats.compute(stats_from)
         meta = {"step": 0, "history": []}
+        if lineage is not None:
+            meta["lineage"] = lineage
         if split is not None:
             meta["val"] = {**split.to_dict(), "history": [], "best_step": None,
                            "best_loss": None, "bad": 0, "stopped": False}
@@ -224,7 +229,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     between_steps = True  # params, optimiser and sampler all agree with ``step``
 
     def save() -> None:  # reads step and best when called
-        _save(out, policy, optim, c, norm, sampler, inputs, step, history, vstate, best)
+        _save(out, policy, optim, c, norm, sampler, inputs, step, history, vstate, best,
+              meta.get("lineage"))
 
     try:
         while step < c.steps and not (vstate and vstate["stopped"]):
@@ -344,7 +350,7 @@ def read_model_json(model: str | Path) -> dict:
 
 def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: StreamSampler,
           inputs: dict, step: int, history: list, val: dict | None = None,
-          best: dict | None = None) -> None:
+          best: dict | None = None, lineage: dict | None = None) -> None:
     """Write a checkpoint; model.json last, then remove older checkpoints."""
     from safetensors.torch import save_file
 
@@ -369,6 +375,7 @@ def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: St
         "train": c.to_dict(), "norm": norm.to_dict(), "sampler": sampler.state_dict(),
         "inputs": inputs, "history": history, "param_groups": opt["param_groups"],
         "files": {k: str(v) for k, v in files.items()}, **({"val": val} if val else {}),
+        **({"lineage": lineage} if lineage else {}),
         "sha256": {k: sha256_file(out / v) for k, v in files.items()},
     })
     for old in (out / "checkpoints").iterdir():
