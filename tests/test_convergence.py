@@ -50,13 +50,13 @@ def test_energy_score_matches_a_direct_computation():
     assert (energy_score(around + 1.0, y, m) > energy_score(around, y, m)).all()
 
 
-def test_validation_split_holds_out_whole_episodes_per_task(stores):
+def test_validation_split_holds_out_whole_episodes_spread_over_the_store(stores):
     st = Store.open(stores["many"])
     split = validation_split(st, 0.2)
     assert split.rule == "episodes" and split.reason == ""
     val_eps = np.unique(st.sample_episode[split.val])
     tasks = st.column("task")
-    assert sorted(tasks[val_eps].tolist()) == ["pour", "stack"]  # one of 5 per task
+    assert len(val_eps) == 2 and sorted(tasks[val_eps].tolist()) == ["pour", "stack"]
     assert not set(st.sample_episode[split.train]) & set(val_eps)
     assert len(split.train) + len(split.val) == st.n_samples
 
@@ -65,7 +65,7 @@ def test_a_single_episode_falls_back_to_its_last_windows_and_warns(stores, caplo
     st = Store.open(stores["one"])
     with caplog.at_level(logging.WARNING):
         split = validation_split(st, 0.2)
-    assert split.rule == "windows" and "1 episode" in split.reason
+    assert split.rule == "windows" and "1 episode (< 5)" in split.reason
     assert any("validation split" in r.getMessage() for r in caplog.records)
     starts = st.sample_start
     assert len(split.val) >= 1 and len(split.train) >= 1

@@ -1,21 +1,35 @@
 """``simdex bench cotrain``: does mined human data help most when robot data is scarce? (RQ1, RQ2)
 
-Robot demonstrations of the three target skills (:data:`simdex.bench.data.TARGETS`, Shadow
-hand, ``synth_robot``) at 0.25×, 0.5×, 1× and 2× a base number of episodes per skill (nested:
-episode ``i`` of a skill is the same at every scale); a held-out robot store of other episodes
+**Grid.** Robot demonstrations of the three target skills (:data:`simdex.bench.data.TARGETS`,
+Shadow hand, ``synth_robot``) at 0.125× … 4× a base number of episodes per skill (nested:
+episode ``i`` of a skill is the same at every scale); a held-out test store of other episodes
 of the same skills (another seed). For each scale the cascade (Stage I + II, pose and language;
 the pool has no video) mines a synthetic pool of all 14 skills with every robot anchor, and an
-equal number of random pool samples is drawn. The reference policy is trained on robot only,
-robot + random and robot + mined, each with several seeds, and scored by the masked MSE of
-sampled action chunks on the held-out store, in original units (each model normalises with its
-own training statistics, so normalised errors of different streams are not comparable): the 42
-shared dims and all 88.
+equal number of random pool samples is drawn. Three arms — robot only, robot + random, robot +
+mined — are trained with several seeds, each **to convergence**: early stopping on a validation
+split of the cell's own robot training data (:func:`simdex.train.data.validation_split`; test
+episodes never), under a step cap the stop should not reach. Every arm normalises with the
+robot data's statistics.
+
+**Scores** on the test store, in original units: the single-sample MSE, the MSE of the mean of
+``K`` samples (the headline) and the energy score, on the 42 shared dims and all 88, beside two
+trivial predictors (constant training mean, held input state). Gains of mined over random are
+paired by seed, with a 95 % t-interval over seeds. The **robot-data saving**: the robot data
+robot + random needs to reach robot + mined's error at 0.5×, interpolated on log scale, with a
+bootstrap interval over seeds.
+
+**Flywheel.** At 0.5×, closed-loop adaptive mining (:func:`simdex.train.flywheel.flywheel`,
+two rounds) against one-shot mining at the same human budget, per round and seed.
+
+**G1 row.** The bundled real G1 + Inspire episodes: trained on 2 / 5 / 10 / 25 episodes, tested
+on 20 fixed held-out ones; human data mined from the bundled real EgoDex pool against random.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -28,30 +42,46 @@ from simdex.bench import data as bd
 log = logging.getLogger(__name__)
 
 STREAMS = ("robot only", "robot + random", "robot + mined")
+HEADLINE = "mse_mean_shared"
+"""The headline score: MSE of the mean of K samples on the 42 shared dims."""
+METRICS = {"mse_shared": "42-D MSE, 1 sample", HEADLINE: "42-D MSE, mean of K",
+           "es_shared": "42-D energy score", "mse_mean_all": "88-D MSE, mean of K",
+           "es_all_norm": "88-D energy score (normalised)"}
+G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: under 45 minutes on two shared cores)."""
+    """Sizes of the benchmark (defaults: about 30 minutes on two shared cores)."""
 
-    base_episodes: int = 4              # robot episodes per target skill at 1x
-    scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
+    base_episodes: int = 8              # robot episodes per target skill at 1x
+    scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
     heldout_episodes: int = 3
     pool_samples: int = 200_000
     seeds: tuple[int, ...] = (0, 1, 2)
-    steps: int = 400
+    max_steps: int = 4000               # step cap; early stopping should end training first
+    patience: int = 4                   # validation checks without improvement
+    val_every: int = 100
+    lr: float = 1e-3
     batch_size: int = 32
     d_model: int = 64
     n_layers: int = 2
     d_ff: int = 256
     eval_samples: int = 256
+    k_samples: int = 8
     per_anchor: int = 10
     seed: int = 0                       # data seed
     workers: int = 2
+    flywheel_rounds: int = 2            # 0: no flywheel part
+    flywheel_scale: float = 0.5
+    g1_train: tuple[int, ...] = (2, 5, 10, 25)   # empty: no G1 row
+    g1_test: int = 20
+    g1_per_anchor: int = 3
 
 
 QUICK = CotrainConfig(base_episodes=2, scales=(0.5, 1.0), heldout_episodes=1,
-                      pool_samples=20_000, seeds=(0, 1, 2), steps=20, eval_samples=32)
+                      pool_samples=20_000, seeds=(0, 1), max_steps=60, patience=1,
+                      val_every=20, eval_samples=32, k_samples=2, g1_train=(2, 5), g1_test=3)
 
 
 def _episodes(cfg: CotrainConfig, scale: float) -> int:
@@ -78,7 +108,7 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
                                                 per_anchor=cfg.per_anchor))
         count = Run.open(mined).mined.num_rows
         rnd = work / "runs" / f"random_{n}"
-        sample_random(pool, count, cfg.seed, rnd)
+        sample_random(pool, count, cfg.seed, rnd, overwrite=True)
         share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
                                 np.asarray(pool.column("task")), bd.TARGETS)
         out["scales"][scale] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
@@ -87,11 +117,25 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
     return out
 
 
-TRAIN_SETTINGS = ("steps", "batch_size", "d_model", "n_layers", "d_ff", "eval_samples")
+TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "lr", "batch_size", "d_model",
+                  "n_layers", "d_ff", "eval_samples", "k_samples")
 """The :class:`CotrainConfig` fields that change a trained cell's result."""
 
 
-def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout) -> str:
+def train_config(cfg: CotrainConfig, seed: int):
+    """The :class:`simdex.train.loop.TrainConfig` of every cell of the benchmark."""
+    from simdex.train.loop import TrainConfig
+    from simdex.train.model import PolicyConfig
+
+    policy = PolicyConfig(d_model=cfg.d_model, n_layers=cfg.n_layers, d_ff=cfg.d_ff)
+    return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
+                       policy=policy, warmup=min(100, cfg.max_steps // 4),
+                       checkpoint_every=cfg.max_steps, patience=cfg.patience,
+                       val_every=cfg.val_every)
+
+
+def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
+             extra=None) -> str:
     """A short digest of everything a cell's result depends on: its training settings, seed,
     and the robot, human and held-out inputs (store checksums; the mined table's sha256)."""
     from simdex.build import digest
@@ -100,123 +144,529 @@ def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout) 
 
     parts = [{k: getattr(cfg, k) for k in TRAIN_SETTINGS}, seed, store_checksum(robot),
              store_checksum(heldout),
-             sha256_file(Path(human) / "mined.parquet") if human is not None else None]
+             sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
     return digest(parts)[:12]
 
 
-def train_cell(work: Path, cfg: CotrainConfig, robot, human: Path | None, heldout, seed: int,
-               name: str) -> dict:
-    """Train one model and score it on the held-out store (cached as ``<name>.json``)."""
+def _cell(task: tuple) -> dict:
+    """One unit of work (picklable): train one model, score it on the test store (cached as
+    ``cells/<name>-<key>.json``)."""
     import torch
 
+    from simdex.store import Store
     from simdex.train.evaluate import evaluate
-    from simdex.train.loop import TrainConfig, train
-    from simdex.train.model import PolicyConfig
+    from simdex.train.loop import train
 
-    key = cell_key(cfg, seed, robot, human, heldout)
+    work, cfg_d, robot, human, heldout, seed, name = task
+    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+    work = Path(work)
+    robot_s, heldout_s = Store.open(robot), Store.open(heldout)
+    key = cell_key(cfg, seed, robot_s, human, heldout_s)
     res_file = work / "cells" / f"{name}-{key}.json"
     if res_file.exists():
         return json.loads(res_file.read_text())
     torch.set_num_threads(1)
-    policy = PolicyConfig(d_model=cfg.d_model, n_layers=cfg.n_layers, d_ff=cfg.d_ff)
-    tc = TrainConfig(steps=cfg.steps, batch_size=cfg.batch_size, seed=seed, policy=policy,
-                     warmup=min(100, cfg.steps // 4), checkpoint_every=cfg.steps)
     t = time.perf_counter()
     model = work / "models" / f"{name}-{key}"  # a model of other settings is never resumed
-    train(robot.path, model, human=human, config=tc)
-    ev = evaluate(model, heldout.path, n_samples=cfg.eval_samples, seed=0)
-    res = ev.to_dict() | {"train_s": time.perf_counter() - t}
+    tr = train(robot, model, human=human, config=train_config(cfg, seed))
+    ev = evaluate(model, heldout, n_samples=cfg.eval_samples, seed=0, k_samples=cfg.k_samples)
+    res = ev.to_dict() | {"train_s": time.perf_counter() - t, "steps": tr.step,
+                          "best_step": tr.best_step, "stopped_early": tr.stopped_early,
+                          "val_rule": tr.validation["rule"], "seed": seed,
+                          "train_samples": tr.validation["train_samples"],
+                          "val_samples": tr.validation["val_samples"]}
     res_file.parent.mkdir(parents=True, exist_ok=True)
     res_file.write_text(json.dumps(res))
     return res
 
 
-def run_benchmark(work: str | Path, cfg: CotrainConfig) -> dict:
-    """Every (scale, stream, seed) cell; returns per (scale, stream) mean and std."""
-    work = Path(work)
-    t0 = time.perf_counter()
-    data = prepare(work, cfg)
-    prep_s = time.perf_counter() - t0
-    cells = []
+def _map(cfg: CotrainConfig, fn, tasks: list) -> list:
+    from simdex.engines.local import LocalEngine
+
+    return LocalEngine(max(1, min(cfg.workers, len(tasks)))).map(fn, tasks)
+
+
+def _summary(res: list[dict]) -> dict:
+    """Mean and sample std (ddof 1) over seeds of every score, and the per-seed values."""
+    row = {}
+    for key in ("mse_shared", "mse_all", "mse_mean_shared", "mse_mean_all", "es_shared",
+                "es_all", "es_all_norm", "es_shared_norm", "baseline_mean_shared",
+                "baseline_hold_shared", "baseline_mean_all", "baseline_hold_all", "steps",
+                "best_step"):
+        v = np.array([r.get(key, np.nan) if r.get(key) is not None else np.nan for r in res],
+                     dtype=np.float64)
+        row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+        row[f"{key}_seeds"] = v.tolist()
+    row["stopped_early"] = int(sum(bool(r.get("stopped_early")) for r in res))
+    row["n_seeds"] = len(res)
+    row["val_rule"] = sorted({r.get("val_rule", "?") for r in res})
+    row["train_s"] = float(np.mean([r["train_s"] for r in res]))
+    return row
+
+
+def run_grid(work: Path, cfg: CotrainConfig, data: dict) -> list[dict]:
+    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream)."""
+    tasks, meta = [], []
     for scale, d in data["scales"].items():
         for stream in STREAMS:
             human = {"robot only": None, "robot + random": d["random"],
                      "robot + mined": d["mined"]}[stream]
-            res = []
             for seed in cfg.seeds:
                 name = f"{d['episodes']}ep_{stream.replace(' + ', '_').replace(' ', '_')}_s{seed}"
-                log.info("training %s", name)
-                res.append(train_cell(work, cfg, d["robot"], human, data["heldout"], seed, name))
-            row = {"scale": scale, "episodes": d["episodes"], "stream": stream,
-                   "human_samples": 0 if human is None else d["count"],
-                   "robot_samples": d["robot_samples"], "target_share": d["target_share"]}
-            for key in ("mse_shared", "mse_all", "mse_all_norm", "baseline_mean_shared",
-                        "baseline_hold_shared"):
-                v = np.array([r.get(key, np.nan) for r in res])
-                # the sample std over seeds (ddof 1): these are a sample of seeds
-                row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
-            row["train_s"] = float(np.mean([r["train_s"] for r in res]))
-            cells.append(row)
-    out = {"config": asdict(cfg), "prep_s": prep_s, "cells": cells,
-           "total_s": time.perf_counter() - t0,
+                tasks.append((str(work), asdict(cfg), str(d["robot"].path),
+                              None if human is None else str(human),
+                              str(data["heldout"].path), seed, name))
+            meta.append((scale, stream, d, human))
+    results = _map(cfg, _cell, tasks)
+    rows, n = [], len(cfg.seeds)
+    for i, (scale, stream, d, human) in enumerate(meta):
+        rows.append({"scale": scale, "episodes": d["episodes"], "stream": stream,
+                     "human_samples": 0 if human is None else d["count"],
+                     "robot_samples": d["robot_samples"], "target_share": d["target_share"],
+                     **_summary(results[i * n:(i + 1) * n])})
+    return rows
+
+
+# -- flywheel ---------------------------------------------------------------------------------
+def _flywheel_task(task: tuple) -> dict:
+    """One seed's flywheel and its one-shot arm, each round scored on the test store."""
+    import torch
+
+    from simdex.cascade.mine import MineConfig
+    from simdex.store import Store
+    from simdex.train.evaluate import evaluate
+    from simdex.train.flywheel import FlywheelConfig, flywheel
+    from simdex.train.loop import train
+
+    work, cfg_d, robot, pool, heldout, seed = task
+    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+    work = Path(work)
+    key = cell_key(cfg, seed, Store.open(robot), None, Store.open(heldout),
+                   extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
+    res_file = work / "cells" / f"flywheel_s{seed}-{key}.json"
+    if res_file.exists():
+        return json.loads(res_file.read_text())
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    out = work / "flywheel" / f"s{seed}-{key}"
+    tc = train_config(cfg, seed)
+    fw = flywheel(robot, pool, out, FlywheelConfig(
+        rounds=cfg.flywheel_rounds, per_anchor=cfg.per_anchor, k_samples=cfg.k_samples,
+        mine=MineConfig(stages=("recall", "rank")), train=tc))
+    score = {}
+    for r in fw.rounds:
+        ev = evaluate(r["model"], heldout, n_samples=cfg.eval_samples, seed=0,
+                      k_samples=cfg.k_samples)
+        score[f"round {r['round']}"] = ev.to_dict() | {"samples": r["total"],
+                                                      "steps": r["steps"]}
+    one = train(robot, out / "one-shot" / "model", human=fw.one_shot, config=tc)
+    ev = evaluate(out / "one-shot" / "model", heldout, n_samples=cfg.eval_samples, seed=0,
+                  k_samples=cfg.k_samples)
+    score["one-shot"] = ev.to_dict() | {"samples": fw.budget, "steps": one.step}
+    res = {"seed": seed, "budget": fw.budget, "stopped": fw.stopped, "rounds": fw.rounds,
+           "scores": score, "flywheel_s": time.perf_counter() - t}
+    res_file.parent.mkdir(parents=True, exist_ok=True)
+    res_file.write_text(json.dumps(res))
+    return res
+
+
+def run_flywheel(work: Path, cfg: CotrainConfig, data: dict) -> dict | None:
+    if cfg.flywheel_rounds < 1:
+        return None
+    scale = min(data["scales"], key=lambda s: abs(s - cfg.flywheel_scale))
+    d = data["scales"][scale]
+    tasks = [(str(work), asdict(cfg), str(d["robot"].path), str(data["pool"].path),
+              str(data["heldout"].path), seed) for seed in cfg.seeds]
+    return {"scale": scale, "episodes": d["episodes"], "seeds": _map(cfg, _flywheel_task, tasks)}
+
+
+# -- G1 row -----------------------------------------------------------------------------------
+def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
+    """G1 stores: ``g1_test`` fixed test episodes (the last ids) and nested training subsets
+    (a seeded order of the rest); the real EgoDex pool; mined and random runs per subset."""
+    from simdex.cascade.mine import MineConfig, mine, sample_random
+    from simdex.cascade.run import Run
+    from simdex.pool import Pool
+    from simdex.robot import RobotStore
+    from simdex.robot.align import align
+    from simdex.sources.lerobot import LeRobotDataset
+
+    src = data_dir / "g1_inspire_pick_bottle"
+    if not cfg.g1_train or not (src / "meta" / "info.json").exists():
+        return None
+    g1 = work / "g1"
+    ids = [e.index for e in LeRobotDataset.open(src).episodes]
+    test_ids, rest = ids[-cfg.g1_test:], ids[:-cfg.g1_test]
+    order = np.random.default_rng(cfg.seed).permutation(rest).tolist()
+
+    def store(name: str, episodes: list[int]):
+        ds = bd.lerobot_subset(src, g1 / f"{name}_ds", episodes)
+        return RobotStore.import_dataset(ds, "g1_inspire", g1 / name, workers=1)
+
+    pool = Pool.build(data_dir / "egodex_sample", g1 / "pool", workers=1)
+    test = store("test", test_ids)
+    out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids}
+    for n in cfg.g1_train:
+        robot = store(f"train_{n}", order[:n])
+        align(robot, pool, reuse=True)
+        mined = g1 / "runs" / f"mined_{n}"
+        mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
+                                            per_anchor=cfg.g1_per_anchor))
+        count = Run.open(mined).mined.num_rows
+        rnd = g1 / "runs" / f"random_{n}"
+        sample_random(pool, count, cfg.seed, rnd, overwrite=True)
+        overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
+        out["scales"][n] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
+                            "count": count, "robot_samples": robot.n_samples,
+                            "target_share": overlap / max(count, 1)}
+    out["pool_samples"] = pool.n_samples
+    out["pool_valid"] = int((np.asarray(pool.sample_valid) > 0).sum())
+    return out
+
+
+def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
+    g = prepare_g1(work, cfg, data_dir)
+    if g is None:
+        return None
+    rows = run_grid(work / "g1", cfg, g)
+    for r in rows:
+        r["overlap_mined_random"] = r.pop("target_share")
+    return {"rows": rows, "pool_samples": g["pool_samples"], "pool_valid": g["pool_valid"],
+            "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples}
+
+
+def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA) -> dict:
+    """The grid, the flywheel and the G1 row; returns everything the section shows."""
+    work = Path(work)
+    t0 = time.perf_counter()
+    data = prepare(work, cfg)
+    prep_s = time.perf_counter() - t0
+    cells = run_grid(work, cfg, data)
+    grid_s = time.perf_counter() - t0 - prep_s
+    t = time.perf_counter()
+    fly = run_flywheel(work, cfg, data)
+    fly_s = time.perf_counter() - t
+    t = time.perf_counter()
+    g1 = run_g1(work, cfg, data_dir)
+    g1_s = time.perf_counter() - t
+    out = {"config": asdict(cfg), "prep_s": prep_s, "grid_s": grid_s, "flywheel_s": fly_s,
+           "g1_s": g1_s, "cells": cells, "flywheel": fly, "g1": g1,
+           "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
            "pool_samples": data["pool"].n_samples, "heldout_samples": data["heldout"].n_samples}
     (work / "results.json").write_text(json.dumps(out, indent=1))
     return out
 
 
-def gains(cells: list[dict], key: str) -> dict[float, float]:
-    """Relative gain (%) of mined over random per scale: (random − mined) / random."""
-    by = {(c["scale"], c["stream"]): c[key][0] for c in cells}
-    return {s: 100.0 * (by[(s, "robot + random")] - by[(s, "robot + mined")])
-            / by[(s, "robot + random")] for s in sorted({c["scale"] for c in cells})}
+# -- statistics -------------------------------------------------------------------------------
+def t_interval(x, level: float = 0.95) -> tuple[float, float, float]:
+    """Mean and two-sided ``level`` t-interval of a sample ``x`` (n ≥ 2; NaN bounds else)."""
+    from scipy import stats
+
+    x = np.asarray(x, dtype=np.float64)
+    m = float(x.mean())
+    if len(x) < 2:
+        return m, float("nan"), float("nan")
+    h = float(stats.t.ppf(0.5 + level / 2, len(x) - 1) * x.std(ddof=1) / np.sqrt(len(x)))
+    return m, m - h, m + h
 
 
-def reading(cells: list[dict]) -> list[str]:
+def paired_gain(cells: list[dict], metric: str, scale, better: str = "robot + mined",
+                worse: str = "robot + random") -> dict:
+    """Per-seed relative gain (%) of ``better`` over ``worse`` at one scale (same seeds)."""
+    by = {c["stream"]: c for c in cells if c["scale"] == scale}
+    a = np.array(by[worse][f"{metric}_seeds"])
+    b = np.array(by[better][f"{metric}_seeds"])
+    g = 100.0 * (a - b) / a
+    m, lo, hi = t_interval(g)
+    diff = a - b
+    return {"gain": m, "lo": lo, "hi": hi, "seeds": g.tolist(),
+            "diff_mean": float(diff.mean()),
+            "diff_sd": float(diff.std(ddof=1)) if len(diff) > 1 else 0.0,
+            "beyond_std": bool(diff.mean() > max(by[worse][metric][1], by[better][metric][1])),
+            "wins": int((diff > 0).sum()), "n": len(diff)}
+
+
+def crossing(scales: np.ndarray, errs: np.ndarray, target: float) -> float:
+    """The scale at which the error curve ``errs`` (over ``scales``, ascending) first falls to
+    ``target``, linear in log2(scale); inf if it never does, 0 if it starts below."""
+    x = np.log2(scales)
+    if errs[0] <= target:
+        return 0.0
+    for i in range(len(x) - 1):
+        if errs[i + 1] <= target:
+            f = (errs[i] - target) / (errs[i] - errs[i + 1])
+            return float(2 ** (x[i] + f * (x[i + 1] - x[i])))
+    return float("inf")
+
+
+def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
+                 n_boot: int = 2000, seed: int = 0) -> dict | None:
+    """How much robot data robot + random needs to match robot + mined at ``at``×.
+
+    The saving factor is ``s* / at``, where ``s*`` is where the seed-mean robot + random curve
+    reaches robot + mined's seed-mean error at ``at``. Its interval: a bootstrap over seeds
+    (seed indices resampled with replacement, the same for both arms, since a seed is paired),
+    percentiles 2.5 and 97.5; a curve that never reaches the target counts as infinite.
+    """
+    scales = np.array(sorted({c["scale"] for c in cells}))
+    if at not in scales:
+        return None
+    rnd = np.array([next(c for c in cells if c["scale"] == s and c["stream"] == "robot + random")
+                    [f"{metric}_seeds"] for s in scales])                       # (S, n)
+    mined = np.array(next(c for c in cells if c["scale"] == at and c["stream"] == "robot + mined")
+                     [f"{metric}_seeds"])                                       # (n,)
+    point = crossing(scales, rnd.mean(1), float(mined.mean())) / at
+    rng = np.random.default_rng(seed)
+    n = rnd.shape[1]
+    boot = []
+    for _ in range(n_boot):
+        i = rng.integers(0, n, n)
+        boot.append(crossing(scales, rnd[:, i].mean(1), float(mined[i].mean())) / at)
+    boot = np.array(boot)
+    per_seed = [crossing(scales, rnd[:, j], float(mined[j])) / at for j in range(n)]
+    return {"factor": point, "lo": float(np.percentile(boot, 2.5)),
+            "hi": float(np.percentile(boot, 97.5)), "per_seed": per_seed,
+            "max_factor": float(scales[-1] / at), "at": at, "metric": metric}
+
+
+# -- the section ------------------------------------------------------------------------------
+def _pm(v: tuple[float, float], mult: float = 1e3) -> str:
+    return f"{v[0] * mult:.3f} ± {v[1] * mult:.3f}"
+
+
+def _factor(x: float, cap: float) -> str:
+    if np.isinf(x):
+        return f"> {cap:g}×"
+    if x == 0:
+        return "< 1×"
+    return f"{x:.2f}×"
+
+
+def _grid_rows(cells: list[dict], scale_label) -> list[dict]:
+    rows = []
+    for r in cells:
+        rows.append({
+            "robot eps": r["episodes"], "scale": scale_label(r), "arm": r["stream"],
+            "human samples": r["human_samples"],
+            "steps used (early stops)": f"{r['steps'][0]:.0f} ({r['stopped_early']}/"
+                                        f"{r['n_seeds']})",
+            "validation": "/".join(r["val_rule"]),
+            "42-D MSE 1 sample": _pm(r["mse_shared"]),
+            "42-D MSE mean of K": _pm(r["mse_mean_shared"]),
+            "42-D energy score": _pm(r["es_shared"], 1e2),
+            "42-D const. mean / held state": f"{r['baseline_mean_shared'][0] * 1e3:.3f} / "
+                                             f"{r['baseline_hold_shared'][0] * 1e3:.3f}",
+            "88-D MSE mean of K": _pm(r["mse_mean_all"]),
+            "88-D const. mean / held state": f"{r['baseline_mean_all'][0] * 1e3:.2f} / "
+                                             f"{r['baseline_hold_all'][0] * 1e3:.2f}"})
+    return rows
+
+
+def _beats_baselines(cells: list[dict], metric: str, base: str) -> tuple[int, int]:
+    ok = sum(c[metric][0] < min(c[f"baseline_mean_{base}"][0], c[f"baseline_hold_{base}"][0])
+             for c in cells)
+    return ok, len(cells)
+
+
+def targets(res: dict) -> list[dict]:
+    """The issue's targets, each met or not from the measured numbers."""
+    cells = res["cells"]
+    scales = sorted({c["scale"] for c in cells})
+    by = {(c["scale"], c["stream"]): c for c in cells}
+    out = []
+    ok42, n = _beats_baselines(cells, HEADLINE, "shared")
+    ok88, _ = _beats_baselines(cells, "mse_mean_all", "all")
+    out.append({"target": "every trained arm beats both trivial baselines",
+                "measured": f"42-D mean-of-K MSE below both at {ok42}/{n} cells; 88-D at "
+                            f"{ok88}/{n}", "met": "met" if ok42 == n and ok88 == n else "not met"})
+    ro = [by[(s, "robot only")][HEADLINE][0] for s in scales]
+    falls = sum(b < a for a, b in zip(ro, ro[1:], strict=False))
+    out.append({"target": f"robot-only error falls from {scales[0]:g}x to {scales[-1]:g}x",
+                "measured": ", ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3); falls at "
+                            f"{falls}/{len(ro) - 1} steps",
+                "met": "met" if ro[-1] < ro[0] and falls >= len(ro) - 2 else "not met"})
+    pg = {s: paired_gain(cells, HEADLINE, s) for s in scales}
+    beyond = [s for s in scales if pg[s]["beyond_std"]]
+    out.append({"target": "mined beats random beyond one std at every scale",
+                "measured": f"at {len(beyond)}/{len(scales)} scales "
+                            f"({', '.join(f'{s:g}x' for s in beyond) or 'none'})",
+                "met": "met" if len(beyond) == len(scales) else "not met"})
+    low = [pg[s]["gain"] for s in scales if s <= 0.5]
+    high = [pg[s]["gain"] for s in scales if s >= 2]
+    if low and high:
+        gl, gh = float(np.mean(low)), float(np.mean(high))
+        out.append({"target": "gain at ≤ 0.5x above gain at ≥ 2x (RQ2)",
+                    "measured": f"{gl:+.1f}% against {gh:+.1f}%",
+                    "met": "met" if gl > gh else "not met"})
+    sav = robot_saving(cells)
+    if sav:
+        out.append({"target": "robot-data saving factor measured",
+                    "measured": f"{_factor(sav['factor'], sav['max_factor'])} (95% bootstrap "
+                                f"{_factor(sav['lo'], sav['max_factor'])} – "
+                                f"{_factor(sav['hi'], sav['max_factor'])}); paper 4×",
+                    "met": "met"})
+    fly = res.get("flywheel")
+    if fly:
+        last = max((r for s in fly["seeds"] for r in s["scores"] if r.startswith("round")),
+                   key=lambda k: int(k.split()[1]))
+        a = np.array([s["scores"][last][HEADLINE] for s in fly["seeds"] if last in s["scores"]])
+        b = np.array([s["scores"]["one-shot"][HEADLINE] for s in fly["seeds"]
+                      if last in s["scores"]])
+        out.append({"target": "adaptive ≤ one-shot at equal budget after 2 rounds",
+                    "measured": f"{last}: {a.mean() * 1e3:.3f} against {b.mean() * 1e3:.3f} "
+                                f"(x1e3), adaptive lower on {(a <= b).sum()}/{len(a)} seeds",
+                    "met": "met" if a.mean() <= b.mean() else "not met"})
+    g1 = res.get("g1")
+    out.append({"target": "the G1 row is filled",
+                "measured": (f"{len(g1['rows'])} cells ({len(g1['rows']) // 3} sizes x 3 arms)"
+                             if g1 else "not run"), "met": "met" if g1 else "not met"})
+    return out
+
+
+def reading(res: dict) -> list[str]:
     """Sentences that read the measured numbers (written from them, not by hand)."""
-    g = gains(cells, "mse_shared")
-    scales = sorted(g)
-    by = {(c["scale"], c["stream"]): c["mse_shared"][0] for c in cells}
-    wins = [s for s in scales if g[s] > 0]
-    lines = [f"- RQ1 (mined beats an equal amount of random human data, 42 shared dims): at "
-             f"{len(wins)} of {len(scales)} scales; gains "
-             + ", ".join(f"{g[s]:+.1f}% at {s:g}x" for s in scales) + "."]
-    low, high = scales[:max(1, len(scales) // 2)], scales[max(1, len(scales) // 2):]
-    g_low = float(np.mean([g[s] for s in low]))
-    g_high = float(np.mean([g[s] for s in high])) if high else float("nan")
-    lines.append(f"- RQ2 (gain largest when robot data is scarce): mean gain {g_low:+.1f}% at "
-                 f"the smaller scales ({', '.join(f'{s:g}x' for s in low)}) against "
-                 f"{g_high:+.1f}% at the larger ones"
-                 + (" — the paper's trend." if g_low > g_high else
-                    " — simdex does not show the paper's trend here."))
-    helps = [s for s in scales if by[(s, "robot + mined")] < by[(s, "robot only")]]
-    line = (f"- Against robot only, mined human data lowers the 42-D error at {len(helps)} of "
-            f"{len(scales)} scales.")
-    if len(helps) < len(scales):
-        line += (" Where it does not, the human stream costs more than it gives: the held-out "
-                 "error is measured on the Shadow hand's own motion, and a small policy trained "
-                 "for a few hundred steps has little capacity to spare for a second "
-                 "embodiment's distribution.")
-    if all(by[(s, "robot + random")] > max(by[(s, "robot only")], by[(s, "robot + mined")])
-           for s in scales):
-        line += (" Random human data (mostly other skills) is worst at every scale: what is "
-                 "co-trained matters, the paper's premise.")
-    lines.append(line)
-    ro = [by[(s, "robot only")] for s in scales]
-    if ro[-1] >= ro[0]:
-        lines.append(f"- Robot-only error does not fall with more robot data ({ro[0] * 1e3:.3f} "
-                     f"at {scales[0]:g}x, {ro[-1] * 1e3:.3f} at {scales[-1]:g}x, x1e3): with a "
-                     "fixed number of steps the policy is limited by training steps, not by "
-                     "data, so this scale axis does not make robot data scarce in the paper's "
-                     "sense, a likely reason RQ2 does not show here. More steps per cell (the "
-                     "--steps option) would be the test, beyond this machine's 45 minutes.")
-    lines.append("- The 88-D error is dominated by the 46 robot dims (mount pose and joint "
-                 "angles), which human samples do not carry (masked), so the human stream moves "
-                 "it much less than the 42 shared dims.")
+    cells = res["cells"]
+    scales = sorted({c["scale"] for c in cells})
+    by = {(c["scale"], c["stream"]): c for c in cells}
+    lines = []
+    ro = [by[(s, "robot only")][HEADLINE][0] for s in scales]
+    lines.append("- Scarcity axis: robot-only 42-D error (mean of K) "
+                 + " → ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3) from {scales[0]:g}x to "
+                 f"{scales[-1]:g}x"
+                 + (", so more robot data helps and the axis makes robot data scarce."
+                    if ro[-1] < ro[0] else
+                    ": it does not fall, so the axis does not make robot data scarce here."))
+    steps = {s: by[(s, "robot only")]["steps"][0] for s in scales}
+    stops = sum(c["stopped_early"] for c in cells)
+    total = sum(c["n_seeds"] for c in cells)
+    lines.append(f"- Convergence: {stops} of {total} cells ended by early stopping, the rest "
+                 f"at the {res['config']['max_steps']}-step cap; robot-only cells used "
+                 + ", ".join(f"{v:.0f}" for v in steps.values()) + " steps from the smallest "
+                 "to the largest scale.")
+    pg = {s: paired_gain(cells, HEADLINE, s) for s in scales}
+    lines.append("- RQ1, mined against random (paired by seed, 42-D mean of K): "
+                 + ", ".join(f"{pg[s]['gain']:+.1f}% [{pg[s]['lo']:+.1f}, {pg[s]['hi']:+.1f}] "
+                             f"at {s:g}x" for s in scales)
+                 + f"; mined lower on {sum(p['wins'] for p in pg.values())} of "
+                 f"{sum(p['n'] for p in pg.values())} paired seeds.")
+    vs_ro = {s: paired_gain(cells, HEADLINE, s, worse="robot only") for s in scales}
+    vs_rr = {s: paired_gain(cells, HEADLINE, s, better="robot + random", worse="robot only")
+             for s in scales}
+    lines.append("- Against robot only: mined "
+                 + ", ".join(f"{vs_ro[s]['gain']:+.1f}%" for s in scales)
+                 + "; random " + ", ".join(f"{vs_rr[s]['gain']:+.1f}%" for s in scales)
+                 + f" (at {', '.join(f'{s:g}x' for s in scales)}; positive = lower error than "
+                 "robot only).")
+    sav = robot_saving(cells)
+    if sav:
+        lines.append(f"- Robot-data saving: robot + random reaches robot + mined's 0.5x error "
+                     f"at {_factor(sav['factor'], sav['max_factor'])} the robot data (bootstrap "
+                     f"95%: {_factor(sav['lo'], sav['max_factor'])} to "
+                     f"{_factor(sav['hi'], sav['max_factor'])}; per seed "
+                     + ", ".join(_factor(f, sav["max_factor"]) for f in sav["per_seed"])
+                     + "). The paper reports 4×. A factor above "
+                     f"{sav['max_factor']:g}× would mean random never catches up within the "
+                     "grid.")
+    lines.append("- The 88-D error is dominated by the 46 robot dims (joint commands), which "
+                 "human samples do not carry (masked), so the human stream moves it much less "
+                 "than the 42 shared dims.")
     return lines
 
 
-def _pm(v: tuple[float, float], mult: float) -> str:
-    return f"{v[0] * mult:.3f} ± {v[1] * mult:.3f}"
+def _flywheel_md(fly: dict) -> list[str]:
+    seeds = fly["seeds"]
+    keys = sorted({k for s in seeds for k in s["scores"] if k.startswith("round")},
+                  key=lambda k: int(k.split()[1]))
+    rows = []
+    one = np.array([s["scores"]["one-shot"][HEADLINE] for s in seeds])
+    for k in keys:
+        have = [s for s in seeds if k in s["scores"]]
+        a = np.array([s["scores"][k][HEADLINE] for s in have])
+        samples = int(np.mean([s["scores"][k]["samples"] for s in have]))
+        row = {"arm": f"adaptive, {k}", "human samples": samples,
+               "42-D MSE mean of K (x1e3)": _pm((a.mean(), a.std(ddof=1) if len(a) > 1
+                                                 else 0.0)),
+               "42-D energy score (x1e2)": _pm(
+                   (np.mean([s["scores"][k]["es_shared"] for s in have]),
+                    np.std([s["scores"][k]["es_shared"] for s in have], ddof=1)
+                    if len(have) > 1 else 0.0), 1e2)}
+        if k == keys[-1]:
+            b = np.array([s["scores"]["one-shot"][HEADLINE] for s in have])
+            g = t_interval(100 * (b - a) / b)
+            row["paired gain over one-shot (%)"] = f"{g[0]:+.1f} [{g[1]:+.1f}, {g[2]:+.1f}]"
+        elif k == "round 1":
+            row["paired gain over one-shot (%)"] = "round 1 is one-shot at half the budget"
+        rows.append(row)
+    rows.append({"arm": "one-shot (uniform, whole budget)",
+                 "human samples": int(np.mean([s["budget"] for s in seeds])),
+                 "42-D MSE mean of K (x1e3)": _pm((one.mean(), one.std(ddof=1)
+                                                   if len(one) > 1 else 0.0)),
+                 "42-D energy score (x1e2)": _pm(
+                     (np.mean([s["scores"]["one-shot"]["es_shared"] for s in seeds]),
+                      np.std([s["scores"]["one-shot"]["es_shared"] for s in seeds], ddof=1)
+                      if len(seeds) > 1 else 0.0), 1e2)})
+    from simdex.bench import table
+
+    spread = [r.get("weight_max_over_mean") for s in seeds for r in s["rounds"][1:]]
+    stopped = [s["stopped"] for s in seeds if s["stopped"]]
+    return [f"**Flywheel** at {fly['scale']:g}x ({fly['episodes']} episodes per skill; "
+            f"`simdex.train.flywheel`, {len(keys)} rounds, seeds {[s['seed'] for s in seeds]}): "
+            "round 1 spends half the budget with every anchor alike; round 2 scores the round-1 "
+            "policy on the held-out validation windows of the robot training data and gives "
+            "each anchor a share of the other half in proportion to the error of its nearest "
+            "held-out window. One-shot: one uniform round with the whole budget, from the same "
+            "candidate lists. Each model trains to convergence like the grid's cells. "
+            + (f"Round-2 anchor weights: the largest is {np.mean(spread):.1f}× the mean "
+               "(mean over seeds). " if spread and all(v is not None for v in spread) else "")
+            + (f"Stopped early: {'; '.join(stopped)}." if stopped else ""), "",
+            table(rows), ""]
+
+
+def _g1_md(g1: dict) -> list[str]:
+    from simdex.bench import table
+
+    rows = []
+    for r in g1["rows"]:
+        rows.append({"G1 episodes": r["episodes"], "arm": r["stream"],
+                     "human samples": r["human_samples"],
+                     "steps (early stops)": f"{r['steps'][0]:.0f} ({r['stopped_early']}/"
+                                            f"{r['n_seeds']})",
+                     "validation": "/".join(r["val_rule"]),
+                     "88-D MSE mean of K (x1e3)": _pm(r["mse_mean_all"]),
+                     "88-D const. mean / held state": f"{r['baseline_mean_all'][0] * 1e3:.2f}"
+                                                      f" / {r['baseline_hold_all'][0] * 1e3:.2f}",
+                     "42-D MSE mean of K (x1e3)": _pm(r["mse_mean_shared"]),
+                     "42-D const. mean / held state":
+                         f"{r['baseline_mean_shared'][0] * 1e3:.3f} / "
+                         f"{r['baseline_hold_shared'][0] * 1e3:.3f}",
+                     "mined ∩ random": f"{r['overlap_mined_random']:.0%}"
+                     if r["stream"] != "robot only" else ""})
+    sizes = sorted({r["episodes"] for r in g1["rows"]})
+    pg42 = {n: paired_gain(g1["rows"], HEADLINE, n) for n in sizes}
+    pg88 = {n: paired_gain(g1["rows"], "mse_mean_all", n) for n in sizes}
+    by = {(r["episodes"], r["stream"]): r for r in g1["rows"]}
+    ro = [by[(n, "robot only")]["mse_mean_all"][0] for n in sizes]
+    return [f"**Real robot (G1 + Inspire)**: the bundled episodes, trained on "
+            f"{'/'.join(str(n) for n in sizes)} of them (a seeded order of the other "
+            f"{100 - len(g1['test_episodes'])}), tested on {len(g1['test_episodes'])} fixed "
+            f"held-out episodes (ids {g1['test_episodes'][0]}–{g1['test_episodes'][-1]}, "
+            f"{g1['test_samples']:,} windows); human: mined (Stage I + II, aligned, time "
+            f"scales auto) from the bundled real EgoDex pool ({g1['pool_samples']:,} windows, "
+            f"{g1['pool_valid']:,} with a valid hand) against an equal random draw. Errors in "
+            "G1 units.", "", table(rows), "",
+            "Paired gain of mined over random: 88-D "
+            + ", ".join(f"{pg88[n]['gain']:+.1f}% [{pg88[n]['lo']:+.1f}, {pg88[n]['hi']:+.1f}]"
+                        f" at {n} eps" for n in sizes) + "; 42-D "
+            + ", ".join(f"{pg42[n]['gain']:+.1f}% [{pg42[n]['lo']:+.1f}, {pg42[n]['hi']:+.1f}]"
+                        for n in sizes) + ". Robot-only 88-D error "
+            + " → ".join(f"{v * 1e3:.2f}" for v in ro) + " (x1e3).", "",
+            "What the small pool limits: the real EgoDex sample has "
+            f"{g1['pool_valid']:,} windows with a valid hand in a handful of episodes, none of "
+            "them the G1's bottle pick, so mined and random draw from nearly the same few "
+            "episodes (the overlap column) and a mined set cannot be much more relevant than "
+            "a random one; the row shows whether human data of this kind helps or hurts the "
+            "real robot's policy, not the size of a mined-over-random gain at the paper's "
+            "scale.", ""]
 
 
 def cotrain_markdown(res: dict, figures: bool = True) -> str:
@@ -224,39 +674,56 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     from simdex.bench import table
 
     c, cells = res["config"], res["cells"]
-    g42, g88 = gains(cells, "mse_shared"), gains(cells, "mse_all")
-    rows = []
-    for r in cells:
-        rows.append({"robot eps/skill": r["episodes"], "scale": f"{r['scale']:g}x",
-                     "stream": r["stream"], "human samples": r["human_samples"],
-                     "42-D MSE (x1e3)": _pm(r["mse_shared"], 1e3),
-                     "42-D constant mean / held state (x1e3)": (
-                         f"{r['baseline_mean_shared'][0] * 1e3:.3g} / "
-                         f"{r['baseline_hold_shared'][0] * 1e3:.3g}"
-                         if "baseline_mean_shared" in r else "not measured"),
-                     "88-D MSE (x1e3)": _pm(r["mse_all"], 1e3)})
-    gain_rows = [{"scale": f"{s:g}x", "gain 42-D (%)": g42[s], "gain 88-D (%)": g88[s],
-                  "mined share of target skills": next(
-                      x["target_share"] for x in cells if x["scale"] == s)} for s in g42]
+    scales = sorted({x["scale"] for x in cells})
+    gain_rows = []
+    for s in scales:
+        row = {"scale": f"{s:g}x"}
+        for m, label in METRICS.items():
+            p = paired_gain(cells, m, s)
+            row[f"{label} (%)"] = f"{p['gain']:+.1f} [{p['lo']:+.1f}, {p['hi']:+.1f}]"
+        p = paired_gain(cells, HEADLINE, s)
+        row["beyond 1 std"] = "yes" if p["beyond_std"] else "no"
+        row["mined share of target skills"] = next(x["target_share"] for x in cells
+                                                    if x["scale"] == s)
+        gain_rows.append(row)
     out = [f"Robot: Shadow-hand demos of {', '.join(bd.TARGETS)}, base {c['base_episodes']} "
-           f"episodes per skill (seed {c['seed'] + 1}); held-out {c['heldout_episodes']} "
-           f"per skill (seed {c['seed'] + 2}, {res['heldout_samples']:,} samples, "
-           f"{c['eval_samples']} scored per model). Pool: {res['pool_samples']:,} synthetic "
-           f"samples (seed {c['seed']}). Policy d_model {c['d_model']}, {c['n_layers']} layers, "
-           f"{c['steps']} steps of batch {c['batch_size']}, seeds {list(c['seeds'])}, one torch "
-           f"thread per run; mined = Stage I + II, top {c['per_anchor']} per anchor; random = "
-           f"equal count. Held-out action-chunk MSE in original units, mean ± sample std (ddof "
-           f"1) over seeds; beside it the trivial predictors on the same entries (the constant "
-           f"training mean; the held input state). "
-           f"Inputs {res['prep_s']:.0f} s, whole benchmark {res['total_s']:.0f} s.", "",
-           table(rows), "", "**Relative gain of mined over random** ((random − mined) / random;"
-           " positive = mined better):", "", table(gain_rows), "", "**Reading.**", "",
-           *reading(cells), ""]
+           f"episodes per skill at 1x (seed {c['seed'] + 1}), scales "
+           f"{', '.join(f'{s:g}x' for s in scales)}; test store {c['heldout_episodes']} other "
+           f"episodes per skill (seed {c['seed'] + 2}, {res['heldout_samples']:,} windows, "
+           f"{c['eval_samples']} scored per model with K = {c['k_samples']} samples each). Pool: "
+           f"{res['pool_samples']:,} synthetic samples (seed {c['seed']}). Policy d_model "
+           f"{c['d_model']}, {c['n_layers']} layers, batch {c['batch_size']}, lr {c['lr']:g}, "
+           f"seeds {list(c['seeds'])}, one torch thread per run, {c['workers']} runs at a time. "
+           f"Each cell trains to convergence: early stopping on a validation split of its own "
+           f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
+           f"the fallback, marked `windows`: the last 10 % of each episode's windows, the 30 "
+           f"overlapping ones before them dropped from training), checked every "
+           f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; the "
+           f"best check's parameters are kept. Mined = Stage I + II, top {c['per_anchor']} per "
+           f"anchor; random = equal count. Every arm normalises with the robot data's "
+           f"statistics. Test-store scores in original units, mean ± sample std (ddof 1) over "
+           f"seeds, MSE x1e3, energy score x1e2; beside them the trivial predictors on the same "
+           f"entries (constant training mean; held input state). Times: inputs "
+           f"{res['prep_s']:.0f} s, grid {res['grid_s']:.0f} s, flywheel "
+           f"{res['flywheel_s']:.0f} s, G1 {res['g1_s']:.0f} s, whole benchmark "
+           f"{res['total_s']:.0f} s; load average at the end {res['load_avg']:.1f} (other jobs "
+           f"shared the 2 cores).", "",
+           table(_grid_rows(cells, lambda r: f"{r['scale']:g}x")), "",
+           "**Paired gain of mined over random** ((random − mined) / random per seed, mean "
+           "[95% t-interval over seeds]; positive = mined better):", "",
+           table(gain_rows), ""]
+    if res.get("flywheel"):
+        out += _flywheel_md(res["flywheel"])
+    if res.get("g1"):
+        out += _g1_md(res["g1"])
+    out += ["**Targets** (headline score: 42-D MSE of the mean of K samples):", "",
+            table(targets(res)), "", "**Reading.**", "", *reading(res), ""]
     if figures:
         from simdex.bench.plots import FIGURES, scale_figure
 
-        scale_figure(cells,
-                     FIGURES / "cotrain_scale.png")
+        scale_figure(cells, FIGURES / "cotrain_scale.png",
+                     keys=(("mse_mean_shared", "shared 42 dims, mean of K"),
+                           ("mse_mean_all", "all 88 dims, mean of K")))
         out += ["![error vs robot-data scale](figures/cotrain_scale.png)", ""]
     return "\n".join(out)
 
@@ -264,16 +731,30 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 def register(sub) -> None:
     p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
     add_result_args(p, "out/bench/cotrain")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps per trained model")
     p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="step cap per trained model (early stopping ends training first)")
+    p.add_argument("--base-episodes", type=int, default=None,
+                   help="robot episodes per skill at 1x (default 8)")
+    p.add_argument("--large", action="store_true",
+                   help="a larger run (5 seeds, 300 scored windows, patience 6): hours, "
+                   "not the default 30 minutes")
+    p.add_argument("--data", default=str(G1_DATA),
+                   help="folder with g1_inspire_pick_bottle/ and egodex_sample/ (G1 row)")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    cfg = replace(QUICK if args.quick else CotrainConfig(), workers=args.workers)
-    if args.steps:
-        cfg = replace(cfg, steps=args.steps)
+    cfg = QUICK if args.quick else CotrainConfig()
+    if args.large:
+        cfg = replace(cfg, seeds=tuple(range(5)), eval_samples=300, patience=6)
+    cfg = replace(cfg, workers=args.workers)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))
-    return run_and_publish(args, "cotrain", lambda: run_benchmark(args.work, cfg),
+    if args.max_steps:
+        cfg = replace(cfg, max_steps=args.max_steps)
+    if args.base_episodes:
+        cfg = replace(cfg, base_episodes=args.base_episodes)
+    return run_and_publish(args, "cotrain",
+                           lambda: run_benchmark(args.work, cfg, Path(args.data)),
                            cotrain_markdown)

@@ -50,16 +50,17 @@ def precision_figure(panels: dict[str, dict[str, dict]], random_p: float,
     return _save(fig, path)
 
 
-def scale_figure(cells: list[dict], path: str | Path) -> Path:
-    """Held-out error against robot-data scale, one line per human stream, 42 and 88 dims.
+def scale_figure(cells: list[dict], path: str | Path,
+                 keys: tuple = (("mse_shared", "shared 42 dims"), ("mse_all", "all 88 dims"))
+                 ) -> Path:
+    """Held-out error against robot-data scale, one line per human stream, one panel per key.
 
-    ``cells`` rows: ``scale``, ``stream``, ``mse_shared`` and ``mse_all`` as (mean, std),
-    original units.
+    ``cells`` rows: ``scale``, ``stream`` and each of ``keys``' scores as (mean, std), original
+    units; ``keys``: two (score, panel title) pairs.
     """
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, key, title in ((axes[0], "mse_shared", "shared 42 dims"),
-                           (axes[1], "mse_all", "all 88 dims")):
+    for ax, (key, title) in zip(axes, keys, strict=True):
         for stream in sorted({c["stream"] for c in cells}):
             rows = sorted((c for c in cells if c["stream"] == stream), key=lambda c: c["scale"])
             s = [c["scale"] for c in rows]

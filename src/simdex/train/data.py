@@ -456,8 +456,8 @@ class ValidationSplit:
     ----------
     train : int64 array of shape (n_train,), sample ids trained on
     val : int64 array of shape (n_val,), sample ids held out for early stopping
-    rule : "episodes" (whole episodes of every task held out) or "windows" (the fallback: the
-        last windows of every episode)
+    rule : "episodes" (whole episodes held out) or "windows" (the fallback: the last windows
+        of every episode)
     reason : why the fallback was taken ("" for "episodes")
     """
 
@@ -474,35 +474,33 @@ class ValidationSplit:
 def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
     """Hold out part of a robot store's own training data (never any test data).
 
-    The rule: every task (the ``task`` column) gives ``floor(frac · n)`` of its ``n`` episodes
-    (the last ones, by episode id) to validation, so each task is seen in both parts. When that
-    is 0 for some task (fewer than ``1 / frac`` episodes, e.g. a single episode), the split
-    would leave a task unvalidated or untrained, so the **fallback** holds out the last
-    ``frac / 2`` (at least one) windows of every episode instead, and drops the training windows
-    whose chunks overlap them (the ``HORIZON`` windows before), so no validated frame is trained
-    on. The fallback is logged as a warning and named in :attr:`ValidationSplit.rule`.
+    The rule: ``k = floor(frac · n)`` of the store's ``n`` episodes go to validation, evenly
+    spaced in episode order (episode ``int((i + 0.5) · n / k)`` for ``i < k``), so a store
+    written task by task gives each task its share. When ``k`` is 0 (fewer than ``1 / frac``
+    episodes, e.g. a single demonstration) no whole episode can be spared, so the **fallback**
+    holds out the last ``frac / 2`` (at least one) windows of every episode instead and drops
+    the training windows whose chunks overlap them (the ``HORIZON`` windows before), so no
+    validated frame is trained on. The fallback is logged as a warning and named in
+    :attr:`ValidationSplit.rule`.
     """
     if not 0.0 < frac < 1.0:
         raise SimdexError(f"validation fraction must be in (0, 1), not {frac}")
     ep_of = store.sample_episode                                            # (n_samples,)
-    tasks = store.column("task")
-    by_task: dict[str, list[int]] = {}
-    for e in np.unique(ep_of).tolist():
-        by_task.setdefault(str(tasks[e]), []).append(e)
-    held = {t: int(np.floor(frac * len(eps))) for t, eps in by_task.items()}
-    if all(h > 0 for h in held.values()):
-        val_eps = np.array(sorted(e for t, eps in by_task.items() for e in eps[-held[t]:]))
+    episodes = np.unique(ep_of)
+    n = len(episodes)
+    k = int(np.floor(frac * n))
+    if k > 0:
+        val_eps = episodes[[int((i + 0.5) * n / k) for i in range(k)]]
         is_val = np.isin(ep_of, val_eps)
         return ValidationSplit(np.flatnonzero(~is_val).astype(np.int64),
                                np.flatnonzero(is_val).astype(np.int64), "episodes")
-    few = min(len(eps) for eps in by_task.values())
-    reason = (f"a task has {few} episode{'s' if few != 1 else ''} (< {int(np.ceil(1 / frac))}), "
-              f"so no whole episode can be held out; holding out the last {frac / 2:.0%} of "
-              "each episode's windows instead")
+    reason = (f"{n} episode{'s' if n != 1 else ''} (< {int(np.ceil(1 / frac))}), so no whole "
+              f"episode can be held out; holding out the last {frac / 2:.0%} of each "
+              "episode's windows instead")
     log.warning("%s: validation split: %s", store.path, reason)
     train, val = [], []
     start = store.sample_start
-    for e in np.unique(ep_of).tolist():
+    for e in episodes.tolist():
         ids = np.flatnonzero(ep_of == e)
         ids = ids[np.argsort(start[ids], kind="stable")]
         k = max(1, int(round(frac / 2 * len(ids))))
