@@ -119,27 +119,54 @@ def test_peers_return_one_entry_per_episode(pool, robot):
 
 
 def test_cotrain_smoke(work, tmp_path):
-    from simdex.bench.cotrain import QUICK, STREAMS, cotrain_markdown, gains, run_benchmark
+    from simdex.bench.cotrain import (
+        QUICK,
+        STREAMS,
+        cotrain_markdown,
+        paired_gain,
+        run_benchmark,
+    )
 
     cfg = replace(QUICK, base_episodes=1, scales=(1.0,), pool_samples=4000, seeds=(0, 1),
-                  steps=4, eval_samples=16, workers=1)
+                  max_steps=4, val_every=2, eval_samples=16, workers=1, flywheel_rounds=0,
+                  g1_train=())
     res = run_benchmark(tmp_path / "cotrain", cfg)
     assert [c["stream"] for c in res["cells"]] == list(STREAMS)
     for c in res["cells"]:
-        assert np.isfinite(c["mse_shared"][0]) and c["mse_shared"][0] > 0
-        assert np.isfinite(c["mse_all"][0]) and c["mse_all"][0] > 0
+        for key in ("mse_shared", "mse_all", "mse_mean_shared", "es_shared"):
+            assert np.isfinite(c[key][0]) and c[key][0] > 0
+        assert c["val_rule"] == ["windows"]  # one episode per skill: the fallback, named
+        assert c["steps"][0] <= 4
     mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
     assert mined["human_samples"] > 0 and mined["target_share"] > 3 / 14
-    assert set(gains(res["cells"], "mse_shared")) == {1.0}
+    g = paired_gain(res["cells"], "mse_mean_shared", 1.0)
+    assert len(g["seeds"]) == 2 and g["lo"] <= g["gain"] <= g["hi"]
     md = cotrain_markdown(res, figures=False)
-    assert "robot + mined" in md and "±" in md
+    assert "robot + mined" in md and "±" in md and "**Targets**" in md
     again = run_benchmark(tmp_path / "cotrain", cfg)  # cached cells: same numbers
     assert json.dumps(again["cells"]) == json.dumps(res["cells"])
     # other settings are other cells, never the cached ones under a new caption
     cells = sorted(p.name for p in (tmp_path / "cotrain" / "cells").glob("*.json"))
-    longer = run_benchmark(tmp_path / "cotrain", replace(cfg, steps=6))
+    longer = run_benchmark(tmp_path / "cotrain", replace(cfg, max_steps=6))
     assert len(list((tmp_path / "cotrain" / "cells").glob("*.json"))) == 2 * len(cells)
     assert json.dumps(longer["cells"]) != json.dumps(res["cells"])
+
+
+def test_robot_data_saving_interpolates_on_log_scale():
+    from simdex.bench.cotrain import crossing, robot_saving
+
+    scales = np.array([0.25, 0.5, 1.0, 2.0, 4.0])
+    errs = np.array([5.0, 4.0, 3.0, 2.0, 1.0])
+    assert crossing(scales, errs, 2.5) == pytest.approx(2 ** 0.5)  # halfway from 1x to 2x
+    assert crossing(scales, errs, 0.5) == float("inf") and crossing(scales, errs, 6.0) == 0.0
+    cells = []
+    for s, e in zip(scales, errs, strict=True):
+        cells.append({"scale": s, "stream": "robot + random", "m_seeds": [e - 0.1, e + 0.1]})
+        cells.append({"scale": s, "stream": "robot + mined", "m_seeds": [e - 1.6, e - 1.4]})
+    sav = robot_saving(cells, metric="m", n_boot=200)
+    # mined at 0.5x scores 2.5, which random reaches at 2^0.5 x: a saving of 2^0.5 / 0.5
+    assert sav["factor"] == pytest.approx(2 ** 0.5 / 0.5)
+    assert sav["lo"] <= sav["factor"] <= sav["hi"] and len(sav["per_seed"]) == 2
 
 
 def test_cli_registers_both_benchmarks():

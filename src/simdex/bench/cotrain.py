@@ -59,15 +59,15 @@ class CotrainConfig:
     heldout_episodes: int = 3
     pool_samples: int = 200_000
     seeds: tuple[int, ...] = (0, 1, 2)
-    max_steps: int = 4000               # step cap; early stopping should end training first
+    max_steps: int = 3000               # step cap; early stopping should end training first
     patience: int = 4                   # validation checks without improvement
-    val_every: int = 100
+    val_every: int = 50
     lr: float = 1e-3
     batch_size: int = 32
-    d_model: int = 64
+    d_model: int = 48
     n_layers: int = 2
-    d_ff: int = 256
-    eval_samples: int = 256
+    d_ff: int = 192
+    eval_samples: int = 192
     k_samples: int = 8
     per_anchor: int = 10
     seed: int = 0                       # data seed
@@ -77,11 +77,13 @@ class CotrainConfig:
     g1_train: tuple[int, ...] = (2, 5, 10, 25)   # empty: no G1 row
     g1_test: int = 20
     g1_per_anchor: int = 3
+    g1_seeds: tuple[int, ...] = (0, 1)
 
 
 QUICK = CotrainConfig(base_episodes=2, scales=(0.5, 1.0), heldout_episodes=1,
                       pool_samples=20_000, seeds=(0, 1), max_steps=60, patience=1,
-                      val_every=20, eval_samples=32, k_samples=2, g1_train=(2, 5), g1_test=3)
+                      val_every=20, eval_samples=32, k_samples=2, g1_train=(2, 5), g1_test=3,
+                      g1_seeds=(0, 1))
 
 
 def _episodes(cfg: CotrainConfig, scale: float) -> int:
@@ -320,7 +322,13 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
                             "count": count, "robot_samples": robot.n_samples,
                             "target_share": overlap / max(count, 1)}
     out["pool_samples"] = pool.n_samples
-    out["pool_valid"] = int((np.asarray(pool.sample_valid) > 0).sum())
+    valid = np.asarray(pool.sample_valid) > 0
+    out["pool_valid"] = int(valid.sum())
+    eps = np.unique(pool.sample_episode[valid])
+    out["pool_episodes"] = len(eps)
+    from collections import Counter
+    out["pool_tasks"] = ", ".join(f"{k} {v}" for k, v in
+                                  sorted(Counter(pool.column("task")[eps].tolist()).items()))
     return out
 
 
@@ -328,10 +336,11 @@ def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
     g = prepare_g1(work, cfg, data_dir)
     if g is None:
         return None
-    rows = run_grid(work / "g1", cfg, g)
+    rows = run_grid(work / "g1", replace(cfg, seeds=cfg.g1_seeds), g)
     for r in rows:
         r["overlap_mined_random"] = r.pop("target_share")
     return {"rows": rows, "pool_samples": g["pool_samples"], "pool_valid": g["pool_valid"],
+            "pool_episodes": g["pool_episodes"], "pool_tasks": g["pool_tasks"],
             "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples}
 
 
@@ -426,19 +435,26 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
     per_seed = [crossing(scales, rnd[:, j], float(mined[j])) / at for j in range(n)]
     return {"factor": point, "lo": float(np.percentile(boot, 2.5)),
             "hi": float(np.percentile(boot, 97.5)), "per_seed": per_seed,
-            "max_factor": float(scales[-1] / at), "at": at, "metric": metric}
+            "max_factor": float(scales[-1] / at), "min_factor": float(scales[0] / at),
+            "at": at, "metric": metric}
 
 
 # -- the section ------------------------------------------------------------------------------
+def _fs(sav: dict, key: str) -> str:
+    return _factor(sav[key], sav["max_factor"], sav["min_factor"])
+
+
 def _pm(v: tuple[float, float], mult: float = 1e3) -> str:
     return f"{v[0] * mult:.3f} ± {v[1] * mult:.3f}"
 
 
-def _factor(x: float, cap: float) -> str:
+def _factor(x: float, cap: float, floor: float = 0.25) -> str:
+    """A saving factor; beyond the grid as a bound (``cap``: largest scale / 0.5; ``floor``:
+    smallest scale / 0.5, where random already matches at the smallest scale)."""
     if np.isinf(x):
         return f"> {cap:g}×"
     if x == 0:
-        return "< 1×"
+        return f"≤ {floor:g}×"
     return f"{x:.2f}×"
 
 
@@ -501,9 +517,9 @@ def targets(res: dict) -> list[dict]:
     sav = robot_saving(cells)
     if sav:
         out.append({"target": "robot-data saving factor measured",
-                    "measured": f"{_factor(sav['factor'], sav['max_factor'])} (95% bootstrap "
-                                f"{_factor(sav['lo'], sav['max_factor'])} – "
-                                f"{_factor(sav['hi'], sav['max_factor'])}); paper 4×",
+                    "measured": f"{_fs(sav, 'factor')} (95% bootstrap "
+                                f"{_fs(sav, 'lo')} – "
+                                f"{_fs(sav, 'hi')}); paper 4×",
                     "met": "met"})
     fly = res.get("flywheel")
     if fly:
@@ -560,10 +576,11 @@ def reading(res: dict) -> list[str]:
     sav = robot_saving(cells)
     if sav:
         lines.append(f"- Robot-data saving: robot + random reaches robot + mined's 0.5x error "
-                     f"at {_factor(sav['factor'], sav['max_factor'])} the robot data (bootstrap "
-                     f"95%: {_factor(sav['lo'], sav['max_factor'])} to "
-                     f"{_factor(sav['hi'], sav['max_factor'])}; per seed "
-                     + ", ".join(_factor(f, sav["max_factor"]) for f in sav["per_seed"])
+                     f"at {_fs(sav, 'factor')} the robot data (bootstrap "
+                     f"95%: {_fs(sav, 'lo')} to "
+                     f"{_fs(sav, 'hi')}; per seed "
+                     + ", ".join(_factor(f, sav["max_factor"], sav["min_factor"])
+                                 for f in sav["per_seed"])
                      + "). The paper reports 4×. A factor above "
                      f"{sav['max_factor']:g}× would mean random never catches up within the "
                      "grid.")
@@ -661,12 +678,13 @@ def _g1_md(g1: dict) -> list[str]:
                         for n in sizes) + ". Robot-only 88-D error "
             + " → ".join(f"{v * 1e3:.2f}" for v in ro) + " (x1e3).", "",
             "What the small pool limits: the real EgoDex sample has "
-            f"{g1['pool_valid']:,} windows with a valid hand in a handful of episodes, none of "
-            "them the G1's bottle pick, so mined and random draw from nearly the same few "
-            "episodes (the overlap column) and a mined set cannot be much more relevant than "
-            "a random one; the row shows whether human data of this kind helps or hurts the "
-            "real robot's policy, not the size of a mined-over-random gain at the paper's "
-            "scale.", ""]
+            f"{g1['pool_valid']:,} windows with a valid hand in {g1['pool_episodes']} episodes "
+            f"({g1['pool_tasks']}), so mined and random both draw from those few episodes "
+            "(the `mined ∩ random` column: the share of samples in both) and a mined set "
+            "cannot be much more relevant than a random one. The row shows whether human "
+            "data of this kind helps or hurts the real robot's policy at each robot-data size; "
+            "it cannot show the size of a mined-over-random gain at the paper's pool scale.",
+            ""]
 
 
 def cotrain_markdown(res: dict, figures: bool = True) -> str:
@@ -737,8 +755,8 @@ def register(sub) -> None:
     p.add_argument("--base-episodes", type=int, default=None,
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--large", action="store_true",
-                   help="a larger run (5 seeds, 300 scored windows, patience 6): hours, "
-                   "not the default 30 minutes")
+                   help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
+                   "d_model 64): hours, not the default half hour")
     p.add_argument("--data", default=str(G1_DATA),
                    help="folder with g1_inspire_pick_bottle/ and egodex_sample/ (G1 row)")
     p.set_defaults(func=_run)
@@ -747,7 +765,8 @@ def register(sub) -> None:
 def _run(args) -> int:
     cfg = QUICK if args.quick else CotrainConfig()
     if args.large:
-        cfg = replace(cfg, seeds=tuple(range(5)), eval_samples=300, patience=6)
+        cfg = replace(cfg, seeds=tuple(range(5)), g1_seeds=(0, 1, 2), eval_samples=512,
+                      patience=6, d_model=64, d_ff=256)
     cfg = replace(cfg, workers=args.workers)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))
