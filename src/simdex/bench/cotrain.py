@@ -165,8 +165,8 @@ def _cell(task: tuple) -> dict:
     robot_s, heldout_s = Store.open(robot), Store.open(heldout)
     key = cell_key(cfg, seed, robot_s, human, heldout_s)
     res_file = work / "cells" / f"{name}-{key}.json"
-    if res_file.exists():
-        return json.loads(res_file.read_text())
+    if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
+        return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
     model = work / "models" / f"{name}-{key}"  # a model of other settings is never resumed
@@ -203,6 +203,8 @@ def _summary(res: list[dict]) -> dict:
     row["n_seeds"] = len(res)
     row["val_rule"] = sorted({r.get("val_rule", "?") for r in res})
     row["train_s"] = float(np.mean([r["train_s"] for r in res]))
+    row["train_s_sum"] = float(np.sum([r["train_s"] for r in res]))
+    row["cached"] = int(sum(bool(r.get("cached")) for r in res))
     return row
 
 
@@ -247,7 +249,7 @@ def _flywheel_task(task: tuple) -> dict:
                    extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
     res_file = work / "cells" / f"flywheel_s{seed}-{key}.json"
     if res_file.exists():
-        return json.loads(res_file.read_text())
+        return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
     out = work / "flywheel" / f"s{seed}-{key}"
@@ -440,6 +442,23 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
 
 
 # -- the section ------------------------------------------------------------------------------
+def _cached_line(res: dict) -> str:
+    """How many models this invocation trained, and the training time summed over all."""
+    rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
+    n = sum(r["n_seeds"] for r in rows)
+    cached = sum(r.get("cached", 0) for r in rows)
+    total = sum(r.get("train_s_sum", r["train_s"] * r["n_seeds"]) for r in rows)
+    fly = res.get("flywheel") or {"seeds": []}
+    total += sum(s.get("flywheel_s", 0.0) for s in fly["seeds"])
+    cached_fly = sum(bool(s.get("cached")) for s in fly["seeds"])
+    if not cached and not cached_fly:
+        return f"Training and scoring time summed over all models: {total:.0f} s."
+    return (f"{cached} of {n} grid and G1 models and {cached_fly} of {len(fly['seeds'])} "
+            "flywheels were trained by an earlier invocation on the same --work with the same "
+            "settings and inputs (the cell cache), so the times above are this invocation's; "
+            f"training and scoring time summed over all models: {total:.0f} s.")
+
+
 def _fs(sav: dict, key: str) -> str:
     return _factor(sav[key], sav["max_factor"], sav["min_factor"])
 
@@ -552,13 +571,36 @@ def reading(res: dict) -> list[str]:
                  + (", so more robot data helps and the axis makes robot data scarce."
                     if ro[-1] < ro[0] else
                     ": it does not fall, so the axis does not make robot data scarce here."))
-    steps = {s: by[(s, "robot only")]["steps"][0] for s in scales}
     stops = sum(c["stopped_early"] for c in cells)
     total = sum(c["n_seeds"] for c in cells)
+    best = {st: ", ".join(f"{by[(s, st)]['best_step'][0]:.0f}" for s in scales)
+            for st in STREAMS}
     lines.append(f"- Convergence: {stops} of {total} cells ended by early stopping, the rest "
-                 f"at the {res['config']['max_steps']}-step cap; robot-only cells used "
-                 + ", ".join(f"{v:.0f}" for v in steps.values()) + " steps from the smallest "
-                 "to the largest scale.")
+                 f"at the {res['config']['max_steps']}-step cap. The kept (best validation) "
+                 f"step, mean over seeds, from the smallest to the largest scale: robot only "
+                 f"{best['robot only']}; + random {best['robot + random']}; + mined "
+                 f"{best['robot + mined']}."
+                 + (" Robot only keeps an earlier step than robot + mined at most scales: its "
+                    "validation loss on held-out robot data turns up sooner (the policy "
+                    "overfits a few demonstrations quickly), and the human stream delays that."
+                    if sum(by[(s, "robot only")]["best_step"][0]
+                           < by[(s, "robot + mined")]["best_step"][0] for s in scales)
+                    > len(scales) / 2 else ""))
+    r42 = [c[HEADLINE][0] / min(c["baseline_mean_shared"][0], c["baseline_hold_shared"][0])
+           for c in cells]
+    r88 = [c["mse_mean_all"][0] / min(c["baseline_mean_all"][0], c["baseline_hold_all"][0])
+           for c in cells]
+    lines.append(f"- Trivial baselines: a trained arm's 42-D error is {min(r42):.2f}–"
+                 f"{max(r42):.2f}× the better trivial predictor's on the same entries, its 88-D "
+                 f"error {min(r88):.2f}–{max(r88):.2f}×"
+                 + (" (below 1 = the model is better)." if min(r42) < 1 or min(r88) < 1
+                    else ".")
+                 + " The held state is the strong one on the 88 dims: over a 1 s chunk the "
+                 "commanded joints stay near the measured ones, which the policy receives as "
+                 "input, but it predicts the chunk in absolute normalised units with no path "
+                 "that copies the state, so it has to learn that near-identity from a few "
+                 "demonstrations. Gains between arms compare policies that holding the state "
+                 "would beat wherever the ratio is above 1.")
     pg = {s: paired_gain(cells, HEADLINE, s) for s in scales}
     lines.append("- RQ1, mined against random (paired by seed, 42-D mean of K): "
                  + ", ".join(f"{pg[s]['gain']:+.1f}% [{pg[s]['lo']:+.1f}, {pg[s]['hi']:+.1f}] "
@@ -725,7 +767,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"{res['prep_s']:.0f} s, grid {res['grid_s']:.0f} s, flywheel "
            f"{res['flywheel_s']:.0f} s, G1 {res['g1_s']:.0f} s, whole benchmark "
            f"{res['total_s']:.0f} s; load average at the end {res['load_avg']:.1f} (other jobs "
-           f"shared the 2 cores).", "",
+           f"shared the 2 cores). {_cached_line(res)}", "",
            table(_grid_rows(cells, lambda r: f"{r['scale']:g}x")), "",
            "**Paired gain of mined over random** ((random − mined) / random per seed, mean "
            "[95% t-interval over seeds]; positive = mined better):", "",
@@ -757,6 +799,9 @@ def register(sub) -> None:
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
                    "d_model 64): hours, not the default half hour")
+    p.add_argument("--parts", default="grid,flywheel,g1",
+                   help="comma-separated parts to run (default all: grid,flywheel,g1); the grid "
+                   "always runs")
     p.add_argument("--data", default=str(G1_DATA),
                    help="folder with g1_inspire_pick_bottle/ and egodex_sample/ (G1 row)")
     p.set_defaults(func=_run)
@@ -774,6 +819,11 @@ def _run(args) -> int:
         cfg = replace(cfg, max_steps=args.max_steps)
     if args.base_episodes:
         cfg = replace(cfg, base_episodes=args.base_episodes)
+    parts = {p.strip() for p in args.parts.split(",")}
+    if "flywheel" not in parts:
+        cfg = replace(cfg, flywheel_rounds=0)
+    if "g1" not in parts:
+        cfg = replace(cfg, g1_train=())
     return run_and_publish(args, "cotrain",
                            lambda: run_benchmark(args.work, cfg, Path(args.data)),
                            cotrain_markdown)
