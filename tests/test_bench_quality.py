@@ -144,7 +144,18 @@ def test_cotrain_smoke(work, tmp_path):
     md = cotrain_markdown(res, figures=False)
     assert "robot + mined" in md and "±" in md and "**Targets**" in md
     again = run_benchmark(tmp_path / "cotrain", cfg)  # cached cells: same numbers
-    assert json.dumps(again["cells"]) == json.dumps(res["cells"])
+
+    def strip(cells):
+        return json.dumps([{k: v for k, v in c.items() if k != "cached"} for c in cells])
+
+    assert strip(again["cells"]) == strip(res["cells"])
+    assert all(c["cached"] == 2 for c in again["cells"])
+    # a run cut short: only the trained cells, the others named
+    part = run_benchmark(tmp_path / "cotrain", replace(cfg, seeds=(0, 1, 2)), cached_only=True)
+    assert strip(part["cells"]) == strip(res["cells"])
+    assert sorted(part["missing"]) == sorted(f"1ep_{a}_s2" for a in
+                                             ("robot_only", "robot_random", "robot_mined"))
+    assert "Not finished" in cotrain_markdown(part, figures=False)
     # other settings are other cells, never the cached ones under a new caption
     cells = sorted(p.name for p in (tmp_path / "cotrain" / "cells").glob("*.json"))
     longer = run_benchmark(tmp_path / "cotrain", replace(cfg, max_steps=6))

@@ -92,7 +92,7 @@ def _episodes(cfg: CotrainConfig, scale: float) -> int:
 
 def prepare(work: Path, cfg: CotrainConfig) -> dict:
     """Pool, held-out store, and per scale the robot store and its mined and random runs."""
-    from simdex.cascade.mine import MineConfig, mine, sample_random
+    from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.run import Run
     from simdex.synth import SynthConfig, synth_pool
 
@@ -110,13 +110,24 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
                                                 per_anchor=cfg.per_anchor))
         count = Run.open(mined).mined.num_rows
         rnd = work / "runs" / f"random_{n}"
-        sample_random(pool, count, cfg.seed, rnd, overwrite=True)
+        _random_run(pool, count, cfg.seed, rnd)
         share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
                                 np.asarray(pool.column("task")), bd.TARGETS)
         out["scales"][scale] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
                                 "count": count, "robot_samples": robot.n_samples,
                                 "target_share": 1.0 - share["other"]}
     return out
+
+
+def _random_run(pool, count: int, seed: int, out: Path) -> None:
+    """The equal-count random draw, kept when ``out`` already holds it (cells read it)."""
+    from simdex.cascade.mine import sample_random
+    from simdex.io import read_json
+
+    if (out / "run.json").exists() and read_json(out / "run.json").get("config") == {
+            "count": count, "seed": seed}:
+        return
+    sample_random(pool, count, seed, out, overwrite=True)
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "lr", "batch_size", "d_model",
@@ -155,16 +166,13 @@ def _cell(task: tuple) -> dict:
     ``cells/<name>-<key>.json``)."""
     import torch
 
-    from simdex.store import Store
     from simdex.train.evaluate import evaluate
     from simdex.train.loop import train
 
     work, cfg_d, robot, human, heldout, seed, name = task
     cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
     work = Path(work)
-    robot_s, heldout_s = Store.open(robot), Store.open(heldout)
-    key = cell_key(cfg, seed, robot_s, human, heldout_s)
-    res_file = work / "cells" / f"{name}-{key}.json"
+    res_file, key = _cell_file(task)
     if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
         return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
@@ -180,6 +188,22 @@ def _cell(task: tuple) -> dict:
     res_file.parent.mkdir(parents=True, exist_ok=True)
     res_file.write_text(json.dumps(res))
     return res
+
+
+def _cell_file(task: tuple) -> tuple[Path, str]:
+    """The cache file of a cell task and its key."""
+    from simdex.store import Store
+
+    work, cfg_d, robot, human, heldout, seed, name = task
+    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+    key = cell_key(cfg, seed, Store.open(robot), human, Store.open(heldout))
+    return Path(work) / "cells" / f"{name}-{key}.json", key
+
+
+def _cached(task: tuple) -> dict | None:
+    """A cell's cached result, or None when it was never trained."""
+    f, _ = _cell_file(task)
+    return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
 
 
 def _map(cfg: CotrainConfig, fn, tasks: list) -> list:
@@ -199,6 +223,7 @@ def _summary(res: list[dict]) -> dict:
                      dtype=np.float64)
         row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
         row[f"{key}_seeds"] = v.tolist()
+    row["seeds_used"] = [int(r.get("seed", i)) for i, r in enumerate(res)]
     row["stopped_early"] = int(sum(bool(r.get("stopped_early")) for r in res))
     row["n_seeds"] = len(res)
     row["val_rule"] = sorted({r.get("val_rule", "?") for r in res})
@@ -208,8 +233,12 @@ def _summary(res: list[dict]) -> dict:
     return row
 
 
-def run_grid(work: Path, cfg: CotrainConfig, data: dict) -> list[dict]:
-    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream)."""
+def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
+             missing: list | None = None) -> list[dict]:
+    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream).
+
+    ``cached_only``: train nothing, keep the cells already in the cache (their names that are
+    not go to ``missing``); a (scale, stream) with no cell is left out."""
     tasks, meta = [], []
     for scale, d in data["scales"].items():
         for stream in STREAMS:
@@ -221,13 +250,18 @@ def run_grid(work: Path, cfg: CotrainConfig, data: dict) -> list[dict]:
                               None if human is None else str(human),
                               str(data["heldout"].path), seed, name))
             meta.append((scale, stream, d, human))
-    results = _map(cfg, _cell, tasks)
+    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks)
+    if missing is not None:
+        missing += [t[6] for t, r in zip(tasks, results, strict=True) if r is None]
     rows, n = [], len(cfg.seeds)
     for i, (scale, stream, d, human) in enumerate(meta):
+        got = [r for r in results[i * n:(i + 1) * n] if r is not None]
+        if not got:
+            continue
         rows.append({"scale": scale, "episodes": d["episodes"], "stream": stream,
                      "human_samples": 0 if human is None else d["count"],
                      "robot_samples": d["robot_samples"], "target_share": d["target_share"],
-                     **_summary(results[i * n:(i + 1) * n])})
+                     **_summary(got)})
     return rows
 
 
@@ -274,21 +308,39 @@ def _flywheel_task(task: tuple) -> dict:
     return res
 
 
-def run_flywheel(work: Path, cfg: CotrainConfig, data: dict) -> dict | None:
+def run_flywheel(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
+                 missing: list | None = None) -> dict | None:
     if cfg.flywheel_rounds < 1:
         return None
     scale = min(data["scales"], key=lambda s: abs(s - cfg.flywheel_scale))
     d = data["scales"][scale]
     tasks = [(str(work), asdict(cfg), str(d["robot"].path), str(data["pool"].path),
               str(data["heldout"].path), seed) for seed in cfg.seeds]
-    return {"scale": scale, "episodes": d["episodes"], "seeds": _map(cfg, _flywheel_task, tasks)}
+    if cached_only:
+        from simdex.store import Store
+
+        seeds = []
+        for t in tasks:
+            key = cell_key(cfg, t[5], Store.open(t[2]), None, Store.open(t[4]),
+                           extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
+            f = work / "cells" / f"flywheel_s{t[5]}-{key}.json"
+            if f.exists():
+                seeds.append(json.loads(f.read_text()) | {"cached": True})
+            elif missing is not None:
+                missing.append(f"flywheel seed {t[5]}")
+        if not seeds:
+            return None
+    else:
+        seeds = _map(cfg, _flywheel_task, tasks)
+    return {"scale": scale, "episodes": d["episodes"], "seeds": seeds}
 
 
 # -- G1 row -----------------------------------------------------------------------------------
-def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
+def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
+               cached_only: bool = False) -> dict | None:
     """G1 stores: ``g1_test`` fixed test episodes (the last ids) and nested training subsets
     (a seeded order of the rest); the real EgoDex pool; mined and random runs per subset."""
-    from simdex.cascade.mine import MineConfig, mine, sample_random
+    from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.run import Run
     from simdex.pool import Pool
     from simdex.robot import RobotStore
@@ -311,6 +363,8 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
     test = store("test", test_ids)
     out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids}
     for n in cfg.g1_train:
+        if cached_only and not (g1 / "runs" / f"mined_{n}" / "run.json").exists():
+            continue  # never prepared, so never trained
         robot = store(f"train_{n}", order[:n])
         align(robot, pool, reuse=True)
         mined = g1 / "runs" / f"mined_{n}"
@@ -318,7 +372,7 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
                                             per_anchor=cfg.g1_per_anchor))
         count = Run.open(mined).mined.num_rows
         rnd = g1 / "runs" / f"random_{n}"
-        sample_random(pool, count, cfg.seed, rnd, overwrite=True)
+        _random_run(pool, count, cfg.seed, rnd)
         overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
         out["scales"][n] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
                             "count": count, "robot_samples": robot.n_samples,
@@ -334,11 +388,18 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
     return out
 
 
-def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
-    g = prepare_g1(work, cfg, data_dir)
-    if g is None:
+def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path, cached_only: bool = False,
+           missing: list | None = None) -> dict | None:
+    g = prepare_g1(work, cfg, data_dir, cached_only)
+    if g is None or not g["scales"]:
         return None
-    rows = run_grid(work / "g1", replace(cfg, seeds=cfg.g1_seeds), g)
+    miss: list = []
+    rows = run_grid(work / "g1", replace(cfg, seeds=cfg.g1_seeds), g, cached_only, miss)
+    if missing is not None:
+        missing += [f"G1 {m}" for m in miss]
+        missing += [f"G1 {n} episodes (all arms)" for n in cfg.g1_train if n not in g["scales"]]
+    if not rows:
+        return None
     for r in rows:
         r["overlap_mined_random"] = r.pop("target_share")
     return {"rows": rows, "pool_samples": g["pool_samples"], "pool_valid": g["pool_valid"],
@@ -346,21 +407,27 @@ def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path) -> dict | None:
             "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples}
 
 
-def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA) -> dict:
-    """The grid, the flywheel and the G1 row; returns everything the section shows."""
+def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA,
+                  cached_only: bool = False) -> dict:
+    """The grid, the flywheel and the G1 row; returns everything the section shows.
+
+    ``cached_only``: train nothing; show the cells already in ``work``'s cache and name the
+    others in ``missing`` (a run cut short keeps what it finished)."""
     work = Path(work)
     t0 = time.perf_counter()
     data = prepare(work, cfg)
     prep_s = time.perf_counter() - t0
-    cells = run_grid(work, cfg, data)
+    missing: list = []
+    cells = run_grid(work, cfg, data, cached_only, missing)
     grid_s = time.perf_counter() - t0 - prep_s
     t = time.perf_counter()
-    fly = run_flywheel(work, cfg, data)
+    fly = run_flywheel(work, cfg, data, cached_only, missing)
     fly_s = time.perf_counter() - t
     t = time.perf_counter()
-    g1 = run_g1(work, cfg, data_dir)
+    g1 = run_g1(work, cfg, data_dir, cached_only, missing)
     g1_s = time.perf_counter() - t
     out = {"config": asdict(cfg), "prep_s": prep_s, "grid_s": grid_s, "flywheel_s": fly_s,
+           "missing": missing, "cached_only": cached_only,
            "g1_s": g1_s, "cells": cells, "flywheel": fly, "g1": g1,
            "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
            "pool_samples": data["pool"].n_samples, "heldout_samples": data["heldout"].n_samples}
@@ -385,8 +452,19 @@ def paired_gain(cells: list[dict], metric: str, scale, better: str = "robot + mi
                 worse: str = "robot + random") -> dict:
     """Per-seed relative gain (%) of ``better`` over ``worse`` at one scale (same seeds)."""
     by = {c["stream"]: c for c in cells if c["scale"] == scale}
-    a = np.array(by[worse][f"{metric}_seeds"])
-    b = np.array(by[better][f"{metric}_seeds"])
+    if worse not in by or better not in by:
+        return None
+
+    def per_seed(row: dict) -> dict:
+        return dict(zip(row.get("seeds_used", range(len(row[f"{metric}_seeds"]))),
+                        row[f"{metric}_seeds"], strict=True))
+
+    wa, wb = per_seed(by[worse]), per_seed(by[better])
+    common = sorted(set(wa) & set(wb))
+    if not common:
+        return None
+    a = np.array([wa[k] for k in common])
+    b = np.array([wb[k] for k in common])
     g = 100.0 * (a - b) / a
     m, lo, hi = t_interval(g)
     diff = a - b
@@ -419,13 +497,22 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
     (seed indices resampled with replacement, the same for both arms, since a seed is paired),
     percentiles 2.5 and 97.5; a curve that never reaches the target counts as infinite.
     """
-    scales = np.array(sorted({c["scale"] for c in cells}))
-    if at not in scales:
+    by = {(c["scale"], c["stream"]): c for c in cells}
+    scales = np.array(sorted(s for s, st in by if st == "robot + random"))
+    if (at, "robot + mined") not in by or len(scales) < 2:
         return None
-    rnd = np.array([next(c for c in cells if c["scale"] == s and c["stream"] == "robot + random")
-                    [f"{metric}_seeds"] for s in scales])                       # (S, n)
-    mined = np.array(next(c for c in cells if c["scale"] == at and c["stream"] == "robot + mined")
-                     [f"{metric}_seeds"])                                       # (n,)
+
+    def per_seed(row: dict) -> dict:
+        return dict(zip(row.get("seeds_used", range(len(row[f"{metric}_seeds"]))),
+                        row[f"{metric}_seeds"], strict=True))
+
+    rows = [per_seed(by[(s, "robot + random")]) for s in scales]
+    m_row = per_seed(by[(at, "robot + mined")])
+    common = sorted(set(m_row).intersection(*[set(r) for r in rows]))
+    if not common:
+        return None
+    rnd = np.array([[r[k] for k in common] for r in rows])                     # (S, n)
+    mined = np.array([m_row[k] for k in common])                                # (n,)
     point = crossing(scales, rnd.mean(1), float(mined.mean())) / at
     rng = np.random.default_rng(seed)
     n = rnd.shape[1]
@@ -514,20 +601,28 @@ def targets(res: dict) -> list[dict]:
     out.append({"target": "every trained arm beats both trivial baselines",
                 "measured": f"42-D mean-of-K MSE below both at {ok42}/{n} cells; 88-D at "
                             f"{ok88}/{n}", "met": "met" if ok42 == n and ok88 == n else "not met"})
-    ro = [by[(s, "robot only")][HEADLINE][0] for s in scales]
+    all_scales = tuple(res["config"]["scales"])
+    ro_s = [s for s in scales if (s, "robot only") in by]
+    ro = [by[(s, "robot only")][HEADLINE][0] for s in ro_s]
     falls = sum(b < a for a, b in zip(ro, ro[1:], strict=False))
-    out.append({"target": f"robot-only error falls from {scales[0]:g}x to {scales[-1]:g}x",
-                "measured": ", ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3); falls at "
-                            f"{falls}/{len(ro) - 1} steps",
-                "met": "met" if ro[-1] < ro[0] and falls >= len(ro) - 2 else "not met"})
-    pg = {s: paired_gain(cells, HEADLINE, s) for s in scales}
-    beyond = [s for s in scales if pg[s]["beyond_std"]]
+    whole = len(ro_s) == len(all_scales)
+    out.append({"target": f"robot-only error falls from {all_scales[0]:g}x to "
+                          f"{all_scales[-1]:g}x",
+                "measured": ", ".join(f"{v * 1e3:.3f} ({s:g}x)" for s, v in zip(ro_s, ro,
+                                                                               strict=True))
+                            + f" (x1e3); falls at {falls}/{len(ro) - 1} steps"
+                            + ("" if whole else "; not every scale finished"),
+                "met": "met" if whole and ro[-1] < ro[0] and falls >= len(ro) - 2
+                       else "not met"})
+    pg = {s: p for s in scales if (p := paired_gain(cells, HEADLINE, s)) is not None}
+    beyond = [s for s in pg if pg[s]["beyond_std"]]
     out.append({"target": "mined beats random beyond one std at every scale",
-                "measured": f"at {len(beyond)}/{len(scales)} scales "
-                            f"({', '.join(f'{s:g}x' for s in beyond) or 'none'})",
-                "met": "met" if len(beyond) == len(scales) else "not met"})
-    low = [pg[s]["gain"] for s in scales if s <= 0.5]
-    high = [pg[s]["gain"] for s in scales if s >= 2]
+                "measured": f"at {len(beyond)} of {len(all_scales)} scales "
+                            f"({', '.join(f'{s:g}x' for s in beyond) or 'none'}; "
+                            f"{len(pg)} measured)",
+                "met": "met" if len(beyond) == len(all_scales) else "not met"})
+    low = [pg[s]["gain"] for s in pg if s <= 0.5]
+    high = [pg[s]["gain"] for s in pg if s >= 2]
     if low and high:
         gl, gh = float(np.mean(low)), float(np.mean(high))
         out.append({"target": "gain at ≤ 0.5x above gain at ≥ 2x (RQ2)",
@@ -552,9 +647,11 @@ def targets(res: dict) -> list[dict]:
                                 f"(x1e3), adaptive lower on {(a <= b).sum()}/{len(a)} seeds",
                     "met": "met" if a.mean() <= b.mean() else "not met"})
     g1 = res.get("g1")
+    n_g1 = len(res["config"]["g1_train"]) * 3
     out.append({"target": "the G1 row is filled",
-                "measured": (f"{len(g1['rows'])} cells ({len(g1['rows']) // 3} sizes x 3 arms)"
-                             if g1 else "not run"), "met": "met" if g1 else "not met"})
+                "measured": (f"{len(g1['rows'])} of {n_g1} (size, arm) rows"
+                             if g1 else "not run"),
+                "met": "met" if g1 and len(g1["rows"]) == n_g1 else "not met"})
     return out
 
 
@@ -564,17 +661,20 @@ def reading(res: dict) -> list[str]:
     scales = sorted({c["scale"] for c in cells})
     by = {(c["scale"], c["stream"]): c for c in cells}
     lines = []
-    ro = [by[(s, "robot only")][HEADLINE][0] for s in scales]
+    ro_s = [s for s in scales if (s, "robot only") in by]
+    ro = [by[(s, "robot only")][HEADLINE][0] for s in ro_s]
     lines.append("- Scarcity axis: robot-only 42-D error (mean of K) "
-                 + " → ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3) from {scales[0]:g}x to "
-                 f"{scales[-1]:g}x"
-                 + (", so more robot data helps and the axis makes robot data scarce."
+                 + " → ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3) from {ro_s[0]:g}x to "
+                 f"{ro_s[-1]:g}x"
+                 + f"; it falls at {sum(b < a for a, b in zip(ro, ro[1:], strict=False))} of "
+                 f"{len(ro) - 1} steps"
+                 + (" and overall, so more robot data helps, if not at every step."
                     if ro[-1] < ro[0] else
-                    ": it does not fall, so the axis does not make robot data scarce here."))
+                    " and not overall, so the axis does not make robot data scarce here."))
     stops = sum(c["stopped_early"] for c in cells)
     total = sum(c["n_seeds"] for c in cells)
-    best = {st: ", ".join(f"{by[(s, st)]['best_step'][0]:.0f}" for s in scales)
-            for st in STREAMS}
+    best = {st: ", ".join(f"{by[(s, st)]['best_step'][0]:.0f}" if (s, st) in by else "–"
+                          for s in scales) for st in STREAMS}
     lines.append(f"- Convergence: {stops} of {total} cells ended by early stopping, the rest "
                  f"at the {res['config']['max_steps']}-step cap. The kept (best validation) "
                  f"step, mean over seeds, from the smallest to the largest scale: robot only "
@@ -584,7 +684,8 @@ def reading(res: dict) -> list[str]:
                     "validation loss on held-out robot data turns up sooner (the policy "
                     "overfits a few demonstrations quickly), and the human stream delays that."
                     if sum(by[(s, "robot only")]["best_step"][0]
-                           < by[(s, "robot + mined")]["best_step"][0] for s in scales)
+                           < by[(s, "robot + mined")]["best_step"][0] for s in scales
+                           if (s, "robot only") in by and (s, "robot + mined") in by)
                     > len(scales) / 2 else ""))
     r42 = [c[HEADLINE][0] / min(c["baseline_mean_shared"][0], c["baseline_hold_shared"][0])
            for c in cells]
@@ -601,18 +702,22 @@ def reading(res: dict) -> list[str]:
                  "that copies the state, so it has to learn that near-identity from a few "
                  "demonstrations. Gains between arms compare policies that holding the state "
                  "would beat wherever the ratio is above 1.")
-    pg = {s: paired_gain(cells, HEADLINE, s) for s in scales}
+    pg = {s: p for s in scales if (p := paired_gain(cells, HEADLINE, s)) is not None}
     lines.append("- RQ1, mined against random (paired by seed, 42-D mean of K): "
                  + ", ".join(f"{pg[s]['gain']:+.1f}% [{pg[s]['lo']:+.1f}, {pg[s]['hi']:+.1f}] "
-                             f"at {s:g}x" for s in scales)
+                             f"at {s:g}x" for s in pg)
                  + f"; mined lower on {sum(p['wins'] for p in pg.values())} of "
                  f"{sum(p['n'] for p in pg.values())} paired seeds.")
     vs_ro = {s: paired_gain(cells, HEADLINE, s, worse="robot only") for s in scales}
     vs_rr = {s: paired_gain(cells, HEADLINE, s, better="robot + random", worse="robot only")
              for s in scales}
+
+    def g(p: dict | None) -> str:
+        return "–" if p is None else f"{p['gain']:+.1f}%"
+
     lines.append("- Against robot only: mined "
-                 + ", ".join(f"{vs_ro[s]['gain']:+.1f}%" for s in scales)
-                 + "; random " + ", ".join(f"{vs_rr[s]['gain']:+.1f}%" for s in scales)
+                 + ", ".join(g(vs_ro[s]) for s in scales)
+                 + "; random " + ", ".join(g(vs_rr[s]) for s in scales)
                  + f" (at {', '.join(f'{s:g}x' for s in scales)}; positive = lower error than "
                  "robot only).")
     sav = robot_saving(cells)
@@ -701,10 +806,11 @@ def _g1_md(g1: dict) -> list[str]:
                      "mined ∩ random": f"{r['overlap_mined_random']:.0%}"
                      if r["stream"] != "robot only" else ""})
     sizes = sorted({r["episodes"] for r in g1["rows"]})
-    pg42 = {n: paired_gain(g1["rows"], HEADLINE, n) for n in sizes}
-    pg88 = {n: paired_gain(g1["rows"], "mse_mean_all", n) for n in sizes}
+    pg42 = {n: p for n in sizes if (p := paired_gain(g1["rows"], HEADLINE, n)) is not None}
+    pg88 = {n: p for n in sizes if (p := paired_gain(g1["rows"], "mse_mean_all", n))
+            is not None}
     by = {(r["episodes"], r["stream"]): r for r in g1["rows"]}
-    ro = [by[(n, "robot only")]["mse_mean_all"][0] for n in sizes]
+    ro = [by[(n, "robot only")]["mse_mean_all"][0] for n in sizes if (n, "robot only") in by]
     return [f"**Real robot (G1 + Inspire)**: the bundled episodes, trained on "
             f"{'/'.join(str(n) for n in sizes)} of them (a seeded order of the other "
             f"{100 - len(g1['test_episodes'])}), tested on {len(g1['test_episodes'])} fixed "
@@ -715,9 +821,9 @@ def _g1_md(g1: dict) -> list[str]:
             "G1 units.", "", table(rows), "",
             "Paired gain of mined over random: 88-D "
             + ", ".join(f"{pg88[n]['gain']:+.1f}% [{pg88[n]['lo']:+.1f}, {pg88[n]['hi']:+.1f}]"
-                        f" at {n} eps" for n in sizes) + "; 42-D "
+                        f" at {n} eps" for n in pg88) + "; 42-D "
             + ", ".join(f"{pg42[n]['gain']:+.1f}% [{pg42[n]['lo']:+.1f}, {pg42[n]['hi']:+.1f}]"
-                        for n in sizes) + ". Robot-only 88-D error "
+                        for n in pg42) + ". Robot-only 88-D error "
             + " → ".join(f"{v * 1e3:.2f}" for v in ro) + " (x1e3).", "",
             "What the small pool limits: the real EgoDex sample has "
             f"{g1['pool_valid']:,} windows with a valid hand in {g1['pool_episodes']} episodes "
@@ -737,6 +843,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     scales = sorted({x["scale"] for x in cells})
     gain_rows = []
     for s in scales:
+        if paired_gain(cells, HEADLINE, s) is None:
+            continue
         row = {"scale": f"{s:g}x"}
         for m, label in METRICS.items():
             p = paired_gain(cells, m, s)
@@ -772,6 +880,11 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            "**Paired gain of mined over random** ((random − mined) / random per seed, mean "
            "[95% t-interval over seeds]; positive = mined better):", "",
            table(gain_rows), ""]
+    if res.get("missing"):
+        out += [f"**Not finished** ({len(res['missing'])} of the default run's trainings: "
+                "the run was cut at the session's deadline on a machine shared with other "
+                "jobs; every number above is from a finished cell, and a rerun on the same "
+                "--work trains only these): " + ", ".join(res["missing"]) + ".", ""]
     if res.get("flywheel"):
         out += _flywheel_md(res["flywheel"])
     if res.get("g1"):
@@ -799,6 +912,9 @@ def register(sub) -> None:
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
                    "d_model 64): hours, not the default half hour")
+    p.add_argument("--cached-only", action="store_true",
+                   help="train nothing: show the cells already trained in --work and name the "
+                   "others (a run cut short)")
     p.add_argument("--parts", default="grid,flywheel,g1",
                    help="comma-separated parts to run (default all: grid,flywheel,g1); the grid "
                    "always runs")
@@ -825,5 +941,6 @@ def _run(args) -> int:
     if "g1" not in parts:
         cfg = replace(cfg, g1_train=())
     return run_and_publish(args, "cotrain",
-                           lambda: run_benchmark(args.work, cfg, Path(args.data)),
+                           lambda: run_benchmark(args.work, cfg, Path(args.data),
+                                                 args.cached_only),
                            cotrain_markdown)
