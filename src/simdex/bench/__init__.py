@@ -17,7 +17,8 @@ import sys
 from pathlib import Path
 
 DOC = Path(__file__).resolve().parents[3] / "docs" / "benchmarks.md"
-BENCHES = ("pool", "mine", "g1", "mined", "retrieval", "robustness", "stage3", "cotrain")
+BENCHES = ("pool", "mine", "g1", "mined", "retrieval", "robustness", "stage3", "cotrain",
+           "crossover")
 
 _HEADER = """# Benchmarks
 

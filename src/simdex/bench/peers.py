@@ -42,7 +42,7 @@ def exhaustive_search(robot: Store, anchors: np.ndarray, pool: Store, keep: int 
     cand = np.flatnonzero(np.asarray(pool.sample_valid) > 0)
     pf = motion_features(pool, cand)
     af = motion_features(robot, anchors)
-    flat = pf.flat.copy()                                           # (n, 2, 603)
+    flat = pf.flat                        # (n, 2, 603), scaled in place (4.8 GB at 1M samples)
     scale = np.ones(flat.shape[-1], np.float32)
     for b, s in zip(BOUNDS, SIZES, strict=True):
         seg = flat[..., b:b + s]
