@@ -12,7 +12,7 @@ def test_crossover_times_every_method_at_every_size(tmp_path, g1_store):
     methods = [c[0] for c in CASCADE] + [EXHAUSTIVE, DTW]
     cells = {(r["samples"], r["method"]): r for r in res["rows"]}
     assert set(cells) == {(n, m) for n in sizes for m in methods}
-    assert all(r["wall_s"] > 0 and r["ratio"] > 0 for r in res["rows"])
+    assert all(r["wall_s"] > 0 and r["ratio"] > 0 and r["cpu_s"] > 0 for r in res["rows"])
     # the first runs built the pose index, the second ones loaded it
     for n in sizes:
         assert [cells[(n, c[0])]["index_status"] for c in CASCADE] == [

@@ -86,10 +86,22 @@ def pick_stride(robot, anchors: int) -> tuple[int, np.ndarray]:
     return best
 
 
+def _cpu() -> float:
+    import resource
+
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
 def _time(fn) -> tuple[float, object]:
-    t = time.perf_counter()
+    """Wall seconds of ``fn()`` and its result; ``_time.cpu`` is then its CPU seconds (all
+    threads and child processes): on a loaded, shared machine wall time also counts the waits
+    for a core, CPU time does not."""
+    c, t = _cpu(), time.perf_counter()
     out = fn()
-    return time.perf_counter() - t, out
+    wall = time.perf_counter() - t
+    _time.cpu = _cpu() - c
+    return wall, out
 
 
 def time_cascade(robot_path: Path, pool_path: Path, out: Path, stride: int, language: bool,
@@ -162,24 +174,29 @@ def bench_crossover(work: Path, sizes: list[int], anchors: int, robot=None,
     rows = []
     for n in sizes:
         pool, gen_s = pools[n]
-        times, runs = {}, {}
+        times, cpu, runs = {}, {}, {}
         for i, (name, lang, rebuild) in enumerate(CASCADE):
             times[name], runs[name] = time_cascade(robot.path, pool.path,
                                                    work / f"runs-{n}" / f"cascade-{i}", stride,
                                                    lang, rebuild)
+            cpu[name] = _time.cpu
         times[EXHAUSTIVE], _ = time_peer(exhaustive_search, robot.path, pool.path, stride)
+        cpu[EXHAUSTIVE] = _time.cpu
         block = dtw_block(pool)
         s, done = time_peer(strap_search, robot.path, pool.path, stride,
                             dtw_anchors if n >= dtw_subset_from else None, block=block)
-        fixed = 0.0
+        c, fixed, fixed_c = _time.cpu, 0.0, 0.0
         if done < len(a):  # the per-pool part (opening, frame features) once, the rest per anchor
             fixed, _ = time_peer(strap_search, robot.path, pool.path, stride, 0, block=block)
+            fixed_c = _time.cpu
             s = fixed + max(s - fixed, 0.0) * len(a) / done
-        times[DTW] = s
+            c = fixed_c + max(c - fixed_c, 0.0) * len(a) / done
+        times[DTW], cpu[DTW] = s, c
         ref = times[REFERENCE]
         for name, s in times.items():
             r = runs.get(name)
             rows.append({"samples": n, "method": name, "wall_s": s, "ratio": s / ref,
+                         "cpu_s": cpu[name], "cpu_ratio": cpu[name] / max(cpu[REFERENCE], 1e-9),
                          "measured_anchors": done if name == DTW else len(a),
                          "index_status": r.get("index_status") if r else "",
                          "dtw_fixed_s": fixed if name == DTW else None,
@@ -205,6 +222,7 @@ def markdown(res: dict) -> str:
         for n in sizes:
             r = cell[(n, m)]
             row[f"{n:,} samples"] = f"{r['wall_s']:.2f} s ({r['ratio']:.2f}×)"
+            row[f"{n:,} CPU"] = f"{r['cpu_s']:.2f} s ({r['cpu_ratio']:.2f}×)"
         rows.append(row)
     dtw = [cell[(n, DTW)] for n in sizes]
     scaled = [f"{r['samples']:,}" for r in dtw if r["measured_anchors"] < res["anchors"]]
@@ -236,7 +254,14 @@ def markdown(res: dict) -> str:
         "machine is shared with other jobs and heavily loaded, so absolute times are inflated "
         "and noisy; the ratios within a column were measured minutes apart.",
         "",
+        "Wall time (the ratio to the reference in parentheses):",
+        "",
         table(rows, ["method"] + [f"{n:,} samples" for n in sizes]),
+        "",
+        "CPU time of the same calls (all threads; not inflated by waiting for a core, so the "
+        "steadier comparison on this loaded machine):",
+        "",
+        table(rows, ["method"] + [f"{n:,} CPU" for n in sizes]),
         "",
         *[f"- {v}" for v in verdict],
     ]
