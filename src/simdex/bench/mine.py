@@ -414,8 +414,8 @@ def _run(args) -> int:
                   f"{st.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms", "target": "", "met": ""},
         {"measure": "measured run wall time (whole `mine` call)", "value": f"{wall:,.0f} s",
          "target": "", "met": ""},
-        {"measure": f"projected: {all_anchors:,} anchors (every frame of the "
-                    f"{robot.n_frames:,}-frame anchor store), Stage I + II",
+        {"measure": f"projected: {all_anchors:,} anchors (every moving sample of the "
+                    f"{robot.n_samples:,}-sample anchor store), Stage I + II",
          "value": f"{projected / 60:,.1f} min (index build + measured time per anchor × "
                   "anchors)", "target": "≤ 60 min", "met": "yes" if projected <= 3600 else "no"},
         {"measure": "peak memory (resident, file pages of the memory-mapped index and pool "
@@ -486,11 +486,12 @@ def _run(args) -> int:
     ]
     body = ("## Mining at scale (`simdex bench mine`)\n\n"
             f"Synthetic pool built with `synth_pool` in {build_s:,.0f} s (or reused). The "
-            f"measured run mines every frame (stride {args.stride}) of a "
-            f"{robot_run.n_frames:,}-frame synthetic anchor store; the projection scales its "
-            f"time per anchor to the {robot.n_frames:,}-frame store (1.35M robot frames, the "
-            "paper's robot data). The index is built (and written beside the pool) by that "
-            "run, and loaded by the second. "
+            f"measured run mines every sample (stride {args.stride}) of a "
+            f"{robot_run.n_samples:,}-sample synthetic anchor store; the projection scales its "
+            f"time per anchor to a {robot.n_samples:,}-sample store (the paper's 1.35M robot "
+            "samples). The index is built (and written beside the pool) by that run, and "
+            "loaded by the second; 'index time' is all of Stage I's set-up (the index, the "
+            "idle rule and the language lists). "
             f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
             + table(rows, ["measure", "value", "target", "met"]) + "\n\n" + READING)
     print(body)

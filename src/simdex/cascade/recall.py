@@ -354,7 +354,13 @@ class Recall:
         # indexed samples grouped by instruction, each group in a fixed seeded order
         rng = np.random.default_rng(cfg.seed + 1)
         tie = rng.permutation(len(instr))
-        order = np.lexsort((tie, instr))
+        # = np.lexsort((tie, instr)) in O(n): positions in tie order, then a stable sort by
+        # instruction (a radix sort for small keys); 1 s instead of 17 s at 32M samples
+        by_tie = np.empty_like(tie)
+        by_tie[tie] = np.arange(len(tie))
+        key = instr[by_tie]
+        key = key.astype(np.uint16) if len(pool.instructions) <= 1 << 16 else key
+        order = by_tie[np.argsort(key, kind="stable")]
         self._by_instr = self.indexed[order]
         counts = np.bincount(instr, minlength=len(pool.instructions))
         self._instr_counts = counts
