@@ -58,11 +58,10 @@ def _aligned_copy(robot, pool, out: Path):
     return RobotStore.open(out)
 
 
-def real_table(work: Path, cfg) -> dict:
-    """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
-    from simdex.bench.runs import mine_config, run_config, slug
-    from simdex.cascade.run import Run
-
+def loo_inputs(work: Path):
+    """The leave-one-out's inputs: the robot store (every real episode retargeted onto the
+    Shadow hand), the real episode files, each robot episode's source path, its task label,
+    and the task counts."""
     work.mkdir(parents=True, exist_ok=True)
     files = sorted(bd.REAL.rglob("*.hdf5"))
     robot = bd.robot_store(work, "robot", (), 0, 0, egodex=files, root=bd.REAL)
@@ -70,7 +69,15 @@ def real_table(work: Path, cfg) -> dict:
     src = {int(e["episode_index"]): e["path"] for e in prov["episodes"]}
     ep_path = [src[int(json.loads(m)["episode_index"])] for m in robot.column("metadata")]
     truth = bd.robot_truth(robot)
-    counts = Counter(truth.tolist())
+    return robot, files, ep_path, truth, Counter(truth.tolist())
+
+
+def real_table(work: Path, cfg) -> dict:
+    """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
+    from simdex.bench.runs import mine_config, run_config, slug
+    from simdex.cascade.run import Run
+
+    robot, files, ep_path, truth, counts = loo_inputs(work)
     names = NAMES + tuple(f"{n}, aligned" for n in ALIGNED)
     hits = {n: [] for n in names}
     chance, rows = [], []

@@ -151,24 +151,15 @@ def real_flow(data: Path) -> list[dict]:
 def real_loo(work: Path, workers: int) -> dict:
     """Top-1 same-task of the real leave-one-out (``bench retrieval``'s real table), after
     Stage II (recall + rank) and after Stage III with each descriptor variant."""
-    import json
-    from collections import Counter
 
     import numpy as np
 
-    from simdex.bench.real import _loo_pool
+    from simdex.bench.real import _loo_pool, loo_inputs
     from simdex.bench.runs import RetrievalConfig, mine_config, run_config
     from simdex.cascade.run import Run
 
     cfg = RetrievalConfig(workers=workers)
-    work.mkdir(parents=True, exist_ok=True)
-    files = sorted(bd.REAL.rglob("*.hdf5"))
-    robot = bd.robot_store(work, "robot", (), 0, 0, egodex=files, root=bd.REAL)
-    prov = json.loads((Path(robot.manifest["source_root"]) / "simdex_synth.json").read_text())
-    src = {int(e["episode_index"]): e["path"] for e in prov["episodes"]}
-    ep_path = [src[int(json.loads(m)["episode_index"])] for m in robot.column("metadata")]
-    truth = bd.robot_truth(robot)
-    counts = Counter(truth.tolist())
+    robot, files, ep_path, truth, counts = loo_inputs(work)
     plan = [("Stage II", None, 0.0)] + [(d, f, w) for d, f in DESCRIPTORS.items()
                                         for w in LOO_WEIGHTS]
     hits: dict[str, list[float]] = {f"{d} w{w:g}" if f is not None else d: [] for d, f, w in plan}
