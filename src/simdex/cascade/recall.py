@@ -58,7 +58,9 @@ class RecallConfig:
     train_size : vectors sampled to train the IVF quantiser
     seed : sampling seed (IVF training sample, language tie order)
     codes : how the indexes store the pool's descriptors, "float16" (half the memory; see
-        :data:`simdex.cascade.pose_index.CODES`) or "float32"
+        :data:`simdex.cascade.pose_index.CODES`) or "float32" (faster: on the 32M benchmark
+        pool, 1.35 against 2.16 ms per anchor with 2 threads, the float16 lists being converted
+        as they are scanned; measured once, 2026-12-15, not in a bench section)
     """
 
     recall_k: int = 1000
