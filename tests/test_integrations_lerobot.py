@@ -70,3 +70,22 @@ def test_masked_loss_gives_masked_dims_no_gradient(export):
     batch["action_is_pad"][:] = False
     masked_loss(model(x[robot])[:, None], batch).backward()
     assert model.bias.grad[SHARED_DIM:].abs().sum() > 0
+
+
+def test_set_values_are_parsed_as_literals_never_evaluated():
+    import argparse
+
+    import pytest
+
+    from simdex.integrations.lerobot_train import _override
+
+    assert _override("dim_model=64") == ("dim_model", 64)
+    assert _override("lr=1e-4") == ("lr", 1e-4)
+    assert _override("use_vae=True") == ("use_vae", True)
+    assert _override("use_vae=false") == ("use_vae", False)
+    assert _override("crop_shape=(84, 84)") == ("crop_shape", (84, 84))
+    assert _override("dims=[1, 2]") == ("dims", [1, 2])
+    assert _override("backbone=resnet18") == ("backbone", "resnet18")
+    assert _override("x=__import__('os').getcwd()") == ("x", "__import__('os').getcwd()")
+    with pytest.raises(argparse.ArgumentTypeError):
+        _override("no_equals_sign")

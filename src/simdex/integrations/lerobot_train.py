@@ -31,7 +31,6 @@ The output folder holds ``pretrained_model/`` in LeRobot's layout (config, weigh
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import logging
 import shutil
@@ -273,10 +272,23 @@ def _override(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key:
         raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE")
+    return key, _literal(value)
+
+
+_PY_WORDS = {"True": True, "False": False, "None": None}
+
+
+def _literal(value: str) -> object:
+    """A ``--set`` value parsed as JSON (numbers, true/false/null, lists), Python's True, False,
+    None and ``(a, b)`` tuples too; anything else is a plain string. Never evaluated."""
+    if value in _PY_WORDS:
+        return _PY_WORDS[value]
+    tuple_ = value.startswith("(") and value.endswith(")")
     try:
-        return key, ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        return key, value  # a plain string
+        got = json.loads("[" + value[1:-1].rstrip().rstrip(",") + "]" if tuple_ else value)
+    except ValueError:
+        return value
+    return tuple(got) if tuple_ else got
 
 
 def main(argv: list[str] | None = None) -> int:
