@@ -272,20 +272,28 @@ def pose_ranks(pool, robot, anchors: np.ndarray, samples: list[np.ndarray],
 
 def cascade_top(pool, robot, anchors: np.ndarray, cfg, keep: int):
     """The cascade's deduplicated Stage II top ``keep`` per anchor, and its wall time."""
-    from simdex.cascade.ranking import component_distances, motion_features
+    from simdex.cascade.ranking import motion_features
     from simdex.cascade.recall import Recall, pose_descriptors
 
     t = time.perf_counter()
     rec = Recall(cfg).build(pool)
     cand = rec.search(pose_descriptors(robot, anchors), robot.sample_instruction(anchors),
                       robot.embeddings)[0]
-    A = motion_features(robot, anchors)
+    tops = stage2_tops(pool, motion_features(robot, anchors), cand, keep)
+    return tops, time.perf_counter() - t
+
+
+def stage2_tops(pool, A, cand: np.ndarray, keep: int) -> list[np.ndarray]:
+    """Per anchor, the deduplicated Stage II top ``keep`` of its candidates ``cand (a, K)``
+    (−1 pads), ``A`` the anchors' motion features."""
+    from simdex.cascade.ranking import component_distances, motion_features
+
     tops = []
-    for j in range(len(anchors)):
+    for j in range(len(cand)):
         c = cand[j][cand[j] >= 0]
         tops.append(_stage2_top(pool, c, component_distances(A, j, motion_features(pool, c)),
                                 keep))
-    return tops, time.perf_counter() - t
+    return tops
 
 
 def gemm_rate(seconds: float = 2.0) -> float:
@@ -323,7 +331,7 @@ def cascade_vs_exact_stage1(pool, robot, anchors: np.ndarray, rec, keep: int = 1
     """Mean top-``keep`` overlap of the cascade (recall + rank) with its IVF Stage I against the
     same cascade with exact Stage I (FAISS exhaustive search re-scored exactly, fused with the
     same language list, ranked by the same Stage II)."""
-    from simdex.cascade.ranking import component_distances, motion_features
+    from simdex.cascade.ranking import motion_features
     from simdex.cascade.recall import pose_descriptors, pose_search
 
     cfg = rec.config
@@ -333,20 +341,16 @@ def cascade_vs_exact_stage1(pool, robot, anchors: np.ndarray, rec, keep: int = 1
     lists = {"ivf": pose_search(rec.indexes, q, k, cfg.nprobe, rec.threads)[0],
              "exact": _exact_topk(pool, rec.indexed, q, k, codes=cfg.codes)}
     A = motion_features(robot, anchors)
-    tops = {}
-    for name, pose_ids in lists.items():
-        cand = rec.fuse(pose_ids, instr, emb)[0]
-        tops[name] = []
-        for j in range(len(anchors)):
-            c = cand[j][cand[j] >= 0]
-            tops[name].append(_stage2_top(pool, c, component_distances(
-                A, j, motion_features(pool, c)), keep))
+    tops = {name: stage2_tops(pool, A, rec.fuse(pose_ids, instr, emb)[0], keep)
+            for name, pose_ids in lists.items()}
     return float(np.mean([len(np.intersect1d(a, b)) / max(1, len(b)) for a, b in
                           zip(tops["ivf"], tops["exact"], strict=True)]))
 
 
 def _run(args) -> int:
-    from simdex.cascade.mine import MineConfig, anchor_samples, mine
+    from dataclasses import replace
+
+    from simdex.cascade.mine import MineConfig, anchor_samples, mine, pool_include
     from simdex.cascade.recall import Recall, RecallConfig
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
@@ -424,7 +428,7 @@ def _run(args) -> int:
     ]
     if args.engine == "local":
         t = time.perf_counter()
-        again = mine(robot_run, pool, work / "run2", replace_stride(cfg, 1000),
+        again = mine(robot_run, pool, work / "run2", replace(cfg, anchor_stride=1000),
                      index_dir=ix_dir, overwrite=True)
         rows.append({"measure": "second `mine` on the same pool: index time (loaded, checked)",
                      "value": f"{again['time_s'].get('index', 0):.1f} s "
@@ -432,7 +436,7 @@ def _run(args) -> int:
                               f"{time.perf_counter() - t:.0f} s)", "target": "≤ 10 s",
                      "met": "yes" if again["time_s"].get("index", 99) <= 10 else "no"})
         rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,
-                                            include=_include(pool, cfg))
+                                            include=pool_include(pool, cfg))
         a = anchor_samples(robot, 10)
         batch = a[np.linspace(0, len(a) - 1, 4096).astype(int)]
         from simdex.cascade.recall import pose_descriptors, pose_search
@@ -498,15 +502,3 @@ def _run(args) -> int:
     if not args.no_write:
         print(f"written to {write_section('mine', body)}")
     return 0
-
-
-def replace_stride(cfg, stride: int):
-    from dataclasses import replace
-
-    return replace(cfg, anchor_stride=stride)
-
-
-def _include(pool, cfg):
-    from simdex.cascade.mine import pool_include
-
-    return pool_include(pool, cfg)
