@@ -362,3 +362,84 @@ def test_trivial_baselines_are_scored_on_the_same_entries(data, tmp_path):
     assert r.baseline_mean_shared == pytest.approx(mean / m.sum(), rel=1e-5)
     assert r.baseline_hold_shared == pytest.approx(hold / m.sum(), rel=1e-5)
     assert np.isfinite([r.baseline_mean_all, r.baseline_hold_all]).all()
+
+
+# -- the regression target: relative to the held state (issue 19) -----------------------------
+def test_relative_target_round_trips_and_its_zero_is_the_held_state(data):
+    from simdex.train.data import STATE_HIDDEN, relative_chunk
+
+    src = ChunkSource(Store.open(data["robot"]))
+    b = src.gather(np.arange(len(src)))
+    rel = NormStats.compute([src], target="relative")
+    ab = NormStats.compute([src], target="absolute")
+    assert rel.mean.tobytes() == ab.mean.tobytes()  # the state's statistics do not change
+    for norm in (rel, ab):
+        y, m = norm.encode_chunk(b.actions, b.mask, b.state, b.state_mask)
+        back = norm.decode_chunk(y, b.state)
+        assert np.allclose(np.where(m, back, 0), np.where(m, b.actions, 0), atol=1e-4)
+    r, m = relative_chunk(b.actions, b.mask, b.state, b.state_mask)
+    tips = slice(12, SHARED_DIM)  # fingertips: row 0 of the residual is exactly 0
+    assert np.abs(np.where(m[:, 0, tips], r[:, 0, tips], 0)).max() == 0.0
+    assert np.array_equal(r[..., STATE_HIDDEN], np.where(m, b.actions, 0)[..., STATE_HIDDEN])
+    # the target's statistics are the residual's; a policy at the target mean holds the state
+    assert rel.target_mean[SHARED_DIM + 3] == pytest.approx(
+        float(r[..., SHARED_DIM + 3][m[..., SHARED_DIM + 3]].mean()), rel=1e-4, abs=1e-6)
+    at_mean = rel.decode_chunk(np.zeros_like(y), b.state)
+    keep = ~STATE_HIDDEN & b.state_mask[0]
+    assert np.allclose(at_mean[..., keep] - rel.target_mean[keep], b.state[:, None, keep],
+                       atol=1e-5)
+    # a state dim that is not valid leaves its entries out of a relative target
+    sm = b.state_mask.copy()
+    sm[:, SHARED_DIM] = False
+    _, m2 = relative_chunk(b.actions, b.mask, b.state, sm)
+    assert not m2[..., SHARED_DIM].any() and m2[..., :SHARED_DIM].sum() == m[..., :SHARED_DIM].sum()
+
+
+def test_files_written_before_targets_read_as_absolute(data):
+    norm = NormStats.compute([ChunkSource(Store.open(data["robot"]))], target="relative")
+    old = {k: v for k, v in norm.to_dict().items() if k in ("mean", "std", "count")}
+    back = NormStats.from_dict(old)
+    assert back.target == "absolute" and back.target_std.tobytes() == norm.std.tobytes()
+    again = NormStats.from_dict(json.loads(json.dumps(norm.to_dict())))
+    assert again.target == "relative"
+    assert again.target_std.tobytes() == norm.target_std.tobytes()
+    cfg = TrainConfig().to_dict()
+    assert TrainConfig.from_dict(cfg).target == "relative"
+    del cfg["target"]
+    assert TrainConfig.from_dict(cfg).target == "absolute"
+    with pytest.raises(Exception, match="target"):
+        TrainConfig(target="delta")
+
+
+def _drift_store(root: Path, name: str, seed: int) -> Path:
+    """Robot episodes whose joints sit at a random offset and drift at a rate set by the task:
+    the chunk relative to the held state is the same for every episode of a task."""
+    rng = np.random.default_rng(seed)
+    recs = []
+    for i in range(6):
+        task = ("pour", "stack")[i % 2]
+        rec = _episode(rng, i, 60, True, task)
+        rate = (0.03 if task == "pour" else -0.03) * np.arange(60)[:, None]
+        rec.robot[:, :ROBOT_JOINTS] = rng.normal(0, 1.0, ROBOT_JOINTS) + rate
+        rec.action[:, 12:] = 0.02 * rng.normal(size=SHARED_DIM - 12)  # still fingertips
+        rec.action[:, :12] = 0.0
+        recs.append(rec)
+    write_shard(root / f"{name}-shard", recs, [], robot=True)
+    assemble(root / name, [root / f"{name}-shard"], "robot", {}, {}, str(root))
+    return root / name
+
+
+def test_relative_target_beats_the_held_state_where_absolute_does_not(tmp_path):
+    """Same data, steps and seed: the relative model starts at the held state and improves on
+    it; the absolute one has to learn the identity first (the measured reason, issue 19)."""
+    train_store, test_store = _drift_store(tmp_path, "tr", 0), _drift_store(tmp_path, "te", 1)
+    scores = {}
+    for target in ("relative", "absolute"):
+        cfg = _cfg(steps=500, batch_size=32, warmup=20, checkpoint_every=1000, target=target)
+        train(train_store, tmp_path / target, config=cfg)
+        scores[target] = evaluate(tmp_path / target, test_store, n_samples=32, seed=0,
+                                  k_samples=4)
+    rel, ab = scores["relative"], scores["absolute"]
+    assert rel.baseline_hold_all == ab.baseline_hold_all  # the same entries
+    assert rel.mse_mean_all < rel.baseline_hold_all
+    assert rel.mse_mean_all < ab.mse_mean_all

@@ -67,6 +67,7 @@ class CotrainConfig:
     d_model: int = 48
     n_layers: int = 2
     d_ff: int = 192
+    target: str = "relative"            # simdex.train.data.TARGETS
     eval_samples: int = 192
     k_samples: int = 8
     per_anchor: int = 10
@@ -131,7 +132,7 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "lr", "batch_size", "d_model",
-                  "n_layers", "d_ff", "eval_samples", "k_samples")
+                  "n_layers", "d_ff", "eval_samples", "k_samples", "target")
 """The :class:`CotrainConfig` fields that change a trained cell's result."""
 
 
@@ -144,7 +145,7 @@ def train_config(cfg: CotrainConfig, seed: int):
     return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
-                       val_every=cfg.val_every)
+                       val_every=cfg.val_every, target=cfg.target)
 
 
 def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,

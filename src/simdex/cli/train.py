@@ -39,6 +39,8 @@ def register(sub) -> None:
                    "--steps is then a cap")
     p.add_argument("--val-every", type=positive_int, default=100,
                    help="steps between validation checks (default 100)")
+    p.add_argument("--target", choices=("relative", "absolute"), default="relative",
+                   help="regress the chunk relative to the held state (default) or as it is")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
@@ -75,7 +77,8 @@ def _train(args) -> int:
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          seed=args.seed, human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
-                         patience=args.patience, val_every=args.val_every)
+                         patience=args.patience, val_every=args.val_every,
+                         target=args.target)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
                   console=common.stderr_console(), disable=common.QUIET) as prog:

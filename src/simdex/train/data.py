@@ -16,6 +16,13 @@ remains is the fingertip positions (human and robot) and the robot-specific dims
 
 Two streams, robot and human, are drawn by :class:`StreamSampler` with independent weights.
 Normalisation statistics (:class:`NormStats`) are per dim over valid entries only.
+
+**Target** (:data:`TARGETS`). ``"absolute"`` regresses the chunk as it is. ``"relative"`` (the
+default of ``simdex train``) regresses it relative to the held state: ``a_{t+k} − s_t`` on every
+dim the state carries (fingertips, robot joints: commanded minus measured), the wrist deltas as
+they are (they are already motion). A policy that outputs the target's mean then predicts the
+held state, so it starts from that trivial predictor instead of having to learn the identity
+from a few demonstrations. Entries whose state is not valid are left out of a relative target.
 """
 
 from __future__ import annotations
@@ -38,6 +45,31 @@ ROBOT_STREAM, HUMAN_STREAM = 0, 1
 STREAM_NAMES = ("robot", "human")
 STATE_HIDDEN = np.zeros(ACTION_DIM, dtype=bool)
 STATE_HIDDEN[delta_slice(0)] = STATE_HIDDEN[delta_slice(1)] = True  # d_t is the target's row 0
+TARGETS = ("absolute", "relative")
+"""What the policy regresses: the chunk itself, or the chunk relative to the held state."""
+
+
+def relative_chunk(actions: np.ndarray, mask: np.ndarray, state: np.ndarray,
+                   state_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The chunk relative to the held state.
+
+    Parameters
+    ----------
+    actions : float array of shape (B, 30, 88), 0 where masked
+    mask : bool array of shape (B, 30, 88)
+    state : float array of shape (B, 88), 0 where masked
+    state_mask : bool array of shape (B, 88)
+
+    Returns
+    -------
+    residual : float32 array of shape (B, 30, 88)   ``a − s`` on the state's dims, ``a`` on the
+        wrist-delta dims (``STATE_HIDDEN``); 0 where masked
+    mask : bool array of shape (B, 30, 88)          ``mask`` less the entries whose state dim
+        is not valid (no held value to be relative to)
+    """
+    keep = mask & (state_mask | STATE_HIDDEN)[:, None, :]
+    held = np.where(STATE_HIDDEN, 0.0, state)[:, None, :]
+    return np.where(keep, actions - held, 0.0).astype(np.float32), keep
 
 
 @dataclass
@@ -239,67 +271,153 @@ class VideoFrames:
 
 @dataclass
 class NormStats:
-    """Per-dim mean and std of the 88-D action over valid entries only.
+    """Per-dim mean and std over valid entries only: of the 88-D frames (the state's
+    normalisation) and of the policy's regression target.
 
     Over the distinct chunk frames of the sources given: ``simdex train`` passes the robot
     stream only (``TrainConfig.norm = "robot"``), so every arm of a comparison that shares the
     robot data (robot only, + random, + mined) is normalised alike; ``"pooled"`` passes every
     stream, unweighted by the stream weights (the first wave's rule). Dims with no
     valid entries get mean 0 and std 1; so do (std only) constant dims, which would otherwise be
-    divided by ~0.
+    divided by ~0. With ``target = "relative"`` the target's statistics are those of
+    :func:`relative_chunk` over the sources' windows; with ``"absolute"`` they are the frames'.
 
     Attributes
     ----------
-    mean, std : float32 arrays of shape (88,)
+    mean, std : float32 arrays of shape (88,)   of the frames (the state)
     count : int64 array of shape (88,)   valid entries seen per dim
+    target : "absolute" or "relative" (:data:`TARGETS`)
+    target_mean, target_std : float32 arrays of shape (88,)   of the regression target
     """
 
     mean: np.ndarray
     std: np.ndarray
     count: np.ndarray
+    target: str = "absolute"
+    target_mean: np.ndarray | None = None
+    target_std: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.target not in TARGETS:
+            raise SimdexError(f"target must be one of {TARGETS}, not {self.target!r}")
+        if self.target_mean is None:
+            self.target_mean, self.target_std = self.mean, self.std
 
     @classmethod
     def compute(cls, sources: list[ChunkSource], max_frames: int = 1_000_000,
-                block: int = 65536) -> NormStats:
+                block: int = 65536, target: str = "absolute",
+                max_windows: int = 100_000) -> NormStats:
         """Statistics over the distinct frames the sources' action chunks cover.
 
-        Each source contributes at most ``max_frames`` frames (an even, deterministic stride).
+        Each source contributes at most ``max_frames`` frames (an even, deterministic stride);
+        a relative target's statistics come from at most ``max_windows`` windows per source,
+        chosen the same way.
         """
-        s1 = np.zeros(ACTION_DIM)
-        s2 = np.zeros(ACTION_DIM)
-        n = np.zeros(ACTION_DIM, dtype=np.int64)
+        acc = _Moments()
         for src in sources:
             rows = _covered_frames(src)
             if len(rows) > max_frames:
                 rows = rows[np.linspace(0, len(rows) - 1, max_frames).astype(np.int64)]
             for i in range(0, len(rows), block):
-                a, m = src.frames_88(rows[i:i + block])  # (b, 88) each, 0 where masked
-                a = a.astype(np.float64)
-                s1 += a.sum(0)
-                s2 += (a * a).sum(0)
-                n += m.sum(0)
-        mean = np.where(n > 0, s1 / np.maximum(n, 1), 0.0)
-        var = np.where(n > 1, s2 / np.maximum(n, 1) - mean**2, 1.0)
-        std = np.sqrt(np.maximum(var, 0.0))
-        std = np.where(std < 1e-6, 1.0, std)
-        return cls(mean.astype(np.float32), std.astype(np.float32), n)
+                acc.add(*src.frames_88(rows[i:i + block]))  # (b, 88) each, 0 where masked
+        mean, std, n = acc.result()
+        if target != "relative":
+            return cls(mean, std, n, target)
+        tacc = _Moments()
+        for src in sources:
+            idx = np.arange(len(src))
+            if len(idx) > max_windows:
+                idx = idx[np.linspace(0, len(idx) - 1, max_windows).astype(np.int64)]
+            for i in range(0, len(idx), 4096):
+                b = src.gather(idx[i:i + 4096])
+                r, m = relative_chunk(b.actions, b.mask, b.state, b.state_mask)
+                tacc.add(r.reshape(-1, ACTION_DIM), m.reshape(-1, ACTION_DIM))
+        tmean, tstd, _ = tacc.result()
+        return cls(mean, std, n, target, tmean, tstd)
 
     def normalize(self, x: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """``(x − mean) / std`` ``(..., 88)`` float32; masked entries are 0."""
+        """``(x − mean) / std`` ``(..., 88)`` float32 of frames (the state); masked entries 0."""
         return np.where(mask, (x - self.mean) / self.std, 0.0).astype(np.float32)
 
     def denormalize(self, x: np.ndarray) -> np.ndarray:
-        """Original units ``(..., 88)`` float32 of normalised ``x``."""
+        """Original units ``(..., 88)`` float32 of normalised frames ``x``."""
         return (np.asarray(x, dtype=np.float32) * self.std + self.mean).astype(np.float32)
 
-    def to_dict(self) -> dict[str, list]:
-        return {"mean": self.mean.tolist(), "std": self.std.tolist(),
-                "count": self.count.tolist()}
+    def encode_chunk(self, actions: np.ndarray, mask: np.ndarray, state: np.ndarray,
+                     state_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The normalised regression target of chunks.
+
+        Parameters
+        ----------
+        actions, mask : arrays of shape (B, 30, 88), original units
+        state, state_mask : arrays of shape (B, 88), original units
+
+        Returns
+        -------
+        target : float32 array of shape (B, 30, 88), 0 where masked
+        mask : bool array of shape (B, 30, 88) of the entries supervised
+        """
+        if self.target == "relative":
+            actions, mask = relative_chunk(actions, mask, state, state_mask)
+        y = np.where(mask, (actions - self.target_mean) / self.target_std, 0.0)
+        return y.astype(np.float32), mask
+
+    def decode_chunk(self, y: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """Action chunks in original units of normalised targets.
+
+        Parameters
+        ----------
+        y : float array of shape (..., B, 30, 88)   normalised targets (leading dims, e.g. K
+            samples, broadcast)
+        state : float array of shape (B, 88)        the held state, original units
+
+        Returns
+        -------
+        float32 array of the shape of ``y``
+        """
+        a = np.asarray(y, dtype=np.float32) * self.target_std + self.target_mean
+        if self.target == "relative":
+            a = a + np.where(STATE_HIDDEN, 0.0, state)[:, None, :]
+        return a.astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"mean": self.mean.tolist(), "std": self.std.tolist(),
+                             "count": self.count.tolist(), "target": self.target}
+        if self.target != "absolute":
+            d.update(target_mean=self.target_mean.tolist(), target_std=self.target_std.tolist())
+        return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, list]) -> NormStats:
-        return cls(np.array(d["mean"], dtype=np.float32), np.array(d["std"], dtype=np.float32),
-                   np.array(d["count"], dtype=np.int64))
+    def from_dict(cls, d: dict[str, Any]) -> NormStats:
+        def arr(key: str) -> np.ndarray | None:
+            return np.array(d[key], dtype=np.float32) if key in d else None
+
+        # files written before targets existed are absolute
+        return cls(arr("mean"), arr("std"), np.array(d["count"], dtype=np.int64),
+                   d.get("target", "absolute"), arr("target_mean"), arr("target_std"))
+
+
+class _Moments:
+    """Running per-dim sums of valid entries (float64)."""
+
+    def __init__(self):
+        self.s1, self.s2 = np.zeros(ACTION_DIM), np.zeros(ACTION_DIM)
+        self.n = np.zeros(ACTION_DIM, dtype=np.int64)
+
+    def add(self, a: np.ndarray, m: np.ndarray) -> None:
+        """Rows ``a`` ``(b, 88)`` (0 where masked) with their mask ``m`` ``(b, 88)``."""
+        a = a.astype(np.float64)
+        self.s1 += a.sum(0)
+        self.s2 += (a * a).sum(0)
+        self.n += m.sum(0)
+
+    def result(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        n = self.n
+        mean = np.where(n > 0, self.s1 / np.maximum(n, 1), 0.0)
+        var = np.where(n > 1, self.s2 / np.maximum(n, 1) - mean**2, 1.0)
+        std = np.sqrt(np.maximum(var, 0.0))
+        std = np.where(std < 1e-6, 1.0, std)
+        return mean.astype(np.float32), std.astype(np.float32), n
 
 
 def _covered_frames(src: ChunkSource) -> np.ndarray:

@@ -15,7 +15,10 @@ steps. Three scores, each on all 88 dims and on the 42 shared dims:
 Two trivial predictors are scored on the same samples and entries, in original units, so that a
 gain is read only against a model that beats them: the **constant mean** (the training
 statistics' per-dim mean for every row) and the **held state** (every row of the chunk equal to
-the input state: the fingertips and measured joints held, the wrist still).
+the input state: the fingertips and measured joints held, the wrist still). Every score counts
+the entries where the held state is defined, whichever target (absolute, or relative to the
+held state: :data:`simdex.train.data.TARGETS`) the model regressed; the normalised scores are in
+the model's own target units.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.layout import ACTION_DIM, HORIZON, SHARED_DIM
-from simdex.train.data import ChunkSource, NormStats
+from simdex.train.data import STATE_HIDDEN, ChunkSource, NormStats
 
 log = logging.getLogger(__name__)
 
@@ -127,9 +130,12 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
         shape = (len(batch), HORIZON, ACTION_DIM)
         preds = np.stack([sample_chunk(policy, obs, shape, gen).numpy()
                           for _ in range(k_samples)])                        # (K, b, 30, 88)
-        m = batch.mask                                                        # (b, 30, 88)
-        orig = norm.denormalize(preds)                                        # (K, b, 30, 88)
-        err_n = np.where(m, preds[0] - actions.numpy(), 0.0) ** 2
+        # every score on the entries the held state defines (mask), so that models of either
+        # target and both baselines are scored on the same entries
+        m = batch.mask & (batch.state_mask | STATE_HIDDEN)[:, None, :]        # (b, 30, 88)
+        orig = norm.decode_chunk(preds, batch.state)                          # (K, b, 30, 88)
+        target = actions.numpy()                                              # normalised
+        err_n = np.where(m, preds[0] - target, 0.0) ** 2
         err_o = np.where(m, orig[0] - batch.actions, 0.0) ** 2
         err_mean = np.where(m, norm.mean - batch.actions, 0.0) ** 2
         err_hold = np.where(m, batch.state[:, None, :] - batch.actions, 0.0) ** 2
@@ -137,7 +143,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
         for j, err in enumerate((err_n, err_o, err_mean, err_hold, err_k)):
             sums[j] += err.sum(), err[..., :SHARED_DIM].sum()
         counts += m.sum(), m[..., :SHARED_DIM].sum()
-        for j, (x, y) in enumerate(((orig, batch.actions), (preds, actions.numpy()))):
+        for j, (x, y) in enumerate(((orig, batch.actions), (preds, target))):
             es[j] += (energy_score(x, y, m).sum(),
                       energy_score(x, y, m & shared).sum())
     mse = sums / np.maximum(counts, 1)
@@ -190,7 +196,7 @@ def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8
             shape = (len(idx), HORIZON, ACTION_DIM)
             pred = np.mean([sample_chunk(policy, obs, shape, gen).numpy()
                             for _ in range(k_samples)], axis=0)                 # (b, 30, 88)
-            m = batch.mask[..., :dims]
+            m = mask.numpy()[..., :dims]
             err = np.where(m, pred[..., :dims] - actions.numpy()[..., :dims], 0.0) ** 2
             n = m.reshape(len(idx), -1).sum(1)
             out[idx] = np.where(n > 0, err.reshape(len(idx), -1).sum(1) / np.maximum(n, 1),

@@ -41,6 +41,7 @@ from simdex.store import Store
 from simdex.train.data import (
     HUMAN_STREAM,
     ROBOT_STREAM,
+    TARGETS,
     Batch,
     ChunkSource,
     NormStats,
@@ -75,6 +76,7 @@ class TrainConfig:
     checkpoint_every: int = 250
     images: bool = False
     norm: str = "robot"          # normalisation statistics from "robot" data only, or "pooled"
+    target: str = "relative"     # regress the chunk "relative" to the held state, or "absolute"
     patience: int = 0            # early stopping: validation checks without improvement; 0 = off
     val_every: int = 100         # steps between validation checks
     val_frac: float = 0.2        # share of the robot training data held out for validation
@@ -84,16 +86,17 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.norm not in ("robot", "pooled"):
-            from simdex.errors import SimdexError
-
             raise SimdexError(f"norm must be 'robot' or 'pooled', not {self.norm!r}")
+        if self.target not in TARGETS:
+            raise SimdexError(f"target must be one of {TARGETS}, not {self.target!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        return cls(**{**d, "policy": PolicyConfig.from_dict(d["policy"])})
+        # runs written before targets existed regressed the absolute chunk
+        return cls(**{"target": "absolute", **d, "policy": PolicyConfig.from_dict(d["policy"])})
 
 
 @dataclass
@@ -129,8 +132,10 @@ def batch_tensors(batch: Batch, norm: NormStats):
 
     Returns
     -------
-    actions : float32 tensor of shape (B, 30, 88), 0 where masked
-    mask : bool tensor of shape (B, 30, 88)
+    actions : float32 tensor of shape (B, 30, 88)   the normalised regression target
+        (:meth:`NormStats.encode_chunk`: absolute, or relative to the held state), 0 where
+        masked
+    mask : bool tensor of shape (B, 30, 88)         the entries supervised
     obs : :class:`simdex.train.model.Observation`
     """
     import torch
@@ -144,8 +149,8 @@ def batch_tensors(batch: Batch, norm: NormStats):
     obs = Observation(torch.from_numpy(norm.normalize(batch.state, batch.state_mask)),
                       torch.from_numpy(batch.state_mask), torch.from_numpy(batch.lang),
                       image, valid)
-    return (torch.from_numpy(norm.normalize(batch.actions, batch.mask)),
-            torch.from_numpy(batch.mask), obs)
+    target, mask = norm.encode_chunk(batch.actions, batch.mask, batch.state, batch.state_mask)
+    return torch.from_numpy(target), torch.from_numpy(mask), obs
 
 
 def open_robot(path: str | Path) -> Store:
@@ -204,7 +209,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
         # data (robot only, + random, + mined), so no arm wins by its own normalisation
         stats_from = ([sources[0]] if c.norm == "robot" and sources[0] is not None
                       else [s for s in sources if s is not None])
-        norm = NormStats.compute(stats_from)
+        norm = NormStats.compute(stats_from, target=c.target)
         meta = {"step": 0, "history": []}
         if lineage is not None:
             meta["lineage"] = lineage
