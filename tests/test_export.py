@@ -19,7 +19,7 @@ from simdex.io import sha256_file
 from simdex.layout import ROBOT, SHARED_DIM, WINDOW, delta_slice, tips_slice
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 from simdex.store import LEFT, RIGHT
-from simdex.train.data import ChunkSource
+from simdex.train.data import MOTION_DIMS, ChunkSource
 
 ROBOT_EPISODES = (0, 10, 13)  # 0 has no video; 10 and 13 are the shortest with one
 SIZE = (64, 48)  # small frames keep the encode and the writer's video statistics quick
@@ -188,14 +188,18 @@ def test_robot_episodes_equal_the_store_frames(exported, g1_store):
     assert np.array_equal(cols["mask.action"][rows].astype(bool), mask)
     assert np.array_equal(cols["action"][rows], np.where(mask, want, 0.0).astype(np.float32))
     assert mask[:, ROBOT].any() and mask[:, :SHARED_DIM].any()
-    # observation.state is exactly ChunkSource.gather's state at every sample start.
+    # observation.state is exactly ChunkSource.gather's state at every sample start, but for
+    # the wrist deltas: the trainer's state holds the last motion there, the export none.
     starts = rows[cols["sample_start"][rows, 0] > 0]
     assert len(starts) == sum(int(g1_store.column("n_samples")[e]) for e in ROBOT_EPISODES)
     sid = g1_store.sample_id(cols["source_episode"][starts, 0].astype(int),
                              cols["source_frame"][starts, 0].astype(int))
     batch = ChunkSource(g1_store).gather(sid)
-    assert np.array_equal(cols["observation.state"][starts], batch.state)
-    assert np.array_equal(cols["mask.state"][starts].astype(bool), batch.state_mask)
+    pose = ~MOTION_DIMS
+    assert np.array_equal(cols["observation.state"][starts][:, pose], batch.state[:, pose])
+    assert np.array_equal(cols["mask.state"][starts].astype(bool)[:, pose],
+                          batch.state_mask[:, pose])
+    assert not cols["observation.state"][starts][:, MOTION_DIMS].any()
     assert not cols["mask.state"][:, delta_slice(0)].any()
     assert not cols["mask.state"][:, delta_slice(1)].any()
 
@@ -245,8 +249,9 @@ def test_human_rows_are_the_mined_windows_masked(exported, g1_run, real_pool):
 
     _check_human_masks(cols, real_pool)
     sid = real_pool.sample_id(ep[starts], fr[starts])
-    assert np.array_equal(cols["observation.state"][rows[starts]],
-                          ChunkSource(real_pool, sid).gather(np.arange(len(sid))).state)
+    pose = ~MOTION_DIMS
+    assert np.array_equal(cols["observation.state"][rows[starts]][:, pose],
+                          ChunkSource(real_pool, sid).gather(np.arange(len(sid))).state[:, pose])
     tasks = {t for e in _episodes(out).to_pylist() for t in e["tasks"]}
     assert set(real_pool.column("instruction")[np.unique(ep)]) <= tasks
 

@@ -172,7 +172,12 @@ def test_robot_and_human_items(data):
     np.testing.assert_array_equal(r.actions[1, :, SHARED_DIM:],
                                   np.where(st.mask[5:35, SHARED_DIM:], st.robot[5:35], 0))
     assert r.mask[:, :, SHARED_DIM + ROBOT_JOINTS:].sum() == 0
-    assert not r.state_mask[:, delta_slice(1)].any() and r.state_mask[:, SHARED_DIM].all()
+    assert r.state_mask[:, SHARED_DIM].all()
+    # the state's wrist deltas are the last motion d_{t-1}, never the target's row 0 (d_t),
+    # and masked at an episode's first frame
+    assert not r.state_mask[0, delta_slice(1)].any()
+    np.testing.assert_array_equal(r.state[1, delta_slice(1)], st.action[4, delta_slice(1)])
+    assert not np.array_equal(r.state[1, delta_slice(1)], r.actions[1, 0, delta_slice(1)])
     assert (r.source == ROBOT_STREAM).all()
     h = human.gather(np.arange(len(human)))
     assert (h.source == HUMAN_STREAM).all()
@@ -346,7 +351,7 @@ def test_every_arm_of_a_comparison_shares_the_robot_statistics(data, tmp_path):
 def test_trivial_baselines_are_scored_on_the_same_entries(data, tmp_path):
     from dataclasses import replace
 
-    from simdex.train.data import ChunkSource
+    from simdex.train.data import MOTION_DIMS, ChunkSource
     from simdex.train.evaluate import evaluate
     from simdex.train.loop import open_robot
 
@@ -357,7 +362,8 @@ def test_trivial_baselines_are_scored_on_the_same_entries(data, tmp_path):
     b = src.gather(np.arange(len(src)))
     m = b.mask[..., :SHARED_DIM]
     mean = (np.where(m, norm.mean[:SHARED_DIM] - b.actions[..., :SHARED_DIM], 0) ** 2).sum()
-    hold = (np.where(m, b.state[:, None, :SHARED_DIM] - b.actions[..., :SHARED_DIM], 0) ** 2
+    held = np.where(MOTION_DIMS, 0.0, b.state)  # the wrist still, the rest held
+    hold = (np.where(m, held[:, None, :SHARED_DIM] - b.actions[..., :SHARED_DIM], 0) ** 2
             ).sum()
     assert r.baseline_mean_shared == pytest.approx(mean / m.sum(), rel=1e-5)
     assert r.baseline_hold_shared == pytest.approx(hold / m.sum(), rel=1e-5)
@@ -366,7 +372,7 @@ def test_trivial_baselines_are_scored_on_the_same_entries(data, tmp_path):
 
 # -- the regression target: relative to the held state (issue 19) -----------------------------
 def test_relative_target_round_trips_and_its_zero_is_the_held_state(data):
-    from simdex.train.data import STATE_HIDDEN, relative_chunk
+    from simdex.train.data import MOTION_DIMS, relative_chunk
 
     src = ChunkSource(Store.open(data["robot"]))
     b = src.gather(np.arange(len(src)))
@@ -380,12 +386,12 @@ def test_relative_target_round_trips_and_its_zero_is_the_held_state(data):
     r, m = relative_chunk(b.actions, b.mask, b.state, b.state_mask)
     tips = slice(12, SHARED_DIM)  # fingertips: row 0 of the residual is exactly 0
     assert np.abs(np.where(m[:, 0, tips], r[:, 0, tips], 0)).max() == 0.0
-    assert np.array_equal(r[..., STATE_HIDDEN], np.where(m, b.actions, 0)[..., STATE_HIDDEN])
+    assert np.array_equal(r[..., MOTION_DIMS], np.where(m, b.actions, 0)[..., MOTION_DIMS])
     # the target's statistics are the residual's; a policy at the target mean holds the state
     assert rel.target_mean[SHARED_DIM + 3] == pytest.approx(
         float(r[..., SHARED_DIM + 3][m[..., SHARED_DIM + 3]].mean()), rel=1e-4, abs=1e-6)
     at_mean = rel.decode_chunk(np.zeros_like(y), b.state)
-    keep = ~STATE_HIDDEN & b.state_mask[0]
+    keep = ~MOTION_DIMS & b.state_mask[0]
     assert np.allclose(at_mean[..., keep] - rel.target_mean[keep], b.state[:, None, keep],
                        atol=1e-5)
     # a state dim that is not valid leaves its entries out of a relative target

@@ -221,7 +221,7 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     """
     frame = seg.start + np.arange(seg.length, dtype=np.int64)
     action, mask = src.frames_88(seg.row - seg.start + frame)         # (n, 88) each
-    state_mask = mask & ~train_data.STATE_HIDDEN                     # as ChunkSource.gather
+    state_mask = mask & ~train_data.MOTION_DIMS  # the deltas masked (d_t is the next action)
     rows = seg.row - seg.start + frame
     state = np.where(state_mask, src.state_88(rows, action), 0.0).astype(np.float32)
     start = np.zeros(seg.length, dtype=bool)

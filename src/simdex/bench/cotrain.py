@@ -52,14 +52,14 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: about 30 minutes on two shared cores)."""
+    """Sizes of the benchmark (defaults: about 40 minutes on two quiet cores)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
     heldout_episodes: int = 3
     pool_samples: int = 200_000
     seeds: tuple[int, ...] = (0, 1, 2)
-    max_steps: int = 3000               # step cap; early stopping should end training first
+    max_steps: int = 5000               # step cap; early stopping should end training first
     patience: int = 4                   # validation checks without improvement
     val_every: int = 50
     lr: float = 1e-3
@@ -698,11 +698,19 @@ def reading(res: dict) -> list[str]:
                  + (" (below 1 = the model is better)." if min(r42) < 1 or min(r88) < 1
                     else ".")
                  + " The held state is the strong one on the 88 dims: over a 1 s chunk the "
-                 "commanded joints stay near the measured ones, which the policy receives as "
-                 "input, but it predicts the chunk in absolute normalised units with no path "
-                 "that copies the state, so it has to learn that near-identity from a few "
-                 "demonstrations. Gains between arms compare policies that holding the state "
-                 "would beat wherever the ratio is above 1.")
+                 "commanded joints stay near the measured ones. "
+                 + (f"Each arm regresses the chunk relative to the held state, so a policy at "
+                    f"its target's mean predicts the held state; the ratio shows what the "
+                    f"{sum(x < 1 for x in r42)} of {len(r42)} (42-D) and "
+                    f"{sum(x < 1 for x in r88)} of {len(r88)} (88-D) cells below 1 learnt "
+                    f"beyond it, and where it is above 1, that the policy's errors from a few "
+                    f"demonstrations outweigh what it learnt."
+                    if res["config"].get("target", "absolute") == "relative" else
+                    "The policy predicts the chunk in absolute normalised units with no path "
+                    "that copies the state, so it has to learn that near-identity from a few "
+                    "demonstrations.")
+                 + " Gains between arms compare policies that holding the state would beat "
+                 "wherever the ratio is above 1.")
     pg = {s: p for s in scales if (p := paired_gain(cells, HEADLINE, s)) is not None}
     lines.append("- RQ1, mined against random (paired by seed, 42-D mean of K): "
                  + ", ".join(f"{pg[s]['gain']:+.1f}% [{pg[s]['lo']:+.1f}, {pg[s]['hi']:+.1f}] "
@@ -836,6 +844,11 @@ def _g1_md(g1: dict) -> list[str]:
             ""]
 
 
+def _target_words(c: dict) -> str:
+    return ("relative to the held state (a − s on the pose dims, the wrist deltas as they are)"
+            if c.get("target", "absolute") == "relative" else "in absolute units")
+
+
 def cotrain_markdown(res: dict, figures: bool = True) -> str:
     """The ``cotrain`` section of docs/benchmarks.md (and its figure)."""
     from simdex.bench import table
@@ -870,13 +883,17 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; the "
            f"best check's parameters are kept. Mined = Stage I + II, top {c['per_anchor']} per "
            f"anchor; random = equal count. Every arm normalises with the robot data's "
-           f"statistics. Test-store scores in original units, mean ± sample std (ddof 1) over "
-           f"seeds, MSE x1e3, energy score x1e2; beside them the trivial predictors on the same "
-           f"entries (constant training mean; held input state). Times: inputs "
+           f"statistics and regresses the chunk {_target_words(c)}; the proprio state holds "
+           f"the fingertips, the measured joints and the wrist's last motion d_(t-1) "
+           f"(`simdex.train.data`). Test-store scores in original units, mean ± sample std "
+           f"(ddof 1) over seeds, MSE x1e3, energy score x1e2; beside them the trivial "
+           f"predictors on the same entries (constant training mean; held state: the pose "
+           f"held, the wrist still). Times: inputs "
            f"{res['prep_s']:.0f} s, grid {res['grid_s']:.0f} s, flywheel "
            f"{res['flywheel_s']:.0f} s, G1 {res['g1_s']:.0f} s, whole benchmark "
-           f"{res['total_s']:.0f} s; load average at the end {res['load_avg']:.1f} (other jobs "
-           f"shared the 2 cores). {_cached_line(res)}", "",
+           f"{res['total_s']:.0f} s; load average at the end {res['load_avg']:.1f}"
+           f"{' (other jobs shared the cores)' if res['load_avg'] > c['workers'] + 0.5 else ''}"
+           f". {_cached_line(res)}", "",
            table(_grid_rows(cells, lambda r: f"{r['scale']:g}x")), "",
            "**Paired gain of mined over random** ((random − mined) / random per seed, mean "
            "[95% t-interval over seeds]; positive = mined better):", "",

@@ -9,10 +9,13 @@ An item is the observation at frame ``t`` and the action chunk, rows ``t … t+2
   always masked.
 
 The proprio state is the 88-D action frame at ``t`` with its mask, except the 12 wrist-delta
-dims: ``d_t`` is the motion from ``t`` to ``t+1``, i.e. the first row of the chunk being
-predicted, so it is zeroed and masked in the state to keep the target out of the input. What
-remains is the fingertip positions (human and robot) and the robot-specific dims (the robot's own
-``observation.state``). A human state therefore carries the 30 fingertip dims and zeros.
+dims (:data:`MOTION_DIMS`): ``d_t`` is the motion from ``t`` to ``t+1``, i.e. the first row of
+the chunk being predicted, so the state holds the **last** motion ``d_{t-1}`` instead (masked at
+an episode's first frame), which no row of the chunk contains. The rest is the fingertip
+positions (human and robot) and the robot-specific dims (the robot's own measured
+``observation.state``). A human state therefore carries the fingertips, the last wrist motion
+and zeros. (A LeRobot export's ``observation.state`` keeps the deltas masked instead:
+:mod:`simdex.export`; its policies take history through their own observation steps.)
 
 Two streams, robot and human, are drawn by :class:`StreamSampler` with independent weights.
 Normalisation statistics (:class:`NormStats`) are per dim over valid entries only.
@@ -43,10 +46,18 @@ log = logging.getLogger(__name__)
 
 ROBOT_STREAM, HUMAN_STREAM = 0, 1
 STREAM_NAMES = ("robot", "human")
-STATE_HIDDEN = np.zeros(ACTION_DIM, dtype=bool)
-STATE_HIDDEN[delta_slice(0)] = STATE_HIDDEN[delta_slice(1)] = True  # d_t is the target's row 0
+MOTION_DIMS = np.zeros(ACTION_DIM, dtype=bool)
+MOTION_DIMS[delta_slice(0)] = MOTION_DIMS[delta_slice(1)] = True
+"""The 12 wrist-delta dims: motion, not a pose; in the state they hold the last motion
+``d_{t-1}`` (``d_t`` is the target's row 0), and a relative target keeps them as they are."""
 TARGETS = ("absolute", "relative")
 """What the policy regresses: the chunk itself, or the chunk relative to the held state."""
+
+
+def held_state(state: np.ndarray) -> np.ndarray:
+    """The held-state prediction ``(B, 88)`` of states ``(B, 88)``: the pose dims held, the
+    wrist still (0 on :data:`MOTION_DIMS`)."""
+    return np.where(MOTION_DIMS, 0.0, state).astype(np.float32)
 
 
 def relative_chunk(actions: np.ndarray, mask: np.ndarray, state: np.ndarray,
@@ -62,13 +73,13 @@ def relative_chunk(actions: np.ndarray, mask: np.ndarray, state: np.ndarray,
 
     Returns
     -------
-    residual : float32 array of shape (B, 30, 88)   ``a − s`` on the state's dims, ``a`` on the
-        wrist-delta dims (``STATE_HIDDEN``); 0 where masked
+    residual : float32 array of shape (B, 30, 88)   ``a − s`` on the pose dims, ``a`` on the
+        wrist-delta dims (:data:`MOTION_DIMS`); 0 where masked
     mask : bool array of shape (B, 30, 88)          ``mask`` less the entries whose state dim
         is not valid (no held value to be relative to)
     """
-    keep = mask & (state_mask | STATE_HIDDEN)[:, None, :]
-    held = np.where(STATE_HIDDEN, 0.0, state)[:, None, :]
+    keep = mask & (state_mask | MOTION_DIMS)[:, None, :]
+    held = held_state(state)[:, None, :]
     return np.where(keep, actions - held, 0.0).astype(np.float32), keep
 
 
@@ -156,7 +167,7 @@ class ChunkSource:
 
     def state_88(self, rows: np.ndarray, frame_88: np.ndarray) -> np.ndarray:
         """The 88-D state ``(k, 88)`` of frames ``rows (k,)`` from their 88-D action frames:
-        the shared dims as they are (fingertips; the deltas are hidden by ``STATE_HIDDEN``) and,
+        the shared dims as they are (:meth:`gather` puts the last motion on the deltas) and,
         for a robot, the robot dims as *measured* (``robot_state``), never the commanded joints
         the chunk's first row holds. Stores written before ``robot_state`` keep the action."""
         st = self.store
@@ -170,9 +181,15 @@ class ChunkSource:
         samples = self.samples[np.asarray(idx, dtype=np.int64)]
         rows = self.store.sample_start[samples][:, None] + np.arange(HORIZON)  # (k, 30)
         actions, mask = self.frames_88(rows)                                    # (k, 30, 88)
-        state_mask = mask[:, 0] & ~STATE_HIDDEN                                # (k, 88)
-        state = np.where(state_mask, self.state_88(rows[:, 0], actions[:, 0]), 0.0
-                         ).astype(np.float32)
+        state = self.state_88(rows[:, 0], actions[:, 0])                       # (k, 88)
+        state_mask = mask[:, 0] & ~MOTION_DIMS
+        # the last motion d_{t-1}, where frame t-1 belongs to the episode
+        first = self.store.sample_frame(samples) == 0                          # (k,)
+        prev, prev_mask = self.frames_88(np.where(first, rows[:, 0], rows[:, 0] - 1))
+        moved = prev_mask & MOTION_DIMS & ~first[:, None]
+        state[moved] = prev[moved]
+        state_mask |= moved
+        state = np.where(state_mask, state, 0.0).astype(np.float32)
         lang = self.store.embeddings[self.store.sample_instruction(samples)]   # (k, 384)
         batch = Batch(actions, mask, state, state_mask, np.asarray(lang, dtype=np.float32),
                       np.full(len(samples), self.stream, dtype=np.uint8))
@@ -377,7 +394,7 @@ class NormStats:
         """
         a = np.asarray(y, dtype=np.float32) * self.target_std + self.target_mean
         if self.target == "relative":
-            a = a + np.where(STATE_HIDDEN, 0.0, state)[:, None, :]
+            a = a + held_state(state)[:, None, :]
         return a.astype(np.float32)
 
     def to_dict(self) -> dict[str, Any]:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.layout import ACTION_DIM, HORIZON, SHARED_DIM
-from simdex.train.data import STATE_HIDDEN, ChunkSource, NormStats
+from simdex.train.data import MOTION_DIMS, ChunkSource, NormStats, held_state
 
 log = logging.getLogger(__name__)
 
@@ -132,13 +132,14 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
                           for _ in range(k_samples)])                        # (K, b, 30, 88)
         # every score on the entries the held state defines (mask), so that models of either
         # target and both baselines are scored on the same entries
-        m = batch.mask & (batch.state_mask | STATE_HIDDEN)[:, None, :]        # (b, 30, 88)
+        m = batch.mask & (batch.state_mask | MOTION_DIMS)[:, None, :]         # (b, 30, 88)
         orig = norm.decode_chunk(preds, batch.state)                          # (K, b, 30, 88)
         target = actions.numpy()                                              # normalised
         err_n = np.where(m, preds[0] - target, 0.0) ** 2
         err_o = np.where(m, orig[0] - batch.actions, 0.0) ** 2
         err_mean = np.where(m, norm.mean - batch.actions, 0.0) ** 2
-        err_hold = np.where(m, batch.state[:, None, :] - batch.actions, 0.0) ** 2
+        err_hold = np.where(m, held_state(batch.state)[:, None, :] - batch.actions,
+                            0.0) ** 2
         err_k = np.where(m, orig.mean(0) - batch.actions, 0.0) ** 2
         for j, err in enumerate((err_n, err_o, err_mean, err_hold, err_k)):
             sums[j] += err.sum(), err[..., :SHARED_DIM].sum()
