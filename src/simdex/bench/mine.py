@@ -69,6 +69,10 @@ def register(sub) -> None:
     p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
     p.add_argument("--work", default="out/bench/mine",
                    help="working directory for inputs, runs and results (reused when present)")
+    p.add_argument("--memory-limit", type=float, default=None, metavar="GIB",
+                   help="run the measured mine in a memory cgroup capped at GIB (anonymous "
+                        "memory and page cache; simdex.bench.memlimit), after dropping the "
+                        "pool's and indexes' cached pages")
     p.add_argument("--nprobe-sweep", default=None, metavar="N,N,...",
                    help="only measure Stage I recall vs exact search and search time per nprobe")
     p.add_argument("--no-write", action="store_true",
@@ -395,6 +399,12 @@ def _run(args) -> int:
 
         run = mine_distributed(robot_run, pool, work / "run", cfg, address=args.address,
                                shards=args.shards)
+    elif args.memory_limit:
+        from simdex.bench.memlimit import MemoryLimit
+
+        with MemoryLimit(int(args.memory_limit * 2**30), evict=[pool.path, ix_dir]) as lim:
+            run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir,
+                       rebuild_index=True, overwrite=True)
     else:
         run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir, rebuild_index=True,
                    overwrite=True)
@@ -422,10 +432,19 @@ def _run(args) -> int:
                     f"{robot.n_samples:,}-sample anchor store), Stage I + II",
          "value": f"{projected / 60:,.1f} min (index build + measured time per anchor × "
                   "anchors)", "target": "≤ 60 min", "met": "yes" if projected <= 3600 else "no"},
-        {"measure": "peak memory (resident, file pages of the memory-mapped index and pool "
-                    "included)", "value": f"{peak / 2**30:.2f} GiB", "target": "≤ 8 GiB",
-         "met": "yes" if peak <= 8 * 2**30 else "no"},
+        {"measure": "peak memory (resident set, file pages of the memory-mapped index and "
+                    "pool included)", "value": f"{peak / 2**30:.2f} GiB",
+         "target": "" if args.memory_limit else "≤ 8 GiB",
+         "met": "" if args.memory_limit else "yes" if peak <= 8 * 2**30 else "no"},
     ]
+    if args.memory_limit:
+        ok = lim.oom_kills == 0 and lim.peak_bytes <= 8 * 2**30
+        rows.append({"measure": f"the measured run in a {args.memory_limit:g} GiB memory cgroup "
+                                "(anonymous memory and page cache together; cold cache): peak "
+                                "usage, reclaims at the limit, OOM kills",
+                     "value": f"{lim.peak_bytes / 2**30:.2f} GiB; {lim.limit_hits:,} "
+                              f"reclaims; {lim.oom_kills} OOM kills (its times are the ones "
+                              "above)", "target": "≤ 8 GiB", "met": "yes" if ok else "no"})
     if args.engine == "local":
         t = time.perf_counter()
         again = mine(robot_run, pool, work / "run2", replace(cfg, anchor_stride=1000),
