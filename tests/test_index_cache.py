@@ -131,3 +131,29 @@ def test_mine_keeps_the_index_beside_the_pool_and_says_how_it_got_it(pool_copy, 
     for name in ("candidates.parquet", "mined.parquet"):
         assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes() \
             == (tmp_path / "c" / name).read_bytes()
+
+
+def test_extending_into_files_equals_extending_in_memory(tmp_path):
+    """The streamed extension (pool add) lays out exactly what the in-memory one does, from an
+    old index read through memory-mapped files."""
+    from simdex.cascade import index_cache as ic
+    from simdex.cascade.pose_index import PoseIndex
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(3000, 6)).astype(np.float32)
+    cent = PoseIndex.train(v[:1000], nlist=7, seed=0)
+    old = PoseIndex(6, cent, "float16").add(np.arange(2000), v[:2000])
+    ic.save({"both": old}, tmp_path / "set", {"k": 1}, ic.settings_key({"k": 1}))
+    mapped = ic.load(tmp_path / "set", ic.settings_key({"k": 1}))["both"]
+    assert isinstance(mapped.vectors, np.memmap)
+    new_ids, new_v = np.arange(2000, 3000), v[2000:]
+    mem = ic.extend(mapped, new_ids, new_v)
+    (tmp_path / "out").mkdir()
+    disk = ic.extend(mapped, new_ids, new_v, tmp_path / "out", "both")
+    assert isinstance(disk.vectors, np.memmap)
+    for what in ("ids", "vectors", "offsets"):
+        np.testing.assert_array_equal(getattr(disk, what), getattr(mem, what))
+    assert disk.ntotal == 3000 and np.all(np.diff(disk.offsets) >= np.diff(old.offsets))
+    q = rng.normal(size=(5, 6)).astype(np.float32)
+    for a, b in zip(disk.search(q, 50, 3), mem.search(q, 50, 3), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -178,15 +178,51 @@ def load(d: Path, key: str, full: bool | None = None) -> dict[str, PoseIndex]:
     return out
 
 
-def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray) -> PoseIndex:
-    """``old`` with new vectors ``(m, dim)`` of ids ``(m,)`` (all larger than old's) added to
-    their lists with old's centroids: the index that building over the union with those
-    centroids gives."""
-    new = PoseIndex(old.dim, old.centroids, old.codes)
-    lists = np.repeat(np.arange(old.nlist), np.diff(old.offsets))
-    return new.add(np.concatenate([np.asarray(old.ids), ids]),
-                   np.concatenate([np.asarray(old.vectors), np.asarray(vectors, old.codes)]),
-                   np.concatenate([lists, new.assign(np.asarray(vectors, old.codes))]))
+def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray, out: Path | None = None,
+           name: str = "") -> PoseIndex:
+    """``old`` with new vectors ``(m, dim)`` of ids ``(m,)`` (increasing, all larger than old's)
+    added to their lists with old's centroids: the index that building over the union with
+    those centroids gives.
+
+    In memory (``out`` None), or streamed into ``out/<name>.*.npy`` (memory-mapped, the layout
+    :func:`load` reads): each list is its old part copied from ``old``'s (memory-mapped) files
+    followed by its new vectors, so only the new vectors are ever held in memory, never a second
+    copy of the old index.
+    """
+    vectors = np.asarray(vectors, old.codes)
+    ids = np.asarray(ids, np.int64)
+    lists = old.assign(vectors) if len(ids) else np.zeros(0, np.int64)
+    if out is None:
+        new = PoseIndex(old.dim, old.centroids, old.codes)
+        old_lists = np.repeat(np.arange(old.nlist), np.diff(old.offsets))
+        return new.add(np.concatenate([np.asarray(old.ids), ids]),
+                       np.concatenate([np.asarray(old.vectors), vectors]),
+                       np.concatenate([old_lists, lists]))
+    order = np.argsort(lists, kind="stable")  # by list; ids stay increasing within a list
+    ids, vectors, lists = ids[order], vectors[order], lists[order]
+    per_new = np.bincount(lists, minlength=old.nlist)
+    new_start = np.concatenate([[0], np.cumsum(per_new)])
+    offsets = old.offsets + np.concatenate([[0], np.cumsum(per_new)])
+    n = int(offsets[-1])
+    out = Path(out)
+    np.save(out / f"{name}.offsets.npy", offsets, allow_pickle=False)
+    if old.centroids is not None:
+        np.save(out / f"{name}.centroids.npy", old.centroids, allow_pickle=False)
+    f_ids = np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,))
+    f_vec = np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", old.codes,
+                                      (n, old.dim))
+    for lst in range(old.nlist):
+        lo, hi, at = int(old.offsets[lst]), int(old.offsets[lst + 1]), int(offsets[lst])
+        f_ids[at:at + hi - lo] = old.ids[lo:hi]
+        f_vec[at:at + hi - lo] = old.vectors[lo:hi]
+        a, b = int(new_start[lst]), int(new_start[lst + 1])
+        f_ids[at + hi - lo:at + hi - lo + b - a] = ids[a:b]
+        f_vec[at + hi - lo:at + hi - lo + b - a] = vectors[a:b]
+    f_ids.flush()
+    f_vec.flush()
+    grown = PoseIndex(old.dim, old.centroids, old.codes)
+    grown.ids, grown.vectors, grown.offsets = f_ids, f_vec, offsets
+    return grown
 
 
 def find_set(root: Path, key: str) -> Path:

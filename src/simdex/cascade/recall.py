@@ -530,19 +530,23 @@ def _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block
             for name, _, cols in PARTS:
                 adds[name][0].append(ids[m[name]])
                 adds[name][1].append(desc[m[name]][:, cols])
+        d = ic.find_set(root, key)
+        try:
+            tmp = ic.tmp_dir(d)
+        except OSError as e:
+            tmp = None
+            log.warning("%s: cannot write the pose index there (%s)", root, e.strerror or e)
         grown = {}
         for name, _, cols in PARTS:
             dim = cols.stop - cols.start
             ids = np.concatenate(adds[name][0]) if adds[name][0] else np.zeros(0, np.int64)
             vec = (np.concatenate(adds[name][1]) if adds[name][1]
                    else np.zeros((0, dim), cfg.codes))
-            grown[name] = ic.extend(old[name], ids, vec)
-        d = ic.find_set(root, key)
-        try:
-            ic.save(grown, d, settings, key)
-        except OSError as e:
-            log.warning("%s: cannot write the pose index there (%s)", root, e.strerror or e)
+            # streamed into the new set's files: the old index is never copied into memory
+            grown[name] = ic.extend(old[name], ids, vec, tmp, name)
+        if tmp is None:
             return grown
+        ic.publish(tmp, d, grown, settings, key)
         ic.prune(root, d, settings["pool_sha256"])
         return ic.load(d, key, full=False)
     return None
