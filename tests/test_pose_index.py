@@ -98,7 +98,7 @@ def test_centroids_and_layout_are_deterministic(real_desc):
     np.testing.assert_array_equal(a.vectors, b.vectors)
 
 
-def test_threads_split_the_queries_without_changing_a_list(real_pool):
+def test_threads_scan_the_lists_without_changing_a_list(real_pool):
     sv = np.asarray(real_pool.sample_valid)
     indexed = np.flatnonzero(sv > 0).astype(np.int64)
     cfg = RecallConfig(exact_max=0, nlist=8, train_size=2000)
@@ -110,3 +110,19 @@ def test_threads_split_the_queries_without_changing_a_list(real_pool):
     two = pose_search(indexes, q, 50, nprobe=2, threads=2)
     np.testing.assert_array_equal(one[0], two[0])
     np.testing.assert_array_equal(one[1], two[1])
+
+
+def test_threaded_scan_with_compaction_gives_the_single_thread_lists():
+    """Many survivors per query (a small k, wide lists) force the buffer's compaction between
+    the threads' waves of lists; the lists stay those of one thread."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(20000, 30)).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ix = PoseIndex(30, PoseIndex.train(v[:4000], 64, seed=0), "float16").add(np.arange(20000), v)
+    q = v[rng.choice(20000, 40, replace=False)] + 0.01
+    one = ix.search(q, 5, nprobe=64)
+    for t in (2, 3):
+        got = ix.search(q, 5, nprobe=64, threads=t)
+        np.testing.assert_array_equal(got[0], one[0])
+        np.testing.assert_array_equal(got[1], one[1])
+    assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()

@@ -162,7 +162,7 @@ class PoseIndex:
         lo, hi = int(self.offsets[lst]), int(self.offsets[lst + 1])
         return [(s, min(s + CHUNK, hi)) for s in range(lo, hi, CHUNK)]
 
-    def search(self, queries: np.ndarray, k: int, nprobe: int = 1
+    def search(self, queries: np.ndarray, k: int, nprobe: int = 1, threads: int = 1
                ) -> tuple[np.ndarray, np.ndarray]:
         """The exact top ``k`` of each query's probed vectors (see the module docstring).
 
@@ -171,6 +171,9 @@ class PoseIndex:
         queries : float32 ``(a, dim)``
         k : list length (shorter where fewer vectors are probed)
         nprobe : lists visited per query (ignored by a one-list index)
+        threads : the lists of a round are scanned by this many threads (one BLAS thread
+            each), every list once for all the batch's queries that probe it, so its codes are
+            converted once; the result does not depend on it
 
         Returns
         -------
@@ -229,41 +232,67 @@ class PoseIndex:
             keep = bs >= thr[bq] - 2 * SCORE_EPS
             buf, held = [(bq[keep], bp[keep], bs[keep])], int(keep.sum())
 
+        def scan_group(grp: np.ndarray, set_threshold: bool) -> list:
+            """One chunk against every query of ``grp`` that probes it: the survivors."""
+            c = int(chunk[grp[0]])
+            lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
+            V = np.asarray(self.vectors[lo:hi], np.float32)  # float16 codes: exact
+            step = max(1, MAX_ELEMS // max(1, hi - lo))
+            out = []
+            for g in range(0, len(grp), step):
+                qs = qi[grp[g:g + step]]
+                S = q[qs] @ V.T                                     # (|qs|, hi - lo)
+                # a query's first chunk is in one group only, so no two threads write the
+                # same threshold, and later rounds only read them
+                if set_threshold and hi - lo >= k:
+                    thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
+                # (2-D np.nonzero is several times slower than flatnonzero + divmod)
+                hit = np.flatnonzero(S >= (thr[qs] - 2 * SCORE_EPS)[:, None])
+                r, col = np.divmod(hit, hi - lo)
+                out.append((qs[r], lo + col, S.ravel()[hit]))
+            return out
+
+        pool = None
+        if threads > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = ThreadPoolExecutor(threads)
+
         def scan(sel: np.ndarray, set_threshold: bool) -> None:
             nonlocal held
             if not len(sel):
                 return
             sel = sel[np.argsort(chunk[sel], kind="stable")]
             bounds = np.flatnonzero(np.diff(chunk[sel])) + 1
-            for grp in np.split(sel, bounds):
-                c = int(chunk[grp[0]])
-                lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
-                V = np.asarray(self.vectors[lo:hi], np.float32)  # float16 codes: exact
-                step = max(1, MAX_ELEMS // max(1, hi - lo))
-                for g in range(0, len(grp), step):
-                    qs = qi[grp[g:g + step]]
-                    S = q[qs] @ V.T                                     # (|qs|, hi - lo)
-                    if set_threshold and hi - lo >= k:
-                        thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
-                    # (2-D np.nonzero is several times slower than flatnonzero + divmod)
-                    hit = np.flatnonzero(S >= (thr[qs] - 2 * SCORE_EPS)[:, None])
-                    r, col = np.divmod(hit, hi - lo)
-                    buf.append((qs[r], lo + col, S.ravel()[hit]))
-                    held += len(hit)
+            groups = np.split(sel, bounds)
+            wave = 8 * max(1, threads)  # groups between two checks of the buffer's size
+            for w in range(0, len(groups), wave):
+                part = groups[w:w + wave]
+                if pool is None:
+                    found = [scan_group(g, set_threshold) for g in part]
+                else:
+                    found = list(pool.map(lambda g: scan_group(g, set_threshold), part))
+                for items in found:  # in group order, whatever the threads
+                    buf.extend(items)
+                    held += sum(len(x[0]) for x in items)
                 if held > 16 * k * a:  # memory stays bounded whatever the first lists gave
                     compact()
 
-        scan(np.flatnonzero(is_first), True)
-        # then the other probed lists, nearest first, in rounds of growing size; between
-        # rounds each threshold rises to the k-th best score its query holds, so the far lists
-        # leave few survivors
-        done = 0
-        while done < probes.shape[1]:
-            upto = max(1, min(probes.shape[1], 4 * done))
-            scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
-            if upto < probes.shape[1] and held:
-                compact()
-            done = upto
+        try:
+            scan(np.flatnonzero(is_first), True)
+            # then the other probed lists, nearest first, in rounds of growing size; between
+            # rounds each threshold rises to the k-th best score its query holds, so the far
+            # lists leave few survivors
+            done = 0
+            while done < probes.shape[1]:
+                upto = max(1, min(probes.shape[1], 4 * done))
+                scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
+                if upto < probes.shape[1] and held:
+                    compact()
+                done = upto
+        finally:
+            if pool is not None:
+                pool.shutdown()
         if not held:
             return ids, score
         bq, bp, bs, seg = grouped()

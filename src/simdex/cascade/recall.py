@@ -263,8 +263,10 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     indexes : from :func:`build_pose_indexes`
     queries : float32 (a, 30), a hand invalid in the anchor zeroed (:func:`pose_descriptors`)
     k : list length;  nprobe : IVF lists visited
-    threads : the queries are split into this many parts searched at once (one BLAS thread
-        each); a query's list never depends on the others, so neither does the result
+    threads : each index scans a round's lists with this many threads (one BLAS thread each;
+        :meth:`PoseIndex.search`), so every list's codes are converted once per batch, not
+        once per thread; a query's list never depends on the others, so neither does the
+        result
 
     Returns
     -------
@@ -273,27 +275,14 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     a = len(queries)
     ids, score = np.full((a, k), -1, np.int64), np.full((a, k), -np.inf)
     hands = query_hands(queries)
-    jobs = []
-    for name, bits, cols in PARTS:
-        rows = np.flatnonzero(hands == bits)
-        parts = max(1, min(threads, len(rows) // 256))  # small parts scan lists too often
-        jobs += [(name, r, cols) for r in np.array_split(rows, parts) if len(r)]
+    from threadpoolctl import threadpool_limits
 
-    def run(job):
-        name, rows, cols = job
-        return rows, indexes[name].search(np.asarray(queries)[rows][:, cols], k, nprobe)
-
-    if threads > 1 and len(jobs) > 1:
-        from concurrent.futures import ThreadPoolExecutor
-
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(1), ThreadPoolExecutor(threads) as ex:
-            done = list(ex.map(run, jobs))
-    else:
-        done = [run(j) for j in jobs]
-    for rows, (i, s) in done:
-        ids[rows], score[rows] = i, s
+    with threadpool_limits(1 if threads > 1 else None):
+        for name, bits, cols in PARTS:
+            rows = np.flatnonzero(hands == bits)
+            if len(rows):
+                ids[rows], score[rows] = indexes[name].search(
+                    np.asarray(queries)[rows][:, cols], k, nprobe, threads=threads)
     return ids, score
 
 
