@@ -33,8 +33,9 @@ READING = (
     "(lists, then vectors scattered into memory-mapped files, so the vectors are never held "
     "twice), written beside the pool under a key of the pool's checksum and the index "
     "settings (`simdex.cascade.index_cache`), and memory-mapped by every later run after a "
-    "size and probe-checksum check. Stage I splits each batch of 4,096 anchors over the "
-    "cores, one BLAS thread each. The top-10 agreement with an exhaustive Stage II ranking "
+    "size and probe-checksum check. Stage I scans each list once per batch of anchors, for "
+    "every anchor of the batch that probes it, with the lists of a round split over the "
+    "cores (one BLAS thread each). The top-10 agreement with an exhaustive Stage II ranking "
     "(information rows) is a property of the paper's Stage I, not of the index: the "
     "exhaustive top 10 sit far down the initial-posture order, so a recall by posture cannot "
     "hand them over; that target is retired (issue 18) for fidelity to the method, the "
@@ -69,6 +70,9 @@ def register(sub) -> None:
     p.add_argument("--shards", type=int, default=2, help="pool shards for --engine ray")
     p.add_argument("--work", default="out/bench/mine",
                    help="working directory for inputs, runs and results (reused when present)")
+    p.add_argument("--batch", type=int, default=4096,
+                   help="anchors per batch of the measured run (Stage I scans each list once "
+                        "per batch; default 4096)")
     p.add_argument("--memory-limit", type=float, default=None, metavar="GIB",
                    help="run the measured mine in a memory cgroup capped at GIB (anonymous "
                         "memory and page cache; simdex.bench.memlimit), after dropping the "
@@ -384,7 +388,7 @@ def _run(args) -> int:
             print(f"written to {write_section('mine-nprobe', body)}")
         return 0
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=args.stride, recall=rcfg,
-                     batch=4096)
+                     batch=args.batch)
     ix_dir = work / "indexes"
     # the measured run: every frame of a part of the anchor store an anchor (stride 1)
     if args.sub_anchor_frames and args.engine == "local":
@@ -419,8 +423,9 @@ def _run(args) -> int:
         {"measure": "pool / anchors of the measured run",
          "value": f"{pool.n_samples:,} samples ({pool.n_episodes:,} episodes) / {n_run:,} "
                   f"anchors (stride {args.stride})", "target": "", "met": ""},
-        {"measure": "engine / Stage I index", "value": f"{args.engine} / {run['recall_index']}, "
-                    f"codes {rcfg.codes}", "target": "", "met": ""},
+        {"measure": "engine / Stage I index / batch",
+         "value": f"{args.engine} / {run['recall_index']}, codes {rcfg.codes} / "
+                  f"{args.batch:,} anchors", "target": "", "met": ""},
         {"measure": "index build (train, assign, write; first run)",
          "value": f"{st.get('index', 0):,.0f} s", "target": "", "met": ""},
         {"measure": "Stage I search / Stage II, per anchor",
