@@ -184,3 +184,18 @@ def test_cli_registers_both_benchmarks():
     out = subprocess.run([sys.executable, "-m", "simdex", "bench", "--help"], text=True,
                          capture_output=True, check=True).stdout
     assert "retrieval" in out and "cotrain" in out
+
+
+def test_cotrain_tasks_start_costliest_first_and_return_in_order():
+    from simdex.bench.cotrain import CotrainConfig, _map
+
+    tasks = [-3, 1, -7, 2]
+    ran: list = []
+
+    def fn(t):  # one worker runs in this process, in submission order
+        ran.append(t)
+        return abs(t)
+
+    assert _map(replace(CotrainConfig(), workers=1), fn, tasks, abs) == [3, 1, 7, 2]
+    assert ran == [-7, -3, 2, 1]
+    assert _map(replace(CotrainConfig(), workers=2), abs, tasks, abs) == [3, 1, 7, 2]

@@ -207,10 +207,26 @@ def _cached(task: tuple) -> dict | None:
     return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
 
 
-def _map(cfg: CotrainConfig, fn, tasks: list) -> list:
+def _map(cfg: CotrainConfig, fn, tasks: list, cost=None) -> list:
+    """``fn`` over ``tasks`` on ``cfg.workers`` processes, results in task order; with ``cost``
+    (task -> a number) the costliest tasks start first, so no worker idles at the end while
+    one long training finishes (longest-processing-time-first)."""
     from simdex.engines.local import LocalEngine
 
-    return LocalEngine(max(1, min(cfg.workers, len(tasks)))).map(fn, tasks)
+    order = (sorted(range(len(tasks)), key=lambda i: -cost(tasks[i])) if cost
+             else list(range(len(tasks))))
+    done = LocalEngine(max(1, min(cfg.workers, len(tasks)))).map(fn, [tasks[i] for i in order])
+    out: list = [None] * len(tasks)
+    for i, r in zip(order, done, strict=True):
+        out[i] = r
+    return out
+
+
+def _cell_cost(task: tuple) -> float:
+    """A cell's expected training time: more robot episodes and a human stream train longer."""
+    from simdex.store import Store
+
+    return Store.open(task[2]).n_samples * (2.0 if task[3] is not None else 1.0)
 
 
 def _summary(res: list[dict]) -> dict:
@@ -251,7 +267,8 @@ def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = Fal
                               None if human is None else str(human),
                               str(data["heldout"].path), seed, name))
             meta.append((scale, stream, d, human))
-    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks)
+    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks,
+                                                                   _cell_cost)
     if missing is not None:
         missing += [t[6] for t, r in zip(tasks, results, strict=True) if r is None]
     rows, n = [], len(cfg.seeds)
