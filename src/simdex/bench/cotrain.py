@@ -931,7 +931,9 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 
         scale_figure(cells, FIGURES / "cotrain_scale.png",
                      keys=(("mse_mean_shared", "shared 42 dims, mean of K"),
-                           ("mse_mean_all", "all 88 dims, mean of K")))
+                           ("mse_mean_all", "all 88 dims, mean of K")),
+                     baselines=(("baseline_hold_shared", "held state"),
+                                ("baseline_hold_all", "held state")))
         out += ["![error vs robot-data scale](figures/cotrain_scale.png)", ""]
     return "\n".join(out)
 

@@ -51,16 +51,22 @@ def precision_figure(panels: dict[str, dict[str, dict]], random_p: float,
 
 
 def scale_figure(cells: list[dict], path: str | Path,
-                 keys: tuple = (("mse_shared", "shared 42 dims"), ("mse_all", "all 88 dims"))
-                 ) -> Path:
+                 keys: tuple = (("mse_shared", "shared 42 dims"), ("mse_all", "all 88 dims")),
+                 baselines: tuple | None = None) -> Path:
     """Held-out error against robot-data scale, one line per human stream, one panel per key.
 
     ``cells`` rows: ``scale``, ``stream`` and each of ``keys``' scores as (mean, std), original
-    units; ``keys``: two (score, panel title) pairs.
+    units; ``keys``: two (score, panel title) pairs; ``baselines``: per panel, the cells' key
+    of a trivial predictor's score drawn as a dashed line (e.g. the held state).
     """
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, (key, title) in zip(axes, keys, strict=True):
+    for i, (ax, (key, title)) in enumerate(zip(axes, keys, strict=True)):
+        if baselines:
+            name, label = baselines[i]
+            rows = sorted((c for c in cells if name in c), key=lambda c: c["scale"])
+            ax.plot([c["scale"] for c in rows], [c[name][0] for c in rows], "k--", lw=1,
+                    label=label)
         for stream in sorted({c["stream"] for c in cells}):
             rows = sorted((c for c in cells if c["stream"] == stream), key=lambda c: c["scale"])
             s = [c["scale"] for c in rows]
