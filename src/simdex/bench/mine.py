@@ -403,16 +403,19 @@ def _run(args) -> int:
 
         run = mine_distributed(robot_run, pool, work / "run", cfg, address=args.address,
                                shards=args.shards)
-    elif args.memory_limit:
-        from simdex.bench.memlimit import MemoryLimit
-
-        with MemoryLimit(int(args.memory_limit * 2**30), evict=[pool.path, ix_dir]) as lim:
-            run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir,
-                       rebuild_index=True, overwrite=True)
     else:
         run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir, rebuild_index=True,
                    overwrite=True)
     wall = time.perf_counter() - t
+    limited = None
+    if args.memory_limit and args.engine == "local":
+        from simdex.bench.memlimit import MemoryLimit
+
+        # the same run again with only GIB of memory: the index (built above) loaded, the
+        # pool's and the index's cached pages dropped first, so the run reads them itself
+        with MemoryLimit(int(args.memory_limit * 2**30), evict=[pool.path, ix_dir]) as lim:
+            limited = mine(robot_run, pool, work / "run-limited", cfg, index_dir=ix_dir,
+                           overwrite=True)
     st = run["time_s"]
     peak = max(run["peak_rss_bytes"].values())
     n_run = run["counts"]["anchors"]
@@ -442,14 +445,22 @@ def _run(args) -> int:
          "target": "" if args.memory_limit else "≤ 8 GiB",
          "met": "" if args.memory_limit else "yes" if peak <= 8 * 2**30 else "no"},
     ]
-    if args.memory_limit:
+    if limited is not None:
+        lt = limited["time_s"]
+        l_per = (lt.get("recall", 0) + lt.get("rank", 0)) / max(1, n_run)
+        l_proj = st.get("index", 0) + l_per * all_anchors
         ok = lim.oom_kills == 0 and lim.peak_bytes <= 8 * 2**30
-        rows.append({"measure": f"the measured run in a {args.memory_limit:g} GiB memory cgroup "
-                                "(anonymous memory and page cache together; cold cache): peak "
-                                "usage, reclaims at the limit, OOM kills",
-                     "value": f"{lim.peak_bytes / 2**30:.2f} GiB; {lim.limit_hits:,} "
-                              f"reclaims; {lim.oom_kills} OOM kills (its times are the ones "
-                              "above)", "target": "≤ 8 GiB", "met": "yes" if ok else "no"})
+        rows += [
+            {"measure": f"the same run in a {args.memory_limit:g} GiB memory cgroup (anonymous "
+                        "memory and page cache together; index loaded, cold cache): peak "
+                        "usage, OOM kills", "value": f"{lim.peak_bytes / 2**30:.2f} GiB; "
+                        f"{lim.oom_kills} OOM kills", "target": "≤ 8 GiB",
+             "met": "yes" if ok else "no"},
+            {"measure": f"in the {args.memory_limit:g} GiB cgroup: Stage I / Stage II per "
+                        "anchor, and the projection",
+             "value": f"{lt.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
+                      f"{lt.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms; "
+                      f"{l_proj / 60:,.1f} min", "target": "", "met": ""}]
     if args.engine == "local":
         t = time.perf_counter()
         again = mine(robot_run, pool, work / "run2", replace(cfg, anchor_stride=1000),
