@@ -38,3 +38,21 @@ def test_drop_cached_counts_the_files_it_advised(tmp_path):
     (tmp_path / "sub" / "b").write_bytes(b"y" * 24)
     assert drop_cached(tmp_path) == 1024
     assert drop_cached(tmp_path / "a") == 1000
+
+
+def test_the_limited_run_is_a_fresh_process_charged_to_the_cgroup(tmp_path, real_pool, g1_store):
+    """``bench mine --memory-limit``: the run in the cgroup mines what the same run outside
+    does, and the cgroup saw the pool's pages it read."""
+    from simdex.bench.mine import limited_run
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
+
+    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=50, batch=256,
+                     recall=RecallConfig(recall_k=100))
+    run, lim = limited_run(2.0, g1_store, real_pool, tmp_path / "limited", cfg,
+                           tmp_path / "indexes", drop_system_cache=False)
+    assert run is not None and lim.oom_kills == 0
+    assert 32 << 20 < lim.peak_bytes <= 2 << 30  # a whole Python process with numpy, faiss
+    mine(g1_store, real_pool, tmp_path / "free", cfg, index_dir=tmp_path / "indexes")
+    assert (tmp_path / "limited" / "mined.parquet").read_bytes() == \
+        (tmp_path / "free" / "mined.parquet").read_bytes()

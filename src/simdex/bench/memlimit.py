@@ -54,7 +54,7 @@ class MemoryLimit:
     """
 
     def __init__(self, limit_bytes: int, name: str | None = None,
-                 evict: list[Path] | tuple = ()):
+                 evict: list[Path] | tuple = (), drop_system_cache: bool = False):
         h = _hierarchy()
         if h is None or not os.access(h[0], os.W_OK):
             raise SimdexError(f"{ROOT}: no writable memory cgroup hierarchy; a memory limit "
@@ -67,6 +67,7 @@ class MemoryLimit:
         self.limit_hits = 0
         self._home: Path | None = None
         self.evict = [Path(x) for x in evict]
+        self.drop_system_cache = drop_system_cache  # the whole machine's page cache (root)
 
     def _file(self, v1: str, v2: str) -> Path:
         return self.path / (v1 if self.version == 1 else v2)
@@ -85,6 +86,8 @@ class MemoryLimit:
         # pages already cached were charged to another cgroup and would not count here
         for root in self.evict:
             drop_cached(root)
+        if self.drop_system_cache:
+            drop_page_cache()
         (self.path / "cgroup.procs").write_text(str(os.getpid()))
         return self
 
@@ -143,3 +146,14 @@ def drop_cached(root: Path) -> int:
         finally:
             os.close(fd)
     return total
+
+
+def drop_page_cache() -> bool:
+    """Drop the system's clean, unmapped page cache (``/proc/sys/vm/drop_caches``, root), so a
+    measured run starts cold; False where that is not allowed (the per-file advice stands)."""
+    os.sync()
+    try:
+        Path("/proc/sys/vm/drop_caches").write_text("1")
+    except OSError:
+        return False
+    return True

@@ -74,9 +74,9 @@ def register(sub) -> None:
                    help="anchors per batch of the measured run (Stage I scans each list once "
                         "per batch; default 4096)")
     p.add_argument("--memory-limit", type=float, default=None, metavar="GIB",
-                   help="run the measured mine in a memory cgroup capped at GIB (anonymous "
-                        "memory and page cache; simdex.bench.memlimit), after dropping the "
-                        "pool's and indexes' cached pages")
+                   help="first run the measured mine in a fresh process in a memory cgroup "
+                        "capped at GIB (anonymous memory and page cache together; "
+                        "simdex.bench.memlimit), after dropping the page cache")
     p.add_argument("--nprobe-sweep", default=None, metavar="N,N,...",
                    help="only measure Stage I recall vs exact search and search time per nprobe")
     p.add_argument("--no-write", action="store_true",
@@ -355,6 +355,47 @@ def cascade_vs_exact_stage1(pool, robot, anchors: np.ndarray, rec, keep: int = 1
                           zip(tops["ivf"], tops["exact"], strict=True)]))
 
 
+def limited_run(gib: float, robot, pool, out: Path, cfg, ix_dir: Path,
+                drop_system_cache: bool = True):
+    """The measured run in a fresh process inside a ``gib`` GiB memory cgroup, after the page
+    cache is dropped, so every page it reads is charged to it (:mod:`simdex.bench.memlimit`).
+
+    Returns its ``run.json`` (None if it failed, e.g. killed for memory) and the
+    :class:`~simdex.bench.memlimit.MemoryLimit` with the cgroup's figures.
+    """
+    import json
+    import subprocess
+    import sys
+
+    from simdex.bench.memlimit import MemoryLimit
+    from simdex.io import read_json
+
+    job = {"robot": str(robot.path), "pool": str(pool.path), "out": str(out),
+           "index_dir": str(ix_dir), "stride": cfg.anchor_stride, "batch": cfg.batch,
+           "recall_k": cfg.recall.recall_k, "nprobe": cfg.recall.nprobe}
+    with MemoryLimit(int(gib * 2**30), evict=[pool.path, ix_dir],
+                     drop_system_cache=drop_system_cache) as lim:
+        done = subprocess.run([sys.executable, "-c", "from simdex.bench.mine import "
+                               "limited_child; limited_child()", json.dumps(job)])
+    return (read_json(out / "run.json") if done.returncode == 0 else None), lim
+
+
+def limited_child() -> None:
+    """The process :func:`limited_run` starts: one ``mine`` call, its settings as JSON in
+    ``argv[1]``."""
+    import json
+    import sys
+
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
+
+    job = json.loads(sys.argv[1])
+    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=job["stride"], batch=job["batch"],
+                     recall=RecallConfig(recall_k=job["recall_k"], nprobe=job["nprobe"]))
+    mine(job["robot"], job["pool"], job["out"], cfg, index_dir=job["index_dir"],
+         rebuild_index=True, overwrite=True)
+
+
 def _run(args) -> int:
     from dataclasses import replace
 
@@ -397,6 +438,10 @@ def _run(args) -> int:
                                           SynthConfig(seed=1), workers=args.workers).path)
     else:
         robot_run = robot
+    limited = lim = None
+    if args.memory_limit and args.engine == "local":
+        limited, lim = limited_run(args.memory_limit, robot_run, pool, work / "run-limited",
+                                   cfg, ix_dir)
     t = time.perf_counter()
     if args.engine == "ray":
         from simdex.cascade.mine_ray import mine_distributed
@@ -407,15 +452,7 @@ def _run(args) -> int:
         run = mine(robot_run, pool, work / "run", cfg, index_dir=ix_dir, rebuild_index=True,
                    overwrite=True)
     wall = time.perf_counter() - t
-    limited = None
-    if args.memory_limit and args.engine == "local":
-        from simdex.bench.memlimit import MemoryLimit
 
-        # the same run again with only GIB of memory: the index (built above) loaded, the
-        # pool's and the index's cached pages dropped first, so the run reads them itself
-        with MemoryLimit(int(args.memory_limit * 2**30), evict=[pool.path, ix_dir]) as lim:
-            limited = mine(robot_run, pool, work / "run-limited", cfg, index_dir=ix_dir,
-                           overwrite=True)
     st = run["time_s"]
     peak = max(run["peak_rss_bytes"].values())
     n_run = run["counts"]["anchors"]
@@ -445,20 +482,30 @@ def _run(args) -> int:
          "target": "" if args.memory_limit else "≤ 8 GiB",
          "met": "" if args.memory_limit else "yes" if peak <= 8 * 2**30 else "no"},
     ]
+    if lim is not None and limited is None:
+        rows.append({"measure": f"the same run in a {args.memory_limit:g} GiB memory cgroup",
+                     "value": f"failed ({lim.oom_kills} OOM kills; peak "
+                              f"{lim.peak_bytes / 2**30:.2f} GiB)", "target": "≤ 8 GiB",
+                     "met": "no"})
     if limited is not None:
         lt = limited["time_s"]
         l_per = (lt.get("recall", 0) + lt.get("rank", 0)) / max(1, n_run)
-        l_proj = st.get("index", 0) + l_per * all_anchors
+        l_proj = lt.get("index", 0) + l_per * all_anchors
         ok = lim.oom_kills == 0 and lim.peak_bytes <= 8 * 2**30
         rows += [
-            {"measure": f"the same run in a {args.memory_limit:g} GiB memory cgroup (anonymous "
-                        "memory and page cache together; index loaded, cold cache): peak "
-                        "usage, OOM kills", "value": f"{lim.peak_bytes / 2**30:.2f} GiB; "
-                        f"{lim.oom_kills} OOM kills", "target": "≤ 8 GiB",
+            {"measure": f"the same run, first, in a fresh process in a {args.memory_limit:g} "
+                        "GiB memory cgroup (anonymous memory and page cache together; the "
+                        "page cache dropped before; it builds the index too): peak usage, "
+                        "peak resident set, OOM kills",
+             "value": f"{lim.peak_bytes / 2**30:.2f} GiB; "
+                      f"{max(limited['peak_rss_bytes'].values()) / 2**30:.2f} GiB; "
+                      f"{lim.oom_kills} OOM kills", "target": "≤ 8 GiB",
              "met": "yes" if ok else "no"},
-            {"measure": f"in the {args.memory_limit:g} GiB cgroup: Stage I / Stage II per "
-                        "anchor, and the projection",
-             "value": f"{lt.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
+            {"measure": f"in the {args.memory_limit:g} GiB cgroup: index build, Stage I / Stage "
+                        f"II per anchor, and the projection (index build there + time per "
+                        f"anchor × anchors)",
+             "value": f"{lt.get('index', 0):,.0f} s, "
+                      f"{lt.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
                       f"{lt.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms; "
                       f"{l_proj / 60:,.1f} min", "target": "", "met": ""}]
     if args.engine == "local":
