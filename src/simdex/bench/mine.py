@@ -388,12 +388,14 @@ def limited_child() -> None:
 
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.recall import RecallConfig
+    from simdex.store import Store
 
     job = json.loads(sys.argv[1])
     cfg = MineConfig(stages=("recall", "rank"), anchor_stride=job["stride"], batch=job["batch"],
                      recall=RecallConfig(recall_k=job["recall_k"], nprobe=job["nprobe"]))
-    mine(job["robot"], job["pool"], job["out"], cfg, index_dir=job["index_dir"],
-         rebuild_index=True, overwrite=True)
+    # opened as plain stores, as the benchmark does: its anchors are a synthetic pool's samples
+    mine(Store.open(job["robot"]), Store.open(job["pool"]), job["out"], cfg,
+         index_dir=job["index_dir"], rebuild_index=True, overwrite=True)
 
 
 def _run(args) -> int:
