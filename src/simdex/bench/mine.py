@@ -440,6 +440,11 @@ def _run(args) -> int:
                                           SynthConfig(seed=1), workers=args.workers).path)
     else:
         robot_run = robot
+    import shutil
+
+    # measured runs start from nothing: a finished run of the same settings would be reused
+    for old in ("run", "run2", "run-limited"):
+        shutil.rmtree(work / old, ignore_errors=True)
     limited = lim = None
     if args.memory_limit and args.engine == "local":
         limited, lim = limited_run(args.memory_limit, robot_run, pool, work / "run-limited",
