@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mmap
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +23,13 @@ def test_usage_inside_the_limit_is_measured_and_the_process_returns(tmp_path):
     f.write_bytes(np.arange(4 << 20, dtype=np.int64).tobytes())  # 32 MiB
     with MemoryLimit(256 << 20, evict=[tmp_path]) as lim:
         assert lim.path.name in _my_cgroups()
-        x = np.ones(64 << 17)  # 64 MiB, touched
-        x += 1.0
+        # fresh anonymous pages (a numpy array could reuse heap pages charged elsewhere)
+        x = mmap.mmap(-1, 64 << 20)
+        for off in range(0, 64 << 20, 4096):
+            x[off] = 1
         # a read of the evicted file is charged here, as page cache
         assert np.frombuffer(f.read_bytes(), np.int64)[-1] == (4 << 20) - 1
-        del x
+        x.close()
     assert 64 << 20 <= lim.peak_bytes <= 256 << 20
     assert lim.oom_kills == 0
     assert _my_cgroups() == before and not lim.path.exists()
