@@ -202,7 +202,7 @@ def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray, out: Path | Non
     ids, vectors, lists = ids[order], vectors[order], lists[order]
     per_new = np.bincount(lists, minlength=old.nlist)
     new_start = np.concatenate([[0], np.cumsum(per_new)])
-    offsets = old.offsets + np.concatenate([[0], np.cumsum(per_new)])
+    offsets = old.offsets + new_start
     n = int(offsets[-1])
     out = Path(out)
     np.save(out / f"{name}.offsets.npy", offsets, allow_pickle=False)
