@@ -14,10 +14,14 @@ import pytest
 from simdex.cascade.mine import MineConfig, anchor_samples, mine, sample_random
 from simdex.cascade.ranking import (
     COMPONENTS,
+    batch_dedup,
+    batch_ranks,
+    best_time_scale,
     component_distances,
     dedup_by_episode,
     fused_ranks,
     motion_features,
+    stage2_order,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors, query_hands
 from simdex.cascade.run import Run
@@ -150,6 +154,64 @@ def test_dedup_keeps_the_best_of_each_episode():
     episodes = np.array([7, 7, 5, 5, 9])
     np.testing.assert_array_equal(dedup_by_episode(order, episodes, 10), [3, 0, 4])
     np.testing.assert_array_equal(dedup_by_episode(order, episodes, 2), [3, 0])
+
+
+def test_batched_stage2_equals_each_anchor_alone():
+    """The batch's row-wise ranks and deduplication give what each anchor gets alone, ties
+    (equal and infinite distances, equal rank sums) and short lists included."""
+    rng = np.random.default_rng(0)
+    K = 40
+    for n_scales in (1, 3):
+        per_scale = [[] for _ in range(n_scales)]
+        lengths = [40, 0, 1, 17, 40, 25]
+        for n in lengths:
+            base = rng.integers(0, 6, (4, n)).astype(float)  # many ties
+            base[:, rng.random(n) < 0.2] = np.inf             # a hand the candidate lacks
+            for s in range(n_scales):
+                d = base if s == 0 else np.where(rng.random((4, n)) < 0.5, base,
+                                                 base + rng.integers(-2, 3, (4, n)))
+                per_scale[s].append((np.arange(n), d))
+        n, ranks, rsum, scale = batch_ranks(per_scale, K)
+        episodes = rng.integers(0, 8, (len(lengths), K))
+        order = np.argsort(rsum, axis=1, kind="stable")
+        rows, cols = batch_dedup(order, episodes, n, keep=5)
+        for i, m in enumerate(lengths):
+            r1, s1, w1 = best_time_scale([per_scale[s][i][1] for s in range(n_scales)])
+            np.testing.assert_array_equal(ranks[i, :, :m], r1)
+            np.testing.assert_array_equal(rsum[i, :m], s1)
+            np.testing.assert_array_equal(scale[i, :m], w1)
+            o1 = stage2_order(s1)
+            np.testing.assert_array_equal(order[i, :m], o1)
+            want = dedup_by_episode(o1, episodes[i, :m], 5)
+            np.testing.assert_array_equal(order[i, cols[rows == i]], want)
+    with pytest.raises(ValueError, match="prefixes"):
+        batch_ranks([[(np.array([0, 2]), np.zeros((4, 2)))]], 4)
+
+
+def test_batched_fusion_equals_each_anchor_alone(real_pool, g1_store):
+    """Recall fuses a whole batch with row-wise sorts: each anchor's four arrays are those it
+    gets when fused alone, with one or several instructions in the batch."""
+    rec = Recall(RecallConfig(recall_k=120, pose_k=80, lang_k=90)).build(real_pool)
+    anchors = anchor_samples(g1_store, 97)[:12]
+    q = pose_descriptors(g1_store, anchors)
+    emb = np.concatenate([g1_store.embeddings, real_pool.embeddings[:2]])
+    instr = np.arange(12) % 3
+    from simdex.cascade.recall import pose_search
+
+    pose_ids = pose_search(rec.indexes, q, 80, rec.config.nprobe)[0]
+    pose_ids[3, 50:] = -1  # a short pose list
+    got = rec.fuse(pose_ids, instr, emb)
+    # both lists vote, and some candidates are in one list only
+    assert ((got[2] > 0) & (got[3] > 0)).any() and ((got[2] == 0) & (got[0] >= 0)).any()
+    for i in range(12):
+        alone = rec.fuse(pose_ids[i:i + 1], instr[i:i + 1], emb)
+        for g, a in zip(got, alone, strict=True):
+            np.testing.assert_array_equal(g[i], a[0])
+    # without language: the pose list, in its own order
+    pose_only = Recall(RecallConfig(recall_k=80, use_language=False)).build(real_pool)
+    cand, _, prank, lrank = pose_only.fuse(pose_ids, instr, emb)
+    np.testing.assert_array_equal(cand, pose_ids)
+    assert (lrank == 0).all() and (prank[cand >= 0] == np.nonzero(cand >= 0)[1] + 1).all()
 
 
 def test_ivf_recall_against_exact_search(real_pool, g1_store):

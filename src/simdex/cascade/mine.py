@@ -26,11 +26,11 @@ import pyarrow.parquet as pq
 
 from simdex.cascade.idle import IDLE_THRESHOLDS, is_idle
 from simdex.cascade.ranking import (
-    best_time_scale,
+    batch_dedup,
+    batch_ranks,
     candidate_distances,
     dedup_by_episode,
     motion_features,
-    stage2_order,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
@@ -245,33 +245,31 @@ def _peak_bytes() -> int:
             or resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)
 
 
-def _batch_table(robot: Store, pool: Store, anchors: np.ndarray, cand: np.ndarray,
-                 rec: tuple, ranked: list, keep: int) -> pa.Table:
-    """Rows for one batch: per anchor, its kept candidates with recall and rank results."""
-    _, rscore, prank, lrank = rec
-    cols: dict[str, list] = {k: [] for k in (
-        "anchor", "sample", "recall_rank", "recall_score", "pose_rank", "lang_rank",
-        "rank_rank", "rank_score", "r_tr", "r_rot", "r_fg", "r_ee", "time_scale")}
-    for i, (pos, ranks, rsum, scale) in enumerate(ranked):
-        order = stage2_order(rsum)
-        kept = dedup_by_episode(order, pool.sample_episode[cand[i][pos]], keep)
-        stage2_rank = np.empty(len(order), np.int64)
-        stage2_rank[order] = np.arange(1, len(order) + 1)
-        # ranks after deduplication: position in the deduplicated list
-        for j, c in enumerate(kept):
-            p = pos[c]
-            cols["anchor"].append(int(anchors[i]))
-            cols["sample"].append(int(cand[i][p]))
-            cols["recall_rank"].append(int(p) + 1)
-            cols["recall_score"].append(float(rscore[i][p]))
-            cols["pose_rank"].append(int(prank[i][p]))
-            cols["lang_rank"].append(int(lrank[i][p]))
-            cols["rank_rank"].append(j + 1)
-            cols["rank_score"].append(float(rsum[c]))
-            for n, r in zip(("r_tr", "r_rot", "r_fg", "r_ee"), ranks[:, c], strict=True):
-                cols[n].append(int(r))
-            cols["time_scale"].append(float(scale[c]))
-    return pa.table(cols)
+def _batch_table(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
+                 scales: np.ndarray, keep: int) -> pa.Table:
+    """Rows for one batch: per anchor, its kept candidates with recall and rank results.
+
+    ``per_scale`` is ``distances``' result (per time scale, per anchor ``(pos, dist)``);
+    each candidate keeps its best time scale; ranks after deduplication are positions in the
+    deduplicated list.
+    """
+    cand, rscore, prank, lrank = rec
+    n, ranks, rsum, which = batch_ranks(per_scale, cand.shape[1])
+    order = np.argsort(rsum, axis=1, kind="stable")  # stage2_order: ties by Stage I order
+    r, j = batch_dedup(order, pool.sample_episode[np.maximum(cand, 0)], n, keep)
+    c = order[r, j]
+    # the kept entry's place among its anchor's kept ones
+    first = np.searchsorted(r, np.arange(len(anchors)))
+    cols = {"anchor": anchors[r].astype(np.int64), "sample": cand[r, c],
+            "recall_rank": c + 1, "recall_score": rscore[r, c].astype(np.float64),
+            "pose_rank": prank[r, c], "lang_rank": lrank[r, c],
+            "rank_rank": np.arange(len(r)) - first[r] + 1,
+            "rank_score": rsum[r, c].astype(np.float64)}
+    for k, name in enumerate(("r_tr", "r_rot", "r_fg", "r_ee")):
+        cols[name] = ranks[r, k, c]
+    cols["time_scale"] = np.asarray(scales, np.float64)[which[r, c]]
+    return pa.table({k: np.asarray(v, np.float64 if v.dtype.kind == "f" else np.int64)
+                     for k, v in cols.items()})
 
 
 def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) -> pa.Table:
@@ -335,12 +333,7 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
             a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
                                        time_scale=r) for r in rates]
             per_scale = distances(a_feats, part[0])
-            ranked = []
-            for j in range(len(ids)):
-                pos = per_scale[0][j][0]
-                ranks, rsum, which = best_time_scale([d[j][1] for d in per_scale])
-                ranked.append((pos, ranks, rsum, scales[which]))
-            tables.append(_batch_table(robot, pool, ids, part[0], part, ranked, cfg.keep))
+            tables.append(_batch_table(pool, ids, part, per_scale, scales, cfg.keep))
     return pa.concat_tables(tables)
 
 

@@ -30,6 +30,9 @@ after each round every threshold is raised to the k-th best score its query hold
 
 from __future__ import annotations
 
+import threading
+import warnings
+
 import numpy as np
 
 SCORE_EPS = 8e-6
@@ -42,6 +45,27 @@ MAX_ELEMS = 1 << 24
 """Largest score matrix one product makes (64 MB of float32)."""
 
 
+def _to_float32(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """``block (m, d)`` as float32, exactly; float16 codes through torch's vectorised cast.
+
+    numpy converts float16 element by element (about 0.5 G values/s here); torch's cast uses
+    the CPU's F16C instructions, about 10× faster, and Stage I converts every probed list once
+    per round. ``out`` (at least ``(m, d)`` float32, C-contiguous) is reused when given.
+    """
+    if block.dtype == np.float32:
+        return block
+    import torch
+
+    with warnings.catch_warnings():  # read-only codes (memory-mapped): torch only reads them
+        warnings.simplefilter("ignore", UserWarning)
+        src = torch.from_numpy(np.ascontiguousarray(block))
+    if out is None:
+        return src.to(torch.float32).numpy()
+    dst = out.reshape(-1)[:block.size].reshape(block.shape)
+    torch.from_numpy(dst).copy_(src)
+    return dst
+
+
 def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Inner products ``(m,)`` float64 of ``vectors (m, d)`` (float16 or float32) with
     ``query (d,)`` float32.
@@ -49,7 +73,7 @@ def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     Products of float32 are exact in float64 and the sum runs over the columns in a fixed
     order, so a pair's score never depends on the index layout, the batch or the shard.
     """
-    p = np.asarray(vectors, np.float64) * np.asarray(query, np.float64)
+    p = _to_float32(np.asarray(vectors)).astype(np.float64) * np.asarray(query, np.float64)
     acc = p[:, 0].copy()
     for j in range(1, p.shape[1]):
         acc += p[:, j]
@@ -181,6 +205,8 @@ class PoseIndex:
         """
         q = np.ascontiguousarray(queries, np.float32)
         a = len(q)
+        # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
+        vectors = np.asarray(self.vectors).view(np.ndarray)
         ids = np.full((a, k), -1, np.int64)
         score = np.full((a, k), -np.inf)
         if a == 0 or k == 0 or self.ntotal == 0:
@@ -236,7 +262,7 @@ class PoseIndex:
             """One chunk against every query of ``grp`` that probes it: the survivors."""
             c = int(chunk[grp[0]])
             lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
-            V = np.asarray(self.vectors[lo:hi], np.float32)  # float16 codes: exact
+            V = _to_float32(vectors[lo:hi], scratch())  # float16 codes: exact
             step = max(1, MAX_ELEMS // max(1, hi - lo))
             out = []
             for g in range(0, len(grp), step):
@@ -251,6 +277,16 @@ class PoseIndex:
                 r, col = np.divmod(hit, hi - lo)
                 out.append((qs[r], lo + col, S.ravel()[hit]))
             return out
+
+        local = threading.local()
+
+        def scratch() -> np.ndarray | None:
+            """This thread's buffer for one chunk's float32 vectors."""
+            if self.codes == "float32":
+                return None
+            if not hasattr(local, "buf"):
+                local.buf = np.empty(CHUNK * self.dim, np.float32)
+            return local.buf
 
         pool = None
         if threads > 1:
@@ -302,7 +338,7 @@ class PoseIndex:
                 p = p[s >= kth(s) - 2 * SCORE_EPS]
             if not len(p):
                 continue
-            ex = exact_scores(self.vectors[p], q[j])
+            ex = exact_scores(vectors[p], q[j])
             cand = self.ids[p]
             top = np.lexsort((cand, -ex))[:k]
             ids[j, :len(top)], score[j, :len(top)] = cand[top], ex[top]

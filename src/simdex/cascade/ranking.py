@@ -277,6 +277,78 @@ def fused_ranks(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ranks, ranks.sum(axis=0)
 
 
+def batch_ranks(per_scale: list[list[tuple[np.ndarray, np.ndarray]]], width: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`best_time_scale` for a batch of anchors at once (row-wise sorts, no loop per
+    anchor over the sorts), with the same results.
+
+    Parameters
+    ----------
+    per_scale : per time scale, per anchor ``(pos, dist (4, k))``
+        (:func:`candidate_distances`); ``pos`` must be ``arange(k)``: Stage I lists are
+        prefixes, −1 pads at the end
+    width : ``K``, the length of the padded Stage I lists
+
+    Returns
+    -------
+    n : int64 (a,) real candidates per anchor;  ranks : int64 (a, 4, K);
+    rank_sum : int64 (a, K), a large value on the pads;  scale : int64 (a, K)
+    """
+    a, S = len(per_scale[0]), len(per_scale)
+    n = np.array([len(p) for p, _ in per_scale[0]], np.int64)
+    # pairs candidate-major, as best_time_scale orders them; the pads (all +inf) sort after
+    # every real pair, so a real pair's rank is the one its anchor alone gives it
+    joint = np.full((a, 4, width, S), np.inf)
+    for i in range(a):
+        pos = per_scale[0][i][0]
+        if len(pos) and (pos[-1] != len(pos) - 1):
+            raise ValueError("Stage I lists must be prefixes (−1 pads at the end)")
+        for s in range(S):
+            joint[i, :, :n[i], s] = per_scale[s][i][1]
+    joint = joint.reshape(a, 4, width * S)
+    order = np.argsort(joint, axis=2, kind="stable")
+    pair_rank = np.empty(order.shape, np.int64)
+    np.put_along_axis(pair_rank, order, np.arange(1, width * S + 1), axis=2)
+    pair_rank = pair_rank.reshape(a, 4, width, S)
+    pair_sum = pair_rank.sum(axis=1)                                   # (a, K, S)
+    scale = np.argmin(pair_sum, axis=2)                                # ties: earlier scale
+    rsum = np.take_along_axis(pair_sum, scale[..., None], axis=2)[..., 0]
+    ranks = np.take_along_axis(pair_rank, scale[:, None, :, None], axis=3)[..., 0]
+    rsum[np.arange(width) >= n[:, None]] = np.iinfo(np.int64).max // 2
+    return n, ranks, rsum, scale
+
+
+def batch_dedup(order: np.ndarray, episodes: np.ndarray, n: np.ndarray, keep: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`dedup_by_episode` of every row at once.
+
+    Parameters
+    ----------
+    order : int (a, K) candidate positions per row, best first (the first ``n`` are real)
+    episodes : int (a, K) source episode per candidate position
+    n : int (a,) real candidates per row
+
+    Returns
+    -------
+    rows, cols : int64 (m,) the kept entries of ``order`` (``order[rows, cols]``), row by
+    row, best first; at most ``keep`` per row
+    """
+    a, K = order.shape
+    ep = np.take_along_axis(np.asarray(episodes, np.int64), order, axis=1)
+    real = np.arange(K) < n[:, None]
+    # first occurrence of each (row, episode) in row order: a stable sort by that pair
+    key = (np.arange(a)[:, None] * (int(ep.max(initial=0)) + 1) + ep).ravel()
+    srt = np.argsort(key, kind="stable")
+    first = np.ones(len(srt), bool)
+    first[1:] = key[srt[1:]] != key[srt[:-1]]
+    is_first = np.empty(len(srt), bool)
+    is_first[srt] = first
+    is_first = is_first.reshape(a, K) & real
+    kept = is_first & (np.cumsum(is_first, axis=1) <= keep)
+    rows, cols = np.nonzero(kept)
+    return rows, cols
+
+
 def stage2_order(rank_sum: np.ndarray) -> np.ndarray:
     """Candidate order by fused score, ties by Stage I order (deterministic)."""
     return np.lexsort((np.arange(len(rank_sum)), rank_sum))

@@ -424,33 +424,79 @@ class Recall:
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Reciprocal rank fusion of pose lists ``(a, ≤pose_k)`` (−1 pads, best first) with the
         language lists; returns :meth:`search`'s four arrays. A sharded pose search (one
-        list per shard, merged) ends here too."""
+        list per shard, merged) ends here too.
+
+        Whole blocks of anchors are fused at once (row-wise sorts, no loop per anchor); an
+        anchor's lists are those it would get alone.
+        """
         cfg = self.config
         a = len(pose_ids)
-        lang = {}
-        if cfg.use_language:
-            sims = self.language_similarity(anchor_emb)
-            lang = {u: self._language(sims[u]) for u in np.unique(anchor_instr)}
         out = [np.full((a, cfg.recall_k), v, dt) for v, dt in
                ((-1, np.int64), (0.0, np.float32), (0, np.int64), (0, np.int64))]
-        for i in range(a):
-            p_ids = pose_ids[i][pose_ids[i] >= 0]
+        if a == 0:
+            return tuple(out)  # type: ignore[return-value]
+        pose_ids = np.asarray(pose_ids, np.int64)
+        if cfg.use_language:
+            uniq, which = np.unique(np.asarray(anchor_instr), return_inverse=True)
+            sims = self.language_similarity(anchor_emb)
+            got = [self._language(sims[int(u)]) for u in uniq]
+            inst_rank = np.stack([r for r, _ in got])                   # (u, n_instr)
+            width = max([len(ids) for _, ids in got] + [0])
+            lang_ids = np.full((len(uniq), width), -1, np.int64)        # (u, ≤lang_k)
+            for j, (_, ids) in enumerate(got):
+                lang_ids[j, :len(ids)] = ids
+        block = max(1, (1 << 21) // max(1, pose_ids.shape[1] + (width if cfg.use_language
+                                                                   else 0)))
+        for lo in range(0, a, block):
+            rows = slice(lo, min(a, lo + block))
+            P = pose_ids[rows]
             if cfg.use_language:
-                inst_rank, l_ids = lang[int(anchor_instr[i])]
-                ids = np.union1d(p_ids, l_ids)
-                lr = inst_rank[self._sample_instr[ids]]
+                M = np.concatenate([P, lang_ids[which[rows]]], axis=1)
             else:
-                ids, lr = np.sort(p_ids), np.zeros(len(p_ids), np.int64)
-            pr = np.zeros(len(ids), np.int64)
-            pos = np.searchsorted(ids, p_ids)
-            pr[pos] = np.arange(1, len(p_ids) + 1)
+                M = P
+            ids, pr, ok = _union_ranks(P, M)
+            if cfg.use_language:
+                lr = inst_rank[which[rows][:, None], self._sample_instr[np.maximum(ids, 0)]]
+                lr = np.where(ok, lr, 0)
+            else:
+                lr = np.zeros(ids.shape, np.int64)
             s = np.where(pr > 0, 1.0 / (cfg.rrf_k + pr), 0.0)
             s = s + np.where(lr > 0, 1.0 / (cfg.rrf_k + lr), 0.0)
-            top = np.lexsort((self._tie[ids], -s))[:cfg.recall_k]
-            m = len(top)
-            out[0][i, :m], out[1][i, :m] = ids[top], s[top]
-            out[2][i, :m], out[3][i, :m] = pr[top], lr[top]
+            # order by (-s, seeded tie) per row: two stable passes; the padding sorts last
+            o = np.argsort(np.where(ok, self._tie[np.maximum(ids, 0)], 0), axis=1,
+                           kind="stable")
+            key = np.where(ok, -s, np.inf)
+            o = np.take_along_axis(o, np.argsort(np.take_along_axis(key, o, axis=1), axis=1,
+                                                 kind="stable"), axis=1)[:, :cfg.recall_k]
+            m = np.minimum(ok.sum(axis=1), cfg.recall_k)
+            fill = np.arange(o.shape[1]) < m[:, None]
+            for dst, src, pad in ((out[0], ids, -1), (out[1], s, 0.0), (out[2], pr, 0),
+                                  (out[3], lr, 0)):
+                dst[rows, :o.shape[1]] = np.where(fill, np.take_along_axis(src, o, axis=1), pad)
         return tuple(out)  # type: ignore[return-value]
+
+
+def _union_ranks(P: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per row, the distinct ids of ``M (b, m)`` sorted, each one's 1-based rank in the pose
+    list ``P (b, p)`` (0 = absent), and which entries are real (not a pad or a repeat).
+
+    ``P`` is a prefix of ``M``'s columns; both pad with −1.
+    """
+    b = len(M)
+    ids = np.sort(M, axis=1)
+    ok = ids >= 0
+    ok[:, 1:] &= ids[:, 1:] != ids[:, :-1]
+    if P.shape[1] == 0:
+        return ids, np.zeros(ids.shape, np.int64), ok
+    # rows made one sorted sequence by an offset per row, then one search for all of them
+    span = int(max(ids.max(), P.max())) + 2
+    po = np.argsort(P, axis=1, kind="stable")
+    pkey = (np.take_along_axis(P, po, axis=1) + 1 + span * np.arange(b)[:, None]).ravel()
+    mkey = (ids + 1 + span * np.arange(b)[:, None]).ravel()
+    at = np.minimum(np.searchsorted(pkey, mkey), len(pkey) - 1)
+    hit = (pkey[at] == mkey).reshape(ids.shape) & ok
+    pr = np.where(hit, po.ravel()[at].reshape(ids.shape) + 1, 0)
+    return ids, pr, ok
 
 
 def cached_pose_indexes(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | None, root: Path,
