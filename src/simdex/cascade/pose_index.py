@@ -30,7 +30,6 @@ after each round every threshold is raised to the k-th best score its query hold
 
 from __future__ import annotations
 
-import threading
 import warnings
 
 import numpy as np
@@ -195,9 +194,10 @@ class PoseIndex:
         queries : float32 ``(a, dim)``
         k : list length (shorter where fewer vectors are probed)
         nprobe : lists visited per query (ignored by a one-list index)
-        threads : the lists of a round are scanned by this many threads (one BLAS thread
-            each), every list once for all the batch's queries that probe it, so its codes are
-            converted once; the result does not depend on it
+        threads : the batch is cut into this many runs of consecutive queries, each searched
+            by a thread of its own (call it with one BLAS thread); consecutive anchors probe
+            the same lists, so a run still shares most of its list scans. A query's result
+            does not depend on the others, so it does not depend on this either
 
         Returns
         -------
@@ -205,6 +205,16 @@ class PoseIndex:
         """
         q = np.ascontiguousarray(queries, np.float32)
         a = len(q)
+        if threads > 1 and a > 1:
+            # runs of queries, not lists, per thread: the compaction between rounds is then
+            # parallel too (with the lists split instead it ran on one core, ~30 % of the
+            # time; 1.84 against 2.40 ms per query on the 32M benchmark index)
+            from concurrent.futures import ThreadPoolExecutor
+
+            runs = np.array_split(np.arange(a), min(threads, a))
+            with ThreadPoolExecutor(len(runs)) as ex:
+                got = list(ex.map(lambda r: self.search(q[r], k, nprobe), runs))
+            return (np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got]))
         # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
         vectors = np.asarray(self.vectors).view(np.ndarray)
         ids = np.full((a, k), -1, np.int64)
@@ -262,14 +272,12 @@ class PoseIndex:
             """One chunk against every query of ``grp`` that probes it: the survivors."""
             c = int(chunk[grp[0]])
             lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
-            V = _to_float32(vectors[lo:hi], scratch())  # float16 codes: exact
+            V = _to_float32(vectors[lo:hi], buf32)  # float16 codes: exact
             step = max(1, MAX_ELEMS // max(1, hi - lo))
             out = []
             for g in range(0, len(grp), step):
                 qs = qi[grp[g:g + step]]
                 S = q[qs] @ V.T                                     # (|qs|, hi - lo)
-                # a query's first chunk is in one group only, so no two threads write the
-                # same threshold, and later rounds only read them
                 if set_threshold and hi - lo >= k:
                     thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
                 # (2-D np.nonzero is several times slower than flatnonzero + divmod)
@@ -278,21 +286,7 @@ class PoseIndex:
                 out.append((qs[r], lo + col, S.ravel()[hit]))
             return out
 
-        local = threading.local()
-
-        def scratch() -> np.ndarray | None:
-            """This thread's buffer for one chunk's float32 vectors."""
-            if self.codes == "float32":
-                return None
-            if not hasattr(local, "buf"):
-                local.buf = np.empty(CHUNK * self.dim, np.float32)
-            return local.buf
-
-        pool = None
-        if threads > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            pool = ThreadPoolExecutor(threads)
+        buf32 = np.empty(CHUNK * self.dim, np.float32) if self.codes != "float32" else None
 
         def scan(sel: np.ndarray, set_threshold: bool) -> None:
             nonlocal held
@@ -301,34 +295,24 @@ class PoseIndex:
             sel = sel[np.argsort(chunk[sel], kind="stable")]
             bounds = np.flatnonzero(np.diff(chunk[sel])) + 1
             groups = np.split(sel, bounds)
-            wave = 8 * max(1, threads)  # groups between two checks of the buffer's size
-            for w in range(0, len(groups), wave):
-                part = groups[w:w + wave]
-                if pool is None:
-                    found = [scan_group(g, set_threshold) for g in part]
-                else:
-                    found = list(pool.map(lambda g: scan_group(g, set_threshold), part))
-                for items in found:  # in group order, whatever the threads
-                    buf.extend(items)
-                    held += sum(len(x[0]) for x in items)
+            for g in groups:
+                items = scan_group(g, set_threshold)
+                buf.extend(items)
+                held += sum(len(x[0]) for x in items)
                 if held > 16 * k * a:  # memory stays bounded whatever the first lists gave
                     compact()
 
-        try:
-            scan(np.flatnonzero(is_first), True)
-            # then the other probed lists, nearest first, in rounds of growing size; between
-            # rounds each threshold rises to the k-th best score its query holds, so the far
-            # lists leave few survivors
-            done = 0
-            while done < probes.shape[1]:
-                upto = max(1, min(probes.shape[1], 4 * done))
-                scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
-                if upto < probes.shape[1] and held:
-                    compact()
-                done = upto
-        finally:
-            if pool is not None:
-                pool.shutdown()
+        scan(np.flatnonzero(is_first), True)
+        # then the other probed lists, nearest first, in rounds of growing size; between
+        # rounds each threshold rises to the k-th best score its query holds, so the far
+        # lists leave few survivors
+        done = 0
+        while done < probes.shape[1]:
+            upto = max(1, min(probes.shape[1], 4 * done))
+            scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
+            if upto < probes.shape[1] and held:
+                compact()
+            done = upto
         if not held:
             return ids, score
         bq, bp, bs, seg = grouped()

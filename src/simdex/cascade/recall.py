@@ -263,10 +263,9 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     indexes : from :func:`build_pose_indexes`
     queries : float32 (a, 30), a hand invalid in the anchor zeroed (:func:`pose_descriptors`)
     k : list length;  nprobe : IVF lists visited
-    threads : each index scans a round's lists with this many threads (one BLAS thread each;
-        :meth:`PoseIndex.search`), so every list's codes are converted once per batch, not
-        once per thread; a query's list never depends on the others, so neither does the
-        result
+    threads : each index searches runs of consecutive queries on this many threads (one BLAS
+        thread each; :meth:`PoseIndex.search`); a query's list never depends on the others,
+        so neither does the result
 
     Returns
     -------
