@@ -98,7 +98,7 @@ def test_centroids_and_layout_are_deterministic(real_desc):
     np.testing.assert_array_equal(a.vectors, b.vectors)
 
 
-def test_threads_scan_the_lists_without_changing_a_list(real_pool):
+def test_threads_split_the_batch_without_changing_a_list(real_pool):
     sv = np.asarray(real_pool.sample_valid)
     indexed = np.flatnonzero(sv > 0).astype(np.int64)
     cfg = RecallConfig(exact_max=0, nlist=8, train_size=2000)
@@ -113,8 +113,9 @@ def test_threads_scan_the_lists_without_changing_a_list(real_pool):
 
 
 def test_threaded_scan_with_compaction_gives_the_single_thread_lists():
-    """Many survivors per query (a small k, wide lists) force the buffer's compaction between
-    the threads' waves of lists; the lists stay those of one thread."""
+    """Many survivors per query (a small k, wide lists) force the buffer's compaction inside
+    each thread's run of queries; the lists stay those of one thread, also with more threads
+    than queries."""
     rng = np.random.default_rng(5)
     v = rng.normal(size=(20000, 30)).astype(np.float32)
     v /= np.linalg.norm(v, axis=1, keepdims=True)
@@ -125,4 +126,6 @@ def test_threaded_scan_with_compaction_gives_the_single_thread_lists():
         got = ix.search(q, 5, nprobe=64, threads=t)
         np.testing.assert_array_equal(got[0], one[0])
         np.testing.assert_array_equal(got[1], one[1])
+    few = ix.search(q[:3], 5, nprobe=64, threads=8)
+    np.testing.assert_array_equal(few[0], one[0][:3])
     assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()

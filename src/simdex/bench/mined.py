@@ -5,8 +5,9 @@ The real G1 + Inspire anchors (aligned to the pool) against the bundled real Ego
 - idle windows: the share of idle windows on both sides at the default thresholds and at half
   and twice them (:mod:`simdex.cascade.idle`);
 - the first wave's behaviour (idle anchors and windows kept, no cap on hubs) against the
-  default: anchors, hubness before and after the cap, the per-anchor top-1 task and the mined
-  subset's task shares against the pool's moving windows;
+  default, and the default with a per-anchor budget of 3 and 1: anchors, hubness before and
+  after the cap, the per-anchor top-1 task and the mined subset's task shares against the
+  pool's moving windows;
 - Stage III at ``rerank_k`` 30 and 200: time per anchor and the descriptor cache's hit rate,
   cold (an empty cache) and warm (the same run again).
 """
@@ -71,10 +72,14 @@ def _run(args) -> int:
     pool_share = _shares(pool_task[pool.sample_episode[np.flatnonzero(moving)]].tolist())
 
     rows, runs = [], {}
-    for name, kw in (("first wave (idle kept, no hub cap)",
-                      {"keep_idle": True, "max_anchor_share": None}),
-                     ("default", {})):
-        out = work / "runs" / name.split()[0]
+    # the per-anchor budget against the pool's 9 episodes: at the default 10 every anchor's
+    # list holds nearly every episode; a smaller budget keeps only the best-ranked episodes
+    for name, slug, kw in (("first wave (idle kept, no hub cap)", "first",
+                            {"keep_idle": True, "max_anchor_share": None}),
+                           ("default (per_anchor 10)", "default", {}),
+                           ("per_anchor 3", "per3", {"per_anchor": 3}),
+                           ("per_anchor 1", "per1", {"per_anchor": 1})):
+        out = work / "runs" / slug
         shutil.rmtree(out, ignore_errors=True)
         info = mine(robot, pool, out, MineConfig(**kw))
         run = Run.open(out)
@@ -95,7 +100,7 @@ def _run(args) -> int:
                      "mined samples": info["counts"]["mined"],
                      "pick share of mined": pick,
                      "top-1 task (per anchor)": _fmt(top), "mined task share": _fmt(mined)})
-        runs[name] = info
+        runs[slug] = info
 
     timing = []
     for k in (30, 200):
@@ -119,6 +124,7 @@ def _run(args) -> int:
     d = runs["default"]
     pool_pick = sum(v for k, v in pool_share.items() if k in PICK)
     mined_pick = rows[1]["pick share of mined"]
+    small = {r["run"]: r["pick share of mined"] for r in rows[2:]}
     hub_ok = d["hubness"]["after"]["max_share"] <= 0.10
     body = (
         "## What gets mined for a real robot (`simdex bench mined`)\n\n"
@@ -139,7 +145,12 @@ def _run(args) -> int:
         f"{pool_pick:.1%} of the pool's moving windows (target: above; "
         f"{'met' if mined_pick > pool_pick else 'not met'}). With 9 pool episodes that have a "
         "window and one sample per source episode per anchor, each anchor's list holds almost "
-        "every episode, so the subset cannot lean far from the pool's own split.\n"
+        "every episode, so the subset cannot lean far from the pool's own split. With a smaller "
+        "per-anchor budget the lists keep only the best-ranked episodes: "
+        + "; ".join(f"{k}: {v:.1%} ({'above' if v > pool_pick else 'not above'})"
+                    for k, v in small.items())
+        + ". The paper's pool has 164,959 episodes, so there the default of 10 is far below "
+        "the episode count and this saturation does not arise.\n"
         f"- {d['idle']['idle_anchors']:,} of {d['idle']['anchors_total']:,} G1 anchors are idle "
         "(the waits before and after the grasp) and are not mined.")
     print(body)
