@@ -346,19 +346,24 @@ class Recall:
         tie = rng.permutation(len(instr))
         # = np.lexsort((tie, instr)) in O(n): positions in tie order, then a stable sort by
         # instruction (a radix sort for small keys); 1 s instead of 17 s at 32M samples
-        by_tie = np.empty_like(tie)
-        by_tie[tie] = np.arange(len(tie))
-        key = instr[by_tie]
-        key = key.astype(np.uint16) if len(pool.instructions) <= 1 << 16 else key
+        # (32-bit positions and 16-bit keys: these random gathers and scatters over every
+        # indexed sample are memory-bound, so half the bytes is about half the time)
+        pos = np.int32 if len(tie) < 1 << 31 else np.int64
+        by_tie = np.empty(len(tie), pos)
+        by_tie[tie] = np.arange(len(tie), dtype=pos)
+        del tie
+        small = len(pool.instructions) <= 1 << 16
+        key = (instr.astype(np.uint16) if small else instr)[by_tie]
         order = by_tie[np.argsort(key, kind="stable")]
+        del key, by_tie
         self._by_instr = self.indexed[order]
         counts = np.bincount(instr, minlength=len(pool.instructions))
         self._instr_counts = counts
         self._instr_first = np.concatenate([[0], np.cumsum(counts)[:-1]])
         self._sample_instr = np.full(pool.n_samples, -1, dtype=np.int32)
         self._sample_instr[self.indexed] = instr
-        self._tie = np.zeros(pool.n_samples, dtype=np.int64)  # the seeded order breaks ties
-        self._tie[self._by_instr] = np.arange(len(self._by_instr))
+        self._tie = np.zeros(pool.n_samples, dtype=pos)  # the seeded order breaks ties
+        self._tie[self._by_instr] = np.arange(len(self._by_instr), dtype=pos)
 
     # -- search ---------------------------------------------------------------------------
     def language_similarity(self, anchor_emb: np.ndarray) -> np.ndarray:
