@@ -188,6 +188,20 @@ def test_batched_stage2_equals_each_anchor_alone():
         batch_ranks([[(np.array([0, 2]), np.zeros((4, 2)))]], 4)
 
 
+def test_score_then_tie_order_is_lexsort():
+    """The fusion's two-unstable-sort order equals lexsort by (score, tie), many equal scores
+    and an infinite padding included."""
+    from simdex.cascade.recall import _order_by_score_then_tie
+
+    rng = np.random.default_rng(3)
+    key = -1.0 / (60 + rng.integers(1, 30, (50, 400)))  # few distinct scores: many ties
+    key[:, 350:] = np.inf
+    tie = np.stack([rng.permutation(10**6)[:400] for _ in range(50)])
+    got = _order_by_score_then_tie(key, tie)
+    want = np.lexsort((tie, key), axis=1)
+    np.testing.assert_array_equal(got[:, :350], want[:, :350])
+
+
 def test_batched_fusion_equals_each_anchor_alone(real_pool, g1_store):
     """Recall fuses a whole batch with row-wise sorts: each anchor's four arrays are those it
     gets when fused alone, with one or several instructions in the batch."""

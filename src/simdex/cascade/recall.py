@@ -466,18 +466,32 @@ class Recall:
                 lr = np.zeros(ids.shape, np.int64)
             s = np.where(pr > 0, 1.0 / (cfg.rrf_k + pr), 0.0)
             s = s + np.where(lr > 0, 1.0 / (cfg.rrf_k + lr), 0.0)
-            # order by (-s, seeded tie) per row: two stable passes; the padding sorts last
-            o = np.argsort(np.where(ok, self._tie[np.maximum(ids, 0)], 0), axis=1,
-                           kind="stable")
-            key = np.where(ok, -s, np.inf)
-            o = np.take_along_axis(o, np.argsort(np.take_along_axis(key, o, axis=1), axis=1,
-                                                 kind="stable"), axis=1)[:, :cfg.recall_k]
+            # order by (-s, seeded tie) per row, the padding last
+            o = _order_by_score_then_tie(np.where(ok, -s, np.inf),
+                                         np.where(ok, self._tie[np.maximum(ids, 0)], 0)
+                                         )[:, :cfg.recall_k]
             m = np.minimum(ok.sum(axis=1), cfg.recall_k)
             fill = np.arange(o.shape[1]) < m[:, None]
             for dst, src, pad in ((out[0], ids, -1), (out[1], s, 0.0), (out[2], pr, 0),
                                   (out[3], lr, 0)):
                 dst[rows, :o.shape[1]] = np.where(fill, np.take_along_axis(src, o, axis=1), pad)
         return tuple(out)  # type: ignore[return-value]
+
+
+def _order_by_score_then_tie(key: np.ndarray, tie: np.ndarray) -> np.ndarray:
+    """Per row, the order of ``key (b, m)`` float ascending, ties by ``tie (b, m)`` (unique
+    non-negative integers < 2³¹ where ``key`` is finite): ``np.lexsort((tie, key), axis=1)``.
+
+    Two unstable sorts instead of lexsort's two stable ones (about 3× faster): each key is
+    replaced by its dense rank in its row, which with the tie makes one unique int64 key.
+    """
+    by_key = np.argsort(key, axis=1)
+    srt = np.take_along_axis(key, by_key, axis=1)
+    step = np.ones(key.shape, np.int64)
+    step[:, 1:] = srt[:, 1:] != srt[:, :-1]
+    dense = np.empty(key.shape, np.int64)
+    np.put_along_axis(dense, by_key, np.cumsum(step, axis=1), axis=1)
+    return np.argsort((dense << 32) | np.asarray(tie, np.int64), axis=1)
 
 
 def _union_ranks(P: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
