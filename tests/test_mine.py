@@ -174,7 +174,7 @@ def test_batched_stage2_equals_each_anchor_alone():
         n, ranks, rsum, scale = batch_ranks(per_scale, K)
         episodes = rng.integers(0, 8, (len(lengths), K))
         order = np.argsort(rsum, axis=1, kind="stable")
-        rows, cols = batch_dedup(order, episodes, n, keep=5)
+        rows, cols, place = batch_dedup(order, episodes, n, keep=5)
         for i, m in enumerate(lengths):
             r1, s1, w1 = best_time_scale([per_scale[s][i][1] for s in range(n_scales)])
             np.testing.assert_array_equal(ranks[i, :, :m], r1)
@@ -184,6 +184,7 @@ def test_batched_stage2_equals_each_anchor_alone():
             np.testing.assert_array_equal(order[i, :m], o1)
             want = dedup_by_episode(o1, episodes[i, :m], 5)
             np.testing.assert_array_equal(order[i, cols[rows == i]], want)
+            np.testing.assert_array_equal(place[rows == i], np.arange(1, len(want) + 1))
     with pytest.raises(ValueError, match="prefixes"):
         batch_ranks([[(np.array([0, 2]), np.zeros((4, 2)))]], 4)
 

@@ -29,7 +29,6 @@ from simdex.cascade.ranking import (
     batch_dedup,
     batch_ranks,
     candidate_distances,
-    dedup_by_episode,
     motion_features,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
@@ -256,37 +255,34 @@ def _batch_table(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
     cand, rscore, prank, lrank = rec
     n, ranks, rsum, which = batch_ranks(per_scale, cand.shape[1])
     order = np.argsort(rsum, axis=1, kind="stable")  # stage2_order: ties by Stage I order
-    r, j = batch_dedup(order, pool.sample_episode[np.maximum(cand, 0)], n, keep)
+    r, j, place = batch_dedup(order, pool.sample_episode[np.maximum(cand, 0)], n, keep)
     c = order[r, j]
-    # the kept entry's place among its anchor's kept ones
-    first = np.searchsorted(r, np.arange(len(anchors)))
-    cols = {"anchor": anchors[r].astype(np.int64), "sample": cand[r, c],
-            "recall_rank": c + 1, "recall_score": rscore[r, c].astype(np.float64),
-            "pose_rank": prank[r, c], "lang_rank": lrank[r, c],
-            "rank_rank": np.arange(len(r)) - first[r] + 1,
-            "rank_score": rsum[r, c].astype(np.float64)}
+    cols = {"anchor": anchors[r], "sample": cand[r, c], "recall_rank": c + 1,
+            "recall_score": rscore[r, c], "pose_rank": prank[r, c], "lang_rank": lrank[r, c],
+            "rank_rank": place, "rank_score": rsum[r, c]}
     for k, name in enumerate(("r_tr", "r_rot", "r_fg", "r_ee")):
         cols[name] = ranks[r, k, c]
     cols["time_scale"] = np.asarray(scales, np.float64)[which[r, c]]
-    return pa.table({k: np.asarray(v, np.float64 if v.dtype.kind == "f" else np.int64)
-                     for k, v in cols.items()})
+    return _table(cols)
 
 
 def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) -> pa.Table:
+    """Rows for one batch without Stage II: each anchor's Stage I list, deduplicated."""
     cand, rscore, prank, lrank = rec
-    rows = {k: [] for k in ("anchor", "sample", "recall_rank", "recall_score", "pose_rank",
-                            "lang_rank")}
-    for i in range(len(anchors)):
-        ok = np.flatnonzero(cand[i] >= 0)
-        kept = dedup_by_episode(ok, pool.sample_episode[cand[i][ok]], keep)
-        for j, p in enumerate(kept):
-            rows["anchor"].append(int(anchors[i]))
-            rows["sample"].append(int(cand[i][p]))
-            rows["recall_rank"].append(j + 1)
-            rows["recall_score"].append(float(rscore[i][p]))
-            rows["pose_rank"].append(int(prank[i][p]))
-            rows["lang_rank"].append(int(lrank[i][p]))
-    return pa.table(rows)
+    # Stage I order with the pads moved last (a stable sort keeps the order of the rest)
+    order = np.argsort(cand < 0, axis=1, kind="stable")
+    r, j, place = batch_dedup(order, pool.sample_episode[np.maximum(cand, 0)],
+                              (cand >= 0).sum(axis=1), keep)
+    p = order[r, j]
+    return _table({"anchor": anchors[r], "sample": cand[r, p], "recall_rank": place,
+                   "recall_score": rscore[r, p], "pose_rank": prank[r, p],
+                   "lang_rank": lrank[r, p]})
+
+
+def _table(cols: dict[str, np.ndarray]) -> pa.Table:
+    """A batch table: integer columns as int64, float columns as float64."""
+    return pa.table({k: np.asarray(v, np.float64 if np.asarray(v).dtype.kind == "f"
+                                   else np.int64) for k, v in cols.items()})
 
 
 RANK_BATCH = 512

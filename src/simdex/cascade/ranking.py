@@ -332,6 +332,7 @@ def batch_dedup(order: np.ndarray, episodes: np.ndarray, n: np.ndarray, keep: in
     -------
     rows, cols : int64 (m,) the kept entries of ``order`` (``order[rows, cols]``), row by
     row, best first; at most ``keep`` per row
+    place : int64 (m,) each kept entry's 1-based place among its row's kept entries
     """
     a, K = order.shape
     ep = np.take_along_axis(np.asarray(episodes, np.int64), order, axis=1)
@@ -346,7 +347,8 @@ def batch_dedup(order: np.ndarray, episodes: np.ndarray, n: np.ndarray, keep: in
     is_first = is_first.reshape(a, K) & real
     kept = is_first & (np.cumsum(is_first, axis=1) <= keep)
     rows, cols = np.nonzero(kept)
-    return rows, cols
+    place = np.arange(len(rows)) - np.searchsorted(rows, np.arange(a))[rows] + 1
+    return rows, cols, place
 
 
 def stage2_order(rank_sum: np.ndarray) -> np.ndarray:
