@@ -440,17 +440,18 @@ class Recall:
         if a == 0:
             return tuple(out)  # type: ignore[return-value]
         pose_ids = np.asarray(pose_ids, np.int64)
+        width = 0  # of the padded language lists
         if cfg.use_language:
             uniq, which = np.unique(np.asarray(anchor_instr), return_inverse=True)
             sims = self.language_similarity(anchor_emb)
             got = [self._language(sims[int(u)]) for u in uniq]
             inst_rank = np.stack([r for r, _ in got])                   # (u, n_instr)
-            width = max([len(ids) for _, ids in got] + [0])
+            width = max(len(ids) for _, ids in got)
             lang_ids = np.full((len(uniq), width), -1, np.int64)        # (u, ≤lang_k)
             for j, (_, ids) in enumerate(got):
                 lang_ids[j, :len(ids)] = ids
-        block = max(1, (1 << 21) // max(1, pose_ids.shape[1] + (width if cfg.use_language
-                                                                   else 0)))
+        # rows per block: about 2M ids of the union in flight
+        block = max(1, (1 << 21) // max(1, pose_ids.shape[1] + width))
         for lo in range(0, a, block):
             rows = slice(lo, min(a, lo + block))
             P = pose_ids[rows]
