@@ -161,6 +161,13 @@ def test_cotrain_smoke(work, tmp_path):
     longer = run_benchmark(tmp_path / "cotrain", replace(cfg, max_steps=6))
     assert len(list((tmp_path / "cotrain" / "cells").glob("*.json"))) == 2 * len(cells)
     assert json.dumps(longer["cells"]) != json.dumps(res["cells"])
+    # a scoring setting alone: new cells, scored again, from the same trained models
+    models = sorted(p.name for p in (tmp_path / "cotrain" / "models").iterdir())
+    rescored = run_benchmark(tmp_path / "cotrain", replace(cfg, k_samples=3))
+    assert sorted(p.name for p in (tmp_path / "cotrain" / "models").iterdir()) == models
+    assert all(c["cached"] == 0 for c in rescored["cells"])
+    for a, b in zip(rescored["cells"], res["cells"], strict=True):
+        assert a["steps"] == b["steps"] and a["mse_mean_shared"] != b["mse_mean_shared"]
 
 
 def test_robot_data_saving_interpolates_on_log_scale():

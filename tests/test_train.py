@@ -268,6 +268,45 @@ def test_resume_is_bitwise_identical(data, tmp_path):
         train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(batch_size=4))
 
 
+def test_ema_is_kept_resumed_and_sampled(data, tmp_path):
+    from safetensors.torch import load_file
+
+    from simdex.train.loop import ema_decay
+
+    # the decay warms up (TensorFlow's rule) and is capped by the setting
+    assert ema_decay(0, _cfg(ema=0.99)) == pytest.approx(0.1)
+    assert ema_decay(10_000, _cfg(ema=0.99)) == 0.99
+    with pytest.raises(ValueError, match="ema"):
+        _cfg(ema=1.0)
+    off = train(data["robot"], tmp_path / "off", human=data["run"], config=_cfg())
+    meta = json.loads((off.model / "model.json").read_text())
+    assert "ema" not in meta["files"]
+    # a decay of ~0 averages nothing: the average is the parameters themselves
+    near = train(data["robot"], tmp_path / "near", human=data["run"], config=_cfg(ema=1e-9))
+    meta = json.loads((near.model / "model.json").read_text())
+    raw, avg = (load_file(str(near.model / meta["files"][k])) for k in ("model", "ema"))
+    assert all(torch.allclose(raw[k], avg[k], atol=1e-6) for k in raw)
+    # a real decay lags the parameters, and the average is what load_policy returns
+    on = train(data["robot"], tmp_path / "on", human=data["run"], config=_cfg(ema=0.9))
+    meta = json.loads((on.model / "model.json").read_text())
+    raw, avg = (load_file(str(on.model / meta["files"][k])) for k in ("model", "ema"))
+    assert any(not torch.allclose(raw[k], avg[k]) for k in raw)
+    policy, _, _ = load_policy(on.model)
+    assert all(torch.equal(v, avg[k]) for k, v in policy.state_dict().items())
+
+    # killed mid-run and resumed: the same average as an uninterrupted run
+    def crash(step, loss, lr):
+        if step == 3:
+            raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(ema=0.9),
+              on_step=crash)
+    train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(ema=0.9))
+    p2, _, _ = load_policy(tmp_path / "cut")
+    assert all(torch.equal(v, p2.state_dict()[k]) for k, v in policy.state_dict().items())
+
+
 def test_training_reduces_loss_and_eval_error(data, tmp_path):
     cfg = _cfg(steps=150, batch_size=16, warmup=10, checkpoint_every=1000, human_weight=0.5)
     losses: list[float] = []

@@ -68,8 +68,9 @@ class CotrainConfig:
     n_layers: int = 2
     d_ff: int = 192
     target: str = "relative"            # simdex.train.data.TARGETS
+    ema: float = 0.99                   # parameter moving average (validated and scored)
     eval_samples: int = 192
-    k_samples: int = 8
+    k_samples: int = 32                 # the mean of K carries 1/K of the samples' spread
     per_anchor: int = 10
     seed: int = 0                       # data seed
     workers: int = 2
@@ -132,8 +133,10 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "lr", "batch_size", "d_model",
-                  "n_layers", "d_ff", "eval_samples", "k_samples", "target")
-"""The :class:`CotrainConfig` fields that change a trained cell's result."""
+                  "n_layers", "d_ff", "target", "ema")
+"""The :class:`CotrainConfig` fields that change a trained model."""
+EVAL_SETTINGS = ("eval_samples", "k_samples")
+"""The fields that change only its scores (a model is reused when only these change)."""
 
 
 def train_config(cfg: CotrainConfig, seed: int):
@@ -145,18 +148,19 @@ def train_config(cfg: CotrainConfig, seed: int):
     return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
-                       val_every=cfg.val_every, target=cfg.target)
+                       val_every=cfg.val_every, target=cfg.target, ema=cfg.ema)
 
 
 def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
-             extra=None) -> str:
-    """A short digest of everything a cell's result depends on: its training settings, seed,
-    and the robot, human and held-out inputs (store checksums; the mined table's sha256)."""
+             extra=None, settings: tuple[str, ...] = TRAIN_SETTINGS + EVAL_SETTINGS) -> str:
+    """A short digest of everything a cell's result depends on: its training and scoring
+    ``settings``, seed, and the robot, human and held-out inputs (store checksums; the mined
+    table's sha256)."""
     from simdex.build import digest
     from simdex.io import sha256_file
     from simdex.store import store_checksum
 
-    parts = [{k: getattr(cfg, k) for k in TRAIN_SETTINGS}, seed, store_checksum(robot),
+    parts = [{k: getattr(cfg, k) for k in settings}, seed, store_checksum(robot),
              store_checksum(heldout),
              sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
     return digest(parts)[:12]
@@ -173,19 +177,23 @@ def _cell(task: tuple) -> dict:
     work, cfg_d, robot, human, heldout, seed, name = task
     cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
     work = Path(work)
-    res_file, key = _cell_file(task)
+    res_file, _ = _cell_file(task)
     if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
         return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
-    model = work / "models" / f"{name}-{key}"  # a model of other settings is never resumed
+    # keyed by the training settings alone: a model of other settings is never resumed, and
+    # one scored again with other scoring settings is not retrained
+    model = work / "models" / f"{name}-{_model_key(task)}"
+    reused = (model / "model.json").exists()
     tr = train(robot, model, human=human, config=train_config(cfg, seed))
     ev = evaluate(model, heldout, n_samples=cfg.eval_samples, seed=0, k_samples=cfg.k_samples)
     res = ev.to_dict() | {"train_s": time.perf_counter() - t, "steps": tr.step,
                           "best_step": tr.best_step, "stopped_early": tr.stopped_early,
                           "val_rule": tr.validation["rule"], "seed": seed,
                           "train_samples": tr.validation["train_samples"],
-                          "val_samples": tr.validation["val_samples"]}
+                          "val_samples": tr.validation["val_samples"],
+                          "model_reused": reused}
     res_file.parent.mkdir(parents=True, exist_ok=True)
     res_file.write_text(json.dumps(res))
     return res
@@ -199,6 +207,15 @@ def _cell_file(task: tuple) -> tuple[Path, str]:
     cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
     key = cell_key(cfg, seed, Store.open(robot), human, Store.open(heldout))
     return Path(work) / "cells" / f"{name}-{key}.json", key
+
+
+def _model_key(task: tuple) -> str:
+    from simdex.store import Store
+
+    work, cfg_d, robot, human, heldout, seed, name = task
+    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+    return cell_key(cfg, seed, Store.open(robot), human, Store.open(heldout),
+                    settings=TRAIN_SETTINGS)
 
 
 def _cached(task: tuple) -> dict | None:
@@ -861,6 +878,13 @@ def _g1_md(g1: dict) -> list[str]:
             ""]
 
 
+def _ema_words(c: dict) -> str:
+    if not c.get("ema"):
+        return "the best check's parameters are kept"
+    return (f"the checks score a moving average of the parameters (decay {c['ema']:g}), and "
+            "the best check's average is kept and scored")
+
+
 def _target_words(c: dict) -> str:
     return ("relative to the held state (a − s on the pose dims, the wrist deltas as they are)"
             if c.get("target", "absolute") == "relative" else "in absolute units")
@@ -897,8 +921,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
            f"the fallback, marked `windows`: the last 10 % of each episode's windows, the 30 "
            f"overlapping ones before them dropped from training), checked every "
-           f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; the "
-           f"best check's parameters are kept. Mined = Stage I + II, top {c['per_anchor']} per "
+           f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; "
+           f"{_ema_words(c)}. Mined = Stage I + II, top {c['per_anchor']} per "
            f"anchor; random = equal count. Every arm normalises with the robot data's "
            f"statistics and regresses the chunk {_target_words(c)}; the proprio state holds "
            f"the fingertips, the measured joints and the wrist's last motion d_(t-1) "

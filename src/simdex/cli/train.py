@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from simdex.cli import common
 from simdex.cli.common import (
     add_json,
@@ -41,6 +43,9 @@ def register(sub) -> None:
                    help="steps between validation checks (default 100)")
     p.add_argument("--target", choices=("relative", "absolute"), default="relative",
                    help="regress the chunk relative to the held state (default) or as it is")
+    p.add_argument("--ema", type=_decay, default=0.0,
+                   help="keep a moving average of the parameters with this decay (e.g. 0.99), "
+                   "validate and sample from it (default 0: off)")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
@@ -61,6 +66,13 @@ def register(sub) -> None:
     e.set_defaults(func=_evaluate, interrupt="none")
 
 
+def _decay(text: str) -> float:
+    v = float(text)
+    if not 0.0 <= v < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), not {text}")
+    return v
+
+
 def _threads(n: int | None) -> None:
     if n:
         import torch
@@ -78,7 +90,7 @@ def _train(args) -> int:
                          seed=args.seed, human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
                          patience=args.patience, val_every=args.val_every,
-                         target=args.target)
+                         target=args.target, ema=args.ema)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
                   console=common.stderr_console(), disable=common.QUIET) as prog:

@@ -7,6 +7,7 @@ A model directory describes itself::
                                       and their sha256 (written last, atomically)
     checkpoints/step-NNNNNNN/
         model.safetensors             policy parameters
+        ema.safetensors               their exponential moving average (``TrainConfig.ema``)
         optimizer.safetensors         AdamW moments (param groups are in model.json)
 
 No pickles: tensors are safetensors, everything else JSON. Running :func:`train` again on the
@@ -19,6 +20,11 @@ fallback of each episode's last windows), the flow-matching loss on it is measur
 ``val_every`` steps with fixed τ and ε, and training stops after ``patience`` checks without
 improvement; ``steps`` is then only a cap. The best-scoring parameters are kept in
 ``best/model.safetensors`` and are what :func:`load_policy` returns. Test data is never seen.
+
+**EMA** (``TrainConfig.ema > 0``): an exponential moving average of the parameters is kept beside
+them, as diffusion and flow policies usually are (Diffusion Policy, LeRobot). It is what the
+validation checks score, what early stopping keeps, and what :func:`load_policy` returns: with a
+few demonstrations and a small batch, the raw parameters at any one step carry that step's noise.
 """
 
 from __future__ import annotations
@@ -82,6 +88,8 @@ class TrainConfig:
     val_frac: float = 0.2        # share of the robot training data held out for validation
     val_samples: int = 256       # validation windows scored per check (seeded subset)
     val_draws: int = 4           # (τ, ε) draws per validation window
+    ema: float = 0.0             # decay of an exponential moving average of the parameters
+    #                              (validated, kept and sampled from); 0 = off
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self):
@@ -89,6 +97,8 @@ class TrainConfig:
             raise SimdexError(f"norm must be 'robot' or 'pooled', not {self.norm!r}")
         if self.target not in TARGETS:
             raise SimdexError(f"target must be one of {TARGETS}, not {self.target!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise SimdexError(f"ema decay must be in [0, 1), not {self.ema}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
@@ -117,6 +127,13 @@ def lr_at(step: int, c: TrainConfig) -> float:
         return c.lr * (step + 1) / c.warmup
     frac = min(1.0, (step - c.warmup) / max(1, c.steps - c.warmup))
     return c.lr * (c.min_lr_frac + (1 - c.min_lr_frac) * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def ema_decay(step: int, c: TrainConfig) -> float:
+    """The EMA decay after ``step`` optimiser steps: ``min(ema, (1 + step) / (10 + step))``, so
+    the first steps' average is not held near the initial parameters (TensorFlow's
+    ``num_updates`` rule)."""
+    return min(c.ema, (1.0 + step) / (10.0 + step))
 
 
 def step_generator(seed: int, step: int):
@@ -201,6 +218,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     sampler = StreamSampler([len(s) if s else 0 for s in sources], [1.0, c.human_weight], c.seed)
     torch.manual_seed(c.seed)  # parameter init
     policy = build_policy(c.policy)
+    ema = _ema_copy(policy) if c.ema > 0 else None
     optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
                               betas=(0.9, 0.95))
     meta = _resume_meta(out, c, inputs)
@@ -220,6 +238,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     else:
         norm = NormStats.from_dict(meta["norm"])
         _load_checkpoint(out, meta, policy, optim)
+        if ema is not None:
+            ema.load_state_dict(_load_tensors(out, meta, "ema"))
         sampler.load_state_dict(meta["sampler"])
         log.info("%s: resuming at step %d", out, meta["step"])
 
@@ -235,7 +255,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
 
     def save() -> None:  # reads step and best when called
         _save(out, policy, optim, c, norm, sampler, inputs, step, history, vstate, best,
-              meta.get("lineage"))
+              meta.get("lineage"), ema)
 
     try:
         while step < c.steps and not (vstate and vstate["stopped"]):
@@ -249,6 +269,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             loss.backward()
             torch.nn.utils.clip_grad_norm_(policy.parameters(), c.grad_clip)
             optim.step()
+            if ema is not None:
+                _ema_update(ema, policy, ema_decay(step, c))
             step += 1
             between_steps = True
             loss_value = loss.item()
@@ -257,11 +279,12 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                 history.append([step, float(np.mean(window))])
                 window = []
             if vstate is not None and (step % c.val_every == 0 or step == c.steps):
-                v = _val_loss(policy, val_batch, c)
+                scored = policy if ema is None else ema
+                v = _val_loss(scored, val_batch, c)
                 vstate["history"].append([step, v])
                 if vstate["best_loss"] is None or v < vstate["best_loss"]:
                     vstate.update(best_step=step, best_loss=v, bad=0)
-                    best = {k: t.detach().clone() for k, t in policy.state_dict().items()}
+                    best = {k: t.detach().clone() for k, t in scored.state_dict().items()}
                 else:
                     vstate["bad"] += 1
                     vstate["stopped"] = vstate["bad"] >= c.patience
@@ -284,6 +307,25 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     return TrainResult(out, step, last, rate, bool(vstate["stopped"]), vstate["best_step"],
                        vstate["best_loss"], {k: vstate[k] for k in
                                              ("rule", "reason", "train_samples", "val_samples")})
+
+
+def _ema_copy(policy):
+    """A frozen copy of ``policy`` that holds the moving average."""
+    import copy
+
+    ema = copy.deepcopy(policy)
+    ema.requires_grad_(False)
+    return ema
+
+
+def _ema_update(ema, policy, decay: float) -> None:
+    """``ema ← decay · ema + (1 − decay) · policy``, parameter by parameter (buffers copied)."""
+    import torch
+
+    with torch.no_grad():
+        torch._foreach_lerp_(list(ema.parameters()), list(policy.parameters()), 1.0 - decay)
+        for b_ema, b in zip(ema.buffers(), policy.buffers(), strict=True):
+            b_ema.copy_(b)
 
 
 def _val_tensors(val: ChunkSource, norm: NormStats, c: TrainConfig):
@@ -355,7 +397,7 @@ def read_model_json(model: str | Path) -> dict:
 
 def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: StreamSampler,
           inputs: dict, step: int, history: list, val: dict | None = None,
-          best: dict | None = None, lineage: dict | None = None) -> None:
+          best: dict | None = None, lineage: dict | None = None, ema=None) -> None:
     """Write a checkpoint; model.json last, then remove older checkpoints."""
     from safetensors.torch import save_file
 
@@ -367,6 +409,9 @@ def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: St
                for k, v in st.items()}
     files = {"model": rel / "model.safetensors", "optimizer": rel / "optimizer.safetensors"}
     parts = [("model", policy.state_dict()), ("optimizer", moments)]
+    if ema is not None:
+        files["ema"] = rel / "ema.safetensors"
+        parts.append(("ema", ema.state_dict()))
     if best is not None:  # early stopping: the parameters of the best validation check
         files["best"] = Path("best") / "model.safetensors"
         (out / "best").mkdir(parents=True, exist_ok=True)
@@ -421,8 +466,10 @@ def load_policy(model: str | Path):
     model = Path(model)
     meta = read_model_json(model)
     policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
-    # with early stopping, the parameters of the best validation check
-    policy.load_state_dict(_load_tensors(model, meta, "best" if "best" in meta["files"]
-                                         else "model"))
+    # with early stopping, the parameters of the best validation check; else their moving
+    # average when one was kept
+    files = meta["files"]
+    name = "best" if "best" in files else "ema" if "ema" in files else "model"
+    policy.load_state_dict(_load_tensors(model, meta, name))
     policy.train(False)  # inference mode
     return policy, NormStats.from_dict(meta["norm"]), meta
