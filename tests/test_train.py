@@ -357,9 +357,10 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     out = tmp_path / "cli-model"
     assert main(["train", "--robot", str(data["robot"]), "--human", str(data["run"]),
                  "--out", str(out), "--steps", "3", "--batch-size", "4", "--human-weight", "2",
-                 "--seed", "1"]) == 0
+                 "--seed", "1", "--ema", "0.9"]) == 0
     meta = json.loads((out / "model.json").read_text())
     assert meta["step"] == 3 and meta["train"]["human_weight"] == 2.0
+    assert meta["train"]["ema"] == 0.9 and "ema" in meta["files"]
     capsys.readouterr()
     assert main(["eval", "--model", str(out), "--robot", str(data["heldout"]), "--json",
                  "--samples", "4"]) == 0

@@ -68,9 +68,10 @@ def engine_from_args(args):
     return get_engine(args.engine, workers=args.workers, address=args.address)
 
 
-def _number(kind, minimum, name):
-    """An argparse type: ``kind`` (int or float), finite, at least ``minimum``; the message names
-    the value, so ``--budget -1`` is refused before any work."""
+def _number(kind, minimum, name, below=None):
+    """An argparse type: ``kind`` (int or float), finite, at least ``minimum`` (and less than
+    ``below``, if given); the message names the value, so ``--budget -1`` is refused before any
+    work."""
     import argparse
     import math
 
@@ -79,7 +80,8 @@ def _number(kind, minimum, name):
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not {name}") from None
-        if (kind is float and not math.isfinite(v)) or v < minimum:
+        if (kind is float and not math.isfinite(v)) or v < minimum or (
+                below is not None and v >= below):
             raise argparse.ArgumentTypeError(f"{text} is not {name}")
         return v
 
@@ -91,3 +93,4 @@ positive_int = _number(int, 1, "a positive integer")
 nonneg_int = _number(int, 0, "an integer >= 0")
 positive_float = _number(float, 1e-300, "a positive number")
 nonneg_float = _number(float, 0.0, "a number >= 0")
+decay = _number(float, 0.0, "a decay in [0, 1)", below=1.0)

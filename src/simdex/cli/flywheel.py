@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from simdex.cli.common import add_json, emit, nonneg_int, positive_int
+from simdex.cli.common import add_json, decay, emit, nonneg_int, positive_int
 
 
 def register(sub) -> None:
@@ -28,6 +28,9 @@ def register(sub) -> None:
     p.add_argument("--patience", type=positive_int, default=4,
                    help="validation checks without improvement before stopping (default 4)")
     p.add_argument("--batch-size", type=positive_int, default=64, help="samples per step")
+    p.add_argument("--ema", type=decay, default=0.0,
+                   help="validate and sample a moving average of the parameters with this "
+                   "decay (e.g. 0.99; default 0: off)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="training seed")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the budget and the rounds")
@@ -44,7 +47,8 @@ def _run(args) -> int:
         torch.set_num_threads(args.threads)
     cfg = FlywheelConfig(rounds=args.rounds, budget=args.budget, per_anchor=args.per_anchor,
                          train=TrainConfig(steps=args.steps, patience=args.patience,
-                                           batch_size=args.batch_size, seed=args.seed))
+                                           batch_size=args.batch_size, seed=args.seed,
+                                           ema=args.ema))
     res = flywheel(args.robot, args.pool, args.out, cfg)
 
     def human() -> None:

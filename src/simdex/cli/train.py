@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import argparse
-
 from simdex.cli import common
 from simdex.cli.common import (
     add_json,
+    decay,
     emit,
     nonneg_float,
     nonneg_int,
@@ -43,7 +42,7 @@ def register(sub) -> None:
                    help="steps between validation checks (default 100)")
     p.add_argument("--target", choices=("relative", "absolute"), default="relative",
                    help="regress the chunk relative to the held state (default) or as it is")
-    p.add_argument("--ema", type=_decay, default=0.0,
+    p.add_argument("--ema", type=decay, default=0.0,
                    help="keep a moving average of the parameters with this decay (e.g. 0.99), "
                    "validate and sample from it (default 0: off)")
     p.add_argument("--images", action="store_true",
@@ -64,13 +63,6 @@ def register(sub) -> None:
     add_json(e, "the scores")
     e.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     e.set_defaults(func=_evaluate, interrupt="none")
-
-
-def _decay(text: str) -> float:
-    v = float(text)
-    if not 0.0 <= v < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), not {text}")
-    return v
 
 
 def _threads(n: int | None) -> None:
