@@ -206,3 +206,21 @@ def test_cotrain_tasks_start_costliest_first_and_return_in_order():
     assert _map(replace(CotrainConfig(), workers=1), fn, tasks, abs) == [3, 1, 7, 2]
     assert ran == [-7, -3, 2, 1]
     assert _map(replace(CotrainConfig(), workers=2), abs, tasks, abs) == [3, 1, 7, 2]
+
+
+def test_a_section_is_written_under_its_command_and_date(tmp_path):
+    import datetime as dt
+
+    from simdex.bench import write_section
+
+    doc = tmp_path / "bench.md"
+    when = dt.datetime(2026, 12, 19, 20, 3, tzinfo=dt.UTC).timestamp()
+    write_section("demo", "body one", command="simdex bench demo", doc=doc, when=when)
+    write_section("other", "body two", command="simdex bench other", doc=doc)
+    write_section("demo", "body three", command="simdex bench demo", doc=doc, when=when)
+    text = doc.read_text()
+    # replaced in place, not appended; a re-rendered section keeps the run's date
+    assert "body one" not in text and text.count("<!-- bench:demo -->") == 1
+    demo = text[text.index("<!-- bench:demo -->"):text.index("<!-- /bench:demo -->")]
+    assert "body three" in demo and "*Date:* 2026-12-19 20:03 UTC" in demo
+    assert "*Command:* `simdex bench demo`" in demo and "body two" in text

@@ -48,13 +48,15 @@ def machine() -> str:
 
 
 def write_section(name: str, body: str, command: str | None = None,
-                  doc: Path | None = None) -> Path:
-    """Replace the section ``name`` of the benchmarks document with ``body`` (markdown)."""
+                  doc: Path | None = None, when: float | None = None) -> Path:
+    """Replace the section ``name`` of the benchmarks document with ``body`` (markdown),
+    dated ``when`` (a POSIX time; default now)."""
     from simdex.io import atomic_write_bytes
 
     doc = Path(doc or DOC)
     command = command or "simdex " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = (_dt.datetime.fromtimestamp(when, _dt.UTC) if when is not None
+             else _dt.datetime.now(_dt.UTC)).strftime("%Y-%m-%d %H:%M UTC")
     block = (f"<!-- bench:{name} -->\n{body.strip()}\n\n"
              f"*Command:* `{command}`  \n*Machine:* {machine()}  \n*Date:* {stamp}\n"
              f"<!-- /bench:{name} -->")
@@ -123,7 +125,9 @@ def run_and_publish(args, name: str, run, markdown, load=None) -> int:
     print(body)
     if not args.no_write:
         cmd = res.get("command", f"simdex bench {name} --work {args.work}")
-        print(f"wrote {write_section(name, body, command=cmd)}")
+        # a re-rendered section keeps the date of the run that measured it
+        when = results.stat().st_mtime if args.report_only else None
+        print(f"wrote {write_section(name, body, command=cmd, when=when)}")
     return 0
 
 

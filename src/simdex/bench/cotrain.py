@@ -722,6 +722,21 @@ def reading(res: dict) -> list[str]:
                            < by[(s, "robot + mined")]["best_step"][0] for s in scales
                            if (s, "robot only") in by and (s, "robot + mined") in by)
                     > len(scales) / 2 else ""))
+    capped = [s for s in scales if any((s, st) in by and by[(s, st)]["stopped_early"]
+                                       < by[(s, st)]["n_seeds"] for st in STREAMS)]
+    if capped:
+        def n_cap(s, st):
+            c = by.get((s, st))
+            return 0 if c is None else c["n_seeds"] - c["stopped_early"]
+
+        lines.append("- The cap ended training at " + ", ".join(
+            f"{s:g}x (robot only {n_cap(s, 'robot only')}, + random "
+            f"{n_cap(s, 'robot + random')}, + mined {n_cap(s, 'robot + mined')} of "
+            f"{by[(s, 'robot only')]['n_seeds'] if (s, 'robot only') in by else '?'} seeds)"
+            for s in capped)
+            + ". A gain read at those scales is provisional: an arm cut by the cap might "
+            "still have improved, and the arm with the more varied data (random) needs the "
+            "more steps. A rerun with a higher --max-steps settles it.")
     r42 = [c[HEADLINE][0] / min(c["baseline_mean_shared"][0], c["baseline_hold_shared"][0])
            for c in cells]
     r88 = [c["mse_mean_all"][0] / min(c["baseline_mean_all"][0], c["baseline_hold_all"][0])
