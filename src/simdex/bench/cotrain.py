@@ -174,17 +174,13 @@ def _cell(task: tuple) -> dict:
     from simdex.train.evaluate import evaluate
     from simdex.train.loop import train
 
-    work, cfg_d, robot, human, heldout, seed, name = task
-    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
-    work = Path(work)
-    res_file, _ = _cell_file(task)
+    _, cfg_d, robot, human, heldout, seed, _ = task
+    cfg = _config(cfg_d)
+    res_file, model = _cell_paths(task)
     if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
         return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
-    # keyed by the training settings alone: a model of other settings is never resumed, and
-    # one scored again with other scoring settings is not retrained
-    model = work / "models" / f"{name}-{_model_key(task)}"
     reused = (model / "model.json").exists()
     tr = train(robot, model, human=human, config=train_config(cfg, seed))
     ev = evaluate(model, heldout, n_samples=cfg.eval_samples, seed=0, k_samples=cfg.k_samples)
@@ -199,28 +195,28 @@ def _cell(task: tuple) -> dict:
     return res
 
 
-def _cell_file(task: tuple) -> tuple[Path, str]:
-    """The cache file of a cell task and its key."""
+def _config(cfg_d: dict) -> CotrainConfig:
+    """The :class:`CotrainConfig` of a task's ``asdict`` copy (lists back to tuples)."""
+    return CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+
+
+def _cell_paths(task: tuple) -> tuple[Path, Path]:
+    """A cell task's cache file (keyed by its training and scoring settings) and its model
+    directory (keyed by the training settings alone: a model of other settings is never
+    resumed, and one scored again with other scoring settings is not retrained)."""
     from simdex.store import Store
 
     work, cfg_d, robot, human, heldout, seed, name = task
-    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
-    key = cell_key(cfg, seed, Store.open(robot), human, Store.open(heldout))
-    return Path(work) / "cells" / f"{name}-{key}.json", key
-
-
-def _model_key(task: tuple) -> str:
-    from simdex.store import Store
-
-    work, cfg_d, robot, human, heldout, seed, name = task
-    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
-    return cell_key(cfg, seed, Store.open(robot), human, Store.open(heldout),
-                    settings=TRAIN_SETTINGS)
+    cfg, robot, heldout = _config(cfg_d), Store.open(robot), Store.open(heldout)
+    key = cell_key(cfg, seed, robot, human, heldout)
+    model_key = cell_key(cfg, seed, robot, human, heldout, settings=TRAIN_SETTINGS)
+    return (Path(work) / "cells" / f"{name}-{key}.json",
+            Path(work) / "models" / f"{name}-{model_key}")
 
 
 def _cached(task: tuple) -> dict | None:
     """A cell's cached result, or None when it was never trained."""
-    f, _ = _cell_file(task)
+    f, _ = _cell_paths(task)
     return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
 
 
@@ -312,7 +308,7 @@ def _flywheel_task(task: tuple) -> dict:
     from simdex.train.loop import train
 
     work, cfg_d, robot, pool, heldout, seed = task
-    cfg = CotrainConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+    cfg = _config(cfg_d)
     work = Path(work)
     key = cell_key(cfg, seed, Store.open(robot), None, Store.open(heldout),
                    extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
@@ -732,7 +728,7 @@ def reading(res: dict) -> list[str]:
         lines.append("- The cap ended training at " + ", ".join(
             f"{s:g}x (robot only {n_cap(s, 'robot only')}, + random "
             f"{n_cap(s, 'robot + random')}, + mined {n_cap(s, 'robot + mined')} of "
-            f"{by[(s, 'robot only')]['n_seeds'] if (s, 'robot only') in by else '?'} seeds)"
+            f"{len(res['config']['seeds'])} seeds)"
             for s in capped)
             + ". A gain read at those scales is provisional: an arm cut by the cap might "
             "still have improved, and the arm with the more varied data (random) needs the "
