@@ -93,6 +93,11 @@ def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path)
     mine(g1_store, real_pool, again, cfg(recall=RecallConfig(recall_k=500)))
     for f in ("candidates.parquet", "mined.parquet"):
         assert filecmp.cmp(g1_run.path / f, again / f, shallow=False)
+    # one thread instead of one per core (Stage II and its tables on threads): the same bytes
+    one = tmp_path / "one"
+    mine(g1_store, real_pool, one, cfg(threads=1, recall=RecallConfig(recall_k=500)))
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(g1_run.path / f, one / f, shallow=False)
     # kill a run after some batches, then resume it
     killed = tmp_path / "killed"
     code = ("from simdex.cascade.mine import mine, MineConfig; "
@@ -222,6 +227,9 @@ def test_batched_fusion_equals_each_anchor_alone(real_pool, g1_store):
         alone = rec.fuse(pose_ids[i:i + 1], instr[i:i + 1], emb)
         for g, a in zip(got, alone, strict=True):
             np.testing.assert_array_equal(g[i], a[0])
+    rec.threads = 3  # blocks of rows fused on three threads: the same arrays
+    for g, t in zip(got, rec.fuse(pose_ids, instr, emb), strict=True):
+        np.testing.assert_array_equal(g, t)
     # without language: the pose list, in its own order
     pose_only = Recall(RecallConfig(recall_k=80, use_language=False)).build(real_pool)
     cand, _, prank, lrank = pose_only.fuse(pose_ids, instr, emb)

@@ -129,3 +129,32 @@ def test_threaded_scan_with_compaction_gives_the_single_thread_lists():
     few = ix.search(q[:3], 5, nprobe=64, threads=8)
     np.testing.assert_array_equal(few[0], one[0][:3])
     assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()
+
+
+def test_sub_runs_and_exact_blocks_do_not_change_a_list(monkeypatch):
+    """A thread searches its queries in sub-runs of ``RUN`` and re-scores in blocks of
+    ``EXACT_BLOCK`` rows; neither changes a list, and both keep torch's and BLAS's thread
+    counts as they found them."""
+    import torch
+
+    from simdex.cascade import pose_index
+
+    rng = np.random.default_rng(7)
+    v = rng.normal(size=(6000, 30)).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ix = PoseIndex(30, PoseIndex.train(v[:3000], 16, seed=0), "float16").add(np.arange(6000), v)
+    q = v[rng.choice(6000, 37, replace=False)] + 0.02
+    one = ix.search(q, 40, nprobe=4)
+    before = torch.get_num_threads()
+    monkeypatch.setattr(pose_index, "RUN", 5)
+    monkeypatch.setattr(pose_index, "EXACT_BLOCK", 7)
+    for t in (1, 2):
+        got = ix.search(q, 40, nprobe=4, threads=t)
+        np.testing.assert_array_equal(got[0], one[0])
+        np.testing.assert_array_equal(got[1], one[1])
+    assert torch.get_num_threads() == before
+    # the per-row form of exact_scores is the one-query form, row by row
+    rows = rng.choice(6000, 11)
+    per_row = pose_index.exact_scores(ix.vectors[rows], np.repeat(q[:1], 11, axis=0))
+    np.testing.assert_array_equal(per_row, pose_index.exact_scores(ix.vectors[rows], q[0]))
+    assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()

@@ -266,6 +266,25 @@ def _batch_table(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
     return _table(cols)
 
 
+def _batch_tables(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
+                  scales: np.ndarray, keep: int, threads: int) -> list[pa.Table]:
+    """:func:`_batch_table` of runs of consecutive anchors on ``threads`` threads (its sorts
+    release the GIL), in anchor order: the same rows as one call."""
+    if threads <= 1 or len(anchors) < 2 * threads:
+        return [_batch_table(pool, anchors, rec, per_scale, scales, keep)]
+    from concurrent.futures import ThreadPoolExecutor
+
+    cuts = np.linspace(0, len(anchors), threads + 1).astype(int)
+
+    def run(j: int) -> pa.Table:
+        sl = slice(cuts[j], cuts[j + 1])
+        return _batch_table(pool, anchors[sl], tuple(x[sl] for x in rec),
+                            [p[sl] for p in per_scale], scales, keep)
+
+    with ThreadPoolExecutor(threads) as ex:
+        return list(ex.map(run, range(threads)))
+
+
 def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) -> pa.Table:
     """Rows for one batch without Stage II: each anchor's Stage I list, deduplicated."""
     cand, rscore, prank, lrank = rec
@@ -329,7 +348,8 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
             a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
                                        time_scale=r) for r in rates]
             per_scale = distances(a_feats, part[0])
-            tables.append(_batch_table(pool, ids, part, per_scale, scales, cfg.keep))
+            tables += _batch_tables(pool, ids, part, per_scale, scales, cfg.keep,
+                                    cfg.threads or default_workers())
     return pa.concat_tables(tables)
 
 

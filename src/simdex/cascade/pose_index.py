@@ -31,6 +31,7 @@ after each round every threshold is raised to the k-th best score its query hold
 from __future__ import annotations
 
 import warnings
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -40,6 +41,12 @@ SCORE_EPS = 8e-6
 
 CHUNK = 32768
 """Longest run of a list's vectors scanned in one product (lists longer than this are split)."""
+RUN = 512
+"""Consecutive queries searched together: they share their list scans, and their survivors
+are sorted and compacted together. It bounds the survivors a thread holds (at most 16·k per
+query between compactions: ~160 MB for 512 queries at k = 1000, against 2.6 GB for a whole
+batch of 8,192 on one thread); on the 32M benchmark index, 512, 2,048 and 4,096 searched at
+the same speed within this machine's noise (1.4–1.5 ms per anchor, 2 threads)."""
 MAX_ELEMS = 1 << 24
 """Largest score matrix one product makes (64 MB of float32)."""
 
@@ -65,17 +72,51 @@ def _to_float32(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     return dst
 
 
+@contextmanager
+def one_thread():
+    """BLAS and torch at one thread each for the block (restored after).
+
+    The search's products are small (a list against the queries that probe it) and run on
+    the search's own threads: a multi-threaded BLAS call of that size costs more to wake its
+    threads than it saves. The float16 casts are torch calls, and torch resets its own pool
+    on every parallel call (threadpoolctl's limit does not hold for it). Measured on a
+    1M-sample pool with both cores busy: one search thread with BLAS and torch at their
+    defaults, 16.5 ms per anchor; torch at one thread, 5.4 ms. On a quiet machine it changes
+    nothing.
+    """
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with threadpool_limits(1):
+            yield
+    finally:
+        torch.set_num_threads(before)
+
+
+EXACT_BLOCK = 4096
+"""Rows :func:`exact_scores` works on at once (about 1 MB of float64: in cache)."""
+
+
 def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Inner products ``(m,)`` float64 of ``vectors (m, d)`` (float16 or float32) with
-    ``query (d,)`` float32.
+    ``query`` float32, one ``(d,)`` for all rows or one ``(m, d)`` per row.
 
     Products of float32 are exact in float64 and the sum runs over the columns in a fixed
     order, so a pair's score never depends on the index layout, the batch or the shard.
     """
-    p = _to_float32(np.asarray(vectors)).astype(np.float64) * np.asarray(query, np.float64)
-    acc = p[:, 0].copy()
-    for j in range(1, p.shape[1]):
-        acc += p[:, j]
+    vectors, query = np.asarray(vectors), np.asarray(query)
+    acc = np.empty(len(vectors))
+    for lo in range(0, len(vectors), EXACT_BLOCK):  # blocks that stay in cache
+        q = query if query.ndim == 1 else query[lo:lo + EXACT_BLOCK]
+        p = _to_float32(vectors[lo:lo + EXACT_BLOCK]).astype(np.float64) * q.astype(np.float64)
+        cols = np.ascontiguousarray(p.T)  # (d, m): each column summed as one contiguous row
+        a = acc[lo:lo + len(p)]
+        a[:] = cols[0]
+        for j in range(1, len(cols)):
+            a += cols[j]
     return acc
 
 
@@ -181,10 +222,6 @@ class PoseIndex:
         order = np.lexsort((part, dd), axis=1)
         return np.take_along_axis(part, order, axis=1).astype(np.int64)
 
-    def _chunks(self, lst: int) -> list[tuple[int, int]]:
-        lo, hi = int(self.offsets[lst]), int(self.offsets[lst + 1])
-        return [(s, min(s + CHUNK, hi)) for s in range(lo, hi, CHUNK)]
-
     def search(self, queries: np.ndarray, k: int, nprobe: int = 1, threads: int = 1
                ) -> tuple[np.ndarray, np.ndarray]:
         """The exact top ``k`` of each query's probed vectors (see the module docstring).
@@ -195,9 +232,10 @@ class PoseIndex:
         k : list length (shorter where fewer vectors are probed)
         nprobe : lists visited per query (ignored by a one-list index)
         threads : the batch is cut into this many runs of consecutive queries, each searched
-            by a thread of its own (call it with one BLAS thread); consecutive anchors probe
-            the same lists, so a run still shares most of its list scans. A query's result
-            does not depend on the others, so it does not depend on this either
+            by a thread of its own (each with one BLAS and one torch thread, set here), in
+            sub-runs of :data:`RUN`; consecutive anchors probe the same lists, so a sub-run
+            still shares most of its list scans. A query's result does not depend on the
+            others, so it does not depend on this or on the batch either
 
         Returns
         -------
@@ -205,33 +243,56 @@ class PoseIndex:
         """
         q = np.ascontiguousarray(queries, np.float32)
         a = len(q)
-        if threads > 1 and a > 1:
-            # runs of queries, not lists, per thread: the compaction between rounds is then
-            # parallel too (with the lists split instead it ran on one core, ~30 % of the
-            # time; 1.84 against 2.40 ms per query on the 32M benchmark index)
-            from concurrent.futures import ThreadPoolExecutor
-
-            runs = np.array_split(np.arange(a), min(threads, a))
-            with ThreadPoolExecutor(len(runs)) as ex:
-                got = list(ex.map(lambda r: self.search(q[r], k, nprobe), runs))
-            return (np.concatenate([g[0] for g in got]), np.concatenate([g[1] for g in got]))
-        # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
-        vectors = np.asarray(self.vectors).view(np.ndarray)
         ids = np.full((a, k), -1, np.int64)
         score = np.full((a, k), -np.inf)
         if a == 0 or k == 0 or self.ntotal == 0:
             return ids, score
+        chunks = self._chunk_table()
         probes = self.probe(q, nprobe)
-        # (query, chunk) work items: every chunk of every probed list
-        chunk_lo, chunk_hi, chunk_list = [], [], []
-        for lst in range(self.nlist):
-            for lo, hi in self._chunks(lst):
-                chunk_lo.append(lo)
-                chunk_hi.append(hi)
-                chunk_list.append(lst)
-        chunk_lo, chunk_hi = np.asarray(chunk_lo, np.int64), np.asarray(chunk_hi, np.int64)
-        first_chunk = np.searchsorted(chunk_list, np.arange(self.nlist))
-        n_chunks = np.diff(np.append(first_chunk, len(chunk_list)))
+
+        def run(r: np.ndarray) -> None:
+            # sub-runs of consecutive queries: each one's survivors stay small enough to be
+            # sorted and compacted in cache; a sub-run still shares its list scans
+            for lo in range(0, len(r), RUN):
+                part = r[lo:lo + RUN]
+                ids[part], score[part] = self._search_run(q[part], probes[part], k, chunks)
+
+        with one_thread():
+            if threads > 1 and a > 1:
+                # runs of queries, not lists, per thread: the compaction between rounds is
+                # then parallel too (with the lists split instead it ran on one core, ~30 %
+                # of the time; 1.84 against 2.40 ms per query on the 32M benchmark index)
+                from concurrent.futures import ThreadPoolExecutor
+
+                runs = np.array_split(np.arange(a), min(threads, a))
+                with ThreadPoolExecutor(len(runs)) as ex:
+                    list(ex.map(run, runs))
+            else:
+                run(np.arange(a))
+        return ids, score
+
+    def _chunk_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Every list cut into chunks of at most :data:`CHUNK` vectors: each chunk's bounds
+        ``lo, hi``, and each list's first chunk and chunk count (all int64)."""
+        sizes = np.diff(self.offsets)
+        n_chunks = np.maximum(1, -(-sizes // CHUNK)) * (sizes > 0)
+        first_chunk = np.concatenate([[0], np.cumsum(n_chunks)[:-1]])
+        lst = np.repeat(np.arange(self.nlist), n_chunks)
+        within = np.arange(len(lst)) - first_chunk[lst]
+        chunk_lo = self.offsets[lst] + within * CHUNK
+        chunk_hi = np.minimum(chunk_lo + CHUNK, self.offsets[lst + 1])
+        return chunk_lo, chunk_hi, first_chunk, n_chunks
+
+    def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``."""
+        a = len(q)
+        chunk_lo, chunk_hi, first_chunk, n_chunks = chunks
+        # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
+        vectors = np.asarray(self.vectors).view(np.ndarray)
+        ids = np.full((a, k), -1, np.int64)
+        score = np.full((a, k), -np.inf)
+        # (query, chunk) work items: every chunk of every probed list (an empty list has none)
         # each query's first chunk of its nearest list sets its threshold; the rest follow
         qi = np.repeat(np.arange(a), probes.shape[1])
         lists = probes.ravel()
@@ -316,15 +377,20 @@ class PoseIndex:
         if not held:
             return ids, score
         bq, bp, bs, seg = grouped()
+        # only what can still be in the exact top k is re-scored, all queries at once
+        last = np.full(a, -np.inf, np.float32)
+        for j in np.flatnonzero(np.diff(seg) > k):
+            last[j] = kth(bs[seg[j]:seg[j + 1]])
+        keep = bs >= last[bq] - 2 * SCORE_EPS
+        bq, bp = bq[keep], bp[keep]
+        seg = np.searchsorted(bq, np.arange(a + 1))
+        ex = exact_scores(vectors[bp], q[bq])
+        cand = self.ids[bp]
         for j in range(a):
-            p, s = bp[seg[j]:seg[j + 1]], bs[seg[j]:seg[j + 1]]
-            if len(s) > k:  # only what can still be in the exact top k is re-scored
-                p = p[s >= kth(s) - 2 * SCORE_EPS]
-            if not len(p):
+            lo, hi = seg[j], seg[j + 1]
+            if lo == hi:
                 continue
-            ex = exact_scores(vectors[p], q[j])
-            cand = self.ids[p]
-            top = np.lexsort((cand, -ex))[:k]
+            top = lo + np.lexsort((cand[lo:hi], -ex[lo:hi]))[:k]
             ids[j, :len(top)], score[j, :len(top)] = cand[top], ex[top]
         return ids, score
 

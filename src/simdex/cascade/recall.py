@@ -263,8 +263,8 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     indexes : from :func:`build_pose_indexes`
     queries : float32 (a, 30), a hand invalid in the anchor zeroed (:func:`pose_descriptors`)
     k : list length;  nprobe : IVF lists visited
-    threads : each index searches runs of consecutive queries on this many threads (one BLAS
-        thread each; :meth:`PoseIndex.search`); a query's list never depends on the others,
+    threads : each index searches runs of consecutive queries on this many threads
+        (:meth:`PoseIndex.search`); a query's list never depends on the others,
         so neither does the result
 
     Returns
@@ -274,14 +274,11 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     a = len(queries)
     ids, score = np.full((a, k), -1, np.int64), np.full((a, k), -np.inf)
     hands = query_hands(queries)
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1 if threads > 1 else None):
-        for name, bits, cols in PARTS:
-            rows = np.flatnonzero(hands == bits)
-            if len(rows):
-                ids[rows], score[rows] = indexes[name].search(
-                    np.asarray(queries)[rows][:, cols], k, nprobe, threads=threads)
+    for name, bits, cols in PARTS:
+        rows = np.flatnonzero(hands == bits)
+        if len(rows):
+            ids[rows], score[rows] = indexes[name].search(
+                np.asarray(queries)[rows][:, cols], k, nprobe, threads=threads)
     return ids, score
 
 
@@ -450,9 +447,12 @@ class Recall:
             lang_ids = np.full((len(uniq), width), -1, np.int64)        # (u, ≤lang_k)
             for j, (_, ids) in enumerate(got):
                 lang_ids[j, :len(ids)] = ids
-        # rows per block: about 2M ids of the union in flight
-        block = max(1, (1 << 21) // max(1, pose_ids.shape[1] + width))
-        for lo in range(0, a, block):
+        # rows per block: about 2M ids of the union in flight; the blocks (row-wise sorts,
+        # which release the GIL) run on the search's threads, each filling its own rows
+        block = max(1, min((1 << 21) // max(1, pose_ids.shape[1] + width),
+                           -(-a // max(1, self.threads))))
+
+        def fuse_rows(lo: int) -> None:
             rows = slice(lo, min(a, lo + block))
             P = pose_ids[rows]
             if cfg.use_language:
@@ -476,6 +476,16 @@ class Recall:
             for dst, src, pad in ((out[0], ids, -1), (out[1], s, 0.0), (out[2], pr, 0),
                                   (out[3], lr, 0)):
                 dst[rows, :o.shape[1]] = np.where(fill, np.take_along_axis(src, o, axis=1), pad)
+
+        starts = range(0, a, block)
+        if self.threads <= 1 or len(starts) == 1:
+            for lo in starts:
+                fuse_rows(lo)
+        else:
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(self.threads) as ex:
+                list(ex.map(fuse_rows, starts))
         return tuple(out)  # type: ignore[return-value]
 
 
