@@ -52,14 +52,15 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: about 40 minutes on two quiet cores)."""
+    """Sizes of the benchmark (defaults: about 75 minutes on two quiet cores)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
     heldout_episodes: int = 3
     pool_samples: int = 200_000
     seeds: tuple[int, ...] = (0, 1, 2)
-    max_steps: int = 5000               # step cap; early stopping should end training first
+    max_steps: int = 10_000             # step cap; early stopping ends every cell first
+    #                                     (at 5,000 the cap ended 17 of 54 cells, all ≥ 1x)
     patience: int = 4                   # validation checks without improvement
     val_every: int = 50
     lr: float = 1e-3
@@ -983,7 +984,7 @@ def register(sub) -> None:
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
-                   "d_model 64): hours, not the default half hour")
+                   "d_model 64): hours, not the default hour and a quarter")
     p.add_argument("--cached-only", action="store_true",
                    help="train nothing: show the cells already trained in --work and name the "
                    "others (a run cut short)")

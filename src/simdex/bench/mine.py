@@ -34,9 +34,14 @@ READING = (
     "twice), written beside the pool under a key of the pool's checksum and the index "
     "settings (`simdex.cascade.index_cache`), and memory-mapped by every later run after a "
     "size and probe-checksum check. A batch of anchors is cut into one run of consecutive "
-    "anchors per core (one BLAS thread each); a run scans each list it probes once, for all "
-    "of its anchors that probe it (consecutive anchors probe nearly the same lists), and "
-    "Stage II fuses, ranks and deduplicates a block of anchors at once with row-wise sorts. "
+    "anchors per core (one BLAS and one torch thread each), searched in sub-runs of 512; a "
+    "sub-run scans each list it probes once, for all of its anchors that probe it "
+    "(consecutive anchors probe nearly the same lists), and Stage II fuses, ranks and "
+    "deduplicates a block of anchors at once with row-wise sorts, the blocks on the same "
+    "threads. The first run's batches also pay for the first reads of the index it has just "
+    "written; the second run, on the same anchors with the index loaded, is what every batch "
+    "after the first costs in a long run (its projection is information; the target row "
+    "keeps the first run's). "
     "The top-10 agreement with an exhaustive Stage II ranking "
     "(information rows) is a property of the paper's Stage I, not of the index: the "
     "exhaustive top 10 sit far down the initial-posture order, so a recall by posture cannot "
@@ -401,8 +406,6 @@ def limited_child() -> None:
 
 
 def _run(args) -> int:
-    from dataclasses import replace
-
     from simdex.cascade.mine import MineConfig, anchor_samples, mine, pool_include
     from simdex.cascade.recall import Recall, RecallConfig
     from simdex.store import Store
@@ -519,13 +522,23 @@ def _run(args) -> int:
                       f"{l_proj / 60:,.1f} min", "target": "", "met": ""}]
     if args.engine == "local":
         t = time.perf_counter()
-        again = mine(robot_run, pool, work / "run2", replace(cfg, anchor_stride=1000),
-                     index_dir=ix_dir, overwrite=True)
+        # the same anchors again, the index loaded: what every batch after the first costs
+        # in a long run (the first run's batches also pay for the fresh index's first reads)
+        again = mine(robot_run, pool, work / "run2", cfg, index_dir=ix_dir, overwrite=True)
         rows.append({"measure": "second `mine` on the same pool: index time (loaded, checked)",
                      "value": f"{again['time_s'].get('index', 0):.1f} s "
                               f"({again['index_status']}; whole call "
                               f"{time.perf_counter() - t:.0f} s)", "target": "≤ 10 s",
                      "met": "yes" if again["time_s"].get("index", 99) <= 10 else "no"})
+        at = again["time_s"]
+        a_per = (at.get("recall", 0) + at.get("rank", 0)) / max(1, again["counts"]["anchors"])
+        rows.append({"measure": "the second `mine` mines the same anchors: Stage I / Stage II "
+                                "per anchor, and the projection (the first run's index build + "
+                                "this time per anchor × anchors; information)",
+                     "value": f"{at.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
+                              f"{at.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms; "
+                              f"{(st.get('index', 0) + a_per * all_anchors) / 60:,.1f} min",
+                     "target": "", "met": ""})
         rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,
                                             include=pool_include(pool, cfg))
         a = anchor_samples(robot, 10)
