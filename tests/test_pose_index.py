@@ -112,15 +112,23 @@ def test_threads_split_the_batch_without_changing_a_list(real_pool):
     np.testing.assert_array_equal(one[1], two[1])
 
 
+def _unit_index(seed: int, n: int, n_train: int, nlist: int, n_queries: int, shift: float
+                ) -> tuple[PoseIndex, np.ndarray]:
+    """A float16 IVF index of ``n`` random unit vectors (30-D), trained on the first
+    ``n_train``, and queries near some of them."""
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=(n, 30)).astype(np.float32)
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    ix = PoseIndex(30, PoseIndex.train(v[:n_train], nlist, seed=0), "float16")
+    ix.add(np.arange(n), v)
+    return ix, v[rng.choice(n, n_queries, replace=False)] + shift
+
+
 def test_threaded_scan_with_compaction_gives_the_single_thread_lists():
     """Many survivors per query (a small k, wide lists) force the buffer's compaction inside
     each thread's run of queries; the lists stay those of one thread, also with more threads
     than queries."""
-    rng = np.random.default_rng(5)
-    v = rng.normal(size=(20000, 30)).astype(np.float32)
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    ix = PoseIndex(30, PoseIndex.train(v[:4000], 64, seed=0), "float16").add(np.arange(20000), v)
-    q = v[rng.choice(20000, 40, replace=False)] + 0.01
+    ix, q = _unit_index(5, 20000, 4000, 64, 40, 0.01)
     one = ix.search(q, 5, nprobe=64)
     for t in (2, 3):
         got = ix.search(q, 5, nprobe=64, threads=t)
@@ -136,25 +144,23 @@ def test_sub_runs_and_exact_blocks_do_not_change_a_list(monkeypatch):
     ``EXACT_BLOCK`` rows; neither changes a list, and both keep torch's and BLAS's thread
     counts as they found them."""
     import torch
+    from threadpoolctl import threadpool_info
 
     from simdex.cascade import pose_index
 
-    rng = np.random.default_rng(7)
-    v = rng.normal(size=(6000, 30)).astype(np.float32)
-    v /= np.linalg.norm(v, axis=1, keepdims=True)
-    ix = PoseIndex(30, PoseIndex.train(v[:3000], 16, seed=0), "float16").add(np.arange(6000), v)
-    q = v[rng.choice(6000, 37, replace=False)] + 0.02
+    ix, q = _unit_index(7, 6000, 3000, 16, 37, 0.02)
+    rng = np.random.default_rng(8)
     one = ix.search(q, 40, nprobe=4)
-    before = torch.get_num_threads()
+    before = torch.get_num_threads(), [i["num_threads"] for i in threadpool_info()]
     monkeypatch.setattr(pose_index, "RUN", 5)
     monkeypatch.setattr(pose_index, "EXACT_BLOCK", 7)
     for t in (1, 2):
         got = ix.search(q, 40, nprobe=4, threads=t)
         np.testing.assert_array_equal(got[0], one[0])
         np.testing.assert_array_equal(got[1], one[1])
-    assert torch.get_num_threads() == before
+    assert (torch.get_num_threads(), [i["num_threads"] for i in threadpool_info()]) == before
     # the per-row form of exact_scores is the one-query form, row by row
-    rows = rng.choice(6000, 11)
+    rows = rng.choice(6000, 11)  # any rows
     per_row = pose_index.exact_scores(ix.vectors[rows], np.repeat(q[:1], 11, axis=0))
     np.testing.assert_array_equal(per_row, pose_index.exact_scores(ix.vectors[rows], q[0]))
     assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()
