@@ -707,8 +707,10 @@ def reading(res: dict) -> list[str]:
     total = sum(c["n_seeds"] for c in cells)
     best = {st: ", ".join(f"{by[(s, st)]['best_step'][0]:.0f}" if (s, st) in by else "–"
                           for s in scales) for st in STREAMS}
-    lines.append(f"- Convergence: {stops} of {total} cells ended by early stopping, the rest "
-                 f"at the {res['config']['max_steps']}-step cap. The kept (best validation) "
+    cap = res['config']['max_steps']
+    lines.append(f"- Convergence: {stops} of {total} cells ended by early stopping"
+                 + (f", the rest at the {cap}-step cap" if stops < total else
+                    f", none at the {cap}-step cap") + ". The kept (best validation) "
                  f"step, mean over seeds, from the smallest to the largest scale: robot only "
                  f"{best['robot only']}; + random {best['robot + random']}; + mined "
                  f"{best['robot + mined']}."
