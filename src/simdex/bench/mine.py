@@ -530,13 +530,13 @@ def _run(args) -> int:
                               f"({again['index_status']}; whole call "
                               f"{time.perf_counter() - t:.0f} s)", "target": "≤ 10 s",
                      "met": "yes" if again["time_s"].get("index", 99) <= 10 else "no"})
-        at = again["time_s"]
-        a_per = (at.get("recall", 0) + at.get("rank", 0)) / max(1, again["counts"]["anchors"])
+        at, n_again = again["time_s"], max(1, again["counts"]["anchors"])
+        a_per = (at.get("recall", 0) + at.get("rank", 0)) / n_again
         rows.append({"measure": "the second `mine` mines the same anchors: Stage I / Stage II "
                                 "per anchor, and the projection (the first run's index build + "
                                 "this time per anchor × anchors; information)",
-                     "value": f"{at.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
-                              f"{at.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms; "
+                     "value": f"{at.get('recall', 0) / n_again * 1e3:.2f} / "
+                              f"{at.get('rank', 0) / n_again * 1e3:.2f} ms; "
                               f"{(st.get('index', 0) + a_per * all_anchors) / 60:,.1f} min",
                      "target": "", "met": ""})
         rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,

@@ -32,7 +32,7 @@ from simdex.cascade.ranking import (
     motion_features,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
-from simdex.engines.local import default_workers
+from simdex.engines.local import default_workers, thread_map
 from simdex.errors import SimdexError, check_int, check_number
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
 from simdex.store import Store, store_checksum  # noqa: F401  (re-exported)
@@ -270,10 +270,8 @@ def _batch_tables(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
                   scales: np.ndarray, keep: int, threads: int) -> list[pa.Table]:
     """:func:`_batch_table` of runs of consecutive anchors on ``threads`` threads (its sorts
     release the GIL), in anchor order: the same rows as one call."""
-    if threads <= 1 or len(anchors) < 2 * threads:
-        return [_batch_table(pool, anchors, rec, per_scale, scales, keep)]
-    from concurrent.futures import ThreadPoolExecutor
-
+    if len(anchors) < 2 * threads:
+        threads = 1
     cuts = np.linspace(0, len(anchors), threads + 1).astype(int)
 
     def run(j: int) -> pa.Table:
@@ -281,8 +279,7 @@ def _batch_tables(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
         return _batch_table(pool, anchors[sl], tuple(x[sl] for x in rec),
                             [p[sl] for p in per_scale], scales, keep)
 
-    with ThreadPoolExecutor(threads) as ex:
-        return list(ex.map(run, range(threads)))
+    return thread_map(run, range(threads), threads)
 
 
 def _recall_only_table(anchors: np.ndarray, pool: Store, rec: tuple, keep: int) -> pa.Table:

@@ -35,6 +35,8 @@ from contextlib import contextmanager
 
 import numpy as np
 
+from simdex.engines.local import thread_map
+
 SCORE_EPS = 8e-6
 """Bound on the float32 error of a ≤ 30-D inner product of vectors of norm ≤ √2
 (``30 · 2⁻²⁴ · 2 ≈ 3.6e-6``, with a margin)."""
@@ -257,18 +259,11 @@ class PoseIndex:
                 part = r[lo:lo + RUN]
                 ids[part], score[part] = self._search_run(q[part], probes[part], k, chunks)
 
+        # runs of queries, not lists, per thread: the compaction between rounds is then
+        # parallel too (with the lists split instead it ran on one core, ~30 % of the time;
+        # 1.84 against 2.40 ms per query on the 32M benchmark index)
         with one_thread():
-            if threads > 1 and a > 1:
-                # runs of queries, not lists, per thread: the compaction between rounds is
-                # then parallel too (with the lists split instead it ran on one core, ~30 %
-                # of the time; 1.84 against 2.40 ms per query on the 32M benchmark index)
-                from concurrent.futures import ThreadPoolExecutor
-
-                runs = np.array_split(np.arange(a), min(threads, a))
-                with ThreadPoolExecutor(len(runs)) as ex:
-                    list(ex.map(run, runs))
-            else:
-                run(np.arange(a))
+            thread_map(run, np.array_split(np.arange(a), min(max(1, threads), a)), threads)
         return ids, score
 
     def _chunk_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from simdex.engines.local import thread_map
 from simdex.layout import HORIZON, WINDOW, delta_slice, finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
@@ -83,15 +84,7 @@ def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool =
             flat[i:i + block], available[i:i + block] = _flat_scaled(
                 store, part, normalize_fingers, cols, time_scale)
 
-    starts = range(0, len(samples), block)
-    if threads <= 1 or len(samples) <= block:
-        for i in starts:
-            fill(i)
-    else:
-        from concurrent.futures import ThreadPoolExecutor
-
-        with ThreadPoolExecutor(threads) as ex:
-            list(ex.map(fill, starts))
+    thread_map(fill, range(0, len(samples), block), threads)
     return MotionFeatures(flat, np.asarray(store.sample_valid[samples]), available)
 
 
@@ -222,12 +215,7 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.n
             return pos, np.full((4, len(pos)), np.inf)
         return pos, component_distances(anchor, i, feats, rows)
 
-    if threads <= 1:
-        return [one(i) for i in range(len(cand_ids))]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(threads) as ex:
-        return list(ex.map(one, range(len(cand_ids))))
+    return thread_map(one, range(len(cand_ids)), threads)
 
 
 def best_time_scale(dists: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

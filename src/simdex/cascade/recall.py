@@ -35,6 +35,7 @@ import numpy as np
 
 from simdex.cascade import index_cache as ic
 from simdex.cascade.pose_index import CODES, IndexBuilder, PoseIndex
+from simdex.engines.local import thread_map
 from simdex.errors import SimdexError, StoreError, check_int, check_number
 from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
@@ -477,15 +478,7 @@ class Recall:
                                   (out[3], lr, 0)):
                 dst[rows, :o.shape[1]] = np.where(fill, np.take_along_axis(src, o, axis=1), pad)
 
-        starts = range(0, a, block)
-        if self.threads <= 1 or len(starts) == 1:
-            for lo in starts:
-                fuse_rows(lo)
-        else:
-            from concurrent.futures import ThreadPoolExecutor
-
-            with ThreadPoolExecutor(self.threads) as ex:
-                list(ex.map(fuse_rows, starts))
+        thread_map(fuse_rows, range(0, a, block), self.threads)
         return tuple(out)  # type: ignore[return-value]
 
 
