@@ -32,9 +32,9 @@ from simdex.cascade.ranking import (
     motion_features,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
-from simdex.engines.local import default_workers, thread_map
+from simdex.engines.local import default_workers
 from simdex.errors import SimdexError, check_int, check_number
-from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file
+from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file, thread_map
 from simdex.store import Store, store_checksum  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)

@@ -35,7 +35,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from simdex.engines.local import thread_map
+from simdex.io import thread_map
 
 SCORE_EPS = 8e-6
 """Bound on the float32 error of a ≤ 30-D inner product of vectors of norm ≤ √2

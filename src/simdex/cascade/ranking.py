@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simdex.engines.local import thread_map
+from simdex.io import thread_map
 from simdex.layout import HORIZON, WINDOW, delta_slice, finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 

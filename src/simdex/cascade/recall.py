@@ -35,8 +35,8 @@ import numpy as np
 
 from simdex.cascade import index_cache as ic
 from simdex.cascade.pose_index import CODES, IndexBuilder, PoseIndex
-from simdex.engines.local import thread_map
 from simdex.errors import SimdexError, StoreError, check_int, check_number
+from simdex.io import thread_map
 from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 

@@ -22,18 +22,6 @@ def default_workers() -> int:
                else os.cpu_count() or 1)
 
 
-def thread_map(fn: Callable[[Any], Any], items: Iterable[Any], threads: int) -> list[Any]:
-    """``[fn(x) for x in items]``, on ``threads`` threads of this process when more than one
-    (for numpy work that releases the GIL); results in item order either way."""
-    items = list(items)
-    if threads <= 1 or len(items) <= 1:
-        return [fn(x) for x in items]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(min(threads, len(items))) as ex:
-        return list(ex.map(fn, items))
-
-
 def die_with_parent(parent: int) -> None:
     """Worker initializer: end this worker when its parent is gone, even after ``kill -9``
     (Linux: the kernel's parent-death signal; elsewhere a watchdog thread polling the parent)."""
