@@ -170,6 +170,56 @@ def test_cotrain_smoke(work, tmp_path):
         assert a["steps"] == b["steps"] and a["mse_mean_shared"] != b["mse_mean_shared"]
 
 
+def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equals(tmp_path):
+    """The one-shot arm takes the grid's mined cell's scores exactly when it would train on the
+    same samples (same robot store and settings); else it trains. Here the hub cap of the
+    grid's run binds (one sample apart), so it trains: the reuse itself is checked below."""
+    from simdex.bench.cotrain import QUICK, cotrain_markdown, run_benchmark
+    from simdex.train.data import load_mined
+
+    cfg = replace(QUICK, base_episodes=1, scales=(1.0,), pool_samples=4000, seeds=(0, 1),
+                  max_steps=4, val_every=2, eval_samples=16, workers=1, flywheel_rounds=2,
+                  flywheel_scale=1.0, g1_train=())
+    w = tmp_path / "cotrain"
+    res = run_benchmark(w, cfg)
+    mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
+    grid_samples = load_mined(w / "runs" / "mined_1", w / "pool")[1]
+    seeds = res["flywheel"]["seeds"]
+    assert [s["seed"] for s in seeds] == [0, 1]
+    for i, s in enumerate(seeds):
+        one, out = s["scores"]["one-shot"], next(w.glob(f"flywheel/s{s['seed']}-*"))
+        same = np.array_equal(load_mined(out / "one-shot" / "human", w / "pool")[1],
+                              grid_samples)
+        assert bool(one.get("grid_cell")) == same == (not (out / "one-shot" / "model").exists())
+        if same:
+            assert one["mse_mean_shared"] == mined["mse_mean_shared_seeds"][i]
+        assert np.isfinite(one["mse_mean_shared"]) and one["samples"] == s["budget"]
+        assert {"round 1", "round 2"} <= set(s["scores"])
+    assert res["flywheel_s"] > 0 and res["train_wall_s"] > 0
+    md = cotrain_markdown(res, figures=False)
+    assert "**Flywheel**" in md and "one-shot (uniform, whole budget)" in md
+    again = run_benchmark(w, cfg, cached_only=True)  # all from the cache
+    assert [s["scores"] for s in again["flywheel"]["seeds"]] == [s["scores"] for s in seeds]
+    assert not again["missing"]
+
+
+def test_a_one_shot_arm_marked_as_the_grid_cell_takes_that_cells_scores():
+    from simdex.bench.cotrain import flywheel_result
+
+    grid = [("w", {}, "robot", "mined", "held", seed, f"c{seed}") for seed in (0, 1)]
+    cells = [{"mse_mean_shared": 0.5, "steps": 40, "cached": True, "train_s": 3.0}, None]
+    fly = [("w", {}, "robot", "pool", "held", seed, "mined") for seed in (0, 1)]
+    runs = [{"seed": s, "scores": {"round 1": {}, "one-shot": {"grid_cell": True,
+                                                                "samples": 9}}} for s in (0, 1)]
+    missing: list = []
+    out = flywheel_result(fly, 0.5, {"scales": {0.5: {"episodes": 4}}}, runs, grid, cells,
+                          missing)
+    assert [s["seed"] for s in out["seeds"]] == [0]
+    assert out["seeds"][0]["scores"]["one-shot"] == {"mse_mean_shared": 0.5, "steps": 40,
+                                                     "samples": 9, "grid_cell": True}
+    assert missing == ["flywheel seed 1"]  # its grid cell was never trained
+
+
 def test_robot_data_saving_interpolates_on_log_scale():
     from simdex.bench.cotrain import crossing, robot_saving
 

@@ -26,6 +26,7 @@ def stores(tmp_path_factory):
     root = tmp_path_factory.mktemp("conv")
     return {"many": _store(root, "many", "robot", 10, 45, 4),   # 5 episodes per task
             "one": _store(root, "one", "robot", 1, 120, 5),      # a single episode
+            "short": _store(root, "short", "robot", 3, 40, 8),   # 10 windows each
             "heldout": _store(root, "heldout", "robot", 2, 45, 6)}
 
 
@@ -71,6 +72,16 @@ def test_a_single_episode_falls_back_to_its_last_windows_and_warns(stores, caplo
     assert len(split.val) >= 1 and len(split.train) >= 1
     # no frame of a validation window is in a training chunk
     assert (starts[split.train] + HORIZON).max() <= starts[split.val].min()
+
+
+def test_the_fallback_never_takes_all_of_a_short_episodes_training_windows(stores):
+    """An episode whose last windows overlap all its others' chunks trains whole instead: the
+    fallback must not leave a store with nothing to train on."""
+    st = Store.open(stores["short"])
+    split = validation_split(st, 0.2)
+    assert split.rule == "windows"
+    assert len(split.train) == st.n_samples and len(split.val) == 0
+    assert set(st.sample_episode[split.train]) == set(range(st.n_episodes))
 
 
 def test_early_stopping_stops_before_the_cap_and_keeps_the_best(stores, tmp_path):

@@ -155,13 +155,14 @@ def train_config(cfg: CotrainConfig, seed: int):
 def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
              extra=None, settings: tuple[str, ...] = TRAIN_SETTINGS + EVAL_SETTINGS) -> str:
     """A short digest of everything a cell's result depends on: its training and scoring
-    ``settings``, seed, and the robot, human and held-out inputs (store checksums; the mined
-    table's sha256)."""
+    ``settings``, the trainer's version, seed, and the robot, human and held-out inputs
+    (store checksums; the mined table's sha256)."""
     from simdex.build import digest
     from simdex.io import sha256_file
     from simdex.store import store_checksum
+    from simdex.train.loop import TRAINER_VERSION
 
-    parts = [{k: getattr(cfg, k) for k in settings}, seed, store_checksum(robot),
+    parts = [{k: getattr(cfg, k) for k in settings}, TRAINER_VERSION, seed, store_checksum(robot),
              store_checksum(heldout),
              sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
     return digest(parts)[:12]
@@ -264,12 +265,9 @@ def _summary(res: list[dict]) -> dict:
     return row
 
 
-def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
-             missing: list | None = None) -> list[dict]:
-    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream).
-
-    ``cached_only``: train nothing, keep the cells already in the cache (their names that are
-    not go to ``missing``); a (scale, stream) with no cell is left out."""
+def grid_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, list]:
+    """The (scale, stream, seed) cell tasks of a grid and, per (scale, stream), what its row
+    shows: ``(tasks, meta)``, ``len(tasks) == len(meta) · len(cfg.seeds)``."""
     tasks, meta = [], []
     for scale, d in data["scales"].items():
         for stream in STREAMS:
@@ -281,8 +279,13 @@ def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = Fal
                               None if human is None else str(human),
                               str(data["heldout"].path), seed, name))
             meta.append((scale, stream, d, human))
-    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks,
-                                                                   _cell_cost)
+    return tasks, meta
+
+
+def grid_rows(cfg: CotrainConfig, tasks: list, meta: list, results: list,
+              missing: list | None = None) -> list[dict]:
+    """One row per (scale, stream) from its cells' results (None: never trained, named in
+    ``missing``; a (scale, stream) with no cell is left out)."""
     if missing is not None:
         missing += [t[6] for t, r in zip(tasks, results, strict=True) if r is None]
     rows, n = [], len(cfg.seeds)
@@ -297,28 +300,37 @@ def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = Fal
     return rows
 
 
+def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
+             missing: list | None = None) -> list[dict]:
+    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream).
+
+    ``cached_only``: train nothing, keep the cells already in the cache (their names that are
+    not go to ``missing``); a (scale, stream) with no cell is left out."""
+    tasks, meta = grid_tasks(work, cfg, data)
+    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks,
+                                                                   _cell_cost)
+    return grid_rows(cfg, tasks, meta, results, missing)
+
+
 # -- flywheel ---------------------------------------------------------------------------------
 def _flywheel_task(task: tuple) -> dict:
     """One seed's flywheel and its one-shot arm, each round scored on the test store."""
     import torch
 
     from simdex.cascade.mine import MineConfig
-    from simdex.store import Store
+    from simdex.train.data import load_mined
     from simdex.train.evaluate import evaluate
     from simdex.train.flywheel import FlywheelConfig, flywheel
     from simdex.train.loop import train
 
-    work, cfg_d, robot, pool, heldout, seed = task
+    work, cfg_d, robot, pool, heldout, seed, grid_mined = task
     cfg = _config(cfg_d)
-    work = Path(work)
-    key = cell_key(cfg, seed, Store.open(robot), None, Store.open(heldout),
-                   extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
-    res_file = work / "cells" / f"flywheel_s{seed}-{key}.json"
+    res_file = _flywheel_file(task)
     if res_file.exists():
         return json.loads(res_file.read_text()) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
-    out = work / "flywheel" / f"s{seed}-{key}"
+    out = Path(work) / "flywheel" / res_file.stem.replace("flywheel_", "")
     tc = train_config(cfg, seed)
     fw = flywheel(robot, pool, out, FlywheelConfig(
         rounds=cfg.flywheel_rounds, per_anchor=cfg.per_anchor, k_samples=cfg.k_samples,
@@ -329,10 +341,15 @@ def _flywheel_task(task: tuple) -> dict:
                       k_samples=cfg.k_samples)
         score[f"round {r['round']}"] = ev.to_dict() | {"samples": r["total"],
                                                       "steps": r["steps"]}
-    one = train(robot, out / "one-shot" / "model", human=fw.one_shot, config=tc)
-    ev = evaluate(out / "one-shot" / "model", heldout, n_samples=cfg.eval_samples, seed=0,
-                  k_samples=cfg.k_samples)
-    score["one-shot"] = ev.to_dict() | {"samples": fw.budget, "steps": one.step}
+    if np.array_equal(load_mined(fw.one_shot, pool)[1], load_mined(grid_mined, pool)[1]):
+        # the one-shot arm trains on exactly the grid's mined cell at this scale (same robot
+        # store, samples and settings), so that cell's model and scores are this arm's
+        score["one-shot"] = {"grid_cell": True, "samples": fw.budget}
+    else:
+        one = train(robot, out / "one-shot" / "model", human=fw.one_shot, config=tc)
+        ev = evaluate(out / "one-shot" / "model", heldout, n_samples=cfg.eval_samples, seed=0,
+                      k_samples=cfg.k_samples)
+        score["one-shot"] = ev.to_dict() | {"samples": fw.budget, "steps": one.step}
     res = {"seed": seed, "budget": fw.budget, "stopped": fw.stopped, "rounds": fw.rounds,
            "scores": score, "flywheel_s": time.perf_counter() - t}
     res_file.parent.mkdir(parents=True, exist_ok=True)
@@ -340,31 +357,75 @@ def _flywheel_task(task: tuple) -> dict:
     return res
 
 
-def run_flywheel(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
-                 missing: list | None = None) -> dict | None:
+def _flywheel_file(task: tuple) -> Path:
+    """A flywheel task's cache file, keyed by its settings and inputs."""
+    from simdex.store import Store
+
+    work, cfg_d, robot, _, heldout, seed, _ = task
+    cfg = _config(cfg_d)
+    key = cell_key(cfg, seed, Store.open(robot), None, Store.open(heldout),
+                   extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
+    return Path(work) / "cells" / f"flywheel_s{seed}-{key}.json"
+
+
+def flywheel_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, float | None]:
+    """One flywheel task per seed at the grid scale nearest ``cfg.flywheel_scale``, and that
+    scale (None and no tasks when the flywheel is off)."""
     if cfg.flywheel_rounds < 1:
-        return None
+        return [], None
     scale = min(data["scales"], key=lambda s: abs(s - cfg.flywheel_scale))
     d = data["scales"][scale]
-    tasks = [(str(work), asdict(cfg), str(d["robot"].path), str(data["pool"].path),
-              str(data["heldout"].path), seed) for seed in cfg.seeds]
-    if cached_only:
-        from simdex.store import Store
+    return [(str(work), asdict(cfg), str(d["robot"].path), str(data["pool"].path),
+             str(data["heldout"].path), seed, str(d["mined"])) for seed in cfg.seeds], scale
 
-        seeds = []
-        for t in tasks:
-            key = cell_key(cfg, t[5], Store.open(t[2]), None, Store.open(t[4]),
-                           extra=["flywheel", cfg.flywheel_rounds, cfg.per_anchor])
-            f = work / "cells" / f"flywheel_s{t[5]}-{key}.json"
-            if f.exists():
-                seeds.append(json.loads(f.read_text()) | {"cached": True})
-            elif missing is not None:
+
+def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
+                    grid_tasks_: list, grid_results: list,
+                    missing: list | None = None) -> dict | None:
+    """The flywheel part from its seeds' results (None: never run); a one-shot arm that is
+    the grid's mined cell takes that cell's scores."""
+    if scale is None:
+        return None
+    cell = {(t[3], t[5]): r for t, r in zip(grid_tasks_, grid_results, strict=True)}
+    got = []
+    for t, r in zip(tasks, seeds, strict=True):
+        one = r["scores"]["one-shot"] if r is not None else None
+        if one is not None and one.get("grid_cell"):
+            c = cell.get((t[6], t[5]))
+            r = None if c is None else {**r, "scores": {**r["scores"], "one-shot": {
+                **{k: v for k, v in c.items() if k not in ("cached", "train_s")},
+                "samples": one["samples"], "grid_cell": True}}}
+        if r is None:
+            if missing is not None:
                 missing.append(f"flywheel seed {t[5]}")
-        if not seeds:
-            return None
+            continue
+        got.append(r)
+    if not got:
+        return None
+    d = data["scales"][scale]
+    return {"scale": scale, "episodes": d["episodes"], "seeds": got}
+
+
+def run_flywheel(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
+                 missing: list | None = None) -> dict | None:
+    """The flywheel part alone (its one-shot arm's grid cells trained if need be)."""
+    tasks, scale = flywheel_tasks(work, cfg, data)
+    if scale is None:
+        return None
+    g_tasks, _ = grid_tasks(work, replace(cfg, scales=(scale,)), {
+        **data, "scales": {scale: data["scales"][scale]}})
+    if cached_only:
+        seeds = [_cached_flywheel(t) for t in tasks]
+        cells = [_cached(t) for t in g_tasks]
     else:
         seeds = _map(cfg, _flywheel_task, tasks)
-    return {"scale": scale, "episodes": d["episodes"], "seeds": seeds}
+        cells = _map(cfg, _cell, g_tasks, _cell_cost)
+    return flywheel_result(tasks, scale, data, seeds, g_tasks, cells, missing)
+
+
+def _cached_flywheel(task: tuple) -> dict | None:
+    f = _flywheel_file(task)
+    return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
 
 
 # -- G1 row -----------------------------------------------------------------------------------
@@ -420,16 +481,8 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     return out
 
 
-def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path, cached_only: bool = False,
-           missing: list | None = None) -> dict | None:
-    g = prepare_g1(work, cfg, data_dir, cached_only)
-    if g is None or not g["scales"]:
-        return None
-    miss: list = []
-    rows = run_grid(work / "g1", replace(cfg, seeds=cfg.g1_seeds), g, cached_only, miss)
-    if missing is not None:
-        missing += [f"G1 {m}" for m in miss]
-        missing += [f"G1 {n} episodes (all arms)" for n in cfg.g1_train if n not in g["scales"]]
+def g1_result(g: dict, rows: list[dict]) -> dict | None:
+    """The G1 part from its grid rows."""
     if not rows:
         return None
     for r in rows:
@@ -439,28 +492,66 @@ def run_g1(work: Path, cfg: CotrainConfig, data_dir: Path, cached_only: bool = F
             "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples}
 
 
+def _job(job: tuple) -> dict:
+    """One unit of the benchmark's single work list: ``("cell", task)`` or
+    ``("flywheel", task)`` (picklable)."""
+    kind, task = job
+    return _flywheel_task(task) if kind == "flywheel" else _cell(task)
+
+
+def _job_cost(job: tuple) -> float:
+    kind, task = job
+    if kind == "flywheel":  # its rounds' trainings, each like the grid's mined cell
+        return _config(task[1]).flywheel_rounds * _cell_cost(task[:3] + (task[6],))
+    return _cell_cost(task)
+
+
 def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA,
                   cached_only: bool = False) -> dict:
     """The grid, the flywheel and the G1 row; returns everything the section shows.
 
-    ``cached_only``: train nothing; show the cells already in ``work``'s cache and name the
-    others in ``missing`` (a run cut short keeps what it finished)."""
+    Their trainings are one work list on ``cfg.workers`` processes, longest first, so no
+    worker idles while another part's last training finishes. ``cached_only``: train nothing;
+    show the cells already in ``work``'s cache and name the others in ``missing`` (a run cut
+    short keeps what it finished)."""
     work = Path(work)
     t0 = time.perf_counter()
     data = prepare(work, cfg)
+    g = prepare_g1(work, cfg, data_dir, cached_only)
     prep_s = time.perf_counter() - t0
+    cfg_g1 = replace(cfg, seeds=cfg.g1_seeds)
+    g_tasks, g_meta = grid_tasks(work, cfg, data)
+    f_tasks, f_scale = flywheel_tasks(work, cfg, data)
+    g1_tasks, g1_meta = (grid_tasks(work / "g1", cfg_g1, g) if g is not None and g["scales"]
+                         else ([], []))
+    jobs = ([("cell", t) for t in g_tasks] + [("flywheel", t) for t in f_tasks]
+            + [("cell", t) for t in g1_tasks])
+    if cached_only:
+        done = [_cached_flywheel(t) if k == "flywheel" else _cached(t) for k, t in jobs]
+    else:
+        done = _map(cfg, _job, jobs, _job_cost)
+    grid_res = done[:len(g_tasks)]
+    fly_res = done[len(g_tasks):len(g_tasks) + len(f_tasks)]
+    g1_res = done[len(g_tasks) + len(f_tasks):]
     missing: list = []
-    cells = run_grid(work, cfg, data, cached_only, missing)
-    grid_s = time.perf_counter() - t0 - prep_s
-    t = time.perf_counter()
-    fly = run_flywheel(work, cfg, data, cached_only, missing)
-    fly_s = time.perf_counter() - t
-    t = time.perf_counter()
-    g1 = run_g1(work, cfg, data_dir, cached_only, missing)
-    g1_s = time.perf_counter() - t
-    out = {"config": asdict(cfg), "prep_s": prep_s, "grid_s": grid_s, "flywheel_s": fly_s,
+    cells = grid_rows(cfg, g_tasks, g_meta, grid_res, missing)
+    fly = flywheel_result(f_tasks, f_scale, data, fly_res, g_tasks, grid_res, missing)
+    g1 = None
+    if g is not None:
+        miss: list = []
+        g1 = g1_result(g, grid_rows(cfg_g1, g1_tasks, g1_meta, g1_res, miss))
+        missing += [f"G1 {m}" for m in miss]
+        missing += [f"G1 {n} episodes (all arms)" for n in cfg.g1_train if n not in g["scales"]]
+
+    def busy(results: list, key: str) -> float:  # worker seconds this invocation spent
+        return float(sum(r.get(key, 0.0) for r in results
+                         if r is not None and not r.get("cached")))
+
+    out = {"config": asdict(cfg), "prep_s": prep_s, "grid_s": busy(grid_res, "train_s"),
+           "flywheel_s": busy(fly_res, "flywheel_s"), "g1_s": busy(g1_res, "train_s"),
+           "train_wall_s": time.perf_counter() - t0 - prep_s,
            "missing": missing, "cached_only": cached_only,
-           "g1_s": g1_s, "cells": cells, "flywheel": fly, "g1": g1,
+           "cells": cells, "flywheel": fly, "g1": g1,
            "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
            "pool_samples": data["pool"].n_samples, "heldout_samples": data["heldout"].n_samples}
     (work / "results.json").write_text(json.dumps(out, indent=1))
@@ -578,6 +669,12 @@ def _cached_line(res: dict) -> str:
             f"training and scoring time summed over all models: {total:.0f} s.")
 
 
+def _wall(res: dict) -> str:
+    # results written before the single work list timed the parts one after another
+    wall = res.get("train_wall_s", res["grid_s"] + res["flywheel_s"] + res["g1_s"])
+    return f"{wall:.0f}"
+
+
 def _fs(sav: dict, key: str) -> str:
     return _factor(sav[key], sav["max_factor"], sav["min_factor"])
 
@@ -674,17 +771,41 @@ def targets(res: dict) -> list[dict]:
         a = np.array([s["scores"][last][HEADLINE] for s in fly["seeds"] if last in s["scores"]])
         b = np.array([s["scores"]["one-shot"][HEADLINE] for s in fly["seeds"]
                       if last in s["scores"]])
+        met = a.mean() <= b.mean()
+        measured = (f"{last}: {a.mean() * 1e3:.3f} against {b.mean() * 1e3:.3f} (x1e3), "
+                    f"adaptive lower on {(a <= b).sum()}/{len(a)} seeds")
+        eff = budget_effect(fly)
+        if not met and eff is not None:
+            measured += (f"; why: the whole budget against half of it (one-shot against "
+                         f"round 1) {eff[0]:+.1f}% [{eff[1]:+.1f}, {eff[2]:+.1f}]"
+                         + (", so the half that round 2 re-allocates has no effect "
+                            "distinguishable from seed noise here" if eff[1] <= 0 else ""))
         out.append({"target": "adaptive ≤ one-shot at equal budget after 2 rounds",
-                    "measured": f"{last}: {a.mean() * 1e3:.3f} against {b.mean() * 1e3:.3f} "
-                                f"(x1e3), adaptive lower on {(a <= b).sum()}/{len(a)} seeds",
-                    "met": "met" if a.mean() <= b.mean() else "not met"})
+                    "measured": measured, "met": "met" if met else "not met"})
     g1 = res.get("g1")
     n_g1 = len(res["config"]["g1_train"]) * 3
     out.append({"target": "the G1 row is filled",
                 "measured": (f"{len(g1['rows'])} of {n_g1} (size, arm) rows"
                              if g1 else "not run"),
                 "met": "met" if g1 and len(g1["rows"]) == n_g1 else "not met"})
+    cached, minutes = _n_cached(res), res["total_s"] / 60
+    default = json.dumps(res["config"]) == json.dumps(
+        asdict(replace(CotrainConfig(), workers=res["config"]["workers"])))
+    out.append({"target": "the whole default run ≤ 45 min on this machine",
+                "measured": (f"{minutes:.1f} min" if default and not cached else
+                             f"{minutes:.1f} min, not a default run's time: "
+                             + (f"{cached} of its trainings came from the cell cache"
+                                if cached else "other settings")),
+                "met": "met" if default and not cached and minutes <= 45 else "not met"})
     return out
+
+
+def _n_cached(res: dict) -> int:
+    """Trainings of the run taken from the cell cache (grid, G1 and flywheel)."""
+    rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
+    fly = res.get("flywheel") or {"seeds": []}
+    return (sum(r.get("cached", 0) for r in rows)
+            + sum(bool(s.get("cached")) for s in fly["seeds"]))
 
 
 def reading(res: dict) -> list[str]:
@@ -792,6 +913,19 @@ def reading(res: dict) -> list[str]:
                  "human samples do not carry (masked), so the human stream moves it much less "
                  "than the 42 shared dims.")
     return lines
+
+
+def budget_effect(fly: dict) -> tuple[float, float, float] | None:
+    """What the second half of the human budget is worth at the flywheel's scale: the paired
+    gain (%) of the one-shot arm (whole budget) over round 1 (the same rule, half of it), mean
+    and 95 % t-interval over seeds; None without both. Round 2 only re-allocates that half, so
+    an interval around 0 bounds what any allocation of it can show."""
+    have = [s for s in fly["seeds"] if "round 1" in s["scores"] and "one-shot" in s["scores"]]
+    if len(have) < 2:
+        return None
+    half = np.array([s["scores"]["round 1"][HEADLINE] for s in have])
+    whole = np.array([s["scores"]["one-shot"][HEADLINE] for s in have])
+    return t_interval(100 * (half - whole) / half)
 
 
 def _flywheel_md(fly: dict) -> list[str]:
@@ -943,10 +1077,11 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"(`simdex.train.data`). Test-store scores in original units, mean ± sample std "
            f"(ddof 1) over seeds, MSE x1e3, energy score x1e2; beside them the trivial "
            f"predictors on the same entries (constant training mean; held state: the pose "
-           f"held, the wrist still). Times: inputs "
-           f"{res['prep_s']:.0f} s, grid {res['grid_s']:.0f} s, flywheel "
-           f"{res['flywheel_s']:.0f} s, G1 {res['g1_s']:.0f} s, whole benchmark "
-           f"{res['total_s']:.0f} s; load average at the end {res['load_avg']:.1f}"
+           f"held, the wrist still). Times: inputs {res['prep_s']:.0f} s; the trainings, "
+           f"one work list on {c['workers']} processes, {_wall(res)} s (worker time: grid "
+           f"{res['grid_s']:.0f} s, flywheel {res['flywheel_s']:.0f} s, G1 "
+           f"{res['g1_s']:.0f} s); whole benchmark {res['total_s']:.0f} s "
+           f"({res['total_s'] / 60:.1f} min); load average at the end {res['load_avg']:.1f}"
            f"{' (other jobs shared the cores)' if res['load_avg'] > c['workers'] + 0.5 else ''}"
            f". {_cached_line(res)}", "",
            table(_grid_rows(cells, lambda r: f"{r['scale']:g}x")), "",

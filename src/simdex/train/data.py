@@ -615,7 +615,8 @@ def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
     episodes, e.g. a single demonstration) no whole episode can be spared, so the **fallback**
     holds out the last ``frac / 2`` (at least one) windows of every episode instead and drops
     the training windows whose chunks overlap them (the ``HORIZON`` windows before), so no
-    validated frame is trained on. The fallback is logged as a warning and named in
+    validated frame is trained on (an episode too short to keep a training window that way
+    trains whole, unvalidated). The fallback is logged as a warning and named in
     :attr:`ValidationSplit.rule`.
     """
     if not 0.0 < frac < 1.0:
@@ -639,12 +640,12 @@ def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
         ids = np.flatnonzero(ep_of == e)
         ids = ids[np.argsort(start[ids], kind="stable")]
         k = max(1, int(round(frac / 2 * len(ids))))
-        if len(ids) <= k:  # too short to split: the episode trains
+        v = ids[-k:]
+        keep = ids[:-k][start[ids[:-k]] + HORIZON <= start[v].min()]  # no shared frame
+        if len(keep) == 0:  # too short to keep a training window: the episode trains
             train.append(ids)
             continue
-        v = ids[-k:]
-        first = start[v].min()
-        train.append(ids[:-k][start[ids[:-k]] + HORIZON <= first])  # no shared frame
+        train.append(keep)
         val.append(v)
 
     def cat(parts: list[np.ndarray]) -> np.ndarray:

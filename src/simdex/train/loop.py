@@ -62,6 +62,9 @@ log = logging.getLogger(__name__)
 
 FORMAT = "simdex-policy"
 VERSION = 1
+TRAINER_VERSION = 2
+"""Bumped when the same config and inputs train a different model (2: AdamW's foreach update);
+caches of trained results key on it (``simdex bench cotrain``'s cells)."""
 # Config fields a resumed run may change; any other difference is a different run.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every")
 
@@ -220,7 +223,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     policy = build_policy(c.policy)
     ema = _ema_copy(policy) if c.ema > 0 else None
     optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
-                              betas=(0.9, 0.95))
+                              betas=(0.9, 0.95), foreach=True)
     meta = _resume_meta(out, c, inputs)
     if meta is None:
         # "robot": one set of statistics for every arm of a comparison that shares the robot
