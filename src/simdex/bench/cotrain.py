@@ -300,18 +300,6 @@ def grid_rows(cfg: CotrainConfig, tasks: list, meta: list, results: list,
     return rows
 
 
-def run_grid(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
-             missing: list | None = None) -> list[dict]:
-    """Every (scale, stream, seed) cell of the grid; one row per (scale, stream).
-
-    ``cached_only``: train nothing, keep the cells already in the cache (their names that are
-    not go to ``missing``); a (scale, stream) with no cell is left out."""
-    tasks, meta = grid_tasks(work, cfg, data)
-    results = [_cached(t) for t in tasks] if cached_only else _map(cfg, _cell, tasks,
-                                                                   _cell_cost)
-    return grid_rows(cfg, tasks, meta, results, missing)
-
-
 # -- flywheel ---------------------------------------------------------------------------------
 def _flywheel_task(task: tuple) -> dict:
     """One seed's flywheel and its one-shot arm, each round scored on the test store."""
@@ -404,23 +392,6 @@ def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
         return None
     d = data["scales"][scale]
     return {"scale": scale, "episodes": d["episodes"], "seeds": got}
-
-
-def run_flywheel(work: Path, cfg: CotrainConfig, data: dict, cached_only: bool = False,
-                 missing: list | None = None) -> dict | None:
-    """The flywheel part alone (its one-shot arm's grid cells trained if need be)."""
-    tasks, scale = flywheel_tasks(work, cfg, data)
-    if scale is None:
-        return None
-    g_tasks, _ = grid_tasks(work, replace(cfg, scales=(scale,)), {
-        **data, "scales": {scale: data["scales"][scale]}})
-    if cached_only:
-        seeds = [_cached_flywheel(t) for t in tasks]
-        cells = [_cached(t) for t in g_tasks]
-    else:
-        seeds = _map(cfg, _flywheel_task, tasks)
-        cells = _map(cfg, _cell, g_tasks, _cell_cost)
-    return flywheel_result(tasks, scale, data, seeds, g_tasks, cells, missing)
 
 
 def _cached_flywheel(task: tuple) -> dict | None:
@@ -693,7 +664,7 @@ def _factor(x: float, cap: float, floor: float = 0.25) -> str:
     return f"{x:.2f}×"
 
 
-def _grid_rows(cells: list[dict], scale_label) -> list[dict]:
+def _table_rows(cells: list[dict], scale_label) -> list[dict]:
     rows = []
     for r in cells:
         rows.append({
@@ -1084,7 +1055,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"({res['total_s'] / 60:.1f} min); load average at the end {res['load_avg']:.1f}"
            f"{' (other jobs shared the cores)' if res['load_avg'] > c['workers'] + 0.5 else ''}"
            f". {_cached_line(res)}", "",
-           table(_grid_rows(cells, lambda r: f"{r['scale']:g}x")), "",
+           table(_table_rows(cells, lambda r: f"{r['scale']:g}x")), "",
            "**Paired gain of mined over random** ((random − mined) / random per seed, mean "
            "[95% t-interval over seeds]; positive = mined better):", "",
            table(gain_rows), ""]
