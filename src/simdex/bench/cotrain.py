@@ -624,15 +624,22 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
 
 
 # -- the section ------------------------------------------------------------------------------
+def _cache_counts(res: dict) -> tuple[int, int, int, int]:
+    """``(cached, n)`` grid and G1 models, then ``(cached, n)`` flywheels, of a run: those
+    taken from the cell cache, and all."""
+    rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
+    fly = (res.get("flywheel") or {"seeds": []})["seeds"]
+    return (sum(r.get("cached", 0) for r in rows), sum(r["n_seeds"] for r in rows),
+            sum(bool(s.get("cached")) for s in fly), len(fly))
+
+
 def _cached_line(res: dict) -> str:
     """How many models this invocation trained, and the training time summed over all."""
     rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
-    n = sum(r["n_seeds"] for r in rows)
-    cached = sum(r.get("cached", 0) for r in rows)
     total = sum(r.get("train_s_sum", r["train_s"] * r["n_seeds"]) for r in rows)
     fly = res.get("flywheel") or {"seeds": []}
     total += sum(s.get("flywheel_s", 0.0) for s in fly["seeds"])
-    cached_fly = sum(bool(s.get("cached")) for s in fly["seeds"])
+    cached, n, cached_fly, _ = _cache_counts(res)
     if not cached and not cached_fly:
         return f"Training and scoring time summed over all models: {total:.0f} s."
     return (f"{cached} of {n} grid and G1 models and {cached_fly} of {len(fly['seeds'])} "
@@ -760,7 +767,8 @@ def targets(res: dict) -> list[dict]:
                 "measured": (f"{len(g1['rows'])} of {n_g1} (size, arm) rows"
                              if g1 else "not run"),
                 "met": "met" if g1 and len(g1["rows"]) == n_g1 else "not met"})
-    cached, minutes = _n_cached(res), res["total_s"] / 60
+    counts = _cache_counts(res)
+    cached, minutes = counts[0] + counts[2], res["total_s"] / 60
     default = json.dumps(res["config"]) == json.dumps(
         asdict(replace(CotrainConfig(), workers=res["config"]["workers"])))
     out.append({"target": "the whole default run ≤ 45 min on this machine",
@@ -770,14 +778,6 @@ def targets(res: dict) -> list[dict]:
                                 if cached else "other settings")),
                 "met": "met" if default and not cached and minutes <= 45 else "not met"})
     return out
-
-
-def _n_cached(res: dict) -> int:
-    """Trainings of the run taken from the cell cache (grid, G1 and flywheel)."""
-    rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
-    fly = res.get("flywheel") or {"seeds": []}
-    return (sum(r.get("cached", 0) for r in rows)
-            + sum(bool(s.get("cached")) for s in fly["seeds"]))
 
 
 def reading(res: dict) -> list[str]:
