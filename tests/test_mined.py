@@ -105,6 +105,43 @@ def test_the_g1_run_caps_hubs_and_records_them(g1_store, real_pool, tmp_path):
     assert len(served) == run.mined.num_rows  # the mined subset is exactly the flagged rows
 
 
+def test_the_pool_share_cap_keeps_the_best_ranked_samples(g1_store, real_pool, tmp_path):
+    base = dict(stages=("recall", "rank"), anchor_stride=20, per_anchor=5,
+                recall=RecallConfig(recall_k=300))
+    free = mine(g1_store, real_pool, tmp_path / "free", MineConfig(**base, max_pool_share=None))
+    capped = mine(g1_store, real_pool, tmp_path / "capped", MineConfig(**base))
+    n_pool = real_pool.n_samples
+    cap = int(0.05 * n_pool)
+    assert free["subset"]["cap"] is None and free["subset"]["kept"] == free["counts"]["mined"]
+    assert free["counts"]["mined"] > cap  # the bundled pool's lists unite to more than 5 %
+    sub = capped["subset"]
+    assert sub["cap"] == cap and sub["united"] == free["counts"]["mined"]
+    assert capped["counts"]["mined"] == sub["kept"] == cap
+    assert sub["pool_share"] == pytest.approx(cap / n_pool)
+    fm, cm = Run.open(tmp_path / "free").mined, Run.open(tmp_path / "capped").mined
+    # the cap keeps a prefix of the uncapped subset's order: best rank, then Σ 1/rank
+    assert cm.column("sample").to_pylist() == fm.column("sample").to_pylist()[:cap]
+    assert cm.column("score").to_pylist() == fm.column("score").to_pylist()[:cap]
+    # candidates.parquet flags exactly the kept samples' rows; the rest keep their ranks
+    rows = [r for r in Run.open(tmp_path / "capped").candidates.to_pylist()
+            if r["stage"] == "rank"]
+    flagged = {(r["episode"], r["start_frame"]) for r in rows if r["mined"]}
+    kept = set(zip(cm.column("episode").to_pylist(), cm.column("start_frame").to_pylist(),
+                   strict=True))
+    assert flagged == kept
+    free_rows = [r for r in Run.open(tmp_path / "free").candidates.to_pylist()
+                 if r["stage"] == "rank"]
+    assert len(rows) == len(free_rows)
+    assert capped["hubness"]["after"]["max_share"] <= free["hubness"]["after"]["max_share"]
+    # a budget below the share wins; bad values are refused
+    assert MineConfig(budget=7).subset_cap(n_pool) == 7
+    assert MineConfig(budget=10**6).subset_cap(n_pool) == cap
+    assert MineConfig(max_pool_share=None).subset_cap(n_pool) is None
+    for bad in (0, 1.5, -0.1):
+        with pytest.raises(SimdexError, match="max_pool_share"):
+            MineConfig(max_pool_share=bad)
+
+
 def test_video_that_does_not_fit_its_episode_is_flagged(tmp_path):
     import cv2
 

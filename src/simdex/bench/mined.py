@@ -4,10 +4,11 @@ The real G1 + Inspire anchors (aligned to the pool) against the bundled real Ego
 
 - idle windows: the share of idle windows on both sides at the default thresholds and at half
   and twice them (:mod:`simdex.cascade.idle`);
-- the first wave's behaviour (idle anchors and windows kept, no cap on hubs) against the
-  default, and the default with a per-anchor budget of 3 and 1: anchors, hubness before and
-  after the cap, the per-anchor top-1 task and the mined subset's task shares against the
-  pool's moving windows;
+- the first wave's behaviour (idle anchors and windows kept, no cap on hubs or on the subset)
+  against the default (the subset at most 5 % of the pool), the default without that cap, and
+  without it at a per-anchor budget of 3 and 1: anchors, hubness before and after the cap, the
+  anchors the subset serves, the per-anchor top-1 task and the mined subset's task shares
+  against the pool's moving windows;
 - Stage III at ``rerank_k`` 30 and 200: time per anchor and the descriptor cache's hit rate,
   cold (an empty cache) and warm (the same run again).
 """
@@ -73,12 +74,15 @@ def _run(args) -> int:
 
     rows, runs = [], {}
     # the per-anchor budget against the pool's 9 episodes: at the default 10 every anchor's
-    # list holds nearly every episode; a smaller budget keeps only the best-ranked episodes
-    for name, slug, kw in (("first wave (idle kept, no hub cap)", "first",
-                            {"keep_idle": True, "max_anchor_share": None}),
-                           ("default (per_anchor 10)", "default", {}),
-                           ("per_anchor 3", "per3", {"per_anchor": 3}),
-                           ("per_anchor 1", "per1", {"per_anchor": 1})):
+    # list holds nearly every episode, and the lists unite to a fifth of the pool; the
+    # pool-share cap, or a smaller per-anchor budget, keeps only the best-ranked samples
+    free = {"max_pool_share": None}
+    for name, slug, kw in (("first wave (idle kept, no caps)", "first",
+                            {"keep_idle": True, "max_anchor_share": None, **free}),
+                           ("default (per_anchor 10, subset ≤ 5 % of the pool)", "default", {}),
+                           ("per_anchor 10, no subset cap", "nocap", free),
+                           ("per_anchor 3, no subset cap", "per3", {"per_anchor": 3, **free}),
+                           ("per_anchor 1, no subset cap", "per1", {"per_anchor": 1, **free})):
         out = work / "runs" / slug
         shutil.rmtree(out, ignore_errors=True)
         info = mine(robot, pool, out, MineConfig(**kw))
@@ -88,6 +92,8 @@ def _run(args) -> int:
         top = _shares(pool_task[r["episode"]] for r in cand
                       if r["stage"] == final and r["rank"] == 1)
         mined = _shares(run.mined.column("task").to_pylist())
+        served = {(r["anchor_episode"], r["anchor_frame"]) for r in cand
+                  if r["stage"] == final and r["mined"]}
         h = info["hubness"]
         pick = sum(v for k, v in mined.items() if k in PICK)
         rows.append({"run": name, "anchors": info["counts"]["anchors"],
@@ -98,6 +104,8 @@ def _run(args) -> int:
                      "k-occurrence skewness (before → mined)":
                          f"{h['before']['skewness']:.1f} → {h['after']['skewness']:.1f}",
                      "mined samples": info["counts"]["mined"],
+                     "share of pool": f"{info['subset']['pool_share']:.1%}",
+                     "anchors served": f"{len(served) / max(info['counts']['anchors'], 1):.0%}",
                      "pick share of mined": pick,
                      "top-1 task (per anchor)": _fmt(top), "mined task share": _fmt(mined)})
         runs[slug] = info
@@ -125,6 +133,7 @@ def _run(args) -> int:
     pool_pick = sum(v for k, v in pool_share.items() if k in PICK)
     mined_pick = rows[1]["pick share of mined"]
     small = {r["run"]: r["pick share of mined"] for r in rows[2:]}
+    sub = d["subset"]
     hub_ok = d["hubness"]["after"]["max_share"] <= 0.10
     body = (
         "## What gets mined for a real robot (`simdex bench mined`)\n\n"
@@ -143,14 +152,17 @@ def _run(args) -> int:
         f"{d['hubness']['before']['max_share']:.1%}.\n"
         f"- Pick-and-place episodes make {mined_pick:.1%} of the mined subset against "
         f"{pool_pick:.1%} of the pool's moving windows (target: above; "
-        f"{'met' if mined_pick > pool_pick else 'not met'}). With 9 pool episodes that have a "
+        f"{'met' if mined_pick > pool_pick else 'not met'}). The anchors' lists unite to "
+        f"{sub['united']:,} samples, {sub['united'] / pool.n_samples:.0%} of the pool's "
+        f"{pool.n_samples:,}; the default cap (`max_pool_share` 0.05, the paper's \"under 5 %\") "
+        f"keeps the best-ranked {sub['kept']:,}. Without it, with 9 pool episodes that have a "
         "window and one sample per source episode per anchor, each anchor's list holds almost "
-        "every episode, so the subset cannot lean far from the pool's own split. With a smaller "
-        "per-anchor budget the lists keep only the best-ranked episodes: "
+        "every episode, so the subset cannot lean far from the pool's own split; a smaller "
+        "per-anchor budget does the same work as the cap: "
         + "; ".join(f"{k}: {v:.1%} ({'above' if v > pool_pick else 'not above'})"
                     for k, v in small.items())
-        + ". The paper's pool has 164,959 episodes, so there the default of 10 is far below "
-        "the episode count and this saturation does not arise.\n"
+        + ". The cap's cost is coverage: the anchors-served column. At the paper's scale "
+        "(1.49M mined of 32M) the lists unite to under 5 % and the cap does not bind.\n"
         f"- {d['idle']['idle_anchors']:,} of {d['idle']['anchors_total']:,} G1 anchors are idle "
         "(the waits before and after the grasp) and are not mined.")
     print(body)

@@ -53,7 +53,8 @@ class MineConfig:
     anchor_stride : one anchor every this many frames of each robot episode
     per_anchor : mined samples kept per anchor (after deduplication by source episode)
     rerank_k : Stage II list length each anchor hands to Stage III (≥ per_anchor)
-    budget : cap on the mined subset's size (by best rank), None for no cap
+    budget : cap on the mined subset's size in samples (the best-ranked kept:
+        :func:`simdex.cascade.run.subset_order`), None for no cap
     batch : anchors per unit of work (the resume granularity; Stage I searches them at once)
     threads : threads for Stage II within a batch, and processes computing Stage III's flow
         descriptors (0: all cores); results do not depend on it
@@ -76,6 +77,11 @@ class MineConfig:
         :func:`simdex.cascade.flow.rerank_order`
     max_anchor_share : no sample serves more than this share of the anchors in the mined subset
         (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
+    max_pool_share : the mined subset holds at most this share of the pool's samples, the
+        best-ranked kept (the paper mines 1.49M of 32M samples, "under 5 %": selective, not a
+        re-draw of the pool); with ``budget`` the smaller cap holds. It binds where anchors'
+        lists unite to much of a small pool (the bundled EgoDex sample: 289 of 1,330 at
+        per_anchor 10); None: no cap
     """
 
     stages: tuple[str, ...] = ("recall", "rank", "rerank")
@@ -93,6 +99,7 @@ class MineConfig:
     keep_idle: bool = False
     idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
     max_anchor_share: float | None = 0.05
+    max_pool_share: float | None = 0.05
     rerank_weight: float = 0.05
 
     def __post_init__(self):
@@ -123,11 +130,19 @@ class MineConfig:
                 FlowConfig(**self.flow)
             except TypeError as e:
                 raise SimdexError(f"flow: {e}") from None
-        if self.max_anchor_share is not None:
-            check_number("max_anchor_share", self.max_anchor_share, minimum=1e-9)
-            if self.max_anchor_share > 1:
-                raise SimdexError(f"max_anchor_share must be in (0, 1], not "
-                                  f"{self.max_anchor_share}")
+        for name in ("max_anchor_share", "max_pool_share"):
+            v = getattr(self, name)
+            if v is not None:
+                check_number(name, v, minimum=1e-9)
+                if v > 1:
+                    raise SimdexError(f"{name} must be in (0, 1], not {v}")
+
+    def subset_cap(self, pool_samples: int) -> int | None:
+        """The most samples the mined subset may hold in a pool of ``pool_samples`` (``budget``
+        and ``max_pool_share`` together; at least 1), None for no cap."""
+        caps = [c for c in (self.budget, None if self.max_pool_share is None else
+                            max(1, int(self.max_pool_share * pool_samples))) if c is not None]
+        return min(caps) if caps else None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -471,7 +486,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
                 engine = LocalEngine(cfg.threads or None)
             table = rerank_table(table, robot, pool, cfg, work, progress, engine)
     from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
-    from simdex.cascade.run import candidates_table, final_stage, mined_table
+    from simdex.cascade.run import candidates_table, final_stage, mined_table, subset_order
 
     stage = final_stage(table)
     a_col, s_col = table.column("anchor").to_numpy(), table.column("sample").to_numpy()
@@ -479,6 +494,16 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     n_anchors = int(len(np.unique(a_col)))
     cap = hub_cap(cfg.max_anchor_share, n_anchors)
     chosen = cap_hubs(a_col, s_col, rank, cfg.per_anchor, cap)
+    united = int(len(np.unique(s_col[chosen])))
+    subset_cap = cfg.subset_cap(pool.n_samples)
+    if subset_cap is not None and united > subset_cap:
+        # the lists unite to more than the cap: keep the best-ranked samples, and unflag
+        # every row of the others, so candidates.parquet and mined.parquet agree
+        kept = subset_order(s_col[chosen], rank[chosen])[:subset_cap]
+        chosen &= np.isin(s_col, kept)
+        log.info("%s: the anchors' lists unite to %d samples; the mined subset keeps the "
+                 "best-ranked %d (%.1f %% of the pool's %d)", out, united, subset_cap,
+                 100 * subset_cap / pool.n_samples, pool.n_samples)
     table = table.append_column("mined", pa.array(chosen, pa.bool_()))
     n_items = len(recall.indexed)
     before = hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors)
@@ -497,6 +522,8 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
                    "candidate_rows": cands.num_rows, "mined": mined.num_rows},
         "idle": idle_counts(robot, pool, cfg),
         "hubness": hubs,
+        "subset": {"united": united, "cap": subset_cap, "kept": mined.num_rows,
+                   "pool_share": mined.num_rows / max(pool.n_samples, 1)},
         "flagged_videos": json.loads((table.schema.metadata or {}).get(
             b"flagged_videos", b"{}")),
         "flow_cache": json.loads((table.schema.metadata or {}).get(b"flow_cache", b"null")),

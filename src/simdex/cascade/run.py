@@ -101,23 +101,36 @@ def candidates_table(table: pa.Table, robot: Store, pool: Store, cfg) -> pa.Tabl
     return out.take(order)
 
 
-def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
-    """The mined subset: each anchor's top ``per_anchor`` of its final stage (with hubs capped,
-    the ``mined`` rows of :func:`simdex.cascade.hubs.cap_hubs`), united."""
-    stage = final_stage(table)
-    rank = _col(table, f"{stage}_rank")
-    keep = (_col(table, "mined").astype(bool) if "mined" in table.column_names
-            else rank <= cfg.per_anchor)
-    sample = _col(table, "sample")[keep]
-    rank = rank[keep].astype(np.int64)
+def _united(sample: np.ndarray, rank: np.ndarray):
+    """Per distinct sample of the kept rows: the ids, best rank, anchor count and Σ 1/rank,
+    and the subset's order (best rank first, then Σ 1/rank, then id)."""
     uniq, inv = np.unique(sample, return_inverse=True)
+    rank = rank.astype(np.int64)
     best = np.full(len(uniq), np.iinfo(np.int64).max)
     np.minimum.at(best, inv, rank)
     n_anchors = np.bincount(inv, minlength=len(uniq))
     score = np.bincount(inv, weights=1.0 / rank, minlength=len(uniq))
-    order = np.lexsort((uniq, -score, best))
-    if cfg.budget is not None:
-        order = order[:cfg.budget]
+    return uniq, best, n_anchors, score, np.lexsort((uniq, -score, best))
+
+
+def subset_order(sample: np.ndarray, rank: np.ndarray) -> np.ndarray:
+    """The distinct samples of the kept rows ``sample``, ``rank`` (n,), best first: a cap on
+    the mined subset keeps a prefix (``MineConfig.budget``, ``max_pool_share``)."""
+    uniq, _, _, _, order = _united(sample, rank)
+    return uniq[order]
+
+
+def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
+    """The mined subset: each anchor's top ``per_anchor`` of its final stage (the ``mined`` rows:
+    hubs capped by :func:`simdex.cascade.hubs.cap_hubs`, the subset cap applied), united."""
+    stage = final_stage(table)
+    rank = _col(table, f"{stage}_rank")
+    keep = (_col(table, "mined").astype(bool) if "mined" in table.column_names
+            else rank <= cfg.per_anchor)
+    uniq, best, n_anchors, score, order = _united(_col(table, "sample")[keep], rank[keep])
+    cap = cfg.subset_cap(pool.n_samples)
+    if cap is not None:
+        order = order[:cap]
     s = uniq[order]
     ep = pool.sample_episode[s]
     tasks = pool.column("task")

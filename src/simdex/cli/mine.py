@@ -31,7 +31,7 @@ def register(sub) -> None:
     p.add_argument("--rerank-k", type=positive_int, default=30,
                    help="Stage II list length handed to Stage III")
     p.add_argument("--budget", type=positive_int, default=None,
-                   help="cap on the mined subset's size")
+                   help="cap on the mined subset's size in samples (the best-ranked kept)")
     p.add_argument("--rrf-k", type=nonneg_float, default=60.0,
                    help="reciprocal-rank-fusion constant of Stage I (default 60)")
     p.add_argument("--nprobe", type=positive_int, default=32,
@@ -58,6 +58,10 @@ def register(sub) -> None:
     p.add_argument("--max-anchor-share", type=positive_float, default=0.05, metavar="SHARE",
                    help="no mined sample serves more than this share of the anchors (hubs); "
                         "their places go to the next candidates. 1 turns the cap off "
+                        "(default 0.05)")
+    p.add_argument("--max-pool-share", type=positive_float, default=0.05, metavar="SHARE",
+                   help="the mined subset holds at most this share of the pool's samples, the "
+                        "best-ranked kept (the paper mines under 5 %%). 1 turns the cap off "
                         "(default 0.05)")
     p.add_argument("--no-align", action="store_true",
                    help="ignore the robot store's alignment (simdex robot align)")
@@ -143,6 +147,7 @@ def _mine(args) -> int:
         time_scales=args.time_scales, align=not args.no_align, keep_idle=args.keep_idle,
         rerank_weight=args.rerank_weight, flow=dict(args.flow) or None,
         max_anchor_share=None if args.max_anchor_share >= 1 else args.max_anchor_share,
+        max_pool_share=None if args.max_pool_share >= 1 else args.max_pool_share,
         stages=tuple(s.strip() for s in args.stages.split(",") if s.strip()),
         anchor_stride=args.anchor_stride, per_anchor=args.per_anchor, rerank_k=args.rerank_k,
         budget=args.budget, batch=args.batch,

@@ -235,6 +235,12 @@ def _cascade_facts(ctx: _Ctx) -> str:
                      f"({b['max_share']:.1%}), k-occurrence skewness {b['skewness']:.2f}; in the "
                      f"mined subset (cap {hubs['cap'] or 'none'}): {a['max_share']:.1%}, "
                      f"skewness {a['skewness']:.2f}"))
+    sub = info.get("subset")
+    if sub:
+        capped = sub["cap"] is not None and sub["united"] > sub["cap"]
+        rows.append(("mined subset", f"{sub['kept']:,} samples, {sub['pool_share']:.1%} of the "
+                     "pool" + (f" (the anchors' lists unite to {sub['united']:,}; the cap keeps "
+                               f"the best-ranked {sub['cap']:,})" if capped else "")))
     aligned = info.get("inputs", {}).get("robot", {}).get("aligned_to")
     rows.append(("robot store read", f"aligned to {aligned}" if aligned else "as imported"))
     if "time_scales" in info:
