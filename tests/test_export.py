@@ -66,7 +66,9 @@ def test_layout_follows_lerobot_rules(exported):
     info = json.loads((out / "meta/info.json").read_text())
     ft = info["features"]
     assert info["codebase_version"] == "v3.0" and info["fps"] == 30
-    assert info["robot_type"] == "g1_inspire" and info["splits"] == {"train": "0:19"}
+    n_eps = len(ROBOT_EPISODES) + res.n_human_episodes  # a human episode per mined segment
+    assert res.n_human_episodes >= 2
+    assert info["robot_type"] == "g1_inspire" and info["splits"] == {"train": f"0:{n_eps}"}
     assert ft["action"] == {"dtype": "float32", "shape": [88], "names": ft["action"]["names"]}
     assert len(ft["action"]["names"]) == 88 and ft["mask.action"]["dtype"] == "bool"
     assert ft[VIDEO_KEY]["shape"] == [SIZE[1], SIZE[0], 3]
@@ -89,7 +91,7 @@ def test_layout_follows_lerobot_rules(exported):
     assert n == res.n_frames == len(cols["index"]) and np.array_equal(cols["index"][:, 0],
                                                                       np.arange(n))
     eps = _episodes(out).to_pylist()
-    assert info["total_episodes"] == len(eps) == 19
+    assert info["total_episodes"] == len(eps) == n_eps
     tasks = pq.read_table(out / "meta/tasks.parquet")
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
     task_of = dict(zip(tasks.column("task_index").to_pylist(), tasks.column("task").to_pylist(),
@@ -297,7 +299,8 @@ def test_video_frames_match_the_episodes(exported, real_pool):
 def test_reads_back_through_simdex_reader(exported):
     res, out, cols = exported
     ds = LeRobotDataset.open(out)
-    assert ds.version == "v3.0" and len(ds.episodes) == 19 and ds.video_keys == [VIDEO_KEY]
+    assert ds.version == "v3.0" and ds.video_keys == [VIDEO_KEY]
+    assert len(ds.episodes) == len(ROBOT_EPISODES) + res.n_human_episodes
     for e in ds.episodes:
         t = ds.episode_table(e.index)
         a = feature_array(t, "action")
