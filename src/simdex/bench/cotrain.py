@@ -433,8 +433,10 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
         robot = store(f"train_{n}", order[:n])
         align(robot, pool, reuse=True)
         mined = g1 / "runs" / f"mined_{n}"
-        mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
-                                            per_anchor=cfg.g1_per_anchor))
+        mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
+        info = mine(robot, pool, mined, mcfg)
+        out["subset_cap"] = mcfg.subset_cap(pool.n_samples)
+        out.setdefault("united", {})[n] = info.get("subset", {}).get("united", 0)
         count = Run.open(mined).mined.num_rows
         rnd = g1 / "runs" / f"random_{n}"
         _random_run(pool, count, cfg.seed, rnd)
@@ -461,7 +463,8 @@ def g1_result(g: dict, rows: list[dict]) -> dict | None:
         r["overlap_mined_random"] = r.pop("target_share")
     return {"rows": rows, "pool_samples": g["pool_samples"], "pool_valid": g["pool_valid"],
             "pool_episodes": g["pool_episodes"], "pool_tasks": g["pool_tasks"],
-            "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples}
+            "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples,
+            "subset_cap": g.get("subset_cap"), "united": g.get("united", {})}
 
 
 def _job(job: tuple) -> dict:
@@ -633,12 +636,18 @@ def _cache_counts(res: dict) -> tuple[int, int, int, int]:
             sum(bool(s.get("cached")) for s in fly), len(fly))
 
 
-def _cached_line(res: dict) -> str:
-    """How many models this invocation trained, and the training time summed over all."""
+def _train_total(res: dict) -> float:
+    """Training and scoring seconds summed over every model of a run, cached ones at the time
+    their own training took."""
     rows = res["cells"] + (res["g1"]["rows"] if res.get("g1") else [])
     total = sum(r.get("train_s_sum", r["train_s"] * r["n_seeds"]) for r in rows)
     fly = res.get("flywheel") or {"seeds": []}
-    total += sum(s.get("flywheel_s", 0.0) for s in fly["seeds"])
+    return total + sum(s.get("flywheel_s", 0.0) for s in fly["seeds"])
+
+
+def _cached_line(res: dict) -> str:
+    """How many models this invocation trained, and the training time summed over all."""
+    total, fly = _train_total(res), res.get("flywheel") or {"seeds": []}
     cached, n, cached_fly, _ = _cache_counts(res)
     if not cached and not cached_fly:
         return f"Training and scoring time summed over all models: {total:.0f} s."
@@ -774,7 +783,10 @@ def targets(res: dict) -> list[dict]:
     out.append({"target": "the whole default run ≤ 45 min on this machine",
                 "measured": (f"{minutes:.1f} min" if default and not cached else
                              f"{minutes:.1f} min, not a default run's time: "
-                             + (f"{cached} of its trainings came from the cell cache"
+                             + (f"{cached} of its trainings came from the cell cache "
+                                f"(their own recorded times sum to {_train_total(res):.0f} s: "
+                                f"{_train_total(res) / res['config']['workers'] / 60:.0f} min "
+                                f"on {res['config']['workers']} fully busy processes)"
                                 if cached else "other settings")),
                 "met": "met" if default and not cached and minutes <= 45 else "not met"})
     return out
@@ -949,7 +961,24 @@ def _flywheel_md(fly: dict) -> list[str]:
             table(rows), ""]
 
 
-def _g1_md(g1: dict) -> list[str]:
+def _g1_subset_words(g1: dict, batch: int, per_anchor: int) -> list[str]:
+    """The G1 row's mined subset: the pool-share cap and how often the human stream repeats."""
+    cap, united = g1.get("subset_cap"), g1.get("united") or {}
+    if cap is None or not united:
+        return []
+    human = [r["human_samples"] for r in g1["rows"] if r["stream"] == "robot + mined"]
+    bound = [f"{n} eps ({u:,})" for n, u in sorted(united.items(), key=lambda kv: int(kv[0]))
+             if u > cap]
+    least = min(human)
+    return [f"Mined per anchor: {per_anchor}; the subset holds at most {cap:,} samples "
+            f"({cap / g1['pool_samples']:.0%} of the pool: `max_pool_share`, the `mine` "
+            "default), and the anchors' lists unite to more at "
+            + (", ".join(bound) if bound else "no size") + ". The human stream is half of "
+            f"each batch (1:1 streams), so each of {least:,} human samples is drawn about "
+            f"{1000 * batch / 2 / least:,.0f} times per 1,000 steps."]
+
+
+def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
     from simdex.bench import table
 
     rows = []
@@ -981,7 +1010,7 @@ def _g1_md(g1: dict) -> list[str]:
             f"{g1['test_samples']:,} windows); human: mined (Stage I + II, aligned, time "
             f"scales auto) from the bundled real EgoDex pool ({g1['pool_samples']:,} windows, "
             f"{g1['pool_valid']:,} with a valid hand) against an equal random draw. Errors in "
-            "G1 units.", "", table(rows), "",
+            "G1 units.", "", table(rows), "", *_g1_subset_words(g1, batch, per_anchor), "",
             "Paired gain of mined over random: 88-D "
             + ", ".join(f"{pg88[n]['gain']:+.1f}% [{pg88[n]['lo']:+.1f}, {pg88[n]['hi']:+.1f}]"
                         f" at {n} eps" for n in pg88) + "; 42-D "
@@ -1068,7 +1097,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     if res.get("flywheel"):
         out += _flywheel_md(res["flywheel"])
     if res.get("g1"):
-        out += _g1_md(res["g1"])
+        out += _g1_md(res["g1"], c["batch_size"], c["g1_per_anchor"])
     out += ["**Targets** (headline score: 42-D MSE of the mean of K samples):", "",
             table(targets(res)), "", "**Reading.**", "", *reading(res), ""]
     if figures:
