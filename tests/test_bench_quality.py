@@ -274,3 +274,55 @@ def test_a_section_is_written_under_its_command_and_date(tmp_path):
     demo = text[text.index("<!-- bench:demo -->"):text.index("<!-- /bench:demo -->")]
     assert "body three" in demo and "*Date:* 2026-12-19 20:03 UTC" in demo
     assert "*Command:* `simdex bench demo`" in demo and "body two" in text
+
+
+def _g1_rows(val: dict[tuple[int, str], tuple[float, float]], human: dict[int, int]):
+    """G1 rows as ``grid_rows`` makes them, from two seeds' cell results per (size, arm)."""
+    from simdex.bench.cotrain import _summary
+
+    keys = ("mse_shared", "mse_all", "mse_mean_shared", "mse_mean_all", "es_shared", "es_all",
+            "es_all_norm", "es_shared_norm", "baseline_mean_shared", "baseline_hold_shared",
+            "baseline_mean_all", "baseline_hold_all")
+    rows = []
+    for (n, arm), losses in val.items():
+        cells = [{**{k: 0.01 * (1 + i + len(arm)) for k in keys}, "steps": 100, "best_step": 50,
+                  "stopped_early": True, "val_rule": "episodes", "seed": i, "train_s": 1.0,
+                  "val_loss": v} for i, v in enumerate(losses)]
+        rows.append({"scale": n, "episodes": n, "stream": arm, "overlap_mined_random": 0.1,
+                     "human_samples": 0 if arm == "robot only" else human[n],
+                     **_summary(cells)})
+    return rows
+
+
+def test_g1_part_reads_validation_loss_and_the_subset_cap():
+    from simdex.bench.cotrain import _g1_md
+
+    val = {(2, "robot only"): (1.0, 1.2), (2, "robot + random"): (1.5, 1.7),
+           (2, "robot + mined"): (1.3, 1.1), (5, "robot only"): (0.8, 0.8),
+           (5, "robot + random"): (1.0, 1.0), (5, "robot + mined"): (1.2, 1.4)}
+    g1 = {"rows": _g1_rows(val, {2: 43, 5: 66}), "pool_samples": 1330, "pool_valid": 1302,
+          "pool_episodes": 9, "pool_tasks": "t 9", "test_episodes": [80, 99],
+          "test_samples": 10, "subset_cap": 66, "united": {"2": 43, "5": 94}}
+    md = "\n".join(_g1_md(g1, batch=32, per_anchor=3))
+    assert "at most 66 samples (5% of the pool" in md and "unite to more at 5 eps (94)." in md
+    assert "each of 43 human samples is drawn about 372 times per 1,000 steps" in md  # 16/43
+    assert "robot only / + random / + mined): 2 eps 1.10 / 1.60 / 1.20; 5 eps 0.80 / 1.00 " \
+           "/ 1.30." in md
+    assert "Mined ends below random at 1 of 2 sizes." in md
+    assert "Both human arms end above robot only at every size" in md
+    assert "| 1.100 ± 0.141 |" in md  # the validation-loss column: mean ± sample std
+    # a human arm below robot only: the sentence that reads the pull away is not written
+    val[(5, "robot + mined")] = (0.7, 0.7)
+    md = "\n".join(_g1_md({**g1, "rows": _g1_rows(val, {2: 43, 5: 66})}, 32, 3))
+    assert "Mined ends below random at 2 of 2 sizes." in md and "Both human arms" not in md
+
+
+def test_cached_cells_take_their_validation_loss_from_the_model(tmp_path):
+    from simdex.bench.cotrain import _with_val_loss
+
+    model = tmp_path / "model"
+    model.mkdir()
+    (model / "model.json").write_text(json.dumps({"val": {"best_loss": 0.77}}))
+    assert _with_val_loss({"steps": 5}, model) == {"steps": 5, "val_loss": 0.77}
+    assert _with_val_loss({"val_loss": 0.5}, model)["val_loss"] == 0.5  # its own record wins
+    assert "val_loss" not in _with_val_loss({}, tmp_path / "never_trained")

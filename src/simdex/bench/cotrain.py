@@ -181,7 +181,7 @@ def _cell(task: tuple) -> dict:
     cfg = _config(cfg_d)
     res_file, model = _cell_paths(task)
     if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
-        return json.loads(res_file.read_text()) | {"cached": True}
+        return _with_val_loss(json.loads(res_file.read_text()), model) | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
     reused = (model / "model.json").exists()
@@ -189,6 +189,7 @@ def _cell(task: tuple) -> dict:
     ev = evaluate(model, heldout, n_samples=cfg.eval_samples, seed=0, k_samples=cfg.k_samples)
     res = ev.to_dict() | {"train_s": time.perf_counter() - t, "steps": tr.step,
                           "best_step": tr.best_step, "stopped_early": tr.stopped_early,
+                          "val_loss": tr.val_loss,
                           "val_rule": tr.validation["rule"], "seed": seed,
                           "train_samples": tr.validation["train_samples"],
                           "val_samples": tr.validation["val_samples"],
@@ -219,8 +220,18 @@ def _cell_paths(task: tuple) -> tuple[Path, Path]:
 
 def _cached(task: tuple) -> dict | None:
     """A cell's cached result, or None when it was never trained."""
-    f, _ = _cell_paths(task)
-    return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
+    f, model = _cell_paths(task)
+    return _with_val_loss(json.loads(f.read_text()), model) | {"cached": True} \
+        if f.exists() else None
+
+
+def _with_val_loss(res: dict, model: Path) -> dict:
+    """``res`` with its model's best validation loss (cells cached before they recorded it
+    read it from ``model.json``)."""
+    if "val_loss" not in res and (model / "model.json").exists():
+        val = json.loads((model / "model.json").read_text()).get("val") or {}
+        res = res | {"val_loss": val.get("best_loss")}
+    return res
 
 
 def _map(cfg: CotrainConfig, fn, tasks: list, cost=None) -> list:
@@ -251,7 +262,7 @@ def _summary(res: list[dict]) -> dict:
     for key in ("mse_shared", "mse_all", "mse_mean_shared", "mse_mean_all", "es_shared",
                 "es_all", "es_all_norm", "es_shared_norm", "baseline_mean_shared",
                 "baseline_hold_shared", "baseline_mean_all", "baseline_hold_all", "steps",
-                "best_step"):
+                "best_step", "val_loss"):
         v = np.array([r.get(key, np.nan) if r.get(key) is not None else np.nan for r in res],
                      dtype=np.float64)
         row[key] = (float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0)
@@ -978,6 +989,31 @@ def _g1_subset_words(g1: dict, batch: int, per_anchor: int) -> list[str]:
             f"{1000 * batch / 2 / least:,.0f} times per 1,000 steps."]
 
 
+def _g1_val_words(by: dict, sizes: list) -> list[str]:
+    """What the early-stopping validation loss says about each arm of the G1 row."""
+    if not all("val_loss" in r and np.isfinite(r["val_loss"][0]) for r in by.values()):
+        return []
+    arms = ("robot only", "robot + random", "robot + mined")
+    per = "; ".join(f"{n} eps " + " / ".join(f"{by[(n, a)]['val_loss'][0]:.2f}" for a in arms
+                                             if (n, a) in by) for n in sizes)
+    worse = all(by[(n, a)]["val_loss"][0] > by[(n, "robot only")]["val_loss"][0]
+                for n in sizes for a in arms[1:] if (n, a) in by and (n, arms[0]) in by)
+    words = [f"Validation loss (flow matching on the held-out windows of each size's own G1 "
+             f"training episodes, the same windows for every arm; robot only / + random / + "
+             f"mined): {per}."]
+    both = [n for n in sizes if (n, arms[1]) in by and (n, arms[2]) in by]
+    lower = sum(by[(n, arms[2])]["val_loss"][0] < by[(n, arms[1])]["val_loss"][0] for n in both)
+    words.append(f"Mined ends below random at {lower} of {len(both)} sizes.")
+    if worse:
+        words.append("Both human arms end above robot only at every size: the human stream "
+                     "pulls the policy away from the robot's own data. A likely reason, not "
+                     "isolated here: the shared dims of EgoDex windows are human hands in "
+                     "their own frame and at human speed, and training reads them as they are "
+                     "(`simdex robot align` measures the difference and mining uses it; "
+                     "training keeps the raw actions).")
+    return [" ".join(words), ""]
+
+
 def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
     from simdex.bench import table
 
@@ -988,6 +1024,7 @@ def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
                      "steps (early stops)": f"{r['steps'][0]:.0f} ({r['stopped_early']}/"
                                             f"{r['n_seeds']})",
                      "validation": "/".join(r["val_rule"]),
+                     "validation loss": _pm(r["val_loss"], 1) if "val_loss" in r else "",
                      "88-D MSE mean of K (x1e3)": _pm(r["mse_mean_all"]),
                      "88-D const. mean / held state": f"{r['baseline_mean_all'][0] * 1e3:.2f}"
                                                       f" / {r['baseline_hold_all'][0] * 1e3:.2f}",
@@ -1017,6 +1054,7 @@ def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
             + ", ".join(f"{pg42[n]['gain']:+.1f}% [{pg42[n]['lo']:+.1f}, {pg42[n]['hi']:+.1f}]"
                         for n in pg42) + ". Robot-only 88-D error "
             + " → ".join(f"{v * 1e3:.2f}" for v in ro) + " (x1e3).", "",
+            *_g1_val_words(by, sizes),
             "What the small pool limits: the real EgoDex sample has "
             f"{g1['pool_valid']:,} windows with a valid hand in {g1['pool_episodes']} episodes "
             f"({g1['pool_tasks']}), so mined and random both draw from those few episodes "
