@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
+from simdex.errors import SimdexError
 from simdex.layout import ACTION_DIM, HORIZON, ROBOT_DIM, SHARED_DIM, delta_slice, finger_slice
 from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, write_shard
 from simdex.train.data import (
@@ -185,6 +186,60 @@ def test_robot_and_human_items(data):
     assert not h.mask.all(axis=(0, 1))[delta_slice(0)].any()  # episode 1 loses its left hand
     item = ChunkDataset(human)[0]
     assert item["actions"].shape == (HORIZON, ACTION_DIM) and item["mask"].dtype == bool
+
+
+def test_human_windows_played_slower(data):
+    """Playback r: chunk step k is frame t + k/r (poses interpolated, motion divided by r)."""
+    from simdex.layout import tips_slice
+
+    pool, samples = load_mined(data["run"])
+    same, slow = ChunkSource(pool, samples), ChunkSource(pool, samples, playback=1.0)
+    a, b = same.gather(np.arange(len(samples))), slow.gather(np.arange(len(samples)))
+    np.testing.assert_array_equal(a.actions, b.actions)  # 1 is today's reading, bit for bit
+    r = 2.5
+    b = ChunkSource(pool, samples, playback=r).gather(np.array([0]))
+    t0 = int(pool.sample_start[samples[0]])
+    act = np.asarray(pool.action, np.float32)
+    for k in (0, 1, 7, 29):
+        t = t0 + k / r
+        lo, w = int(np.floor(t)), t - np.floor(t)
+        want = (1 - w) * act[lo, tips_slice(1)] + w * act[lo + 1, tips_slice(1)]
+        np.testing.assert_allclose(b.actions[0, k, tips_slice(1)], want, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(b.actions[0, k, delta_slice(1)], act[lo, delta_slice(1)] / r,
+                                   rtol=1e-5, atol=1e-7)
+    assert t0 + 29 / r < t0 + HORIZON  # the slowed chunk stays inside the sample's frames
+    np.testing.assert_array_equal(b.state[0, tips_slice(1)], a.state[0, tips_slice(1)])
+    for bad in (0.5, float("nan"), float("inf")):
+        with pytest.raises(SimdexError, match="playback"):
+            ChunkSource(pool, samples, playback=bad)
+
+
+def test_human_playback_follows_the_robot_stores_speed_ratio(data, tmp_path):
+    import shutil
+
+    from simdex.train.loop import human_playback
+
+    robot = Store.open(data["robot"])
+    assert human_playback(robot, TrainConfig()) == 1.0  # no alignment: its own pace
+    assert human_playback(robot, TrainConfig(human_playback=3.0)) == 3.0
+    aligned = tmp_path / "aligned"
+    shutil.copytree(data["robot"], aligned)
+    m = json.loads((aligned / "manifest.json").read_text())
+    (aligned / "manifest.json").write_text(json.dumps({**m, "alignment": {"speed_ratio": 3.9}}))
+    assert human_playback(Store.open(aligned), TrainConfig()) == 3.9
+    (aligned / "manifest.json").write_text(json.dumps({**m, "alignment": {"speed_ratio": 0.6}}))
+    assert human_playback(Store.open(aligned), TrainConfig()) == 1.0  # never sped up
+    for bad in ("fast", 0.5, True):
+        with pytest.raises(SimdexError, match="human_playback"):
+            TrainConfig(human_playback=bad)
+    # the resolved rate is an input of the model: a run resumed at another rate is refused
+    out = tmp_path / "m"
+    cfg = TrainConfig(steps=4, batch_size=8, policy=TINY, checkpoint_every=2)
+    train(data["robot"], out, human=data["run"], config=cfg)
+    assert json.loads((out / "model.json").read_text())["inputs"]["human_playback"] == 1.0
+    with pytest.raises(SimdexError, match="human_playback"):
+        train(data["robot"], out, human=data["run"],
+              config=replace(cfg, steps=6, human_playback=2.0))
 
 
 def test_norm_stats_use_valid_entries_only(data):

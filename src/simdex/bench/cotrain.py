@@ -209,11 +209,16 @@ def _cell_paths(task: tuple) -> tuple[Path, Path]:
     directory (keyed by the training settings alone: a model of other settings is never
     resumed, and one scored again with other scoring settings is not retrained)."""
     from simdex.store import Store
+    from simdex.train.loop import human_playback
 
     work, cfg_d, robot, human, heldout, seed, name = task
     cfg, robot, heldout = _config(cfg_d), Store.open(robot), Store.open(heldout)
-    key = cell_key(cfg, seed, robot, human, heldout)
-    model_key = cell_key(cfg, seed, robot, human, heldout, settings=TRAIN_SETTINGS)
+    # the human stream's playback rate follows the robot store (its fitted speed ratio); at 1,
+    # the reading of every cell before the rate existed, the keys stay as they were
+    rate = human_playback(robot, train_config(cfg, seed)) if human is not None else 1.0
+    extra = None if rate == 1.0 else {"human_playback": rate}
+    key = cell_key(cfg, seed, robot, human, heldout, extra)
+    model_key = cell_key(cfg, seed, robot, human, heldout, extra, settings=TRAIN_SETTINGS)
     return (Path(work) / "cells" / f"{name}-{key}.json",
             Path(work) / "models" / f"{name}-{model_key}")
 

@@ -131,10 +131,17 @@ class ChunkSource:
     samples : int64 array of shape (n,), sample ids; None for all of the store's samples
     images : also read the camera frame at ``t`` where the episode has video (off by default)
     image_size : side of the square frames, pixels
+    playback : ≥ 1; each window played this many times slower (the chunk's step k is frame
+        ``t + k / playback``, poses interpolated linearly, per-step wrist motion divided by it).
+        A human moves a few times faster than a teleoperated robot (``simdex robot align``'s
+        speed ratio), so a human chunk at its own pace covers several robot chunks' motion.
     """
 
     def __init__(self, store: Store, samples: np.ndarray | None = None, images: bool = False,
-                 image_size: int = 64):
+                 image_size: int = 64, playback: float = 1.0):
+        if not (np.isfinite(playback) and playback >= 1.0):
+            raise SimdexError(f"playback must be a number >= 1, not {playback}")
+        self.playback = float(playback)
         self.store = store
         self.samples = (np.arange(store.n_samples, dtype=np.int64) if samples is None
                         else np.asarray(samples, dtype=np.int64))
@@ -180,14 +187,17 @@ class ChunkSource:
         """Items ``idx`` ``(k,)`` (positions in this source, not sample ids) as a :class:`Batch`."""
         samples = self.samples[np.asarray(idx, dtype=np.int64)]
         rows = self.store.sample_start[samples][:, None] + np.arange(HORIZON)  # (k, 30)
-        actions, mask = self.frames_88(rows)                                    # (k, 30, 88)
+        if self.playback == 1.0:
+            actions, mask = self.frames_88(rows)                                # (k, 30, 88)
+        else:
+            actions, mask = self._slowed(rows[:, :1])
         state = self.state_88(rows[:, 0], actions[:, 0])                       # (k, 88)
         state_mask = mask[:, 0] & ~MOTION_DIMS
         # the last motion d_{t-1}, where frame t-1 belongs to the episode
         first = self.store.sample_frame(samples) == 0                          # (k,)
         prev, prev_mask = self.frames_88(np.where(first, rows[:, 0], rows[:, 0] - 1))
         moved = prev_mask & MOTION_DIMS & ~first[:, None]
-        state[moved] = prev[moved]
+        state[moved] = prev[moved] / self.playback
         state_mask |= moved
         state = np.where(state_mask, state, 0.0).astype(np.float32)
         lang = self.store.embeddings[self.store.sample_instruction(samples)]   # (k, 384)
@@ -196,6 +206,20 @@ class ChunkSource:
         if self.images:
             batch.image, batch.image_valid = self._frames(samples)
         return batch
+
+    def _slowed(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Chunks ``(k, 30, 88)`` and masks from frames ``start`` ``(k, 1)`` played
+        ``playback`` times slower: they stay inside the sample's own 31 frames."""
+        t = start + np.arange(HORIZON) / self.playback                        # (k, 30)
+        lo = np.floor(t).astype(np.int64)
+        w = (t - lo)[..., None].astype(np.float32)
+        a0, m0 = self.frames_88(lo)
+        a1, m1 = self.frames_88(lo + 1)
+        a = (1 - w) * a0 + w * a1
+        # a delta is the motion of one frame step: at 1/playback of a step, 1/playback of it
+        a[..., MOTION_DIMS] = a0[..., MOTION_DIMS] / self.playback
+        m = m0 & np.where(w > 0, m1, True)
+        return np.where(m, a, 0.0).astype(np.float32), m
 
     def _frames(self, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if self._video is None:

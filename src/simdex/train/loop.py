@@ -93,6 +93,9 @@ class TrainConfig:
     val_draws: int = 4           # (τ, ε) draws per validation window
     ema: float = 0.0             # decay of an exponential moving average of the parameters
     #                              (validated, kept and sampled from); 0 = off
+    human_playback: float | str = "auto"   # human windows played this many times slower
+    #                              (ChunkSource.playback); "auto": the robot store's fitted
+    #                              speed ratio (simdex robot align), 1 where it has none
     policy: PolicyConfig = field(default_factory=PolicyConfig)
 
     def __post_init__(self):
@@ -102,14 +105,29 @@ class TrainConfig:
             raise SimdexError(f"target must be one of {TARGETS}, not {self.target!r}")
         if not 0.0 <= self.ema < 1.0:
             raise SimdexError(f"ema decay must be in [0, 1), not {self.ema}")
+        hp = self.human_playback
+        if hp != "auto" and (isinstance(hp, (bool, str)) or not float(hp) >= 1.0
+                             or not math.isfinite(float(hp))):
+            raise SimdexError(f"human_playback must be 'auto' or a number >= 1, not {hp!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
-        # runs written before targets existed regressed the absolute chunk
-        return cls(**{"target": "absolute", **d, "policy": PolicyConfig.from_dict(d["policy"])})
+        # runs written before targets existed regressed the absolute chunk; before playback
+        # existed, human windows were read at their own pace
+        return cls(**{"target": "absolute", "human_playback": 1.0, **d,
+                      "policy": PolicyConfig.from_dict(d["policy"])})
+
+
+def human_playback(robot: Store, c: TrainConfig) -> float:
+    """The playback rate of the human stream for ``robot`` (``TrainConfig.human_playback``):
+    under "auto" the robot store's fitted speed ratio (at least 1), else 1."""
+    if c.human_playback != "auto":
+        return float(c.human_playback)
+    ratio = (robot.manifest.get("alignment") or {}).get("speed_ratio")
+    return max(1.0, float(ratio)) if ratio else 1.0
 
 
 @dataclass
@@ -367,9 +385,11 @@ def _open_sources(robot: str | Path, human: str | Path | None, pool: str | Path 
                                         image_size=c.policy.image_size)
     if human is not None:
         pool_store, samples = load_mined(human, pool)
+        rate = human_playback(sources[ROBOT_STREAM].store, c)
         sources[HUMAN_STREAM] = ChunkSource(pool_store, samples, images=c.images,
-                                            image_size=c.policy.image_size)
-        inputs.update(human=str(Path(human).resolve()), pool=str(pool_store.path.resolve()))
+                                            image_size=c.policy.image_size, playback=rate)
+        inputs.update(human=str(Path(human).resolve()), pool=str(pool_store.path.resolve()),
+                      human_playback=rate)
     return sources, inputs
 
 
@@ -379,8 +399,12 @@ def _resume_meta(out: Path, c: TrainConfig, inputs: dict) -> dict | None:
         return None
     meta = read_model_json(out)
     saved, now = meta["train"], c.to_dict()
-    diff = sorted(k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k])
-    diff += sorted(k for k in inputs if meta["inputs"].get(k) != inputs[k])
+    # the playback setting is compared as resolved, among the inputs (runs from before it
+    # existed read human windows at their own pace)
+    diff = sorted(k for k in now if k not in RESUMABLE_CHANGES + ("human_playback",)
+                  and saved.get(k) != now[k])
+    old = {"human_playback": 1.0} if meta["inputs"].get("human") else {}
+    diff += sorted(k for k in inputs if {**old, **meta["inputs"]}.get(k) != inputs[k])
     if diff:
         raise SimdexError(f"{out}: holds a run with other {', '.join(diff)}; "
                           "choose another --out to start a new run")
