@@ -412,9 +412,10 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     out = tmp_path / "cli-model"
     assert main(["train", "--robot", str(data["robot"]), "--human", str(data["run"]),
                  "--out", str(out), "--steps", "3", "--batch-size", "4", "--human-weight", "2",
-                 "--seed", "1", "--ema", "0.9"]) == 0
+                 "--seed", "1", "--ema", "0.9", "--human-playback", "1.5"]) == 0
     meta = json.loads((out / "model.json").read_text())
     assert meta["step"] == 3 and meta["train"]["human_weight"] == 2.0
+    assert meta["train"]["human_playback"] == meta["inputs"]["human_playback"] == 1.5
     assert meta["train"]["ema"] == 0.9 and "ema" in meta["files"]
     capsys.readouterr()
     assert main(["eval", "--model", str(out), "--robot", str(data["heldout"]), "--json",
@@ -422,6 +423,9 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["n_samples"] == 4 and np.isfinite(result["mse_shared"])
     assert main(["train", "--robot", str(data["pool"]), "--out", str(tmp_path / "x")]) == 2
+    with pytest.raises(SystemExit):  # argparse refuses a rate below 1
+        main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "y"),
+              "--human-playback", "0.5"])
 
 
 def test_every_arm_of_a_comparison_shares_the_robot_statistics(data, tmp_path):

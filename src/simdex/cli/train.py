@@ -14,6 +14,21 @@ from simdex.cli.common import (
 )
 
 
+def _playback(text: str):
+    """``auto`` or a rate >= 1 (an argparse type)."""
+    import argparse
+
+    if text.strip() == "auto":
+        return "auto"
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or a number") from None
+    if not rate >= 1 or rate == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: the rate must be a number >= 1")
+    return rate
+
+
 def register(sub) -> None:
     p = sub.add_parser("train", help="co-train a flow-matching policy on robot + mined human data",
                        description="Train the reference policy on a robot store and, optionally, "
@@ -45,6 +60,10 @@ def register(sub) -> None:
     p.add_argument("--ema", type=decay, default=0.0,
                    help="keep a moving average of the parameters with this decay (e.g. 0.99), "
                    "validate and sample from it (default 0: off)")
+    p.add_argument("--human-playback", type=_playback, default="auto", metavar="auto|RATE",
+                   help="play human windows RATE times slower, to the robot's pace; auto (the "
+                   "default): the robot store's fitted speed ratio (simdex robot align), 1 "
+                   "where it has none")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
@@ -82,7 +101,8 @@ def _train(args) -> int:
                          seed=args.seed, human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
                          patience=args.patience, val_every=args.val_every,
-                         target=args.target, ema=args.ema)
+                         target=args.target, ema=args.ema,
+                         human_playback=args.human_playback)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",
                   console=common.stderr_console(), disable=common.QUIET) as prog:
