@@ -302,8 +302,10 @@ def test_g1_part_reads_validation_loss_and_the_subset_cap():
            (5, "robot + random"): (1.0, 1.0), (5, "robot + mined"): (1.2, 1.4)}
     g1 = {"rows": _g1_rows(val, {2: 43, 5: 66}), "pool_samples": 1330, "pool_valid": 1302,
           "pool_episodes": 9, "pool_tasks": "t 9", "test_episodes": [80, 99],
-          "test_samples": 10, "subset_cap": 66, "united": {"2": 43, "5": 94}}
+          "test_samples": 10, "subset_cap": 66, "united": {"2": 43, "5": 94},
+          "human_playback": {"5": 4.42, "2": 4.3}}
     md = "\n".join(_g1_md(g1, batch=32, per_anchor=3))
+    assert "does: 4.30× at 2 eps, 4.42× at 5 eps). Errors in G1 units." in md
     assert "at most 66 samples (5% of the pool" in md and "unite to more at 5 eps (94)." in md
     assert "each of 43 human samples is drawn about 372 times per 1,000 steps" in md  # 16/43
     assert "robot only / + random / + mined): 2 eps 1.10 / 1.60 / 1.20; 5 eps 0.80 / 1.00 " \
@@ -313,7 +315,9 @@ def test_g1_part_reads_validation_loss_and_the_subset_cap():
     assert "| 1.100 ± 0.141 |" in md  # the validation-loss column: mean ± sample std
     # a human arm below robot only: the sentence that reads the pull away is not written
     val[(5, "robot + mined")] = (0.7, 0.7)
-    md = "\n".join(_g1_md({**g1, "rows": _g1_rows(val, {2: 43, 5: 66})}, 32, 3))
+    md = "\n".join(_g1_md({**g1, "rows": _g1_rows(val, {2: 43, 5: 66}), "human_playback": {}},
+                          32, 3))
+    assert "random draw. Errors in G1 units." in md  # no rates recorded: no clause
     assert "Mined ends below random at 2 of 2 sizes." in md and "Both human arms" not in md
 
 

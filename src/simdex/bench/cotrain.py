@@ -427,6 +427,7 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     from simdex.robot import RobotStore
     from simdex.robot.align import align
     from simdex.sources.lerobot import LeRobotDataset
+    from simdex.train.loop import human_playback
 
     src = data_dir / "g1_inspire_pick_bottle"
     if not cfg.g1_train or not (src / "meta" / "info.json").exists():
@@ -452,6 +453,8 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
         mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
         info = mine(robot, pool, mined, mcfg)
         out["subset_cap"] = mcfg.subset_cap(pool.n_samples)
+        out.setdefault("human_playback", {})[n] = human_playback(robot, train_config(cfg,
+                                                                              cfg.seed))
         out.setdefault("united", {})[n] = info.get("subset", {}).get("united", 0)
         count = Run.open(mined).mined.num_rows
         rnd = g1 / "runs" / f"random_{n}"
@@ -480,7 +483,8 @@ def g1_result(g: dict, rows: list[dict]) -> dict | None:
     return {"rows": rows, "pool_samples": g["pool_samples"], "pool_valid": g["pool_valid"],
             "pool_episodes": g["pool_episodes"], "pool_tasks": g["pool_tasks"],
             "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples,
-            "subset_cap": g.get("subset_cap"), "united": g.get("united", {})}
+            "subset_cap": g.get("subset_cap"), "united": g.get("united", {}),
+            "human_playback": g.get("human_playback", {})}
 
 
 def _job(job: tuple) -> dict:
@@ -1045,14 +1049,19 @@ def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
             is not None}
     by = {(r["episodes"], r["stream"]): r for r in g1["rows"]}
     ro = [by[(n, "robot only")]["mse_mean_all"][0] for n in sizes if (n, "robot only") in by]
+    rates = sorted((g1.get("human_playback") or {}).items(), key=lambda kv: int(kv[0]))
     return [f"**Real robot (G1 + Inspire)**: the bundled episodes, trained on "
             f"{'/'.join(str(n) for n in sizes)} of them (a seeded order of the other "
             f"{100 - len(g1['test_episodes'])}), tested on {len(g1['test_episodes'])} fixed "
             f"held-out episodes (ids {g1['test_episodes'][0]}–{g1['test_episodes'][-1]}, "
             f"{g1['test_samples']:,} windows); human: mined (Stage I + II, aligned, time "
             f"scales auto) from the bundled real EgoDex pool ({g1['pool_samples']:,} windows, "
-            f"{g1['pool_valid']:,} with a valid hand) against an equal random draw. Errors in "
-            "G1 units.", "", table(rows), "", *_g1_subset_words(g1, batch, per_anchor), "",
+            f"{g1['pool_valid']:,} with a valid hand) against an equal random draw"
+            + (", its windows played slower by each training store's fitted speed ratio "
+               "(`--human-playback auto`, so a human chunk covers what a robot chunk does: "
+               + ", ".join(f"{r:.2f}× at {n} eps" for n, r in rates) + ")" if rates else "")
+            + ". Errors in G1 units.", "", table(rows), "",
+            *_g1_subset_words(g1, batch, per_anchor), "",
             "Paired gain of mined over random: 88-D "
             + ", ".join(f"{pg88[n]['gain']:+.1f}% [{pg88[n]['lo']:+.1f}, {pg88[n]['hi']:+.1f}]"
                         f" at {n} eps" for n in pg88) + "; 42-D "
