@@ -311,6 +311,8 @@ def test_g1_part_reads_validation_loss_and_the_subset_cap():
     assert "robot only / + random / + mined): 2 eps 1.10 / 1.60 / 1.20; 5 eps 0.80 / 1.00 " \
            "/ 1.30." in md
     assert "Mined ends below random at 1 of 2 sizes." in md
+    # _g1_rows scores an arm by the length of its name: robot only < + mined < + random
+    assert "Below robot only (mean of K, mean over seeds): robot + mined 88-D at no size;" in md
     assert "Both human arms end above robot only at every size" in md
     assert "| 1.100 ± 0.141 |" in md  # the validation-loss column: mean ± sample std
     # a human arm below robot only: the sentence that reads the pull away is not written

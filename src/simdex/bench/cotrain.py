@@ -998,6 +998,18 @@ def _g1_subset_words(g1: dict, batch: int, per_anchor: int) -> list[str]:
             f"{1000 * batch / 2 / least:,.0f} times per 1,000 steps."]
 
 
+def _g1_vs_robot_words(by: dict, sizes: list) -> list[str]:
+    """At which sizes each human arm's mean-of-K error is below robot only's."""
+    parts = []
+    for arm in ("robot + mined", "robot + random"):
+        for metric, label in (("mse_mean_all", "88-D"), ("mse_mean_shared", "42-D")):
+            below = [n for n in sizes if (n, arm) in by and (n, "robot only") in by
+                     and by[(n, arm)][metric][0] < by[(n, "robot only")][metric][0]]
+            parts.append(f"{arm} {label} at " + (", ".join(f"{n}" for n in below) + " eps"
+                                                  if below else "no size"))
+    return ["Below robot only (mean of K, mean over seeds): " + "; ".join(parts) + ".", ""]
+
+
 def _g1_val_words(by: dict, sizes: list) -> list[str]:
     """What the early-stopping validation loss says about each arm of the G1 row."""
     if not all("val_loss" in r and np.isfinite(r["val_loss"][0]) for r in by.values()):
@@ -1068,6 +1080,7 @@ def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
             + ", ".join(f"{pg42[n]['gain']:+.1f}% [{pg42[n]['lo']:+.1f}, {pg42[n]['hi']:+.1f}]"
                         for n in pg42) + ". Robot-only 88-D error "
             + " → ".join(f"{v * 1e3:.2f}" for v in ro) + " (x1e3).", "",
+            *_g1_vs_robot_words(by, sizes),
             *_g1_val_words(by, sizes),
             "What the small pool limits: the real EgoDex sample has "
             f"{g1['pool_valid']:,} windows with a valid hand in {g1['pool_episodes']} episodes "
