@@ -443,16 +443,16 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
 
     pool = Pool.build(data_dir / "egodex_sample", g1 / "pool", workers=1)
     test = store("test", test_ids)
-    out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids}
+    mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
+    out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids,
+           "subset_cap": mcfg.subset_cap(pool.n_samples)}
     for n in cfg.g1_train:
         if cached_only and not (g1 / "runs" / f"mined_{n}" / "run.json").exists():
             continue  # never prepared, so never trained
         robot = store(f"train_{n}", order[:n])
         align(robot, pool, reuse=True)
         mined = g1 / "runs" / f"mined_{n}"
-        mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
         info = mine(robot, pool, mined, mcfg)
-        out["subset_cap"] = mcfg.subset_cap(pool.n_samples)
         out.setdefault("human_playback", {})[n] = human_playback(robot, train_config(cfg,
                                                                               cfg.seed))
         out.setdefault("united", {})[n] = info.get("subset", {}).get("united", 0)
@@ -798,15 +798,16 @@ def targets(res: dict) -> list[dict]:
                 "met": "met" if g1 and len(g1["rows"]) == n_g1 else "not met"})
     counts = _cache_counts(res)
     cached, minutes = counts[0] + counts[2], res["total_s"] / 60
+    total, workers = _train_total(res), res["config"]["workers"]
     default = json.dumps(res["config"]) == json.dumps(
         asdict(replace(CotrainConfig(), workers=res["config"]["workers"])))
     out.append({"target": "the whole default run ≤ 45 min on this machine",
                 "measured": (f"{minutes:.1f} min" if default and not cached else
                              f"{minutes:.1f} min, not a default run's time: "
                              + (f"{cached} of its trainings came from the cell cache "
-                                f"(their own recorded times sum to {_train_total(res):.0f} s: "
-                                f"{_train_total(res) / res['config']['workers'] / 60:.0f} min "
-                                f"on {res['config']['workers']} fully busy processes)"
+                                f"(their own recorded times sum to {total:.0f} s: "
+                                f"{total / workers / 60:.0f} min on {workers} fully busy "
+                                "processes)"
                                 if cached else "other settings")),
                 "met": "met" if default and not cached and minutes <= 45 else "not met"})
     return out
@@ -1027,11 +1028,7 @@ def _g1_val_words(by: dict, sizes: list) -> list[str]:
     words.append(f"Mined ends below random at {lower} of {len(both)} sizes.")
     if worse:
         words.append("Both human arms end above robot only at every size: the human stream "
-                     "pulls the policy away from the robot's own data. A likely reason, not "
-                     "isolated here: the shared dims of EgoDex windows are human hands in "
-                     "their own frame and at human speed, and training reads them as they are "
-                     "(`simdex robot align` measures the difference and mining uses it; "
-                     "training keeps the raw actions).")
+                     "pulls the policy away from the robot's own data.")
     return [" ".join(words), ""]
 
 

@@ -494,13 +494,12 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     n_anchors = int(len(np.unique(a_col)))
     cap = hub_cap(cfg.max_anchor_share, n_anchors)
     chosen = cap_hubs(a_col, s_col, rank, cfg.per_anchor, cap)
-    united = int(len(np.unique(s_col[chosen])))
-    subset_cap = cfg.subset_cap(pool.n_samples)
+    order = subset_order(s_col[chosen], rank[chosen])
+    united, subset_cap = len(order), cfg.subset_cap(pool.n_samples)
     if subset_cap is not None and united > subset_cap:
         # the lists unite to more than the cap: keep the best-ranked samples, and unflag
         # every row of the others, so candidates.parquet and mined.parquet agree
-        kept = subset_order(s_col[chosen], rank[chosen])[:subset_cap]
-        chosen &= np.isin(s_col, kept)
+        chosen &= np.isin(s_col, order[:subset_cap])
         log.info("%s: the anchors' lists unite to %d samples; the mined subset keeps the "
                  "best-ranked %d (%.1f %% of the pool's %d)", out, united, subset_cap,
                  100 * subset_cap / pool.n_samples, pool.n_samples)

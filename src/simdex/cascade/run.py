@@ -122,13 +122,15 @@ def subset_order(sample: np.ndarray, rank: np.ndarray) -> np.ndarray:
 
 def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
     """The mined subset: each anchor's top ``per_anchor`` of its final stage (the ``mined`` rows:
-    hubs capped by :func:`simdex.cascade.hubs.cap_hubs`, the subset cap applied), united."""
+    hubs capped by :func:`simdex.cascade.hubs.cap_hubs` and the subset cap applied by
+    ``simdex.cascade.mine.finish_run``), united. A table without those flags takes each
+    anchor's top ``per_anchor`` and applies the subset cap here."""
     stage = final_stage(table)
     rank = _col(table, f"{stage}_rank")
-    keep = (_col(table, "mined").astype(bool) if "mined" in table.column_names
-            else rank <= cfg.per_anchor)
+    flagged = "mined" in table.column_names
+    keep = _col(table, "mined").astype(bool) if flagged else rank <= cfg.per_anchor
     uniq, best, n_anchors, score, order = _united(_col(table, "sample")[keep], rank[keep])
-    cap = cfg.subset_cap(pool.n_samples)
+    cap = None if flagged else cfg.subset_cap(pool.n_samples)
     if cap is not None:
         order = order[:cap]
     s = uniq[order]

@@ -123,7 +123,8 @@ class TrainConfig:
 
 def human_playback(robot: Store, c: TrainConfig) -> float:
     """The playback rate of the human stream for ``robot`` (``TrainConfig.human_playback``):
-    under "auto" the robot store's fitted speed ratio (at least 1), else 1."""
+    the configured rate, or under "auto" the robot store's fitted speed ratio (at least 1;
+    1 where the store has no alignment)."""
     if c.human_playback != "auto":
         return float(c.human_playback)
     ratio = (robot.manifest.get("alignment") or {}).get("speed_ratio")
