@@ -116,6 +116,45 @@ def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path)
         assert filecmp.cmp(g1_run.path / f, killed / f, shallow=False)
 
 
+def test_worker_processes_give_the_same_bytes(g1_run, g1_store, real_pool, tmp_path,
+                                             monkeypatch):
+    import simdex.cascade.mine as mine_mod
+
+    # the bundled data is below the sizes that start workers: lower them for this run
+    monkeypatch.setattr(mine_mod, "PROCESS_MIN_ANCHORS", 0)
+    monkeypatch.setattr(mine_mod, "PROCESS_MIN_POOL", 0)
+    out = tmp_path / "procs"
+    info = mine(g1_store, real_pool, out, cfg(threads=2, recall=RecallConfig(recall_k=500)))
+    assert info["time_s"]["workers"] > 0  # the workers ran (and the aligned robot in them)
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(g1_run.path / f, out / f, shallow=False)
+
+
+def test_a_script_without_a_main_guard_mines_on_threads(g1_run, g1_store, real_pool,
+                                                        tmp_path):
+    # spawned workers re-run the script; its second mine of the same directory is refused
+    # there, the pool breaks, and Stages I and II go on in the parent on threads (Stage III's
+    # flow workers need the guard, as the README says: left out here)
+    out = tmp_path / "unguarded"
+    ref = tmp_path / "ref"
+    mine(g1_store, real_pool, ref, cfg(stages=("recall", "rank"),
+                                      recall=RecallConfig(recall_k=500)))
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import simdex.cascade.mine as m\n"
+        "from simdex.cascade.recall import RecallConfig\n"
+        "m.PROCESS_MIN_ANCHORS = m.PROCESS_MIN_POOL = 0\n"
+        f"m.mine({str(g1_store.path)!r}, {str(real_pool.path)!r}, {str(out)!r}, "
+        "m.MineConfig(anchor_stride=60, batch=64, threads=2, stages=('recall', 'rank'), "
+        "recall=RecallConfig(recall_k=500)))\n")
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "mining on threads in this process" in res.stderr
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(ref / f, out / f, shallow=False)
+
+
 def test_stage2_matches_a_direct_computation(g1_store, real_pool):
     """Ranks from the vectorised features equal a plain per-pair computation of the definitions."""
     anchors = anchor_samples(g1_store, 200)[:3]

@@ -34,11 +34,15 @@ READING = (
     "twice), written beside the pool under a key of the pool's checksum and the index "
     "settings (`simdex.cascade.index_cache`), and memory-mapped by every later run after a "
     "size and probe-checksum check. A batch of anchors is cut into one run of consecutive "
-    "anchors per core (one BLAS and one torch thread each), searched in sub-runs of 512; a "
-    "sub-run scans each list it probes once, for all of its anchors that probe it "
-    "(consecutive anchors probe nearly the same lists), and Stage II fuses, ranks and "
-    "deduplicates a block of anchors at once with row-wise sorts, the blocks on the same "
-    "threads. The first run's batches also pay for the first reads of the index it has just "
+    "anchors per core, each mined by a worker process of its own (one BLAS and one torch "
+    "thread each; threads in one process serialised on the GIL, since a list scan and a "
+    "Stage II gather are many small numpy calls: a batch of 8,192 anchors took 67-76 s on 2 "
+    "threads and 44 s on 2 processes here), searched in sub-runs of 512; a sub-run scans "
+    "each list it probes once, for all of its anchors that probe it (consecutive anchors "
+    "probe nearly the same lists), and Stage II fuses, ranks and deduplicates a block of "
+    "anchors at once with row-wise sorts. The workers memory-map the same index and pool, "
+    "so those pages are held once, and the batch they return together is the bytes one "
+    "process writes. The first run's batches also pay for the first reads of the index it has just "
     "written; the second run, on the same anchors with the index loaded, is what every batch "
     "after the first costs in a long run (its projection is information; the target row "
     "keeps the first run's). "
@@ -470,7 +474,7 @@ def _run(args) -> int:
     n_run = run["counts"]["anchors"]
     all_anchors = len(anchor_samples(robot, args.stride))
     per_anchor = (st.get("recall", 0) + st.get("rank", 0)) / max(1, n_run)
-    projected = st.get("index", 0) + per_anchor * all_anchors
+    projected = st.get("index", 0) + st.get("workers", 0) + per_anchor * all_anchors
     rows = [
         {"measure": "pool / anchors of the measured run",
          "value": f"{pool.n_samples:,} samples ({pool.n_episodes:,} episodes) / {n_run:,} "
@@ -478,8 +482,10 @@ def _run(args) -> int:
         {"measure": "engine / Stage I index / batch",
          "value": f"{args.engine} / {run['recall_index']}, codes {rcfg.codes} / "
                   f"{args.batch:,} anchors", "target": "", "met": ""},
-        {"measure": "index build (train, assign, write; first run)",
-         "value": f"{st.get('index', 0):,.0f} s", "target": "", "met": ""},
+        {"measure": "index build (train, assign, write; first run); the worker processes' "
+                    "start (each memory-maps the index and prepares its language lists)",
+         "value": f"{st.get('index', 0):,.0f} s; {st.get('workers', 0):,.1f} s", "target": "",
+         "met": ""},
         {"measure": "Stage I search / Stage II, per anchor",
          "value": f"{st.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
                   f"{st.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms", "target": "", "met": ""},
@@ -487,8 +493,9 @@ def _run(args) -> int:
          "target": "", "met": ""},
         {"measure": f"projected: {all_anchors:,} anchors (every moving sample of the "
                     f"{robot.n_samples:,}-sample anchor store), Stage I + II",
-         "value": f"{projected / 60:,.1f} min (index build + measured time per anchor × "
-                  "anchors)", "target": "≤ 60 min", "met": "yes" if projected <= 3600 else "no"},
+         "value": f"{projected / 60:,.1f} min (index build + workers' start + measured "
+                  "time per anchor × anchors)", "target": "≤ 60 min",
+         "met": "yes" if projected <= 3600 else "no"},
         {"measure": "peak memory (resident set, file pages of the memory-mapped index and "
                     "pool included)", "value": f"{peak / 2**30:.2f} GiB",
          "target": "" if args.memory_limit else "≤ 8 GiB",
@@ -502,7 +509,7 @@ def _run(args) -> int:
     if limited is not None:
         lt = limited["time_s"]
         l_per = (lt.get("recall", 0) + lt.get("rank", 0)) / max(1, n_run)
-        l_proj = lt.get("index", 0) + l_per * all_anchors
+        l_proj = lt.get("index", 0) + lt.get("workers", 0) + l_per * all_anchors
         ok = lim.oom_kills == 0 and lim.peak_bytes <= 8 * 2**30
         rows += [
             {"measure": f"the same run, first, in a fresh process in a {args.memory_limit:g} "
@@ -514,8 +521,8 @@ def _run(args) -> int:
                       f"{lim.oom_kills} OOM kills", "target": "≤ 8 GiB",
              "met": "yes" if ok else "no"},
             {"measure": f"in the {args.memory_limit:g} GiB cgroup: index build, Stage I / Stage "
-                        f"II per anchor, and the projection (index build there + time per "
-                        f"anchor × anchors)",
+                        f"II per anchor, and the projection (index build and workers' start "
+                        f"there + time per anchor × anchors)",
              "value": f"{lt.get('index', 0):,.0f} s, "
                       f"{lt.get('recall', 0) / max(1, n_run) * 1e3:.2f} / "
                       f"{lt.get('rank', 0) / max(1, n_run) * 1e3:.2f} ms; "
@@ -525,19 +532,23 @@ def _run(args) -> int:
         # the same anchors again, the index loaded: what every batch after the first costs
         # in a long run (the first run's batches also pay for the fresh index's first reads)
         again = mine(robot_run, pool, work / "run2", cfg, index_dir=ix_dir, overwrite=True)
-        rows.append({"measure": "second `mine` on the same pool: index time (loaded, checked)",
+        rows.append({"measure": "second `mine` on the same pool: index time (loaded, checked); "
+                                "then the workers' start",
                      "value": f"{again['time_s'].get('index', 0):.1f} s "
-                              f"({again['index_status']}; whole call "
+                              f"({again['index_status']}); "
+                              f"{again['time_s'].get('workers', 0):.1f} s (whole call "
                               f"{time.perf_counter() - t:.0f} s)", "target": "≤ 10 s",
                      "met": "yes" if again["time_s"].get("index", 99) <= 10 else "no"})
         at, n_again = again["time_s"], max(1, again["counts"]["anchors"])
         a_per = (at.get("recall", 0) + at.get("rank", 0)) / n_again
+        a_proj = st.get("index", 0) + at.get("workers", 0) + a_per * all_anchors
         rows.append({"measure": "the second `mine` mines the same anchors: Stage I / Stage II "
                                 "per anchor, and the projection (the first run's index build + "
-                                "this time per anchor × anchors; information)",
+                                "this run's workers' start and time per anchor × anchors; "
+                                "information)",
                      "value": f"{at.get('recall', 0) / n_again * 1e3:.2f} / "
                               f"{at.get('rank', 0) / n_again * 1e3:.2f} ms; "
-                              f"{(st.get('index', 0) + a_per * all_anchors) / 60:,.1f} min",
+                              f"{a_proj / 60:,.1f} min",
                      "target": "", "met": ""})
         rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,
                                             include=pool_include(pool, cfg))
@@ -598,8 +609,9 @@ def _run(args) -> int:
             f"{robot_run.n_samples:,}-sample synthetic anchor store; the projection scales its "
             f"time per anchor to a {robot.n_samples:,}-sample store (the paper's 1.35M robot "
             "samples). The index is built (and written beside the pool) by that run, and "
-            "loaded by the second; 'index time' is all of Stage I's set-up (the index, the "
-            "idle rule and the language lists). "
+            "loaded by the second; 'index time' is the index and the idle rule, and the "
+            "workers' start (each worker process memory-maps the index and prepares its "
+            "language lists) is a row of its own, counted in the projection. "
             f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"
             + table(rows, ["measure", "value", "target", "met"]) + "\n\n" + READING)
     print(body)

@@ -12,11 +12,14 @@ processed in batches; each finished batch is written to ``_work/`` so a killed r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import os
 import shutil
 import time
 from collections.abc import Callable
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -56,8 +59,9 @@ class MineConfig:
     budget : cap on the mined subset's size in samples (the best-ranked kept:
         :func:`simdex.cascade.run.subset_order`), None for no cap
     batch : anchors per unit of work (the resume granularity; Stage I searches them at once)
-    threads : threads for Stage II within a batch, and processes computing Stage III's flow
-        descriptors (0: all cores); results do not depend on it
+    threads : processes (threads in a small run, see :data:`PROCESS_MIN_ANCHORS`) mining
+        Stages I and II, and processes computing Stage III's flow descriptors (0: all
+        cores); results do not depend on it
     recall : Stage I settings
     normalize_fingers : Stage II finger trajectories divided by the initial fingertip norm
     flow : Stage III settings (``simdex.cascade.flow.FlowConfig`` fields), None for defaults
@@ -340,6 +344,116 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
     return ranked_table(robot, pool, anchors, rec, cfg, meter, distances, recall.fingers)
 
 
+PROCESS_MIN_ANCHORS = 8192
+PROCESS_MIN_POOL = 1_000_000
+"""A run mines on worker processes (:class:`_BatchProcesses`) when it has at least this many
+anchors left to mine against a pool of at least this many samples, and its Stage I index is
+persisted (workers memory-map it): then the workers' start, about 10 s, is a small share of
+the run. Smaller runs use threads in this process."""
+
+
+def _use_processes(cfg: MineConfig, ix_dir: Path | None, pool: Store, n_anchors: int,
+                   workers: int) -> bool:
+    import multiprocessing as mp
+
+    return (workers > 1 and n_anchors >= PROCESS_MIN_ANCHORS
+            and pool.n_samples >= PROCESS_MIN_POOL
+            and (ix_dir is not None or not cfg.recall.use_pose)
+            and not mp.current_process().daemon)  # a daemon may not start processes
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(robot_cls: type, robot_path: str, pool_cls: type, pool_path: str,
+                 cfg: MineConfig, ix_dir: str | None, parent: int) -> None:
+    """A batch worker's state: the stores opened as the parent opened them (the robot through
+    its alignment where the run applies it) and Stage I with the persisted index loaded."""
+    from simdex.engines.local import die_with_parent
+    from simdex.robot.store import RobotStore
+
+    die_with_parent(parent)
+    robot = robot_cls.open(robot_path, verify=False)
+    if cfg.align and isinstance(robot, RobotStore) and robot.alignment is not None:
+        robot = robot.aligned()
+    pool = pool_cls.open(pool_path, verify=False)
+    one = replace(cfg, threads=1)
+    recall = Recall(cfg.recall, fingers=robot_fingers(robot), threads=1).build(
+        pool, include=pool_include(pool, cfg), index_dir=ix_dir)
+    _WORKER.update(robot=robot, pool=pool, cfg=one, recall=recall)
+
+
+def _worker_ready() -> int:
+    return len(_WORKER)
+
+
+def _worker_part(anchors: np.ndarray) -> tuple[pa.Table, dict, dict]:
+    """Stages I and II of a run of consecutive anchors: its table, its stage times and peaks."""
+    w, meter = _WORKER, _Meter()
+    table = _run_batch(w["robot"], w["pool"], w["recall"], anchors, w["cfg"], meter)
+    return table, meter.time, meter.peak
+
+
+class _BatchProcesses:
+    """Stages I and II of each batch on ``workers`` processes, one run of consecutive anchors
+    each (consecutive anchors share their probed lists and candidates).
+
+    Threads in one process share the GIL, and Stage I's scan of a list and Stage II's gathers
+    are many small numpy calls: on the 32M benchmark pool, 2 threads searched a batch of
+    8,192 anchors in 67-76 s, 2 worker processes (one thread each) in 44 s. The workers
+    memory-map the same index and stores, so those pages are held once; each keeps its own
+    language lists. A part's table is the rows the whole batch would give for its anchors,
+    so the concatenated batch is byte for byte the in-process one.
+    """
+
+    def __init__(self, robot: Store, pool: Store, cfg: MineConfig, ix_dir: Path | None,
+                 workers: int):
+        self.args = (type(robot), str(robot.path), type(pool), str(pool.path), cfg,
+                     None if ix_dir is None else str(ix_dir), os.getpid())
+        self.workers = workers
+
+    def __enter__(self) -> _BatchProcesses:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn, not fork: torch and faiss are not fork-safe
+        self.pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                        initializer=_worker_init, initargs=self.args)
+        try:  # every worker started, its index loaded, before the first batch is timed
+            list(self.pool.map(_worker_ready_wait, range(self.workers)))
+        except BaseException:
+            self.pool.shutdown(cancel_futures=True)
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.pool.shutdown(cancel_futures=True)
+
+    def run(self, anchors: np.ndarray, meter: _Meter) -> pa.Table:
+        """The batch's table; its wall time is shared out between Stages I and II in the
+        proportion of the workers' own times, and each stage's peak is the largest worker's."""
+        t = time.perf_counter()
+        parts = [p for p in np.array_split(anchors, self.workers) if len(p)]
+        got = list(self.pool.map(_worker_part, parts))
+        wall = time.perf_counter() - t
+        spent: dict[str, float] = {}
+        for _, times, peaks in got:
+            for k, v in times.items():
+                spent[k] = spent.get(k, 0.0) + v
+            for k, v in peaks.items():
+                meter.peak[k] = max(meter.peak.get(k, 0), v)
+        total = sum(spent.values()) or 1.0
+        for k, v in spent.items():
+            meter.time[k] = meter.time.get(k, 0.0) + wall * v / total
+        return pa.concat_tables([tab for tab, _, _ in got])
+
+
+def _worker_ready_wait(_: int) -> int:
+    # holds each worker a moment, so that the pool's workers all start, not one doing all
+    time.sleep(0.2)
+    return _worker_ready()
+
+
 def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg: MineConfig,
                  meter: _Meter, distances: Callable[..., list],
                  fingers: np.ndarray | None = None) -> pa.Table:
@@ -571,17 +685,37 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
     work = out / "_work"
     meter = _Meter()
     anchors, batches = anchor_batches(robot, cfg)
+    ix_dir = resolve_index_dir(pool, index_dir)
+    todo = [b for b in range(len(batches))
+            if not (work / f"batch-{b:06d}.parquet").exists()]
+    workers = cfg.threads or default_workers()
+    procs = _use_processes(cfg, ix_dir, pool, sum(len(batches[b]) for b in todo), workers)
     with meter("index"):
         recall = Recall(cfg.recall, fingers=robot_fingers(robot),
                         threads=cfg.threads or default_workers()).build(
-            pool, include=pool_include(pool, cfg),
-            index_dir=resolve_index_dir(pool, index_dir), rebuild_index=rebuild_index)
-    for b, ids in enumerate(batches):
-        path = work / f"batch-{b:06d}.parquet"
-        if not path.exists():
-            atomic_write_parquet(path, _run_batch(robot, pool, recall, ids, cfg, meter))
-        if progress:
-            progress("recall+rank", b + 1, len(batches))
+            pool, include=pool_include(pool, cfg), index_dir=ix_dir,
+            rebuild_index=rebuild_index, language=not procs)
+    batch_procs = (_BatchProcesses(robot, pool, cfg, ix_dir, workers) if procs
+                   else contextlib.nullcontext())
+    with meter("workers") if procs else contextlib.nullcontext():
+        try:
+            runner = batch_procs.__enter__()  # its workers start (and load the index) here
+        except BrokenProcessPool:
+            log.warning("%s: the worker processes did not start (a script that calls "
+                        "simdex.mine outside `if __name__ == \"__main__\":` is re-run by "
+                        "each one); mining on threads in this process", out)
+            procs, batch_procs = False, contextlib.nullcontext()
+    try:
+        for b, ids in enumerate(batches):
+            path = work / f"batch-{b:06d}.parquet"
+            if not path.exists():
+                table = (runner.run(ids, meter) if procs
+                         else _run_batch(robot, pool, recall, ids, cfg, meter))
+                atomic_write_parquet(path, table)
+            if progress:
+                progress("recall+rank", b + 1, len(batches))
+    finally:
+        batch_procs.__exit__(None, None, None)
     return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), recall,
                       recall.index_kind, meter, progress)
 

@@ -299,9 +299,13 @@ class Recall:
 
     # -- index ----------------------------------------------------------------------------
     def build(self, pool: Store, block: int = 1 << 20, include: np.ndarray | None = None,
-              index_dir: str | Path | None = None, rebuild_index: bool = False) -> Recall:
+              index_dir: str | Path | None = None, rebuild_index: bool = False,
+              language: bool = True) -> Recall:
         """Index every pool sample with at least one valid hand (see :func:`build_pose_indexes`)
         and, if given, ``include (n_samples,)`` True (e.g. not idle).
+
+        ``language`` False leaves the language lists (and the seeded tie order) to the first
+        search: a process that only builds the index for others to search skips them.
 
         ``index_dir``: where the pose indexes are persisted and looked up
         (:mod:`simdex.cascade.index_cache`; ``simdex mine`` uses ``<pool>/indexes``); None
@@ -333,7 +337,9 @@ class Recall:
                     rebuild_index)
             self.index_kind = index_kind({n: ix.centroids for n, ix in self.indexes.items()},
                                          cfg.nprobe)
-        self._prepare_language()
+        self._language_ready = False
+        if language:
+            self._prepare_language()
         return self
 
     def _prepare_language(self) -> None:
@@ -362,6 +368,7 @@ class Recall:
         self._sample_instr[self.indexed] = instr
         self._tie = np.zeros(pool.n_samples, dtype=pos)  # the seeded order breaks ties
         self._tie[self._by_instr] = np.arange(len(self._by_instr), dtype=pos)
+        self._language_ready = True
 
     # -- search ---------------------------------------------------------------------------
     def language_similarity(self, anchor_emb: np.ndarray) -> np.ndarray:
@@ -437,6 +444,8 @@ class Recall:
                ((-1, np.int64), (0.0, np.float32), (0, np.int64), (0, np.int64))]
         if a == 0:
             return tuple(out)  # type: ignore[return-value]
+        if not self._language_ready:
+            self._prepare_language()
         pose_ids = np.asarray(pose_ids, np.int64)
         width = 0  # of the padded language lists
         if cfg.use_language:
@@ -504,20 +513,18 @@ def _union_ranks(P: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
 
     ``P`` is a prefix of ``M``'s columns; both pad with −1.
     """
-    b = len(M)
-    ids = np.sort(M, axis=1)
+    b, m = M.shape
+    p = P.shape[1]
+    # one sort of (id, column) packed in an int64: the ids come out sorted, and of an id's
+    # repeats the first is its earliest column, the pose list's where it is in it (one
+    # sort instead of a sort, an argsort and a search; pads, −1, pack below every id)
+    bits = max(1, int(m - 1).bit_length())
+    key = np.sort((np.asarray(M, np.int64) << bits) | np.arange(m, dtype=np.int64), axis=1)
+    ids = key >> bits
+    col = key & ((1 << bits) - 1)
     ok = ids >= 0
     ok[:, 1:] &= ids[:, 1:] != ids[:, :-1]
-    if P.shape[1] == 0:
-        return ids, np.zeros(ids.shape, np.int64), ok
-    # rows made one sorted sequence by an offset per row, then one search for all of them
-    span = int(max(ids.max(), P.max())) + 2
-    po = np.argsort(P, axis=1, kind="stable")
-    pkey = (np.take_along_axis(P, po, axis=1) + 1 + span * np.arange(b)[:, None]).ravel()
-    mkey = (ids + 1 + span * np.arange(b)[:, None]).ravel()
-    at = np.minimum(np.searchsorted(pkey, mkey), len(pkey) - 1)
-    hit = (pkey[at] == mkey).reshape(ids.shape) & ok
-    pr = np.where(hit, po.ravel()[at].reshape(ids.shape) + 1, 0)
+    pr = np.where(ok & (col < p), col + 1, 0)
     return ids, pr, ok
 
 
