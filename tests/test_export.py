@@ -334,6 +334,68 @@ def test_human_windows_merge_where_they_overlap_or_touch(real_pool):
         [(e, 0, 72 + WINDOW, (0, 10, 41, 72)), (e, 104, WINDOW, (0,))]
 
 
+def _human_episodes(cols: dict) -> list[np.ndarray]:
+    """Each human episode's rows, in frame order."""
+    rows = _rows(cols, 1)
+    ep = cols["episode_index"][rows, 0]
+    return [rows[ep == e][np.argsort(cols["frame_index"][rows[ep == e], 0])]
+            for e in np.unique(ep)]
+
+
+def test_human_episodes_played_at_the_robots_pace(exported, g1_store, g1_run, real_pool,
+                                                  tmp_path):
+    res1, _, cols1 = exported  # rate 1: the store has no alignment, so auto is 1
+    out = tmp_path / "slow"
+    res = export_lerobot(g1_store, g1_run, out, config=ExportConfig(
+        video_size=SIZE, robot_episodes=ROBOT_EPISODES, human_playback=2))
+    data = pq.read_table(out / "data/chunk-000/file-000.parquet")
+    cols = {k: _array(data, k) for k in data.column_names}
+    meta = json.loads((out / "meta/simdex.json").read_text())
+    assert meta["human_playback"]["rate"] == 2.0
+    assert json.loads((exported[1] / "meta/simdex.json").read_text())[
+        "human_playback"]["rate"] == 1.0
+    # robot episodes untouched; each human episode twice as many rows, less one
+    assert np.array_equal(cols["action"][_rows(cols, 0)], cols1["action"][_rows(cols1, 0)])
+    eps, eps1 = _human_episodes(cols), _human_episodes(cols1)
+    assert [len(e) for e in eps] == [2 * len(e) - 1 for e in eps1]
+    assert res.n_human_windows == res1.n_human_windows
+    assert res.n_frames - res1.n_frames == sum(len(e) - 1 for e in eps1)
+    for rows, rows1 in zip(eps, eps1, strict=True):
+        # every other row is a recorded frame, with its wrist deltas halved
+        same = rows[::2]
+        assert np.array_equal(cols["source_frame"][same], cols1["source_frame"][rows1])
+        assert np.array_equal(cols["source_frame"][rows[1::2]], cols1["source_frame"][rows1[:-1]])
+        a, a1 = cols["action"][same], cols1["action"][rows1]
+        assert np.allclose(a[:, ~MOTION_DIMS], a1[:, ~MOTION_DIMS])
+        assert np.allclose(a[:, MOTION_DIMS], a1[:, MOTION_DIMS] / 2)
+        assert np.array_equal(cols["sample_start"][same], cols1["sample_start"][rows1])
+        assert not cols["sample_start"][rows[1::2]].any()
+    # a mined start's 30 rows are the chunk simdex train reads at the same rate
+    rows = np.concatenate(eps)
+    starts = rows[cols["sample_start"][rows, 0] > 0]
+    sid = real_pool.sample_id(cols["source_episode"][starts, 0], cols["source_frame"][starts, 0])
+    want = ChunkSource(real_pool, sid, playback=2).gather(np.arange(len(sid)))
+    where = {int(r): i for i, r in enumerate(rows)}
+    chunk = np.array([[rows[where[int(r)] + k] for k in range(30)] for r in starts])
+    assert np.allclose(cols["action"][chunk], want.actions, atol=1e-6)
+    assert np.array_equal(cols["mask.action"][chunk] > 0, want.mask)
+    # the video repeats each human frame (two rows per frame, the last once)
+    ds = LeRobotDataset.open(out)
+    human = [e for e in ds.episodes if feature_array(ds.episode_table(e.index), "source")[0, 0]]
+    assert sorted(e.length for e in human) == sorted(len(e) for e in eps)
+    # a rate that is not whole: starts at the nearest row, the same windows
+    res = export_lerobot(g1_store, g1_run, tmp_path / "slow25", config=ExportConfig(
+        video=False, robot_episodes=(10,), human_playback=2.5))
+    data = pq.read_table(tmp_path / "slow25/data/chunk-000/file-000.parquet")
+    c25 = {k: _array(data, k) for k in data.column_names}
+    assert [len(e) for e in _human_episodes(c25)] == [
+        int(np.floor((len(e) - 1) * 2.5)) + 1 for e in eps1]
+    assert res.n_human_windows == res1.n_human_windows
+    assert np.isfinite(c25["action"]).all()
+    with pytest.raises(SimdexError, match="human_playback"):
+        ExportConfig(human_playback=0.5)
+
+
 def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run, tmp_path):
     res = export_lerobot(g1_store, g1_run, tmp_path / "novideo",
                          config=ExportConfig(video=False, robot_episodes=(10,)))
@@ -387,3 +449,9 @@ def test_cli(g1_store, g1_run, real_pool, tmp_path, capsys):
     assert [e.length for e in LeRobotDataset.open(out).episodes[:2]] == [290, 342]
     assert main(args) == 2 and "already exists" in capsys.readouterr().err
     assert main(args + ["--overwrite"]) == 0
+    assert main(args + ["--overwrite", "--human-playback", "3"]) == 0
+    meta = json.loads((out / "meta/simdex.json").read_text())
+    assert meta["human_playback"]["rate"] == 3.0 and meta["config"]["human_playback"] == 3.0
+    with pytest.raises(SystemExit):
+        main(args + ["--overwrite", "--human-playback", "0.5"])
+    assert "the rate must be a number >= 1" in capsys.readouterr().err

@@ -40,6 +40,19 @@ def export(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def slow_export(export) -> Path:
+    """The same robot episodes and mined windows, human episodes played 2x slower."""
+    from simdex.export import ExportConfig, export_lerobot
+
+    root = export.parent
+    out = root / "export-slow"
+    export_lerobot(root / "robot", root / "run", out, pool=root / "pool",
+                   config=ExportConfig(video_size=SIZE, robot_episodes=ROBOT_EPISODES,
+                                       human_playback=2))
+    return out
+
+
+@pytest.fixture(scope="session")
 def frames(export) -> dict:
     """The export's parquet columns as numpy arrays (n, dim), in row order."""
     import numpy as np

@@ -89,6 +89,30 @@ def test_loads_with_video_and_30_step_chunks(export, frames, backend):
     assert (a - b).abs().mean() > 1e-3
 
 
+def test_human_episodes_at_the_robots_pace_load_as_chunks(export, slow_export, frames):
+    import torch
+
+    from simdex.pool import Pool
+    from simdex.train.data import ChunkSource
+
+    ds = _dataset(slow_export, delta_timestamps=chunk_deltas("action", "mask.action"),
+                  repo_id="simdex/g1-slow")
+    slow = _rows(slow_export)
+    assert json.loads((slow_export / "meta/simdex.json").read_text())[
+        "human_playback"]["rate"] == 2.0
+    human = np.flatnonzero((slow["source"][:, 0] == 1) & (slow["sample_start"][:, 0] > 0))
+    assert len(human) == int(((frames["source"] == 1) & (frames["sample_start"] > 0)).sum())
+    pool = Pool.open(export.parent / "pool")
+    sid = pool.sample_id(slow["source_episode"][human, 0], slow["source_frame"][human, 0])
+    want = ChunkSource(pool, sid, playback=2).gather(np.arange(len(sid)))
+    for j, i in enumerate(human[:8]):  # a LeRobot chunk at a mined start: simdex train's
+        item = ds[int(i)]
+        assert not item["action_is_pad"].any()
+        assert torch.allclose(item["action"], torch.from_numpy(want.actions[j]), atol=1e-6)
+        assert np.array_equal(item["mask.action"].numpy(), want.mask[j])
+        assert tuple(item[VIDEO].shape) == (3, SIZE[1], SIZE[0])
+
+
 def test_split_merge_delete_episodes(export, frames, tmp_path):
     from lerobot.datasets import dataset_tools as dt
 

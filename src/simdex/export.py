@@ -47,6 +47,17 @@ trainer that wants exactly the mined samples draws its starts from ``sample_star
 pads chunks that run past an episode's end, ``action_is_pad``). Robot episodes are exported
 whole.
 
+**Human pace.** A teleoperated robot moves a few times slower than an EgoDex subject (the robot
+store's fitted speed ratio, ``simdex robot align``), so a human chunk at its own pace holds
+several robot chunks' motion. Human episodes are therefore played ``rate`` times slower
+(``ExportConfig.human_playback``, "auto" as in ``simdex train``: the speed ratio, 1 where the
+store has none): row ``j`` is frame ``start + j / rate`` of the pool episode, fingertips
+interpolated between the frames below and above, each wrist delta the frame below's divided by
+``rate``, ``source_frame`` the frame below, and the video repeats frames. A 30-row chunk from a
+mined start is then what :class:`simdex.train.data.ChunkSource` reads with ``playback=rate``
+(exactly where ``rate`` is whole; otherwise the start is the row nearest it). The rate is in
+``meta/simdex.json`` (``human_playback``).
+
 **Video.** LeRobot's reader decodes every video key for every episode, so the dataset has one
 key (default ``observation.images.head``: the G1 head camera and the EgoDex head-mounted view
 are both egocentric) with every episode's frames, letterboxed (aspect kept, black bars) to one
@@ -106,6 +117,10 @@ class ExportConfig:
     video_key : the one video feature of the dataset
     robot_episodes : robot store episode ids to export, None for all
     overwrite : replace an existing dataset at ``out``
+    human_playback : human episodes played this many times slower, to the robot's pace
+        (:func:`simdex.train.data.playback_rate`): "auto" (the default, as ``simdex train``)
+        is the robot store's fitted speed ratio, 1 where it has none; a number ``>= 1`` is
+        used as it is
     """
 
     video: bool = True
@@ -113,12 +128,18 @@ class ExportConfig:
     video_key: str = VIDEO_KEY
     robot_episodes: tuple[int, ...] | None = None
     overwrite: bool = False
+    human_playback: float | str = "auto"
 
     def __post_init__(self):
         w, h = self.video_size
         if w < 2 or h < 2 or w % 2 or h % 2:
             raise SimdexError(f"video_size {self.video_size}: width and height must be even "
                               "and at least 2")
+        if self.human_playback != "auto":
+            hp = self.human_playback
+            if isinstance(hp, (bool, str)) or not (np.isfinite(float(hp)) and float(hp) >= 1):
+                raise SimdexError(f"human_playback must be 'auto' or a number >= 1, not "
+                                  f"{hp!r}")
 
 
 @dataclass(frozen=True)
@@ -129,9 +150,11 @@ class Segment:
     ----------
     source : ROBOT_STREAM or HUMAN_STREAM
     episode : episode id in its store
-    start, length : first frame within the store episode, number of frames
+    start, length : first frame within the store episode, number of exported rows
     row : the store's global frame row of the first frame
-    starts : sample start frames, relative to ``start``
+    starts : sample start rows, relative to the segment's first row
+    rate : played this many times slower: row ``j`` is store frame ``start + j / rate``
+        (1: row ``j`` is frame ``start + j``)
     """
 
     source: int
@@ -140,6 +163,22 @@ class Segment:
     length: int
     row: int
     starts: tuple[int, ...]
+    rate: float = 1.0
+
+    def slowed(self, rate: float) -> Segment:
+        """This segment (at rate 1) played ``rate`` times slower: rows every ``1 / rate``
+        frames over the same frames, each start at the row nearest its frame (exact for a
+        whole ``rate``)."""
+        if rate == 1.0:
+            return self
+        n = int(np.floor((self.length - 1) * rate + 1e-9)) + 1
+        starts = tuple(min(n - 1, int(round(s * rate))) for s in self.starts)
+        return Segment(self.source, self.episode, self.start, n, self.row, starts, rate)
+
+    @property
+    def frames(self) -> np.ndarray:
+        """Store frame (fractional, within the episode) of each exported row ``(length,)``."""
+        return self.start + np.arange(self.length) / self.rate
 
 
 @dataclass
@@ -219,8 +258,14 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
     ``observation.state``, ``mask.state`` (n, 88); ``source``, ``source_episode``,
     ``source_frame`` int64 (n,); ``sample_start`` bool (n,)
     """
-    frame = seg.start + np.arange(seg.length, dtype=np.int64)
-    action, mask = src.frames_88(seg.row - seg.start + frame)         # (n, 88) each
+    if seg.rate == 1.0:
+        frame = seg.start + np.arange(seg.length, dtype=np.int64)
+        action, mask = src.frames_88(seg.row - seg.start + frame)     # (n, 88) each
+    else:  # between frames: poses interpolated, wrist deltas divided by the rate
+        t = seg.row + np.arange(seg.length) / seg.rate
+        last = seg.row + int(np.ceil((seg.length - 1) / seg.rate - 1e-9))
+        action, mask = src.frames_88_at(t, seg.rate, last)
+        frame = seg.start - seg.row + np.floor(t).astype(np.int64)  # the frame at or below
     state_mask = mask & ~train_data.MOTION_DIMS  # the deltas masked (d_t is the next action)
     rows = seg.row - seg.start + frame
     state = np.where(state_mask, src.state_88(rows, action), 0.0).astype(np.float32)
@@ -295,7 +340,7 @@ def _clip(store: Store, seg: Segment, path: Path | None, meta: dict) -> _Clip | 
         log.warning("%s; episode %d of %s exported without video", e, seg.episode, store.path)
         return None
     fps = info.fps if info.fps > 0 else FPS
-    t = float(meta.get("video_from", 0.0)) + (seg.start + np.arange(seg.length)) / FPS
+    t = float(meta.get("video_from", 0.0)) + seg.frames / FPS
     frames = np.round(t * fps).astype(np.int64)
     if frames[-1] >= info.n_frames + _CLAMP:
         log.warning("%s: %d frames, episode %d of %s needs frame %d; exported without video",
@@ -362,7 +407,7 @@ def _norm_stats(robot: ChunkSource, segs: list[Segment], human: ChunkSource | No
 
 
 def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportConfig,
-              segs: list[Segment], video_key: str | None, norm: dict) -> dict:
+              segs: list[Segment], video_key: str | None, norm: dict, rate: float) -> dict:
     inputs = {"robot": {"path": str(robot.path.resolve()),
                         "manifest_sha256": sha256_file(robot.path / "manifest.json")}}
     if run is not None and pool is not None:
@@ -384,6 +429,14 @@ def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportCon
         "placeholder": "masked dims hold 0",
         "human_episodes": "mined windows (31 frames t..t+30) of one pool episode that overlap "
                           "or touch, merged into one episode; sample_start marks mined starts",
+        "human_playback": {
+            "rate": rate,
+            "rule": "human episodes played `rate` times slower, to the robot's pace: row j of "
+                    "a human episode is frame first + j / rate of its pool episode (fingertips "
+                    "interpolated between the frames below and above, each wrist delta the "
+                    "frame below's divided by rate; source_frame is the frame below); a mined "
+                    "start is the row nearest it (exact where rate is whole); rate 1: as "
+                    "recorded"},
         "video": {"key": video_key, "size": list(cfg.video_size), "fit": "letterbox",
                   "missing": "black frames with mask.camera False"},
         "counts": {"robot_episodes": len(segs) - len(human), "human_episodes": len(human),
@@ -439,11 +492,13 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
     srcs: dict[int, ChunkSource] = {ROBOT_STREAM: ChunkSource(robot)}
     segs = robot_segments(robot, cfg.robot_episodes)
     pool_store, run = None, None
+    rate = 1.0
     if human is not None:
         run = Path(human)
         pool_store, samples = train_data.load_mined(run, pool)
-        srcs[HUMAN_STREAM] = ChunkSource(pool_store, samples)
-        segs += human_segments(pool_store, samples)
+        rate = train_data.playback_rate(robot, cfg.human_playback)
+        srcs[HUMAN_STREAM] = ChunkSource(pool_store, samples, playback=rate)
+        segs += [s.slowed(rate) for s in human_segments(pool_store, samples)]
     if not segs:
         raise SimdexError(f"nothing to export: no robot episodes and no mined windows ({out})")
     episodes = [segment_columns(srcs[s.source], s) for s in segs]
@@ -456,7 +511,7 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
         for ep, c in zip(episodes, clips, strict=True):
             if key:
                 ep["mask.camera"] = np.full(len(ep["action"]), c is not None)
-        meta = _metadata(robot, run, pool_store, cfg, segs, key, norm)
+        meta = _metadata(robot, run, pool_store, cfg, segs, key, norm, rate)
         extra = {"meta/simdex.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
                  "README.md": _README.encode()}
         videos = {key: _Videos(clips, [s.length for s in segs], cfg.video_size)} if key else None

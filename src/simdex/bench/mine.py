@@ -452,7 +452,7 @@ def _run(args) -> int:
     import shutil
 
     # measured runs start from nothing: a finished run of the same settings would be reused
-    for old in ("run", "run2", "run-limited"):
+    for old in ("run", "run2", "run-limited", "run-threads"):
         shutil.rmtree(work / old, ignore_errors=True)
     limited = lim = None
     if args.memory_limit and args.engine == "local":
@@ -542,6 +542,21 @@ def _run(args) -> int:
         at, n_again = again["time_s"], max(1, again["counts"]["anchors"])
         a_per = (at.get("recall", 0) + at.get("rank", 0)) / n_again
         a_proj = st.get("index", 0) + at.get("workers", 0) + a_per * all_anchors
+        # the same anchors on threads in one process (the engine before worker processes),
+        # on the same machine at the same time: what the processes change, apart from how
+        # fast the machine is today
+        import simdex.cascade.mine as mine_mod
+
+        saved = mine_mod.PROCESS_MIN_ANCHORS
+        mine_mod.PROCESS_MIN_ANCHORS = 1 << 62
+        try:
+            th = mine(robot_run, pool, work / "run-threads", cfg, index_dir=ix_dir,
+                      overwrite=True)
+        finally:
+            mine_mod.PROCESS_MIN_ANCHORS = saved
+        tt = th["time_s"]
+        t_per = (tt.get("recall", 0) + tt.get("rank", 0)) / max(1, th["counts"]["anchors"])
+        same = th["files"]["candidates.parquet"] == again["files"]["candidates.parquet"]
         rows.append({"measure": "the second `mine` mines the same anchors: Stage I / Stage II "
                                 "per anchor, and the projection (the first run's index build + "
                                 "this run's workers' start and time per anchor × anchors; "
@@ -549,6 +564,13 @@ def _run(args) -> int:
                      "value": f"{at.get('recall', 0) / n_again * 1e3:.2f} / "
                               f"{at.get('rank', 0) / n_again * 1e3:.2f} ms; "
                               f"{a_proj / 60:,.1f} min",
+                     "target": "", "met": ""})
+        rows.append({"measure": "the same anchors again on threads in one process (the engine "
+                                "before worker processes; index loaded): Stage I + II per "
+                                "anchor, the processes' speed-up, and the same bytes",
+                     "value": f"{t_per * 1e3:.2f} ms against {a_per * 1e3:.2f} ms: "
+                              f"{t_per / max(a_per, 1e-12):.2f}×; candidates.parquet "
+                              f"{'identical' if same else 'DIFFERENT'}",
                      "target": "", "met": ""})
         rec = Recall(rcfg, threads=2).build(pool, index_dir=ix_dir,
                                             include=pool_include(pool, cfg))

@@ -94,3 +94,18 @@ nonneg_int = _number(int, 0, "an integer >= 0")
 positive_float = _number(float, 1e-300, "a positive number")
 nonneg_float = _number(float, 0.0, "a number >= 0")
 decay = _number(float, 0.0, "a decay in [0, 1)", below=1.0)
+
+
+def playback_arg(text: str):
+    """``auto`` or a rate >= 1 (an argparse type)."""
+    import argparse
+
+    if text.strip() == "auto":
+        return "auto"
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or a number") from None
+    if not rate >= 1 or rate == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text!r}: the rate must be a number >= 1")
+    return rate

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from simdex.cli.common import add_json, emit, progress_bar
+from simdex.cli.common import add_json, emit, playback_arg, progress_bar
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -42,6 +42,10 @@ def register(sub) -> None:
                     help="exported frame size WIDTHxHEIGHT, letterboxed (default 640x480)")
     le.add_argument("--video-key", default="observation.images.head",
                     help="name of the video feature (default observation.images.head)")
+    le.add_argument("--human-playback", type=playback_arg, default="auto", metavar="auto|RATE",
+                    help="play human episodes RATE times slower, to the robot's pace (rows "
+                    "between frames interpolated); auto (the default, as simdex train): the "
+                    "robot store's fitted speed ratio (simdex robot align), 1 where it has none")
     le.add_argument("--overwrite", action="store_true",
                     help="replace an existing --out (the new dataset is built beside it and "
                          "moved in only when complete)")
@@ -54,7 +58,7 @@ def _lerobot(args) -> int:
 
     cfg = ExportConfig(video=not args.no_video, video_size=args.video_size,
                        video_key=args.video_key, robot_episodes=args.robot_episodes,
-                       overwrite=args.overwrite)
+                       overwrite=args.overwrite, human_playback=args.human_playback)
     with progress_bar("export (episodes encoded)") as update:
         r = export_lerobot(args.robot, args.human, args.out, pool=args.pool, config=cfg,
                            progress=update)

@@ -9,24 +9,10 @@ from simdex.cli.common import (
     emit,
     nonneg_float,
     nonneg_int,
+    playback_arg,
     positive_float,
     positive_int,
 )
-
-
-def _playback(text: str):
-    """``auto`` or a rate >= 1 (an argparse type)."""
-    import argparse
-
-    if text.strip() == "auto":
-        return "auto"
-    try:
-        rate = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not 'auto' or a number") from None
-    if not rate >= 1 or rate == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: the rate must be a number >= 1")
-    return rate
 
 
 def register(sub) -> None:
@@ -60,7 +46,7 @@ def register(sub) -> None:
     p.add_argument("--ema", type=decay, default=0.0,
                    help="keep a moving average of the parameters with this decay (e.g. 0.99), "
                    "validate and sample from it (default 0: off)")
-    p.add_argument("--human-playback", type=_playback, default="auto", metavar="auto|RATE",
+    p.add_argument("--human-playback", type=playback_arg, default="auto", metavar="auto|RATE",
                    help="play human windows RATE times slower, to the robot's pace; auto (the "
                    "default): the robot store's fitted speed ratio (simdex robot align), 1 "
                    "where it has none")

@@ -122,6 +122,22 @@ class Batch:
         return Batch(**{n: cat(n) for n in names})
 
 
+def playback_rate(robot: Store, setting: float | str = "auto") -> float:
+    """The rate human windows are played at for ``robot``: ``setting`` itself (a number
+    ``>= 1``), or under "auto" the robot store's fitted speed ratio (``simdex robot align``; at
+    least 1, and 1 where the store has no alignment). A teleoperated robot moves a few times
+    slower than an EgoDex subject, so a human chunk at its own pace holds several robot
+    chunks' motion."""
+    if setting != "auto":
+        rate = float(setting)
+        if isinstance(setting, bool) or not (np.isfinite(rate) and rate >= 1.0):
+            raise SimdexError(f"human playback must be 'auto' or a number >= 1, not "
+                              f"{setting!r}")
+        return rate
+    ratio = (robot.manifest.get("alignment") or {}).get("speed_ratio")
+    return max(1.0, float(ratio)) if ratio else 1.0
+
+
 class ChunkSource:
     """The samples of one stream: a robot store, or a pool restricted to some sample ids.
 
@@ -210,14 +226,21 @@ class ChunkSource:
     def _slowed(self, start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Chunks ``(k, 30, 88)`` and masks from frames ``start`` ``(k, 1)`` played
         ``playback`` times slower: they stay inside the sample's own 31 frames."""
-        t = start + np.arange(HORIZON) / self.playback                        # (k, 30)
+        return self.frames_88_at(start + np.arange(HORIZON) / self.playback, self.playback)
+
+    def frames_88_at(self, t: np.ndarray, rate: float, last: np.ndarray | int | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """88-D frames and masks ``(*S, 88)`` at fractional frame rows ``t`` (any shape ``S``)
+        of a timeline played ``rate`` times slower: poses interpolated linearly between the
+        rows below and above, each wrist delta (the motion of one frame step) the row
+        below's divided by ``rate``. ``last`` caps the row above (an episode's last row)."""
         lo = np.floor(t).astype(np.int64)
         w = (t - lo)[..., None].astype(np.float32)
         a0, m0 = self.frames_88(lo)
-        a1, m1 = self.frames_88(lo + 1)
+        a1, m1 = self.frames_88(lo + 1 if last is None else np.minimum(lo + 1, last))
         a = (1 - w) * a0 + w * a1
-        # a delta is the motion of one frame step: at 1/playback of a step, 1/playback of it
-        a[..., MOTION_DIMS] = a0[..., MOTION_DIMS] / self.playback
+        # a delta is the motion of one frame step: at 1/rate of a step, 1/rate of it
+        a[..., MOTION_DIMS] = a0[..., MOTION_DIMS] / rate
         m = m0 & np.where(w > 0, m1, True)
         return np.where(m, a, 0.0).astype(np.float32), m
 

@@ -125,10 +125,9 @@ def human_playback(robot: Store, c: TrainConfig) -> float:
     """The playback rate of the human stream for ``robot`` (``TrainConfig.human_playback``):
     the configured rate, or under "auto" the robot store's fitted speed ratio (at least 1;
     1 where the store has no alignment)."""
-    if c.human_playback != "auto":
-        return float(c.human_playback)
-    ratio = (robot.manifest.get("alignment") or {}).get("speed_ratio")
-    return max(1.0, float(ratio)) if ratio else 1.0
+    from simdex.train.data import playback_rate
+
+    return playback_rate(robot, c.human_playback)
 
 
 @dataclass
