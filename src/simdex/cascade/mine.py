@@ -362,6 +362,11 @@ def _use_processes(cfg: MineConfig, ix_dir: Path | None, pool: Store, n_anchors:
             and not mp.current_process().daemon)  # a daemon may not start processes
 
 
+PART = 1024
+"""Consecutive anchors a worker mines at a time (two of Stage I's sub-runs and two of Stage II's
+blocks): a batch's parts go to whichever worker is free, so an uneven part (bimanual anchors
+cost more) does not leave the other idle."""
+
 _WORKER: dict = {}
 
 
@@ -395,8 +400,8 @@ def _worker_part(anchors: np.ndarray) -> tuple[pa.Table, dict, dict]:
 
 
 class _BatchProcesses:
-    """Stages I and II of each batch on ``workers`` processes, one run of consecutive anchors
-    each (consecutive anchors share their probed lists and candidates).
+    """Stages I and II of each batch on ``workers`` processes, in runs of :data:`PART`
+    consecutive anchors (consecutive anchors share their probed lists and candidates).
 
     Threads in one process share the GIL, and Stage I's scan of a list and Stage II's gathers
     are many small numpy calls: on the 32M benchmark pool, 2 threads searched a batch of
@@ -424,18 +429,25 @@ class _BatchProcesses:
         except BaseException:
             self.pool.shutdown(cancel_futures=True)
             raise
+        self.last = time.perf_counter()
         return self
 
     def __exit__(self, *exc) -> None:
         self.pool.shutdown(cancel_futures=True)
 
-    def run(self, anchors: np.ndarray, meter: _Meter) -> pa.Table:
-        """The batch's table; its wall time is shared out between Stages I and II in the
-        proportion of the workers' own times, and each stage's peak is the largest worker's."""
-        t = time.perf_counter()
-        parts = [p for p in np.array_split(anchors, self.workers) if len(p)]
-        got = list(self.pool.map(_worker_part, parts))
-        wall = time.perf_counter() - t
+    def submit(self, anchors: np.ndarray) -> list:
+        """Queue a batch: its runs of :data:`PART` consecutive anchors, each handed to the
+        next free worker (so neither waits on the other, within a batch or between two)."""
+        return [self.pool.submit(_worker_part, anchors[i:i + PART])
+                for i in range(0, len(anchors), PART)]
+
+    def collect(self, futures: list, meter: _Meter) -> pa.Table:
+        """A queued batch's table, once its parts are done. The wall time since the last batch
+        was collected is shared out between Stages I and II in the proportion of the workers'
+        own times; each stage's peak is the largest worker's."""
+        got = [f.result() for f in futures]
+        now = time.perf_counter()
+        wall, self.last = now - self.last, now
         spent: dict[str, float] = {}
         for _, times, peaks in got:
             for k, v in times.items():
@@ -706,10 +718,12 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
                         "each one); mining on threads in this process", out)
             procs, batch_procs = False, contextlib.nullcontext()
     try:
+        # with workers, every batch is queued at once and written as soon as its parts are done
+        queued = {b: runner.submit(batches[b]) for b in todo} if procs else {}
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():
-                table = (runner.run(ids, meter) if procs
+                table = (runner.collect(queued.pop(b), meter) if procs
                          else _run_batch(robot, pool, recall, ids, cfg, meter))
                 atomic_write_parquet(path, table)
             if progress:
