@@ -178,16 +178,18 @@ def test_edit_dataset_cli(export, frames, tmp_path):
     home = tmp_path / "home"
     shutil.copytree(export, home / REPO_ID)
     n = len(_episode_bounds(frames))
+    cut = n // 2  # the mined subset is capped (5 % of the pool): a few human episodes only
+    assert n >= 4
     _cli(["lerobot-edit-dataset", "--repo_id", REPO_ID, "--operation.type", "split",
-          "--operation.splits", json.dumps({"train": list(range(12)),
-                                            "val": list(range(12, n))})], home)
+          "--operation.splits", json.dumps({"train": list(range(cut)),
+                                            "val": list(range(cut, n))})], home)
     _cli(["lerobot-edit-dataset", "--repo_id", f"{REPO_ID}_merged", "--operation.type", "merge",
           "--operation.repo_ids", f"['{REPO_ID}_train', '{REPO_ID}_val']"], home)
     _cli(["lerobot-edit-dataset", "--repo_id", REPO_ID, "--new_repo_id", f"{REPO_ID}_del",
           "--operation.type", "delete_episodes", "--operation.episode_indices", "[1, 3]"], home)
     info = {s: json.loads((home / f"{REPO_ID}_{s}" / "meta/info.json").read_text())
             for s in ("train", "val", "merged", "del")}
-    assert info["train"]["total_episodes"] == 12 and info["val"]["total_episodes"] == n - 12
+    assert info["train"]["total_episodes"] == cut and info["val"]["total_episodes"] == n - cut
     assert info["merged"]["total_frames"] == len(frames["index"])
     assert info["del"]["total_episodes"] == n - 2
     got = _rows(home / f"{REPO_ID}_merged")
