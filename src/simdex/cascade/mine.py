@@ -388,10 +388,6 @@ def _worker_init(robot_cls: type, robot_path: str, pool_cls: type, pool_path: st
     _WORKER.update(robot=robot, pool=pool, cfg=one, recall=recall)
 
 
-def _worker_ready() -> int:
-    return len(_WORKER)
-
-
 def _worker_part(anchors: np.ndarray) -> tuple[pa.Table, dict, dict]:
     """Stages I and II of a run of consecutive anchors: its table, its stage times and peaks."""
     w, meter = _WORKER, _Meter()
@@ -461,9 +457,10 @@ class _BatchProcesses:
 
 
 def _worker_ready_wait(_: int) -> int:
-    # holds each worker a moment, so that the pool's workers all start, not one doing all
+    """A started worker's state size (after its initializer). It holds the worker a moment, so
+    that every worker of the pool starts, not one doing all."""
     time.sleep(0.2)
-    return _worker_ready()
+    return len(_WORKER)
 
 
 def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg: MineConfig,
