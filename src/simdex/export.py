@@ -135,11 +135,7 @@ class ExportConfig:
         if w < 2 or h < 2 or w % 2 or h % 2:
             raise SimdexError(f"video_size {self.video_size}: width and height must be even "
                               "and at least 2")
-        if self.human_playback != "auto":
-            hp = self.human_playback
-            if isinstance(hp, (bool, str)) or not (np.isfinite(float(hp)) and float(hp) >= 1):
-                raise SimdexError(f"human_playback must be 'auto' or a number >= 1, not "
-                                  f"{hp!r}")
+        train_data.check_playback(self.human_playback)
 
 
 @dataclass(frozen=True)

@@ -379,7 +379,7 @@ def _worker_init(robot_cls: type, robot_path: str, pool_cls: type, pool_path: st
 
     die_with_parent(parent)
     robot = robot_cls.open(robot_path, verify=False)
-    if cfg.align and isinstance(robot, RobotStore) and robot.alignment is not None:
+    if cfg.align and isinstance(robot, RobotStore):  # as _aligned: itself without one
         robot = robot.aligned()
     pool = pool_cls.open(pool_path, verify=False)
     one = replace(cfg, threads=1)
@@ -700,33 +700,30 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
     workers = cfg.threads or default_workers()
     procs = _use_processes(cfg, ix_dir, pool, sum(len(batches[b]) for b in todo), workers)
     with meter("index"):
-        recall = Recall(cfg.recall, fingers=robot_fingers(robot),
-                        threads=cfg.threads or default_workers()).build(
+        recall = Recall(cfg.recall, fingers=robot_fingers(robot), threads=workers).build(
             pool, include=pool_include(pool, cfg), index_dir=ix_dir,
             rebuild_index=rebuild_index, language=not procs)
-    batch_procs = (_BatchProcesses(robot, pool, cfg, ix_dir, workers) if procs
-                   else contextlib.nullcontext())
-    with meter("workers") if procs else contextlib.nullcontext():
-        try:
-            runner = batch_procs.__enter__()  # its workers start (and load the index) here
-        except BrokenProcessPool:
-            log.warning("%s: the worker processes did not start (a script that calls "
-                        "simdex.mine outside `if __name__ == \"__main__\":` is re-run by "
-                        "each one); mining on threads in this process", out)
-            procs, batch_procs = False, contextlib.nullcontext()
-    try:
+    with contextlib.ExitStack() as stack:
+        runner = None
+        if procs:
+            with meter("workers"):
+                try:  # the workers start (and load the index) here
+                    runner = stack.enter_context(
+                        _BatchProcesses(robot, pool, cfg, ix_dir, workers))
+                except BrokenProcessPool:
+                    log.warning("%s: the worker processes did not start (a script that calls "
+                                "simdex.mine outside `if __name__ == \"__main__\":` is re-run "
+                                "by each one); mining on threads in this process", out)
         # with workers, every batch is queued at once and written as soon as its parts are done
-        queued = {b: runner.submit(batches[b]) for b in todo} if procs else {}
+        queued = {b: runner.submit(batches[b]) for b in todo} if runner else {}
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():
-                table = (runner.collect(queued.pop(b), meter) if procs
+                table = (runner.collect(queued.pop(b), meter) if runner
                          else _run_batch(robot, pool, recall, ids, cfg, meter))
                 atomic_write_parquet(path, table)
             if progress:
                 progress("recall+rank", b + 1, len(batches))
-    finally:
-        batch_procs.__exit__(None, None, None)
     return finish_run(robot, pool, out, cfg, inputs, anchors, len(batches), recall,
                       recall.index_kind, meter, progress)
 

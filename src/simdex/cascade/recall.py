@@ -513,8 +513,7 @@ def _union_ranks(P: np.ndarray, M: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
 
     ``P`` is a prefix of ``M``'s columns; both pad with −1.
     """
-    b, m = M.shape
-    p = P.shape[1]
+    m, p = M.shape[1], P.shape[1]
     # one sort of (id, column) packed in an int64: the ids come out sorted, and of an id's
     # repeats the first is its earliest column, the pose list's where it is in it (one
     # sort instead of a sort, an argsort and a search; pads, −1, pack below every id)

@@ -122,18 +122,24 @@ class Batch:
         return Batch(**{n: cat(n) for n in names})
 
 
+def check_playback(setting: float | str, name: str = "human_playback") -> None:
+    """Refuse a playback setting that is neither "auto" nor a finite number ``>= 1``."""
+    if setting == "auto":
+        return
+    if isinstance(setting, (bool, str)) or not (np.isfinite(float(setting))
+                                                and float(setting) >= 1.0):
+        raise SimdexError(f"{name} must be 'auto' or a number >= 1, not {setting!r}")
+
+
 def playback_rate(robot: Store, setting: float | str = "auto") -> float:
     """The rate human windows are played at for ``robot``: ``setting`` itself (a number
     ``>= 1``), or under "auto" the robot store's fitted speed ratio (``simdex robot align``; at
     least 1, and 1 where the store has no alignment). A teleoperated robot moves a few times
     slower than an EgoDex subject, so a human chunk at its own pace holds several robot
     chunks' motion."""
+    check_playback(setting)
     if setting != "auto":
-        rate = float(setting)
-        if isinstance(setting, bool) or not (np.isfinite(rate) and rate >= 1.0):
-            raise SimdexError(f"human playback must be 'auto' or a number >= 1, not "
-                              f"{setting!r}")
-        return rate
+        return float(setting)
     ratio = (robot.manifest.get("alignment") or {}).get("speed_ratio")
     return max(1.0, float(ratio)) if ratio else 1.0
 

@@ -52,8 +52,10 @@ from simdex.train.data import (
     ChunkSource,
     NormStats,
     StreamSampler,
+    check_playback,
     draw_batch,
     load_mined,
+    playback_rate,
     validation_split,
 )
 from simdex.train.model import PolicyConfig
@@ -105,10 +107,7 @@ class TrainConfig:
             raise SimdexError(f"target must be one of {TARGETS}, not {self.target!r}")
         if not 0.0 <= self.ema < 1.0:
             raise SimdexError(f"ema decay must be in [0, 1), not {self.ema}")
-        hp = self.human_playback
-        if hp != "auto" and (isinstance(hp, (bool, str)) or not float(hp) >= 1.0
-                             or not math.isfinite(float(hp))):
-            raise SimdexError(f"human_playback must be 'auto' or a number >= 1, not {hp!r}")
+        check_playback(self.human_playback)
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
@@ -125,8 +124,6 @@ def human_playback(robot: Store, c: TrainConfig) -> float:
     """The playback rate of the human stream for ``robot`` (``TrainConfig.human_playback``):
     the configured rate, or under "auto" the robot store's fitted speed ratio (at least 1;
     1 where the store has no alignment)."""
-    from simdex.train.data import playback_rate
-
     return playback_rate(robot, c.human_playback)
 
 
