@@ -1,5 +1,6 @@
 """Persisted pose indexes: built once beside the pool, loaded after, never used when wrong."""
 
+import json
 import logging
 import shutil
 
@@ -41,9 +42,9 @@ def test_saved_index_equals_the_in_memory_one_and_is_loaded_next_time(pool_copy,
         "memory", "built", "loaded")
     for name, ix in memory.indexes.items():
         got = second.indexes[name]
-        assert isinstance(got.vectors, np.memmap) and got.vectors.dtype == np.float16
+        assert isinstance(got.packed, np.memmap) and got.packed.dtype == np.float16
         np.testing.assert_array_equal(got.ids, ix.ids)
-        np.testing.assert_array_equal(got.vectors, ix.vectors)
+        np.testing.assert_array_equal(got.packed, ix.packed)
         np.testing.assert_array_equal(got.offsets, ix.offsets)
         if ix.centroids is not None:
             np.testing.assert_array_equal(got.centroids, ix.centroids)
@@ -59,7 +60,7 @@ def _only_set(root):
     return sets[0]
 
 
-@pytest.mark.parametrize("damage", ["flip", "truncate", "index.json", "missing"])
+@pytest.mark.parametrize("damage", ["flip", "truncate", "index.json", "missing", "version 1"])
 def test_a_damaged_index_is_reported_and_rebuilt(pool_copy, g1_store, caplog, damage):
     root = pool_copy.path / "indexes"
     want = search(Recall(IVF).build(pool_copy, index_dir=root), g1_store)
@@ -73,6 +74,9 @@ def test_a_damaged_index_is_reported_and_rebuilt(pool_copy, g1_store, caplog, da
         f.write_bytes(f.read_bytes()[:-100])
     elif damage == "index.json":
         (d / "index.json").write_text("{not json")
+    elif damage == "version 1":  # the row-major layout of before: not read as today's
+        info = json.loads((d / "index.json").read_text())
+        (d / "index.json").write_text(json.dumps({**info, "version": 1}))
     else:
         (d / "left.ids.npy").unlink()
     with caplog.at_level(logging.WARNING, logger="simdex.cascade.recall"):
@@ -145,13 +149,13 @@ def test_extending_into_files_equals_extending_in_memory(tmp_path):
     old = PoseIndex(6, cent, "float16").add(np.arange(2000), v[:2000])
     ic.save({"both": old}, tmp_path / "set", {"k": 1}, ic.settings_key({"k": 1}))
     mapped = ic.load(tmp_path / "set", ic.settings_key({"k": 1}))["both"]
-    assert isinstance(mapped.vectors, np.memmap)
+    assert isinstance(mapped.packed, np.memmap)
     new_ids, new_v = np.arange(2000, 3000), v[2000:]
     mem = ic.extend(mapped, new_ids, new_v)
     (tmp_path / "out").mkdir()
     disk = ic.extend(mapped, new_ids, new_v, tmp_path / "out", "both")
-    assert isinstance(disk.vectors, np.memmap)
-    for what in ("ids", "vectors", "offsets"):
+    assert isinstance(disk.packed, np.memmap)
+    for what in ("ids", "packed", "offsets"):
         np.testing.assert_array_equal(getattr(disk, what), getattr(mem, what))
     assert disk.ntotal == 3000 and np.all(np.diff(disk.offsets) >= np.diff(old.offsets))
     q = rng.normal(size=(5, 6)).astype(np.float32)

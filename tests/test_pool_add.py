@@ -123,7 +123,7 @@ def test_the_persisted_ivf_index_is_extended_with_its_centroids(tmp_path, g1_sto
                               {n: i.centroids for n, i in old.indexes.items()})
     for name, w in want.items():
         np.testing.assert_array_equal(rec.indexes[name].ids, w.ids)
-        np.testing.assert_array_equal(rec.indexes[name].vectors, w.vectors)
+        np.testing.assert_array_equal(rec.indexes[name].packed, w.packed)
     assert len(list((pool.path / "indexes").glob("pose-*"))) == 1  # the old set is removed
     again = Recall(cfg).build(pool, index_dir=pool.path / "indexes")
     assert again.index_status == "loaded"

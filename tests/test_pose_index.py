@@ -43,7 +43,7 @@ def test_flat_and_ivf_return_the_exact_top_k_of_the_probed_lists(real_desc, nlis
         else:
             rows = np.concatenate([np.arange(index.offsets[lst], index.offsets[lst + 1])
                                    for lst in index.probe(q[r:r + 1], nprobe)[0]])
-            want = brute(index.vectors[rows], index.ids[rows], q[r], 50)
+            want = brute(index.rows(rows), index.ids[rows], q[r], 50)
         np.testing.assert_array_equal(got[r], want)
         assert np.all(np.diff(score[r]) <= 0)
     # the batch does not change a query's list
@@ -95,7 +95,30 @@ def test_centroids_and_layout_are_deterministic(real_desc):
     b = PoseIndex(30, PoseIndex.train(desc, 8, seed=3)).add(ids[order], desc[order])
     np.testing.assert_array_equal(a.centroids, b.centroids)
     np.testing.assert_array_equal(a.ids, b.ids)
-    np.testing.assert_array_equal(a.vectors, b.vectors)
+    np.testing.assert_array_equal(a.packed, b.packed)
+
+
+def test_packed_layout_holds_each_list_dimension_major(real_desc, monkeypatch):
+    import simdex.cascade.pose_index as pi
+
+    ids, desc = real_desc
+    ix = PoseIndex(30, PoseIndex.train(desc, 8, seed=3), "float16").add(ids, desc)
+    by_id = dict(zip(ids.tolist(), range(len(ids)), strict=True))
+    rows = ix.rows(np.arange(ix.ntotal))
+    # position p holds the vector of sample ids[p], as the codes
+    np.testing.assert_array_equal(rows, desc[[by_id[i] for i in ix.ids]].astype(np.float16))
+    for lst in range(ix.nlist):
+        lo, hi = ix.offsets[lst], ix.offsets[lst + 1]
+        blk = ix.list_block(lst)
+        assert blk.shape == (30, hi - lo) and np.shares_memory(blk, ix.packed)
+        np.testing.assert_array_equal(blk, rows[lo:hi].T)
+    np.testing.assert_array_equal(PoseIndex.pack(rows, ix.offsets), ix.packed)
+    # a list split into chunks (strided rows of its block) scans to the same lists
+    q = desc[::97]
+    want = ix.search(q, 40, nprobe=3)
+    monkeypatch.setattr(pi, "CHUNK", 101)
+    for a, b in zip(ix.search(q, 40, nprobe=3), want, strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_threads_split_the_batch_without_changing_a_list(real_pool):
@@ -161,6 +184,6 @@ def test_sub_runs_and_exact_blocks_do_not_change_a_list(monkeypatch):
     assert (torch.get_num_threads(), [i["num_threads"] for i in threadpool_info()]) == before
     # the per-row form of exact_scores is the one-query form, row by row
     rows = rng.choice(6000, 11)  # any rows
-    per_row = pose_index.exact_scores(ix.vectors[rows], np.repeat(q[:1], 11, axis=0))
-    np.testing.assert_array_equal(per_row, pose_index.exact_scores(ix.vectors[rows], q[0]))
+    per_row = pose_index.exact_scores(ix.rows(rows), np.repeat(q[:1], 11, axis=0))
+    np.testing.assert_array_equal(per_row, pose_index.exact_scores(ix.rows(rows), q[0]))
     assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()

@@ -74,7 +74,7 @@ def _delta(before: dict, after: dict) -> dict:
 
 def index_bytes(indexes: dict) -> dict:
     """Bytes of the pose indexes' vectors and ids (and centroids), over the three indexes."""
-    vec = sum(int(ix.vectors.nbytes) for ix in indexes.values())
+    vec = sum(int(ix.packed.nbytes) for ix in indexes.values())
     ids = sum(int(ix.ids.nbytes) + int(ix.offsets.nbytes) for ix in indexes.values())
     cen = sum(0 if ix.centroids is None else int(ix.centroids.nbytes) for ix in indexes.values())
     return {"vectors": vec, "ids": ids, "centroids": cen,

@@ -12,7 +12,7 @@ An index set lives in ``<pool>/indexes/pose-<key>/`` (layout in ``docs/formats.m
     <name>.centroids.npy        float32 (nlist, dim)   only for an IVF index
     <name>.offsets.npy          int64 (nlist + 1,)
     <name>.ids.npy              int64 (n,)             list order, each list sorted by id
-    <name>.vectors.npy          float16 | float32 (n, dim)
+    <name>.vectors.npy          float16 | float32 (n · dim,)  each list dimension-major
 
 ``<name>`` is each of :data:`simdex.cascade.recall.PARTS` (both, left, right). The key is the
 sha256 of everything that changes an index: the pool's checksum, which samples are indexed (the
@@ -50,7 +50,8 @@ from simdex.io import atomic_write_json, load_npy, read_json, sha256_file
 log = logging.getLogger(__name__)
 
 FORMAT = "simdex-pose-index"
-VERSION = 1
+VERSION = 2
+"""2: each list's vectors dimension-major (``PoseIndex.packed``); a version-1 set is rebuilt."""
 VERIFY_BYTES = 256 << 20
 """Index sets up to this size are checked against their full sha256 on every load."""
 PROBES = 64
@@ -112,7 +113,7 @@ def save(indexes: dict[str, PoseIndex], d: Path, settings: dict, key: str) -> No
     """Write in-memory ``indexes`` as the set ``d`` (atomically: a temporary directory renamed)."""
     tmp = tmp_dir(d)
     for name, ix in indexes.items():
-        arrays = {"offsets": ix.offsets, "ids": ix.ids, "vectors": ix.vectors}
+        arrays = {"offsets": ix.offsets, "ids": ix.ids, "vectors": ix.packed}
         if ix.centroids is not None:
             arrays["centroids"] = ix.centroids
         for what, arr in arrays.items():
@@ -169,10 +170,10 @@ def load(d: Path, key: str, full: bool | None = None) -> dict[str, PoseIndex]:
         ix = PoseIndex(int(part["dim"]), cent, part["codes"])
         ix.offsets = load_npy(d / f"{name}.offsets.npy", mmap=False)
         ix.ids = load_npy(d / f"{name}.ids.npy")
-        ix.vectors = load_npy(d / f"{name}.vectors.npy")
+        ix.packed = load_npy(d / f"{name}.vectors.npy")
         n = int(part["ntotal"])
-        if (len(ix.ids) != n or ix.vectors.shape != (n, ix.dim) or ix.offsets[-1] != n
-                or len(ix.offsets) != ix.nlist + 1 or ix.vectors.dtype != np.dtype(ix.codes)):
+        if (len(ix.ids) != n or ix.packed.shape != (n * ix.dim,) or ix.offsets[-1] != n
+                or len(ix.offsets) != ix.nlist + 1 or ix.packed.dtype != np.dtype(ix.codes)):
             raise StoreError(f"{d}: {name} index arrays disagree with index.json")
         out[name] = ix
     return out
@@ -196,7 +197,7 @@ def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray, out: Path | Non
         new = PoseIndex(old.dim, old.centroids, old.codes)
         old_lists = np.repeat(np.arange(old.nlist), np.diff(old.offsets))
         return new.add(np.concatenate([np.asarray(old.ids), ids]),
-                       np.concatenate([np.asarray(old.vectors), vectors]),
+                       np.concatenate([old.rows(np.arange(old.ntotal)), vectors]),
                        np.concatenate([old_lists, lists]))
     order = np.argsort(lists, kind="stable")  # by list; ids stay increasing within a list
     ids, vectors, lists = ids[order], vectors[order], lists[order]
@@ -209,19 +210,21 @@ def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray, out: Path | Non
     if old.centroids is not None:
         np.save(out / f"{name}.centroids.npy", old.centroids, allow_pickle=False)
     f_ids = np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,))
-    f_vec = np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", old.codes,
-                                      (n, old.dim))
+    d = old.dim
+    f_vec = np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", old.codes, (n * d,))
     for lst in range(old.nlist):
         lo, hi, at = int(old.offsets[lst]), int(old.offsets[lst + 1]), int(offsets[lst])
-        f_ids[at:at + hi - lo] = old.ids[lo:hi]
-        f_vec[at:at + hi - lo] = old.vectors[lo:hi]
         a, b = int(new_start[lst]), int(new_start[lst + 1])
+        f_ids[at:at + hi - lo] = old.ids[lo:hi]
         f_ids[at + hi - lo:at + hi - lo + b - a] = ids[a:b]
-        f_vec[at + hi - lo:at + hi - lo + b - a] = vectors[a:b]
+        # the grown list, dimension-major: each row its old part, then its new vectors
+        block = f_vec[at * d:(at + hi - lo + b - a) * d].reshape(d, hi - lo + b - a)
+        block[:, :hi - lo] = old.list_block(lst)
+        block[:, hi - lo:] = vectors[a:b].T
     f_ids.flush()
     f_vec.flush()
     grown = PoseIndex(old.dim, old.centroids, old.codes)
-    grown.ids, grown.vectors, grown.offsets = f_ids, f_vec, offsets
+    grown.ids, grown.packed, grown.offsets = f_ids, f_vec, offsets
     return grown
 
 

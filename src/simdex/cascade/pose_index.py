@@ -6,7 +6,11 @@
 
 FAISS trains the partition (k-means) and assigns every vector to its list. The search is a
 batched scan: for each list, the descriptors are multiplied in one BLAS product with every
-query of the batch that probes that list, not scanned once per query. On the 32M benchmark
+query of the batch that probes that list, not scanned once per query. Each list is stored
+dimension-major (``(dim, n_l)``, :attr:`PoseIndex.packed`): the product of a few queries with
+a ``(dim, n_l)`` block runs about twice as fast in OpenBLAS as with the ``(n_l, dim)``
+transpose, which it repacks on every call (1.9–2.0 against 2.5–2.6 ms per anchor, the 32M
+benchmark index, one thread, the same lists returned). On the 32M benchmark
 pool this is about as fast as FAISS's own per-query scan of the same lists (``IndexIVFFlat``,
 ``docs/benchmarks.md``), and it is what makes a list exact and the same whatever the batch or
 the shards (below), which FAISS's float32 heap does not promise. ``centroids=None`` gives one
@@ -54,11 +58,11 @@ MAX_ELEMS = 1 << 24
 
 
 def _to_float32(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """``block (m, d)`` as float32, exactly; float16 codes through torch's vectorised cast.
+    """A 2-D ``block`` as float32, exactly; float16 codes through torch's vectorised cast.
 
     numpy converts float16 element by element (about 0.5 G values/s here); torch's cast uses
     the CPU's F16C instructions, about 10× faster, and Stage I converts every probed list once
-    per round. ``out`` (at least ``(m, d)`` float32, C-contiguous) is reused when given.
+    per round. ``out`` (at least ``block.size`` float32, C-contiguous) is reused when given.
     """
     if block.dtype == np.float32:
         return block
@@ -139,9 +143,13 @@ class PoseIndex:
 
     Attributes
     ----------
-    ids : int64 ``(n,)`` and vectors : ``codes`` ``(n, dim)``, both in list order (each list
-        sorted by id), in memory or memory-mapped (:func:`simdex.cascade.index_cache.load`);
-        offsets : int64 ``(nlist + 1,)``, list ``l`` is ``offsets[l]:offsets[l+1]``
+    ids : int64 ``(n,)``, in list order (each list sorted by id); a vector's *position* is its
+        place in this order
+    packed : ``codes`` ``(n · dim,)``, the vectors list by list, each list dimension-major:
+        list ``l`` is ``packed[offsets[l]·dim : offsets[l+1]·dim].reshape(dim, n_l)``
+        (:meth:`list_block`; :meth:`rows` gathers vectors by position). ``ids`` and
+        ``packed`` are in memory or memory-mapped (:func:`simdex.cascade.index_cache.load`)
+    offsets : int64 ``(nlist + 1,)``, list ``l`` holds positions ``offsets[l]:offsets[l+1]``
     """
 
     def __init__(self, dim: int, centroids: np.ndarray | None = None, codes: str = "float32"):
@@ -152,7 +160,7 @@ class PoseIndex:
         self.centroids = None if centroids is None else np.ascontiguousarray(centroids,
                                                                              np.float32)
         self.ids = np.zeros(0, np.int64)
-        self.vectors = np.zeros((0, dim), codes)
+        self.packed = np.zeros(0, codes)
         self.offsets = np.zeros(self.nlist + 1, np.int64)
         self._quantizer = None
 
@@ -167,6 +175,41 @@ class PoseIndex:
     @property
     def kind(self) -> str:
         return "flat" if self.centroids is None else f"ivf{self.nlist}"
+
+    # -- the packed layout ------------------------------------------------------------------
+    def flat_positions(self, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where positions ``pos (m,)`` start in :attr:`packed` and the stride between their
+        coordinates (their list's length): coordinate ``j`` of ``pos[i]`` is
+        ``packed[start[i] + j * stride[i]]``. Both int64 ``(m,)``."""
+        pos = np.asarray(pos, np.int64)
+        lst = np.searchsorted(self.offsets, pos, side="right") - 1
+        lo = self.offsets[lst]
+        return lo * self.dim + (pos - lo), self.offsets[lst + 1] - lo
+
+    def rows(self, pos: np.ndarray) -> np.ndarray:
+        """The vectors at positions ``pos (m,)``, as ``codes`` ``(m, dim)``."""
+        start, stride = self.flat_positions(pos)
+        packed = np.asarray(self.packed).view(np.ndarray)
+        out = np.empty((len(start), self.dim), self.codes)
+        for j in range(self.dim):  # one gather per coordinate: no (m, dim) index array
+            out[:, j] = packed[start + j * stride]
+        return out
+
+    def list_block(self, lst: int) -> np.ndarray:
+        """List ``lst``'s vectors, dimension-major: a ``(dim, n_l)`` view of :attr:`packed`."""
+        lo, hi = int(self.offsets[lst]), int(self.offsets[lst + 1])
+        return np.asarray(self.packed).view(np.ndarray)[lo * self.dim:hi * self.dim].reshape(
+            self.dim, hi - lo)
+
+    @staticmethod
+    def pack(vectors: np.ndarray, offsets: np.ndarray, out: np.ndarray | None = None
+             ) -> np.ndarray:
+        """``vectors (n, dim)`` in list order, as :attr:`packed` ``(n · dim,)`` (into ``out``)."""
+        n, dim = vectors.shape
+        out = np.empty(n * dim, vectors.dtype) if out is None else out
+        for lo, hi in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
+            out[lo * dim:hi * dim].reshape(dim, hi - lo)[:] = vectors[lo:hi].T
+        return out
 
     # -- building -------------------------------------------------------------------------
     @staticmethod
@@ -201,8 +244,8 @@ class PoseIndex:
         b = IndexBuilder(self)
         b.add(ids, vectors, lists)
         if self.ntotal:
-            b.add(self.ids, self.vectors, np.repeat(np.arange(self.nlist),
-                                                    np.diff(self.offsets)))
+            b.add(self.ids, self.rows(np.arange(self.ntotal)),
+                  np.repeat(np.arange(self.nlist), np.diff(self.offsets)))
         return b.finish()
 
     # -- search ---------------------------------------------------------------------------
@@ -266,9 +309,9 @@ class PoseIndex:
             thread_map(run, np.array_split(np.arange(a), min(max(1, threads), a)), threads)
         return ids, score
 
-    def _chunk_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _chunk_table(self) -> tuple[np.ndarray, ...]:
         """Every list cut into chunks of at most :data:`CHUNK` vectors: each chunk's bounds
-        ``lo, hi``, and each list's first chunk and chunk count (all int64)."""
+        ``lo, hi`` and list, and each list's first chunk and chunk count (all int64)."""
         sizes = np.diff(self.offsets)
         n_chunks = np.maximum(1, -(-sizes // CHUNK)) * (sizes > 0)
         first_chunk = np.concatenate([[0], np.cumsum(n_chunks)[:-1]])
@@ -276,15 +319,15 @@ class PoseIndex:
         within = np.arange(len(lst)) - first_chunk[lst]
         chunk_lo = self.offsets[lst] + within * CHUNK
         chunk_hi = np.minimum(chunk_lo + CHUNK, self.offsets[lst + 1])
-        return chunk_lo, chunk_hi, first_chunk, n_chunks
+        return chunk_lo, chunk_hi, lst, first_chunk, n_chunks
 
     def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
                     ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``."""
         a = len(q)
-        chunk_lo, chunk_hi, first_chunk, n_chunks = chunks
+        chunk_lo, chunk_hi, chunk_list, first_chunk, n_chunks = chunks
         # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
-        vectors = np.asarray(self.vectors).view(np.ndarray)
+        packed = np.asarray(self.packed).view(np.ndarray)
         ids = np.full((a, k), -1, np.int64)
         score = np.full((a, k), -np.inf)
         # (query, chunk) work items: every chunk of every probed list (an empty list has none)
@@ -327,13 +370,15 @@ class PoseIndex:
         def scan_group(grp: np.ndarray, set_threshold: bool) -> list:
             """One chunk against every query of ``grp`` that probes it: the survivors."""
             c = int(chunk[grp[0]])
-            lo, hi = int(chunk_lo[c]), int(chunk_hi[c])
-            V = _to_float32(vectors[lo:hi], buf32)  # float16 codes: exact
+            lo, hi, lst = int(chunk_lo[c]), int(chunk_hi[c]), int(chunk_list[c])
+            l0, l1 = int(self.offsets[lst]), int(self.offsets[lst + 1])
+            block = packed[l0 * self.dim:l1 * self.dim].reshape(self.dim, l1 - l0)
+            VT = _to_float32(block[:, lo - l0:hi - l0], buf32)  # (dim, hi - lo); exact
             step = max(1, MAX_ELEMS // max(1, hi - lo))
             out = []
             for g in range(0, len(grp), step):
                 qs = qi[grp[g:g + step]]
-                S = q[qs] @ V.T                                     # (|qs|, hi - lo)
+                S = q[qs] @ VT                                      # (|qs|, hi - lo)
                 if set_threshold and hi - lo >= k:
                     thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
                 # (2-D np.nonzero is several times slower than flatnonzero + divmod)
@@ -379,7 +424,9 @@ class PoseIndex:
         keep = bs >= last[bq] - 2 * SCORE_EPS
         bq, bp = bq[keep], bp[keep]
         seg = np.searchsorted(bq, np.arange(a + 1))
-        ex = exact_scores(vectors[bp], q[bq])
+        # consecutive queries share most survivors: each position gathered once, in order
+        uniq, inv = np.unique(bp, return_inverse=True)
+        ex = exact_scores(self.rows(uniq)[inv], q[bq])
         cand = self.ids[bp]
         for j in range(a):
             lo, hi = seg[j], seg[j + 1]
@@ -435,5 +482,5 @@ class IndexBuilder:
             if np.any(np.diff(ids[lo:hi]) < 0):
                 o = np.argsort(ids[lo:hi], kind="stable")
                 ids[lo:hi], vectors[lo:hi] = ids[lo:hi][o], vectors[lo:hi][o]
-        ix.ids, ix.vectors, ix.offsets = ids, vectors, offsets
+        ix.ids, ix.packed, ix.offsets = ids, PoseIndex.pack(vectors, offsets), offsets
         return ix

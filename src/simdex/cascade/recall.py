@@ -214,7 +214,7 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
         files[name] = (
             np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,)),
             np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", codes,
-                                      (n, ix.dim)))
+                                      (n * ix.dim,)))
     cursor = {name: empty[name].offsets[:-1].copy() for name in empty}
     # blocks come in id order, so every list is filled in id order: sorted, as in memory
     for b, (ids, desc, m) in enumerate(_descriptor_blocks(pool, indexed, block, fingers, codes)):
@@ -226,12 +226,15 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
             dest = cursor[name][sl] + (np.arange(len(sl)) - start[sl])
             f_ids, f_vec = files[name]
             f_ids[dest] = ids[m[name]][order]
-            f_vec[dest] = desc[m[name]][:, cols][order]
+            vec = desc[m[name]][:, cols][order]
+            start, stride = empty[name].flat_positions(dest)
+            for j in range(vec.shape[1]):  # each list dimension-major (PoseIndex.packed)
+                f_vec[start + j * stride] = vec[:, j]
             cursor[name] += np.bincount(sl, minlength=empty[name].nlist)
     for name, (f_ids, f_vec) in files.items():
         f_ids.flush()
         f_vec.flush()
-        empty[name].ids, empty[name].vectors = f_ids, f_vec
+        empty[name].ids, empty[name].packed = f_ids, f_vec
     return empty
 
 
