@@ -193,6 +193,33 @@ def test_stage2_matches_a_direct_computation(g1_store, real_pool):
         assert (ranks.sum(axis=0) == total).all() and set(ranks[0]) == set(range(1, 61))
 
 
+def test_compiled_distances_equal_numpys_four_passes():
+    """The compiled loop (one pass per candidate row) against the numpy formula it replaced:
+    the gathered rows' difference, squared, summed per component; a NaN in a hand the
+    candidate lacks stays behind the +inf of the missing hand."""
+    from simdex.cascade.ranking import BOUNDS, FEATURE_DIM, MotionFeatures
+
+    rng = np.random.default_rng(0)
+    flat = rng.normal(size=(300, 2, FEATURE_DIM)).astype(np.float32)
+    valid = np.full(300, 3, np.uint8)
+    valid[7] = 1  # no right hand: its features are garbage
+    flat[7, 1] = np.nan
+    cand = MotionFeatures(flat, valid, None)
+    anchor = MotionFeatures(flat[[3]] + 0.1, np.array([3], np.uint8), None)
+    rows = rng.choice(300, 120)
+    rows[5] = 7
+    got = component_distances(anchor, 0, cand, rows)
+    want = np.zeros((4, len(rows)))
+    for h in range(2):
+        diff = flat[rows, h] - anchor.flat[0, h]
+        sq = np.add.reduceat(diff * diff, BOUNDS, axis=1)
+        miss = (valid[rows] & (1 << h)) == 0
+        want += np.where(miss[None], np.inf, np.sqrt(sq.T))
+    assert np.isinf(got[:, 5]).all() and not np.isnan(got).any()
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    np.testing.assert_array_equal(component_distances(anchor, 0, cand)[:, rows], got)
+
+
 def test_dedup_keeps_the_best_of_each_episode():
     order = np.array([3, 0, 2, 1, 4])
     episodes = np.array([7, 7, 5, 5, 9])

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from simdex.io import thread_map
@@ -168,6 +169,44 @@ def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
     return out, ok
 
 
+_B1, _B2, _B3 = (int(b) for b in BOUNDS[1:])  # constants of the compiled loop below
+
+
+@numba.njit(nogil=True, boundscheck=False, cache=True,
+            fastmath={"reassoc", "contract", "nsz", "arcp"})
+def _squared_distances(flat: np.ndarray, h: int, rows: np.ndarray, a: np.ndarray
+                       ) -> np.ndarray:
+    """Per component, the squared distance ``(k, 4)`` float32 of hand ``h`` of the candidate
+    rows ``flat[rows, h]`` (``flat (u, 2, FEATURE_DIM)``) to an anchor's ``a (FEATURE_DIM,)``.
+
+    One pass over each candidate's row, with no copy. numpy needed four (the gathered copy,
+    the difference, the square, the segment sums): 1.1 ms for 1,500 candidates against
+    0.25 ms here. The segment bounds are compile-time constants, so each sum is vectorised
+    (a reassociated float32 sum: it differs from a sequential one in the last bits).
+    """
+    out = np.empty((len(rows), 4), np.float32)
+    for r in range(len(rows)):
+        row = flat[rows[r], h]
+        s0 = np.float32(0.0)
+        for j in range(0, _B1):
+            d = row[j] - a[j]
+            s0 += d * d
+        s1 = np.float32(0.0)
+        for j in range(_B1, _B2):
+            d = row[j] - a[j]
+            s1 += d * d
+        s2 = np.float32(0.0)
+        for j in range(_B2, _B3):
+            d = row[j] - a[j]
+            s2 += d * d
+        s3 = np.float32(0.0)
+        for j in range(_B3, FEATURE_DIM):
+            d = row[j] - a[j]
+            s3 += d * d
+        out[r, 0], out[r, 1], out[r, 2], out[r, 3] = s0, s1, s2, s3
+    return out
+
+
 def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
                         rows: np.ndarray | None = None) -> np.ndarray:
     """Distances ``(4, k)`` (tr, rot, fg, ee) from anchor ``i`` to candidates.
@@ -179,13 +218,8 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
     for h, bit in enumerate((LEFT, RIGHT)):
         if not anchor.valid[i] & bit:
             continue  # a hand invalid in the anchor does not vote
-        if rows is None:
-            diff = cand.flat[:, h] - anchor.flat[i, h]
-        else:  # the gathered copy of this hand's rows is worked on in place
-            diff = cand.flat[rows, h]
-            np.subtract(diff, anchor.flat[i, h], out=diff)
-        np.multiply(diff, diff, out=diff)
-        sq = np.add.reduceat(diff, BOUNDS, axis=1)  # (k, 4)
+        sq = _squared_distances(cand.flat, h, np.arange(len(valid)) if rows is None
+                                else np.asarray(rows, np.int64), anchor.flat[i, h])
         miss = (valid & bit) == 0
         dist += np.where(miss[None], np.inf, np.sqrt(sq.T))
     return dist
