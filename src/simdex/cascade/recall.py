@@ -198,7 +198,12 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
     empty = {name: PoseIndex(cols.stop - cols.start, centroids[name], codes)
              for name, _, cols in PARTS}
     lists: dict[str, list[np.ndarray]] = {name: [] for name, _, _ in PARTS}
-    for _, desc, m in _descriptor_blocks(pool, indexed, block, fingers, codes):
+    # the first pass keeps the descriptors in a scratch file, read back in order by the
+    # second: gathering them from the pool again cost ~30 s of a 200 s build at 32M
+    scratch = out / "descriptors.scratch"
+    kept = np.lib.format.open_memmap(scratch, "w+", codes, (len(indexed), 30))
+    for b, (_, desc, m) in enumerate(_descriptor_blocks(pool, indexed, block, fingers, codes)):
+        kept[b * block:b * block + len(desc)] = desc
         for name, _, cols in PARTS:
             lists[name].append(empty[name].assign(desc[m[name]][:, cols]).astype(np.int32))
     files = {}
@@ -217,7 +222,11 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
                                       (n * ix.dim,)))
     cursor = {name: empty[name].offsets[:-1].copy() for name in empty}
     # blocks come in id order, so every list is filled in id order: sorted, as in memory
-    for b, (ids, desc, m) in enumerate(_descriptor_blocks(pool, indexed, block, fingers, codes)):
+    sv = np.asarray(pool.sample_valid)
+    for b, lo in enumerate(range(0, len(indexed), block)):
+        ids = indexed[lo:lo + block]
+        desc, bits = np.asarray(kept[lo:lo + block]), sv[ids]
+        m = {name: (bits & want) == want for name, want, _ in PARTS}
         for name, _, cols in PARTS:
             lst = lists[name][b].astype(np.int64)
             order = np.argsort(lst, kind="stable")
@@ -231,6 +240,8 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
             for j in range(vec.shape[1]):  # each list dimension-major (PoseIndex.packed)
                 f_vec[start + j * stride] = vec[:, j]
             cursor[name] += np.bincount(sl, minlength=empty[name].nlist)
+    del kept
+    scratch.unlink()
     for name, (f_ids, f_vec) in files.items():
         f_ids.flush()
         f_vec.flush()
