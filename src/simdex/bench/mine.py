@@ -47,7 +47,7 @@ READING = (
     "BLAS and one torch thread each) is free, every batch queued at once. Threads in one "
     "process serialise on the GIL, since a list scan and a Stage II gather are many small "
     "numpy calls (the threads row below; with Stage II's distances compiled, which run "
-    "without the GIL, the gap narrowed from 1.20x to 1.07-1.30x in two runs today); one "
+    "without the GIL, the gap narrowed from 1.20x to 1.07-1.30x in three runs today); one "
     "run per worker and batch left a worker idle "
     "while the other finished a costlier run (2.54-2.88 against 2.32-2.44 ms per anchor "
     "with runs of 1,024, same session). A run is searched in sub-runs of 512; a sub-run "
