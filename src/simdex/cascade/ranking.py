@@ -172,6 +172,17 @@ def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
 _B1, _B2, _B3 = (int(b) for b in BOUNDS[1:])  # constants of the compiled loop below
 
 
+@numba.njit(nogil=True, boundscheck=False, inline="always",
+            fastmath={"reassoc", "contract", "nsz", "arcp"})
+def _segment(row: np.ndarray, a: np.ndarray, lo: int, hi: int) -> np.float32:
+    """``sum((row[lo:hi] - a[lo:hi])²)`` in float32; inlined with constant bounds."""
+    s = np.float32(0.0)
+    for j in range(lo, hi):
+        d = row[j] - a[j]
+        s += d * d
+    return s
+
+
 @numba.njit(nogil=True, boundscheck=False, cache=True,
             fastmath={"reassoc", "contract", "nsz", "arcp"})
 def _squared_distances(flat: np.ndarray, h: int, rows: np.ndarray, a: np.ndarray
@@ -187,23 +198,10 @@ def _squared_distances(flat: np.ndarray, h: int, rows: np.ndarray, a: np.ndarray
     out = np.empty((len(rows), 4), np.float32)
     for r in range(len(rows)):
         row = flat[rows[r], h]
-        s0 = np.float32(0.0)
-        for j in range(0, _B1):
-            d = row[j] - a[j]
-            s0 += d * d
-        s1 = np.float32(0.0)
-        for j in range(_B1, _B2):
-            d = row[j] - a[j]
-            s1 += d * d
-        s2 = np.float32(0.0)
-        for j in range(_B2, _B3):
-            d = row[j] - a[j]
-            s2 += d * d
-        s3 = np.float32(0.0)
-        for j in range(_B3, FEATURE_DIM):
-            d = row[j] - a[j]
-            s3 += d * d
-        out[r, 0], out[r, 1], out[r, 2], out[r, 3] = s0, s1, s2, s3
+        out[r, 0] = _segment(row, a, 0, _B1)
+        out[r, 1] = _segment(row, a, _B1, _B2)
+        out[r, 2] = _segment(row, a, _B2, _B3)
+        out[r, 3] = _segment(row, a, _B3, FEATURE_DIM)
     return out
 
 
