@@ -485,7 +485,8 @@ def _run(args) -> int:
     st = run["time_s"]
     peak = max(run["peak_rss_bytes"].values())
     n_run = run["counts"]["anchors"]
-    all_anchors = len(anchor_samples(robot, args.stride))
+    # the target is every frame an anchor (stride 1), whatever stride the measured run used
+    all_anchors = len(anchor_samples(robot, 1))
     per_anchor = (st.get("recall", 0) + st.get("rank", 0)) / max(1, n_run)
     projected = st.get("index", 0) + st.get("workers", 0) + per_anchor * all_anchors
     rows = [
@@ -510,9 +511,12 @@ def _run(args) -> int:
                   "time per anchor × anchors)", "target": "≤ 60 min",
          "met": "yes" if projected <= 3600 else "no"},
         {"measure": "peak memory (resident set, file pages of the memory-mapped index and "
-                    "pool included)", "value": f"{peak / 2**30:.2f} GiB",
-         "target": "" if args.memory_limit else "≤ 8 GiB",
-         "met": "" if args.memory_limit else "yes" if peak <= 8 * 2**30 else "no"},
+                    "pool included)" + ("; the driver only, not the Ray shard actors"
+                                        if args.engine == "ray" else ""),
+         "value": f"{peak / 2**30:.2f} GiB",
+         "target": "" if args.memory_limit or args.engine == "ray" else "≤ 8 GiB",
+         "met": "" if args.memory_limit or args.engine == "ray"
+         else "yes" if peak <= 8 * 2**30 else "no"},
     ]
     if lim is not None and limited is None:
         rows.append({"measure": f"the same run in a {args.memory_limit:g} GiB memory cgroup",
