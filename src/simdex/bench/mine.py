@@ -489,6 +489,8 @@ def _run(args) -> int:
     all_anchors = len(anchor_samples(robot, 1))
     per_anchor = (st.get("recall", 0) + st.get("rank", 0)) / max(1, n_run)
     projected = st.get("index", 0) + st.get("workers", 0) + per_anchor * all_anchors
+    # the cgroup run has its own target row; under Ray the peak is the driver's alone
+    no_mem_target = bool(args.memory_limit) or args.engine == "ray"
     rows = [
         {"measure": "pool / anchors of the measured run",
          "value": f"{pool.n_samples:,} samples ({pool.n_episodes:,} episodes) / {n_run:,} "
@@ -514,9 +516,8 @@ def _run(args) -> int:
                     "pool included)" + ("; the driver only, not the Ray shard actors"
                                         if args.engine == "ray" else ""),
          "value": f"{peak / 2**30:.2f} GiB",
-         "target": "" if args.memory_limit or args.engine == "ray" else "≤ 8 GiB",
-         "met": "" if args.memory_limit or args.engine == "ray"
-         else "yes" if peak <= 8 * 2**30 else "no"},
+         "target": "" if no_mem_target else "≤ 8 GiB",
+         "met": "" if no_mem_target else "yes" if peak <= 8 * 2**30 else "no"},
     ]
     if lim is not None and limited is None:
         rows.append({"measure": f"the same run in a {args.memory_limit:g} GiB memory cgroup",

@@ -195,18 +195,25 @@ class PoseIndex:
             out[:, j] = packed[start + j * stride]
         return out
 
+    def put_rows(self, packed: np.ndarray, pos: np.ndarray, vectors: np.ndarray) -> None:
+        """Write ``vectors (m, dim)`` at positions ``pos (m,)`` of ``packed`` (this index's
+        layout, e.g. a memory-mapped file being built): the inverse of :meth:`rows`."""
+        start, stride = self.flat_positions(pos)
+        for j in range(self.dim):
+            packed[start + j * stride] = vectors[:, j]
+
     def list_block(self, lst: int) -> np.ndarray:
         """List ``lst``'s vectors, dimension-major: a ``(dim, n_l)`` view of :attr:`packed`."""
         lo, hi = int(self.offsets[lst]), int(self.offsets[lst + 1])
+        # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
         return np.asarray(self.packed).view(np.ndarray)[lo * self.dim:hi * self.dim].reshape(
             self.dim, hi - lo)
 
     @staticmethod
-    def pack(vectors: np.ndarray, offsets: np.ndarray, out: np.ndarray | None = None
-             ) -> np.ndarray:
-        """``vectors (n, dim)`` in list order, as :attr:`packed` ``(n · dim,)`` (into ``out``)."""
+    def pack(vectors: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """``vectors (n, dim)`` in list order, as :attr:`packed` ``(n · dim,)``."""
         n, dim = vectors.shape
-        out = np.empty(n * dim, vectors.dtype) if out is None else out
+        out = np.empty(n * dim, vectors.dtype)
         for lo, hi in zip(offsets[:-1].tolist(), offsets[1:].tolist(), strict=True):
             out[lo * dim:hi * dim].reshape(dim, hi - lo)[:] = vectors[lo:hi].T
         return out
@@ -326,8 +333,6 @@ class PoseIndex:
         """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``."""
         a = len(q)
         chunk_lo, chunk_hi, chunk_list, first_chunk, n_chunks = chunks
-        # a memory-mapped index sliced as a plain array: np.memmap's slicing costs ~50 µs
-        packed = np.asarray(self.packed).view(np.ndarray)
         ids = np.full((a, k), -1, np.int64)
         score = np.full((a, k), -np.inf)
         # (query, chunk) work items: every chunk of every probed list (an empty list has none)
@@ -371,9 +376,8 @@ class PoseIndex:
             """One chunk against every query of ``grp`` that probes it: the survivors."""
             c = int(chunk[grp[0]])
             lo, hi, lst = int(chunk_lo[c]), int(chunk_hi[c]), int(chunk_list[c])
-            l0, l1 = int(self.offsets[lst]), int(self.offsets[lst + 1])
-            block = packed[l0 * self.dim:l1 * self.dim].reshape(self.dim, l1 - l0)
-            VT = _to_float32(block[:, lo - l0:hi - l0], buf32)  # (dim, hi - lo); exact
+            l0 = int(self.offsets[lst])
+            VT = _to_float32(self.list_block(lst)[:, lo - l0:hi - l0], buf32)  # (dim, hi - lo)
             step = max(1, MAX_ELEMS // max(1, hi - lo))
             out = []
             for g in range(0, len(grp), step):

@@ -225,8 +225,7 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
     sv = np.asarray(pool.sample_valid)
     for b, lo in enumerate(range(0, len(indexed), block)):
         ids = indexed[lo:lo + block]
-        desc, bits = np.asarray(kept[lo:lo + block]), sv[ids]
-        m = {name: (bits & want) == want for name, want, _ in PARTS}
+        desc, m = np.asarray(kept[lo:lo + block]), _members(sv[ids])
         for name, _, cols in PARTS:
             lst = lists[name][b].astype(np.int64)
             order = np.argsort(lst, kind="stable")
@@ -235,10 +234,7 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
             dest = cursor[name][sl] + (np.arange(len(sl)) - start[sl])
             f_ids, f_vec = files[name]
             f_ids[dest] = ids[m[name]][order]
-            vec = desc[m[name]][:, cols][order]
-            start, stride = empty[name].flat_positions(dest)
-            for j in range(vec.shape[1]):  # each list dimension-major (PoseIndex.packed)
-                f_vec[start + j * stride] = vec[:, j]
+            empty[name].put_rows(f_vec, dest, desc[m[name]][:, cols][order])
             cursor[name] += np.bincount(sl, minlength=empty[name].nlist)
     del kept
     scratch.unlink()
@@ -255,8 +251,12 @@ def _descriptor_blocks(pool: Store, indexed: np.ndarray, block: int,
     sv = np.asarray(pool.sample_valid)
     for i in range(0, len(indexed), block):
         ids = indexed[i:i + block]
-        desc, bits = pose_descriptors(pool, ids, fingers=fingers).astype(codes), sv[ids]
-        yield ids, desc, {name: (bits & want) == want for name, want, _ in PARTS}
+        yield ids, pose_descriptors(pool, ids, fingers=fingers).astype(codes), _members(sv[ids])
+
+
+def _members(bits: np.ndarray) -> dict[str, np.ndarray]:
+    """Per pose index, which samples of validity ``bits (m,)`` it holds (bool ``(m,)``)."""
+    return {name: (bits & want) == want for name, want, _ in PARTS}
 
 
 def index_kind(centroids: dict[str, np.ndarray | None], nprobe: int) -> str:
