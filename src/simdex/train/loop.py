@@ -236,7 +236,9 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     sampler = StreamSampler([len(s) if s else 0 for s in sources], [1.0, c.human_weight], c.seed)
     torch.manual_seed(c.seed)  # parameter init
     policy = build_policy(c.policy)
+    params = list(policy.parameters())  # listed once: a step need not walk the module tree
     ema = _ema_copy(policy) if c.ema > 0 else None
+    ema_pairs = _ema_pairs(ema, policy) if ema is not None else None
     optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
                               betas=(0.9, 0.95), foreach=True)
     meta = _resume_meta(out, c, inputs)
@@ -285,10 +287,10 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             loss = flow_loss(policy, actions, mask, obs, step_generator(c.seed, step))
             optim.zero_grad(set_to_none=True)
             loss.backward()
-            torch.nn.utils.clip_grad_norm_(policy.parameters(), c.grad_clip)
+            torch.nn.utils.clip_grad_norm_(params, c.grad_clip)
             optim.step()
-            if ema is not None:
-                _ema_update(ema, policy, ema_decay(step, c))
+            if ema_pairs is not None:
+                _ema_update(ema_pairs, ema_decay(step, c))
             step += 1
             between_steps = True
             loss_value = loss.item()
@@ -336,13 +338,23 @@ def _ema_copy(policy):
     return ema
 
 
-def _ema_update(ema, policy, decay: float) -> None:
-    """``ema ← decay · ema + (1 − decay) · policy``, parameter by parameter (buffers copied)."""
+def _ema_pairs(ema, policy) -> tuple[list, list, list]:
+    """The tensors :func:`_ema_update` reads, listed once (loading a state dict copies into
+    these same tensors, so the lists stay valid): the average's parameters, the policy's, and
+    (average, policy) buffer pairs."""
+    return (list(ema.parameters()), list(policy.parameters()),
+            list(zip(ema.buffers(), policy.buffers(), strict=True)))
+
+
+def _ema_update(pairs: tuple[list, list, list], decay: float) -> None:
+    """``ema ← decay · ema + (1 − decay) · policy``, parameter by parameter (buffers copied);
+    ``pairs`` from :func:`_ema_pairs`."""
     import torch
 
+    ema_params, params, buffers = pairs
     with torch.no_grad():
-        torch._foreach_lerp_(list(ema.parameters()), list(policy.parameters()), 1.0 - decay)
-        for b_ema, b in zip(ema.buffers(), policy.buffers(), strict=True):
+        torch._foreach_lerp_(ema_params, params, 1.0 - decay)
+        for b_ema, b in buffers:
             b_ema.copy_(b)
 
 
