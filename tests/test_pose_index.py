@@ -187,3 +187,45 @@ def test_sub_runs_and_exact_blocks_do_not_change_a_list(monkeypatch):
     per_row = pose_index.exact_scores(ix.rows(rows), np.repeat(q[:1], 11, axis=0))
     np.testing.assert_array_equal(per_row, pose_index.exact_scores(ix.rows(rows), q[0]))
     assert (one[0] >= 0).all() and (np.diff(one[1], axis=1) <= 0).all()
+
+
+@pytest.mark.parametrize("codes", ["float16", "float32"])
+def test_either_scan_product_returns_the_same_lists(real_desc, codes, monkeypatch):
+    """The list scan's product runs on numpy's BLAS or torch's, whichever this machine runs
+    faster; the survivors are re-scored exactly, so the lists are the same bytes with either,
+    and torch is not used where a user allowed reduced float32 precision."""
+    import torch
+
+    from simdex.cascade import pose_index as pi
+    from simdex.errors import SimdexError
+
+    ids, desc = real_desc
+    index = PoseIndex(30, PoseIndex.train(desc[::3], 12, seed=0), codes=codes).add(ids, desc)
+    q = desc[::41] + np.float32(1e-3)
+    got = {}
+    for name in pi.PRODUCTS:
+        monkeypatch.setattr(pi, "_CHOSEN", [])
+        monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", name)
+        assert pi.scan_product() is pi.PRODUCTS[name]
+        got[name] = index.search(q, 200, nprobe=5)
+    for a, b in zip(got["numpy"], got["torch"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert (got["numpy"][0] >= 0).all()
+    # unset: timed once, then kept
+    monkeypatch.setattr(pi, "_CHOSEN", [])
+    monkeypatch.delenv("SIMDEX_SCAN_PRODUCT")
+    first = pi.scan_product()
+    assert first in pi.PRODUCTS.values() and len(pi._CHOSEN) == 1
+    assert pi.scan_product() is first
+    # bf16 products allowed by the user: numpy's product, never torch's
+    monkeypatch.setattr(pi, "_CHOSEN", ["torch"])
+    before = torch.get_float32_matmul_precision()
+    torch.set_float32_matmul_precision("medium")
+    try:
+        assert pi.scan_product() is pi.PRODUCTS["numpy"]
+    finally:
+        torch.set_float32_matmul_precision(before)
+    monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", "mkl")
+    monkeypatch.setattr(pi, "_CHOSEN", [])
+    with pytest.raises(SimdexError, match="SIMDEX_SCAN_PRODUCT"):
+        pi.scan_product()

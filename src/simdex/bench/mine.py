@@ -33,7 +33,11 @@ READING = (
     "(dim, n) block (`PoseIndex.packed`): OpenBLAS multiplies the few anchors that probe a "
     "list with such a block without repacking it, where it repacked the row-major transpose "
     "on every call (Stage I 1.9-2.5 against 2.5-3.1 ms per anchor, one process, side by "
-    "side, the same lists). Stage II's component distances are one compiled pass (numba) "
+    "side, the same lists); the product runs in numpy's BLAS or torch's, whichever this "
+    "machine runs faster, timed once per process (`pose_index.scan_product`; the survivors "
+    "are re-scored exactly, so the bytes are the same with either: on the Xeon of "
+    "2026-12-21 torch's, Stage I 2.5-2.7 against 2.9-3.3 ms per anchor, one process, the "
+    "same lists). Stage II's component distances are one compiled pass (numba) "
     "over each candidate's feature row, where numpy made four (a gathered copy, the "
     "difference, the square, the segment sums): Stage II 1.05-1.3 against 1.8-2.1 ms per "
     "anchor, one process, the same table. The indexes are built once, in two passes "
@@ -330,14 +334,18 @@ def stage2_tops(pool, A, cand: np.ndarray, keep: int) -> list[np.ndarray]:
 
 def gemm_rate(seconds: float = 2.0) -> float:
     """This machine's float32 matrix-product rate (FLOP/s) on Stage I's shapes: a batch of
-    queries (4096, 30) against a list chunk (30, 32768), all cores."""
+    queries (4096, 30) against a list chunk (30, 32768), all cores, in the product Stage I
+    uses (:func:`simdex.cascade.pose_index.scan_product`)."""
+    from simdex.cascade.pose_index import scan_product
+
+    product = scan_product()
     rng = np.random.default_rng(0)
     q = rng.normal(size=(4096, 30)).astype(np.float32)
-    v = rng.normal(size=(32768, 30)).astype(np.float32)
-    q @ v.T
+    v = np.ascontiguousarray(rng.normal(size=(32768, 30)).astype(np.float32).T)
+    product(q, v)
     n, t = 0, time.perf_counter()
     while time.perf_counter() - t < seconds:
-        q @ v.T
+        product(q, v)
         n += 1
     return n * 2 * 4096 * 30 * 32768 / (time.perf_counter() - t)
 

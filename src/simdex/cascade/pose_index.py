@@ -10,7 +10,8 @@ query of the batch that probes that list, not scanned once per query. Each list 
 dimension-major (``(dim, n_l)``, :attr:`PoseIndex.packed`): the product of a few queries with
 a ``(dim, n_l)`` block runs about twice as fast in OpenBLAS as with the ``(n_l, dim)``
 transpose, which it repacks on every call (1.9–2.0 against 2.5–2.6 ms per anchor, the 32M
-benchmark index, one thread, the same lists returned). On the 32M benchmark
+benchmark index, one thread, the same lists returned). The product runs in numpy's BLAS or
+torch's, whichever this machine runs faster (:func:`scan_product`). On the 32M benchmark
 pool this is about as fast as FAISS's own per-query scan of the same lists (``IndexIVFFlat``,
 ``docs/benchmarks.md``), and it is what makes a list exact and the same whatever the batch or
 the shards (below), which FAISS's float32 heap does not promise. ``centroids=None`` gives one
@@ -34,11 +35,15 @@ after each round every threshold is raised to the k-th best score its query hold
 
 from __future__ import annotations
 
+import os
+import time
 import warnings
+from collections.abc import Callable
 from contextlib import contextmanager
 
 import numpy as np
 
+from simdex.errors import SimdexError
 from simdex.io import thread_map
 
 SCORE_EPS = 8e-6
@@ -100,6 +105,72 @@ def one_thread():
             yield
     finally:
         torch.set_num_threads(before)
+
+
+def _numpy_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a @ b
+
+
+def _torch_product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    import torch
+
+    return (torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(b)).numpy()
+
+
+PRODUCTS = {"numpy": _numpy_product, "torch": _torch_product}
+"""The list scan's float32 product ``(m, d) @ (d, n)``: numpy's BLAS (OpenBLAS) or torch's
+(MKL / oneDNN). Either is a float32 product within :data:`SCORE_EPS` of the exact score, and
+the survivors are re-scored exactly, so a search returns the same bytes with either."""
+
+
+def _torch_full_precision() -> bool:
+    """torch's float32 products are IEEE float32 (no bf16 / tf32 shortcut a user may have
+    allowed, which would void :data:`SCORE_EPS`)."""
+    import torch
+
+    mk = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    return (torch.get_float32_matmul_precision() == "highest"
+            and getattr(mk, "fp32_precision", "none") in ("none", "ieee"))
+
+
+_CHOSEN: list[str] = []
+
+
+def scan_product() -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The faster of :data:`PRODUCTS` on this machine, timed once per process on a list
+    scan's shape (8 queries against 16,384 30-D vectors).
+
+    Which BLAS wins depends on the CPU: on the Xeon of ``docs/benchmarks.md`` (2026-12-21)
+    OpenBLAS ran that shape at 20 GFLOP/s and torch at 81, Stage I 2.5 against 2.9 ms per
+    anchor (one thread, the 32M index, the same lists). ``SIMDEX_SCAN_PRODUCT`` (``numpy`` or
+    ``torch``) fixes the choice, for measurements. torch is used only at full float32
+    precision.
+    """
+    if not _CHOSEN:
+        forced = os.environ.get("SIMDEX_SCAN_PRODUCT") or None
+        if forced is not None and forced not in PRODUCTS:
+            raise SimdexError(f"SIMDEX_SCAN_PRODUCT must be one of {sorted(PRODUCTS)}, "
+                              f"not {forced!r}")
+        _CHOSEN.append(forced or _time_products())
+    name = _CHOSEN[0]
+    return PRODUCTS[name if name == "numpy" or _torch_full_precision() else "numpy"]
+
+
+def _time_products(reps: int = 20) -> str:
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(8, 30)).astype(np.float32)
+    b = rng.normal(size=(30, 16384)).astype(np.float32)
+    best = {}
+    for name, f in PRODUCTS.items():
+        f(a, b)  # first call: library load, thread pools
+        t = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                f(a, b)
+            t.append(time.perf_counter() - t0)
+        best[name] = min(t)
+    return min(best, key=best.get)
 
 
 EXACT_BLOCK = 4096
@@ -382,7 +453,7 @@ class PoseIndex:
             out = []
             for g in range(0, len(grp), step):
                 qs = qi[grp[g:g + step]]
-                S = q[qs] @ VT                                      # (|qs|, hi - lo)
+                S = product(q[qs], VT)                              # (|qs|, hi - lo)
                 if set_threshold and hi - lo >= k:
                     thr[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k]
                 # (2-D np.nonzero is several times slower than flatnonzero + divmod)
@@ -392,6 +463,7 @@ class PoseIndex:
             return out
 
         buf32 = np.empty(CHUNK * self.dim, np.float32) if self.codes != "float32" else None
+        product = scan_product()
 
         def scan(sel: np.ndarray, set_threshold: bool) -> None:
             nonlocal held
