@@ -203,29 +203,32 @@ def test_either_scan_product_returns_the_same_lists(real_desc, codes, monkeypatc
     index = PoseIndex(30, PoseIndex.train(desc[::3], 12, seed=0), codes=codes).add(ids, desc)
     q = desc[::41] + np.float32(1e-3)
     got = {}
-    for name in pi.PRODUCTS:
-        monkeypatch.setattr(pi, "_CHOSEN", [])
-        monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", name)
-        assert pi.scan_product() is pi.PRODUCTS[name]
-        got[name] = index.search(q, 200, nprobe=5)
-    for a, b in zip(got["numpy"], got["torch"], strict=True):
-        np.testing.assert_array_equal(a, b)
-    assert (got["numpy"][0] >= 0).all()
-    # unset: timed once, then kept
-    monkeypatch.setattr(pi, "_CHOSEN", [])
-    monkeypatch.delenv("SIMDEX_SCAN_PRODUCT")
-    first = pi.scan_product()
-    assert first in pi.PRODUCTS.values() and len(pi._CHOSEN) == 1
-    assert pi.scan_product() is first
-    # bf16 products allowed by the user: numpy's product, never torch's
-    monkeypatch.setattr(pi, "_CHOSEN", ["torch"])
     before = torch.get_float32_matmul_precision()
-    torch.set_float32_matmul_precision("medium")
     try:
+        for name in pi.PRODUCTS:
+            pi._chosen_product.cache_clear()
+            monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", name)
+            assert pi.scan_product() is pi.PRODUCTS[name]
+            got[name] = index.search(q, 200, nprobe=5)
+        for a, b in zip(got["numpy"], got["torch"], strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert (got["numpy"][0] >= 0).all()
+        # unset: timed once, then kept
+        pi._chosen_product.cache_clear()
+        monkeypatch.delenv("SIMDEX_SCAN_PRODUCT")
+        first = pi.scan_product()
+        assert first in pi.PRODUCTS.values() and pi._chosen_product.cache_info().misses == 1
+        assert pi.scan_product() is first and pi._chosen_product.cache_info().misses == 1
+        # bf16 products allowed by the user: numpy's product, never torch's
+        pi._chosen_product.cache_clear()
+        monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", "torch")
+        torch.set_float32_matmul_precision("medium")
         assert pi.scan_product() is pi.PRODUCTS["numpy"]
+        torch.set_float32_matmul_precision(before)
+        monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", "mkl")
+        pi._chosen_product.cache_clear()
+        with pytest.raises(SimdexError, match="SIMDEX_SCAN_PRODUCT"):
+            pi.scan_product()
     finally:
         torch.set_float32_matmul_precision(before)
-    monkeypatch.setenv("SIMDEX_SCAN_PRODUCT", "mkl")
-    monkeypatch.setattr(pi, "_CHOSEN", [])
-    with pytest.raises(SimdexError, match="SIMDEX_SCAN_PRODUCT"):
-        pi.scan_product()
+        pi._chosen_product.cache_clear()  # later tests time their own choice

@@ -35,6 +35,7 @@ after each round every threshold is raised to the k-th best score its query hold
 
 from __future__ import annotations
 
+import functools
 import os
 import time
 import warnings
@@ -133,9 +134,6 @@ def _torch_full_precision() -> bool:
             and getattr(mk, "fp32_precision", "none") in ("none", "ieee"))
 
 
-_CHOSEN: list[str] = []
-
-
 def scan_product() -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """The faster of :data:`PRODUCTS` on this machine, timed once per process on a list
     scan's shape (8 queries against 16,384 30-D vectors).
@@ -146,14 +144,18 @@ def scan_product() -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     ``torch``) fixes the choice, for measurements. torch is used only at full float32
     precision.
     """
-    if not _CHOSEN:
-        forced = os.environ.get("SIMDEX_SCAN_PRODUCT") or None
-        if forced is not None and forced not in PRODUCTS:
-            raise SimdexError(f"SIMDEX_SCAN_PRODUCT must be one of {sorted(PRODUCTS)}, "
-                              f"not {forced!r}")
-        _CHOSEN.append(forced or _time_products())
-    name = _CHOSEN[0]
+    name = _chosen_product()
     return PRODUCTS[name if name == "numpy" or _torch_full_precision() else "numpy"]
+
+
+@functools.lru_cache(maxsize=1)
+def _chosen_product() -> str:
+    """The name :func:`scan_product` starts from: forced by the environment, else timed."""
+    forced = os.environ.get("SIMDEX_SCAN_PRODUCT") or None
+    if forced is not None and forced not in PRODUCTS:
+        raise SimdexError(f"SIMDEX_SCAN_PRODUCT must be one of {sorted(PRODUCTS)}, "
+                          f"not {forced!r}")
+    return forced or _time_products()
 
 
 def _time_products(reps: int = 20) -> str:
