@@ -29,8 +29,9 @@ centroids returns, after merging, what one index would.
 off by less than ``SCORE_EPS``. Each query's first probed list gives a threshold, the k-th
 best float32 score in it; every probed vector whose float32 score is within ``2·SCORE_EPS`` of
 it survives the scan (so does every vector of the exact top k), and the survivors are re-scored
-exactly. The other lists are scanned nearest first in rounds (probes 2–4, 5–16, 17–64, …);
-after each round every threshold is raised to the k-th best score its query holds.
+exactly. The other lists are then scanned in one pass, list by list; whenever the survivors
+held pass ``16·k`` per query, every threshold is raised to the k-th best score its query holds
+and the rest are dropped.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def _to_float32(block: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
 
     numpy converts float16 element by element (about 0.5 G values/s here); torch's cast uses
     the CPU's F16C instructions, about 10× faster, and Stage I converts every probed list once
-    per round. ``out`` (at least ``block.size`` float32, C-contiguous) is reused when given.
+    per pass. ``out`` (at least ``block.size`` float32, C-contiguous) is reused when given.
     """
     if block.dtype == np.float32:
         return block
@@ -382,7 +383,7 @@ class PoseIndex:
                 part = r[lo:lo + RUN]
                 ids[part], score[part] = self._search_run(q[part], probes[part], k, chunks)
 
-        # runs of queries, not lists, per thread: the compaction between rounds is then
+        # runs of queries, not lists, per thread: the compaction of survivors is then
         # parallel too (with the lists split instead it ran on one core, ~30 % of the time;
         # 1.84 against 2.40 ms per query on the 32M benchmark index)
         with one_thread():
@@ -413,7 +414,6 @@ class PoseIndex:
         qi = np.repeat(np.arange(a), probes.shape[1])
         lists = probes.ravel()
         reps = n_chunks[lists]
-        prank = np.repeat(np.tile(np.arange(probes.shape[1]), a), reps)
         qi, lists = np.repeat(qi, reps), np.repeat(lists, reps)
         within = np.arange(len(qi)) - np.repeat(np.cumsum(reps) - reps, reps)
         chunk = first_chunk[lists] + within
@@ -482,16 +482,12 @@ class PoseIndex:
                     compact()
 
         scan(np.flatnonzero(is_first), True)
-        # then the other probed lists, nearest first, in rounds of growing size; between
-        # rounds each threshold rises to the k-th best score its query holds, so the far
-        # lists leave few survivors
-        done = 0
-        while done < probes.shape[1]:
-            upto = max(1, min(probes.shape[1], 4 * done))
-            scan(np.flatnonzero(~is_first & (prank >= done) & (prank < upto)), False)
-            if upto < probes.shape[1] and held:
-                compact()
-            done = upto
+        # then every other probed list in one pass, each list scanned once for all the
+        # queries that probe it. Rounds of growing size (probes 2-4, 5-16, 17-32), with the
+        # thresholds raised between them, kept fewer survivors but scanned a list up to
+        # once per round: 2.35 against 2.05 ms per anchor (the 32M benchmark index, one
+        # thread, side by side, the same lists)
+        scan(np.flatnonzero(~is_first), False)
         if not held:
             return ids, score
         bq, bp, bs, seg = grouped()
