@@ -224,8 +224,8 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
 
 
 def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarray,
-                        feats: MotionFeatures, threads: int = 1
-                        ) -> list[tuple[np.ndarray, np.ndarray]]:
+                        feats: MotionFeatures, threads: int = 1,
+                        rows: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
     """Stage II distances for a batch of anchors.
 
     Parameters
@@ -234,6 +234,8 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.n
     cand_ids : int (a, K) Stage I candidates per anchor, best first (−1 pads)
     uniq : int (u,) sorted distinct candidate ids; ``feats`` are their features
     threads : anchors scored in parallel (numpy releases the GIL in the array work)
+    rows : int (a, K), each candidate's row in ``uniq`` (the inverse of ``np.unique``), if
+        known: found by a search in ``uniq`` otherwise, one anchor at a time
 
     Returns
     -------
@@ -242,10 +244,10 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.n
     """
     def one(i: int):
         pos = np.flatnonzero(cand_ids[i] >= 0)
-        rows = np.searchsorted(uniq, cand_ids[i][pos])
         if anchor.available is not None and not anchor.available[i]:
             return pos, np.full((4, len(pos)), np.inf)
-        return pos, component_distances(anchor, i, feats, rows)
+        r = np.searchsorted(uniq, cand_ids[i][pos]) if rows is None else rows[i][pos]
+        return pos, component_distances(anchor, i, feats, r)
 
     return thread_map(one, range(len(cand_ids)), threads)
 
