@@ -21,6 +21,7 @@ from simdex.cascade.ranking import (
     dedup_by_episode,
     fused_ranks,
     motion_features,
+    stable_argsort,
     stage2_order,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors, query_hands
@@ -225,6 +226,25 @@ def test_dedup_keeps_the_best_of_each_episode():
     episodes = np.array([7, 7, 5, 5, 9])
     np.testing.assert_array_equal(dedup_by_episode(order, episodes, 10), [3, 0, 4])
     np.testing.assert_array_equal(dedup_by_episode(order, episodes, 2), [3, 0])
+
+
+def test_stable_argsort_is_numpys_stable_argsort():
+    """Rows without ties take the unstable sort, rows with one (equal values, two NaNs,
+    infinite pads) the stable one: every row is ordered as ``kind="stable"`` orders it."""
+    rng = np.random.default_rng(3)
+    x = rng.random((6, 4, 300))                      # continuous: no ties in most rows
+    x[0, 1, 250:] = np.inf                           # pads
+    x[1, 2, rng.integers(0, 300, 40)] = 0.5          # equal values
+    x[2, 0, [3, 200]] = np.nan                       # two NaNs
+    x[3, 3, 17] = np.nan                             # one NaN: no tie
+    x[4] = rng.integers(0, 5, (4, 300))              # ties everywhere
+    want = np.argsort(x, axis=-1, kind="stable")
+    np.testing.assert_array_equal(stable_argsort(x), want)
+    np.testing.assert_array_equal(stable_argsort(x[:, :, ::-1]),
+                                  np.argsort(x[:, :, ::-1], axis=-1, kind="stable"))
+    for n in (0, 1, 2):
+        y = rng.random((3, n))
+        np.testing.assert_array_equal(stable_argsort(y), np.argsort(y, axis=-1, kind="stable"))
 
 
 def test_batched_stage2_equals_each_anchor_alone():
