@@ -229,11 +229,15 @@ def test_dedup_keeps_the_best_of_each_episode():
 
 
 def test_stable_argsort_is_numpys_stable_argsort():
-    """Rows without ties take the unstable sort, rows with one (equal values, two NaNs,
-    infinite pads) the stable one: every row is ordered as ``kind="stable"`` orders it."""
+    """Rows whose only ties are +inf take the unstable sort with the +inf entries put in
+    index order, rows with another tie (equal values, NaNs) the stable sort: every row is
+    ordered as ``kind="stable"`` orders it."""
     rng = np.random.default_rng(3)
     x = rng.random((6, 4, 300))                      # continuous: no ties in most rows
     x[0, 1, 250:] = np.inf                           # pads
+    x[0, 2, rng.integers(0, 300, 60)] = np.inf       # +inf anywhere in the row
+    x[5, :, ::7] = np.inf
+    x[5, 3, 11] = np.nan                             # a NaN beside +inf
     x[1, 2, rng.integers(0, 300, 40)] = 0.5          # equal values
     x[2, 0, [3, 200]] = np.nan                       # two NaNs
     x[3, 3, 17] = np.nan                             # one NaN: no tie

@@ -301,22 +301,28 @@ def fused_ranks(dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def stable_argsort(x: np.ndarray) -> np.ndarray:
     """``np.argsort(x, axis=-1, kind="stable")`` (ties in index order) of float ``x (..., n)``,
-    made faster: one unstable sort of every row (numpy's vectorised quicksort), and the
-    stable sort only for the rows that hold a tie (equal or NaN neighbours once sorted).
+    made faster: one unstable sort of every row (numpy's vectorised quicksort), its ``+inf``
+    entries then put in index order, and the stable sort only for rows that hold another tie
+    (equal values, or a NaN).
 
-    A row without ties has one sorted order, so the result is the stable sort's. Stage II
-    ranks ~1,000 candidates per component and anchor, and exact ties are rare (pads, a missing
-    hand): 37 against 100 ms for 512 anchors x 4 components x 1,000 (Xeon, one thread).
+    A row whose only ties are ``+inf`` has one order once those are in index order, so the
+    result is the stable sort's. Stage II ranks ~1,000 candidates per component and anchor;
+    on the 32M benchmark every row holds ``+inf`` (pads of a short Stage I list, candidates
+    without a hand the anchor has: 15-17 % of the entries), and 1-2 % of rows another tie.
+    There, 512 anchors x 4 components x 1,000: 73 against 115-118 ms, the same orders.
     """
     x = np.asarray(x)
     n = x.shape[-1]
     order = np.argsort(x, axis=-1)
     if n < 2:
         return order
-    v = np.sort(x, axis=-1).reshape(-1, n)  # NaNs sort last: two or more make a tie too
-    tie = (v[:, 1:] == v[:, :-1]).any(axis=1) | np.isnan(v[:, -2])
-    flat_order, flat_x = order.reshape(-1, n), x.reshape(-1, n)
-    rows = np.flatnonzero(tie)
+    flat_x, flat_order = x.reshape(-1, n), order.reshape(-1, n)
+    v = np.take_along_axis(flat_x, flat_order, axis=-1)      # sorted; NaNs last
+    tail = np.isposinf(v)
+    # +inf entries, in index order, fill the places where the sort put them (both row-major)
+    flat_order[tail] = np.nonzero(np.isposinf(flat_x))[1]
+    other = ((v[:, 1:] == v[:, :-1]) & ~tail[:, 1:]).any(axis=1) | np.isnan(v[:, -1])
+    rows = np.flatnonzero(other)
     if len(rows):
         flat_order[rows] = np.argsort(flat_x[rows], axis=-1, kind="stable")
     return order
