@@ -32,6 +32,7 @@ from simdex.cascade.ranking import (
     batch_dedup,
     batch_ranks,
     candidate_distances,
+    distinct_candidates,
     motion_features,
 )
 from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
@@ -335,17 +336,10 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
     threads = cfg.threads or default_workers()
 
     def distances(a_feats: list, cand: np.ndarray) -> list:
-        # neighbouring anchors share most candidates: features once per distinct sample.
-        # The unique's inverse gives each candidate's row: a search of the distinct ids per
-        # anchor took 3x as long (75-87 against 24-29 ms for 512 anchors x 1,000)
-        real = cand >= 0
-        uniq, inv = np.unique(cand[real], return_inverse=True)
-        rows = np.full(cand.shape, -1, np.int64)
-        rows[real] = inv
+        uniq, rows = distinct_candidates(cand)
         c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads,
                                  fingers=recall.fingers)
-        return [candidate_distances(a, cand, uniq, c_feat, threads=threads, rows=rows)
-                for a in a_feats]
+        return [candidate_distances(a, cand, rows, c_feat, threads=threads) for a in a_feats]
 
     return ranked_table(robot, pool, anchors, rec, cfg, meter, distances, recall.fingers)
 

@@ -134,16 +134,20 @@ class PoseShard:
         ``(a, 2, 603)`` float32)."""
         from simdex.cascade.ranking import MotionFeatures, component_distances, motion_features
 
-        uniq = np.unique(samples)
+        # features once per distinct sample, each candidate's row from the unique's inverse
+        # (as simdex.cascade.ranking.distinct_candidates)
+        uniq, rows = np.unique(samples, return_inverse=True)
         feat = motion_features(self.pool, uniq, self.spec.normalize_fingers,
                                fingers=self._fingers)
+        # each anchor's candidates, in their order: one sort, not a scan of all per anchor
+        order = np.argsort(anchor_of, kind="stable")
+        who, starts = np.unique(anchor_of[order], return_index=True)
+        groups = list(zip(who.tolist(), np.split(order, starts[1:]), strict=True))
         out = np.zeros((len(a_flats), 4, len(samples)))
         for s, a_flat in enumerate(a_flats):
             anchors = MotionFeatures(np.asarray(a_flat), np.asarray(a_valid))
-            for i in np.unique(anchor_of):
-                sel = np.flatnonzero(anchor_of == i)
-                out[s][:, sel] = component_distances(anchors, int(i), feat,
-                                                     np.searchsorted(uniq, samples[sel]))
+            for i, sel in groups:
+                out[s][:, sel] = component_distances(anchors, i, feat, rows[sel])
         return out
 
     def stats(self) -> dict:

@@ -223,19 +223,34 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
     return dist
 
 
-def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.ndarray,
-                        feats: MotionFeatures, threads: int = 1,
-                        rows: np.ndarray | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+def distinct_candidates(cand_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The sorted distinct ids ``uniq (u,)`` of Stage I lists ``cand_ids (a, K)`` (−1 pads) and
+    each entry's row in them, int64 ``(a, K)`` (−1 on the pads).
+
+    Neighbouring anchors share most candidates, so their features are computed once per
+    distinct sample (:func:`motion_features` of ``uniq``). The rows come from ``np.unique``'s
+    inverse: a search of ``uniq`` per anchor took 3x as long (75-87 against 24-29 ms for 512
+    anchors x 1,000).
+    """
+    real = cand_ids >= 0
+    uniq, inv = np.unique(cand_ids[real], return_inverse=True)
+    rows = np.full(cand_ids.shape, -1, np.int64)
+    rows[real] = inv
+    return uniq, rows
+
+
+def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, rows: np.ndarray,
+                        feats: MotionFeatures, threads: int = 1
+                        ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Stage II distances for a batch of anchors.
 
     Parameters
     ----------
     anchor : features of the ``a`` anchors
     cand_ids : int (a, K) Stage I candidates per anchor, best first (−1 pads)
-    uniq : int (u,) sorted distinct candidate ids; ``feats`` are their features
+    rows : int (a, K) each candidate's row in ``feats`` (:func:`distinct_candidates`)
+    feats : features of the distinct candidates
     threads : anchors scored in parallel (numpy releases the GIL in the array work)
-    rows : int (a, K), each candidate's row in ``uniq`` (the inverse of ``np.unique``), if
-        known: found by a search in ``uniq`` otherwise, one anchor at a time
 
     Returns
     -------
@@ -246,8 +261,7 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, uniq: np.n
         pos = np.flatnonzero(cand_ids[i] >= 0)
         if anchor.available is not None and not anchor.available[i]:
             return pos, np.full((4, len(pos)), np.inf)
-        r = np.searchsorted(uniq, cand_ids[i][pos]) if rows is None else rows[i][pos]
-        return pos, component_distances(anchor, i, feats, r)
+        return pos, component_distances(anchor, i, feats, rows[i][pos])
 
     return thread_map(one, range(len(cand_ids)), threads)
 

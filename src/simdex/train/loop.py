@@ -239,7 +239,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     params = list(policy.parameters())  # listed once: a step need not walk the module tree
     ema = _ema_copy(policy) if c.ema > 0 else None
     ema_pairs = _ema_pairs(ema, policy) if ema is not None else None
-    optim = torch.optim.AdamW(policy.parameters(), lr=c.lr, weight_decay=c.weight_decay,
+    optim = torch.optim.AdamW(params, lr=c.lr, weight_decay=c.weight_decay,
                               betas=(0.9, 0.95), foreach=True)
     meta = _resume_meta(out, c, inputs)
     if meta is None:
