@@ -64,6 +64,7 @@ class CotrainConfig:
     #                                     (at 5,000 the cap ended 17 of 54 cells, all ≥ 1x)
     patience: int = 4                   # validation checks without improvement
     val_every: int = 50
+    val_draws: int = 4                  # (τ, ε) draws per validation window and check
     lr: float = 1e-3
     batch_size: int = 32
     d_model: int = 48
@@ -134,7 +135,7 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
     sample_random(pool, count, seed, out, overwrite=True)
 
 
-TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "lr", "batch_size", "d_model",
+TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batch_size", "d_model",
                   "n_layers", "d_ff", "target", "ema")
 """The :class:`CotrainConfig` fields that change a trained model."""
 EVAL_SETTINGS = ("eval_samples", "k_samples")
@@ -150,7 +151,8 @@ def train_config(cfg: CotrainConfig, seed: int):
     return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
-                       val_every=cfg.val_every, target=cfg.target, ema=cfg.ema)
+                       val_every=cfg.val_every, val_draws=cfg.val_draws, target=cfg.target,
+                       ema=cfg.ema)
 
 
 def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
@@ -186,8 +188,10 @@ def _cell(task: tuple) -> dict:
     t = time.perf_counter()
     reused = (model / "model.json").exists()
     tr = train(robot, model, human=human, config=train_config(cfg, seed))
+    t_eval = time.perf_counter()
     ev = evaluate(model, heldout, n_samples=cfg.eval_samples, seed=0, k_samples=cfg.k_samples)
-    res = ev.to_dict() | {"train_s": time.perf_counter() - t, "steps": tr.step,
+    res = ev.to_dict() | {"train_s": time.perf_counter() - t,
+                          "eval_s": time.perf_counter() - t_eval, "steps": tr.step,
                           "best_step": tr.best_step, "stopped_early": tr.stopped_early,
                           "val_loss": tr.val_loss,
                           "val_rule": tr.validation["rule"], "seed": seed,

@@ -87,10 +87,15 @@ def energy_score(samples: np.ndarray, target: np.ndarray, mask: np.ndarray) -> n
     fit = np.sqrt(((x - y) ** 2).sum(-1)).mean(0)                      # (n,)
     if k < 2:
         return fit
-    spread = np.zeros(n)
-    for a in range(k):
-        for b in range(a + 1, k):
-            spread += np.sqrt(((x[a] - x[b]) ** 2).sum(-1))
+    # pairwise distances from each item's Gram matrix: one batched product, not K² passes
+    # (centred per item first: distances do not change, and the Gram form's cancellation
+    # shrinks to the spread's own scale, so identical samples are exactly 0 apart)
+    xt = x.transpose(1, 0, 2)                                          # (n, K, E)
+    xt = xt - xt.mean(1, keepdims=True)
+    sq = (xt ** 2).sum(-1)                                             # (n, K)
+    d2 = sq[:, :, None] + sq[:, None, :] - 2.0 * (xt @ xt.transpose(0, 2, 1))   # (n, K, K)
+    iu = np.triu_indices(k, 1)
+    spread = np.sqrt(np.maximum(d2[:, iu[0], iu[1]], 0.0)).sum(-1)     # (n,) over pairs
     return fit - spread / (k * (k - 1))  # Σ_{k≠l} counts each pair twice: 2·spread / (2K(K−1))
 
 
@@ -110,7 +115,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
     """
     import torch
 
-    from simdex.train.flow import sample_chunk
+    from simdex.train.flow import sample_chunks
     from simdex.train.loop import batch_tensors
 
     rng = np.random.default_rng(seed)
@@ -128,8 +133,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
         batch = source.gather(idx[i:i + batch_size])
         actions, mask, obs = batch_tensors(batch, norm)
         shape = (len(batch), HORIZON, ACTION_DIM)
-        preds = np.stack([sample_chunk(policy, obs, shape, gen).numpy()
-                          for _ in range(k_samples)])                        # (K, b, 30, 88)
+        preds = sample_chunks(policy, obs, shape, k_samples, gen).numpy()    # (K, b, 30, 88)
         # every score on the entries the held state defines (mask), so that models of either
         # target and both baselines are scored on the same entries
         m = batch.mask & (batch.state_mask | MOTION_DIMS)[:, None, :]         # (b, 30, 88)
@@ -183,7 +187,7 @@ def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8
     """
     import torch
 
-    from simdex.train.flow import sample_chunk
+    from simdex.train.flow import sample_chunks
     from simdex.train.loop import batch_tensors
 
     gen = torch.Generator().manual_seed(seed)
@@ -195,8 +199,7 @@ def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8
             batch = source.gather(idx)
             actions, mask, obs = batch_tensors(batch, norm)
             shape = (len(idx), HORIZON, ACTION_DIM)
-            pred = np.mean([sample_chunk(policy, obs, shape, gen).numpy()
-                            for _ in range(k_samples)], axis=0)                 # (b, 30, 88)
+            pred = sample_chunks(policy, obs, shape, k_samples, gen).numpy().mean(0)  # (b, 30, 88)
             m = mask.numpy()[..., :dims]
             err = np.where(m, pred[..., :dims] - actions.numpy()[..., :dims], 0.0) ** 2
             n = m.reshape(len(idx), -1).sum(1)

@@ -130,3 +130,44 @@ def sample_chunk(policy: Policy, obs: Observation, shape: tuple[int, int, int],
             tau = torch.full((shape[0],), 1.0 + k * dt)  # (B,)
             x = x + dt * policy.velocity(x, tau, obs)
     return x
+
+
+def sample_chunks(policy: Policy, obs: Observation, shape: tuple[int, int, int], k: int,
+                  generator: torch.Generator, steps: int = EULER_STEPS,
+                  max_rows: int = 8192) -> torch.Tensor:
+    """``k`` chunks per item, integrated together in batches of up to ``max_rows`` rows.
+
+    The starting noise is drawn as ``k`` successive ``(B, H, D)`` draws, so the samples are
+    those of ``k`` calls of :func:`sample_chunk` with the same generator (up to the float
+    rounding of a larger batch). Integrating them together is cheaper than ``k`` calls: each
+    layer sees ``k`` times the rows per call.
+
+    Returns
+    -------
+    float32 tensor of shape (k, B, H, D), normalised units
+    """
+    import dataclasses
+
+    import torch
+
+    b = shape[0]
+    noise = [torch.randn(shape, generator=generator) for _ in range(k)]   # k × (B, H, D)
+    per = max(1, min(k, max_rows // max(b, 1)))   # samples integrated together
+    out = []
+    for j in range(0, k, per):
+        n = min(per, k - j)
+        x = torch.cat(noise[j:j + n])                                      # (n·B, H, D)
+        rep = dataclasses.replace(obs, **{f.name: _repeat(getattr(obs, f.name), n)
+                                          for f in dataclasses.fields(obs)})
+        dt = -1.0 / steps
+        with torch.no_grad():
+            for i in range(steps):
+                tau = torch.full((n * b,), 1.0 + i * dt)  # (n·B,)
+                x = x + dt * policy.velocity(x, tau, rep)
+        out.append(x.view(n, *shape))
+    return torch.cat(out)
+
+
+def _repeat(t, k: int):
+    """``t`` stacked ``k`` times along its first axis (None stays None)."""
+    return None if t is None else t.repeat(k, *([1] * (t.dim() - 1)))
