@@ -52,8 +52,8 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: 79 minutes on two quiet cores, measured 2026-12-20:
-    9,458 s of training and scoring over 81 models on 2 processes)."""
+    """Sizes of the benchmark (defaults: 70.5 minutes on two quiet cores, measured 2026-12-21
+    on an Intel Xeon: 8,219 s of training and scoring over 81 models on 2 processes)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
@@ -1188,7 +1188,7 @@ def register(sub) -> None:
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
-                   "d_model 64): hours, not the default hour and 20 minutes")
+                   "d_model 64): hours, not the default hour and 10 minutes")
     p.add_argument("--cached-only", action="store_true",
                    help="train nothing: show the cells already trained in --work and name the "
                    "others (a run cut short)")
