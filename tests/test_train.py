@@ -144,28 +144,6 @@ def test_euler_sampler_integrates_a_known_field():
     assert torch.allclose(out, pol.a, atol=1e-5)
 
 
-def test_k_samples_integrated_together_equal_k_separate_integrations(data):
-    """sample_chunks draws the same noise as k sample_chunk calls and integrates the same flow,
-    in one batch or in groups of max_rows rows."""
-    from simdex.train.flow import sample_chunks
-    from simdex.train.loop import batch_tensors
-
-    src = ChunkSource(Store.open(data["pool"]))
-    _, _, obs = batch_tensors(src.gather(np.arange(5)), NormStats.compute([src]))
-    torch.manual_seed(0)
-    policy = build_policy(TINY).eval()
-    shape = (5, 30, 88)
-    gen = torch.Generator().manual_seed(4)
-    with torch.no_grad():
-        one_by_one = torch.stack([sample_chunk(policy, obs, shape, gen) for _ in range(3)])
-    for max_rows in (8192, 10, 1):  # all 3 together, 2 + 1, one at a time
-        got = sample_chunks(policy, obs, shape, 3, torch.Generator().manual_seed(4),
-                            max_rows=max_rows)
-        assert got.shape == (3, *shape)
-        assert torch.allclose(got, one_by_one, atol=1e-5)
-    assert not torch.allclose(got[0], got[1])  # k different samples, not one repeated
-
-
 def test_human_batch_gives_robot_dims_exactly_zero_gradient(data):
     """End to end: on human samples the 46 robot dims are masked, so the output head's rows for
     them get exactly zero gradient, and the rows of valid dims do not."""

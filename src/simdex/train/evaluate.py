@@ -115,7 +115,7 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
     """
     import torch
 
-    from simdex.train.flow import sample_chunks
+    from simdex.train.flow import sample_chunk
     from simdex.train.loop import batch_tensors
 
     rng = np.random.default_rng(seed)
@@ -133,7 +133,8 @@ def evaluate_policy(policy, norm: NormStats, source: ChunkSource, n_samples: int
         batch = source.gather(idx[i:i + batch_size])
         actions, mask, obs = batch_tensors(batch, norm)
         shape = (len(batch), HORIZON, ACTION_DIM)
-        preds = sample_chunks(policy, obs, shape, k_samples, gen).numpy()    # (K, b, 30, 88)
+        preds = np.stack([sample_chunk(policy, obs, shape, gen).numpy()
+                          for _ in range(k_samples)])                        # (K, b, 30, 88)
         # every score on the entries the held state defines (mask), so that models of either
         # target and both baselines are scored on the same entries
         m = batch.mask & (batch.state_mask | MOTION_DIMS)[:, None, :]         # (b, 30, 88)
@@ -187,7 +188,7 @@ def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8
     """
     import torch
 
-    from simdex.train.flow import sample_chunks
+    from simdex.train.flow import sample_chunk
     from simdex.train.loop import batch_tensors
 
     gen = torch.Generator().manual_seed(seed)
@@ -199,7 +200,8 @@ def item_errors(policy, norm: NormStats, source: ChunkSource, k_samples: int = 8
             batch = source.gather(idx)
             actions, mask, obs = batch_tensors(batch, norm)
             shape = (len(idx), HORIZON, ACTION_DIM)
-            pred = sample_chunks(policy, obs, shape, k_samples, gen).numpy().mean(0)  # (b, 30, 88)
+            pred = np.mean([sample_chunk(policy, obs, shape, gen).numpy()
+                            for _ in range(k_samples)], axis=0)                 # (b, 30, 88)
             m = mask.numpy()[..., :dims]
             err = np.where(m, pred[..., :dims] - actions.numpy()[..., :dims], 0.0) ** 2
             n = m.reshape(len(idx), -1).sum(1)
