@@ -132,11 +132,14 @@ class PoseShard:
         """Stage II distances ``(s, 4, m)`` float64 of candidate ``samples (m,)`` of this shard
         to anchors ``anchor_of (m,)``, per time scale (rows of each ``a_flats[s]``,
         ``(a, 2, 603)`` float32)."""
-        from simdex.cascade.ranking import MotionFeatures, component_distances, motion_features
+        from simdex.cascade.ranking import (
+            MotionFeatures,
+            component_distances,
+            distinct_candidates,
+            motion_features,
+        )
 
-        # features once per distinct sample, each candidate's row from the unique's inverse
-        # (as simdex.cascade.ranking.distinct_candidates)
-        uniq, rows = np.unique(samples, return_inverse=True)
+        uniq, rows = distinct_candidates(samples)  # features once per distinct sample
         feat = motion_features(self.pool, uniq, self.spec.normalize_fingers,
                                fingers=self._fingers)
         # each anchor's candidates, in their order: one sort, not a scan of all per anchor
