@@ -383,6 +383,29 @@ def test_training_reduces_loss_and_eval_error(data, tmp_path):
     assert res.steps_per_s > 0
 
 
+def test_patched_action_tokens_train_save_and_load(data, tmp_path):
+    """``patch`` consecutive timesteps share one token: a shorter sequence, the same chunk."""
+    with pytest.raises(SimdexError, match="patch must divide the horizon"):
+        PolicyConfig(patch=7)
+    # model.json files written before patches existed read as one timestep per token
+    old = {k: v for k, v in TINY.to_dict().items() if k != "patch"}
+    assert PolicyConfig.from_dict(old).patch == 1
+    one, three = build_policy(TINY), build_policy(replace(TINY, patch=3))
+    assert one.pos.shape == (HORIZON, TINY.d_model)
+    assert three.pos.shape == (HORIZON // 3, TINY.d_model)
+    assert three.action_in.in_features == 3 * ACTION_DIM
+    cfg = _cfg(steps=120, batch_size=16, warmup=10, checkpoint_every=1000,
+               policy=replace(TINY, patch=3))
+    losses: list[float] = []
+    train(data["robot"], tmp_path / "m", human=data["run"], config=cfg,
+          on_step=lambda s, loss, lr: losses.append(loss))
+    assert np.mean(losses[-20:]) < 0.7 * np.mean(losses[:10])
+    policy, _, meta = load_policy(tmp_path / "m")
+    assert meta["policy"]["patch"] == 3 and policy.pos.shape[0] == HORIZON // 3
+    res = evaluate(tmp_path / "m", data["heldout"], n_samples=8, seed=0)
+    assert np.isfinite(res.mse_all) and np.isfinite(res.mse_shared)
+
+
 def test_camera_frames_are_optional_features(data, tmp_path):
     import cv2
 
@@ -412,9 +435,10 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     out = tmp_path / "cli-model"
     assert main(["train", "--robot", str(data["robot"]), "--human", str(data["run"]),
                  "--out", str(out), "--steps", "3", "--batch-size", "4", "--human-weight", "2",
-                 "--seed", "1", "--ema", "0.9", "--human-playback", "1.5"]) == 0
+                 "--seed", "1", "--ema", "0.9", "--human-playback", "1.5", "--patch", "3"]) == 0
     meta = json.loads((out / "model.json").read_text())
     assert meta["step"] == 3 and meta["train"]["human_weight"] == 2.0
+    assert meta["policy"]["patch"] == 3
     assert meta["train"]["human_playback"] == meta["inputs"]["human_playback"] == 1.5
     assert meta["train"]["ema"] == 0.9 and "ema" in meta["files"]
     capsys.readouterr()
@@ -423,6 +447,8 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["n_samples"] == 4 and np.isfinite(result["mse_shared"])
     assert main(["train", "--robot", str(data["pool"]), "--out", str(tmp_path / "x")]) == 2
+    assert main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "z"),
+                 "--patch", "7"]) == 2  # 7 does not divide the 30-step horizon
     with pytest.raises(SystemExit):  # argparse refuses a rate below 1
         main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "y"),
               "--human-playback", "0.5"])

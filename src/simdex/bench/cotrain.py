@@ -38,6 +38,7 @@ import numpy as np
 
 from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
+from simdex.layout import HORIZON
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +71,10 @@ class CotrainConfig:
     d_model: int = 48
     n_layers: int = 2
     d_ff: int = 192
+    patch: int = 3                      # chunk timesteps per action token (PolicyConfig.patch):
+    #                                     13 tokens, not 33, train 2.6x faster (seed 0's grid,
+    #                                     629 against 1,644 s), within seed noise below 1x and
+    #                                     5-10 % worse above
     target: str = "relative"            # simdex.train.data.TARGETS
     ema: float = 0.99                   # parameter moving average (validated and scored)
     eval_samples: int = 192
@@ -136,7 +141,7 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batch_size", "d_model",
-                  "n_layers", "d_ff", "target", "ema")
+                  "n_layers", "d_ff", "patch", "target", "ema")
 """The :class:`CotrainConfig` fields that change a trained model."""
 EVAL_SETTINGS = ("eval_samples", "k_samples")
 """The fields that change only its scores (a model is reused when only these change)."""
@@ -147,7 +152,8 @@ def train_config(cfg: CotrainConfig, seed: int):
     from simdex.train.loop import TrainConfig
     from simdex.train.model import PolicyConfig
 
-    policy = PolicyConfig(d_model=cfg.d_model, n_layers=cfg.n_layers, d_ff=cfg.d_ff)
+    policy = PolicyConfig(d_model=cfg.d_model, n_layers=cfg.n_layers, d_ff=cfg.d_ff,
+                          patch=cfg.patch)
     return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
@@ -165,7 +171,10 @@ def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
     from simdex.store import store_checksum
     from simdex.train.loop import TRAINER_VERSION
 
-    parts = [{k: getattr(cfg, k) for k in settings}, TRAINER_VERSION, seed, store_checksum(robot),
+    chosen = {k: getattr(cfg, k) for k in settings}
+    if chosen.get("patch") == 1:  # one timestep per token, as every cell before patches existed
+        del chosen["patch"]
+    parts = [chosen, TRAINER_VERSION, seed, store_checksum(robot),
              store_checksum(heldout),
              sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
     return digest(parts)[:12]
@@ -1105,6 +1114,11 @@ def _target_words(c: dict) -> str:
             if c.get("target", "absolute") == "relative" else "in absolute units")
 
 
+def _patch_words(patch: int) -> str:
+    return ("one chunk timestep per action token" if patch == 1 else
+            f"{patch} chunk timesteps per action token ({HORIZON // patch} action tokens)")
+
+
 def cotrain_markdown(res: dict, figures: bool = True) -> str:
     """The ``cotrain`` section of docs/benchmarks.md (and its figure)."""
     from simdex.bench import table
@@ -1130,7 +1144,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"episodes per skill (seed {c['seed'] + 2}, {res['heldout_samples']:,} windows, "
            f"{c['eval_samples']} scored per model with K = {c['k_samples']} samples each). Pool: "
            f"{res['pool_samples']:,} synthetic samples (seed {c['seed']}). Policy d_model "
-           f"{c['d_model']}, {c['n_layers']} layers, batch {c['batch_size']}, lr {c['lr']:g}, "
+           f"{c['d_model']}, {c['n_layers']} layers, "
+           f"{_patch_words(c.get('patch', 1))}, batch {c['batch_size']}, lr {c['lr']:g}, "
            f"seeds {list(c['seeds'])}, one torch thread per run, {c['workers']} runs at a time. "
            f"Each cell trains to convergence: early stopping on a validation split of its own "
            f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
@@ -1188,7 +1203,8 @@ def register(sub) -> None:
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
-                   "d_model 64): hours, not the default hour and 10 minutes")
+                   "d_model 64, one timestep per action token): hours, not the default run's "
+                   "half hour")
     p.add_argument("--cached-only", action="store_true",
                    help="train nothing: show the cells already trained in --work and name the "
                    "others (a run cut short)")
@@ -1204,7 +1220,7 @@ def _run(args) -> int:
     cfg = QUICK if args.quick else CotrainConfig()
     if args.large:
         cfg = replace(cfg, seeds=tuple(range(5)), g1_seeds=(0, 1, 2), eval_samples=512,
-                      patience=6, d_model=64, d_ff=256)
+                      patience=6, d_model=64, d_ff=256, patch=1)
     cfg = replace(cfg, workers=args.workers)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))

@@ -52,6 +52,9 @@ def register(sub) -> None:
                    "where it has none")
     p.add_argument("--images", action="store_true",
                    help="add camera-frame features where the store has video (off by default)")
+    p.add_argument("--patch", type=positive_int, default=1,
+                   help="chunk timesteps per action token of the reference policy (a divisor "
+                   "of 30; default 1): 3 trains about 1.5x faster per step")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the final step, loss and speed")
     p.set_defaults(func=_train)
@@ -81,10 +84,12 @@ def _train(args) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
     from simdex.train.loop import TrainConfig, train
+    from simdex.train.model import PolicyConfig
 
     _threads(args.threads)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                         seed=args.seed, human_weight=args.human_weight,
+                         policy=PolicyConfig(patch=args.patch), seed=args.seed,
+                         human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
                          patience=args.patience, val_every=args.val_every,
                          target=args.target, ema=args.ema,

@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from simdex.embed import EMBED_DIM
+from simdex.errors import SimdexError
 from simdex.layout import ACTION_DIM, HORIZON
 
 
@@ -81,6 +82,11 @@ class PolicyConfig:
     lang_dim: int = EMBED_DIM
     image: bool = False        # image features off by default
     image_size: int = 64
+    patch: int = 1             # chunk timesteps per action token (a divisor of horizon)
+
+    def __post_init__(self):
+        if self.patch < 1 or self.horizon % self.patch:
+            raise SimdexError(f"patch must divide the horizon {self.horizon}, not {self.patch}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -142,21 +148,26 @@ class ChunkTransformer(nn.Module):
         super().__init__()
         c, d = config, config.d_model
         self.config = config
-        self.action_in = nn.Linear(c.action_dim, d)
-        self.pos = nn.Parameter(torch.randn(c.horizon, d) * 0.02)
+        # ``patch`` timesteps share one token (as a vision transformer's image patches): the
+        # sequence, and so the cost of every layer, shrinks by that factor
+        self.action_in = nn.Linear(c.patch * c.action_dim, d)
+        self.pos = nn.Parameter(torch.randn(c.horizon // c.patch, d) * 0.02)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         self.state_in = nn.Linear(2 * c.action_dim, d)   # state and its mask
         self.lang_in = nn.Linear(c.lang_dim, d)
         self.image_in = ImageEncoder(d) if c.image else None
         self.blocks = nn.ModuleList(Block(d, c.n_heads, c.d_ff) for _ in range(c.n_layers))
         self.ln_f = nn.LayerNorm(d)
-        self.head = nn.Linear(d, c.action_dim)
+        self.head = nn.Linear(d, c.patch * c.action_dim)
 
     def velocity(self, x_tau: torch.Tensor, tau: torch.Tensor,
                  obs: Observation) -> torch.Tensor:
+        b, h, a = x_tau.shape
+        p = self.config.patch
         t = self.time_mlp(_time_features(tau, self.config.d_model))       # (B, d)
         # τ is both a token and added to every action token, so no layer has to route it.
-        act = self.action_in(x_tau) + self.pos + t[:, None]              # (B, H, d)
+        act = self.action_in(x_tau.reshape(b, h // p, p * a)) + self.pos + t[:, None]
+        #                                                                  (B, H / patch, d)
         state = torch.cat([obs.state, obs.state_mask.to(obs.state.dtype)], dim=-1)
         cond = [t, self.state_in(state), self.lang_in(obs.lang)]         # (B, d) each
         if self.image_in is not None and obs.image is not None:
@@ -167,7 +178,8 @@ class ChunkTransformer(nn.Module):
         x = torch.cat([torch.stack(cond, dim=1), act], dim=1)           # (B, C + H, d)
         for block in self.blocks:
             x = block(x)
-        return self.head(self.ln_f(x[:, -act.shape[1]:]))              # (B, H, 88)
+        out = self.head(self.ln_f(x[:, -act.shape[1]:]))         # (B, H / patch, patch · 88)
+        return out.reshape(b, h, a)                                      # (B, H, 88)
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor,
                 obs: Observation) -> torch.Tensor:
