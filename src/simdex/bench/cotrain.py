@@ -53,8 +53,9 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: 70.5 minutes on two quiet cores, measured 2026-12-21
-    on an Intel Xeon: 8,219 s of training and scoring over 81 models on 2 processes)."""
+    """Sizes of the benchmark (defaults: 24.9 minutes on two quiet cores, measured 2026-12-21
+    on an Intel Xeon: 2,827 s of training and scoring over 81 models on 2 processes; 70.5
+    minutes at one timestep per action token)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)

@@ -54,7 +54,8 @@ def register(sub) -> None:
                    help="add camera-frame features where the store has video (off by default)")
     p.add_argument("--patch", type=positive_int, default=1,
                    help="chunk timesteps per action token of the reference policy (a divisor "
-                   "of 30; default 1): 3 trains about 1.5x faster per step")
+                   "of 30; default 1): at 3, a step of the default policy and batch takes "
+                   "0.4x the time, and fits may be coarser")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the final step, loss and speed")
     p.set_defaults(func=_train)
