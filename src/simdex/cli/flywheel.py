@@ -31,6 +31,9 @@ def register(sub) -> None:
     p.add_argument("--ema", type=decay, default=0.0,
                    help="validate and sample a moving average of the parameters with this "
                    "decay (e.g. 0.99; default 0: off)")
+    p.add_argument("--patch", type=positive_int, default=1,
+                   help="chunk timesteps per action token of the policy (a divisor of 30; "
+                   "default 1), as simdex train --patch")
     p.add_argument("--seed", type=nonneg_int, default=0, help="training seed")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the budget and the rounds")
@@ -40,6 +43,7 @@ def register(sub) -> None:
 def _run(args) -> int:
     from simdex.train.flywheel import FlywheelConfig, flywheel
     from simdex.train.loop import TrainConfig
+    from simdex.train.model import PolicyConfig
 
     if args.threads:
         import torch
@@ -48,7 +52,7 @@ def _run(args) -> int:
     cfg = FlywheelConfig(rounds=args.rounds, budget=args.budget, per_anchor=args.per_anchor,
                          train=TrainConfig(steps=args.steps, patience=args.patience,
                                            batch_size=args.batch_size, seed=args.seed,
-                                           ema=args.ema))
+                                           ema=args.ema, policy=PolicyConfig(patch=args.patch)))
     res = flywheel(args.robot, args.pool, args.out, cfg)
 
     def human() -> None:
