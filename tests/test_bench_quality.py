@@ -168,6 +168,16 @@ def test_cotrain_smoke(work, tmp_path):
     assert all(c["cached"] == 0 for c in rescored["cells"])
     for a, b in zip(rescored["cells"], res["cells"], strict=True):
         assert a["steps"] == b["steps"] and a["mse_mean_shared"] != b["mse_mean_shared"]
+    # cells at one timestep per token keep the keys they had before patches existed
+    from simdex.bench.cotrain import EVAL_SETTINGS, TRAIN_SETTINGS, cell_key
+    from simdex.store import Store
+
+    robot, held = Store.open(tmp_path / "cotrain" / "robot_1"), Store.open(
+        tmp_path / "cotrain" / "heldout")
+    before = tuple(k for k in TRAIN_SETTINGS + EVAL_SETTINGS if k != "patch")
+    one = cell_key(replace(cfg, patch=1), 0, robot, None, held)
+    assert one == cell_key(replace(cfg, patch=1), 0, robot, None, held, settings=before)
+    assert cell_key(replace(cfg, patch=3), 0, robot, None, held) != one
 
 
 def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equals(tmp_path):
