@@ -146,6 +146,9 @@ TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batc
 """The :class:`CotrainConfig` fields that change a trained model."""
 EVAL_SETTINGS = ("eval_samples", "k_samples")
 """The fields that change only its scores (a model is reused when only these change)."""
+LATER_SETTINGS = {"patch": 1}
+"""Settings added after cells were cached, with the value those cells had: a setting at that
+value is left out of the key, so the earlier cells still resolve."""
 
 
 def train_config(cfg: CotrainConfig, seed: int):
@@ -172,9 +175,8 @@ def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
     from simdex.store import store_checksum
     from simdex.train.loop import TRAINER_VERSION
 
-    chosen = {k: getattr(cfg, k) for k in settings}
-    if chosen.get("patch") == 1:  # one timestep per token, as every cell before patches existed
-        del chosen["patch"]
+    chosen = {k: getattr(cfg, k) for k in settings
+              if k not in LATER_SETTINGS or getattr(cfg, k) != LATER_SETTINGS[k]}
     parts = [chosen, TRAINER_VERSION, seed, store_checksum(robot),
              store_checksum(heldout),
              sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
