@@ -7,6 +7,7 @@ retargeter and MuJoCo FK, FAISS, MiniLM, the optical-flow re-ranker, the referen
 from __future__ import annotations
 
 import json
+import logging
 import subprocess
 import sys
 from dataclasses import replace
@@ -118,7 +119,7 @@ def test_peers_return_one_entry_per_episode(pool, robot):
         assert p1 > 1 / 14  # better than chance on the 14 skills
 
 
-def test_cotrain_smoke(work, tmp_path):
+def test_cotrain_smoke(work, tmp_path, caplog):
     from simdex.bench.cotrain import (
         QUICK,
         STREAMS,
@@ -150,6 +151,21 @@ def test_cotrain_smoke(work, tmp_path):
 
     assert strip(again["cells"]) == strip(res["cells"])
     assert all(c["cached"] == 2 for c in again["cells"])
+    # a cached result that cannot be read is scored again from its trained model, named in a
+    # warning, with the same numbers; results.json is whole JSON
+    broken = sorted((tmp_path / "cotrain" / "cells").glob("*.json"))[0]
+    broken.write_text(broken.read_text()[:20])
+    with caplog.at_level(logging.WARNING):
+        healed = run_benchmark(tmp_path / "cotrain", cfg)
+    assert any(str(broken) in r.getMessage() and "unreadable cached result" in r.getMessage()
+               for r in caplog.records)
+    timed = ("cached", "train_s", "train_s_sum")  # the rescored cell is timed again
+    assert ([{k: v for k, v in c.items() if k not in timed} for c in healed["cells"]]
+            == [{k: v for k, v in c.items() if k not in timed} for c in res["cells"]])
+    assert sum(c["cached"] for c in healed["cells"]) == 2 * len(STREAMS) - 1
+    assert json.loads(broken.read_text())["steps"] <= 4
+    assert json.loads((tmp_path / "cotrain" / "results.json").read_text())["cells"]
+    res = healed  # the cache holds the rescored cell's timing now
     # a run cut short: only the trained cells, the others named
     part = run_benchmark(tmp_path / "cotrain", replace(cfg, seeds=(0, 1, 2)), cached_only=True)
     assert strip(part["cells"]) == strip(res["cells"])

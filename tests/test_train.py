@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from simdex.errors import SimdexError
+from simdex.errors import InputError, SimdexError
 from simdex.layout import ACTION_DIM, HORIZON, ROBOT_DIM, SHARED_DIM, delta_slice, finger_slice
 from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, write_shard
 from simdex.train.data import (
@@ -404,6 +404,31 @@ def test_patched_action_tokens_train_save_and_load(data, tmp_path):
     assert meta["policy"]["patch"] == 3 and policy.pos.shape[0] == HORIZON // 3
     res = evaluate(tmp_path / "m", data["heldout"], n_samples=8, seed=0)
     assert np.isfinite(res.mse_all) and np.isfinite(res.mse_shared)
+
+
+def test_a_model_json_with_unusable_policy_settings_names_the_file(data, tmp_path):
+    """A hand-edited or foreign model.json fails on load with its path and the field, not
+    deep inside torch."""
+    for bad, field in (({"d_model": 50}, "d_model"), ({"d_model": "64"}, "d_model"),
+                       ({"n_layers": 0}, "n_layers"), ({"patch": 7}, "patch"),
+                       ({"image": "yes"}, "image")):
+        with pytest.raises(SimdexError, match=field):
+            PolicyConfig(**{**TINY.to_dict(), **bad})
+    cfg = _cfg(steps=4, batch_size=8, warmup=1, checkpoint_every=4)
+    train(data["robot"], tmp_path / "m", config=cfg)
+    path = tmp_path / "m" / "model.json"
+    meta = json.loads(path.read_text())
+    assert load_policy(tmp_path / "m")[2]["policy"] == meta["policy"]
+    for policy, says in (({**meta["policy"], "patch": 7}, "patch must divide"),
+                         ({**meta["policy"], "n_heads": -1}, "n_heads"),
+                         ("big", "unusable policy settings"), (None, "unusable policy")):
+        path.write_text(json.dumps({**meta, "policy": policy}))
+        with pytest.raises(InputError, match=says) as e:
+            load_policy(tmp_path / "m")
+        assert e.value.path == str(path)
+    path.write_text(json.dumps({k: v for k, v in meta.items() if k != "policy"}))
+    with pytest.raises(InputError, match="no policy settings"):
+        load_policy(tmp_path / "m")
 
 
 def test_camera_frames_are_optional_features(data, tmp_path):

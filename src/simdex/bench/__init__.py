@@ -114,13 +114,15 @@ def run_and_publish(args, name: str, run, markdown, load=None) -> int:
     """
     import json
 
+    from simdex.io import atomic_write_bytes
+
     results = Path(args.work) / "results.json"
     if args.report_only:
         res = (load or (lambda f: json.loads(f.read_text())))(results)
     else:
         res = run()
         res["command"] = "simdex " + " ".join(sys.argv[1:])
-        results.write_text(json.dumps(res, indent=1, default=str))
+        atomic_write_bytes(results, json.dumps(res, indent=1, default=str).encode())
     body = markdown(res, figures=not args.no_write)
     print(body)
     if not args.no_write:

@@ -38,6 +38,7 @@ import numpy as np
 
 from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
+from simdex.io import atomic_write_bytes
 from simdex.layout import HORIZON
 
 log = logging.getLogger(__name__)
@@ -194,8 +195,8 @@ def _cell(task: tuple) -> dict:
     _, cfg_d, robot, human, heldout, seed, _ = task
     cfg = _config(cfg_d)
     res_file, model = _cell_paths(task)
-    if res_file.exists():  # trained by an earlier invocation with the same settings and inputs
-        return _with_val_loss(json.loads(res_file.read_text()), model) | {"cached": True}
+    if (cached := _read_cached(res_file)) is not None:  # trained by an earlier invocation
+        return _with_val_loss(cached, model) | {"cached": True}  # with these settings and inputs
     torch.set_num_threads(1)
     t = time.perf_counter()
     reused = (model / "model.json").exists()
@@ -210,8 +211,25 @@ def _cell(task: tuple) -> dict:
                           "train_samples": tr.validation["train_samples"],
                           "val_samples": tr.validation["val_samples"],
                           "model_reused": reused}
-    res_file.parent.mkdir(parents=True, exist_ok=True)
-    res_file.write_text(json.dumps(res))
+    atomic_write_bytes(res_file, json.dumps(res).encode())
+    return res
+
+
+def _read_cached(path: Path) -> dict | None:
+    """A cached result file, or None when there is none or it cannot be read (then named in a
+    warning, and the cell is scored again and the file rewritten)."""
+    if not path.exists():
+        return None
+    try:
+        res = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        log.warning("%s: unreadable cached result (%s: %s); recomputing it", path,
+                    type(e).__name__, e)
+        return None
+    if not isinstance(res, dict):
+        log.warning("%s: not a cached result (a JSON %s); recomputing it", path,
+                    type(res).__name__)
+        return None
     return res
 
 
@@ -242,8 +260,8 @@ def _cell_paths(task: tuple) -> tuple[Path, Path]:
 def _cached(task: tuple) -> dict | None:
     """A cell's cached result, or None when it was never trained."""
     f, model = _cell_paths(task)
-    return _with_val_loss(json.loads(f.read_text()), model) | {"cached": True} \
-        if f.exists() else None
+    res = _read_cached(f)
+    return None if res is None else _with_val_loss(res, model) | {"cached": True}
 
 
 def _with_val_loss(res: dict, model: Path) -> dict:
@@ -347,8 +365,8 @@ def _flywheel_task(task: tuple) -> dict:
     work, cfg_d, robot, pool, heldout, seed, grid_mined = task
     cfg = _config(cfg_d)
     res_file = _flywheel_file(task)
-    if res_file.exists():
-        return json.loads(res_file.read_text()) | {"cached": True}
+    if (cached := _read_cached(res_file)) is not None:
+        return cached | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
     out = Path(work) / "flywheel" / res_file.stem.replace("flywheel_", "")
@@ -373,8 +391,7 @@ def _flywheel_task(task: tuple) -> dict:
         score["one-shot"] = ev.to_dict() | {"samples": fw.budget, "steps": one.step}
     res = {"seed": seed, "budget": fw.budget, "stopped": fw.stopped, "rounds": fw.rounds,
            "scores": score, "flywheel_s": time.perf_counter() - t}
-    res_file.parent.mkdir(parents=True, exist_ok=True)
-    res_file.write_text(json.dumps(res))
+    atomic_write_bytes(res_file, json.dumps(res).encode())
     return res
 
 
@@ -428,8 +445,8 @@ def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
 
 
 def _cached_flywheel(task: tuple) -> dict | None:
-    f = _flywheel_file(task)
-    return json.loads(f.read_text()) | {"cached": True} if f.exists() else None
+    res = _read_cached(_flywheel_file(task))
+    return None if res is None else res | {"cached": True}
 
 
 # -- G1 row -----------------------------------------------------------------------------------
@@ -565,7 +582,7 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA
            "cells": cells, "flywheel": fly, "g1": g1,
            "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
            "pool_samples": data["pool"].n_samples, "heldout_samples": data["heldout"].n_samples}
-    (work / "results.json").write_text(json.dumps(out, indent=1))
+    atomic_write_bytes(work / "results.json", json.dumps(out, indent=1).encode())
     return out
 
 

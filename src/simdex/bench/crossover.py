@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.bench import DOC, table, write_section
+from simdex.io import atomic_write_bytes
 
 CASCADE = (("cascade pose-only, first run (index built)", False, True),
            ("cascade pose-only, second run (index loaded)", False, False),
@@ -275,7 +276,8 @@ def _run(args) -> int:
     res = bench_crossover(Path(args.work), sizes, args.anchors, dtw_anchors=args.dtw_anchors,
                           dtw_subset_from=args.dtw_subset_from, data=Path(args.data),
                           workers=args.workers)
-    (Path(args.work) / "results.json").write_text(json.dumps(res, indent=1, default=str))
+    atomic_write_bytes(Path(args.work) / "results.json",
+                       json.dumps(res, indent=1, default=str).encode())
     body = markdown(res)
     print(body)
     if not args.no_write:

@@ -428,6 +428,11 @@ def read_model_json(model: str | Path) -> dict:
     if meta.get("format") != FORMAT or meta.get("version") != VERSION:
         raise InputError(str(path), f"format {meta.get('format')!r} version "
                          f"{meta.get('version')!r}, expected {FORMAT!r} {VERSION}")
+    try:
+        PolicyConfig.from_dict(meta["policy"])
+    except (KeyError, TypeError, AttributeError, SimdexError) as e:
+        detail = "no policy settings" if isinstance(e, KeyError) else str(e)
+        raise InputError(str(path), f"unusable policy settings: {detail}") from None
     return meta
 
 

@@ -85,7 +85,18 @@ class PolicyConfig:
     patch: int = 1             # chunk timesteps per action token (a divisor of horizon)
 
     def __post_init__(self):
-        if self.patch < 1 or self.horizon % self.patch:
+        for name in ("d_model", "n_layers", "n_heads", "d_ff", "horizon", "action_dim",
+                     "lang_dim", "image_size", "patch"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise SimdexError(f"{name} must be a positive integer, not {v!r}")
+        if not isinstance(self.image, bool):
+            raise SimdexError(f"image must be true or false, not {self.image!r}")
+        # the heads split d_model, and the time features are sin/cos pairs
+        if self.d_model % self.n_heads or self.d_model % 2:
+            raise SimdexError(f"d_model must be even and a multiple of n_heads "
+                              f"{self.n_heads}, not {self.d_model}")
+        if self.horizon % self.patch:
             raise SimdexError(f"patch must divide the horizon {self.horizon}, not {self.patch}")
 
     def to_dict(self) -> dict[str, Any]:
