@@ -136,7 +136,7 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     for c in res["cells"]:
         for key in ("mse_shared", "mse_all", "mse_mean_shared", "es_shared"):
             assert np.isfinite(c[key][0]) and c[key][0] > 0
-        assert c["val_rule"] == ["windows"]  # one episode per skill: the fallback, named
+        assert c["val_rule"] == ["windows + refit"]  # one episode per skill: the fallback, named
         assert c["steps"][0] <= 4
     mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
     assert mined["human_samples"] > 0 and mined["target_share"] > 3 / 14

@@ -118,6 +118,46 @@ def test_training_on_a_single_episode_names_the_fallback(stores, tmp_path, caplo
     assert any("holding out the last" in r.getMessage() for r in caplog.records)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert meta["val"]["rule"] == "windows"
+
+
+def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_path):
+    """The fallback holds out each episode's end, so validation only chooses the step: the kept
+    policy is a second run on every window, stopped there, and it is what loads."""
+    from safetensors.torch import load_file
+
+    st = Store.open(stores["one"])
+    cfg = TrainConfig(steps=400, batch_size=8, warmup=2, policy=TINY, seed=0,
+                      checkpoint_every=400, patience=2, val_every=10, val_samples=16)
+    res = train(stores["one"], tmp_path / "m", config=cfg)
+    assert res.validation["rule"] == "windows" and res.best_step is not None
+    assert res.refit_step == res.best_step
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["val"]["refit"] == {"dir": "refit", "step": res.best_step}
+    refit = json.loads((tmp_path / "m" / "refit" / "model.json").read_text())
+    assert refit["step"] == res.best_step and "val" not in refit
+    assert refit["train"]["patience"] == 0 and refit["train"]["steps"] == cfg.steps
+    # every window, the held-out ends included: the refit's robot stream is the whole store
+    assert refit["sampler"]["sizes"][0] == st.n_samples > res.validation["train_samples"]
+    policy, _, loaded_meta = load_policy(tmp_path / "m")
+    assert loaded_meta["val"]["refit"]["step"] == res.best_step
+    alone, _, _ = load_policy(tmp_path / "m" / "refit")
+    best = load_file(str(tmp_path / "m" / meta["files"]["best"]))
+    got = policy.state_dict()
+    assert all(torch.equal(v, alone.state_dict()[k]) for k, v in got.items())
+    assert any(not torch.equal(v, best[k]) for k, v in got.items())
+    # run again: nothing is trained again
+    stamp = (tmp_path / "m" / "refit" / "model.json").stat().st_mtime_ns
+    again = train(stores["one"], tmp_path / "m", config=cfg)
+    assert again.refit_step == res.best_step and again.step == res.step
+    assert (tmp_path / "m" / "refit" / "model.json").stat().st_mtime_ns == stamp
+    # without the refit, the best check's parameters are kept
+    off = train(stores["one"], tmp_path / "off", config=replace(cfg, refit=False))
+    assert off.refit_step is None and not (tmp_path / "off" / "refit").exists()
+    kept, _, _ = load_policy(tmp_path / "off")
+    assert all(torch.equal(v, best[k]) for k, v in kept.state_dict().items())
+    # whole held-out episodes: no refit
+    many = train(stores["many"], tmp_path / "many", config=cfg)
+    assert many.validation["rule"] == "episodes" and many.refit_step is None
     n_train = len(ChunkSource(Store.open(stores["one"]),
                               validation_split(Store.open(stores["one"])).train))
     assert meta["sampler"]["sizes"][0] == n_train  # the robot stream trains on the rest only

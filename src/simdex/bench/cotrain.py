@@ -79,6 +79,8 @@ class CotrainConfig:
     #                                     5-10 % worse above
     target: str = "relative"            # simdex.train.data.TARGETS
     ema: float = 0.99                   # parameter moving average (validated and scored)
+    refit: bool = True                  # TrainConfig.refit: after the fallback split, train
+    #                                     again on every window to the kept step
     eval_samples: int = 192
     k_samples: int = 32                 # the mean of K carries 1/K of the samples' spread
     per_anchor: int = 10
@@ -143,11 +145,11 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batch_size", "d_model",
-                  "n_layers", "d_ff", "patch", "target", "ema")
+                  "n_layers", "d_ff", "patch", "target", "ema", "refit")
 """The :class:`CotrainConfig` fields that change a trained model."""
 EVAL_SETTINGS = ("eval_samples", "k_samples")
 """The fields that change only its scores (a model is reused when only these change)."""
-LATER_SETTINGS = {"patch": 1}
+LATER_SETTINGS = {"patch": 1, "refit": False}
 """Settings added after cells were cached, with the value those cells had: a setting at that
 value is left out of the key, so the earlier cells still resolve."""
 
@@ -163,7 +165,7 @@ def train_config(cfg: CotrainConfig, seed: int):
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
                        val_every=cfg.val_every, val_draws=cfg.val_draws, target=cfg.target,
-                       ema=cfg.ema)
+                       ema=cfg.ema, refit=cfg.refit)
 
 
 def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
@@ -208,6 +210,7 @@ def _cell(task: tuple) -> dict:
                           "best_step": tr.best_step, "stopped_early": tr.stopped_early,
                           "val_loss": tr.val_loss,
                           "val_rule": tr.validation["rule"], "seed": seed,
+                          "refit_step": tr.refit_step,
                           "train_samples": tr.validation["train_samples"],
                           "val_samples": tr.validation["val_samples"],
                           "model_reused": reused}
@@ -309,7 +312,8 @@ def _summary(res: list[dict]) -> dict:
     row["seeds_used"] = [int(r.get("seed", i)) for i, r in enumerate(res)]
     row["stopped_early"] = int(sum(bool(r.get("stopped_early")) for r in res))
     row["n_seeds"] = len(res)
-    row["val_rule"] = sorted({r.get("val_rule", "?") for r in res})
+    row["val_rule"] = sorted({r.get("val_rule", "?") + (" + refit" if r.get("refit_step")
+                                                         else "") for r in res})
     row["train_s"] = float(np.mean([r["train_s"] for r in res]))
     row["train_s_sum"] = float(np.sum([r["train_s"] for r in res]))
     row["cached"] = int(sum(bool(r.get("cached")) for r in res))
@@ -1170,7 +1174,11 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"Each cell trains to convergence: early stopping on a validation split of its own "
            f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
            f"the fallback, marked `windows`: the last 10 % of each episode's windows, the 30 "
-           f"overlapping ones before them dropped from training), checked every "
+           f"overlapping ones before them dropped from training"
+           + ("; there the validation only picks the step, and the kept policy is trained "
+              "again on every window to that step with the same seed and schedule, marked "
+              "`windows + refit`" if c.get("refit") else "")
+           + f"), checked every "
            f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; "
            f"{_ema_words(c)}. Mined = Stage I + II, top {c['per_anchor']} per "
            f"anchor; random = equal count. Every arm normalises with the robot data's "

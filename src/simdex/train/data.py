@@ -663,8 +663,13 @@ def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
     """Hold out part of a robot store's own training data (never any test data).
 
     The rule: ``k = floor(frac · n)`` of the store's ``n`` episodes go to validation, evenly
-    spaced in episode order (episode ``int((i + 0.5) · n / k)`` for ``i < k``), so a store
-    written task by task gives each task its share. When ``k`` is 0 (fewer than ``1 / frac``
+    spaced in episode order (episode ``int((i + 0.5) · n / k)`` for ``i < k``), so in a store
+    written task by task they spread over the tasks. Only when ``k`` is a multiple of the
+    number of tasks does each task give the same number: 12 episodes of 3 tasks hold out 2,
+    from the first and the last task, and 6 hold out 1 (measured on the co-training
+    benchmark, holding out one episode per task instead, by the fallback below where a task
+    has fewer than ``1 / frac``, scored worse at 4 episodes per task: whole held-out episodes
+    are the better check). When ``k`` is 0 (fewer than ``1 / frac``
     episodes, e.g. a single demonstration) no whole episode can be spared, so the **fallback**
     holds out the last ``frac / 2`` (at least one) windows of every episode instead and drops
     the training windows whose chunks overlap them (the ``HORIZON`` windows before), so no

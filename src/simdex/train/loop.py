@@ -20,6 +20,11 @@ fallback of each episode's last windows), the flow-matching loss on it is measur
 ``val_every`` steps with fixed τ and ε, and training stops after ``patience`` checks without
 improvement; ``steps`` is then only a cap. The best-scoring parameters are kept in
 ``best/model.safetensors`` and are what :func:`load_policy` returns. Test data is never seen.
+Under the split's fallback (too few episodes to spare one, so the last windows of each episode
+are held out and the windows overlapping them dropped), the policy would never train on the
+end of any demonstration; so with ``TrainConfig.refit`` (default) the validation only chooses
+the step: a second run on every robot window, same seed and schedule, stops at the kept step
+(``refit/``, a model directory of its own), and that is what :func:`load_policy` returns.
 
 **EMA** (``TrainConfig.ema > 0``): an exponential moving average of the parameters is kept beside
 them, as diffusion and flow policies usually are (Diffusion Policy, LeRobot). It is what the
@@ -68,7 +73,7 @@ TRAINER_VERSION = 2
 """Bumped when the same config and inputs train a different model (2: AdamW's foreach update);
 caches of trained results key on it (``simdex bench cotrain``'s cells)."""
 # Config fields a resumed run may change; any other difference is a different run.
-RESUMABLE_CHANGES = ("steps", "checkpoint_every")
+RESUMABLE_CHANGES = ("steps", "checkpoint_every", "refit")  # refit: a step after the run
 
 
 @dataclass(frozen=True)
@@ -95,6 +100,9 @@ class TrainConfig:
     val_draws: int = 4           # (τ, ε) draws per validation window
     ema: float = 0.0             # decay of an exponential moving average of the parameters
     #                              (validated, kept and sampled from); 0 = off
+    refit: bool = True           # after the fallback split (validation_split's "windows"),
+    #                              train again on every robot window to the kept step, and keep
+    #                              that: the fallback's held-out windows are each episode's end
     human_playback: float | str = "auto"   # human windows played this many times slower
     #                              (ChunkSource.playback); "auto": the robot store's fitted
     #                              speed ratio (simdex robot align), 1 where it has none
@@ -137,6 +145,7 @@ class TrainResult:
     best_step: int | None = None  # step of the kept parameters (early stopping on)
     val_loss: float | None = None  # their validation loss
     validation: dict | None = None  # the split's rule and sizes (ValidationSplit.to_dict)
+    refit_step: int | None = None  # steps of the refit on every window (the fallback split)
 
 
 def lr_at(step: int, c: TrainConfig) -> float:
@@ -201,7 +210,7 @@ def open_robot(path: str | Path) -> Store:
 def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
           pool: str | Path | None = None, config: TrainConfig | None = None,
           on_step: Callable[[int, float, float], None] | None = None,
-          lineage: dict | None = None) -> TrainResult:
+          lineage: dict | None = None, stop_at: int | None = None) -> TrainResult:
     """Train (or resume training) a policy on a robot store and, optionally, a mined run.
 
     Parameters
@@ -212,6 +221,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     pool : the pool of ``human``; default the run's ``run.json`` ``inputs.pool.path``
     config : :class:`TrainConfig` (defaults if None)
     on_step : called as ``on_step(step, loss, lr)`` after every step (progress bars)
+    stop_at : end the run at this step, on the schedule of ``config.steps`` (the refit)
     lineage : JSON-able provenance kept in ``model.json`` (``simdex.train.flywheel``: the round,
         the run that fed this model and the model whose errors chose that run)
     """
@@ -270,6 +280,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
         best = _load_tensors(out, meta, "best")
     val_batch = _val_tensors(val, norm, c) if val is not None else None
     start_step, t0 = step, time.perf_counter()
+    end = c.steps if stop_at is None else min(stop_at, c.steps)
     policy.train()
     between_steps = True  # params, optimiser and sampler all agree with ``step``
 
@@ -278,7 +289,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
               meta.get("lineage"), ema)
 
     try:
-        while step < c.steps and not (vstate and vstate["stopped"]):
+        while step < end and not (vstate and vstate["stopped"]):
             between_steps = False
             for group in optim.param_groups:
                 group["lr"] = lr_at(step, c)
@@ -295,7 +306,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             between_steps = True
             loss_value = loss.item()
             window.append(loss_value)
-            if step % 50 == 0 or step == c.steps:
+            if step % 50 == 0 or step == end:
                 history.append([step, float(np.mean(window))])
                 window = []
             if vstate is not None and (step % c.val_every == 0 or step == c.steps):
@@ -312,7 +323,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                     log.info("%s: early stop at step %d (best %d, validation loss %.4f)",
                              out, step, vstate["best_step"], vstate["best_loss"])
                     save()
-            if step % c.checkpoint_every == 0 or step == c.steps:
+            if step % c.checkpoint_every == 0 or step == end:
                 save()
             if on_step is not None:
                 on_step(step, loss_value, lr_at(step - 1, c))
@@ -324,9 +335,26 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     last = history[-1][1] if history else float("nan")
     if vstate is None:
         return TrainResult(out, step, last, rate)
+    if c.refit and vstate["rule"] == "windows" and vstate["best_step"]:
+        if "refit" not in vstate:  # train on every window to the kept step, then record it
+            _refit(robot, out, human, pool, c, vstate["best_step"], meta.get("lineage"))
+            vstate["refit"] = {"dir": "refit", "step": vstate["best_step"]}
+            save()
     return TrainResult(out, step, last, rate, bool(vstate["stopped"]), vstate["best_step"],
                        vstate["best_loss"], {k: vstate[k] for k in
-                                             ("rule", "reason", "train_samples", "val_samples")})
+                                             ("rule", "reason", "train_samples", "val_samples")},
+                       (vstate.get("refit") or {}).get("step"))
+
+
+def _refit(robot, out: Path, human, pool, c: TrainConfig, step: int,
+           lineage: dict | None) -> TrainResult:
+    """The run of ``c`` without a validation split, on every robot window, to ``step``: the
+    same seed, initial parameters and learning-rate schedule, so only the data differ."""
+    log.info("%s: validation on each episode's last windows chose step %d; training again on "
+             "every window to it (refit/)", out, step)
+    return train(robot, out / "refit", human=human, pool=pool, lineage=lineage,
+                 config=replace(c, patience=0, refit=False, checkpoint_every=step),
+                 stop_at=step)
 
 
 def _ema_copy(policy):
@@ -506,6 +534,10 @@ def load_policy(model: str | Path):
 
     model = Path(model)
     meta = read_model_json(model)
+    refit = (meta.get("val") or {}).get("refit")
+    if refit:  # the fallback split's refit on every window (TrainConfig.refit)
+        policy, norm, _ = load_policy(model / refit["dir"])
+        return policy, norm, meta
     policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
     # with early stopping, the parameters of the best validation check; else their moving
     # average when one was kept
