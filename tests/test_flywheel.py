@@ -77,9 +77,9 @@ def test_cli_flywheel(g1_small, real_pool, tmp_path, capsys):
 
     rc = main(["flywheel", str(g1_small.path), "--pool", str(real_pool.path), "--out",
                str(tmp_path / "fw"), "--rounds", "1", "--per-anchor", "1", "--steps", "20",
-               "--batch-size", "8", "--patch", "5", "--json"])
+               "--batch-size", "8", "--patch", "5", "--no-refit", "--json"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     model = json.loads((tmp_path / "fw" / "round-1" / "model" / "model.json").read_text())
-    assert model["policy"]["patch"] == 5
+    assert model["policy"]["patch"] == 5 and model["train"]["refit"] is False
     assert out["budget"] == len(Run.open(tmp_path / "fw" / "round-1" / "human").samples())

@@ -466,6 +466,7 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     assert meta["policy"]["patch"] == 3
     assert meta["train"]["human_playback"] == meta["inputs"]["human_playback"] == 1.5
     assert meta["train"]["ema"] == 0.9 and "ema" in meta["files"]
+    assert meta["train"]["refit"] is True  # the default
     capsys.readouterr()
     assert main(["eval", "--model", str(out), "--robot", str(data["heldout"]), "--json",
                  "--samples", "4"]) == 0
@@ -474,6 +475,9 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     assert main(["train", "--robot", str(data["pool"]), "--out", str(tmp_path / "x")]) == 2
     assert main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "z"),
                  "--patch", "7"]) == 2  # 7 does not divide the 30-step horizon
+    assert main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "nr"),
+                 "--steps", "2", "--batch-size", "4", "--no-refit"]) == 0
+    assert json.loads((tmp_path / "nr" / "model.json").read_text())["train"]["refit"] is False
     with pytest.raises(SystemExit):  # argparse refuses a rate below 1
         main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "y"),
               "--human-playback", "0.5"])

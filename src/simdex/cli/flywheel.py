@@ -28,6 +28,8 @@ def register(sub) -> None:
     p.add_argument("--patience", type=positive_int, default=4,
                    help="validation checks without improvement before stopping (default 4)")
     p.add_argument("--batch-size", type=positive_int, default=64, help="samples per step")
+    p.add_argument("--no-refit", dest="refit", action="store_false",
+                   help="as simdex train --no-refit")
     p.add_argument("--ema", type=decay, default=0.0,
                    help="validate and sample a moving average of the parameters with this "
                    "decay (e.g. 0.99; default 0: off)")
@@ -52,7 +54,8 @@ def _run(args) -> int:
     cfg = FlywheelConfig(rounds=args.rounds, budget=args.budget, per_anchor=args.per_anchor,
                          train=TrainConfig(steps=args.steps, patience=args.patience,
                                            batch_size=args.batch_size, seed=args.seed,
-                                           ema=args.ema, policy=PolicyConfig(patch=args.patch)))
+                                           ema=args.ema, refit=args.refit,
+                                           policy=PolicyConfig(patch=args.patch)))
     res = flywheel(args.robot, args.pool, args.out, cfg)
 
     def human() -> None:

@@ -41,6 +41,10 @@ def register(sub) -> None:
                    "--steps is then a cap")
     p.add_argument("--val-every", type=positive_int, default=100,
                    help="steps between validation checks (default 100)")
+    p.add_argument("--no-refit", dest="refit", action="store_false",
+                   help="with fewer than 5 robot episodes (the split holds out each one's last "
+                   "windows), keep the validated run; by default it is trained again on "
+                   "every window to the best step (refit/)")
     p.add_argument("--target", choices=("relative", "absolute"), default="relative",
                    help="regress the chunk relative to the held state (default) or as it is")
     p.add_argument("--ema", type=decay, default=0.0,
@@ -93,7 +97,7 @@ def _train(args) -> int:
                          human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
                          patience=args.patience, val_every=args.val_every,
-                         target=args.target, ema=args.ema,
+                         target=args.target, ema=args.ema, refit=args.refit,
                          human_playback=args.human_playback)
     with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
                   TimeElapsedColumn(), "loss {task.fields[loss]:.4f}  lr {task.fields[lr]:.2e}",

@@ -664,18 +664,18 @@ def validation_split(store: Store, frac: float = 0.2) -> ValidationSplit:
 
     The rule: ``k = floor(frac · n)`` of the store's ``n`` episodes go to validation, evenly
     spaced in episode order (episode ``int((i + 0.5) · n / k)`` for ``i < k``), so in a store
-    written task by task they spread over the tasks. Only when ``k`` is a multiple of the
-    number of tasks does each task give the same number: 12 episodes of 3 tasks hold out 2,
-    from the first and the last task, and 6 hold out 1 (measured on the co-training
-    benchmark, holding out one episode per task instead, by the fallback below where a task
-    has fewer than ``1 / frac``, scored worse at 4 episodes per task: whole held-out episodes
-    are the better check). When ``k`` is 0 (fewer than ``1 / frac``
-    episodes, e.g. a single demonstration) no whole episode can be spared, so the **fallback**
-    holds out the last ``frac / 2`` (at least one) windows of every episode instead and drops
-    the training windows whose chunks overlap them (the ``HORIZON`` windows before), so no
-    validated frame is trained on (an episode too short to keep a training window that way
-    trains whole, unvalidated). The fallback is logged as a warning and named in
-    :attr:`ValidationSplit.rule`.
+    written task by task they spread over the tasks, evenly only when ``k`` is a multiple of
+    their number: 12 episodes of 3 tasks hold out 2, from the first and the last task. (On
+    the co-training benchmark, a split by task, which at 2 and 4 episodes per task must take
+    the fallback below, scored worse than this one: ``docs/benchmarks.md``.)
+
+    When ``k`` is 0 (fewer than ``1 / frac`` episodes, e.g. a single demonstration) no whole
+    episode can be spared, so the **fallback** holds out the last ``frac / 2`` (at least one)
+    windows of every episode instead and drops the training windows whose chunks overlap them
+    (the ``HORIZON`` windows before), so no validated frame is trained on (an episode too
+    short to keep a training window that way trains whole, unvalidated). The fallback is
+    logged as a warning and named in :attr:`ValidationSplit.rule`; :func:`simdex.train.train`
+    then refits on every window (``TrainConfig.refit``).
     """
     if not 0.0 < frac < 1.0:
         raise SimdexError(f"validation fraction must be in (0, 1), not {frac}")
