@@ -56,7 +56,9 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 class CotrainConfig:
     """Sizes of the benchmark (defaults: 24.9 minutes on two quiet cores, measured 2026-12-21
     on an Intel Xeon: 2,827 s of training and scoring over 81 models on 2 processes; 70.5
-    minutes at one timestep per action token)."""
+    minutes at one timestep per action token; 32.4 minutes with the refit at 09:19 the same
+    day, an hour when the cells it shares with the 24.9-minute run, unchanged to every digit,
+    ran a median 1.28x slower)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
