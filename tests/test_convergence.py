@@ -118,6 +118,10 @@ def test_training_on_a_single_episode_names_the_fallback(stores, tmp_path, caplo
     assert any("holding out the last" in r.getMessage() for r in caplog.records)
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert meta["val"]["rule"] == "windows"
+    n_train = len(ChunkSource(Store.open(stores["one"]),
+                              validation_split(Store.open(stores["one"])).train))
+    assert meta["sampler"]["sizes"][0] == n_train  # the robot stream trains on the rest only
+    assert replace(cfg, patience=0).patience == 0
 
 
 def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_path):
@@ -158,7 +162,16 @@ def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_
     # whole held-out episodes: no refit
     many = train(stores["many"], tmp_path / "many", config=cfg)
     assert many.validation["rule"] == "episodes" and many.refit_step is None
-    n_train = len(ChunkSource(Store.open(stores["one"]),
-                              validation_split(Store.open(stores["one"])).train))
-    assert meta["sampler"]["sizes"][0] == n_train  # the robot stream trains on the rest only
-    assert replace(cfg, patience=0).patience == 0
+
+
+def test_cli_train_reports_the_refit(stores, tmp_path, capsys):
+    from simdex.cli import main
+
+    args = ["train", "--robot", str(stores["one"]), "--out", str(tmp_path / "rf"), "--steps",
+            "40", "--batch-size", "4", "--patience", "2", "--val-every", "10"]
+    assert main(args + ["--json"]) == 0
+    said = json.loads(capsys.readouterr().out)
+    assert said["validation"]["rule"] == "windows" and said["refit_step"] == said["best_step"]
+    assert (tmp_path / "rf" / "refit" / "model.json").exists()
+    assert main(args) == 0  # run again: nothing more to train, the same report
+    assert f"refit on every window to step {said['best_step']}" in capsys.readouterr().out

@@ -111,11 +111,13 @@ def _train(args) -> int:
                     on_step=on_step)
     stop = ("" if res.best_step is None else
             f" ({'early stop' if res.stopped_early else 'step cap'}; kept step {res.best_step}, "
-            f"validation loss {res.val_loss:.4f}, split by {res.validation['rule']})")
+            f"validation loss {res.val_loss:.4f}, split by {res.validation['rule']}"
+            + ("" if res.refit_step is None else
+               f"; refit on every window to step {res.refit_step}, kept in refit/") + ")")
     emit(args, {"model": str(res.model), "step": res.step, "loss": res.loss,
                 "steps_per_s": res.steps_per_s, "stopped_early": res.stopped_early,
                 "best_step": res.best_step, "val_loss": res.val_loss,
-                "validation": res.validation},
+                "validation": res.validation, "refit_step": res.refit_step},
          lambda: print(f"{res.model}: step {res.step}, loss {res.loss:.4f}, "
                        f"{res.steps_per_s:.1f} steps/s{stop}"))
     return 0
