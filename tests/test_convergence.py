@@ -12,6 +12,7 @@ import pytest
 import torch
 from test_train import TINY, _store
 
+from simdex.errors import InputError
 from simdex.layout import HORIZON
 from simdex.store import Store
 from simdex.train.data import ChunkSource, validation_split
@@ -149,6 +150,12 @@ def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_
     got = policy.state_dict()
     assert all(torch.equal(v, alone.state_dict()[k]) for k, v in got.items())
     assert any(not torch.equal(v, best[k]) for k, v in got.items())
+    # a model.json that points the refit elsewhere is refused, naming the file
+    path = tmp_path / "m" / "model.json"
+    path.write_text(json.dumps({**meta, "val": {**meta["val"], "refit": {"dir": "../off"}}}))
+    with pytest.raises(InputError, match="val.refit"):
+        load_policy(tmp_path / "m")
+    path.write_text(json.dumps(meta))
     # run again: nothing is trained again
     stamp = (tmp_path / "m" / "refit" / "model.json").stat().st_mtime_ns
     again = train(stores["one"], tmp_path / "m", config=cfg)

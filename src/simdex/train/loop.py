@@ -536,7 +536,10 @@ def load_policy(model: str | Path):
     meta = read_model_json(model)
     refit = (meta.get("val") or {}).get("refit")
     if refit:  # the fallback split's refit on every window (TrainConfig.refit)
-        policy, norm, _ = load_policy(model / refit["dir"])
+        if not isinstance(refit, dict) or refit.get("dir") != "refit":
+            raise InputError(str(model / "model.json"), f"val.refit is {refit!r}, expected "
+                             "the refit/ directory that simdex train writes")
+        policy, norm, _ = load_policy(model / "refit")
         return policy, norm, meta
     policy = build_policy(PolicyConfig.from_dict(meta["policy"]))
     # with early stopping, the parameters of the best validation check; else their moving
