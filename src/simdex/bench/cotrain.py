@@ -38,7 +38,7 @@ import numpy as np
 
 from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
-from simdex.io import atomic_write_bytes
+from simdex.io import atomic_write_bytes, atomic_write_json, read_json
 from simdex.layout import HORIZON
 
 log = logging.getLogger(__name__)
@@ -216,7 +216,7 @@ def _cell(task: tuple) -> dict:
                           "train_samples": tr.validation["train_samples"],
                           "val_samples": tr.validation["val_samples"],
                           "model_reused": reused}
-    atomic_write_bytes(res_file, json.dumps(res).encode())
+    atomic_write_json(res_file, res)
     return res
 
 
@@ -226,7 +226,7 @@ def _read_cached(path: Path) -> dict | None:
     if not path.exists():
         return None
     try:
-        res = json.loads(path.read_text())
+        res = read_json(path)
     except (OSError, ValueError) as e:
         log.warning("%s: unreadable cached result (%s: %s); recomputing it", path,
                     type(e).__name__, e)
@@ -397,7 +397,7 @@ def _flywheel_task(task: tuple) -> dict:
         score["one-shot"] = ev.to_dict() | {"samples": fw.budget, "steps": one.step}
     res = {"seed": seed, "budget": fw.budget, "stopped": fw.stopped, "rounds": fw.rounds,
            "scores": score, "flywheel_s": time.perf_counter() - t}
-    atomic_write_bytes(res_file, json.dumps(res).encode())
+    atomic_write_json(res_file, res)
     return res
 
 
