@@ -263,6 +263,22 @@ def test_robot_data_saving_interpolates_on_log_scale():
     assert sav["lo"] <= sav["factor"] <= sav["hi"] and len(sav["per_seed"]) == 2
 
 
+def test_rq2_reads_each_human_arm_against_robot_only():
+    from simdex.bench.cotrain import rq2_against_robot_only
+
+    # errors per (scale, arm) on two seeds: both arms help at 0.25x, random hurts at 2x
+    errs = {(0.25, "robot only"): 10.0, (0.25, "robot + random"): 9.0,
+            (0.25, "robot + mined"): 8.0, (2.0, "robot only"): 5.0,
+            (2.0, "robot + random"): 6.0, (2.0, "robot + mined"): 4.5}
+    cells = [{"scale": s, "stream": a, "mse_mean_shared": [e, 0.0],
+              "mse_mean_shared_seeds": [e, e]} for (s, a), e in errs.items()]
+    got = rq2_against_robot_only(cells)
+    assert got["robot + mined"] == pytest.approx((20.0, 10.0))
+    assert got["robot + random"] == pytest.approx((10.0, -20.0))
+    # no scale at or above 2x: nothing to read
+    assert rq2_against_robot_only([c for c in cells if c["scale"] < 1]) is None
+
+
 def test_cli_registers_both_benchmarks():
     out = subprocess.run([sys.executable, "-m", "simdex", "bench", "--help"], text=True,
                          capture_output=True, check=True).stdout

@@ -133,9 +133,16 @@ def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_
     st = Store.open(stores["one"])
     cfg = TrainConfig(steps=400, batch_size=8, warmup=2, policy=TINY, seed=0,
                       checkpoint_every=400, patience=2, val_every=10, val_samples=16)
-    res = train(stores["one"], tmp_path / "m", config=cfg)
+    seen: list = []
+    res = train(stores["one"], tmp_path / "m", config=cfg,
+                on_step=lambda step, loss, lr: seen.append(step),
+                on_refit=lambda steps: seen.append(("refit", steps)))
     assert res.validation["rule"] == "windows" and res.best_step is not None
     assert res.refit_step == res.best_step
+    # progress: the run's steps, then the refit announced and its steps counted from 1
+    at = seen.index(("refit", res.best_step))
+    assert seen[:at] == list(range(1, res.step + 1))
+    assert seen[at + 1:] == list(range(1, res.best_step + 1))
     meta = json.loads((tmp_path / "m" / "model.json").read_text())
     assert meta["val"]["refit"] == {"dir": "refit", "step": res.best_step}
     refit = json.loads((tmp_path / "m" / "refit" / "model.json").read_text())

@@ -801,9 +801,22 @@ def targets(res: dict) -> list[dict]:
     high = [pg[s]["gain"] for s in pg if s >= 2]
     if low and high:
         gl, gh = float(np.mean(low)), float(np.mean(high))
+        measured = f"{gl:+.1f}% against {gh:+.1f}%"
+        why = rq2_against_robot_only(cells)
+        if gl <= gh and why is not None:
+            (ml, mh), (rl, rh) = why["robot + mined"], why["robot + random"]
+            measured += (f"; why, against robot only (paired by seed, mean over scales): "
+                         f"mined {ml:+.1f}% at ≤ 0.5x and {mh:+.1f}% at ≥ 2x, random "
+                         f"{rl:+.1f}% and {rh:+.1f}%"
+                         + (f": the gap is wider at ≥ 2x because random's gain falls by more "
+                            f"({rl - rh:.1f} points) than mined's ({ml - mh:.1f})"
+                            if rl - rh > ml - mh else "")
+                         + (", random data being worse than none there" if rh < 0 else "")
+                         + ("; against robot only, mined data does help most where robot "
+                            "data is scarce, but the paper's baseline is equal random human "
+                            "data" if ml > mh else ""))
         out.append({"target": "gain at ≤ 0.5x above gain at ≥ 2x (RQ2)",
-                    "measured": f"{gl:+.1f}% against {gh:+.1f}%",
-                    "met": "met" if gl > gh else "not met"})
+                    "measured": measured, "met": "met" if gl > gh else "not met"})
     sav = robot_saving(cells)
     if sav:
         out.append({"target": "robot-data saving factor measured",
@@ -957,6 +970,22 @@ def reading(res: dict) -> list[str]:
                  "human samples do not carry (masked), so the human stream moves it much less "
                  "than the 42 shared dims.")
     return lines
+
+
+def rq2_against_robot_only(cells: list[dict]) -> dict | None:
+    """Each human arm's paired gain (%) over robot only, the mean over the scales ≤ 0.5x and over
+    those ≥ 2x: ``{arm: (low, high)}``, or None where a side has no scale. RQ2 compares mined
+    with random; this splits that gap into what each arm does against no human data."""
+    scales = sorted({c["scale"] for c in cells})
+    out = {}
+    for arm in ("robot + mined", "robot + random"):
+        g = {s: p["gain"] for s in scales
+             if (p := paired_gain(cells, HEADLINE, s, better=arm, worse="robot only"))}
+        low, high = [g[s] for s in g if s <= 0.5], [g[s] for s in g if s >= 2]
+        if not low or not high:
+            return None
+        out[arm] = (float(np.mean(low)), float(np.mean(high)))
+    return out
 
 
 def budget_effect(fly: dict) -> tuple[float, float, float] | None:

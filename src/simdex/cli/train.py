@@ -107,8 +107,12 @@ def _train(args) -> int:
         def on_step(step: int, loss: float, lr: float) -> None:
             prog.update(task, completed=step, loss=loss, lr=lr)
 
+        def on_refit(steps: int) -> None:  # a second bar: the refit on every window
+            nonlocal task
+            task = prog.add_task("refit", total=steps, loss=float("nan"), lr=0.0)
+
         res = train(args.robot, args.out, human=args.human, pool=args.pool, config=config,
-                    on_step=on_step)
+                    on_step=on_step, on_refit=on_refit)
     stop = ("" if res.best_step is None else
             f" ({'early stop' if res.stopped_early else 'step cap'}; kept step {res.best_step}, "
             f"validation loss {res.val_loss:.4f}, split by {res.validation['rule']}"

@@ -210,7 +210,8 @@ def open_robot(path: str | Path) -> Store:
 def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
           pool: str | Path | None = None, config: TrainConfig | None = None,
           on_step: Callable[[int, float, float], None] | None = None,
-          lineage: dict | None = None, stop_at: int | None = None) -> TrainResult:
+          lineage: dict | None = None, stop_at: int | None = None,
+          on_refit: Callable[[int], None] | None = None) -> TrainResult:
     """Train (or resume training) a policy on a robot store and, optionally, a mined run.
 
     Parameters
@@ -222,6 +223,8 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     config : :class:`TrainConfig` (defaults if None)
     on_step : called as ``on_step(step, loss, lr)`` after every step (progress bars)
     stop_at : end the run at this step, on the schedule of ``config.steps`` (the refit)
+    on_refit : called as ``on_refit(steps)`` before the refit (``TrainConfig.refit``) trains
+        that many steps; ``on_step`` then reports the refit's steps, from 1
     lineage : JSON-able provenance kept in ``model.json`` (``simdex.train.flywheel``: the round,
         the run that fed this model and the model whose errors chose that run)
     """
@@ -337,7 +340,10 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
         return TrainResult(out, step, last, rate)
     if c.refit and vstate["rule"] == "windows" and vstate["best_step"]:
         if "refit" not in vstate:  # train on every window to the kept step, then record it
-            _refit(robot, out, human, pool, c, vstate["best_step"], meta.get("lineage"))
+            if on_refit is not None:
+                on_refit(vstate["best_step"])
+            _refit(robot, out, human, pool, c, vstate["best_step"], meta.get("lineage"),
+                   on_step)
             vstate["refit"] = {"dir": "refit", "step": vstate["best_step"]}
             save()
     return TrainResult(out, step, last, rate, bool(vstate["stopped"]), vstate["best_step"],
@@ -347,14 +353,14 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
 
 
 def _refit(robot, out: Path, human, pool, c: TrainConfig, step: int,
-           lineage: dict | None) -> TrainResult:
+           lineage: dict | None, on_step=None) -> TrainResult:
     """The run of ``c`` without a validation split, on every robot window, to ``step``: the
     same seed, initial parameters and learning-rate schedule, so only the data differ."""
     log.info("%s: validation on each episode's last windows chose step %d; training again on "
              "every window to it (refit/)", out, step)
     return train(robot, out / "refit", human=human, pool=pool, lineage=lineage,
                  config=replace(c, patience=0, refit=False, checkpoint_every=step),
-                 stop_at=step)
+                 stop_at=step, on_step=on_step)
 
 
 def _ema_copy(policy):
