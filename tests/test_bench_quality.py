@@ -140,6 +140,22 @@ def test_cotrain_smoke(work, tmp_path, caplog):
         assert c["steps"][0] <= 4
     mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
     assert mined["human_samples"] > 0 and mined["target_share"] > 3 / 14
+    # each training seed its own draw of demonstrations (same size, other episodes) and of
+    # random human samples; draw_per_seed=False: every seed on draw 0
+    from simdex.bench.cotrain import grid_tasks, prepare
+    from simdex.store import Store, store_checksum
+
+    def inputs(c):
+        tasks, _ = grid_tasks(tmp_path / "cotrain", c, prepare(tmp_path / "cotrain", c))
+        return {(t[6].split("_s")[0], t[5]): (t[2], t[3]) for t in tasks}
+
+    own = inputs(cfg)
+    r0, r1 = (Store.open(own[("1ep_robot_only", s)][0]) for s in (0, 1))
+    assert len(np.unique(r0.sample_episode)) == len(np.unique(r1.sample_episode)) == 3
+    assert store_checksum(r0) != store_checksum(r1)
+    assert own[("1ep_robot_random", 0)][1] != own[("1ep_robot_random", 1)][1]
+    one = inputs(replace(cfg, draw_per_seed=False))
+    assert one[("1ep_robot_only", 0)] == one[("1ep_robot_only", 1)] == own[("1ep_robot_only", 0)]
     g = paired_gain(res["cells"], "mse_mean_shared", 1.0)
     assert len(g["seeds"]) == 2 and g["lo"] <= g["gain"] <= g["hi"]
     md = cotrain_markdown(res, figures=False)
@@ -209,11 +225,13 @@ def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equal
     w = tmp_path / "cotrain"
     res = run_benchmark(w, cfg)
     mined = next(c for c in res["cells"] if c["stream"] == "robot + mined")
-    grid_samples = load_mined(w / "runs" / "mined_1", w / "pool")[1]
     seeds = res["flywheel"]["seeds"]
     assert [s["seed"] for s in seeds] == [0, 1]
     for i, s in enumerate(seeds):
         one, out = s["scores"]["one-shot"], next(w.glob(f"flywheel/s{s['seed']}-*"))
+        # each seed's grid cell: its own draw's mined run
+        grid_samples = load_mined(w / "runs" / ("mined_1" + ("_d1" if i else "")),
+                                  w / "pool")[1]
         same = np.array_equal(load_mined(out / "one-shot" / "human", w / "pool")[1],
                               grid_samples)
         assert bool(one.get("grid_cell")) == same == (not (out / "one-shot" / "model").exists())

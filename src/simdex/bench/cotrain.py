@@ -2,8 +2,11 @@
 
 **Grid.** Robot demonstrations of the three target skills (:data:`simdex.bench.data.TARGETS`,
 Shadow hand, ``synth_robot``) at 0.125× … 4× a base number of episodes per skill (nested:
-episode ``i`` of a skill is the same at every scale); a held-out test store of other episodes
-of the same skills (another seed). For each scale the cascade (Stage I + II, pose and language;
+episode ``i`` of a skill is the same at every scale); each training seed draws its own
+demonstrations and random human samples (:attr:`CotrainConfig.draw_per_seed`), so the spread
+over seeds includes which demonstrations a lab happened to collect, not only the training
+noise; a held-out test store of other episodes of the same skills (another seed), the same for
+every seed. For each scale the cascade (Stage I + II, pose and language;
 the pool has no video) mines a synthetic pool of all 14 skills with every robot anchor, and an
 equal number of random pool samples is drawn. Three arms — robot only, robot + random, robot +
 mined — are trained with several seeds, each **to convergence**: early stopping on a validation
@@ -87,6 +90,10 @@ class CotrainConfig:
     k_samples: int = 32                 # the mean of K carries 1/K of the samples' spread
     per_anchor: int = 10
     seed: int = 0                       # data seed
+    draw_per_seed: bool = True          # each training seed its own robot demonstrations and
+    #                                     random human draw (seed s: draw s, nested over scales),
+    #                                     so the spread over seeds holds which demos were
+    #                                     collected; False: one draw for every seed (draw 0)
     workers: int = 2
     flywheel_rounds: int = 2            # 0: no flywheel part
     flywheel_scale: float = 0.5
@@ -106,8 +113,31 @@ def _episodes(cfg: CotrainConfig, scale: float) -> int:
     return max(1, int(round(cfg.base_episodes * scale)))
 
 
+DRAW_STRIDE = 1000
+"""Draw ``k``'s seeds are the data seed's plus ``k · DRAW_STRIDE`` (robot demos: + 1; the
+held-out store's + 2 is never one of them), so draw 0 is the single draw of earlier runs."""
+
+
+def draw_of(cfg: CotrainConfig, seed: int) -> int:
+    """The data draw a training seed trains on (:attr:`CotrainConfig.draw_per_seed`)."""
+    return seed if cfg.draw_per_seed else 0
+
+
+def _suffix(draw: int) -> str:
+    return "" if draw == 0 else f"_d{draw}"
+
+
+def _with_draws(n: int, draws: dict) -> dict:
+    """A scale's entry: its episodes per skill, each draw's inputs, and their mean sizes (what
+    a row shows; each cell trains on its own seed's draw)."""
+    return {"episodes": n, "draws": draws,
+            **{k: float(np.mean([d[k] for d in draws.values()]))
+               for k in ("count", "robot_samples", "target_share")}}
+
+
 def prepare(work: Path, cfg: CotrainConfig) -> dict:
-    """Pool, held-out store, and per scale the robot store and its mined and random runs."""
+    """Pool, held-out store, and per scale and draw the robot store and its mined and random
+    runs (``out["scales"][scale]["draws"][draw_of(cfg, seed)]``)."""
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.run import Run
     from simdex.synth import SynthConfig, synth_pool
@@ -118,20 +148,23 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
                              video=False)
     out = {"pool": pool, "heldout": heldout, "scales": {}}
     for scale in cfg.scales:
-        n = _episodes(cfg, scale)
-        robot = bd.robot_store(work, f"robot_{n}", bd.TARGETS, n, cfg.seed + 1, video=False)
-        mined = work / "runs" / f"mined_{n}"
-        if not (mined / "run.json").exists():
-            mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
-                                                per_anchor=cfg.per_anchor))
-        count = Run.open(mined).mined.num_rows
-        rnd = work / "runs" / f"random_{n}"
-        _random_run(pool, count, cfg.seed, rnd)
-        share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
-                                np.asarray(pool.column("task")), bd.TARGETS)
-        out["scales"][scale] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
-                                "count": count, "robot_samples": robot.n_samples,
-                                "target_share": 1.0 - share["other"]}
+        n, draws = _episodes(cfg, scale), {}
+        for k in sorted({draw_of(cfg, s) for s in cfg.seeds}):
+            robot = bd.robot_store(work, f"robot_{n}{_suffix(k)}", bd.TARGETS, n,
+                                   cfg.seed + 1 + k * DRAW_STRIDE, video=False)
+            mined = work / "runs" / f"mined_{n}{_suffix(k)}"
+            if not (mined / "run.json").exists():
+                mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
+                                                    per_anchor=cfg.per_anchor))
+            count = Run.open(mined).mined.num_rows
+            rnd = work / "runs" / f"random_{n}{_suffix(k)}"
+            _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
+            share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
+                                    np.asarray(pool.column("task")), bd.TARGETS)
+            draws[k] = {"robot": robot, "mined": mined, "random": rnd, "count": count,
+                        "robot_samples": robot.n_samples,
+                        "target_share": 1.0 - share["other"]}
+        out["scales"][scale] = _with_draws(n, draws)
     return out
 
 
@@ -328,14 +361,15 @@ def grid_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, list]:
     tasks, meta = [], []
     for scale, d in data["scales"].items():
         for stream in STREAMS:
-            human = {"robot only": None, "robot + random": d["random"],
-                     "robot + mined": d["mined"]}[stream]
             for seed in cfg.seeds:
+                own = d["draws"][draw_of(cfg, seed)]
+                human = {"robot only": None, "robot + random": own["random"],
+                         "robot + mined": own["mined"]}[stream]
                 name = f"{d['episodes']}ep_{stream.replace(' + ', '_').replace(' ', '_')}_s{seed}"
-                tasks.append((str(work), asdict(cfg), str(d["robot"].path),
+                tasks.append((str(work), asdict(cfg), str(own["robot"].path),
                               None if human is None else str(human),
                               str(data["heldout"].path), seed, name))
-            meta.append((scale, stream, d, human))
+            meta.append((scale, stream, d, stream != "robot only"))
     return tasks, meta
 
 
@@ -347,13 +381,17 @@ def grid_rows(cfg: CotrainConfig, tasks: list, meta: list, results: list,
         missing += [t[6] for t, r in zip(tasks, results, strict=True) if r is None]
     rows, n = [], len(cfg.seeds)
     for i, (scale, stream, d, human) in enumerate(meta):
-        got = [r for r in results[i * n:(i + 1) * n] if r is not None]
+        got = [(seed, r) for seed, r in zip(cfg.seeds, results[i * n:(i + 1) * n],
+                                            strict=True) if r is not None]
         if not got:
             continue
+        # the sizes of the draws these seeds trained on (each seed its own draw)
+        sizes = _with_draws(d["episodes"], {k: d["draws"][k] for k in
+                                            sorted({draw_of(cfg, seed) for seed, _ in got})})
         rows.append({"scale": scale, "episodes": d["episodes"], "stream": stream,
-                     "human_samples": 0 if human is None else d["count"],
-                     "robot_samples": d["robot_samples"], "target_share": d["target_share"],
-                     **_summary(got)})
+                     "human_samples": round(sizes["count"]) if human else 0,
+                     "robot_samples": sizes["robot_samples"],
+                     "target_share": sizes["target_share"], **_summary([r for _, r in got])})
     return rows
 
 
@@ -418,9 +456,10 @@ def flywheel_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, fl
     if cfg.flywheel_rounds < 1:
         return [], None
     scale = min(data["scales"], key=lambda s: abs(s - cfg.flywheel_scale))
-    d = data["scales"][scale]
-    return [(str(work), asdict(cfg), str(d["robot"].path), str(data["pool"].path),
-             str(data["heldout"].path), seed, str(d["mined"])) for seed in cfg.seeds], scale
+    draws = data["scales"][scale]["draws"]
+    return [(str(work), asdict(cfg), str(draws[draw_of(cfg, seed)]["robot"].path),
+             str(data["pool"].path), str(data["heldout"].path), seed,
+             str(draws[draw_of(cfg, seed)]["mined"])) for seed in cfg.seeds], scale
 
 
 def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
@@ -459,7 +498,8 @@ def _cached_flywheel(task: tuple) -> dict | None:
 def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
                cached_only: bool = False) -> dict | None:
     """G1 stores: ``g1_test`` fixed test episodes (the last ids) and nested training subsets
-    (a seeded order of the rest); the real EgoDex pool; mined and random runs per subset."""
+    (per draw, a seeded order of the rest: :func:`draw_of` the ``g1_seeds``); the real EgoDex
+    pool; mined and random runs per subset and draw."""
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.run import Run
     from simdex.pool import Pool
@@ -474,7 +514,9 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     g1 = work / "g1"
     ids = [e.index for e in LeRobotDataset.open(src).episodes]
     test_ids, rest = ids[-cfg.g1_test:], ids[:-cfg.g1_test]
-    order = np.random.default_rng(cfg.seed).permutation(rest).tolist()
+    draws = sorted({draw_of(cfg, s) for s in cfg.g1_seeds})
+    order = {k: np.random.default_rng(cfg.seed + k * DRAW_STRIDE).permutation(rest).tolist()
+             for k in draws}
 
     def store(name: str, episodes: list[int]):
         ds = bd.lerobot_subset(src, g1 / f"{name}_ds", episodes)
@@ -486,23 +528,28 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids,
            "subset_cap": mcfg.subset_cap(pool.n_samples)}
     for n in cfg.g1_train:
-        if cached_only and not (g1 / "runs" / f"mined_{n}" / "run.json").exists():
+        if cached_only and not all((g1 / "runs" / f"mined_{n}{_suffix(k)}" / "run.json")
+                                   .exists() for k in draws):
             continue  # never prepared, so never trained
-        robot = store(f"train_{n}", order[:n])
-        align(robot, pool, reuse=True)
-        mined = g1 / "runs" / f"mined_{n}"
-        info = mine(robot, pool, mined, mcfg)
-        out.setdefault("human_playback", {})[n] = human_playback(robot, train_config(cfg,
-                                                                              cfg.seed))
-        out.setdefault("united", {})[n] = info.get("subset", {}).get("united", 0)
-        count = Run.open(mined).mined.num_rows
-        rnd = g1 / "runs" / f"random_{n}"
-        _random_run(pool, count, cfg.seed, rnd)
-        overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
-        out["scales"][n] = {"episodes": n, "robot": robot, "mined": mined, "random": rnd,
-                            "count": count, "robot_samples": robot.n_samples,
-                            "target_share": overlap / max(count, 1)}
-    out["pool_samples"] = pool.n_samples
+        by, rates, united = {}, [], []
+        for k in draws:
+            robot = store(f"train_{n}{_suffix(k)}", order[k][:n])
+            align(robot, pool, reuse=True)
+            mined = g1 / "runs" / f"mined_{n}{_suffix(k)}"
+            info = mine(robot, pool, mined, mcfg)
+            rates.append(human_playback(robot, train_config(cfg, cfg.seed)))
+            united.append(info.get("subset", {}).get("united", 0))
+            count = Run.open(mined).mined.num_rows
+            rnd = g1 / "runs" / f"random_{n}{_suffix(k)}"
+            _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
+            overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
+            by[k] = {"robot": robot, "mined": mined, "random": rnd, "count": count,
+                     "robot_samples": robot.n_samples, "target_share": overlap / max(count, 1)}
+        # the draws' mean playback rate and united list size: what the section shows
+        out.setdefault("human_playback", {})[n] = float(np.mean(rates))
+        out.setdefault("united", {})[n] = round(float(np.mean(united)))
+        out["scales"][n] = _with_draws(n, by)
+    out["pool_samples"], out["draw_per_seed"] = pool.n_samples, len(draws) > 1
     valid = np.asarray(pool.sample_valid) > 0
     out["pool_valid"] = int(valid.sum())
     eps = np.unique(pool.sample_episode[valid])
@@ -523,7 +570,8 @@ def g1_result(g: dict, rows: list[dict]) -> dict | None:
             "pool_episodes": g["pool_episodes"], "pool_tasks": g["pool_tasks"],
             "test_episodes": g["test_episodes"], "test_samples": g["heldout"].n_samples,
             "subset_cap": g.get("subset_cap"), "united": g.get("united", {}),
-            "human_playback": g.get("human_playback", {})}
+            "human_playback": g.get("human_playback", {}),
+            "draw_per_seed": g.get("draw_per_seed", False)}
 
 
 def _job(job: tuple) -> dict:
@@ -1129,14 +1177,18 @@ def _g1_md(g1: dict, batch: int, per_anchor: int) -> list[str]:
     rates = sorted((g1.get("human_playback") or {}).items(), key=lambda kv: int(kv[0]))
     return [f"**Real robot (G1 + Inspire)**: the bundled episodes, trained on "
             f"{'/'.join(str(n) for n in sizes)} of them (a seeded order of the other "
-            f"{100 - len(g1['test_episodes'])}), tested on {len(g1['test_episodes'])} fixed "
+            f"{100 - len(g1['test_episodes'])}"
+            + (", each seed its own order" if g1.get("draw_per_seed") else "")
+            + f"), tested on {len(g1['test_episodes'])} fixed "
             f"held-out episodes (ids {g1['test_episodes'][0]}–{g1['test_episodes'][-1]}, "
             f"{g1['test_samples']:,} windows); human: mined (Stage I + II, aligned, time "
             f"scales auto) from the bundled real EgoDex pool ({g1['pool_samples']:,} windows, "
             f"{g1['pool_valid']:,} with a valid hand) against an equal random draw"
             + (", its windows played slower by each training store's fitted speed ratio "
                "(`--human-playback auto`, so a human chunk covers what a robot chunk does: "
-               + ", ".join(f"{r:.2f}× at {n} eps" for n, r in rates) + ")" if rates else "")
+               + ", ".join(f"{r:.2f}× at {n} eps" for n, r in rates)
+               + (", the mean over the seeds' draws" if g1.get("draw_per_seed") else "") + ")"
+               if rates else "")
             + ". Errors in G1 units.", "", table(rows), "",
             *_g1_subset_words(g1, batch, per_anchor), "",
             "Paired gain of mined over random: 88-D "
@@ -1194,7 +1246,13 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
                                                     if x["scale"] == s)
         gain_rows.append(row)
     out = [f"Robot: Shadow-hand demos of {', '.join(bd.TARGETS)}, base {c['base_episodes']} "
-           f"episodes per skill at 1x (seed {c['seed'] + 1}), scales "
+           f"episodes per skill at 1x, nested over scales ("
+           + (f"each training seed s its own draw of demonstrations, synthetic seed "
+              f"{c['seed'] + 1} + {DRAW_STRIDE}·s, and its own random human draw, so the "
+              f"spread over seeds includes which demonstrations were collected"
+              if c.get("draw_per_seed") else
+              f"one draw, seed {c['seed'] + 1}, for every training seed")
+           + "), scales "
            f"{', '.join(f'{s:g}x' for s in scales)}; test store {c['heldout_episodes']} other "
            f"episodes per skill (seed {c['seed'] + 2}, {res['heldout_samples']:,} windows, "
            f"{c['eval_samples']} scored per model with K = {c['k_samples']} samples each). Pool: "
