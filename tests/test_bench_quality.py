@@ -279,6 +279,26 @@ def test_robot_data_saving_interpolates_on_log_scale():
     # mined at 0.5x scores 2.5, which random reaches at 2^0.5 x: a saving of 2^0.5 / 0.5
     assert sav["factor"] == pytest.approx(2 ** 0.5 / 0.5)
     assert sav["lo"] <= sav["factor"] <= sav["hi"] and len(sav["per_seed"]) == 2
+    # a seed whose random curve never reaches mined's error: an infinite bound, never NaN
+    for c in cells:
+        if c["stream"] == "robot + mined" and c["scale"] == 0.5:
+            c["m_seeds"] = [2.5, -10.0]
+    sav = robot_saving(cells, metric="m", n_boot=200)
+    assert sav["per_seed"][1] == float("inf") and sav["hi"] == float("inf")
+    assert np.isfinite(sav["lo"])
+
+
+def test_rq2_per_seed_differences_the_low_and_high_scales_gains_within_each_seed():
+    from simdex.bench.cotrain import rq2_per_seed
+
+    pg = {0.25: {"seed_ids": [0, 1, 2], "seeds": [10.0, 20.0, 30.0]},
+          0.5: {"seed_ids": [0, 1, 2], "seeds": [0.0, 10.0, 20.0]},
+          2.0: {"seed_ids": [0, 1, 2], "seeds": [5.0, 5.0, 5.0]},
+          4.0: {"seed_ids": [1, 2], "seeds": [1.0, 3.0]}}
+    m, lo, hi = rq2_per_seed(pg)
+    # seeds 1 and 2 are at every scale: (15 - 3) and (25 - 4)
+    assert m == pytest.approx(16.5) and lo < m < hi
+    assert rq2_per_seed({0.25: pg[0.25]}) is None
 
 
 def test_rq2_reads_each_human_arm_against_robot_only():

@@ -57,11 +57,11 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 
 @dataclass(frozen=True)
 class CotrainConfig:
-    """Sizes of the benchmark (defaults: 24.9 minutes on two quiet cores, measured 2026-12-21
-    on an Intel Xeon: 2,827 s of training and scoring over 81 models on 2 processes; 70.5
-    minutes at one timestep per action token; 32.4 minutes with the refit at 09:19 the same
-    day, an hour when the cells it shares with the 24.9-minute run, unchanged to every digit,
-    ran a median 1.28x slower)."""
+    """Sizes of the benchmark (defaults: 34.5 minutes on two cores, measured 2026-12-21 on an
+    Intel Xeon with a draw of demonstrations per seed: 297 s of inputs, then 3,531 s of
+    training and scoring over 81 models on 2 processes; one draw for every seed took 24.9
+    minutes on a quiet hour and 32.4 on a slower one; 70.5 at one timestep per action
+    token)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
@@ -673,7 +673,7 @@ def paired_gain(cells: list[dict], metric: str, scale, better: str = "robot + mi
     g = 100.0 * (a - b) / a
     m, lo, hi = t_interval(g)
     diff = a - b
-    return {"gain": m, "lo": lo, "hi": hi, "seeds": g.tolist(),
+    return {"gain": m, "lo": lo, "hi": hi, "seeds": g.tolist(), "seed_ids": common,
             "diff_mean": float(diff.mean()),
             "diff_sd": float(diff.std(ddof=1)) if len(diff) > 1 else 0.0,
             "beyond_std": bool(diff.mean() > max(by[worse][metric][1], by[better][metric][1])),
@@ -700,7 +700,9 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
     The saving factor is ``s* / at``, where ``s*`` is where the seed-mean robot + random curve
     reaches robot + mined's seed-mean error at ``at``. Its interval: a bootstrap over seeds
     (seed indices resampled with replacement, the same for both arms, since a seed is paired),
-    percentiles 2.5 and 97.5; a curve that never reaches the target counts as infinite.
+    percentiles 2.5 and 97.5 (order statistics, so a bound among the curves that never reach
+    the target is infinite, not an interpolation between infinities); a curve that never
+    reaches the target counts as infinite.
     """
     by = {(c["scale"], c["stream"]): c for c in cells}
     scales = np.array(sorted(s for s, st in by if st == "robot + random"))
@@ -727,8 +729,8 @@ def robot_saving(cells: list[dict], metric: str = HEADLINE, at: float = 0.5,
         boot.append(crossing(scales, rnd[:, i].mean(1), float(mined[i].mean())) / at)
     boot = np.array(boot)
     per_seed = [crossing(scales, rnd[:, j], float(mined[j])) / at for j in range(n)]
-    return {"factor": point, "lo": float(np.percentile(boot, 2.5)),
-            "hi": float(np.percentile(boot, 97.5)), "per_seed": per_seed,
+    lo, hi = np.quantile(boot, [0.025, 0.975], method="inverted_cdf")
+    return {"factor": point, "lo": float(lo), "hi": float(hi), "per_seed": per_seed,
             "max_factor": float(scales[-1] / at), "min_factor": float(scales[0] / at),
             "at": at, "metric": metric}
 
@@ -808,10 +810,13 @@ def _table_rows(cells: list[dict], scale_label) -> list[dict]:
     return rows
 
 
-def _beats_baselines(cells: list[dict], metric: str, base: str) -> tuple[int, int]:
-    ok = sum(c[metric][0] < min(c[f"baseline_mean_{base}"][0], c[f"baseline_hold_{base}"][0])
-             for c in cells)
-    return ok, len(cells)
+def _beats_baselines(cells: list[dict], metric: str, base: str) -> tuple[int, int, list[str]]:
+    """Cells whose mean ``metric`` is below both trivial baselines: ``(count, n, the others
+    named as "arm at scale")``."""
+    below = [c[metric][0] < min(c[f"baseline_mean_{base}"][0], c[f"baseline_hold_{base}"][0])
+             for c in cells]
+    return sum(below), len(cells), [f"{c['stream']} at {c['scale']:g}x"
+                                    for c, b in zip(cells, below, strict=True) if not b]
 
 
 def targets(res: dict) -> list[dict]:
@@ -820,11 +825,14 @@ def targets(res: dict) -> list[dict]:
     scales = sorted({c["scale"] for c in cells})
     by = {(c["scale"], c["stream"]): c for c in cells}
     out = []
-    ok42, n = _beats_baselines(cells, HEADLINE, "shared")
-    ok88, _ = _beats_baselines(cells, "mse_mean_all", "all")
+    ok42, n, not42 = _beats_baselines(cells, HEADLINE, "shared")
+    ok88, _, not88 = _beats_baselines(cells, "mse_mean_all", "all")
     out.append({"target": "every trained arm beats both trivial baselines",
                 "measured": f"42-D mean-of-K MSE below both at {ok42}/{n} cells; 88-D at "
-                            f"{ok88}/{n}", "met": "met" if ok42 == n and ok88 == n else "not met"})
+                            f"{ok88}/{n}"
+                            + (f" (not below: 42-D {', '.join(not42) or 'none'}; 88-D "
+                               f"{', '.join(not88) or 'none'})" if not42 or not88 else ""),
+                "met": "met" if ok42 == n and ok88 == n else "not met"})
     all_scales = tuple(res["config"]["scales"])
     ro_s = [s for s in scales if (s, "robot only") in by]
     ro = [by[(s, "robot only")][HEADLINE][0] for s in ro_s]
@@ -850,6 +858,13 @@ def targets(res: dict) -> list[dict]:
     if low and high:
         gl, gh = float(np.mean(low)), float(np.mean(high))
         measured = f"{gl:+.1f}% against {gh:+.1f}%"
+        noise = False
+        if (d := rq2_per_seed(pg)) is not None:
+            noise = d[1] <= 0 <= d[2]
+            measured += (f" (per seed, the gain at ≤ 0.5x less the gain at ≥ 2x: "
+                         f"{d[0]:+.1f} points [{d[1]:+.1f}, {d[2]:+.1f}], 95% t-interval"
+                         + (", so the order is within seed noise" if d[1] <= 0 <= d[2] else "")
+                         + ")")
         why = rq2_against_robot_only(cells)
         if gl <= gh and why is not None:
             (ml, mh), (rl, rh) = why["robot + mined"], why["robot + random"]
@@ -864,7 +879,9 @@ def targets(res: dict) -> list[dict]:
                             "data is scarce, but the paper's baseline is equal random human "
                             "data" if ml > mh else ""))
         out.append({"target": "gain at ≤ 0.5x above gain at ≥ 2x (RQ2)",
-                    "measured": measured, "met": "met" if gl > gh else "not met"})
+                    "measured": measured,
+                    "met": ("not met" if gl <= gh else
+                            "met by the means, within seed noise" if noise else "met")})
     sav = robot_saving(cells)
     if sav:
         out.append({"target": "robot-data saving factor measured",
@@ -926,7 +943,10 @@ def reading(res: dict) -> list[str]:
                  f"{ro_s[-1]:g}x"
                  + f"; it falls at {sum(b < a for a, b in zip(ro, ro[1:], strict=False))} of "
                  f"{len(ro) - 1} steps"
-                 + (" and overall, so more robot data helps, if not at every step."
+                 + ((" and overall, so more robot data helps"
+                     + (", if not at every step." if sum(b >= a for a, b in
+                                                         zip(ro, ro[1:], strict=False))
+                        else "."))
                     if ro[-1] < ro[0] else
                     " and not overall, so the axis does not make robot data scarce here."))
     stops = sum(c["stopped_early"] for c in cells)
@@ -1018,6 +1038,23 @@ def reading(res: dict) -> list[str]:
                  "human samples do not carry (masked), so the human stream moves it much less "
                  "than the 42 shared dims.")
     return lines
+
+
+def rq2_per_seed(pg: dict) -> tuple[float, float, float] | None:
+    """RQ2 per seed: each seed's mean gain (%) at the scales ≤ 0.5x less its mean gain at those
+    ≥ 2x, from :func:`paired_gain` per scale (``pg``: scale -> its result); mean and 95 %
+    t-interval over the seeds measured at every one of those scales, None with fewer than 2.
+    With a draw of demonstrations per seed, a seed is one replicate of the whole grid."""
+    low, high = [s for s in pg if s <= 0.5], [s for s in pg if s >= 2]
+    if not low or not high:
+        return None
+    per = [dict(zip(pg[s]["seed_ids"], pg[s]["seeds"], strict=True)) for s in low + high]
+    common = sorted(set(per[0]).intersection(*per[1:]))
+    if len(common) < 2:
+        return None
+    d = [np.mean([p[k] for p in per[:len(low)]]) - np.mean([p[k] for p in per[len(low):]])
+         for k in common]
+    return t_interval(d)
 
 
 def rq2_against_robot_only(cells: list[dict]) -> dict | None:
