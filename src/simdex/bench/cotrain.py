@@ -848,10 +848,15 @@ def targets(res: dict) -> list[dict]:
                        else "not met"})
     pg = {s: p for s in scales if (p := paired_gain(cells, HEADLINE, s)) is not None}
     beyond = [s for s in pg if pg[s]["beyond_std"]]
+    # beside it, not instead: the paired reading, which removes what both arms of a seed share
+    # (its draw of demonstrations)
+    paired = [s for s in pg if pg[s]["diff_mean"] > pg[s]["diff_sd"] > 0]
     out.append({"target": "mined beats random beyond one std at every scale",
                 "measured": f"at {len(beyond)} of {len(all_scales)} scales "
                             f"({', '.join(f'{s:g}x' for s in beyond) or 'none'}; "
-                            f"{len(pg)} measured)",
+                            f"{len(pg)} measured); the mean paired difference beyond the std "
+                            f"of the paired differences at {len(paired)} "
+                            f"({', '.join(f'{s:g}x' for s in paired) or 'none'})",
                 "met": "met" if len(beyond) == len(all_scales) else "not met"})
     low = [pg[s]["gain"] for s in pg if s <= 0.5]
     high = [pg[s]["gain"] for s in pg if s >= 2]
