@@ -868,7 +868,7 @@ def targets(res: dict) -> list[dict]:
             noise = d[1] <= 0 <= d[2]
             measured += (f" (per seed, the gain at ≤ 0.5x less the gain at ≥ 2x: "
                          f"{d[0]:+.1f} points [{d[1]:+.1f}, {d[2]:+.1f}], 95% t-interval"
-                         + (", so the order is within seed noise" if d[1] <= 0 <= d[2] else "")
+                         + (", so the order is within seed noise" if noise else "")
                          + ")")
         why = rq2_against_robot_only(cells)
         if gl <= gh and why is not None:
