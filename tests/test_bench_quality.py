@@ -323,6 +323,19 @@ def test_cli_registers_both_benchmarks():
     assert "retrieval" in out and "cotrain" in out
 
 
+def test_cotrain_flags_make_the_config():
+    from simdex.bench.cotrain import CotrainConfig, config_from_args
+    from simdex.cli import build_parser
+
+    def cfg(*flags):
+        return config_from_args(build_parser().parse_args(["bench", "cotrain", *flags]))
+
+    assert cfg() == replace(CotrainConfig(), workers=cfg().workers)
+    assert cfg().draw_per_seed and not cfg("--one-draw").draw_per_seed
+    five = cfg("--seeds", "5", "--parts", "grid")
+    assert five.seeds == (0, 1, 2, 3, 4) and five.flywheel_rounds == 0 and five.g1_train == ()
+
+
 def test_cotrain_tasks_start_costliest_first_and_return_in_order():
     from simdex.bench.cotrain import CotrainConfig, _map
 

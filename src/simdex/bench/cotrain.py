@@ -1355,7 +1355,12 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 def register(sub) -> None:
     p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
     add_result_args(p, "out/bench/cotrain")
-    p.add_argument("--seeds", type=int, default=None, help="training seeds per cell")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="training seeds per cell, each on its own draw of demonstrations "
+                   "(default 3; 5 tightens the intervals, about 53 min)")
+    p.add_argument("--one-draw", action="store_true",
+                   help="every seed on the same draw of demonstrations (the runs before "
+                   "2026-12-21): the spread is then the training noise alone")
     p.add_argument("--max-steps", type=int, default=None,
                    help="step cap per trained model (early stopping ends training first)")
     p.add_argument("--base-episodes", type=int, default=None,
@@ -1375,7 +1380,8 @@ def register(sub) -> None:
     p.set_defaults(func=_run)
 
 
-def _run(args) -> int:
+def config_from_args(args) -> CotrainConfig:
+    """The :class:`CotrainConfig` that ``simdex bench cotrain``'s flags ask for."""
     cfg = QUICK if args.quick else CotrainConfig()
     if args.large:
         cfg = replace(cfg, seeds=tuple(range(5)), g1_seeds=(0, 1, 2), eval_samples=512,
@@ -1392,6 +1398,13 @@ def _run(args) -> int:
         cfg = replace(cfg, flywheel_rounds=0)
     if "g1" not in parts:
         cfg = replace(cfg, g1_train=())
+    if args.one_draw:
+        cfg = replace(cfg, draw_per_seed=False)
+    return cfg
+
+
+def _run(args) -> int:
+    cfg = config_from_args(args)
     return run_and_publish(args, "cotrain",
                            lambda: run_benchmark(args.work, cfg, Path(args.data),
                                                  args.cached_only),
