@@ -247,6 +247,33 @@ def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equal
     assert not again["missing"]
 
 
+def test_cotrain_g1_row_gives_each_seed_its_own_training_episodes(tmp_path):
+    """The real G1 row: each seed trains on its own seeded order of the training episodes,
+    against the same fixed test episodes; --one-draw puts both seeds on draw 0."""
+    from pathlib import Path
+
+    from simdex.bench.cotrain import QUICK, prepare_g1
+
+    cfg = replace(QUICK, g1_train=(2,), g1_test=3, g1_seeds=(0, 1))
+    g = prepare_g1(tmp_path, cfg, Path(__file__).resolve().parents[1] / "data")
+    draws = g["scales"][2]["draws"]
+    assert sorted(draws) == [0, 1] and g["draw_per_seed"]
+
+    def source_episodes(store) -> list:  # the G1 episodes the store was imported from
+        ds = Path(store.manifest["source_root"])
+        return json.loads((ds / "meta" / "simdex_subset.json").read_text())["episodes"]
+
+    ids = [source_episodes(draws[k]["robot"]) for k in (0, 1)]
+    assert len(ids[0]) == len(ids[1]) == 2 and ids[0] != ids[1]
+    assert not set(ids[0] + ids[1]) & set(g["test_episodes"])
+    assert draws[0]["random"] != draws[1]["random"]
+    one = prepare_g1(tmp_path, replace(cfg, draw_per_seed=False), tmp_path.parent / "none")
+    assert one is None  # no G1 data there: no row, not an error
+    shared = prepare_g1(tmp_path, replace(cfg, draw_per_seed=False),
+                        Path(__file__).resolve().parents[1] / "data")
+    assert sorted(shared["scales"][2]["draws"]) == [0] and not shared["draw_per_seed"]
+
+
 def test_a_one_shot_arm_marked_as_the_grid_cell_takes_that_cells_scores():
     from simdex.bench.cotrain import flywheel_result
 
