@@ -457,9 +457,9 @@ def flywheel_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, fl
         return [], None
     scale = min(data["scales"], key=lambda s: abs(s - cfg.flywheel_scale))
     draws = data["scales"][scale]["draws"]
-    return [(str(work), asdict(cfg), str(draws[draw_of(cfg, seed)]["robot"].path),
-             str(data["pool"].path), str(data["heldout"].path), seed,
-             str(draws[draw_of(cfg, seed)]["mined"])) for seed in cfg.seeds], scale
+    own = {seed: draws[draw_of(cfg, seed)] for seed in cfg.seeds}
+    return [(str(work), asdict(cfg), str(own[seed]["robot"].path), str(data["pool"].path),
+             str(data["heldout"].path), seed, str(own[seed]["mined"])) for seed in cfg.seeds], scale
 
 
 def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
@@ -943,15 +943,13 @@ def reading(res: dict) -> list[str]:
     lines = []
     ro_s = [s for s in scales if (s, "robot only") in by]
     ro = [by[(s, "robot only")][HEADLINE][0] for s in ro_s]
+    falls = sum(b < a for a, b in zip(ro, ro[1:], strict=False))
     lines.append("- Scarcity axis: robot-only 42-D error (mean of K) "
                  + " → ".join(f"{v * 1e3:.3f}" for v in ro) + f" (x1e3) from {ro_s[0]:g}x to "
                  f"{ro_s[-1]:g}x"
-                 + f"; it falls at {sum(b < a for a, b in zip(ro, ro[1:], strict=False))} of "
-                 f"{len(ro) - 1} steps"
+                 + f"; it falls at {falls} of {len(ro) - 1} steps"
                  + ((" and overall, so more robot data helps"
-                     + (", if not at every step." if sum(b >= a for a, b in
-                                                         zip(ro, ro[1:], strict=False))
-                        else "."))
+                     + (", if not at every step." if falls < len(ro) - 1 else "."))
                     if ro[-1] < ro[0] else
                     " and not overall, so the axis does not make robot data scarce here."))
     stops = sum(c["stopped_early"] for c in cells)
