@@ -210,6 +210,11 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     one = cell_key(replace(cfg, patch=1), 0, robot, None, held)
     assert one == cell_key(replace(cfg, patch=1), 0, robot, None, held, settings=before)
     assert cell_key(replace(cfg, patch=3), 0, robot, None, held) != one
+    # likewise cells without dropout keep their keys; with it, they are other cells
+    before = tuple(k for k in TRAIN_SETTINGS + EVAL_SETTINGS if k != "dropout")
+    zero = cell_key(cfg, 0, robot, None, held)
+    assert zero == cell_key(cfg, 0, robot, None, held, settings=before)
+    assert cell_key(replace(cfg, dropout=0.1), 0, robot, None, held) != zero
 
 
 def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equals(tmp_path):
@@ -361,6 +366,10 @@ def test_cotrain_flags_make_the_config():
     assert cfg().draw_per_seed and not cfg("--one-draw").draw_per_seed
     five = cfg("--seeds", "5", "--parts", "grid")
     assert five.seeds == (0, 1, 2, 3, 4) and five.flywheel_rounds == 0 and five.g1_train == ()
+    assert cfg().dropout == 0.0 and cfg("--dropout", "0.1").dropout == 0.1
+    from simdex.bench.cotrain import train_config
+
+    assert train_config(cfg("--dropout", "0.1"), 0).policy.dropout == 0.1
 
 
 def test_cotrain_tasks_start_costliest_first_and_return_in_order():

@@ -323,6 +323,57 @@ def test_resume_is_bitwise_identical(data, tmp_path):
         train(data["robot"], tmp_path / "cut", human=data["run"], config=_cfg(batch_size=4))
 
 
+def test_dropout_trains_resumes_and_is_off_when_sampling(data, tmp_path):
+    with pytest.raises(SimdexError, match="dropout"):
+        PolicyConfig(dropout=1.0)
+    drop = _cfg(policy=replace(TINY, dropout=0.3))
+    whole = train(data["robot"], tmp_path / "whole", human=data["run"], config=drop)
+    plain = train(data["robot"], tmp_path / "plain", human=data["run"], config=_cfg())
+    p1, norm, meta = load_policy(whole.model)
+    p0, _, _ = load_policy(plain.model)
+    assert meta["policy"]["dropout"] == 0.3
+    # the masks changed the training: other parameters than the same run without dropout
+    assert any(not torch.equal(a, b) for a, b in zip(p1.state_dict().values(),
+                                                     p0.state_dict().values(), strict=True))
+
+    # killed mid-run and resumed: the masks are drawn per step, so the same parameters
+    def crash(step, loss, lr):
+        if step == 3:
+            raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        train(data["robot"], tmp_path / "cut", human=data["run"], config=drop, on_step=crash)
+    train(data["robot"], tmp_path / "cut", human=data["run"], config=drop)
+    p2, _, _ = load_policy(tmp_path / "cut")
+    assert all(torch.equal(a, b) for a, b in zip(p1.state_dict().values(),
+                                                 p2.state_dict().values(), strict=True))
+    # loaded for sampling, the policy is in eval mode: the same input, the same velocity
+    src = ChunkSource(Store.open(data["robot"]))
+    from simdex.train.loop import batch_tensors
+
+    actions, _, obs = batch_tensors(src.gather(np.arange(4)), norm)
+    tau = torch.full((4,), 0.5)
+    with torch.no_grad():
+        assert torch.equal(p1.velocity(actions, tau, obs), p1.velocity(actions, tau, obs))
+        p1.train(True)  # while training the masks differ from call to call
+        assert not torch.equal(p1.velocity(actions, tau, obs), p1.velocity(actions, tau, obs))
+
+
+def test_a_run_saved_before_a_setting_existed_resumes(data, tmp_path):
+    """A model.json written before ``PolicyConfig.dropout`` existed (no such key) resumes
+    under today's config, whose dropout is that default."""
+    out = tmp_path / "old"
+    train(data["robot"], out, human=data["run"], config=_cfg(steps=2))
+    meta = json.loads((out / "model.json").read_text())
+    for d in (meta["policy"], meta["train"]["policy"]):
+        del d["dropout"]
+    (out / "model.json").write_text(json.dumps(meta))
+    assert train(data["robot"], out, human=data["run"], config=_cfg(steps=4)).step == 4
+    with pytest.raises(SimdexError, match="policy"):
+        train(data["robot"], out, human=data["run"],
+              config=_cfg(steps=6, policy=replace(TINY, dropout=0.1)))
+
+
 def test_ema_is_kept_resumed_and_sampled(data, tmp_path):
     from safetensors.torch import load_file
 

@@ -82,6 +82,7 @@ class CotrainConfig:
     #                                     13 tokens, not 33, train 2.6x faster (seed 0's grid,
     #                                     629 against 1,644 s), within seed noise below 1x and
     #                                     5-10 % worse above
+    dropout: float = 0.0                # PolicyConfig.dropout (attention and residual)
     target: str = "relative"            # simdex.train.data.TARGETS
     ema: float = 0.99                   # parameter moving average (validated and scored)
     refit: bool = True                  # TrainConfig.refit: after the fallback split, train
@@ -180,11 +181,11 @@ def _random_run(pool, count: int, seed: int, out: Path) -> None:
 
 
 TRAIN_SETTINGS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batch_size", "d_model",
-                  "n_layers", "d_ff", "patch", "target", "ema", "refit")
+                  "n_layers", "d_ff", "patch", "target", "ema", "refit", "dropout")
 """The :class:`CotrainConfig` fields that change a trained model."""
 EVAL_SETTINGS = ("eval_samples", "k_samples")
 """The fields that change only its scores (a model is reused when only these change)."""
-LATER_SETTINGS = {"patch": 1, "refit": False}
+LATER_SETTINGS = {"patch": 1, "refit": False, "dropout": 0.0}
 """Settings added after cells were cached, with the value those cells had: a setting at that
 value is left out of the key, so the earlier cells still resolve."""
 
@@ -195,7 +196,7 @@ def train_config(cfg: CotrainConfig, seed: int):
     from simdex.train.model import PolicyConfig
 
     policy = PolicyConfig(d_model=cfg.d_model, n_layers=cfg.n_layers, d_ff=cfg.d_ff,
-                          patch=cfg.patch)
+                          patch=cfg.patch, dropout=cfg.dropout)
     return TrainConfig(steps=cfg.max_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=seed,
                        policy=policy, warmup=min(100, cfg.max_steps // 4),
                        checkpoint_every=cfg.max_steps, patience=cfg.patience,
@@ -1298,7 +1299,9 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"{c['eval_samples']} scored per model with K = {c['k_samples']} samples each). Pool: "
            f"{res['pool_samples']:,} synthetic samples (seed {c['seed']}). Policy d_model "
            f"{c['d_model']}, {c['n_layers']} layers, "
-           f"{_patch_words(c.get('patch', 1))}, batch {c['batch_size']}, lr {c['lr']:g}, "
+           f"{_patch_words(c.get('patch', 1))}"
+           + (f", dropout {c['dropout']:g}" if c.get("dropout") else "")
+           + f", batch {c['batch_size']}, lr {c['lr']:g}, "
            f"seeds {list(c['seeds'])}, one torch thread per run, {c['workers']} runs at a time. "
            f"Each cell trains to convergence: early stopping on a validation split of its own "
            f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
@@ -1351,6 +1354,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
 
 
 def register(sub) -> None:
+    from simdex.cli.common import fraction
+
     p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
     add_result_args(p, "out/bench/cotrain")
     p.add_argument("--seeds", type=int, default=None,
@@ -1363,6 +1368,8 @@ def register(sub) -> None:
                    help="step cap per trained model (early stopping ends training first)")
     p.add_argument("--base-episodes", type=int, default=None,
                    help="robot episodes per skill at 1x (default 8)")
+    p.add_argument("--dropout", type=fraction, default=None,
+                   help="attention and residual dropout of every cell's policy (default 0)")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
                    "d_model 64, one timestep per action token): hours, not the default run's "
@@ -1398,6 +1405,8 @@ def config_from_args(args) -> CotrainConfig:
         cfg = replace(cfg, g1_train=())
     if args.one_draw:
         cfg = replace(cfg, draw_per_seed=False)
+    if args.dropout is not None:
+        cfg = replace(cfg, dropout=args.dropout)
     return cfg
 
 

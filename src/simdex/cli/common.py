@@ -94,6 +94,7 @@ nonneg_int = _number(int, 0, "an integer >= 0")
 positive_float = _number(float, 1e-300, "a positive number")
 nonneg_float = _number(float, 0.0, "a number >= 0")
 decay = _number(float, 0.0, "a decay in [0, 1)", below=1.0)
+fraction = _number(float, 0.0, "a fraction in [0, 1)", below=1.0)
 
 
 def playback_arg(text: str):

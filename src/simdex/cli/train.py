@@ -7,6 +7,7 @@ from simdex.cli.common import (
     add_json,
     decay,
     emit,
+    fraction,
     nonneg_float,
     nonneg_int,
     playback_arg,
@@ -60,6 +61,9 @@ def register(sub) -> None:
                    help="chunk timesteps per action token of the reference policy (a divisor "
                    "of 30; default 1): at 3, a step of the default policy and batch takes "
                    "0.4x the time, and fits may be coarser")
+    p.add_argument("--dropout", type=fraction, default=0.0,
+                   help="attention and residual dropout of the reference policy while training "
+                   "(nanoGPT's; in [0, 1), default 0: off)")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the final step, loss and speed")
     p.set_defaults(func=_train)
@@ -93,7 +97,8 @@ def _train(args) -> int:
 
     _threads(args.threads)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                         policy=PolicyConfig(patch=args.patch), seed=args.seed,
+                         policy=PolicyConfig(patch=args.patch, dropout=args.dropout),
+                         seed=args.seed,
                          human_weight=args.human_weight,
                          checkpoint_every=args.checkpoint_every, images=args.images,
                          patience=args.patience, val_every=args.val_every,

@@ -163,12 +163,15 @@ def ema_decay(step: int, c: TrainConfig) -> float:
     return min(c.ema, (1.0 + step) / (10.0 + step))
 
 
+def _step_seed(seed: int, step: int, *salt: int) -> int:
+    return int(np.random.SeedSequence([seed, step, *salt]).generate_state(1, np.uint64)[0])
+
+
 def step_generator(seed: int, step: int):
     """The torch generator that draws τ and ε of one step, from ``(seed, step)`` alone."""
     import torch
 
-    s = np.random.SeedSequence([seed, step]).generate_state(1, np.uint64)[0]
-    return torch.Generator().manual_seed(int(s))
+    return torch.Generator().manual_seed(_step_seed(seed, step))
 
 
 def batch_tensors(batch: Batch, norm: NormStats):
@@ -298,6 +301,9 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                 group["lr"] = lr_at(step, c)
             batch = draw_batch(sources, sampler.next_indices(c.batch_size))
             actions, mask, obs = batch_tensors(batch, norm)        # (B, 30, 88) x2, obs
+            if c.policy.dropout > 0:  # dropout draws from torch's global generator: seeded
+                torch.manual_seed(_step_seed(c.seed, step, 49979687))  # per step, so a
+                #                                          resumed run draws the same masks
             loss = flow_loss(policy, actions, mask, obs, step_generator(c.seed, step))
             optim.zero_grad(set_to_none=True)
             loss.backward()
@@ -441,7 +447,8 @@ def _resume_meta(out: Path, c: TrainConfig, inputs: dict) -> dict | None:
     if not (out / "model.json").exists():
         return None
     meta = read_model_json(out)
-    saved, now = meta["train"], c.to_dict()
+    # the saved settings read as a config, so a setting added since holds its default there
+    saved, now = TrainConfig.from_dict(meta["train"]).to_dict(), c.to_dict()
     # the playback setting is compared as resolved, among the inputs (runs from before it
     # existed read human windows at their own pace)
     diff = sorted(k for k in now if k not in RESUMABLE_CHANGES + ("human_playback",)

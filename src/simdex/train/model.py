@@ -83,6 +83,7 @@ class PolicyConfig:
     image: bool = False        # image features off by default
     image_size: int = 64
     patch: int = 1             # chunk timesteps per action token (a divisor of horizon)
+    dropout: float = 0.0       # attention and residual dropout (nanoGPT's), in training only
 
     def __post_init__(self):
         for name in ("d_model", "n_layers", "n_heads", "d_ff", "horizon", "action_dim",
@@ -96,6 +97,9 @@ class PolicyConfig:
         if self.d_model % self.n_heads or self.d_model % 2:
             raise SimdexError(f"d_model must be even and a multiple of n_heads "
                               f"{self.n_heads}, not {self.d_model}")
+        if isinstance(self.dropout, bool) or not isinstance(self.dropout, int | float) \
+                or not 0.0 <= self.dropout < 1.0:
+            raise SimdexError(f"dropout must be in [0, 1), not {self.dropout!r}")
         if self.horizon % self.patch:
             raise SimdexError(f"patch must divide the horizon {self.horizon}, not {self.patch}")
 
@@ -118,22 +122,26 @@ def _time_features(tau: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class Block(nn.Module):
-    """Pre-norm self-attention and MLP (nanoGPT's block, without the causal mask)."""
+    """Pre-norm self-attention and MLP (nanoGPT's block, without the causal mask), with
+    nanoGPT's attention and residual dropout ``p`` while training."""
 
-    def __init__(self, d: int, n_heads: int, d_ff: int):
+    def __init__(self, d: int, n_heads: int, d_ff: int, p: float = 0.0):
         super().__init__()
-        self.n_heads = n_heads
+        self.n_heads, self.p = n_heads, float(p)
         self.ln1, self.ln2 = nn.LayerNorm(d), nn.LayerNorm(d)
         self.qkv, self.proj = nn.Linear(d, 3 * d), nn.Linear(d, d)
         self.mlp = nn.Sequential(nn.Linear(d, d_ff), nn.GELU(), nn.Linear(d_ff, d))
+        # no module (and no random draw) at p = 0, so such a policy trains as before dropout
+        self.drop = nn.Dropout(self.p) if self.p > 0 else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).split(d, dim=-1)             # (B, N, d) each
         q, k, v = (t.view(b, n, self.n_heads, -1).transpose(1, 2) for t in (q, k, v))
-        y = F.scaled_dot_product_attention(q, k, v)                  # (B, heads, N, d/heads)
-        x = x + self.proj(y.transpose(1, 2).reshape(b, n, d))
-        return x + self.mlp(self.ln2(x))
+        y = F.scaled_dot_product_attention(
+            q, k, v, dropout_p=self.p if self.training else 0.0)     # (B, heads, N, d/heads)
+        x = x + self.drop(self.proj(y.transpose(1, 2).reshape(b, n, d)))
+        return x + self.drop(self.mlp(self.ln2(x)))
 
 
 class ImageEncoder(nn.Module):
@@ -167,7 +175,8 @@ class ChunkTransformer(nn.Module):
         self.state_in = nn.Linear(2 * c.action_dim, d)   # state and its mask
         self.lang_in = nn.Linear(c.lang_dim, d)
         self.image_in = ImageEncoder(d) if c.image else None
-        self.blocks = nn.ModuleList(Block(d, c.n_heads, c.d_ff) for _ in range(c.n_layers))
+        self.blocks = nn.ModuleList(Block(d, c.n_heads, c.d_ff, c.dropout)
+                                    for _ in range(c.n_layers))
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, c.patch * c.action_dim)
 
