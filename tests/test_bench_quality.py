@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from simdex.bench import data as bd
+from simdex.errors import SimdexError
 
 
 @pytest.fixture(scope="module")
@@ -188,6 +189,9 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     assert sorted(part["missing"]) == sorted(f"1ep_{a}_s2" for a in
                                              ("robot_only", "robot_random", "robot_mined"))
     assert "Not finished" in cotrain_markdown(part, figures=False)
+    assert not (tmp_path / "cotrain" / "robot_1_d2").exists()  # trains and builds nothing
+    with pytest.raises(SimdexError, match="no benchmark inputs"):
+        run_benchmark(tmp_path / "empty", cfg, cached_only=True)
     # other settings are other cells, never the cached ones under a new caption
     cells = sorted(p.name for p in (tmp_path / "cotrain" / "cells").glob("*.json"))
     longer = run_benchmark(tmp_path / "cotrain", replace(cfg, max_steps=6))

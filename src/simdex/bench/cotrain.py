@@ -131,18 +131,30 @@ def _suffix(draw: int) -> str:
 def _with_draws(n: int, draws: dict) -> dict:
     """A scale's entry: its episodes per skill, each draw's inputs, and their mean sizes (what
     a row shows; each cell trains on its own seed's draw)."""
+    built = [d for d in draws.values() if d is not None]
     return {"episodes": n, "draws": draws,
-            **{k: float(np.mean([d[k] for d in draws.values()]))
+            **{k: float(np.mean([d[k] for d in built])) if built else float("nan")
                for k in ("count", "robot_samples", "target_share")}}
 
 
-def prepare(work: Path, cfg: CotrainConfig) -> dict:
+def _prepared(work: Path, n: int, draw: int) -> bool:
+    """Whether a draw's inputs at ``n`` episodes per skill were built (its random run is the
+    last of them)."""
+    return (work / "runs" / f"random_{n}{_suffix(draw)}" / "run.json").exists()
+
+
+def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
     """Pool, held-out store, and per scale and draw the robot store and its mined and random
-    runs (``out["scales"][scale]["draws"][draw_of(cfg, seed)]``)."""
+    runs (``out["scales"][scale]["draws"][draw_of(cfg, seed)]``). ``cached_only``: build no
+    draw (a draw never built is None: its seeds' cells were never trained)."""
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.run import Run
+    from simdex.errors import SimdexError
     from simdex.synth import SynthConfig, synth_pool
 
+    if cached_only and not (work / "pool" / "manifest.json").exists():
+        raise SimdexError(f"{work}: no benchmark inputs (no pool/manifest.json), so no cached "
+                          "cells; run without --cached-only")
     pool = synth_pool(work / "pool", cfg.pool_samples, SynthConfig(seed=cfg.seed),
                       workers=cfg.workers)
     heldout = bd.robot_store(work, "heldout", bd.TARGETS, cfg.heldout_episodes, cfg.seed + 2,
@@ -151,6 +163,9 @@ def prepare(work: Path, cfg: CotrainConfig) -> dict:
     for scale in cfg.scales:
         n, draws = _episodes(cfg, scale), {}
         for k in sorted({draw_of(cfg, s) for s in cfg.seeds}):
+            if cached_only and not _prepared(work, n, k):
+                draws[k] = None
+                continue
             robot = bd.robot_store(work, f"robot_{n}{_suffix(k)}", bd.TARGETS, n,
                                    cfg.seed + 1 + k * DRAW_STRIDE, video=False)
             mined = work / "runs" / f"mined_{n}{_suffix(k)}"
@@ -298,6 +313,8 @@ def _cell_paths(task: tuple) -> tuple[Path, Path]:
 
 def _cached(task: tuple) -> dict | None:
     """A cell's cached result, or None when it was never trained."""
+    if task[2] is None:  # its draw was never built
+        return None
     f, model = _cell_paths(task)
     res = _read_cached(f)
     return None if res is None else _with_val_loss(res, model) | {"cached": True}
@@ -364,9 +381,12 @@ def grid_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, list]:
         for stream in STREAMS:
             for seed in cfg.seeds:
                 own = d["draws"][draw_of(cfg, seed)]
+                name = f"{d['episodes']}ep_{stream.replace(' + ', '_').replace(' ', '_')}_s{seed}"
+                if own is None:  # a draw never built (cached_only): a cell never trained
+                    tasks.append((str(work), asdict(cfg), None, None, None, seed, name))
+                    continue
                 human = {"robot only": None, "robot + random": own["random"],
                          "robot + mined": own["mined"]}[stream]
-                name = f"{d['episodes']}ep_{stream.replace(' + ', '_').replace(' ', '_')}_s{seed}"
                 tasks.append((str(work), asdict(cfg), str(own["robot"].path),
                               None if human is None else str(human),
                               str(data["heldout"].path), seed, name))
@@ -460,7 +480,9 @@ def flywheel_tasks(work: Path, cfg: CotrainConfig, data: dict) -> tuple[list, fl
     draws = data["scales"][scale]["draws"]
     own = {seed: draws[draw_of(cfg, seed)] for seed in cfg.seeds}
     return [(str(work), asdict(cfg), str(own[seed]["robot"].path), str(data["pool"].path),
-             str(data["heldout"].path), seed, str(own[seed]["mined"])) for seed in cfg.seeds], scale
+             str(data["heldout"].path), seed, str(own[seed]["mined"]))
+            if own[seed] is not None else (str(work), asdict(cfg), None, None, None, seed, None)
+            for seed in cfg.seeds], scale
 
 
 def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
@@ -491,6 +513,8 @@ def flywheel_result(tasks: list, scale: float | None, data: dict, seeds: list,
 
 
 def _cached_flywheel(task: tuple) -> dict | None:
+    if task[2] is None:  # its draw was never built
+        return None
     res = _read_cached(_flywheel_file(task))
     return None if res is None else res | {"cached": True}
 
@@ -599,7 +623,7 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA
     short keeps what it finished)."""
     work = Path(work)
     t0 = time.perf_counter()
-    data = prepare(work, cfg)
+    data = prepare(work, cfg, cached_only)
     g = prepare_g1(work, cfg, data_dir, cached_only)
     prep_s = time.perf_counter() - t0
     cfg_g1 = replace(cfg, seeds=cfg.g1_seeds)
