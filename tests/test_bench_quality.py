@@ -221,6 +221,23 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     assert cell_key(replace(cfg, dropout=0.1), 0, robot, None, held) != zero
 
 
+def test_cotrain_inputs_do_not_depend_on_the_workers(tmp_path):
+    """Each draw's inputs are built side by side; on 1 or 2 processes, the same inputs."""
+    from simdex.bench.cotrain import QUICK, prepare
+    from simdex.cascade.run import Run
+
+    cfg = replace(QUICK, base_episodes=1, scales=(1.0, 2.0), pool_samples=4000, seeds=(0, 1))
+    one, two = (prepare(tmp_path / f"w{w}", replace(cfg, workers=w)) for w in (1, 2))
+    for scale in cfg.scales:
+        for k in (0, 1):
+            a, b = one["scales"][scale]["draws"][k], two["scales"][scale]["draws"][k]
+            assert a["robot_samples"] == b["robot_samples"] and a["count"] == b["count"]
+            for run in ("mined", "random"):
+                assert np.array_equal(Run.open(a[run]).samples(), Run.open(b[run]).samples())
+    assert (one["scales"][1.0]["draws"][0]["robot_samples"]
+            < one["scales"][2.0]["draws"][0]["robot_samples"])
+
+
 def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equals(tmp_path):
     """The one-shot arm takes the grid's mined cell's scores exactly when it would train on the
     same samples (same robot store and settings); else it trains. Here the hub cap of the

@@ -147,9 +147,8 @@ def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
     """Pool, held-out store, and per scale and draw the robot store and its mined and random
     runs (``out["scales"][scale]["draws"][draw_of(cfg, seed)]``). ``cached_only``: build no
     draw (a draw never built is None: its seeds' cells were never trained)."""
-    from simdex.cascade.mine import MineConfig, mine
-    from simdex.cascade.run import Run
     from simdex.errors import SimdexError
+    from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
     if cached_only and not (work / "pool" / "manifest.json").exists():
@@ -159,29 +158,48 @@ def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
                       workers=cfg.workers)
     heldout = bd.robot_store(work, "heldout", bd.TARGETS, cfg.heldout_episodes, cfg.seed + 2,
                              video=False)
+    units = [(str(work), asdict(cfg), _episodes(cfg, scale), k) for scale in cfg.scales
+             for k in sorted({draw_of(cfg, s) for s in cfg.seeds})
+             if not cached_only or _prepared(work, _episodes(cfg, scale), k)]
+    # each draw's inputs are independent of the others': built side by side, largest first
+    built = dict(zip(((u[2], u[3]) for u in units),
+                     _map(cfg, _prepare_draw, units, cost=lambda u: u[2]), strict=True))
     out = {"pool": pool, "heldout": heldout, "scales": {}}
     for scale in cfg.scales:
         n, draws = _episodes(cfg, scale), {}
         for k in sorted({draw_of(cfg, s) for s in cfg.seeds}):
-            if cached_only and not _prepared(work, n, k):
-                draws[k] = None
-                continue
-            robot = bd.robot_store(work, f"robot_{n}{_suffix(k)}", bd.TARGETS, n,
-                                   cfg.seed + 1 + k * DRAW_STRIDE, video=False)
-            mined = work / "runs" / f"mined_{n}{_suffix(k)}"
-            if not (mined / "run.json").exists():
-                mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
-                                                    per_anchor=cfg.per_anchor))
-            count = Run.open(mined).mined.num_rows
-            rnd = work / "runs" / f"random_{n}{_suffix(k)}"
-            _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
-            share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
-                                    np.asarray(pool.column("task")), bd.TARGETS)
-            draws[k] = {"robot": robot, "mined": mined, "random": rnd, "count": count,
-                        "robot_samples": robot.n_samples,
-                        "target_share": 1.0 - share["other"]}
+            d = built.get((n, k))  # None: never built (cached_only)
+            draws[k] = None if d is None else {**d, "robot": Store.open(d["robot"]),
+                                               "mined": Path(d["mined"]),
+                                               "random": Path(d["random"])}
         out["scales"][scale] = _with_draws(n, draws)
     return out
+
+
+def _prepare_draw(unit: tuple) -> dict:
+    """One draw's inputs at ``n`` robot episodes per skill (picklable: a unit of
+    :func:`prepare`): its robot store, mined run and equal-count random run, each kept when
+    already built."""
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.run import Run
+    from simdex.pool import Pool
+
+    work, cfg_d, n, k = unit
+    work, cfg = Path(work), _config(cfg_d)
+    pool = Pool.open(work / "pool")
+    robot = bd.robot_store(work, f"robot_{n}{_suffix(k)}", bd.TARGETS, n,
+                           cfg.seed + 1 + k * DRAW_STRIDE, video=False)
+    mined = work / "runs" / f"mined_{n}{_suffix(k)}"
+    if not (mined / "run.json").exists():
+        mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
+                                            per_anchor=cfg.per_anchor))
+    count = Run.open(mined).mined.num_rows
+    rnd = work / "runs" / f"random_{n}{_suffix(k)}"
+    _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
+    share = bd.skill_shares(Run.open(mined).mined.column("episode").to_numpy(),
+                            np.asarray(pool.column("task")), bd.TARGETS)
+    return {"robot": str(robot.path), "mined": str(mined), "random": str(rnd), "count": count,
+            "robot_samples": robot.n_samples, "target_share": 1.0 - share["other"]}
 
 
 def _random_run(pool, count: int, seed: int, out: Path) -> None:
@@ -525,13 +543,10 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     """G1 stores: ``g1_test`` fixed test episodes (the last ids) and nested training subsets
     (per draw, a seeded order of the rest: :func:`draw_of` the ``g1_seeds``); the real EgoDex
     pool; mined and random runs per subset and draw."""
-    from simdex.cascade.mine import MineConfig, mine
-    from simdex.cascade.run import Run
+    from simdex.cascade.mine import MineConfig
     from simdex.pool import Pool
-    from simdex.robot import RobotStore
-    from simdex.robot.align import align
     from simdex.sources.lerobot import LeRobotDataset
-    from simdex.train.loop import human_playback
+    from simdex.store import Store
 
     src = data_dir / "g1_inspire_pick_bottle"
     if not cfg.g1_train or not (src / "meta" / "info.json").exists():
@@ -542,37 +557,26 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     draws = sorted({draw_of(cfg, s) for s in cfg.g1_seeds})
     order = {k: np.random.default_rng(cfg.seed + k * DRAW_STRIDE).permutation(rest).tolist()
              for k in draws}
-
-    def store(name: str, episodes: list[int]):
-        ds = bd.lerobot_subset(src, g1 / f"{name}_ds", episodes)
-        return RobotStore.import_dataset(ds, "g1_inspire", g1 / name, workers=1)
-
     pool = Pool.build(data_dir / "egodex_sample", g1 / "pool", workers=1)
-    test = store("test", test_ids)
+    test = _g1_store(src, g1, "test", test_ids)
     mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
     out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids,
            "subset_cap": mcfg.subset_cap(pool.n_samples)}
-    for n in cfg.g1_train:
-        if cached_only and not all((g1 / "runs" / f"mined_{n}{_suffix(k)}" / "run.json")
-                                   .exists() for k in draws):
-            continue  # never prepared, so never trained
-        by, rates, united = {}, [], []
-        for k in draws:
-            robot = store(f"train_{n}{_suffix(k)}", order[k][:n])
-            align(robot, pool, reuse=True)
-            mined = g1 / "runs" / f"mined_{n}{_suffix(k)}"
-            info = mine(robot, pool, mined, mcfg)
-            rates.append(human_playback(robot, train_config(cfg, cfg.seed)))
-            united.append(info.get("subset", {}).get("united", 0))
-            count = Run.open(mined).mined.num_rows
-            rnd = g1 / "runs" / f"random_{n}{_suffix(k)}"
-            _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
-            overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
-            by[k] = {"robot": robot, "mined": mined, "random": rnd, "count": count,
-                     "robot_samples": robot.n_samples, "target_share": overlap / max(count, 1)}
+    # a size never prepared was never trained (cached_only)
+    sizes = [n for n in cfg.g1_train if not cached_only or all(
+        (g1 / "runs" / f"mined_{n}{_suffix(k)}" / "run.json").exists() for k in draws)]
+    units = [(str(src), str(g1), asdict(cfg), n, k, order[k][:n]) for n in sizes for k in draws]
+    built = dict(zip(((u[3], u[4]) for u in units),
+                     _map(cfg, _prepare_g1_draw, units, cost=lambda u: u[3]), strict=True))
+    for n in sizes:
+        by = {k: {**built[n, k], "robot": Store.open(built[n, k]["robot"]),
+                  "mined": Path(built[n, k]["mined"]), "random": Path(built[n, k]["random"])}
+              for k in draws}
         # the draws' mean playback rate and united list size: what the section shows
-        out.setdefault("human_playback", {})[n] = float(np.mean(rates))
-        out.setdefault("united", {})[n] = round(float(np.mean(united)))
+        out.setdefault("human_playback", {})[n] = float(np.mean([d["rate"] for d in
+                                                                 by.values()]))
+        out.setdefault("united", {})[n] = round(float(np.mean([d["united"] for d in
+                                                               by.values()])))
         out["scales"][n] = _with_draws(n, by)
     out["pool_samples"], out["draw_per_seed"] = pool.n_samples, len(draws) > 1
     valid = np.asarray(pool.sample_valid) > 0
@@ -583,6 +587,42 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     out["pool_tasks"] = ", ".join(f"{k} {v}" for k, v in
                                   sorted(Counter(pool.column("task")[eps].tolist()).items()))
     return out
+
+
+def _g1_store(src: Path, g1: Path, name: str, episodes: list[int]):
+    """The robot store of ``episodes`` of the G1 dataset ``src`` (its subset dataset kept)."""
+    from simdex.robot import RobotStore
+
+    ds = bd.lerobot_subset(src, g1 / f"{name}_ds", episodes)
+    return RobotStore.import_dataset(ds, "g1_inspire", g1 / name, workers=1)
+
+
+def _prepare_g1_draw(unit: tuple) -> dict:
+    """One G1 draw's inputs at ``n`` training episodes (picklable: a unit of
+    :func:`prepare_g1`): the training store, aligned to the pool, and its mined and
+    equal-count random runs."""
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.run import Run
+    from simdex.pool import Pool
+    from simdex.robot.align import align
+    from simdex.train.loop import human_playback
+
+    src, g1, cfg_d, n, k, episodes = unit
+    g1, cfg = Path(g1), _config(cfg_d)
+    pool = Pool.open(g1 / "pool")
+    robot = _g1_store(Path(src), g1, f"train_{n}{_suffix(k)}", episodes)
+    align(robot, pool, reuse=True)
+    mined = g1 / "runs" / f"mined_{n}{_suffix(k)}"
+    info = mine(robot, pool, mined, MineConfig(stages=("recall", "rank"),
+                                               per_anchor=cfg.g1_per_anchor))
+    count = Run.open(mined).mined.num_rows
+    rnd = g1 / "runs" / f"random_{n}{_suffix(k)}"
+    _random_run(pool, count, cfg.seed + k * DRAW_STRIDE, rnd)
+    overlap = len(np.intersect1d(Run.open(mined).samples(), Run.open(rnd).samples()))
+    return {"robot": str(robot.path), "mined": str(mined), "random": str(rnd), "count": count,
+            "robot_samples": robot.n_samples, "target_share": overlap / max(count, 1),
+            "rate": human_playback(robot, train_config(cfg, cfg.seed)),
+            "united": info.get("subset", {}).get("united", 0)}
 
 
 def g1_result(g: dict, rows: list[dict]) -> dict | None:
