@@ -58,8 +58,8 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 @dataclass(frozen=True)
 class CotrainConfig:
     """Sizes of the benchmark (defaults: 34.5 minutes on two cores, measured 2026-12-21 on an
-    Intel Xeon with a draw of demonstrations per seed: 297 s of inputs, then 3,531 s of
-    training and scoring over 81 models on 2 processes; one draw for every seed took 24.9
+    Intel Xeon with a draw of demonstrations per seed: 297 s of inputs (194 s since they are
+    built on the workers), then 3,531 s of training and scoring over 81 models on 2 processes; one draw for every seed took 24.9
     minutes on a quiet hour and 32.4 on a slower one; 70.5 at one timestep per action
     token)."""
 
