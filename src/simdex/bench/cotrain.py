@@ -59,9 +59,9 @@ G1_DATA = Path(__file__).resolve().parents[3] / "data"
 class CotrainConfig:
     """Sizes of the benchmark (defaults: 34.5 minutes on two cores, measured 2026-12-21 on an
     Intel Xeon with a draw of demonstrations per seed: 297 s of inputs (194 s since they are
-    built on the workers), then 3,531 s of training and scoring over 81 models on 2 processes; one draw for every seed took 24.9
-    minutes on a quiet hour and 32.4 on a slower one; 70.5 at one timestep per action
-    token)."""
+    built on the workers), then 3,531 s of training and scoring over 81 models on 2
+    processes; one draw for every seed took 24.9 minutes on a quiet hour and 32.4 on a slower
+    one; 70.5 at one timestep per action token)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
