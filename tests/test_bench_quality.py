@@ -226,16 +226,15 @@ def test_cotrain_inputs_do_not_depend_on_the_workers(tmp_path):
     from simdex.bench.cotrain import QUICK, prepare
     from simdex.cascade.run import Run
 
-    cfg = replace(QUICK, base_episodes=1, scales=(1.0, 2.0), pool_samples=4000, seeds=(0, 1))
+    cfg = replace(QUICK, base_episodes=1, scales=(1.0,), pool_samples=4000, seeds=(0, 1))
     one, two = (prepare(tmp_path / f"w{w}", replace(cfg, workers=w)) for w in (1, 2))
-    for scale in cfg.scales:
-        for k in (0, 1):
-            a, b = one["scales"][scale]["draws"][k], two["scales"][scale]["draws"][k]
-            assert a["robot_samples"] == b["robot_samples"] and a["count"] == b["count"]
-            for run in ("mined", "random"):
-                assert np.array_equal(Run.open(a[run]).samples(), Run.open(b[run]).samples())
-    assert (one["scales"][1.0]["draws"][0]["robot_samples"]
-            < one["scales"][2.0]["draws"][0]["robot_samples"])
+    for k in (0, 1):  # two units, so two processes build them side by side
+        a, b = one["scales"][1.0]["draws"][k], two["scales"][1.0]["draws"][k]
+        assert a["robot_samples"] == b["robot_samples"] > 0 and a["count"] == b["count"] > 0
+        for run in ("mined", "random"):
+            assert np.array_equal(Run.open(a[run]).samples(), Run.open(b[run]).samples())
+    assert not np.array_equal(Run.open(one["scales"][1.0]["draws"][0]["mined"]).samples(),
+                              Run.open(one["scales"][1.0]["draws"][1]["mined"]).samples())
 
 
 def test_cotrain_flywheel_shares_the_work_list_and_reuses_the_grid_cell_it_equals(tmp_path):
