@@ -184,7 +184,11 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     assert json.loads((tmp_path / "cotrain" / "results.json").read_text())["cells"]
     res = healed  # the cache holds the rescored cell's timing now
     # a run cut short: only the trained cells, the others named
+    record = (tmp_path / "cotrain" / "results.json").read_bytes()
     part = run_benchmark(tmp_path / "cotrain", replace(cfg, seeds=(0, 1, 2)), cached_only=True)
+    # the view of the cache never replaces the record of the run that trained the cells
+    assert (tmp_path / "cotrain" / "results.json").read_bytes() == record
+    assert json.loads((tmp_path / "cotrain" / "results-cached.json").read_text())["cached_only"]
     assert strip(part["cells"]) == strip(res["cells"])
     assert sorted(part["missing"]) == sorted(f"1ep_{a}_s2" for a in
                                              ("robot_only", "robot_random", "robot_mined"))

@@ -105,18 +105,20 @@ def load_results(path: Path) -> dict:
     return fix(json.loads(Path(path).read_text()))
 
 
-def run_and_publish(args, name: str, run, markdown, load=None) -> int:
+def run_and_publish(args, name: str, run, markdown, load=None,
+                    results: Path | None = None) -> int:
     """Run a benchmark (or, with ``--report-only``, reload ``<work>/results.json``), print its
     section and write it to the benchmarks document under the command that measured it.
 
     ``run()`` returns the results dict; ``markdown(res, figures=bool)`` renders it; ``load``
-    reads a results file (default: plain JSON).
+    reads a results file (default: plain JSON); ``results``: where a run's results go
+    (default ``<work>/results.json``).
     """
     import json
 
     from simdex.io import atomic_write_bytes
 
-    results = Path(args.work) / "results.json"
+    results = results or Path(args.work) / "results.json"
     if args.report_only:
         res = (load or (lambda f: json.loads(f.read_text())))(results)
     else:

@@ -653,6 +653,13 @@ def _job_cost(job: tuple) -> float:
     return _cell_cost(task)
 
 
+def results_file(work: str | Path, cached_only: bool = False) -> Path:
+    """Where a run's results go: ``results.json``; a ``cached_only`` view of the cache goes
+    to ``results-cached.json``, so it never replaces the record (times included) of the run
+    that trained the cells."""
+    return Path(work) / ("results-cached.json" if cached_only else "results.json")
+
+
 def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA,
                   cached_only: bool = False) -> dict:
     """The grid, the flywheel and the G1 row; returns everything the section shows.
@@ -660,7 +667,7 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA
     Their trainings are one work list on ``cfg.workers`` processes, longest first, so no
     worker idles while another part's last training finishes. ``cached_only``: train nothing;
     show the cells already in ``work``'s cache and name the others in ``missing`` (a run cut
-    short keeps what it finished)."""
+    short keeps what it finished). Written to :func:`results_file`."""
     work = Path(work)
     t0 = time.perf_counter()
     data = prepare(work, cfg, cached_only)
@@ -701,7 +708,7 @@ def run_benchmark(work: str | Path, cfg: CotrainConfig, data_dir: Path = G1_DATA
            "cells": cells, "flywheel": fly, "g1": g1,
            "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0],
            "pool_samples": data["pool"].n_samples, "heldout_samples": data["heldout"].n_samples}
-    atomic_write_bytes(work / "results.json", json.dumps(out, indent=1).encode())
+    atomic_write_bytes(results_file(work, cached_only), json.dumps(out, indent=1).encode())
     return out
 
 
@@ -1395,10 +1402,10 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            "[95% t-interval over seeds]; positive = mined better):", "",
            table(gain_rows), ""]
     if res.get("missing"):
-        out += [f"**Not finished** ({len(res['missing'])} of the default run's trainings: "
-                "the run was cut at the session's deadline on a machine shared with other "
-                "jobs; every number above is from a finished cell, and a rerun on the same "
-                "--work trains only these): " + ", ".join(res["missing"]) + ".", ""]
+        out += [f"**Not finished** ({len(res['missing'])} of this configuration's trainings "
+                "are not in the work directory's cache; every number above is from a finished "
+                "cell, and a run on the same --work without --cached-only trains only these): "
+                + ", ".join(res["missing"]) + ".", ""]
     if res.get("flywheel"):
         out += _flywheel_md(res["flywheel"])
     if res.get("g1"):
@@ -1439,8 +1446,9 @@ def register(sub) -> None:
                    "d_model 64, one timestep per action token): hours, not the default run's "
                    "half hour")
     p.add_argument("--cached-only", action="store_true",
-                   help="train nothing: show the cells already trained in --work and name the "
-                   "others (a run cut short)")
+                   help="train and build nothing: show the cells already trained in --work and "
+                   "name the others (a run cut short); results go to results-cached.json, "
+                   "never over the run's results.json")
     p.add_argument("--parts", default="grid,flywheel,g1",
                    help="comma-separated parts to run (default all: grid,flywheel,g1); the grid "
                    "always runs")
@@ -1479,4 +1487,6 @@ def _run(args) -> int:
     return run_and_publish(args, "cotrain",
                            lambda: run_benchmark(args.work, cfg, Path(args.data),
                                                  args.cached_only),
-                           cotrain_markdown)
+                           cotrain_markdown,
+                           results=results_file(args.work, args.cached_only
+                                                and not args.report_only))
