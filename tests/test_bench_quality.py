@@ -301,6 +301,13 @@ def test_cotrain_g1_row_gives_each_seed_its_own_training_episodes(tmp_path):
     shared = prepare_g1(tmp_path, replace(cfg, draw_per_seed=False),
                         Path(__file__).resolve().parents[1] / "data")
     assert sorted(shared["scales"][2]["draws"]) == [0] and not shared["draw_per_seed"]
+    # cached_only builds no draw: a third seed's draw is None (its cells missing), a size never
+    # prepared is left out, and the draws that were built are shown
+    view = prepare_g1(tmp_path, replace(cfg, g1_train=(2, 5), g1_seeds=(0, 1, 2)),
+                      Path(__file__).resolve().parents[1] / "data", cached_only=True)
+    assert view["scales"][2]["draws"][2] is None and sorted(view["scales"]) == [2]
+    assert view["scales"][2]["draws"][1]["robot"].n_samples == draws[1]["robot"].n_samples
+    assert not (tmp_path / "g1" / "train_2_d2").exists()
 
 
 def test_a_one_shot_arm_marked_as_the_grid_cell_takes_that_cells_scores():

@@ -562,21 +562,21 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     mcfg = MineConfig(stages=("recall", "rank"), per_anchor=cfg.g1_per_anchor)
     out = {"pool": pool, "heldout": test, "scales": {}, "test_episodes": test_ids,
            "subset_cap": mcfg.subset_cap(pool.n_samples)}
-    # a size never prepared was never trained (cached_only)
-    sizes = [n for n in cfg.g1_train if not cached_only or all(
-        (g1 / "runs" / f"mined_{n}{_suffix(k)}" / "run.json").exists() for k in draws)]
-    units = [(str(src), str(g1), asdict(cfg), n, k, order[k][:n]) for n in sizes for k in draws]
+    # under cached_only, a draw never prepared was never trained: its seeds' cells are missing
+    units = [(str(src), str(g1), asdict(cfg), n, k, order[k][:n]) for n in cfg.g1_train
+             for k in draws if not cached_only or _prepared(g1, n, k)]
     built = dict(zip(((u[3], u[4]) for u in units),
                      _map(cfg, _prepare_g1_draw, units, cost=lambda u: u[3]), strict=True))
-    for n in sizes:
+    for n in cfg.g1_train:
         by = {k: {**built[n, k], "robot": Store.open(built[n, k]["robot"]),
                   "mined": Path(built[n, k]["mined"]), "random": Path(built[n, k]["random"])}
-              for k in draws}
+              if (n, k) in built else None for k in draws}
+        got = [d for d in by.values() if d is not None]
+        if not got:
+            continue
         # the draws' mean playback rate and united list size: what the section shows
-        out.setdefault("human_playback", {})[n] = float(np.mean([d["rate"] for d in
-                                                                 by.values()]))
-        out.setdefault("united", {})[n] = round(float(np.mean([d["united"] for d in
-                                                               by.values()])))
+        out.setdefault("human_playback", {})[n] = float(np.mean([d["rate"] for d in got]))
+        out.setdefault("united", {})[n] = round(float(np.mean([d["united"] for d in got])))
         out["scales"][n] = _with_draws(n, by)
     out["pool_samples"], out["draw_per_seed"] = pool.n_samples, len(draws) > 1
     valid = np.asarray(pool.sample_valid) > 0
