@@ -138,9 +138,20 @@ def _with_draws(n: int, draws: dict) -> dict:
 
 
 def _prepared(work: Path, n: int, draw: int) -> bool:
-    """Whether a draw's inputs at ``n`` episodes per skill were built (its random run is the
-    last of them)."""
+    """Whether a draw's inputs at size ``n`` (episodes per skill; on G1, training episodes)
+    were built (its random run is the last of them)."""
     return (work / "runs" / f"random_{n}{_suffix(draw)}" / "run.json").exists()
+
+
+def _opened(built: dict | None) -> dict | None:
+    """A draw as a worker built it (paths as strings) with its robot store opened and its
+    runs as paths; None stays None (a draw never built)."""
+    if built is None:
+        return None
+    from simdex.store import Store
+
+    return {**built, "robot": Store.open(built["robot"]), "mined": Path(built["mined"]),
+            "random": Path(built["random"])}
 
 
 def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
@@ -148,7 +159,6 @@ def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
     runs (``out["scales"][scale]["draws"][draw_of(cfg, seed)]``). ``cached_only``: build no
     draw (a draw never built is None: its seeds' cells were never trained)."""
     from simdex.errors import SimdexError
-    from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
     if cached_only and not (work / "pool" / "manifest.json").exists():
@@ -158,21 +168,16 @@ def prepare(work: Path, cfg: CotrainConfig, cached_only: bool = False) -> dict:
                       workers=cfg.workers)
     heldout = bd.robot_store(work, "heldout", bd.TARGETS, cfg.heldout_episodes, cfg.seed + 2,
                              video=False)
-    units = [(str(work), asdict(cfg), _episodes(cfg, scale), k) for scale in cfg.scales
-             for k in sorted({draw_of(cfg, s) for s in cfg.seeds})
-             if not cached_only or _prepared(work, _episodes(cfg, scale), k)]
+    draws = sorted({draw_of(cfg, s) for s in cfg.seeds})
+    units = [(str(work), asdict(cfg), n, k) for n in (_episodes(cfg, s) for s in cfg.scales)
+             for k in draws if not cached_only or _prepared(work, n, k)]
     # each draw's inputs are independent of the others': built side by side, largest first
     built = dict(zip(((u[2], u[3]) for u in units),
                      _map(cfg, _prepare_draw, units, cost=lambda u: u[2]), strict=True))
     out = {"pool": pool, "heldout": heldout, "scales": {}}
     for scale in cfg.scales:
-        n, draws = _episodes(cfg, scale), {}
-        for k in sorted({draw_of(cfg, s) for s in cfg.seeds}):
-            d = built.get((n, k))  # None: never built (cached_only)
-            draws[k] = None if d is None else {**d, "robot": Store.open(d["robot"]),
-                                               "mined": Path(d["mined"]),
-                                               "random": Path(d["random"])}
-        out["scales"][scale] = _with_draws(n, draws)
+        n = _episodes(cfg, scale)  # a draw never built (cached_only) is None
+        out["scales"][scale] = _with_draws(n, {k: _opened(built.get((n, k))) for k in draws})
     return out
 
 
@@ -546,7 +551,6 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     from simdex.cascade.mine import MineConfig
     from simdex.pool import Pool
     from simdex.sources.lerobot import LeRobotDataset
-    from simdex.store import Store
 
     src = data_dir / "g1_inspire_pick_bottle"
     if not cfg.g1_train or not (src / "meta" / "info.json").exists():
@@ -568,9 +572,7 @@ def prepare_g1(work: Path, cfg: CotrainConfig, data_dir: Path,
     built = dict(zip(((u[3], u[4]) for u in units),
                      _map(cfg, _prepare_g1_draw, units, cost=lambda u: u[3]), strict=True))
     for n in cfg.g1_train:
-        by = {k: {**built[n, k], "robot": Store.open(built[n, k]["robot"]),
-                  "mined": Path(built[n, k]["mined"]), "random": Path(built[n, k]["random"])}
-              if (n, k) in built else None for k in draws}
+        by = {k: _opened(built.get((n, k))) for k in draws}
         got = [d for d in by.values() if d is not None]
         if not got:
             continue

@@ -163,15 +163,16 @@ def ema_decay(step: int, c: TrainConfig) -> float:
     return min(c.ema, (1.0 + step) / (10.0 + step))
 
 
-def _step_seed(seed: int, step: int, *salt: int) -> int:
-    return int(np.random.SeedSequence([seed, step, *salt]).generate_state(1, np.uint64)[0])
+def _seed_of(*entropy: int) -> int:
+    """A 64-bit seed drawn from ``entropy`` alone (numpy's SeedSequence)."""
+    return int(np.random.SeedSequence(list(entropy)).generate_state(1, np.uint64)[0])
 
 
 def step_generator(seed: int, step: int):
     """The torch generator that draws τ and ε of one step, from ``(seed, step)`` alone."""
     import torch
 
-    return torch.Generator().manual_seed(_step_seed(seed, step))
+    return torch.Generator().manual_seed(_seed_of(seed, step))
 
 
 def batch_tensors(batch: Batch, norm: NormStats):
@@ -302,7 +303,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
             batch = draw_batch(sources, sampler.next_indices(c.batch_size))
             actions, mask, obs = batch_tensors(batch, norm)        # (B, 30, 88) x2, obs
             if c.policy.dropout > 0:  # dropout draws from torch's global generator: seeded
-                torch.manual_seed(_step_seed(c.seed, step, 49979687))  # per step, so a
+                torch.manual_seed(_seed_of(c.seed, step, 49979687))  # per step, so a
                 #                                          resumed run draws the same masks
             loss = flow_loss(policy, actions, mask, obs, step_generator(c.seed, step))
             optim.zero_grad(set_to_none=True)
@@ -415,8 +416,7 @@ def _val_loss(policy, val_batch, c: TrainConfig) -> float:
     from simdex.train.flow import flow_loss
 
     actions, mask, obs = val_batch
-    gen = torch.Generator().manual_seed(int(np.random.SeedSequence([c.seed, 32452843])
-                                            .generate_state(1, np.uint64)[0]))
+    gen = torch.Generator().manual_seed(_seed_of(c.seed, 32452843))
     policy.train(False)
     with torch.no_grad():
         v = float(np.mean([flow_loss(policy, actions, mask, obs, gen).item()
