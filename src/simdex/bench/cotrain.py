@@ -932,8 +932,7 @@ def targets(res: dict) -> list[dict]:
                             f"of the paired differences at {len(paired)} "
                             f"({', '.join(f'{s:g}x' for s in paired) or 'none'})",
                 "met": "met" if len(beyond) == len(all_scales) else "not met"})
-    low = [pg[s]["gain"] for s in pg if s <= 0.5]
-    high = [pg[s]["gain"] for s in pg if s >= 2]
+    low, high = ([pg[s]["gain"] for s in side] for side in rq2_sides(pg))
     if low and high:
         gl, gh = float(np.mean(low)), float(np.mean(high))
         measured = f"{gl:+.1f}% against {gh:+.1f}%"
@@ -1117,12 +1116,19 @@ def reading(res: dict) -> list[str]:
     return lines
 
 
+def rq2_sides(scales) -> tuple[list, list]:
+    """RQ2's two sides of ``scales``: those where robot data is scarce (≤ 0.5x) and those
+    where it is plentiful (≥ 2x), each in the given order."""
+    scales = list(scales)
+    return [s for s in scales if s <= 0.5], [s for s in scales if s >= 2]
+
+
 def rq2_per_seed(pg: dict) -> tuple[float, float, float] | None:
     """RQ2 per seed: each seed's mean gain (%) at the scales ≤ 0.5x less its mean gain at those
     ≥ 2x, from :func:`paired_gain` per scale (``pg``: scale -> its result); mean and 95 %
     t-interval over the seeds measured at every one of those scales, None with fewer than 2.
     With a draw of demonstrations per seed, a seed is one replicate of the whole grid."""
-    low, high = [s for s in pg if s <= 0.5], [s for s in pg if s >= 2]
+    low, high = rq2_sides(pg)
     if not low or not high:
         return None
     per = [dict(zip(pg[s]["seed_ids"], pg[s]["seeds"], strict=True)) for s in low + high]
@@ -1143,7 +1149,7 @@ def rq2_against_robot_only(cells: list[dict]) -> dict | None:
     for arm in ("robot + mined", "robot + random"):
         g = {s: p["gain"] for s in scales
              if (p := paired_gain(cells, HEADLINE, s, better=arm, worse="robot only"))}
-        low, high = [g[s] for s in g if s <= 0.5], [g[s] for s in g if s >= 2]
+        low, high = ([g[s] for s in side] for side in rq2_sides(g))
         if not low or not high:
             return None
         out[arm] = (float(np.mean(low)), float(np.mean(high)))
