@@ -223,6 +223,15 @@ def test_cotrain_smoke(work, tmp_path, caplog):
     zero = cell_key(cfg, 0, robot, None, held)
     assert zero == cell_key(cfg, 0, robot, None, held, settings=before)
     assert cell_key(replace(cfg, dropout=0.1), 0, robot, None, held) != zero
+    # refit was a flag for the fallback split: its rules keep the keys the flag gave, and
+    # "always" (a refit after whole-episode splits too) trains other cells
+    def key(refit):
+        return cell_key(replace(cfg, refit=refit), 0, robot, None, held)
+
+    assert key("fallback") == key(True) and key("never") == key(False)
+    before = tuple(k for k in TRAIN_SETTINGS + EVAL_SETTINGS if k != "refit")
+    assert key("never") == cell_key(cfg, 0, robot, None, held, settings=before)
+    assert len({key("always"), key("fallback"), key("never")}) == 3
 
 
 def test_cotrain_inputs_do_not_depend_on_the_workers(tmp_path):

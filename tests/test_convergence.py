@@ -12,7 +12,7 @@ import pytest
 import torch
 from test_train import TINY, _store
 
-from simdex.errors import InputError
+from simdex.errors import InputError, SimdexError
 from simdex.layout import HORIZON
 from simdex.store import Store
 from simdex.train.data import ChunkSource, validation_split
@@ -168,14 +168,35 @@ def test_the_fallback_split_refits_on_every_window_to_the_kept_step(stores, tmp_
     again = train(stores["one"], tmp_path / "m", config=cfg)
     assert again.refit_step == res.best_step and again.step == res.step
     assert (tmp_path / "m" / "refit" / "model.json").stat().st_mtime_ns == stamp
+    # the validated run's own parameters, asked for (the flywheel scores its held-out windows)
+    own, _, _ = load_policy(tmp_path / "m", refit=False)
+    assert all(torch.equal(v, best[k]) for k, v in own.state_dict().items())
     # without the refit, the best check's parameters are kept
-    off = train(stores["one"], tmp_path / "off", config=replace(cfg, refit=False))
+    off = train(stores["one"], tmp_path / "off", config=replace(cfg, refit="never"))
     assert off.refit_step is None and not (tmp_path / "off" / "refit").exists()
     kept, _, _ = load_policy(tmp_path / "off")
     assert all(torch.equal(v, best[k]) for k, v in kept.state_dict().items())
-    # whole held-out episodes: no refit
+    # whole held-out episodes: refit by default (they are training data the run never saw),
+    # not under "fallback"
     many = train(stores["many"], tmp_path / "many", config=cfg)
-    assert many.validation["rule"] == "episodes" and many.refit_step is None
+    assert many.validation["rule"] == "episodes" and many.refit_step == many.best_step
+    again = json.loads((tmp_path / "many" / "refit" / "model.json").read_text())
+    assert again["sampler"]["sizes"][0] == Store.open(stores["many"]).n_samples
+    assert again["sampler"]["sizes"][0] > many.validation["train_samples"]
+    only = train(stores["many"], tmp_path / "only", config=replace(cfg, refit="fallback"))
+    assert only.refit_step is None and not (tmp_path / "only" / "refit").exists()
+    assert only.best_step == many.best_step  # the same validated run
+    with pytest.raises(SimdexError, match="refit must be one of"):
+        replace(cfg, refit=True)
+
+
+def test_a_model_json_of_the_refit_flag_reads_as_its_rule():
+    """refit was a flag for the fallback split alone: True reads as "fallback", False as
+    "never", so those runs resume as what they were."""
+    d = TrainConfig(policy=TINY).to_dict()
+    assert TrainConfig.from_dict({**d, "refit": True}).refit == "fallback"
+    assert TrainConfig.from_dict({**d, "refit": False}).refit == "never"
+    assert TrainConfig.from_dict(d).refit == "always" == TrainConfig().refit
 
 
 def test_cli_train_reports_the_refit(stores, tmp_path, capsys):

@@ -13,8 +13,10 @@ from test_train import TINY
 
 from simdex.bench.data import lerobot_subset
 from simdex.cascade.run import Run
+from simdex.train.data import ChunkSource, validation_split
+from simdex.train.evaluate import item_errors
 from simdex.train.flywheel import FlywheelConfig, allocate, flywheel
-from simdex.train.loop import TrainConfig
+from simdex.train.loop import TrainConfig, load_policy
 
 torch.set_num_threads(1)
 TRAIN = TrainConfig(steps=40, batch_size=8, warmup=2, policy=TINY, checkpoint_every=40,
@@ -60,6 +62,17 @@ def test_flywheel_lineage_budget_and_rounds(g1_small, real_pool, tmp_path):
     assert m2["lineage"]["parent_model"] == str((tmp_path / "fw" / "round-1" / "model").resolve())
     assert m2["lineage"]["human_run"] == m2["inputs"]["human"]
     assert json.loads((tmp_path / "fw" / "flywheel.json").read_text())["budget"] == res.budget
+    # round 2's weights are the errors of round 1's validated run on its held-out windows, not
+    # of its refit on every window (which trained on them)
+    assert m1["val"]["refit"]["step"] == m1["val"]["best_step"]
+    held = ChunkSource(g1_small, validation_split(g1_small, TRAIN.val_frac).val)
+    errs = {}
+    for refit in (False, True):
+        policy, norm, _ = load_policy(tmp_path / "fw" / "round-1" / "model", refit=refit)
+        errs[refit] = float(item_errors(policy, norm, held, k_samples=FlywheelConfig().k_samples,
+                                        seed=TRAIN.seed).mean())
+    assert res.rounds[1]["val_error_mean"] == pytest.approx(errs[False])
+    assert errs[True] != pytest.approx(errs[False])
 
 
 def test_a_round_that_mines_nothing_new_stops_early(g1_small, real_pool, tmp_path, caplog):
@@ -81,5 +94,5 @@ def test_cli_flywheel(g1_small, real_pool, tmp_path, capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     model = json.loads((tmp_path / "fw" / "round-1" / "model" / "model.json").read_text())
-    assert model["policy"]["patch"] == 5 and model["train"]["refit"] is False
+    assert model["policy"]["patch"] == 5 and model["train"]["refit"] == "never"
     assert out["budget"] == len(Run.open(tmp_path / "fw" / "round-1" / "human").samples())

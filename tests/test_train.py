@@ -517,7 +517,7 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
     assert meta["policy"]["patch"] == 3
     assert meta["train"]["human_playback"] == meta["inputs"]["human_playback"] == 1.5
     assert meta["train"]["ema"] == 0.9 and "ema" in meta["files"]
-    assert meta["train"]["refit"] is True  # the default
+    assert meta["train"]["refit"] == "always"  # the default
     capsys.readouterr()
     assert main(["eval", "--model", str(out), "--robot", str(data["heldout"]), "--json",
                  "--samples", "4"]) == 0
@@ -528,7 +528,7 @@ def test_cli_train_then_eval(data, tmp_path, capsys):
                  "--patch", "7"]) == 2  # 7 does not divide the 30-step horizon
     assert main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "nr"),
                  "--steps", "2", "--batch-size", "4", "--no-refit"]) == 0
-    assert json.loads((tmp_path / "nr" / "model.json").read_text())["train"]["refit"] is False
+    assert json.loads((tmp_path / "nr" / "model.json").read_text())["train"]["refit"] == "never"
     with pytest.raises(SystemExit):  # argparse refuses a rate below 1
         main(["train", "--robot", str(data["robot"]), "--out", str(tmp_path / "y"),
               "--human-playback", "0.5"])

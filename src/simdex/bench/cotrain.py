@@ -85,8 +85,8 @@ class CotrainConfig:
     dropout: float = 0.0                # PolicyConfig.dropout (attention and residual)
     target: str = "relative"            # simdex.train.data.TARGETS
     ema: float = 0.99                   # parameter moving average (validated and scored)
-    refit: bool = True                  # TrainConfig.refit: after the fallback split, train
-    #                                     again on every window to the kept step
+    refit: str = "always"               # TrainConfig.refit: after every split, train again
+    #                                     on every robot window to the kept step
     eval_samples: int = 192
     k_samples: int = 32                 # the mean of K carries 1/K of the samples' spread
     per_anchor: int = 10
@@ -226,6 +226,9 @@ EVAL_SETTINGS = ("eval_samples", "k_samples")
 LATER_SETTINGS = {"patch": 1, "refit": False, "dropout": 0.0}
 """Settings added after cells were cached, with the value those cells had: a setting at that
 value is left out of the key, so the earlier cells still resolve."""
+KEY_VALUES = {"refit": {"fallback": True, "never": False}}
+"""Values keyed as the setting's earlier form had them (refit was a flag for the fallback
+split alone), so the cells cached then still resolve."""
 
 
 def train_config(cfg: CotrainConfig, seed: int):
@@ -252,8 +255,12 @@ def cell_key(cfg: CotrainConfig, seed: int, robot, human: Path | None, heldout,
     from simdex.store import store_checksum
     from simdex.train.loop import TRAINER_VERSION
 
-    chosen = {k: getattr(cfg, k) for k in settings
-              if k not in LATER_SETTINGS or getattr(cfg, k) != LATER_SETTINGS[k]}
+    chosen = {}
+    for k in settings:
+        v = getattr(cfg, k)
+        v = KEY_VALUES.get(k, {}).get(v, v)
+        if k not in LATER_SETTINGS or v != LATER_SETTINGS[k]:
+            chosen[k] = v
     parts = [chosen, TRAINER_VERSION, seed, store_checksum(robot),
              store_checksum(heldout),
              sha256_file(Path(human) / "mined.parquet") if human is not None else None, extra]
@@ -1386,9 +1393,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
            f"robot training data (a fifth of its episodes, evenly spaced, when it has ≥ 5; else "
            f"the fallback, marked `windows`: the last 10 % of each episode's windows, the 30 "
            f"overlapping ones before them dropped from training"
-           + ("; there the validation only picks the step, and the kept policy is trained "
-              "again on every window to that step with the same seed and schedule, marked "
-              "`windows + refit`" if c.get("refit") else "")
+           + _refit_words(c.get("refit"))
            + f"), checked every "
            f"{c['val_every']} steps, patience {c['patience']}, cap {c['max_steps']} steps; "
            f"{_ema_words(c)}. Mined = Stage I + II, top {c['per_anchor']} per "
@@ -1432,6 +1437,20 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     return "\n".join(out)
 
 
+def _refit_words(refit) -> str:
+    """The caption's words for ``CotrainConfig.refit`` (a flag in results before "always")."""
+    if refit == "always":
+        return ("; after either split the validation only picks the step, and the kept policy "
+                "is trained again on every robot training window to that step with the same "
+                "seed, initial parameters and schedule, as scikit-learn refits the chosen "
+                "model on the whole training set, marked `+ refit`")
+    if refit in (True, "fallback"):
+        return ("; there the validation only picks the step, and the kept policy is trained "
+                "again on every window to that step with the same seed and schedule, marked "
+                "`windows + refit`")
+    return ""
+
+
 def register(sub) -> None:
     from simdex.cli.common import fraction
 
@@ -1449,6 +1468,10 @@ def register(sub) -> None:
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--dropout", type=fraction, default=None,
                    help="attention and residual dropout of every cell's policy (default 0)")
+    p.add_argument("--refit", choices=("always", "fallback", "never"), default=None,
+                   help="train each cell again on all its robot windows to the validated step: "
+                   "after every split (always, the default), after the fallback split of < 5 "
+                   "episodes only (fallback, the runs before 2026-12-21 15:00), or never")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
                    "d_model 64, one timestep per action token): hours, not the default run's "
@@ -1487,6 +1510,8 @@ def config_from_args(args) -> CotrainConfig:
         cfg = replace(cfg, draw_per_seed=False)
     if args.dropout is not None:
         cfg = replace(cfg, dropout=args.dropout)
+    if args.refit is not None:
+        cfg = replace(cfg, refit=args.refit)
     return cfg
 
 

@@ -28,8 +28,10 @@ def register(sub) -> None:
     p.add_argument("--patience", type=positive_int, default=4,
                    help="validation checks without improvement before stopping (default 4)")
     p.add_argument("--batch-size", type=positive_int, default=64, help="samples per step")
-    p.add_argument("--no-refit", dest="refit", action="store_false",
-                   help="as simdex train --no-refit")
+    p.add_argument("--refit", choices=("always", "fallback", "never"), default="always",
+                   help="as simdex train --refit (default always)")
+    p.add_argument("--no-refit", dest="refit", action="store_const", const="never",
+                   help="the same as --refit never")
     p.add_argument("--ema", type=decay, default=0.0,
                    help="validate and sample a moving average of the parameters with this "
                    "decay (e.g. 0.99; default 0: off)")

@@ -42,10 +42,12 @@ def register(sub) -> None:
                    "--steps is then a cap")
     p.add_argument("--val-every", type=positive_int, default=100,
                    help="steps between validation checks (default 100)")
-    p.add_argument("--no-refit", dest="refit", action="store_false",
-                   help="with fewer than 5 robot episodes (the split holds out each one's last "
-                   "windows), keep the validated run; by default it is trained again on "
-                   "every window to the best step (refit/)")
+    p.add_argument("--refit", choices=("always", "fallback", "never"), default="always",
+                   help="with early stopping, train again on every robot window to the best "
+                   "step and keep that (refit/): after any split (always, the default), only "
+                   "after the fallback split of fewer than 5 episodes (fallback), or never")
+    p.add_argument("--no-refit", dest="refit", action="store_const", const="never",
+                   help="the same as --refit never")
     p.add_argument("--target", choices=("relative", "absolute"), default="relative",
                    help="regress the chunk relative to the held state (default) or as it is")
     p.add_argument("--ema", type=decay, default=0.0,

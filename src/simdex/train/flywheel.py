@@ -229,7 +229,8 @@ def anchor_weights(model: Path, robot: Store, anchor_ep: np.ndarray, anchor_fram
     from simdex.train.evaluate import item_errors
     from simdex.train.loop import batch_tensors, load_policy
 
-    policy, norm, _ = load_policy(model)
+    # the validated run's own parameters: a refit on every window trained on these windows
+    policy, norm, _ = load_policy(model, refit=False)
     val = ChunkSource(robot, val_samples)
     err = item_errors(policy, norm, val, k_samples=k_samples, seed=seed)         # (V,)
     err = np.where(np.isfinite(err), err, np.nanmean(err))

@@ -20,11 +20,14 @@ fallback of each episode's last windows), the flow-matching loss on it is measur
 ``val_every`` steps with fixed τ and ε, and training stops after ``patience`` checks without
 improvement; ``steps`` is then only a cap. The best-scoring parameters are kept in
 ``best/model.safetensors`` and are what :func:`load_policy` returns. Test data is never seen.
-Under the split's fallback (too few episodes to spare one, so the last windows of each episode
-are held out and the windows overlapping them dropped), the policy would never train on the
-end of any demonstration; so with ``TrainConfig.refit`` (default) the validation only chooses
-the step: a second run on every robot window, same seed and schedule, stops at the kept step
-(``refit/``, a model directory of its own), and that is what :func:`load_policy` returns.
+The held-out part costs training data: a fifth of the episodes (at two demonstrations per
+task, often one task's second one), or under the split's fallback (too few episodes to spare
+one) the end of every demonstration. So by default (``TrainConfig.refit = "always"``, as
+scikit-learn's ``GridSearchCV(refit=True)`` refits the chosen model on the whole training set)
+the validation only chooses the step: a second run on every robot window, same seed,
+initial parameters and schedule, stops at the kept step (``refit/``, a model directory of its
+own), and that is what :func:`load_policy` returns. ``"fallback"`` refits after the fallback
+split only, ``"never"`` keeps the validated run.
 
 **EMA** (``TrainConfig.ema > 0``): an exponential moving average of the parameters is kept beside
 them, as diffusion and flow policies usually are (Diffusion Policy, LeRobot). It is what the
@@ -74,6 +77,8 @@ TRAINER_VERSION = 2
 caches of trained results key on it (``simdex bench cotrain``'s cells)."""
 # Config fields a resumed run may change; any other difference is a different run.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every", "refit")  # refit: a step after the run
+REFITS = ("always", "fallback", "never")
+"""When the kept step is trained again on every robot window (``TrainConfig.refit``)."""
 
 
 @dataclass(frozen=True)
@@ -100,9 +105,9 @@ class TrainConfig:
     val_draws: int = 4           # (τ, ε) draws per validation window
     ema: float = 0.0             # decay of an exponential moving average of the parameters
     #                              (validated, kept and sampled from); 0 = off
-    refit: bool = True           # after the fallback split (validation_split's "windows"),
-    #                              train again on every robot window to the kept step, and keep
-    #                              that: the fallback's held-out windows are each episode's end
+    refit: str = "always"        # train again on every robot window to the kept step, and
+    #                              keep that (REFITS): after "always" a split, after the
+    #                              "fallback" split only (validation_split's "windows"), "never"
     human_playback: float | str = "auto"   # human windows played this many times slower
     #                              (ChunkSource.playback); "auto": the robot store's fitted
     #                              speed ratio (simdex robot align), 1 where it has none
@@ -116,6 +121,8 @@ class TrainConfig:
         if not 0.0 <= self.ema < 1.0:
             raise SimdexError(f"ema decay must be in [0, 1), not {self.ema}")
         check_playback(self.human_playback)
+        if self.refit not in REFITS:
+            raise SimdexError(f"refit must be one of {REFITS}, not {self.refit!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {**asdict(self), "policy": self.policy.to_dict()}
@@ -123,9 +130,12 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         # runs written before targets existed regressed the absolute chunk; before playback
-        # existed, human windows were read at their own pace
-        return cls(**{"target": "absolute", "human_playback": 1.0, **d,
-                      "policy": PolicyConfig.from_dict(d["policy"])})
+        # existed, human windows were read at their own pace; refit was once a flag for the
+        # fallback split alone
+        d = {"target": "absolute", "human_playback": 1.0, **d}
+        if isinstance(d.get("refit"), bool):
+            d["refit"] = "fallback" if d["refit"] else "never"
+        return cls(**{**d, "policy": PolicyConfig.from_dict(d["policy"])})
 
 
 def human_playback(robot: Store, c: TrainConfig) -> float:
@@ -145,7 +155,7 @@ class TrainResult:
     best_step: int | None = None  # step of the kept parameters (early stopping on)
     val_loss: float | None = None  # their validation loss
     validation: dict | None = None  # the split's rule and sizes (ValidationSplit.to_dict)
-    refit_step: int | None = None  # steps of the refit on every window (the fallback split)
+    refit_step: int | None = None  # steps of the refit on every window (TrainConfig.refit)
 
 
 def lr_at(step: int, c: TrainConfig) -> float:
@@ -345,7 +355,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     last = history[-1][1] if history else float("nan")
     if vstate is None:
         return TrainResult(out, step, last, rate)
-    if c.refit and vstate["rule"] == "windows" and vstate["best_step"]:
+    if refits(c, vstate["rule"]) and vstate["best_step"]:
         if "refit" not in vstate:  # train on every window to the kept step, then record it
             if on_refit is not None:
                 on_refit(vstate["best_step"])
@@ -359,14 +369,20 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                        (vstate.get("refit") or {}).get("step"))
 
 
+def refits(c: TrainConfig, rule: str) -> bool:
+    """Whether a run of ``c`` whose validation split took ``rule`` ("episodes" or "windows")
+    is trained again on every robot window to its kept step."""
+    return c.refit == "always" or (c.refit == "fallback" and rule == "windows")
+
+
 def _refit(robot, out: Path, human, pool, c: TrainConfig, step: int,
            lineage: dict | None, on_step=None) -> TrainResult:
     """The run of ``c`` without a validation split, on every robot window, to ``step``: the
     same seed, initial parameters and learning-rate schedule, so only the data differ."""
-    log.info("%s: validation on each episode's last windows chose step %d; training again on "
-             "every window to it (refit/)", out, step)
+    log.info("%s: validation chose step %d; training again on every robot window to it "
+             "(refit/)", out, step)
     return train(robot, out / "refit", human=human, pool=pool, lineage=lineage,
-                 config=replace(c, patience=0, refit=False, checkpoint_every=step),
+                 config=replace(c, patience=0, refit="never", checkpoint_every=step),
                  stop_at=step, on_step=on_step)
 
 
@@ -534,8 +550,15 @@ def _load_checkpoint(model: Path, meta: dict, policy, optim) -> None:
     optim.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
 
 
-def load_policy(model: str | Path):
+def load_policy(model: str | Path, refit: bool = True):
     """A trained policy, ready for sampling.
+
+    Parameters
+    ----------
+    model : model directory
+    refit : the refit on every robot window where the run has one (``TrainConfig.refit``);
+        False for the validated run's own kept parameters, which never trained on its
+        held-out windows (the flywheel scores those windows)
 
     Returns
     -------
@@ -547,10 +570,10 @@ def load_policy(model: str | Path):
 
     model = Path(model)
     meta = read_model_json(model)
-    refit = (meta.get("val") or {}).get("refit")
-    if refit:  # the fallback split's refit on every window (TrainConfig.refit)
-        if not isinstance(refit, dict) or refit.get("dir") != "refit":
-            raise InputError(str(model / "model.json"), f"val.refit is {refit!r}, expected "
+    again = (meta.get("val") or {}).get("refit")
+    if again and refit:  # the refit on every window (TrainConfig.refit)
+        if not isinstance(again, dict) or again.get("dir") != "refit":
+            raise InputError(str(model / "model.json"), f"val.refit is {again!r}, expected "
                              "the refit/ directory that simdex train writes")
         policy, norm, _ = load_policy(model / "refit")
         return policy, norm, meta
