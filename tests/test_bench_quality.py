@@ -410,6 +410,16 @@ def test_cotrain_flags_make_the_config():
     from simdex.bench.cotrain import train_config
 
     assert train_config(cfg("--dropout", "0.1"), 0).policy.dropout == 0.1
+    # the benchmark refits after the fallback split unless asked (its 45-minute budget);
+    # --large and --refit always refit after every split, as simdex train does
+    assert cfg().refit == train_config(cfg(), 0).refit == "fallback"
+    assert train_config(cfg("--refit", "always"), 0).refit == "always" == cfg("--large").refit
+    assert cfg("--refit", "never").refit == "never"
+    # a results file from when refit was a flag reads as its rule (the default run's check)
+    from simdex.bench.cotrain import _read_as_now
+
+    assert _read_as_now({"refit": True, "seeds": [0]}) == {"refit": "fallback", "seeds": [0]}
+    assert _read_as_now({"refit": False})["refit"] == "never"
 
 
 def test_cotrain_tasks_start_costliest_first_and_return_in_order():

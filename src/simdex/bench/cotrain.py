@@ -61,7 +61,7 @@ class CotrainConfig:
     Intel Xeon with a draw of demonstrations per seed: 297 s of inputs (194 s since they are
     built on the workers), then 3,531 s of training and scoring over 81 models on 2
     processes; one draw for every seed took 24.9 minutes on a quiet hour and 32.4 on a slower
-    one; 70.5 at one timestep per action token)."""
+    one; 70.5 at one timestep per action token; 50.1 with ``refit="always"``)."""
 
     base_episodes: int = 8              # robot episodes per target skill at 1x
     scales: tuple[float, ...] = (0.125, 0.25, 0.5, 1.0, 2.0, 4.0)
@@ -85,8 +85,11 @@ class CotrainConfig:
     dropout: float = 0.0                # PolicyConfig.dropout (attention and residual)
     target: str = "relative"            # simdex.train.data.TARGETS
     ema: float = 0.99                   # parameter moving average (validated and scored)
-    refit: str = "always"               # TrainConfig.refit: after every split, train again
-    #                                     on every robot window to the kept step
+    refit: str = "fallback"             # TrainConfig.refit: after the fallback split, train
+    #                                     again on every robot window to the kept step.
+    #                                     "always" (simdex train's default) is better at 2
+    #                                     demos per skill and on G1, but takes the default run
+    #                                     from 34.5 to 50.1 min (--refit always, --large)
     eval_samples: int = 192
     k_samples: int = 32                 # the mean of K carries 1/K of the samples' spread
     per_anchor: int = 10
@@ -229,6 +232,14 @@ value is left out of the key, so the earlier cells still resolve."""
 KEY_VALUES = {"refit": {"fallback": True, "never": False}}
 """Values keyed as the setting's earlier form had them (refit was a flag for the fallback
 split alone), so the cells cached then still resolve."""
+
+
+def _read_as_now(config: dict) -> dict:
+    """A results file's recorded config with each earlier form of a setting (KEY_VALUES) read
+    as the value it is now: a refit flag as its rule."""
+    back = {k: {json.dumps(old): new for new, old in vals.items()}
+            for k, vals in KEY_VALUES.items()}
+    return {k: back.get(k, {}).get(json.dumps(v), v) for k, v in config.items()}
 
 
 def train_config(cfg: CotrainConfig, seed: int):
@@ -1001,7 +1012,7 @@ def targets(res: dict) -> list[dict]:
     counts = _cache_counts(res)
     cached, minutes = counts[0] + counts[2], res["total_s"] / 60
     total, workers = _train_total(res), res["config"]["workers"]
-    default = json.dumps(res["config"]) == json.dumps(
+    default = json.dumps(_read_as_now(res["config"])) == json.dumps(
         asdict(replace(CotrainConfig(), workers=res["config"]["workers"])))
     out.append({"target": "the whole default run ≤ 45 min on this machine",
                 "measured": (f"{minutes:.1f} min" if default and not cached else
@@ -1470,12 +1481,13 @@ def register(sub) -> None:
                    help="attention and residual dropout of every cell's policy (default 0)")
     p.add_argument("--refit", choices=("always", "fallback", "never"), default=None,
                    help="train each cell again on all its robot windows to the validated step: "
-                   "after every split (always, the default), after the fallback split of < 5 "
-                   "episodes only (fallback, the runs before 2026-12-21 15:00), or never")
+                   "after every split (always: simdex train's default, better at 2 demos per "
+                   "skill and on G1, about 50 min), after the fallback split of < 5 episodes "
+                   "only (fallback, the default here: 35 min), or never")
     p.add_argument("--large", action="store_true",
                    help="a larger run (5 seeds, 3 on G1, 512 scored windows, patience 6, "
-                   "d_model 64, one timestep per action token): hours, not the default run's "
-                   "half hour")
+                   "d_model 64, one timestep per action token, refit always): hours, not the "
+                   "default run's half hour")
     p.add_argument("--cached-only", action="store_true",
                    help="train and build nothing: show the cells already trained in --work and "
                    "name the others (a run cut short); results go to results-cached.json, "
@@ -1493,7 +1505,7 @@ def config_from_args(args) -> CotrainConfig:
     cfg = QUICK if args.quick else CotrainConfig()
     if args.large:
         cfg = replace(cfg, seeds=tuple(range(5)), g1_seeds=(0, 1, 2), eval_samples=512,
-                      patience=6, d_model=64, d_ff=256, patch=1)
+                      patience=6, d_model=64, d_ff=256, patch=1, refit="always")
     cfg = replace(cfg, workers=args.workers)
     if args.seeds:
         cfg = replace(cfg, seeds=tuple(range(args.seeds)))
