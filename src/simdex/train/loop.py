@@ -106,8 +106,9 @@ class TrainConfig:
     ema: float = 0.0             # decay of an exponential moving average of the parameters
     #                              (validated, kept and sampled from); 0 = off
     refit: str = "always"        # train again on every robot window to the kept step, and
-    #                              keep that (REFITS): after "always" a split, after the
-    #                              "fallback" split only (validation_split's "windows"), "never"
+    #                              keep that (REFITS): "always" after either split, "fallback"
+    #                              after the fallback split only (validation_split's
+    #                              "windows"), or "never"
     human_playback: float | str = "auto"   # human windows played this many times slower
     #                              (ChunkSource.playback); "auto": the robot store's fitted
     #                              speed ratio (simdex robot align), 1 where it has none
@@ -355,7 +356,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
     last = history[-1][1] if history else float("nan")
     if vstate is None:
         return TrainResult(out, step, last, rate)
-    if refits(c, vstate["rule"]) and vstate["best_step"]:
+    if _refits(c, vstate["rule"]) and vstate["best_step"]:
         if "refit" not in vstate:  # train on every window to the kept step, then record it
             if on_refit is not None:
                 on_refit(vstate["best_step"])
@@ -369,7 +370,7 @@ def train(robot: str | Path, out: str | Path, human: str | Path | None = None,
                        (vstate.get("refit") or {}).get("step"))
 
 
-def refits(c: TrainConfig, rule: str) -> bool:
+def _refits(c: TrainConfig, rule: str) -> bool:
     """Whether a run of ``c`` whose validation split took ``rule`` ("episodes" or "windows")
     is trained again on every robot window to its kept step."""
     return c.refit == "always" or (c.refit == "fallback" and rule == "windows")
