@@ -43,6 +43,7 @@ from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
 from simdex.io import atomic_write_bytes, atomic_write_json, read_json
 from simdex.layout import HORIZON
+from simdex.train.data import REFITS
 
 log = logging.getLogger(__name__)
 
@@ -1479,7 +1480,7 @@ def register(sub) -> None:
                    help="robot episodes per skill at 1x (default 8)")
     p.add_argument("--dropout", type=fraction, default=None,
                    help="attention and residual dropout of every cell's policy (default 0)")
-    p.add_argument("--refit", choices=("always", "fallback", "never"), default=None,
+    p.add_argument("--refit", choices=REFITS, default=None,
                    help="train each cell again on all its robot windows to the validated step: "
                    "after every split (always: simdex train's default, better at 2 demos per "
                    "skill and on G1, about 50 min), after the fallback split of < 5 episodes "

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 from simdex.cli.common import add_json, decay, emit, nonneg_int, positive_int
+from simdex.train.data import REFITS
 
 
 def register(sub) -> None:
@@ -28,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--patience", type=positive_int, default=4,
                    help="validation checks without improvement before stopping (default 4)")
     p.add_argument("--batch-size", type=positive_int, default=64, help="samples per step")
-    p.add_argument("--refit", choices=("always", "fallback", "never"), default="always",
+    p.add_argument("--refit", choices=REFITS, default="always",
                    help="as simdex train --refit (default always)")
     p.add_argument("--no-refit", dest="refit", action="store_const", const="never",
                    help="the same as --refit never")

@@ -14,6 +14,7 @@ from simdex.cli.common import (
     positive_float,
     positive_int,
 )
+from simdex.train.data import REFITS
 
 
 def register(sub) -> None:
@@ -42,7 +43,7 @@ def register(sub) -> None:
                    "--steps is then a cap")
     p.add_argument("--val-every", type=positive_int, default=100,
                    help="steps between validation checks (default 100)")
-    p.add_argument("--refit", choices=("always", "fallback", "never"), default="always",
+    p.add_argument("--refit", choices=REFITS, default="always",
                    help="with early stopping, train again on every robot window to the best "
                    "step and keep that (refit/): after any split (always, the default), only "
                    "after the fallback split of fewer than 5 episodes (fallback), or never")

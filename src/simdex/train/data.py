@@ -636,6 +636,12 @@ def _pool_from_run(run: Path) -> Path:
 # Validation split of the robot training data (early stopping).
 
 
+REFITS = ("always", "fallback", "never")
+"""When :func:`simdex.train.train` trains the kept step again on every robot window after a
+:func:`validation_split` (``TrainConfig.refit``): after either rule, after the fallback
+("windows") only, or never."""
+
+
 @dataclass
 class ValidationSplit:
     """Robot training samples split into a training and a validation part.

@@ -54,6 +54,7 @@ from simdex.io import atomic_write_json, read_json, sha256_file
 from simdex.store import Store
 from simdex.train.data import (
     HUMAN_STREAM,
+    REFITS,
     ROBOT_STREAM,
     TARGETS,
     Batch,
@@ -77,8 +78,6 @@ TRAINER_VERSION = 2
 caches of trained results key on it (``simdex bench cotrain``'s cells)."""
 # Config fields a resumed run may change; any other difference is a different run.
 RESUMABLE_CHANGES = ("steps", "checkpoint_every", "refit")  # refit: a step after the run
-REFITS = ("always", "fallback", "never")
-"""When the kept step is trained again on every robot window (``TrainConfig.refit``)."""
 
 
 @dataclass(frozen=True)
