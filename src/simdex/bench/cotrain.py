@@ -1369,7 +1369,7 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     """The ``cotrain`` section of docs/benchmarks.md (and its figure)."""
     from simdex.bench import table
 
-    c, cells = res["config"], res["cells"]
+    c, cells = _read_as_now(res["config"]), res["cells"]
     scales = sorted({x["scale"] for x in cells})
     gain_rows = []
     for s in scales:
@@ -1449,14 +1449,14 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
     return "\n".join(out)
 
 
-def _refit_words(refit) -> str:
-    """The caption's words for ``CotrainConfig.refit`` (a flag in results before "always")."""
+def _refit_words(refit: str | None) -> str:
+    """The caption's words for ``CotrainConfig.refit`` (None: a results file from before it)."""
     if refit == "always":
         return ("; after either split the validation only picks the step, and the kept policy "
                 "is trained again on every robot training window to that step with the same "
                 "seed, initial parameters and schedule, as scikit-learn refits the chosen "
                 "model on the whole training set, marked `+ refit`")
-    if refit in (True, "fallback"):
+    if refit == "fallback":
         return ("; there the validation only picks the step, and the kept policy is trained "
                 "again on every window to that step with the same seed and schedule, marked "
                 "`windows + refit`")
