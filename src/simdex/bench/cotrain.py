@@ -43,7 +43,7 @@ from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import data as bd
 from simdex.io import atomic_write_bytes, atomic_write_json, read_json
 from simdex.layout import HORIZON
-from simdex.train.data import REFITS
+from simdex.train.data import REFIT_FLAGS, REFITS
 
 log = logging.getLogger(__name__)
 
@@ -230,7 +230,7 @@ EVAL_SETTINGS = ("eval_samples", "k_samples")
 LATER_SETTINGS = {"patch": 1, "refit": False, "dropout": 0.0}
 """Settings added after cells were cached, with the value those cells had: a setting at that
 value is left out of the key, so the earlier cells still resolve."""
-KEY_VALUES = {"refit": {"fallback": True, "never": False}}
+KEY_VALUES = {"refit": {rule: flag for flag, rule in REFIT_FLAGS.items()}}
 """Values keyed as the setting's earlier form had them (refit was a flag for the fallback
 split alone), so the cells cached then still resolve."""
 

@@ -640,6 +640,8 @@ REFITS = ("always", "fallback", "never")
 """When :func:`simdex.train.train` trains the kept step again on every robot window after a
 :func:`validation_split` (``TrainConfig.refit``): after either rule, after the fallback
 ("windows") only, or never."""
+REFIT_FLAGS = {True: "fallback", False: "never"}
+"""The rule each value of the earlier ``refit`` flag (after the fallback split, or not) reads as."""
 
 
 @dataclass

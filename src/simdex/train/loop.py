@@ -54,6 +54,7 @@ from simdex.io import atomic_write_json, read_json, sha256_file
 from simdex.store import Store
 from simdex.train.data import (
     HUMAN_STREAM,
+    REFIT_FLAGS,
     REFITS,
     ROBOT_STREAM,
     TARGETS,
@@ -134,7 +135,7 @@ class TrainConfig:
         # fallback split alone
         d = {"target": "absolute", "human_playback": 1.0, **d}
         if isinstance(d.get("refit"), bool):
-            d["refit"] = "fallback" if d["refit"] else "never"
+            d["refit"] = REFIT_FLAGS[d["refit"]]
         return cls(**{**d, "policy": PolicyConfig.from_dict(d["policy"])})
 
 
