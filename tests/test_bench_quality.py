@@ -446,8 +446,13 @@ def test_a_section_is_written_under_its_command_and_date(tmp_path):
     when = dt.datetime(2026, 12, 19, 20, 3, tzinfo=dt.UTC).timestamp()
     write_section("demo", "body one", command="simdex bench demo", doc=doc, when=when)
     write_section("other", "body two", command="simdex bench other", doc=doc)
+    note = "### Notes on the demo section (by hand)\n\nA probe of the run above.\n"
+    doc.write_text(doc.read_text().replace("<!-- /bench:demo -->\n",
+                                           "<!-- /bench:demo -->\n\n" + note))
     write_section("demo", "body three", command="simdex bench demo", doc=doc, when=when)
     text = doc.read_text()
+    assert text.count(note) == 1  # the hand-written notes after a section survive its rerun
+    assert text.index("<!-- /bench:demo -->") < text.index(note) < text.index("body two")
     # replaced in place, not appended; a re-rendered section keeps the run's date
     assert "body one" not in text and text.count("<!-- bench:demo -->") == 1
     demo = text[text.index("<!-- bench:demo -->"):text.index("<!-- /bench:demo -->")]

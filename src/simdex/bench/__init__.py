@@ -3,7 +3,8 @@
 A benchmark module under ``simdex.bench`` exposes ``register(subparsers)`` (its ``simdex bench
 NAME`` verb) and writes its results with :func:`write_section`, which replaces only that
 benchmark's section (between ``<!-- bench:NAME -->`` markers) and records the command, the machine
-and the date, so figures are never edited by hand.
+and the date, so figures are never edited by hand. Text outside the markers (a section's notes
+written by hand) is left as it is.
 """
 
 from __future__ import annotations
@@ -23,7 +24,9 @@ BENCHES = ("pool", "mine", "shard", "crossover", "g1", "mined", "retrieval", "ro
 _HEADER = """# Benchmarks
 
 Every section below is written by the `simdex bench …` command it names; rerunning the command
-replaces that section. Figures are measured on the machine the section names.
+replaces that section. Figures are measured on the machine the section names. Notes written by
+hand (probes, decisions) sit after a section's end, under "Notes on the … section (by hand)", and
+name the runs they measured; a rerun keeps them.
 """
 
 

@@ -1365,6 +1365,11 @@ def _patch_words(patch: int) -> str:
             f"{patch} chunk timesteps per action token ({HORIZON // patch} action tokens)")
 
 
+TITLE = ("## Co-training against robot-data scale: robot only, + random, + mined "
+         "(`simdex bench cotrain`)")
+"""The section's heading in docs/benchmarks.md."""
+
+
 def cotrain_markdown(res: dict, figures: bool = True) -> str:
     """The ``cotrain`` section of docs/benchmarks.md (and its figure)."""
     from simdex.bench import table
@@ -1384,7 +1389,8 @@ def cotrain_markdown(res: dict, figures: bool = True) -> str:
         row["mined share of target skills"] = next(x["target_share"] for x in cells
                                                     if x["scale"] == s)
         gain_rows.append(row)
-    out = [f"Robot: Shadow-hand demos of {', '.join(bd.TARGETS)}, base {c['base_episodes']} "
+    out = [TITLE, "",
+           f"Robot: Shadow-hand demos of {', '.join(bd.TARGETS)}, base {c['base_episodes']} "
            f"episodes per skill at 1x, nested over scales ("
            + (f"each training seed s its own draw of demonstrations, synthetic seed "
               f"{c['seed'] + 1} + {DRAW_STRIDE}·s, and its own random human draw, so the "

@@ -111,13 +111,19 @@ def _prow(name: str, r: dict) -> dict:
     return {"configuration": name, "p@1": p[1], "p@10": p[10], "p@100": p[100]}
 
 
+TITLE = ("## Precision of each cascade stage, clean and corrupted retargeting "
+         "(`simdex bench retrieval`)")
+"""The section's heading in docs/benchmarks.md."""
+
+
 def retrieval_markdown(res: dict, figures: bool = True) -> str:
     """The ``retrieval`` section of docs/benchmarks.md (and its figure) from the results."""
     from simdex.bench import table
 
     clean, bad, rnd = res["clean"], res["corrupted"], res["random"]
     c = res["config"]
-    out = [f"Pool: {res['pool']['episodes']:,} episodes ({res['pool']['samples']:,} samples, "
+    out = [TITLE, "",
+           f"Pool: {res['pool']['episodes']:,} episodes ({res['pool']['samples']:,} samples, "
            f"{res['pool']['real_episodes']} real), {c['per_skill']} synthetic episodes per "
            f"skill, 14 skills, seed {c['seed']}, rendered video. Robot: {res['robot']['episodes']}"
            f" Shadow-hand episodes of {', '.join(bd.TARGETS)} (seed {c['seed'] + 1}), "

@@ -369,10 +369,16 @@ def _p(res: dict, corruption: str, variant: str, config: str, stage: str, k: int
     return float("nan")
 
 
+TITLE = ("## The cascade under corrupted retargeting "
+         "(`simdex bench robustness`)")
+"""The section's heading in docs/benchmarks.md."""
+
+
 def robustness_markdown(res: dict, figures: bool = True) -> str:
     c = res["config"]
     names = list(dict.fromkeys(r["corruption"] for r in res["rows"]))
-    out = [f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
+    out = [TITLE, "",
+           f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
            f"samples, {c['per_skill']} per skill, 14 skills, rendered video). Robot: "
            f"{res['robot']['episodes']} Shadow-hand episodes of {', '.join(bd.TARGETS)}, anchors "
            f"every {c['anchor_stride']} frames; recall_k {c['recall_k']}, rerank_k "
