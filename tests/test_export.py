@@ -455,3 +455,19 @@ def test_cli(g1_store, g1_run, real_pool, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(args + ["--overwrite", "--human-playback", "0.5"])
     assert "the rate must be a number >= 1" in capsys.readouterr().err
+
+
+def test_robot_dims_keep_the_joint_names(exported):
+    """info.json names the robot dims by the dataset's joints (its own info.json names), the
+    unused padding robot.NN; the shared dims keep their names."""
+    _, out, _ = exported
+    ft = json.loads((out / "meta/info.json").read_text())["features"]
+    src = json.loads((G1 / "meta/info.json").read_text())["features"]
+    joints = src["action"]["names"][0]
+    for key in ("action", "mask.action", "observation.state", "mask.state"):
+        names = ft[key]["names"]
+        assert names[SHARED_DIM:SHARED_DIM + 26] == joints, key
+        assert names[SHARED_DIM + 26] == "robot.26" and names[0] == "d_left.trans_x"
+        assert len(set(names)) == 88
+    meta = json.loads((out / "meta/simdex.json").read_text())
+    assert meta["action_names"][SHARED_DIM] == "kLeftShoulderPitch"

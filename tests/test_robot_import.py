@@ -196,3 +196,30 @@ def test_poses_kinematics_matches_mujoco(tmp_path):
                        atol=2e-3)
     assert np.array_equal(ps.mask, mj.mask)
     assert ps.mask[:, :SHARED_DIM][:-1].all() and ps.mask[:, ROBOT].sum(axis=1).max() == 26
+
+
+def test_resampling_is_reported(tmp_path, capsys):
+    """A 60 fps dataset says it was resampled, in the log of the import and in robot info; a
+    30 Hz one says it was not. Dims without a name in info.json take the embodiment's joint."""
+    root = copy_v21(tmp_path / "ds60", [0])
+    _set_fps(root, 60.0)
+    assert main(["robot", "import", str(root), "--embodiment", "g1_inspire",
+                 "--out", str(tmp_path / "r60")]) == 0
+    assert "60 fps resampled to 30 Hz" in capsys.readouterr().out
+    s = RobotStore.open(tmp_path / "r60").summary()
+    assert s["fps_source"] == 60.0 and s["resampled"].startswith("60 fps resampled to 30 Hz")
+    assert main(["robot", "info", str(tmp_path / "r60")]) == 0
+    assert "60 fps resampled to 30 Hz" in capsys.readouterr().out
+    root30 = copy_v21(tmp_path / "ds30", [0])
+    p = root30 / "meta" / "info.json"
+    info = json.loads(p.read_text())
+    for f in ("action", "observation.state"):
+        info["features"][f]["names"] = None
+    p.write_text(json.dumps(info))
+    r30 = RobotStore.import_dataset(root30, "g1_inspire", tmp_path / "r30", workers=1)
+    assert r30.summary()["resampled"] == ""
+    names = r30.manifest["settings"]["robot_names"]
+    assert names["state"][0] == "left_shoulder_pitch_joint"
+    assert names["state"][14] == "L_pinky_proximal_joint"
+    assert main(["robot", "info", str(tmp_path / "r30")]) == 0
+    assert "30 fps (no resampling)" in capsys.readouterr().out

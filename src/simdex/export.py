@@ -93,7 +93,7 @@ import numpy as np
 
 from simdex.errors import InputError, SimdexError
 from simdex.io import sha256_file
-from simdex.layout import ACTION_NAMES, FPS, WINDOW
+from simdex.layout import ACTION_DIM, ACTION_NAMES, FPS, SHARED_DIM, WINDOW
 from simdex.store import Store
 from simdex.train import data as train_data
 from simdex.train.data import HUMAN_STREAM, ROBOT_STREAM, STREAM_NAMES, ChunkSource, NormStats
@@ -273,14 +273,27 @@ def segment_columns(src: ChunkSource, seg: Segment) -> dict[str, np.ndarray]:
             "source_frame": frame, "sample_start": start}
 
 
-def features(video_key: str | None, video_size: tuple[int, int]) -> dict[str, dict]:
-    """The dataset's features in ``info.json`` form (the video key only when given)."""
+def dim_names(robot_names: list[str] | None = None) -> list[str]:
+    """The 88 dims' names: the shared dims' (:data:`simdex.layout.ACTION_NAMES`), then the robot
+    dims by their joints where the robot store knows them (``robot_names``, from the dataset's
+    ``info.json`` or the embodiment's joint map), ``robot.NN`` for the padding."""
     names = list(ACTION_NAMES)
+    for k, n in enumerate((robot_names or [])[:ACTION_DIM - SHARED_DIM]):
+        names[SHARED_DIM + k] = n if n not in names else f"robot.{n}"  # unique names
+    return names
+
+
+def features(video_key: str | None, video_size: tuple[int, int],
+             robot_names: dict[str, list[str]] | None = None) -> dict[str, dict]:
+    """The dataset's features in ``info.json`` form (the video key only when given);
+    ``robot_names`` (``{"action": [...], "state": [...]}``) names the robot dims."""
+    rn = robot_names or {}
+    act, st = dim_names(rn.get("action")), dim_names(rn.get("state") or rn.get("action"))
     ft: dict[str, dict] = {
-        "action": {"dtype": "float32", "shape": [88], "names": names},
-        "mask.action": {"dtype": "bool", "shape": [88], "names": names},
-        "observation.state": {"dtype": "float32", "shape": [88], "names": names},
-        "mask.state": {"dtype": "bool", "shape": [88], "names": names},
+        "action": {"dtype": "float32", "shape": [88], "names": act},
+        "mask.action": {"dtype": "bool", "shape": [88], "names": act},
+        "observation.state": {"dtype": "float32", "shape": [88], "names": st},
+        "mask.state": {"dtype": "bool", "shape": [88], "names": st},
         "source": {"dtype": "int64", "shape": [1], "names": None},
         "source_episode": {"dtype": "int64", "shape": [1], "names": None},
         "source_frame": {"dtype": "int64", "shape": [1], "names": None},
@@ -415,7 +428,8 @@ def _metadata(robot: Store, run: Path | None, pool: Store | None, cfg: ExportCon
     return {
         "format": FORMAT, "version": VERSION, "config": asdict(cfg), "inputs": inputs,
         "source_codes": {name: i for i, name in enumerate(STREAM_NAMES)},
-        "action_names": list(ACTION_NAMES), "shared_dims": [0, 42], "robot_dims": [42, 88],
+        "action_names": dim_names((robot.manifest.get("settings", {}).get("robot_names") or {})
+                                  .get("action")), "shared_dims": [0, 42], "robot_dims": [42, 88],
         "state": "observation.state = action at t with the 12 wrist-delta dims masked; "
                  "mask.state its mask",
         "masks": {"action": "mask.action", "observation.state": "mask.state",
@@ -512,7 +526,9 @@ def export_lerobot(robot: str | Path | Store, human: str | Path | None, out: str
                  "README.md": _README.encode()}
         videos = {key: _Videos(clips, [s.length for s in segs], cfg.video_size)} if key else None
         try:
-            info = write_lerobot_v30(out, episodes, features(key, cfg.video_size), FPS, tasks,
+            names = robot.manifest.get("settings", {}).get("robot_names")
+            info = write_lerobot_v30(out, episodes, features(key, cfg.video_size, names), FPS,
+                                     tasks,
                                      videos=videos, robot_type=robot.manifest.get(
                                          "settings", {}).get("embodiment"),
                                      extra_files=extra, overwrite=cfg.overwrite,

@@ -139,6 +139,9 @@ def print_summary(s: dict) -> None:
     t.add_row("instructions", "; ".join(s["instructions"]))
     t.add_row("skipped or flagged inputs", str(len(s["errors"])))
     c.print(t)
+    if s.get("fps_source") is not None:  # plain print: a table cell would wrap it
+        rate = s.get("resampled") or f"{s['fps_source']:g} fps (no resampling)"
+        print(f"frame rate: {rate}")
     if s.get("alignment"):
         print_alignment(s["alignment"])
     else:

@@ -28,6 +28,7 @@ from simdex.io import read_json, sha256_file
 from simdex.layout import (
     ACTION_DIM,
     FINGERS,
+    FPS,
     HANDS,
     ROBOT,
     SHARED_DIM,
@@ -237,6 +238,46 @@ def import_shard(task: ImportTask) -> str:
     return task.out
 
 
+def resampling(fps: float | None) -> str:
+    """How a store's frames relate to its dataset's, in words: "" when the rates match."""
+    if fps is None or float(fps) == FPS:
+        return ""
+    return (f"{float(fps):g} fps resampled to {FPS} Hz (joint values interpolated linearly, "
+            "then forward kinematics; poses slerped)")
+
+
+def _flat_names(names) -> list | None:
+    """A feature's ``names`` in ``info.json`` as one list of strings: a list, a list holding one
+    list (``[["a", "b"]]``), or a dict with one list (``{"motors": [...]}``); None otherwise."""
+    if isinstance(names, dict) and len(names) == 1:
+        names = next(iter(names.values()))
+    if isinstance(names, list) and len(names) == 1 and isinstance(names[0], list):
+        names = names[0]
+    if isinstance(names, list) and all(isinstance(n, str) for n in names):
+        return names
+    return None
+
+
+def robot_dim_names(ds: LeRobotDataset, emb: Embodiment) -> dict[str, list[str]]:
+    """Names of the robot dims, ``{"action": [...], "state": [...]}``: the dataset's own name of
+    each column where ``info.json`` gives one, else the model joint the embodiment maps to it
+    (``hands.*.joints``), else ``robot.NN``."""
+    joint_of = {(j.feature, j.index): j.joint for h in emb.hands.values() for j in h.joints}
+    s_feat = emb.state_feature or emb.robot_feature
+    s_idx = emb.state_indices or emb.robot_indices
+    out = {}
+    for key, feat, idx in (("action", emb.robot_feature, emb.robot_indices),
+                           ("state", s_feat, s_idx)):
+        given = _flat_names(ds.features.get(feat, {}).get("names")) or []
+        names = []
+        for k, i in enumerate(idx):
+            name = given[i] if i < len(given) else (
+                joint_of.get((feat, i)) or joint_of.get((s_feat, s_idx[k])) or f"robot.{k:02d}")
+            names.append(name)
+        out[key] = names
+    return out
+
+
 def _inputs(ds: LeRobotDataset, emb: Embodiment) -> dict[str, str]:
     """sha256 of the dataset's metadata and data files and of the embodiment's files."""
     root = ds.root
@@ -305,7 +346,10 @@ class RobotStore(Store):
         check_int("shard_episodes", shard_episodes)
         settings = {"embodiment": emb.name, "embodiment_sha256": emb.checksum(),
                     "dataset_version": ds.version, "fps_source": ds.fps,
-                    "shard_episodes": shard_episodes}
+                    "shard_episodes": shard_episodes, "robot_names": robot_dim_names(ds, emb)}
+        if ds.fps != FPS:  # said once per import, not per episode
+            log.warning("%s: %g fps, resampled to %d Hz (joint values interpolated linearly, "
+                        "then forward kinematics)", ds.root, ds.fps, FPS)
         root = ds.root
         meta_files = sorted(p for p in (root / "meta").rglob("*") if p.is_file())
         fingerprint = {p.relative_to(root).as_posix(): file_stat(p) for p in meta_files}
@@ -403,6 +447,8 @@ class RobotStore(Store):
             "instructions": self.instructions.column("instruction").to_pylist(),
             "with_video": int(self.column("has_video").sum()),
             "robot_dims": robot_dims,
+            "fps_source": self.manifest.get("settings", {}).get("fps_source"),
+            "resampled": resampling(self.manifest.get("settings", {}).get("fps_source")),
             "alignment": self.manifest.get("alignment"),
             "errors": [dict(path=p, reason=r) for p, r in zip(
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
