@@ -151,6 +151,33 @@ def canonical_axes(
     return np.stack([x, y, z], axis=1)
 
 
+def axes_from_directions(forward: np.ndarray, palm_normal: np.ndarray, side: str) -> np.ndarray:
+    """Fixed matrix ``M`` (3, 3) from a hand's forward and palm-normal directions.
+
+    For hands whose knuckles cannot define the frame (a parallel-jaw gripper): ``x`` is
+    ``forward``, ``y`` is ``palm_normal`` made orthogonal to it, and ``z`` completes the frame
+    as in :func:`canonical_axes` (right-handed for the right hand, mirrored for the left).
+
+    Parameters
+    ----------
+    forward, palm_normal : arrays of shape (3,) in the native wrist frame
+    side : "left" or "right"
+
+    Returns
+    -------
+    M : float64 array of shape (3, 3), columns the canonical axes in native coordinates.
+    """
+    if side not in ("left", "right"):
+        raise ValueError(f"side must be 'left' or 'right', not {side!r}")
+    x = np.asarray(forward, dtype=np.float64)
+    x = x / np.linalg.norm(x)
+    y = np.asarray(palm_normal, dtype=np.float64)
+    y = y - x * (y @ x)
+    y = y / np.linalg.norm(y)
+    z = np.cross(x, y) if side == "right" else np.cross(y, x)
+    return np.stack([x, y, z], axis=1)
+
+
 # ---------------------------------------------------------------------------------------------
 # Shared action.
 

@@ -33,12 +33,35 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from simdex.errors import InputError
 from simdex.layout import FINGERS, HANDS, ROBOT_DIM
 
 BUILTIN_DIR = Path(__file__).resolve().parent.parent / "embodiments"
 KNUCKLES = ("middle", "index", "little")
+"""Knuckle names; ``ring`` may stand in for ``little`` on a hand without one (LEAP, Allegro)."""
+AXES = ("x", "y", "z", "-x", "-y", "-z", "+x", "+y", "+z")
+
+
+class EmbodimentError(InputError):
+    """An embodiment file is unusable (a name its model lacks, a degenerate wrist frame, ...).
+
+    One line: ``<toml>: <field>: <reason>``. A subclass of :class:`InputError`, so the CLI exits
+    with code 2."""
 ROT_FORMATS = {"quat_wxyz": 4, "quat_xyzw": 4, "rotvec": 3, "matrix": 9}
+
+
+@dataclass(frozen=True)
+class FrameFinding:
+    """One result of the wrist-frame checks (:func:`check_frame`): ``severity`` "error" (the
+    embodiment cannot give meaningful fingertips; load fails) or "warn", a stable ``code``, the
+    ``hand`` ("left"/"right") and a one-line ``message`` saying what to check."""
+
+    severity: str
+    code: str
+    hand: str
+    message: str
 
 
 @dataclass(frozen=True)
@@ -86,6 +109,19 @@ class Attachment:
 
 
 @dataclass(frozen=True)
+class Frame:
+    """A canonical wrist frame read off a body's (or site's) own axes instead of knuckles.
+
+    ``forward`` (canonical x, wrist toward the fingertips) and ``palm_normal`` (canonical y, out
+    of the palm) are signed axes of ``ref`` ("x", "-y", ...); ``ref`` None means the wrist's own
+    axes. Canonical z follows from the hand's side (toward the thumb jaw of a gripper)."""
+
+    forward: str
+    palm_normal: str
+    ref: Ref | None = None
+
+
+@dataclass(frozen=True)
 class Hand:
     side: str
     wrist: Ref
@@ -94,6 +130,12 @@ class Hand:
     knuckles: dict[str, Ref]
     joints: tuple[JointMap, ...] = ()
     coupled: tuple[Coupling, ...] = ()
+    frame: Frame | None = None
+
+    @property
+    def side_knuckle(self) -> str:
+        """The knuckle on the far side from the index: ``little``, else ``ring``."""
+        return "little" if "little" in self.knuckles else "ring"
 
 
 @dataclass(frozen=True)
@@ -165,6 +207,37 @@ class Embodiment:
             refs = [hand.wrist, hand.wrist_rotation, *hand.tips.values(), *hand.knuckles.values()]
             out |= {r.name for r in refs if r is not None and r.kind == "feature"}
         return out
+
+
+def check_frame(emb: Embodiment, fk: Any = None) -> list[FrameFinding]:
+    """The wrist-frame checks of every hand at the model's rest pose (``qpos0``).
+
+    Errors (``degenerate_frame``: coincident or collinear knuckles; ``wrist_on_knuckle_row``:
+    the wrist within a few cm of the knuckle row) make :class:`ForwardKinematics` (and so
+    ``robot import``) fail at load with :class:`EmbodimentError`; this function only reports.
+    Warnings: ``tip_behind_wrist``, ``thumb_side`` (two-finger convention).
+
+    Parameters
+    ----------
+    emb : Embodiment
+    fk : ForwardKinematics, optional
+        Reused when given (built with ``check=False`` to inspect a broken embodiment).
+
+    Returns
+    -------
+    list of FrameFinding; empty for a ``poses`` embodiment whose knuckles come from the data
+    (those are checked at import).
+    """
+    from simdex.robot.kinematics import ForwardKinematics, _finding, knuckle_problems
+
+    if emb.kinematics == "poses":
+        out = []
+        for hand in emb.hands.values():
+            if hand.frame is None and all(r.kind == "const" for r in hand.knuckles.values()):
+                kn = {k: np.asarray(r.offset) for k, r in hand.knuckles.items()}
+                out += [_finding(hand.side, c, m) for c, m in knuckle_problems(kn)]
+        return out
+    return list((fk or ForwardKinematics(emb, check=False)).findings)
 
 
 def builtin_names() -> list[str]:
@@ -253,11 +326,20 @@ def _hand(side: str, d: dict, path: Path, poses: bool) -> Hand:
         raise InputError(str(path), f"field {w}tips: fingers must be among {FINGERS}, got "
                                     f"{sorted(tips_d)}")
     tips = {f: _ref(tips_d[f], f"{w}tips.{f}", path, poses) for f in FINGERS if f in tips_d}
-    kn_d = _get(d, "knuckles", w, path, dict)
-    missing = [k for k in KNUCKLES if k not in kn_d]
-    if missing:
-        raise InputError(str(path), f"field {w}knuckles: needs {KNUCKLES}, missing {missing}")
-    knuckles = {k: _ref(kn_d[k], f"{w}knuckles.{k}", path, poses) for k in KNUCKLES}
+    frame = _frame(d["frame"], w + "frame", path, poses) if "frame" in d else None
+    kn_d = _get(d, "knuckles", w, path, dict, {} if frame else ...)
+    if frame and kn_d:
+        raise InputError(str(path), f"field {w}: give knuckles or frame, not both")
+    bad = sorted(set(kn_d) - {"middle", "index", "ring", "little"})
+    missing = [k for k in ("middle", "index") if k not in kn_d]
+    if not ({"little", "ring"} & set(kn_d)):
+        missing.append("little (or ring, on a hand without a little finger)")
+    if not frame and (bad or missing):
+        extra = f", unknown {bad}" if bad else ""
+        raise InputError(str(path), f"field {w}knuckles: needs middle, index and little (or "
+                                    f"ring); missing {missing}{extra}")
+    knuckles = {k: _ref(kn_d[k], f"{w}knuckles.{k}", path, poses)
+                for k in ("middle", "index", "ring", "little") if k in kn_d}
     joints, coupled = [], []
     for i, j in enumerate(_get(d, "joints", w, path, list, [])):
         wj = f"{w}joints[{i}]."
@@ -272,7 +354,36 @@ def _hand(side: str, d: dict, path: Path, poses: bool) -> Hand:
                                 float(_get(c, "offset", wc, path, (int, float), 0.0))))
     if not poses and not joints:
         raise InputError(str(path), f"field {w}joints: a mujoco hand needs mapped joints")
-    return Hand(side, wrist, rot, tips, knuckles, tuple(joints), tuple(coupled))
+    return Hand(side, wrist, rot, tips, knuckles, tuple(joints), tuple(coupled), frame)
+
+
+def _axis(v: Any, where: str, path: Path) -> str:
+    if v not in AXES:
+        raise InputError(str(path), f"field {where}: {v!r} is not a signed axis (one of "
+                                    "x, y, z, -x, -y, -z)")
+    return v.lstrip("+")
+
+
+def _frame(v: Any, where: str, path: Path, poses: bool) -> Frame:
+    """``frame = { body|site = ..., forward = "x", palm_normal = "z" }``, checked."""
+    if not isinstance(v, dict):
+        raise InputError(str(path), f"field {where}: expected a table, got {v!r}")
+    unknown = sorted(set(v) - {"body", "site", "forward", "palm_normal"})
+    if unknown:
+        raise InputError(str(path), f"field {where}: unknown keys {unknown} (expected body or "
+                                    "site, forward, palm_normal)")
+    fwd = _axis(_get(v, "forward", where + ".", path, str), where + ".forward", path)
+    normal = _axis(_get(v, "palm_normal", where + ".", path, str), where + ".palm_normal", path)
+    if fwd[-1] == normal[-1]:
+        raise InputError(str(path), f"field {where}: forward {fwd!r} and palm_normal {normal!r} "
+                                    "are the same axis; they must be perpendicular")
+    kinds = [k for k in ("body", "site") if k in v]
+    if len(kinds) > 1 or kinds and poses:
+        raise InputError(str(path), f"field {where}: give at most one of body or site" +
+                         (" (none in a poses embodiment: the wrist rotation's axes)" if poses
+                          else ""))
+    ref = Ref(kinds[0], str(v[kinds[0]])) if kinds else None
+    return Frame(fwd, normal, ref)
 
 
 def _attach(items: list, path: Path) -> tuple[Attachment, ...]:

@@ -22,7 +22,13 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from simdex.errors import InputError
 from simdex.layout import FINGERS, FPS, HANDS
-from simdex.representation import canonical_axes, se3, se3_inverse, transform_points
+from simdex.representation import (
+    axes_from_directions,
+    canonical_axes,
+    se3,
+    se3_inverse,
+    transform_points,
+)
 from simdex.robot.embodiment import Attachment, Embodiment, Ref
 
 log = logging.getLogger(__name__)
@@ -32,15 +38,54 @@ log = logging.getLogger(__name__)
 # Model loading.
 
 
+DEFAULT_MASS = 1e-3
+"""Mass (kg) given to a URDF link without an inertial (or with a zero one): MuJoCo rejects
+massless moving bodies, forward kinematics ignores mass."""
+
+
 def _strip_urdf(root: ET.Element) -> ET.Element:
-    """Drop meshes and MuJoCo settings: forward kinematics needs neither."""
+    """Drop meshes and MuJoCo settings: forward kinematics needs neither. Links without mass get
+    a small default inertial, else MuJoCo refuses the model ("mass and inertia of moving bodies
+    must be larger than mjMINVAL")."""
     for link in root.iter("link"):
         for tag in ("visual", "collision"):
             for e in link.findall(tag):
                 link.remove(e)
+        inertial = link.find("inertial")
+        mass = inertial.find("mass") if inertial is not None else None
+        try:
+            massless = mass is None or float(mass.get("value", "0")) <= 0
+        except ValueError:
+            massless = True
+        if massless:
+            if inertial is not None:
+                link.remove(inertial)
+            inertial = ET.SubElement(link, "inertial")
+            ET.SubElement(inertial, "origin", xyz="0 0 0", rpy="0 0 0")
+            ET.SubElement(inertial, "mass", value=f"{DEFAULT_MASS:g}")
+            i = f"{DEFAULT_MASS * 1e-4:g}"  # a 1 cm sphere's order of magnitude
+            ET.SubElement(inertial, "inertia", ixx=i, iyy=i, izz=i, ixy="0", ixz="0", iyz="0")
     for m in root.findall("mujoco"):
         root.remove(m)
     return root
+
+
+def nearest(name: str, candidates, n: int = 3) -> str:
+    """", nearest: 'a', 'b'" (difflib) for an error message, or "" when nothing is close."""
+    import difflib
+
+    near = difflib.get_close_matches(name, [c for c in candidates if c], n=n, cutoff=0.5)
+    return f" (nearest: {', '.join(repr(c) for c in near)})" if near else ""
+
+
+def model_names(model, kind: str) -> list[str]:
+    """Every name of ``kind`` ("body", "joint", "site") in a compiled ``MjModel``."""
+    import mujoco
+
+    obj = {"body": mujoco.mjtObj.mjOBJ_BODY, "joint": mujoco.mjtObj.mjOBJ_JOINT,
+           "site": mujoco.mjtObj.mjOBJ_SITE}[kind]
+    count = {"body": model.nbody, "joint": model.njnt, "site": model.nsite}[kind]
+    return [mujoco.mj_id2name(model, obj, i) or "" for i in range(count)]
 
 
 def _parse_urdf(path: Path) -> ET.Element:
@@ -95,7 +140,7 @@ def _spec(emb: Embodiment):
             for a in xml_att:
                 if a.parent not in links:
                     raise InputError(str(emb.path), f"field attach: link {a.parent!r} is not in "
-                                                    f"{emb.model.name}")
+                                                    f"{emb.model.name}" + nearest(a.parent, links))
                 _merge_urdf(root, _parse_urdf(emb.path.parent / a.model), a)
             ET.SubElement(ET.SubElement(root, "mujoco"), "compiler", fusestatic="false",
                           discardvisual="true")
@@ -115,8 +160,10 @@ def _spec(emb: Embodiment):
         children.append(child)
         parent, body = spec.body(a.parent), child.body(a.body)
         if parent is None or body is None:
-            miss = a.parent if parent is None else a.body
-            raise InputError(str(emb.path), f"field attach: body {miss!r} is not in the model")
+            miss, sp, what = ((a.parent, spec, emb.model.name) if parent is None
+                              else (a.body, child, a.model))
+            raise InputError(str(emb.path), f"field attach: body {miss!r} is not in {what}"
+                             + nearest(miss, [b.name for b in sp.bodies]))
         parent.add_frame(pos=list(a.pos), quat=list(a.quat)).attach_body(body, a.prefix, "")
     return spec, children
 
@@ -148,7 +195,7 @@ class ForwardKinematics:
     emb : Embodiment
     """
 
-    def __init__(self, emb: Embodiment):
+    def __init__(self, emb: Embodiment, check: bool = True):
         import mujoco
 
         self.emb = emb
@@ -169,6 +216,14 @@ class ForwardKinematics:
         self.tip_mask = np.array([[h is not None and f in h.tips for f in FINGERS]
                                   for h in self.hands])  # (2, 5) bool
         self.refs = self._refs()  # resolved once; validates every name up front
+        for hand in (h for h in self.hands if h is not None):
+            for k, r in hand.knuckles.items():
+                self._resolve(r, f"hands.{hand.side}.knuckles.{k}")
+            if hand.frame and hand.frame.ref:
+                self._resolve(hand.frame.ref, f"hands.{hand.side}.frame")
+        self.findings = frame_findings(emb, self)  # the frame checks, at the rest pose
+        if check:
+            raise_findings(emb, self.findings)
         self.axes = self._rest_axes()  # (2, 3, 3)
 
     # -- name resolution ------------------------------------------------------------------
@@ -179,8 +234,8 @@ class ForwardKinematics:
             return 0
         i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
         if i < 0:
-            raise InputError(str(self.emb.path),
-                             f"field {field}: body {name!r} is not in the model")
+            raise InputError(str(self.emb.path), f"field {field}: body {name!r} is not in the "
+                             f"model" + nearest(name, model_names(self.model, "body")))
         return i
 
     def _joint(self, name: str, field: str) -> int:
@@ -188,8 +243,8 @@ class ForwardKinematics:
 
         i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, name)
         if i < 0:
-            raise InputError(str(self.emb.path),
-                             f"field {field}: joint {name!r} is not in the model")
+            raise InputError(str(self.emb.path), f"field {field}: joint {name!r} is not in the "
+                             f"model" + nearest(name, model_names(self.model, "joint")))
         if int(self.model.jnt_type[i]) not in (int(mujoco.mjtJoint.mjJNT_HINGE),
                                                int(mujoco.mjtJoint.mjJNT_SLIDE)):
             raise InputError(str(self.emb.path), f"field {field}: joint {name!r} is not a "
@@ -204,7 +259,8 @@ class ForwardKinematics:
             i = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, ref.name)
             if i < 0:
                 raise InputError(str(self.emb.path), f"field {field}: site {ref.name!r} is not "
-                                                     "in the model")
+                                 "in the model" + nearest(ref.name, model_names(self.model, "site")
+                                                          + model_names(self.model, "body")))
             return True, i, np.asarray(ref.offset)
         return False, self._body(ref.name, field), np.asarray(ref.offset)
 
@@ -229,22 +285,37 @@ class ForwardKinematics:
                                                          f"hands.{hand.side}.tips.{f}")))
         return out
 
-    def _rest_axes(self) -> np.ndarray:
+    def rest_points(self, hand) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray],
+                                         np.ndarray | None]:
+        """Knuckles and fingertips of ``hand`` in its native wrist frame at the rest pose
+        (``qpos0``, couplings applied), metres, each (3,); and the ``frame`` body's rotation in
+        the native wrist frame (3, 3), or None for a knuckle-defined frame."""
         import mujoco
 
         self.data.qpos[:] = self.model.qpos0
         self._apply_couplings()
         mujoco.mj_kinematics(self.model, self.data)
+        Tw = self._pose(self._resolve(hand.wrist, "wrist"))
+        Tw_inv = se3_inverse(Tw)
+
+        def local(r: Ref, where: str) -> np.ndarray:
+            return (Tw_inv @ self._pose(self._resolve(r, where))[:, 3])[:3]
+
+        kn = {k: local(r, f"hands.{hand.side}.knuckles.{k}") for k, r in hand.knuckles.items()}
+        tips = {f: local(r, f"hands.{hand.side}.tips.{f}") for f, r in hand.tips.items()}
+        R = None
+        if hand.frame is not None:
+            ref = hand.frame.ref or hand.wrist
+            R = Tw[:3, :3].T @ self._pose(self._resolve(ref, f"hands.{hand.side}.frame"))[:3, :3]
+        return kn, tips, R
+
+    def _rest_axes(self) -> np.ndarray:
         axes = np.tile(np.eye(3), (2, 1, 1))
         for h, hand in enumerate(self.hands):
             if hand is None:
                 continue
-            Tw_inv = se3_inverse(self._pose(self._resolve(hand.wrist, "wrist")))
-            kn = {}
-            for k, r in hand.knuckles.items():
-                p = self._pose(self._resolve(r, f"hands.{hand.side}.knuckles.{k}"))[:, 3]
-                kn[k] = (Tw_inv @ p)[:3]
-            axes[h] = canonical_axes(kn["middle"], kn["index"], kn["little"], hand.side)
+            kn, _, R = self.rest_points(hand)
+            axes[h] = hand_axes(hand, kn, R)
         return axes
 
     def _apply_couplings(self) -> None:
@@ -323,6 +394,124 @@ class ForwardKinematics:
 
 
 # ---------------------------------------------------------------------------------------------
+# The wrist-frame checks (run at load: a frame that cannot be built fails here, by name).
+
+COINCIDENT_M = 0.005
+"""Knuckles closer than this (metres) to each other define no direction."""
+COLLINEAR_SIN = 0.2
+"""The index-minus-little knuckle direction within ~11.5° of the wrist-to-middle direction
+(|sin| below this) leaves the palm normal undetermined."""
+WRIST_TO_ROW_M = 0.03
+"""A wrist closer than this (metres) to the knuckle row gives a short, arbitrary forward axis; a
+human wrist sits 8-10 cm behind the knuckles."""
+
+
+def _unit(axis: str) -> np.ndarray:
+    v = np.zeros(3)
+    v["xyz".index(axis[-1])] = -1.0 if axis.startswith("-") else 1.0
+    return v
+
+
+def hand_axes(hand, knuckles: dict[str, np.ndarray], frame_rotation: np.ndarray | None
+              ) -> np.ndarray:
+    """The native-to-canonical matrix ``M`` (3, 3) of one hand: from its ``frame`` (the frame
+    body's rotation ``frame_rotation`` (3, 3) in the native wrist frame) or its knuckles."""
+    if hand.frame is not None:
+        R = np.eye(3) if frame_rotation is None else frame_rotation
+        return axes_from_directions(R @ _unit(hand.frame.forward),
+                                    R @ _unit(hand.frame.palm_normal), hand.side)
+    return canonical_axes(knuckles["middle"], knuckles["index"], knuckles[hand.side_knuckle],
+                          hand.side)
+
+
+def knuckle_problems(knuckles: dict[str, np.ndarray]) -> list[tuple[str, str]]:
+    """Why knuckles cannot define a canonical wrist frame; empty when they can.
+
+    Parameters
+    ----------
+    knuckles : "middle", "index" and "little" (or "ring") -> float array (3,) in the native
+        wrist frame (metres), the wrist at the origin.
+
+    Returns
+    -------
+    list of (code, message), code "degenerate_frame" (coincident or collinear knuckles) or
+    "wrist_on_knuckle_row".
+    """
+    side = "little" if "little" in knuckles else "ring"
+    m, i, li = (np.asarray(knuckles[k], np.float64) for k in ("middle", "index", side))
+    pairs = [("index", side, i, li), ("middle", "index", m, i), ("middle", side, m, li)]
+    for a, b, p, q in pairs:
+        dist = float(np.linalg.norm(p - q))
+        if dist < COINCIDENT_M:
+            return [("degenerate_frame", f"knuckles {a} and {b} coincide at the rest pose "
+                     f"({dist * 1000:.1f} mm apart), so they give no palm direction (on a gripper "
+                     "do not put knuckles on the two jaws: give frame = { forward = ..., "
+                     "palm_normal = ... } from the wrist body's axes, docs/robots.md)")]
+    row = i - li
+    to_row = float(np.linalg.norm(np.cross(i, row)) / np.linalg.norm(row))  # wrist to the row
+    near = min(to_row, float(np.linalg.norm(m)))
+    if near < WRIST_TO_ROW_M:
+        return [("wrist_on_knuckle_row", f"the wrist is {near * 100:.1f} cm from the knuckle "
+                 f"row (a human's is 8-10 cm; at least {WRIST_TO_ROW_M * 100:.0f} cm needed), so "
+                 "the forward axis is arbitrary: name as wrist the body where the hand meets the "
+                 "arm, or move it back with wrist.offset")]
+    sin = float(np.linalg.norm(np.cross(m / np.linalg.norm(m), row / np.linalg.norm(row))))
+    if sin < COLLINEAR_SIN:
+        return [("degenerate_frame", f"the knuckles are collinear with the wrist (index-to-{side} "
+                 f"is {np.degrees(np.arcsin(min(sin, 1.0))):.1f}° from wrist-to-middle), so the "
+                 "palm normal is undetermined: choose knuckles across the palm")]
+    return []
+
+
+def _finding(side: str, code: str, message: str, severity: str = "error"):
+    from simdex.robot.embodiment import FrameFinding
+
+    return FrameFinding(severity, code, side, f"hands.{side}: {message}")
+
+
+def frame_findings(emb: Embodiment, fk: ForwardKinematics) -> list:
+    """The frame checks of every hand at the rest pose: list of
+    :class:`simdex.robot.embodiment.FrameFinding`.
+
+    Errors: ``degenerate_frame``, ``wrist_on_knuckle_row`` (knuckle frames). Warnings:
+    ``tip_behind_wrist`` (a fingertip at canonical x <= 0), ``thumb_side`` (a two-finger hand
+    whose thumb jaw lies on the −z side of its index jaw: swap them, or flip palm_normal).
+    """
+    out = []
+    for hand in (h for h in fk.hands if h is not None):
+        kn, tips, R = fk.rest_points(hand)
+        if hand.frame is None:
+            problems = knuckle_problems(kn)
+            out += [_finding(hand.side, c, m) for c, m in problems]
+            if problems:
+                continue
+        M = hand_axes(hand, kn, R)
+        local = {f: M.T @ p for f, p in tips.items()}  # M is orthogonal: canonical = Mᵀ native
+        behind = [f for f, p in local.items() if p[0] <= 0]
+        if behind:
+            out.append(_finding(hand.side, "tip_behind_wrist", f"tip(s) {', '.join(behind)} lie "
+                                "behind the wrist (canonical x <= 0) at rest: check the wrist "
+                                "body, the tips and, for a frame, its forward axis", "warn"))
+        if set(local) == {"thumb", "index"}:
+            gap = local["thumb"][2] - local["index"][2]
+            if gap < -COINCIDENT_M:
+                out.append(_finding(hand.side, "thumb_side", "the thumb jaw lies on the −z side "
+                                    f"of the index jaw ({gap * 100:.1f} cm) at rest; the "
+                                    "two-finger convention puts it on +z: swap thumb and index, "
+                                    "or flip palm_normal", "warn"))
+    return out
+
+
+def raise_findings(emb: Embodiment, findings: list) -> None:
+    """Raise :class:`simdex.robot.embodiment.EmbodimentError` on the first error finding."""
+    from simdex.robot.embodiment import EmbodimentError
+
+    for f in findings:
+        if f.severity == "error":
+            raise EmbodimentError(str(emb.path), f.message)
+
+
+# ---------------------------------------------------------------------------------------------
 # Poses from the dataset (kinematics = "poses").
 
 
@@ -372,7 +561,9 @@ def poses_from_columns(emb: Embodiment, columns: dict[str, np.ndarray]
         for name, r in hand.knuckles.items():
             kn[name] = (np.asarray(r.offset) if r.kind == "const"
                         else transform_points(inv, vec(r)[:, None])[:, 0].mean(axis=0))
-        axes[h] = canonical_axes(kn["middle"], kn["index"], kn["little"], side)
+        if hand.frame is None:
+            raise_findings(emb, [_finding(side, c, m) for c, m in knuckle_problems(kn)])
+        axes[h] = hand_axes(hand, kn, np.eye(3))
     return wrist, tips, axes, tip_mask
 
 
