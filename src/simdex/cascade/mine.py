@@ -608,21 +608,19 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
 
                 engine = LocalEngine(cfg.threads or None)
             table = rerank_table(table, robot, pool, cfg, work, progress, engine)
-    from simdex.cascade.hubs import cap_hubs, hub_cap, hubness
-    from simdex.cascade.run import candidates_table, final_stage, mined_table, subset_order
+    from simdex.cascade.hubs import hub_cap, hubness
+    from simdex.cascade.run import candidates_table, final_stage, mined_table, select_mined
 
     stage = final_stage(table)
     a_col, s_col = table.column("anchor").to_numpy(), table.column("sample").to_numpy()
     rank = table.column(f"{stage}_rank").to_numpy()
     n_anchors = int(len(np.unique(a_col)))
     cap = hub_cap(cfg.max_anchor_share, n_anchors)
-    chosen = cap_hubs(a_col, s_col, rank, cfg.per_anchor, cap)
-    order = subset_order(s_col[chosen], rank[chosen])
-    united, subset_cap = len(order), cfg.subset_cap(pool.n_samples)
+    subset_cap = cfg.subset_cap(pool.n_samples)
+    # beyond the subset cap every row of the samples left out is unflagged, so
+    # candidates.parquet and mined.parquet agree
+    chosen, united = select_mined(a_col, s_col, rank, cfg.per_anchor, cap, subset_cap)
     if subset_cap is not None and united > subset_cap:
-        # the lists unite to more than the cap: keep the best-ranked samples, and unflag
-        # every row of the others, so candidates.parquet and mined.parquet agree
-        chosen &= np.isin(s_col, order[:subset_cap])
         log.info("%s: the anchors' lists unite to %d samples; the mined subset keeps the "
                  "best-ranked %d (%.1f %% of the pool's %d)", out, united, subset_cap,
                  100 * subset_cap / pool.n_samples, pool.n_samples)

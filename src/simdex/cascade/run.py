@@ -120,6 +120,23 @@ def subset_order(sample: np.ndarray, rank: np.ndarray) -> np.ndarray:
     return uniq[order]
 
 
+def select_mined(anchor: np.ndarray, sample: np.ndarray, rank: np.ndarray, per_anchor: int,
+                 cap: int | None, subset_cap: int | None) -> tuple[np.ndarray, int]:
+    """Which final-stage (anchor, candidate) rows ``(m,)`` make the mined subset: each anchor's
+    top ``per_anchor``, a sample serving at most ``cap`` anchors (the next candidates refill:
+    :func:`simdex.cascade.hubs.cap_hubs`), and at most ``subset_cap`` distinct samples, the
+    best-ranked (every row of the others unflagged). Returns the flags ``bool (m,)`` and how
+    many samples the lists united to before the subset cap. One rule for ``mine`` and for
+    :mod:`simdex.curation`."""
+    from simdex.cascade.hubs import cap_hubs
+
+    chosen = cap_hubs(anchor, sample, rank, per_anchor, cap)
+    order = subset_order(sample[chosen], rank[chosen])
+    if subset_cap is not None and len(order) > subset_cap:
+        chosen &= np.isin(sample, order[:subset_cap])
+    return chosen, len(order)
+
+
 def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
     """The mined subset: each anchor's top ``per_anchor`` of its final stage (the ``mined`` rows:
     hubs capped by :func:`simdex.cascade.hubs.cap_hubs` and the subset cap applied by
