@@ -1,4 +1,4 @@
-"""``simdex robot import|info``: LeRobot demonstrations into a robot store."""
+"""``simdex robot import|align|check|new|info``: robot demonstrations and embodiments."""
 
 from __future__ import annotations
 
@@ -40,6 +40,28 @@ def register(sub) -> None:
     a.add_argument("--clear", action="store_true", help="remove the alignment instead")
     add_json(a, "the fitted alignment")
     a.set_defaults(func=_align, interrupt="none")
+    c = ps.add_parser("check", help="check an embodiment: fingertips in the canonical wrist "
+                                    "frame, joints against limits and a dataset (exit 2 on an "
+                                    "error)")
+    c.add_argument("embodiment", help="built-in embodiment name or embodiment TOML file")
+    c.add_argument("--dataset", default=None, help="LeRobot dataset to read through it (feature "
+                                                    "widths, units, joint limits)")
+    c.add_argument("--pool", default=None, help="pool whose human hands give the wrist-to-tip "
+                                                 "range and the PNG's human hand")
+    c.add_argument("--out", default=None, metavar="PNG",
+                   help="write the hand skeletons (rest, a few dataset frames, a human) here")
+    add_json(c, "the check's result")
+    c.set_defaults(func=_check, interrupt="none")
+    n = ps.add_parser("new", help="scaffold an embodiment TOML from a URDF or MJCF model (tips, "
+                                  "knuckles, joints; TODO comments for what to decide)")
+    n.add_argument("model", help="URDF or MJCF file, or an embodiment TOML whose model (and "
+                                 "attachments) to start from")
+    n.add_argument("--dataset", default=None, help="LeRobot dataset whose info.json feature "
+                                                    "names are matched to the model's joints")
+    n.add_argument("--out", required=True, metavar="TOML", help="embodiment file to write")
+    n.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+    add_json(n, "the proposal")
+    n.set_defaults(func=_new, interrupt="none")
     i = ps.add_parser("info", help="print a robot store's summary")
     i.add_argument("robot", help="robot store directory")
     add_json(i, "the store's summary")
@@ -113,6 +135,85 @@ def print_alignment(a: dict) -> None:
     r = a.get("speed_ratio")
     c.print("speed ratio (human / robot moving wrist speed): "
             + ("unknown (too few moving frames)" if r is None else f"{r:.2f}"))
+
+
+def _check(args) -> int:
+    from simdex.robot.check import check_embodiment
+
+    r = check_embodiment(args.embodiment, dataset=args.dataset, pool=args.pool, out=args.out)
+    emit(args, r.to_dict(), lambda: print_check(r))
+    return 0 if r.ok else 2
+
+
+def print_check(r) -> None:
+    """Per hand the rest pose in the canonical wrist frame and the joint table; the findings."""
+    from rich.console import Console
+    from rich.table import Table
+
+    c = Console()
+    if not c.is_terminal:  # piped: wide enough for the joint table on one line per joint
+        c = Console(width=130)
+    c.print(f"embodiment {r.embodiment} ({r.path or 'not loaded'})")
+    lo, hi = r.human_tip_range
+    for side, h in r.hands.items():
+        t = Table(title=f"{side} hand at rest, canonical wrist frame (cm; x to the middle "
+                        f"knuckle, y out of the palm, z to the index side)")
+        for col in ("point", "x", "y", "z", "wrist distance"):
+            t.add_column(col, justify="left" if col == "point" else "right")
+        for kind, pts in (("knuckle", h.knuckles), ("tip", h.tips)):
+            for name, p in (pts or {}).items():
+                d = h.tip_distance.get(name) if kind == "tip" and h.tip_distance else None
+                far = d is not None and not (0.6 * lo <= d <= 1.5 * hi)
+                t.add_row(f"{kind} {name}", *(f"{v * 100:.1f}" for v in p),
+                          "" if d is None else (f"[yellow]{d * 100:.1f}[/yellow]" if far
+                                                else f"{d * 100:.1f}"))
+        if h.tips is None:
+            t.add_row("(no canonical frame)", "", "", "", "")
+        c.print(t)
+        if h.wrist_to_row is not None:
+            c.print(f"  wrist to knuckle row {h.wrist_to_row * 100:.1f} cm; human wrist-to-tip "
+                    f"{lo * 100:.1f}-{hi * 100:.1f} cm ({r.human_range_source})")
+        j = Table(title=f"{side} hand joints")
+        for col in ("joint", "feature[index]", "scale, offset", "limits", "in the dataset",
+                    "outside"):
+            j.add_column(col)
+        for row in h.joints:
+            lim = "none" if row.lower is None else f"{row.lower:.3g} .. {row.upper:.3g}"
+            data = "" if row.data_min is None else f"{row.data_min:.3g} .. {row.data_max:.3g}"
+            out = "" if row.outside is None else f"{row.outside:.0%}"
+            j.add_row(row.joint, f"{row.feature}[{row.index}]", f"{row.scale:g}, {row.offset:g}",
+                      lim, data, out)
+        c.print(j)
+    for f in r.findings:
+        colour = "red" if f.severity == "error" else "yellow"
+        c.print(f"[{colour}]{f.severity} {f.code}[/{colour}]: {f.message}", highlight=False)
+    if r.png:
+        c.print(f"wrote {r.png}")
+    c.print("[green]check passed[/green]" if r.ok else
+            f"[red]check failed: {len(r.errors)} error(s)[/red]")
+
+
+def _new(args) -> int:
+    from simdex.robot.scaffold import scaffold_embodiment
+
+    s = scaffold_embodiment(args.model, dataset=args.dataset, out=args.out,
+                            overwrite=args.overwrite)
+
+    def human() -> None:
+        from rich.console import Console
+
+        c = Console()
+        c.print(f"{len(s.bodies)} bodies, {len(s.joints)} joints in {s.model}")
+        for side, h in s.hands.items():
+            c.print(f"{side}: wrist {h.wrist}; tips "
+                    + ", ".join(f"{f} {b}" for f, b in h.tips.items()))
+        c.print(f"{len(s.mapped)} joint(s) mapped to dataset features; {s.todos} TODO(s) to "
+                f"decide in {s.out}", highlight=False)
+        c.print(f"then: simdex robot check {s.out}" + (f" --dataset {args.dataset}"
+                                                        if args.dataset else ""))
+
+    emit(args, s.to_dict(), human)
+    return 0
 
 
 def _info(args) -> int:
