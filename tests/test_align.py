@@ -165,6 +165,19 @@ def test_rotation_limit_is_a_warning_and_the_transform_is_kept(real_pool, tmp_pa
     assert "reached the rotation limit" in caplog.text and "residual" in caplog.text
 
 
+def test_scale_bound_warning_says_what_to_check_in_the_data_and_the_file(real_pool, tmp_path,
+                                                                         caplog):
+    """A robot 3x the human hand size presses on the 0.5 scale bound: the warning names the
+    joint units (data) and the tip bodies (file), not the file alone."""
+    big = corrupt_store(real_pool, tmp_path / "big", Corruption("s", "scale", 3, scale=3.0))
+    with caplog.at_level(logging.WARNING):
+        a = fit_alignment(big, real_pool, AlignSettings(pool_samples=10_000, robot_frames=800))
+    assert all(h.at_scale_limit for h in a.hands.values())
+    text = caplog.text
+    assert "reached a scale bound" in text and "Check in the data: the joint units" in text
+    assert "Check in the embodiment file: that each tip is the fingertip body" in text
+
+
 def test_speed_ratio_and_time_scaled_features(real_pool, tmp_path):
     clean = corrupt_store(real_pool, tmp_path / "c", Corruption("c", "clean", 0))
     slow = corrupt_store(real_pool, tmp_path / "s", Corruption("s", "slower", 2, slow=2.0))

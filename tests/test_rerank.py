@@ -311,3 +311,31 @@ def test_mine_cli_takes_flow_settings():
         MineConfig(flow={"colour": 1})
     with pytest.raises(SimdexError, match="ego_motion"):
         MineConfig(flow={"ego_motion": "affine"})
+
+
+def test_stage3_is_skipped_when_the_robot_has_no_video(real_pool, tmp_path, caplog):
+    """A robot store without video: one line says Stage III was skipped, no flow is computed
+    (not even the pool's videos), and the order is Stage II's, every row no_video."""
+    import pyarrow.parquet as pq
+
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.robot import RobotStore
+    from simdex.synth.robot import synth_robot
+
+    synth_robot(tmp_path / "ds", skills=["flick"], episodes=1, seed=3)
+    robot = RobotStore.import_dataset(tmp_path / "ds", tmp_path / "ds" / "embodiment",
+                                      tmp_path / "robot", workers=1)
+    assert robot.summary()["with_video"] == 0
+    with caplog.at_level("WARNING", logger="simdex.cascade.rerank"):
+        run = mine(robot, real_pool, tmp_path / "run", MineConfig(anchor_stride=20, threads=1))
+    lines = [r.getMessage() for r in caplog.records if "Stage III skipped" in r.getMessage()]
+    assert len(lines) == 1 and "robot store's anchors have no video" in lines[0]
+    assert run["flow_cache"]["videos"] == 0 and run["flow_cache"]["computed"] == 0
+    assert run["flow_cache"]["skipped"].startswith("no video")
+    assert not (tmp_path / "flow_cache").exists()
+    t = pq.read_table(tmp_path / "run" / "candidates.parquet")
+    stage = np.asarray(t.column("stage").to_pylist())
+    rr = stage == "rerank"
+    assert rr.sum() and t.column("no_video").to_numpy(zero_copy_only=False)[rr].all()
+    rank = {s: t.column("rank").to_numpy()[stage == s] for s in ("rank", "rerank")}
+    assert np.array_equal(rank["rank"], rank["rerank"])  # Stage II's order, row for row

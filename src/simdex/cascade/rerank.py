@@ -40,6 +40,12 @@ def _video_of(store: Store, episode: int) -> tuple[Path | None, int]:
     return Path(store.manifest.get("source_root", "")) / rel, offset
 
 
+def _any_video(store: Store, samples: np.ndarray) -> bool:
+    """Whether any of these samples' episodes has a video (no file is opened)."""
+    has = np.asarray(store.column("has_video"), dtype=bool)
+    return bool(len(samples)) and bool(has[store.sample_episode[np.unique(samples)]].any())
+
+
 def video_descriptors(job: dict) -> dict:
     """One unit of Stage III work: the descriptors of some windows of one video.
 
@@ -163,9 +169,18 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
     anchor = table.column("anchor").to_numpy()
     sample = table.column("sample").to_numpy()
     stage2 = table.column("rank_rank").to_numpy()
-    (a_desc, c_desc), flagged, counts = descriptors_of(
-        [(robot, anchor), (pool, sample)], work.parent / "flow_cache", asdict(flow_cfg), engine,
-        progress)
+    lacking = [name for name, store, ids in (("robot store's anchors", robot, anchor),
+                                              ("pool's candidates", pool, sample))
+               if not _any_video(store, ids)]
+    if lacking:  # no pair can have video on both sides: flow would verify nothing
+        log.warning("Stage III skipped: the %s have no video (Stage II's order kept, every row "
+                    "no_video)", " and the ".join(lacking))
+        a_desc, c_desc = dict.fromkeys(anchor.tolist()), dict.fromkeys(sample.tolist())
+        flagged, counts = {}, {"videos": 0, "computed": 0, "decoded": 0, "pairs": 0}
+    else:
+        (a_desc, c_desc), flagged, counts = descriptors_of(
+            [(robot, anchor), (pool, sample)], work.parent / "flow_cache", asdict(flow_cfg),
+            engine, progress)
     rr = np.zeros(len(anchor), np.int32)
     score = np.full(len(anchor), np.nan)
     starts = np.flatnonzero(np.r_[True, anchor[1:] != anchor[:-1]])
@@ -175,8 +190,11 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
         ad = a_desc[int(anchor[a])]
         cd = [c_desc[int(s)] for s in sample[a:b]]
         has = np.array([d is not None for d in cd])
-        mat = np.stack([d if d is not None else np.zeros(dim, np.float32) for d in cd])
-        s = rerank(ad, mat, has)
+        if ad is None or not has.any():
+            s = np.full(b - a, np.nan)
+        else:
+            mat = np.stack([d if d is not None else np.zeros(dim, np.float32) for d in cd])
+            s = rerank(ad, mat, has)
         order = rerank_order(stage2[a:b], s, cfg.rerank_weight)
         rr[a + order] = np.arange(1, b - a + 1)
         score[a:b] = s
@@ -191,6 +209,8 @@ def rerank_table(table: pa.Table, robot: Store, pool: Store, cfg, work: Path,
              "videos": counts["videos"], "videos_decoded": counts["decoded"],
              "pairs_computed": counts["pairs"],
              "hit_rate": round(1 - counts["computed"] / windows, 4) if windows else None}
+    if lacking:
+        stats["skipped"] = f"no video: {' and '.join(lacking)}"
     table = table.replace_schema_metadata({"flagged_videos": json.dumps(flagged, sort_keys=True),
                                            "flow_cache": json.dumps(stats, sort_keys=True)})
     return table

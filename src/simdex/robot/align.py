@@ -390,6 +390,28 @@ def suggested_time_scales(ratio: float | None, step: float = 1.5) -> tuple[float
     return tuple(dict.fromkeys(round(float(r) * 20) / 20 for r in np.geomspace(1.0, top, n)))
 
 
+def what_to_check(a: HandAlignment, n_tips: int) -> str:
+    """What a fit's problems point to, in the data and in the embodiment file (one sentence
+    each): a bound is reached as often because the robot's states are unlike the pool's as
+    because the file names the wrong bodies."""
+    data, file = [], []
+    if a.at_scale_limit:
+        data.append("the joint units and each joint's scale/offset (degrees read as radians, "
+                    "a gripper opening in mm) and whether the robot's fingertips open and close "
+                    "as far as human ones do")
+        file.append("that each tip is the fingertip body (or has an offset to it), not a link "
+                    "origin at the knuckle")
+    if a.at_rotation_limit:
+        data.append("whether the robot frames show postures the pool has (a task the pool lacks "
+                    "or a robot that barely moves its fingers leaves the rotation free)")
+        file.append("the knuckles or frame axes (frame.forward, frame.palm_normal) and which "
+                    "jaw or finger is the thumb")
+    if not a.converged:
+        data.append(f"that the store has enough distinct frames (fitted {a.frames})")
+    out = "Check in the data: " + "; ".join(data) + "."
+    return out + (" Check in the embodiment file: " + "; ".join(file) + "." if file else "")
+
+
 def fit_alignment(robot: Store, pool: Store, settings: AlignSettings | None = None,
                   pool_checksum: str | None = None) -> Alignment:
     """Fit every hand the robot has against ``pool`` (see the module docstring).
@@ -426,8 +448,8 @@ def fit_alignment(robot: Store, pool: Store, settings: AlignSettings | None = No
                f"{a.residual_before * 1000:.1f} → {a.residual_after * 1000:.1f} mm")
         problems = a.problems()
         if problems:
-            log.warning("alignment of %s to %s: %s %s; the transform is kept, check the "
-                        "embodiment file", robot.path, pool.path, msg, " and ".join(problems))
+            log.warning("alignment of %s to %s: %s %s; the transform is kept. %s", robot.path,
+                        pool.path, msg, " and ".join(problems), what_to_check(a, int(x.shape[1])))
         else:
             log.info("alignment: %s", msg)
     if not hands:
