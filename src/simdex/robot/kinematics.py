@@ -6,7 +6,7 @@ fixed-joint fingertip links survive; ``[[attach]]`` models mounted with ``MjSpec
 sets ``qpos`` from the mapped dataset columns (``value * scale + offset``), applies the coupled
 (mimic) joints itself (``mj_kinematics`` ignores equality constraints), runs ``mj_kinematics`` and
 reads the wrist frames and fingertips in the ``base`` body's frame. The fixed native→canonical
-matrices come from the model's own knuckles at the rest pose (``qpos0``) through
+matrices come from the model's own knuckles at the rest pose (:func:`rest_qpos`) through
 :func:`simdex.representation.canonical_axes`.
 """
 
@@ -187,6 +187,17 @@ def compile_model(emb: Embodiment):
 # Forward kinematics.
 
 
+def rest_qpos(model) -> np.ndarray:
+    """The rest pose (nq,): ``qpos0`` with each limited hinge or slide joint clamped into its
+    range (a gripper's jaws at 0 would cross; every other joint keeps its ``qpos0``)."""
+    q = model.qpos0.copy()
+    for j in range(model.njnt):
+        if model.jnt_limited[j] and int(model.jnt_type[j]) in (2, 3):  # slide, hinge
+            a = int(model.jnt_qposadr[j])
+            q[a] = np.clip(q[a], *model.jnt_range[j])
+    return q
+
+
 class ForwardKinematics:
     """Batched MuJoCo FK for one embodiment (``kinematics = "mujoco"``).
 
@@ -216,6 +227,7 @@ class ForwardKinematics:
         self.tip_mask = np.array([[h is not None and f in h.tips for f in FINGERS]
                                   for h in self.hands])  # (2, 5) bool
         self.refs = self._refs()  # resolved once; validates every name up front
+        self.q_rest = rest_qpos(self.model)
         for hand in (h for h in self.hands if h is not None):
             for k, r in hand.knuckles.items():
                 self._resolve(r, f"hands.{hand.side}.knuckles.{k}")
@@ -288,11 +300,11 @@ class ForwardKinematics:
     def rest_points(self, hand) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray],
                                          np.ndarray | None]:
         """Knuckles and fingertips of ``hand`` in its native wrist frame at the rest pose
-        (``qpos0``, couplings applied), metres, each (3,); and the ``frame`` body's rotation in
-        the native wrist frame (3, 3), or None for a knuckle-defined frame."""
+        (:func:`rest_qpos`, couplings applied), metres, each (3,); and the ``frame`` body's
+        rotation in the native wrist frame (3, 3), or None for a knuckle-defined frame."""
         import mujoco
 
-        self.data.qpos[:] = self.model.qpos0
+        self.data.qpos[:] = self.q_rest
         self._apply_couplings()
         mujoco.mj_kinematics(self.model, self.data)
         Tw = self._pose(self._resolve(hand.wrist, "wrist"))
@@ -366,7 +378,7 @@ class ForwardKinematics:
         sites = np.array([r[1] for _, _, r in self.refs if r[0]], np.int64)
         bpos, bmat = np.empty((n, len(bodies), 3)), np.empty((n, len(bodies), 9))
         spos, smat = np.empty((n, len(sites), 3)), np.empty((n, len(sites), 9))
-        q0 = m.qpos0.copy()
+        q0 = self.q_rest.copy()  # unmapped joints stay at rest
         t0 = time.perf_counter()
         for t in range(n):
             d.qpos[:] = q0
