@@ -24,6 +24,23 @@ class StoreError(SimdexError):
     """A store directory is missing, incomplete, or of another format version."""
 
 
+class DiskFullError(SimdexError):
+    """A file could not be written: its disk (or the file-size limit) is full. Names the file,
+    the bytes it needed and the bytes free."""
+
+    def __init__(self, path: str, needed: int, free: int | None = None, limit: bool = False):
+        what = "the file-size limit was reached" if limit else "no space left on device"
+        free_s = f", {free:,} free" if free is not None else ""
+        fix = "raise the limit (ulimit -f)" if limit else "free space"
+        super().__init__(f"{what} writing {path}: {needed:,} bytes needed{free_s} (stopped; "
+                         f"{fix} and run the same command again)")
+        self.path, self.needed, self.free, self.limit = str(path), needed, free, limit
+
+    def __reduce__(self):
+        # rebuild in another process (worker pools, Ray)
+        return (type(self), (self.path, self.needed, self.free, self.limit))
+
+
 def check_int(name: str, value, minimum: int = 1, none_ok: bool = False) -> None:
     """Raise :class:`SimdexError` naming ``name`` and ``value`` unless it is an integer
     ``>= minimum`` (or None, when ``none_ok``)."""

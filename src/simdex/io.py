@@ -7,9 +7,13 @@ Beside them :func:`thread_map`, the one way a stage spreads numpy work over thre
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import json
 import os
+import re
+import shutil
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -18,20 +22,62 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simdex.errors import DiskFullError
+
 
 def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    path = Path(path)
+def _full(e: OSError) -> bool:
+    """Whether a failed write ran out of room: ENOSPC / EDQUOT / EFBIG (RLIMIT_FSIZE), or numpy's
+    short write ("N requested and M written"), which carries no errno."""
+    if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+        return True
+    return e.errno is None and re.search(r"\d+ requested and \d+ written", str(e)) is not None
+
+
+def _write_atomic(path: Path, needed: Callable[[], int], write: Callable[[Any], None]) -> None:
+    """Write ``path`` through a temporary file beside it, moved into place when complete. On
+    any failure the temporary file is removed; a full disk (or file-size limit) becomes a
+    :class:`~simdex.errors.DiskFullError` naming the file and the bytes ``needed()``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = _tmp(path)
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError) and _full(e):
+            raise disk_full(path, needed(), e) from None
+        raise
+
+
+def disk_full(path: str | Path, needed: int, error: OSError | None = None) -> DiskFullError:
+    """The error to raise when writing ``needed`` bytes to ``path`` ran out of room (free space
+    measured now, after the partial file is gone)."""
+    try:
+        free = shutil.disk_usage(Path(path).parent).free
+    except OSError:
+        free = None
+    limit = (free is None or free >= needed) and (
+        (error is not None and error.errno == errno.EFBIG) or _fsize_limited())
+    return DiskFullError(str(path), int(needed), free, limit=limit)
+
+
+def _fsize_limited() -> bool:
+    try:
+        import resource
+    except ImportError:  # not on this platform
+        return False
+    return resource.getrlimit(resource.RLIMIT_FSIZE)[0] != resource.RLIM_INFINITY
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    _write_atomic(Path(path), lambda: len(data), lambda f: f.write(data))
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
@@ -44,15 +90,21 @@ def read_json(path: str | Path) -> Any:
         return json.load(f)
 
 
+def _npy_size(array: np.ndarray) -> int:
+    """Bytes of ``array`` as an ``.npy`` file (header and data)."""
+    buf = io.BytesIO()
+    d = np.lib.format.header_data_from_array_1_0(array)
+    try:
+        np.lib.format.write_array_header_1_0(buf, d)
+    except ValueError:  # a header too long for format 1.0
+        np.lib.format.write_array_header_2_0(buf, d)
+    return buf.tell() + array.nbytes
+
+
 def atomic_save_npy(path: str | Path, array: np.ndarray) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    with open(tmp, "wb") as f:
-        np.lib.format.write_array(f, np.ascontiguousarray(array), allow_pickle=False)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    array = np.ascontiguousarray(array)
+    _write_atomic(Path(path), lambda: _npy_size(array),
+                  lambda f: np.lib.format.write_array(f, array, allow_pickle=False))
 
 
 def load_npy(path: str | Path, mmap: bool = True) -> np.ndarray:
@@ -61,12 +113,12 @@ def load_npy(path: str | Path, mmap: bool = True) -> np.ndarray:
 
 
 def atomic_write_parquet(path: str | Path, table: pa.Table) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp(path)
-    # No statistics timestamps or created_by variation: identical tables give identical bytes.
-    pq.write_table(table, tmp, compression="zstd", write_statistics=False)
-    os.replace(tmp, path)
+    # Serialised in memory first (the tables are metadata-sized), so a full disk can say how
+    # many bytes the file needs. No statistics timestamps or created_by variation: identical
+    # tables give identical bytes.
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink, compression="zstd", write_statistics=False)
+    atomic_write_bytes(path, sink.getvalue().to_pybytes())
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:

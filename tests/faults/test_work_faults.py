@@ -341,3 +341,59 @@ def test_store_open_raises_store_error_not_tracebacks(tmp_path):
         Pool.open(tmp_path / "f")
     with pytest.raises(SimdexError, match="not a directory"):
         Pool.build(EGODEX, tmp_path / "f")
+
+
+def _on_a_small_disk(tmp_path: Path, argv, size: int, fsize: int):
+    """``simdex ARGV(mount)`` in a subprocess writing to a real full file system (a ``size``-byte
+    tmpfs) or, where mounting is not allowed, under a file-size limit of ``fsize`` bytes.
+    Returns (completed process, mounted, temporary files left under the mount)."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                             capture_output=True).returncode == 0
+
+    def limit():
+        if not mounted:
+            import resource
+
+            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
+
+    try:
+        r = subprocess.run([sys.executable, "-m", "simdex", *map(str, argv(mnt))],
+                           preexec_fn=limit, capture_output=True, text=True, timeout=300)
+        left = sorted(p.name for p in mnt.rglob("*") if ".tmp" in p.name)
+    finally:
+        if mounted:
+            subprocess.run(["umount", str(mnt)])
+    return r, mounted, left
+
+
+def _disk_full_line(r, mounted: bool, where: str) -> str:
+    assert r.returncode == 2, r.stderr[-2000:]
+    line = one_line_error(r.stderr)
+    want = "no space left on device writing " if mounted else "file-size limit was reached writing "
+    assert want in line and where in line and "bytes needed" in line, line
+    return line
+
+
+def test_disk_full_while_writing_shards_names_the_file(tmp_path):
+    root = _root(tmp_path / "root", EPS[2:3])
+    r, mounted, left = _on_a_small_disk(
+        tmp_path, lambda m: ["pool", "build", root, "--out", m / "pool", "--workers", "1"],
+        size=8 << 10, fsize=1 << 10)
+    _disk_full_line(r, mounted, "/.pool.partial/_shards/000000/")
+    assert left == []
+
+
+def test_disk_full_during_mine_names_the_file_and_leaves_no_temporary_files(stores, tmp_path):
+    """Stage III's flow cache fills the disk: one line naming the cache file; none of the
+    workers' ``.pairs.npy.tmp-PID`` files stay behind."""
+    pool, robot = stores
+    r, mounted, left = _on_a_small_disk(
+        tmp_path, lambda m: ["mine", "--robot", robot.path, "--pool", pool.path, "--out",
+                             m / "run", "--anchor-stride", "400", "--batch", "8"],
+        size=100 << 10, fsize=100 << 10)
+    line = _disk_full_line(r, mounted, "/run/")
+    if mounted:  # under a file-size limit, whichever file is first to pass it fails
+        assert "/run/flow_cache/" in line and ".pairs.npy" in line, line
+    assert left == []
