@@ -188,9 +188,14 @@ class Embodiment:
         return _parse(raw, path)
 
     def files(self) -> list[Path]:
-        """The TOML file and every model file it uses (for checksums)."""
-        out = [self.path] + ([self.model] if self.model else [])
-        return out + [self.path.parent / a.model for a in self.attach]
+        """The TOML file and every model file it uses (for checksums): the models, and for MJCF
+        their ``<include>`` files and assets (meshes), which loading needs."""
+        models = ([self.model] if self.model else []) + [self.path.parent / a.model
+                                                         for a in self.attach]
+        out = [self.path]
+        for m in models:
+            out += [m] + (_mjcf_files(m) if m.suffix.lower() == ".xml" else [])
+        return list(dict.fromkeys(out))
 
     def checksum(self) -> str:
         """sha256 over the TOML and model files' bytes."""
@@ -238,6 +243,37 @@ def check_frame(emb: Embodiment, fk: Any = None) -> list[FrameFinding]:
                 out += [_finding(hand.side, c, m) for c, m in knuckle_problems(kn)]
         return out
     return list((fk or ForwardKinematics(emb, check=False)).findings)
+
+
+def _mjcf_files(model: Path) -> list[Path]:
+    """The files an MJCF model reads besides itself: ``<include file>`` (recursively) and asset
+    ``file`` attributes (relative to ``meshdir``/``assetdir`` where set), those that exist."""
+    import xml.etree.ElementTree as ET
+
+    out: list[Path] = []
+    todo, seen = [model], {model}
+    asset_dir = model.parent
+    while todo:
+        f = todo.pop(0)
+        try:
+            root = ET.parse(f).getroot()
+        except (ET.ParseError, OSError):
+            continue  # the loader names a broken file
+        for c in root.iter("compiler"):
+            d = c.get("meshdir") or c.get("assetdir")
+            if d:
+                asset_dir = model.parent / d
+        for e in root.iter():
+            file = e.get("file")
+            if not file:
+                continue
+            p = (model.parent if e.tag == "include" else asset_dir) / file
+            if e.tag == "include" and p not in seen:
+                seen.add(p)
+                todo.append(p)
+            if p.is_file():
+                out.append(p)
+    return sorted(dict.fromkeys(out))
 
 
 def builtin_names() -> list[str]:
