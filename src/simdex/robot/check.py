@@ -364,8 +364,9 @@ def _model(emb: Embodiment, res: CheckResult):
     from simdex.robot.embodiment import check_frame
     from simdex.robot.kinematics import ForwardKinematics, hand_axes
 
-    try:  # check=False: a broken frame is this verb's to report, not to raise
-        fk = ForwardKinematics(emb, check=False)
+    try:  # check=False: a broken frame is this verb's to report, not to raise (nor to warn of)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fk = ForwardKinematics(emb, check=False)
     except SimdexError as e:
         res._add("error", "load", "", str(e))
         return None
