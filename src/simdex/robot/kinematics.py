@@ -142,8 +142,10 @@ def _spec(emb: Embodiment):
                     raise InputError(str(emb.path), f"field attach: link {a.parent!r} is not in "
                                                     f"{emb.model.name}" + nearest(a.parent, links))
                 _merge_urdf(root, _parse_urdf(emb.path.parent / a.model), a)
+            # balanceinertia: some published URDFs (Allegro) carry inertias MuJoCo rejects
+            # ("A + B >= C"); forward kinematics ignores them
             ET.SubElement(ET.SubElement(root, "mujoco"), "compiler", fusestatic="false",
-                          discardvisual="true")
+                          discardvisual="true", balanceinertia="true")
             spec = mujoco.MjSpec.from_string(ET.tostring(root, encoding="unicode"))
         else:
             spec = mujoco.MjSpec.from_file(str(emb.model))
