@@ -273,11 +273,14 @@ class Curated:
     mined : pyarrow table in the ``mined.parquet`` schema
     flags : bool (n_candidates,): the candidates.parquet rows that made the subset (final stage)
     rejected_rows : bool (n_candidates,): final-stage rows whose sample is rejected
+    hubness : :func:`simdex.cascade.hubs.hubness` of the subset (``run.json``'s
+        ``hubness.after``)
     """
 
     mined: pa.Table
     flags: np.ndarray
     rejected_rows: np.ndarray
+    hubness: dict
 
 
 def curated_subset(run, pool, curation: Curation) -> Curated:
@@ -306,16 +309,22 @@ def curated_subset(run, pool, curation: Curation) -> Curated:
     n = run.candidates.num_rows
     flags, rej = np.zeros(n, bool), np.zeros(n, bool)
     flags[final.row], rej[final.row] = chosen, rejected
-    return Curated(mined_table(wide, pool, None), flags, rej)
+    from simdex.cascade.hubs import hubness
+
+    n_items = int(info.get("counts", {}).get("pool_indexed", pool.n_samples))
+    return Curated(mined_table(wide, pool, None), flags, rej,
+                   hubness(final.sample[chosen], n_items, n_anchors))
 
 
-def _summary(curation: Curation, original: pa.Table, curated: pa.Table, sha: str,
+def _summary(curation: Curation, original: Curated, curated: Curated, sha: str,
              original_sha: str) -> dict:
-    was = set(original.column("sample").to_pylist())
-    now = set(curated.column("sample").to_pylist())
+    was = set(original.mined.column("sample").to_pylist())
+    now = set(curated.mined.column("sample").to_pylist())
     return {"file": FILE, "sha256": sha, "rejections": len(curation.rejections),
-            "rejected_samples": len(was - now), "refilled_samples": len(now - was),
-            "mined": curated.num_rows, "uncurated_mined": original.num_rows,
+            "rejected_samples": len(was - now), "new_samples": len(now - was),
+            "rejected_places": int((original.flags & curated.rejected_rows).sum()),
+            "refilled_places": int((curated.flags & ~original.flags).sum()),
+            "mined": curated.mined.num_rows, "uncurated_mined": original.mined.num_rows,
             "uncurated_mined_sha256": original_sha}
 
 
@@ -328,7 +337,6 @@ def curate(run_dir: str | Path, reject: Sequence[Rejection] = (), *,
     Raises :class:`SimdexError` when a rejection names nothing among the run's candidates (the
     run is left as it was), :class:`StoreError` for a damaged run or ``curation.json``.
     """
-    from simdex.cascade.run import Run
     from simdex.outdir import Lock
     from simdex.pool import Pool
 
@@ -336,30 +344,63 @@ def curate(run_dir: str | Path, reject: Sequence[Rejection] = (), *,
     lock = Lock(run_dir)
     lock.acquire()
     try:
-        run = Run.open(run_dir, verify=True)
+        current = Curation() if clear else read_curation(run_dir)  # its fields, first
+        run = _open_run(run_dir)
         pool = Pool.open(run.pool_path)
         final = _final_rows(run, pool)
         check_in_run(final, reject, run_dir)
-        current = Curation() if clear else read_curation(run_dir)
         new = current.removed(r.key() for r in unreject).added(reject)
         info = dict(run.info)
         original_sha = info.get("curation", {}).get("uncurated_mined_sha256") or \
             info["files"]["mined.parquet"]["sha256"]
-        original = curated_subset(run, pool, Curation()).mined
-        curated = curated_subset(run, pool, new).mined
-        _publish(run_dir, info, new, curated, original, original_sha)
-        return info.get("curation") or {"rejections": 0, "mined": curated.num_rows}
+        original = curated_subset(run, pool, Curation())
+        cur = curated_subset(run, pool, new)
+        # the counts run.json keeps of the subset describe the curated one
+        info["counts"] = {**info["counts"], "mined": cur.mined.num_rows}
+        if "subset" in info:
+            info["subset"] = {**info["subset"], "kept": cur.mined.num_rows,
+                              "pool_share": cur.mined.num_rows / max(pool.n_samples, 1)}
+        if "hubness" in info:
+            info["hubness"] = {**info["hubness"], "after": cur.hubness}
+        _publish(run_dir, info, new, cur, original, original_sha)
+        return info.get("curation") or {"rejections": 0, "mined": cur.mined.num_rows}
     finally:
         lock.release()
 
 
-def _publish(run_dir: Path, info: dict, curation: Curation, curated: pa.Table,
-             original: pa.Table, original_sha: str) -> None:
-    """``curation.json``, ``mined.parquet`` and ``run.json`` in the order :func:`publish_run`
-    keeps: a reader sees the old run or the new one (``run.json`` last)."""
+def _open_run(run_dir: Path):
+    """The run, its tables checked against ``run.json``; ``curation.json`` is left out of the
+    check, since a researcher may edit it by hand before applying it (its fields are checked
+    by :func:`read_curation`)."""
+    from simdex.cascade.run import Run
+    from simdex.store import check_files, check_seal
+
+    path = run_dir / "run.json"
+    if not path.exists() or not (run_dir / "mined.parquet").exists():
+        raise StoreError(f"{run_dir}: not a finished simdex run (no run.json / mined.parquet)")
+    try:
+        info = read_json(path)
+    except (OSError, ValueError) as e:
+        raise StoreError(f"{path}: unreadable ({type(e).__name__}: {e})") from None
+    if not isinstance(info, dict) or info.get("format") != "simdex-run" \
+            or not isinstance(info.get("files"), dict):
+        raise StoreError(f"{path}: not a simdex run description")
+    check_seal(path, info, remedy="mine it again")
+    files = {k: v for k, v in info["files"].items() if k != FILE}
+    check_files(run_dir, files, checksums=True, remedy="mine it again")
+    return Run(run_dir, info)
+
+
+def _publish(run_dir: Path, info: dict, curation: Curation, curated: Curated,
+             original: Curated, original_sha: str) -> None:
+    """``curation.json``, ``mined.parquet`` and ``run.json`` in the order
+    :func:`simdex.cascade.mine.publish_run` keeps: a reader sees the old run or the new one
+    (``run.json``, sealed, last)."""
+    from simdex.store import write_sealed
+
     work = run_dir / "_work"
     work.mkdir(exist_ok=True)
-    atomic_write_parquet(work / "mined.parquet", curated)
+    atomic_write_parquet(work / "mined.parquet", curated.mined)
     files = dict(info["files"])
     files["mined.parquet"] = {"bytes": (work / "mined.parquet").stat().st_size,
                               "sha256": sha256_file(work / "mined.parquet")}
@@ -383,25 +424,58 @@ def _publish(run_dir: Path, info: dict, curation: Curation, curated: pa.Table,
     else:
         cpath.unlink(missing_ok=True)
     info["files"] = files
-    atomic_write_json(run_dir / "run.json", info)
+    write_sealed(run_dir / "run.json", info)
     work.rmdir()
 
 
 def curation_note(run_dir: str | Path) -> str | None:
-    """One line on a run's curation for a verb to print (None for an uncurated run), or a
-    warning that ``curation.json`` is not applied (the run was mined again since)."""
+    """One line on a run's curation for a verb to print (None for an uncurated run), after
+    checking it: a ``curation.json`` that is not one, or that changed since it was applied,
+    raises :class:`StoreError` naming the file (and the field); one the run does not record (it
+    was mined again since) is named in the line as not applied."""
     run_dir = Path(run_dir)
     try:
         info = read_json(run_dir / "run.json")
     except (OSError, ValueError):
-        return None
+        return None  # not a run: the reader says so
     c = info.get("curation") if isinstance(info, dict) else None
-    if c:
-        return (f"{run_dir}: curated: {c['rejected_samples']} of {c['uncurated_mined']} mined "
-                f"samples rejected ({c['rejections']} rejections in {FILE}), "
-                f"{c['refilled_samples']} refilled from the anchors' next candidates: "
-                f"{c['mined']} samples")
-    if (run_dir / FILE).exists():
-        return (f"{run_dir / FILE}: not applied to this run (mined again since?); "
-                f"simdex curate {run_dir} applies it")
-    return None
+    cpath = run_dir / FILE
+    if not c:
+        if cpath.exists():
+            read_curation(cpath)
+            return (f"{cpath}: not applied to this run (mined again since?); "
+                    f"simdex curate {run_dir} applies it")
+        return None
+    if not cpath.exists():
+        raise StoreError(f"{cpath}: missing, but run.json records a curation (restore it, or "
+                         f"simdex curate {run_dir} --clear)")
+    read_curation(cpath)
+    if sha256_file(cpath) != c.get("sha256"):
+        raise StoreError(f"{cpath}: changed since it was applied (simdex curate {run_dir} "
+                         "applies it)")
+    return (f"{run_dir}: curated: {c['rejected_samples']} of {c['uncurated_mined']} mined "
+            f"samples rejected ({c['rejections']} rejection"
+            f"{'' if c['rejections'] == 1 else 's'} in {FILE}); the "
+            f"{c['refilled_places']} anchor places they held refilled from the next "
+            f"candidates ({c['new_samples']} samples new to the subset): {c['mined']} samples")
+
+
+def list_rejections(run_dir: str | Path) -> list[dict]:
+    """The run's rejections, each with what it covers: ``candidates`` (final-stage candidate
+    windows, over all anchors), ``mined`` (samples of the uncurated mined subset)."""
+    from simdex.pool import Pool
+
+    run_dir = Path(run_dir)
+    curation = read_curation(run_dir)
+    if not curation.rejections:
+        return []
+    run = _open_run(run_dir)
+    final = _final_rows(run, Pool.open(run.pool_path))
+    was = run.candidates.column("mined").to_numpy(zero_copy_only=False)[final.row]
+    out = []
+    for r in curation.rejections:
+        hit = _rejected(final, Curation((r,)))
+        out.append({**asdict(r), "label": r.label(),
+                    "candidates": int(len(np.unique(final.sample[hit]))),
+                    "mined": int(len(np.unique(final.sample[hit & was])))})
+    return out

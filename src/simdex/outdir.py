@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 # Files simdex itself leaves in a store or run directory, besides the kind's own.
 _OURS = {"manifest.json", "episodes.parquet", "errors.parquet", "instructions.parquet",
          "embeddings.npy", "frames", "samples", "_shards", "build.json", "run.json",
-         "candidates.parquet", "mined.parquet", "_work", "flow_cache", "wall.json", "indexes"}
+         "candidates.parquet", "mined.parquet", "_work", "flow_cache", "wall.json", "indexes",
+         "curation.json"}
 
 
 def staging_dir(out: Path) -> Path:

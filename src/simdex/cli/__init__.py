@@ -14,8 +14,8 @@ import sys
 from simdex.errors import SimdexError
 
 # Modules under simdex.cli that add verbs, in help order.
-VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "train", "flywheel", "export", "report",
-                "verify", "bench")
+VERB_MODULES = ("demo", "pool", "synth", "robot", "mine", "curate", "train", "flywheel", "export",
+                "report", "view", "verify", "bench")
 
 
 class _Parser(argparse.ArgumentParser):

@@ -54,8 +54,10 @@ def register(sub) -> None:
 
 
 def _lerobot(args) -> int:
+    from simdex.cli.curate import announce
     from simdex.export import ExportConfig, export_lerobot
 
+    announce(args.human)
     cfg = ExportConfig(video=not args.no_video, video_size=args.video_size,
                        video_key=args.video_key, robot_episodes=args.robot_episodes,
                        overwrite=args.overwrite, human_playback=args.human_playback)

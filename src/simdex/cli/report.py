@@ -21,11 +21,13 @@ def register(sub) -> None:
 
 
 def _report(args) -> int:
+    from simdex.cli.curate import announce
     from simdex.errors import SimdexError
     from simdex.report.page import write_report
 
     if args.anchors is not None and args.anchors < 1 or args.per_task < 1:
         raise SimdexError("--anchors and --per-task must be positive")
+    announce(args.run)
     with progress_bar("report (anchors drawn)") as update:
         index = write_report(args.run, args.out, anchors=args.anchors, per_task=args.per_task,
                              pool=args.pool, robot=args.robot, progress=update)

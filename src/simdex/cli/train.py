@@ -95,9 +95,11 @@ def _threads(n: int | None) -> None:
 def _train(args) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
 
+    from simdex.cli.curate import announce
     from simdex.train.loop import TrainConfig, train
     from simdex.train.model import PolicyConfig
 
+    announce(args.human)
     _threads(args.threads)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                          policy=PolicyConfig(patch=args.patch, dropout=args.dropout),

@@ -134,6 +134,13 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     run = Run.open(run_dir)
     p, r = _open_stores(run, pool, robot)
     cand = _columns(run)
+    if cand is not None and run.info.get("curation"):
+        from simdex.curation import curated_subset, read_curation
+
+        # the curated subset's rows, refilled as mined.parquet was (candidates.parquet keeps
+        # the cascade's own flags)
+        cur = curated_subset(run, p, read_curation(run.path))
+        cand["mined"], cand["rejected"] = cur.flags, cur.rejected_rows
     stages = [s for s in STAGE_ORDER if cand is not None and s in set(cand["stage"])]
     ctx = _Ctx(run, p, r, Path(out_dir), cand, stages)
     ctx.hubs = _hub_samples(ctx)
@@ -241,6 +248,13 @@ def _cascade_facts(ctx: _Ctx) -> str:
         rows.append(("mined subset", f"{sub['kept']:,} samples, {sub['pool_share']:.1%} of the "
                      "pool" + (f" (the anchors' lists unite to {sub['united']:,}; the cap keeps "
                                f"the best-ranked {sub['cap']:,})" if capped else "")))
+    cur = info.get("curation")
+    if cur:
+        rows.append(("curation", f"{cur['rejected_samples']:,} of {cur['uncurated_mined']:,} "
+                     f"mined samples rejected ({cur['rejections']:,} rejections in "
+                     f"curation.json); {cur['refilled_places']:,} anchor places refilled from "
+                     f"the next candidates ({cur['new_samples']:,} samples new to the subset): "
+                     f"{cur['mined']:,} samples"))
     aligned = info.get("inputs", {}).get("robot", {}).get("aligned_to")
     rows.append(("robot store read", f"aligned to {aligned}" if aligned else "as imported"))
     if "time_scales" in info:
