@@ -34,7 +34,7 @@ from simdex.errors import SimdexError
 from simdex.sources.egodex import DEFAULT_INTRINSIC, RawEpisode
 from simdex.synth import motion as mo
 from simdex.synth.motion import KNUCKLE_JOINTS, SIDES, TIPS, EpisodeParams
-from simdex.synth.skills import SKILLS, Skill
+from simdex.synth.skills import LIBRARY, SKILLS, Skill
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,8 @@ class SynthConfig:
     seed : int
         Master seed; every episode's generator is derived from it and the episode's key.
     skills : tuple of str
-        Skill names (keys of :data:`SKILLS`); empty means all of them.
+        Skill names (keys of :data:`simdex.synth.skills.LIBRARY`: :data:`SKILLS` and the
+        near-confusers); empty means all of :data:`SKILLS`.
     episodes : int
         Episodes written by :func:`write_egodex` (shared round-robin among the skills).
     frames : (int, int)
@@ -72,6 +73,9 @@ class SynthConfig:
         Probability per hand and episode that it is untracked (confidence 0) throughout.
     noise : float
         Scale of the tracking noise (1 = about 2 mm at the wrist, 3 mm at the fingertips).
+    weights : tuple of float
+        :func:`simdex.synth.synth_pool` only: the chance of each of ``skills`` per episode
+        (normalised; empty: uniform, the draws of every pool before weights existed).
     """
 
     seed: int = 0
@@ -84,20 +88,36 @@ class SynthConfig:
     dropout: float = 0.25
     lost_hand: float = 0.02
     noise: float = 1.0
+    weights: tuple[float, ...] = ()
 
     def skill_names(self) -> tuple[str, ...]:
         """The skills to generate, checked against the library."""
         names = tuple(self.skills) or tuple(SKILLS)
-        bad = [s for s in names if s not in SKILLS]
+        bad = [s for s in names if s not in LIBRARY]
         if bad:
-            raise SimdexError(f"unknown skill(s) {', '.join(bad)}; known: {', '.join(SKILLS)}")
+            raise SimdexError(f"unknown skill(s) {', '.join(bad)}; known: {', '.join(LIBRARY)}")
+        w = tuple(self.weights)
+        if w and (len(w) != len(names) or not all(np.isfinite(v) and v >= 0 for v in w)
+                  or sum(w) <= 0):
+            raise SimdexError(f"weights {w} must be {len(names)} numbers >= 0 (one per skill) "
+                              "with a positive sum")
         lo, hi = self.frames
         if not 2 <= lo <= hi:
             raise SimdexError(f"frames range {self.frames} must satisfy 2 <= low <= high")
         return names
 
+    def probabilities(self) -> np.ndarray | None:
+        """Each skill's chance per pool episode, float64 (n_skills,), or None (uniform)."""
+        if not self.weights:
+            return None
+        w = np.asarray(self.weights, np.float64)
+        return w / w.sum()
+
     def to_dict(self) -> dict:
-        return asdict(self)
+        d = asdict(self)
+        if not self.weights:  # keeps the settings (and keys) of pools made before weights
+            d.pop("weights")
+        return d
 
 
 def _draw_params(rng: np.random.Generator, sk: Skill, cfg: SynthConfig, n: int | None,
@@ -160,7 +180,7 @@ def generate_episode(rng: np.random.Generator, skill: str, config: SynthConfig |
     Parameters
     ----------
     rng : the generator to draw from (the result is a function of its state)
-    skill : a key of :data:`SKILLS`
+    skill : a key of :data:`simdex.synth.skills.LIBRARY`
     config : variation and noise settings
     path : the episode's relative path (default ``<skill>/0.hdf5``)
     n_frames : episode length; default drawn from ``config.frames``
@@ -172,9 +192,9 @@ def generate_episode(rng: np.random.Generator, skill: str, config: SynthConfig |
         ``confidences`` (all but camera, float32 (n,)), ``attrs``, ``intrinsic`` (3, 3).
     """
     cfg = config or SynthConfig()
-    if skill not in SKILLS:
-        raise SimdexError(f"unknown skill {skill!r}; known: {', '.join(SKILLS)}")
-    sk = SKILLS[skill]
+    if skill not in LIBRARY:
+        raise SimdexError(f"unknown skill {skill!r}; known: {', '.join(LIBRARY)}")
+    sk = LIBRARY[skill]
     which = str(rng.integers(1, 3)) if sk.llm_type == "reversible" else "1"
     p = _draw_params(rng, sk, cfg, n_frames, reverse=which == "2")
     o, R, close, grips = mo.hand_motion(rng, sk, p, mo.phase(rng, p, sk))

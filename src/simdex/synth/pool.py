@@ -54,12 +54,15 @@ def synth_shard(task: PoolShard) -> str:
         return task.out
     cfg = task.config
     names = cfg.skill_names()
+    prob = cfg.probabilities()
     lo, hi = cfg.frames
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, _POOL_STREAM, task.index]))
     records, errors = [], []
     left, j = task.n_samples, 0
     while left > 0:
-        skill = names[int(rng.integers(len(names)))]
+        # uniform pools keep their draw; weighted ones (a haystack) draw by chance
+        skill = names[int(rng.integers(len(names)) if prob is None
+                          else rng.choice(len(names), p=prob))]
         n = int(rng.integers(max(lo, HORIZON + 1), max(hi, HORIZON + 1) + 1))
         n = min(n, left + HORIZON)  # the last episode gives exactly the samples left
         path = f"synth/{skill}/{task.index:06d}-{j:05d}"

@@ -321,3 +321,40 @@ SKILLS: dict[str, Skill] = {s.name: s for s in [
         ["box", "basket", "tray", "pot"], ["lift"]),
 ]}
 """The skill library, by name (14 skills)."""
+
+CONFUSERS: dict[str, Skill] = {s.name: s for s in [
+    # press_trigger's grip, place and orientation, one long squeeze instead of two presses
+    _skill("squeeze_hold", 3.0, ("trigger", "pinch"), (PALM_IN, NEUTRAL), [
+        (0.20, h(AIM, Z3, READY)), (0.36, h(AIM, (0.06, 0, 0), C1)),
+        (0.70, h(AIM, (0.06, 0, 0), C1)), (0.88, h((0.01, 0.0, 0.06), Z3, REST))],
+        "reset", [("Squeeze the trigger of the {obj} and hold it down.", ""),
+                  ("Press the {obj}'s trigger once and keep it pressed.", ""),
+                  ("Hold the trigger on the {obj} squeezed for a moment.", "")],
+        ["spray bottle", "glue gun", "water pistol", "drill"], ["squeeze", "hold"]),
+    # flick's grip and place, the index pressed down and lifted slowly: no snap
+    _skill("tap", 1.8, ("flick", "pinch"), (NEUTRAL, NEUTRAL), [
+        (0.25, h(FLICK, (0.2, 0, 0), C1)), (0.50, h(FLICK, (0.25, 0, 0), (1, 0.6, 1, 1, 1))),
+        (0.62, h(FLICK, (0.2, 0, 0), C1)),
+        (0.80, h((0.0, -0.04, 0.09), (0.2, 0, 0), (0.6, 0.6, 0.6, 0.6, 0.6)))],
+        "reset", [("Tap the {obj} on the {surface} with your index finger.", ""),
+                  ("Press the {obj} gently with the index finger.", ""),
+                  ("Give the {obj} a light tap.", "")],
+        ["paper ball", "bottle cap", "coin", "marble"], ["tap"]),
+    # pick_and_place's grip and pick, set back down where it was picked: no transport
+    _skill("pick_and_return", 4.0, ("tripod", "pinch"), (NEUTRAL, NEUTRAL), [
+        (0.20, h(PICK, TILT, 0.0)), (0.30, h(PICK, TILT, C1)),
+        (0.45, h((-0.05, 0.0, 0.15), Z3, C1)), (0.65, h(PICK, TILT, C1)),
+        (0.75, h(PICK, TILT, 0.0)), (0.88, h((0.10, -0.02, 0.08), Z3, REST))],
+        "reset", [("Pick up the {obj}, look at it and put it back where it was.", ""),
+                  ("Lift the {obj} off the {surface} and set it back down in place.", ""),
+                  ("Grab the {obj} and return it to the same spot.", "")],
+        ["block", "apple", "stapler", "toy car"], ["pick", "return"]),
+]}
+"""Near-confusers of the co-training benchmark's target skills (press_trigger, flick,
+pick_and_place): each shares its target's grip, place and orientation and differs in the
+motion. Not in :data:`SKILLS` (so the default pools keep their 14 skills); a
+:class:`simdex.synth.SynthConfig` names them in ``skills``."""
+CONFUSER_OF = {"squeeze_hold": "press_trigger", "tap": "flick",
+               "pick_and_return": "pick_and_place"}
+LIBRARY: dict[str, Skill] = SKILLS | CONFUSERS
+"""Every skill the generator can make."""

@@ -1,0 +1,674 @@
+"""``simdex bench cotrain``: how much robot data does mining save? (issue 41; RQ1, RQ2)
+
+The design (:mod:`simdex.bench.cotrain_design`): a haystack pool in which each of the three
+target skills is about 1 % of the episodes, beside near-confusers of each target; robot
+demonstrations of the targets at 0.25× … 4× a base of 16 episodes per skill, each draw its own
+demonstrations (nested over scales within a draw), 30 draws at ≤ 0.5× and 10 at ≥ 1×; four arms
+(robot only, + random, + mined, + ideal) at one human budget fixed across scales, a human:robot
+sweep at 0.5×, and today's proportional rule as a secondary arm. Every cell trains to
+convergence with :func:`simdex.train.loop.train` (the settings of :mod:`simdex.bench.cotrain`)
+and is scored with :func:`simdex.bench.cotrain_metric.score`.
+
+Two test stores: *dev* (every choice) and *final*, built and scored only in the ``final``
+phase (:func:`simdex.bench.cotrain_design.open_test_store`); a ``dev`` phase run never opens
+it and never writes the benchmarks document. The settings are frozen into ``results.json``
+with the RQ2 contrast they declare.
+
+Units: a cell writes ``cells/<name>-<key>.json`` when it is done, keyed by everything its result
+depends on, so a killed run resumes without training a finished cell again.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from simdex.bench import add_result_args, run_and_publish
+from simdex.bench import cotrain_design as cd
+from simdex.bench import data as bd
+from simdex.bench.cotrain_metric import GROUPS, HEADLINE
+from simdex.errors import SimdexError
+from simdex.io import atomic_write_json, read_json
+
+log = logging.getLogger(__name__)
+
+DESIGN = {"design": "cotrain-saving", "version": 1}
+"""Written to ``<work>/design.json``; a work directory without it that holds the earlier
+design's runs is refused."""
+DRAW_STRIDE = 1000
+NAME = "cotrain_saving"
+"""The section of docs/benchmarks.md this design writes (the earlier design's is ``cotrain``)."""
+
+
+@dataclass(frozen=True)
+class SavingConfig:
+    """Sizes and settings of the benchmark (defaults: the published run, sized for ≤ 150
+    min on two cores; :data:`QUICK`: ≤ 15 min)."""
+
+    profile: str = "default"
+    base_episodes: int = 16              # robot episodes per target skill at 1x
+    scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0, 4.0)
+    draws_small: int = 30                # draws at scales <= 0.5x (cheap cells)
+    draws_large: int = 10                # draws at scales >= 1x
+    pool_samples: int = 2_000_000
+    target_share: float = 0.01           # each target skill's share of the pool's episodes
+    confuser_share: float = 0.04         # each near-confuser's
+    test_episodes: int = 4               # per skill, in the dev and in the final store
+    budget_factor: float = 1.1           # human budget: this x the robot samples at 1x
+    sweep_at: float = 0.5
+    ratios: tuple[float, ...] = (1.0, 3.0, 10.0)   # human:robot at sweep_at
+    per_anchor: int = 10                 # the proportional arm's rule
+    proportional: bool = True
+    recall_k: int = 300                  # Stage I list per anchor (the budgets draw from it)
+    rq2_low: float = 0.5                 # declared before the run: the gain of + mined over
+    rq2_high: float = 2.0                #   robot only at <= rq2_low less that at >= rq2_high
+    # training and scoring (the fields simdex.bench.cotrain.train_config reads)
+    max_steps: int = 6000
+    patience: int = 4
+    val_every: int = 50
+    val_draws: int = 4
+    lr: float = 1e-3
+    batch_size: int = 32
+    d_model: int = 48
+    n_layers: int = 2
+    d_ff: int = 192
+    patch: int = 3
+    target: str = "relative"
+    ema: float = 0.99
+    refit: str = "fallback"
+    dropout: float = 0.0
+    eval_samples: int = 192
+    k_samples: int = 16
+    seed: int = 0
+    g1: bool = True                      # the real-data check (simdex.bench.cotrain's G1 row)
+    workers: int = 2
+    phase: str = "final"
+
+
+QUICK = replace(SavingConfig(), profile="quick", base_episodes=4, scales=(0.5, 1.0, 2.0),
+                draws_small=5, draws_large=3, pool_samples=200_000, target_share=0.02,
+                test_episodes=2, ratios=(1.0, 3.0), max_steps=400, patience=2,
+                eval_samples=64, k_samples=8, g1=False)
+"""The quick profile: a few minutes' cells on a smaller haystack (2 % per target)."""
+
+RUNTIME = ("workers", "phase", "g1")
+"""Fields that change no cell: left out of the frozen settings' digest."""
+
+
+def episodes(cfg: SavingConfig, scale: float) -> int:
+    return max(1, int(round(cfg.base_episodes * scale)))
+
+
+def draws_at(cfg: SavingConfig, scale: float) -> range:
+    return range(cfg.draws_small if scale <= 0.5 else cfg.draws_large)
+
+
+def frozen(cfg: SavingConfig) -> dict:
+    """The settings a published run is scored under, and their digest."""
+    from simdex.build import digest
+
+    d = {k: v for k, v in asdict(cfg).items() if k not in RUNTIME}
+    rq2 = {"gain": "+ mined over robot only, (robot only - mined) / robot only per draw",
+           "contrast": f"mean gain at <= {cfg.rq2_low}x less mean gain at >= {cfg.rq2_high}x",
+           "interval": "95 % Welch t-interval over draws"}
+    return {"settings": d, "digest": digest(d)[:12], "rq2_declared": rq2}
+
+
+# -- inputs -----------------------------------------------------------------------------------
+def check_work(work: Path) -> None:
+    """Refuse a work directory of the earlier design (it would mix its cells and stores)."""
+    marker = work / "design.json"
+    if marker.exists():
+        if read_json(marker) != DESIGN:
+            raise SimdexError(f"{marker}: a work directory of another design "
+                              f"({read_json(marker)}); pass a new --work")
+        return
+    old = [p for p in ("runs", "heldout", "cells", "results.json") if (work / p).exists()]
+    if old:
+        raise SimdexError(f"{work}: a work directory of the earlier cotrain design "
+                          f"(2026-12-21: it holds {', '.join(old)} and no design.json); the "
+                          "haystack design keeps its own: pass a new --work")
+    work.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(marker, DESIGN)
+
+
+def prepare(work: Path, cfg: SavingConfig) -> dict:
+    """The pool, the dev store (and in the final phase the final store), and every draw's
+    robot stores, mining runs and human streams."""
+    from simdex.bench.cotrain import _map
+    from simdex.synth import synth_pool
+
+    pool = synth_pool(work / "pool", cfg.pool_samples,
+                      cd.haystack_config(cfg.seed, cfg.target_share, cfg.confuser_share),
+                      workers=cfg.workers)
+    dev = bd.robot_store(work, "test_dev", bd.TARGETS, cfg.test_episodes, cfg.seed + 2,
+                         video=False)
+    stores = {"dev": str(dev.path)}
+    if cfg.phase == "final":  # built, like opened, in the final phase only
+        fin = bd.robot_store(work, "test_final", bd.TARGETS, cfg.test_episodes, cfg.seed + 3,
+                             video=False)
+        stores["final"] = str(fin.path)
+    ref = bd.robot_store(work, f"robot_{episodes(cfg, 1.0)}_d0", bd.TARGETS,
+                         episodes(cfg, 1.0), cfg.seed + 1, video=False)
+    budget = cd.human_budget(ref.n_samples, cfg.budget_factor)
+    units = [(str(work), asdict(cfg), s, d, budget) for s in cfg.scales for d in draws_at(cfg, s)]
+    built = _map(cfg, _prepare_unit, units, cost=lambda u: u[2])
+    ok = cd.eligible(pool)
+    return {"pool": pool, "stores": stores, "budget": budget, "robot_1x": ref.n_samples,
+            "units": {(u[2], u[3]): b for u, b in zip(units, built, strict=True)},
+            "world": {"shares": cd.world_shares(pool, ok), "eligible": int(ok.sum()),
+                      "pool_samples": pool.n_samples,
+                      "relevant": float(sum(v for k, v in cd.world_shares(pool, ok).items()
+                                            if k in bd.TARGETS))}}
+
+
+def _tags(cfg: SavingConfig, scale: float, robot_samples: int, budget: int,
+          n_anchors: int) -> dict[str, int]:
+    """This cell's human budgets: ``fixed``, the sweep's ``r<ratio>`` at ``sweep_at``, and the
+    proportional rule's ``prop`` (mined only)."""
+    tags = {"fixed": budget}
+    if scale == cfg.sweep_at:
+        tags |= {f"r{r:g}": int(round(r * robot_samples)) for r in cfg.ratios}
+    if cfg.proportional:
+        tags["prop"] = cfg.per_anchor * n_anchors
+    return tags
+
+
+def _prepare_unit(unit: tuple) -> dict:
+    """One draw at one scale (picklable): its robot store, its mining run (Stage I + II), and
+    the human streams of each budget, each kept when already built."""
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
+    from simdex.pool import Pool
+
+    work, cfg_d, scale, d, budget = unit
+    work, cfg = Path(work), _config(cfg_d)
+    n = episodes(cfg, scale)
+    pool = Pool.open(work / "pool")
+    robot = bd.robot_store(work, f"robot_{n}_d{d}", bd.TARGETS, n,
+                           cfg.seed + 1 + d * DRAW_STRIDE, video=False)
+    run = work / "runs" / f"mine_{n}_d{d}"
+    if not (run / "run.json").exists():
+        mine(robot, pool, run, MineConfig(stages=("recall", "rank"), per_anchor=cfg.per_anchor,
+                                          max_pool_share=None, threads=1,
+                                          recall=RecallConfig(recall_k=cfg.recall_k)))
+    pairs = cd.ranked_pairs(run, robot, pool)
+    n_anchors = int(read_json(run / "run.json")["counts"]["anchors"])
+    ok = cd.eligible(pool)
+    out = {"robot": str(robot.path), "robot_samples": robot.n_samples, "anchors": n_anchors,
+           "streams": {}}
+    tags = _tags(cfg, scale, robot.n_samples, budget, n_anchors)
+    for i, (tag, b) in enumerate(tags.items()):
+        samples, skills = cd.mined_stream(pairs, b)
+        seed = cfg.seed + d * DRAW_STRIDE + 10 * (i + 1)  # each budget its own random draw
+        base = {"draw": d, "scale": scale, "budget": b, "tag": tag}
+        streams = {"+ mined": cd.write_stream(pool, samples, work / "runs" /
+                                              f"mined_{tag}_{n}_d{d}", "mined-budget",
+                                              base | {"source": str(run)})}
+        info = {"count": int(len(samples)), "precision": cd.precision(pool, samples, skills),
+                "mined_relevant": cd.relevant_share(pool, samples)}
+        if tag != "prop":
+            rnd = cd.random_stream(ok, len(samples), seed)
+            ideal = cd.ideal_stream(pool, ok, skills, seed + 1)
+            streams["+ random"] = cd.write_stream(pool, rnd, work / "runs" /
+                                                  f"random_{tag}_{n}_d{d}", "random",
+                                                  base | {"seed": seed})
+            streams["+ ideal"] = cd.write_stream(pool, ideal, work / "runs" /
+                                                 f"ideal_{tag}_{n}_d{d}", "ideal",
+                                                 base | {"seed": seed + 1})
+            info |= {"random_relevant": cd.relevant_share(pool, rnd),
+                     "ideal_precision": cd.precision(pool, ideal, skills)}
+        out["streams"][tag] = info | {"runs": {k: str(v) for k, v in streams.items()}}
+    return out
+
+
+def _config(cfg_d: dict) -> SavingConfig:
+    return SavingConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_d.items()})
+
+
+# -- cells ------------------------------------------------------------------------------------
+TRAIN_FIELDS = ("max_steps", "patience", "val_every", "val_draws", "lr", "batch_size",
+                "d_model", "n_layers", "d_ff", "patch", "target", "ema", "refit", "dropout")
+SCORE_FIELDS = ("eval_samples", "k_samples")
+
+
+def cell_tasks(work: Path, cfg: SavingConfig, data: dict) -> list[tuple]:
+    """Every cell: ``(work, cfg, robot, human run or None, stores, seed, name, meta)``."""
+    tasks = []
+    for scale in cfg.scales:
+        for d in draws_at(cfg, scale):
+            u = data["units"][(scale, d)]
+            arms: list[tuple[str, str, str | None]] = [("robot only", "", None)]
+            for tag, info in u["streams"].items():
+                for arm, run in info["runs"].items():
+                    arms.append((cd.PROPORTIONAL if tag == "prop" else arm, tag, run))
+            for arm, tag, run in arms:
+                slug = arm.replace("+ ", "").replace(" ", "_").replace("(", "").replace(")", "")
+                name = f"{episodes(cfg, scale)}ep_{slug}{'_' + tag if tag else ''}_d{d}"
+                meta = {"scale": scale, "draw": d, "arm": arm, "tag": tag or "none"}
+                tasks.append((str(work), asdict(cfg), u["robot"], run, data["stores"], d, name,
+                              meta))
+    return tasks
+
+
+def _keys(task: tuple) -> tuple[Path, Path]:
+    """A cell's result file (keyed by training, scoring and inputs) and model directory (keyed
+    by training and inputs: rescoring on another store never retrains)."""
+    from simdex.build import digest
+    from simdex.io import sha256_file
+    from simdex.store import Store, store_checksum
+    from simdex.train.loop import TRAINER_VERSION
+
+    work, cfg_d, robot, human, stores, seed, name, _ = task
+    train = [{k: cfg_d[k] for k in TRAIN_FIELDS}, TRAINER_VERSION, seed,
+             store_checksum(Store.open(robot)),
+             sha256_file(Path(human) / "mined.parquet") if human else None]
+    scored = [train, {k: cfg_d[k] for k in SCORE_FIELDS},
+              {w: store_checksum(Store.open(p)) for w, p in sorted(stores.items())}]
+    return (Path(work) / "cells" / f"{name}-{digest(scored)[:12]}.json",
+            Path(work) / "models" / f"{name}-{digest(train)[:12]}")
+
+
+def run_cell(task: tuple) -> dict:
+    """Train one cell to convergence and score it on the phase's test stores (picklable)."""
+    import torch
+
+    from simdex.bench.cotrain import train_config
+    from simdex.bench.cotrain_metric import score
+    from simdex.train.loop import train
+
+    work, cfg_d, robot, human, stores, seed, name, meta = task
+    cfg = _config(cfg_d)
+    res_file, model = _keys(task)
+    if res_file.exists():
+        try:
+            return read_json(res_file) | {"cached": True}
+        except (OSError, ValueError) as e:
+            log.warning("%s: unreadable cached cell (%s); training it again", res_file, e)
+    torch.set_num_threads(1)
+    t = time.perf_counter()
+    tr = train(robot, model, human=human, config=train_config(cfg, seed))
+    t_eval = time.perf_counter()
+    scores = {}
+    for which, path in sorted(stores.items()):
+        store = cd.open_test_store(path, which, cfg.phase)
+        scores[which] = score(model, store.path, cfg.eval_samples, cfg.k_samples, seed=0)
+    res = {"name": name, **meta, "seed": seed, "steps": tr.step, "best_step": tr.best_step,
+           "stopped_early": tr.stopped_early, "val_rule": tr.validation["rule"],
+           "train_samples": tr.validation["train_samples"], "scores": scores,
+           "train_s": t_eval - t, "eval_s": time.perf_counter() - t_eval}
+    atomic_write_json(res_file, res)
+    return res
+
+
+def _job(job: tuple) -> dict:
+    kind, task = job
+    if kind == "g1":
+        from simdex.bench.cotrain import _cell
+
+        return _cell(task)
+    return run_cell(task)
+
+
+def _job_cost(job: tuple) -> float:
+    kind, task = job
+    from simdex.store import Store
+
+    n = Store.open(task[2]).n_samples if task[2] else 0
+    return n * (2.0 if task[3] is not None else 1.0)
+
+
+# -- the run ----------------------------------------------------------------------------------
+def results_file(work: str | Path, phase: str) -> Path:
+    return Path(work) / ("results.json" if phase == "final" else "results-dev.json")
+
+
+def run_benchmark(work: str | Path, cfg: SavingConfig, data_dir: Path | None = None) -> dict:
+    """Build the world, train and score every cell (on ``cfg.workers`` processes, costliest
+    first), analyse; written to :func:`results_file`."""
+    from simdex.bench import cotrain as old
+    from simdex.bench.cotrain import _map
+
+    if cfg.phase not in cd.PHASES:
+        raise SimdexError(f"phase must be one of {cd.PHASES}, not {cfg.phase!r}")
+    work = Path(work)
+    check_work(work)
+    t0 = time.perf_counter()
+    data = prepare(work, cfg)
+    g1_prep = _g1_prepare(work, cfg, data_dir) if cfg.g1 else None
+    prep_s = time.perf_counter() - t0
+    tasks = cell_tasks(work, cfg, data)
+    jobs = [("cell", t) for t in tasks] + [("g1", t) for t in (g1_prep or {}).get("tasks", [])]
+    done = _map(cfg, _job, jobs, _job_cost)
+    cells = done[:len(tasks)]
+    g1 = None
+    if g1_prep:
+        rows = old.grid_rows(g1_prep["cfg"], g1_prep["tasks"], g1_prep["meta"], done[len(tasks):])
+        g1 = old.g1_result(g1_prep["g"], rows)
+    which = "final" if cfg.phase == "final" else "dev"
+    out = {"design": DESIGN, "phase": cfg.phase, "profile": cfg.profile, "config": asdict(cfg),
+           "frozen": frozen(cfg), "scored_on": which, "budget": data["budget"],
+           "robot_1x": data["robot_1x"], "world": data["world"],
+           "streams": {f"{s}|{d}": {t: {k: v for k, v in i.items() if k != "runs"}
+                                    for t, i in u["streams"].items()} | {
+                           "robot_samples": u["robot_samples"], "anchors": u["anchors"]}
+                       for (s, d), u in data["units"].items()},
+           "cells": cells, "analysis": analyse(cells, cfg, which, data),
+           "g1": g1, "prep_s": prep_s, "train_wall_s": time.perf_counter() - t0 - prep_s,
+           "trained": int(sum(not c.get("cached") for c in cells)),
+           "cell_s": float(sum(c["train_s"] + c["eval_s"] for c in cells if not c.get("cached"))),
+           "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0]}
+    atomic_write_json(results_file(work, cfg.phase), out)
+    return out
+
+
+def _g1_prepare(work: Path, cfg: SavingConfig, data_dir: Path | None) -> dict | None:
+    """The earlier design's G1 row as it was (its settings, inputs and cells under
+    ``<work>/g1``): a check that real human data does not hurt."""
+    from simdex.bench import cotrain as old
+
+    ocfg = replace(old.CotrainConfig(), workers=cfg.workers, flywheel_rounds=0)
+    g = old.prepare_g1(work, ocfg, Path(data_dir or old.G1_DATA))
+    if g is None or not g["scales"]:
+        return None
+    ocfg_g1 = replace(ocfg, seeds=ocfg.g1_seeds)
+    tasks, meta = old.grid_tasks(work / "g1", ocfg_g1, g)
+    return {"g": g, "cfg": ocfg_g1, "tasks": tasks, "meta": meta}
+
+
+# -- analysis ---------------------------------------------------------------------------------
+def _by(cells: list[dict], which: str, metric: str = HEADLINE) -> dict:
+    """``{(scale, arm, tag): {draw: score}}``."""
+    out: dict = {}
+    for c in cells:
+        out.setdefault((c["scale"], c["arm"], c["tag"]), {})[c["draw"]] = \
+            c["scores"][which][metric]
+    return out
+
+
+def analyse(cells: list[dict], cfg: SavingConfig, which: str, data: dict) -> dict:
+    """Savings, efficiencies, paired gains, the RQ2 contrast, the sweep and per-group limits."""
+    by = _by(cells, which)
+    at = cfg.sweep_at
+    curve = {s: by[(s, "robot only", "none")] for s in cfg.scales}
+    arms = {a: by[(at, a, "fixed")] for a in cd.HUMAN_ARMS}
+    if cfg.proportional:
+        arms[cd.PROPORTIONAL] = by[(at, cd.PROPORTIONAL, "prop")]
+    sav = cd.savings(curve, arms, at=at, seed=cfg.seed)
+    gains = {}
+    for s in cfg.scales:
+        ro, g = by[(s, "robot only", "none")], {}
+        for a in cd.HUMAN_ARMS:
+            g[f"{a} vs robot only"] = cd.paired(ro, by[(s, a, "fixed")])
+        g["+ mined vs + random"] = cd.paired(by[(s, "+ random", "fixed")],
+                                             by[(s, "+ mined", "fixed")])
+        g["+ mined vs + ideal"] = cd.paired(by[(s, "+ ideal", "fixed")],
+                                            by[(s, "+ mined", "fixed")])
+        gains[s] = g
+    rq2_gain = {}
+    for s in cfg.scales:
+        ro, mi = by[(s, "robot only", "none")], by[(s, "+ mined", "fixed")]
+        rq2_gain[s] = {d: (ro[d] - mi[d]) / ro[d] for d in set(ro) & set(mi)}
+    rq2 = cd.contrast(rq2_gain, cfg.rq2_low, cfg.rq2_high)
+    sweep = {}
+    for a in cd.HUMAN_ARMS:
+        for r in cfg.ratios:
+            v = by.get((at, a, f"r{r:g}"), {})
+            sweep.setdefault(a, {})[f"{r:g}"] = list(cd.t_interval(list(v.values())))
+    sweep["robot only"] = {"0": list(cd.t_interval(list(curve[at].values())))}
+    table = []
+    for (s, a, tag), v in sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
+        row = {"scale": s, "arm": a, "tag": tag, "draws": len(v),
+               HEADLINE: list(cd.t_interval(list(v.values())))}
+        for m in (*GROUPS, "mse_mean_shared", "mse_mean_all", f"hold_{HEADLINE}"):
+            row[m] = float(np.mean(list(_by(cells, which, m)[(s, a, tag)].values())))
+        row["steps"] = float(np.mean([c["best_step"] or c["steps"] for c in cells
+                                      if (c["scale"], c["arm"], c["tag"]) == (s, a, tag)]))
+        table.append(row)
+    return {"savings": sav, "gains": {str(s): g for s, g in gains.items()}, "rq2": rq2,
+            "sweep": sweep, "table": table, "limits": limits(cells, cfg, which),
+            "mining": mining_quality(data, cfg)}
+
+
+def limits(cells: list[dict], cfg: SavingConfig, which: str) -> dict:
+    """Per error group, the share of robot only's gap between 0.5x and the largest scale that
+    the ideal arm closes at 0.5x: where it closes little, no 42-D human stream reduces that
+    part of the error (and the 88-D robot dims are never supervised by a human row)."""
+    at, top = cfg.sweep_at, max(cfg.scales)
+    out = {}
+    for g in (*GROUPS, HEADLINE, "mse_mean_all"):
+        b = _by(cells, which, g)
+        r0 = np.mean(list(b[(at, "robot only", "none")].values()))
+        r1 = np.mean(list(b[(top, "robot only", "none")].values()))
+        ideal = np.mean(list(b[(at, "+ ideal", "fixed")].values()))
+        out[g] = {"robot_at": float(r0), "robot_top": float(r1), "ideal_at": float(ideal),
+                  "closed": float((r0 - ideal) / (r0 - r1)) if r0 != r1 else float("nan")}
+    return out
+
+
+def mining_quality(data: dict, cfg: SavingConfig) -> dict:
+    """Per scale: mined precision (the anchor's own skill) and relevant share, against random's
+    relevant share, at the fixed budget (mean over draws)."""
+    out = {}
+    for s in cfg.scales:
+        infos = [data["units"][(s, d)]["streams"]["fixed"] for d in draws_at(cfg, s)]
+        out[str(s)] = {k: float(np.mean([i[k] for i in infos])) for k in
+                       ("count", "precision", "mined_relevant", "random_relevant",
+                        "ideal_precision")}
+    return out
+
+
+# -- the section ------------------------------------------------------------------------------
+TITLE = "## How much robot data does mining save? Haystack co-training (`simdex bench cotrain`)"
+
+
+def _ci(v: list | tuple, mult: float = 1.0, fmt: str = "{:.3f}") -> str:
+    m, lo, hi = v
+    if not np.isfinite(lo):
+        return fmt.format(m * mult)
+    return f"{fmt.format(m * mult)} [{fmt.format(lo * mult)}, {fmt.format(hi * mult)}]"
+
+
+def _x(v: float) -> str:
+    return "> top scale" if not np.isfinite(v) else f"{v:.2f}×"
+
+
+def _pct(g: dict) -> str:
+    return (f"{100 * g['mean']:+.1f}% [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]"
+            f" ({g['lower']}/{g['n']} draws lower)")
+
+
+def markdown(res: dict, figures: bool = True) -> str:
+    """The benchmark's section of docs/benchmarks.md."""
+    cfg = res["config"]
+    a = res["analysis"]
+    w = res["world"]
+    prof = res.get("profile", "default")
+    lines = [TITLE, ""]
+    if prof != "default":
+        lines += [f"**This is the `{prof}` profile** (smaller world, fewer draws and shorter "
+                  "training than the published design): its numbers check the pipeline, "
+                  "they are not the benchmark's result.", ""]
+    from simdex.synth.skills import CONFUSER_OF
+
+    conf = ", ".join(f"{k} (of {v})" for k, v in CONFUSER_OF.items())
+    lines += [
+        f"**World.** A synthetic pool of {w['pool_samples']:,} samples; each target skill "
+        f"({', '.join(bd.TARGETS)}) is {100 * cfg['target_share']:g} % of the episodes, each "
+        f"near-confuser {100 * cfg['confuser_share']:g} % ({conf}: the target's grip, place "
+        "and orientation, another motion), the other 11 skills the rest. Of the "
+        f"{w['eligible']:,} windows mining may return (a valid hand, not idle), "
+        f"{100 * w['relevant']:.1f} % are of a target skill; random and ideal draw from "
+        "those windows only.",
+        f"**Robot.** Shadow-hand demos of the targets, base {cfg['base_episodes']} episodes "
+        f"per skill at 1×, scales {', '.join(f'{s:g}×' for s in cfg['scales'])}; "
+        f"{cfg['draws_small']} draws at ≤ 0.5×, {cfg['draws_large']} at ≥ 1× (draw d: its "
+        "own demonstrations and training seed). Test stores: dev and final, "
+        f"{cfg['test_episodes']} other episodes per skill each; this run scores the "
+        f"**{res['scored_on']}** store (phase `{res['phase']}`).",
+        f"**Arms.** Robot only; + random, + mined (Stage I + II, the best of each anchor's "
+        f"list round-robin), + ideal (for each mined sample a window of its anchor's own skill: "
+        f"same count, same masking), at one human budget, {res['budget']:,} samples = "
+        f"{cfg['budget_factor']:g}× the robot samples at 1× ({res['robot_1x']:,}), at every "
+        f"scale; the sweep at {cfg['sweep_at']:g}× at human:robot "
+        f"{', '.join(f'{r:g}' for r in cfg['ratios'])}; secondary: {cd.PROPORTIONAL} "
+        f"({cfg['per_anchor']} per anchor).",
+        f"**Score** (headline, lower is better): the mean of the normalised errors of the mean "
+        f"of {cfg['k_samples']} samples on {cfg['eval_samples']} test windows: wrist "
+        "translation, wrist rotation, fingertips (each divided by the test data's spread for "
+        "the group) and the wrist-position trajectory over the chunk. 42-D and 88-D MSE "
+        "(x1e3) are secondary columns.",
+        "", "**The saving** (robot data robot only needs to match each arm at "
+        f"{cfg['sweep_at']:g}×, log-scale interpolation, 95 % bootstrap over draws):", "",
+        "| arm | saving S | mining efficiency (S − 1)/(S_ideal − 1) |", "|---|---|---|"]
+    sav = a["savings"]
+    for arm, s in sav.items():
+        eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
+               if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
+        lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
+    lines += ["", "**Reading.**", ""] + reading(res) + [""]
+    lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]):", "",
+              "| arm | " + " | ".join(f"{r:g}:1" for r in cfg["ratios"]) + " |",
+              "|---|" + "---|" * len(cfg["ratios"])]
+    for arm in cd.HUMAN_ARMS:
+        lines.append(f"| {arm} | " + " | ".join(_ci(a["sweep"][arm][f"{r:g}"])
+                                                for r in cfg["ratios"]) + " |")
+    lines.append(f"| robot only (no human) | {_ci(a['sweep']['robot only']['0'])} |"
+                 + " |" * (len(cfg["ratios"]) - 1))
+    lines += ["", "**Mining quality** at the fixed budget (mean over draws):", "",
+              "| scale | human samples | mined precision (anchor's own skill) | mined: any "
+              "target | random: any target | ideal precision |", "|---|---|---|---|---|---|"]
+    for s, q in a["mining"].items():
+        lines.append(f"| {float(s):g}× | {q['count']:,.0f} | {q['precision']:.3f} | "
+                     f"{q['mined_relevant']:.3f} | {q['random_relevant']:.3f} | "
+                     f"{q['ideal_precision']:.3f} |")
+    lines += ["", "**Every cell** (mean over draws; headline with 95 % t-interval):", "",
+              "| scale | arm | budget | draws | headline | wrist trans. | wrist rot. | "
+              "fingertips | trajectory | held state (headline) | 42-D MSE x1e3 | 88-D MSE "
+              "x1e3 | kept step |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in a["table"]:
+        lines.append(
+            f"| {r['scale']:g}× | {r['arm']} | {r['tag']} | {r['draws']} | {_ci(r[HEADLINE])} | "
+            f"{r['wrist_trans']:.3f} | {r['wrist_rot']:.3f} | {r['tips']:.3f} | "
+            f"{r['traj']:.3f} | {r[f'hold_{HEADLINE}']:.3f} | {1e3 * r['mse_mean_shared']:.3f} "
+            f"| {1e3 * r['mse_mean_all']:.3f} | {r['steps']:.0f} |")
+    lines += ["", "**Paired gains** per draw ((base − arm)/base, mean [95 % t-interval]; "
+              "positive = lower error):", "",
+              "| scale | + mined vs + random | + mined vs robot only | + random vs robot only |"
+              " + ideal vs robot only |", "|---|---|---|---|---|"]
+    for s, g in a["gains"].items():
+        lines.append(f"| {float(s):g}× | {_pct(g['+ mined vs + random'])} | "
+                     f"{_pct(g['+ mined vs robot only'])} | {_pct(g['+ random vs robot only'])}"
+                     f" | {_pct(g['+ ideal vs robot only'])} |")
+    fz = res["frozen"]
+    lines += ["", f"**Frozen settings** (digest `{fz['digest']}`, in `results.json`); RQ2 "
+              f"declared before the run: {fz['rq2_declared']['contrast']} "
+              f"({fz['rq2_declared']['gain']}; {fz['rq2_declared']['interval']}). Every "
+              "setting was chosen on the dev store; the final store is built and opened only "
+              "in the final phase (test: `tests/test_cotrain_saving.py`).", "",
+              f"Times: inputs {res['prep_s']:.0f} s; cells {res['train_wall_s']:.0f} s of wall "
+              f"time ({res['trained']} trained now, {len(res['cells']) - res['trained']} from "
+              f"the cache; worker time {res['cell_s']:.0f} s); whole run "
+              f"{res['total_s'] / 60:.1f} min; load average at the end {res['load_avg']:.1f}."]
+    if res.get("g1"):
+        from simdex.bench.cotrain import CotrainConfig, _g1_md
+
+        oc = CotrainConfig()
+        g1 = _g1_md(res["g1"], oc.batch_size, oc.g1_per_anchor)
+        g1[0] = g1[0].replace("**Real robot (G1 + Inspire)**",
+                              "**Check: real human data does not hurt (G1 + Inspire; the real "
+                              f"EgoDex pool behind it has {res['g1']['pool_episodes']} usable "
+                              "episodes)**")
+        lines += [""] + g1
+    return "\n".join(lines)
+
+
+def reading(res: dict) -> list[str]:
+    """The target wording: S_ideal and what limits it, efficiency, S_mined against 1, RQ2."""
+    a, cfg = res["analysis"], res["config"]
+    sav = a["savings"]
+    si, sm, sr = sav["+ ideal"], sav["+ mined"], sav["+ random"]
+    out = [f"- Ideal arm: S_ideal = {_x(si['S'])} [{_x(si['lo'])}, {_x(si['hi'])}] "
+           f"({si['n_low']} draws at ≤ {cfg['sweep_at']:g}×, {si['n_high']} above)."]
+    if not si["S"] >= 3:
+        lim = a["limits"]
+        parts = [f"{g} {100 * v['closed']:.0f} %" for g, v in lim.items() if g in GROUPS]
+        out.append("- S_ideal < 3×. What limits it, measured: the share of robot only's gap "
+                   f"between {cfg['sweep_at']:g}× and {max(cfg['scales']):g}× that the ideal "
+                   f"stream closes at {cfg['sweep_at']:g}×, per error group: "
+                   + ", ".join(parts) + f"; 88-D MSE {100 * lim['mse_mean_all']['closed']:.0f} %"
+                   " (the 46 robot dims no human row supervises). The groups it closes least "
+                   "are the part of the held-out error no 42-D human stream reduces here.")
+    eff = sm.get("efficiency", float("nan"))
+    reff = sr.get("efficiency", float("nan"))
+    if np.isfinite(eff):
+        ok = "≥ 0.7: met" if eff >= 0.7 else "below 0.7"
+        out.append(f"- Mining efficiency (S_mined − 1)/(S_ideal − 1) = {eff:.2f} "
+                   f"[{sm['eff_lo']:.2f}, {sm['eff_hi']:.2f}] ({ok}); random's "
+                   f"{reff:.2f} [{sr['eff_lo']:.2f}, {sr['eff_hi']:.2f}].")
+    else:
+        out.append("- Mining efficiency is undefined: the ideal arm saves nothing measurable "
+                   f"(S_ideal = {_x(si['S'])}).")
+    if np.isfinite(eff) and eff < 0.7:
+        q = a["mining"][str(cfg["sweep_at"])]
+        out.append(f"  Measured reason: at {cfg['sweep_at']:g}× mined precision is "
+                   f"{q['precision']:.2f} (the ideal stream's 1.00; random's relevant share "
+                   f"{q['random_relevant']:.2f}), so {100 * (1 - q['precision']):.0f} % of the "
+                   "mined windows are of another skill.")
+    excl = "excludes 1" if sm["lo"] > 1 else "does not exclude 1"
+    out.append(f"- S_mined against robot only = {_x(sm['S'])} [{_x(sm['lo'])}, {_x(sm['hi'])}]"
+               f": its interval {excl}. S_random = {_x(sr['S'])} [{_x(sr['lo'])}, "
+               f"{_x(sr['hi'])}].")
+    g = a["gains"][str(cfg["sweep_at"])]["+ mined vs + random"]
+    out.append(f"- Mined against random at {cfg['sweep_at']:g}×, paired: {_pct(g)}.")
+    r = a["rq2"]
+    out.append(f"- RQ2, as declared: the gain of + mined over robot only at ≤ {cfg['rq2_low']:g}× "
+               f"({100 * r['low']:+.1f}%) less that at ≥ {cfg['rq2_high']:g}× "
+               f"({100 * r['high']:+.1f}%) = {100 * r['diff']:+.1f} points "
+               f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] (draws {r['n'][0]} / {r['n'][1]})"
+               + ("; the interval excludes 0." if r["lo"] > 0 or r["hi"] < 0
+                  else "; the interval includes 0."))
+    return out
+
+
+# -- CLI --------------------------------------------------------------------------------------
+def register(sub) -> None:
+    p = sub.add_parser("cotrain", help="robot-data saving of mined human data (haystack "
+                       "world, four arms, dev/final test stores)")
+    add_result_args(p, "out/bench/cotrain_saving")
+    p.add_argument("--phase", choices=cd.PHASES, default="final",
+                   help="dev: choose settings, scored on the dev store only, the document "
+                   "untouched; final (default): the published run, also scored on the final "
+                   "store")
+    p.add_argument("--draws", type=int, nargs=2, default=None, metavar=("SMALL", "LARGE"),
+                   help="draws at <= 0.5x and at >= 1x (default 30 10)")
+    p.add_argument("--no-g1", action="store_true", help="leave out the G1 real-data check")
+    p.add_argument("--data", default=None,
+                   help="folder with g1_inspire_pick_bottle/ and egodex_sample/ (G1 check)")
+    p.set_defaults(func=_run)
+
+
+def config_from_args(args) -> SavingConfig:
+    cfg = QUICK if args.quick else SavingConfig()
+    cfg = replace(cfg, workers=args.workers, phase=args.phase)
+    if args.draws:
+        cfg = replace(cfg, draws_small=args.draws[0], draws_large=args.draws[1])
+    if args.no_g1:
+        cfg = replace(cfg, g1=False)
+    return cfg
+
+
+def _run(args) -> int:
+    cfg = config_from_args(args)
+    if cfg.phase == "dev":
+        args.no_write = True  # a dev run chooses settings: it never publishes
+    return run_and_publish(args, NAME,
+                           lambda: run_benchmark(args.work, cfg,
+                                                 Path(args.data) if args.data else None),
+                           markdown, results=results_file(args.work, cfg.phase))
+
