@@ -400,7 +400,7 @@ def test_cotrain_flags_make_the_config():
     from simdex.cli import build_parser
 
     def cfg(*flags):
-        return config_from_args(build_parser().parse_args(["bench", "cotrain", *flags]))
+        return config_from_args(build_parser().parse_args(["bench", "cotrain-v1", *flags]))
 
     assert cfg() == replace(CotrainConfig(), workers=cfg().workers)
     assert cfg().draw_per_seed and not cfg("--one-draw").draw_per_seed

@@ -19,7 +19,7 @@ from pathlib import Path
 
 DOC = Path(__file__).resolve().parents[3] / "docs" / "benchmarks.md"
 BENCHES = ("pool", "mine", "shard", "crossover", "g1", "mined", "retrieval", "robustness",
-           "stage3", "stage3_scale", "cotrain")
+           "stage3", "stage3_scale", "cotrain", "cotrain_saving")
 
 _HEADER = """# Benchmarks
 

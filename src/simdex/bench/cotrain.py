@@ -1472,7 +1472,10 @@ def _refit_words(refit: str | None) -> str:
 def register(sub) -> None:
     from simdex.cli.common import fraction
 
-    p = sub.add_parser("cotrain", help="held-out error of robot-only / random / mined co-training")
+    # the design before issue 41 (its section `cotrain` stays as published); ``simdex bench
+    # cotrain`` is now the haystack design (simdex.bench.cotrain_saving)
+    p = sub.add_parser("cotrain-v1", help="the earlier co-training design (2026-12-21): "
+                       "robot-only / random / mined at a proportional budget")
     add_result_args(p, "out/bench/cotrain")
     p.add_argument("--seeds", type=int, default=None,
                    help="training seeds per cell, each on its own draw of demonstrations "
