@@ -209,6 +209,8 @@ def _new(args) -> int:
                     + ", ".join(f"{f} {b}" for f, b in h.tips.items()))
         c.print(f"{len(s.mapped)} joint(s) mapped to dataset features; {s.todos} TODO(s) to "
                 f"decide in {s.out}", highlight=False)
+        for problem in s.problems:
+            c.print(f"[yellow]to fix[/yellow]: {problem}", highlight=False)
         c.print(f"then: simdex robot check {s.out}" + (f" --dataset {args.dataset}"
                                                         if args.dataset else ""))
 
