@@ -204,6 +204,45 @@ class Embodiment:
             h.update(p.read_bytes())
         return h.hexdigest()
 
+    def reads(self) -> list[tuple[str, str, int]]:
+        """Every dataset column the embodiment reads: (what, feature, index), ``what`` naming
+        the field (``hands.left.joints[3] (joint_name)``, ``robot_dims.action[0]``, ...)."""
+        out = []
+        for hand in self.hands.values():
+            w = f"hands.{hand.side}"
+            out += [(f"{w}.joints[{i}] ({j.joint})", j.feature, j.index)
+                    for i, j in enumerate(hand.joints)]
+            refs = [("wrist.position", hand.wrist), ("wrist.rotation", hand.wrist_rotation)]
+            refs += [(f"tips.{f}", r) for f, r in hand.tips.items()]
+            refs += [(f"knuckles.{k}", r) for k, r in hand.knuckles.items()]
+            for name, r in refs:
+                if r is not None and r.kind == "feature":
+                    k = ROT_FORMATS.get(r.format, 3)
+                    out.append((f"{w}.{name}", r.name, r.index + k - 1))
+        out += [(f"robot_dims.action[{k}]", self.robot_feature, i)
+                for k, i in enumerate(self.robot_indices)]
+        out += [(f"robot_dims.state[{k}]", self.state_feature or self.robot_feature, i)
+                for k, i in enumerate(self.state_indices or self.robot_indices)]
+        return out
+
+    def check_widths(self, widths: dict[str, int] | dict[str, dict], where: str) -> None:
+        """Raise :class:`EmbodimentError` (one line, naming the dataset ``where``) when a
+        feature the embodiment reads is missing from ``widths`` or narrower than an index read
+        from it.
+
+        ``widths``: feature -> values per frame, or ``info.json``'s ``features`` (feature ->
+        ``{"dtype", "shape", ...}``; the width is the shape's product)."""
+        widths = {k: v if isinstance(v, int) else int(np.prod(v.get("shape") or [1]))
+                  for k, v in widths.items() if isinstance(v, int) or (
+                      isinstance(v, dict) and v.get("dtype") not in ("video", "image", "string"))}
+        for what, feat, i in self.reads():
+            if feat not in widths:
+                raise EmbodimentError(where, f"{what} reads feature {feat!r}, which the dataset "
+                                             f"lacks" + nearest(feat, widths))
+            if i >= widths[feat]:
+                raise EmbodimentError(where, f"feature {feat!r} is {widths[feat]} wide; {what} "
+                                             f"reads index {i} (embodiment {self.path})")
+
     def features(self) -> set[str]:
         """Every dataset feature the embodiment reads."""
         out = {self.robot_feature, self.state_feature or self.robot_feature}
@@ -243,6 +282,14 @@ def check_frame(emb: Embodiment, fk: Any = None) -> list[FrameFinding]:
                 out += [_finding(hand.side, c, m) for c, m in knuckle_problems(kn)]
         return out
     return list((fk or ForwardKinematics(emb, check=False)).findings)
+
+
+def nearest(name: str, candidates, n: int = 3) -> str:
+    """``" (nearest: 'a', 'b')"`` (difflib) for an error message, or "" when nothing is close."""
+    import difflib
+
+    near = difflib.get_close_matches(name, [c for c in candidates if c], n=n, cutoff=0.5)
+    return f" (nearest: {', '.join(repr(c) for c in near)})" if near else ""
 
 
 def _mjcf_files(model: Path) -> list[Path]:

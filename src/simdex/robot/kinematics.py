@@ -29,7 +29,7 @@ from simdex.representation import (
     se3_inverse,
     transform_points,
 )
-from simdex.robot.embodiment import Attachment, Embodiment, Ref
+from simdex.robot.embodiment import Attachment, Embodiment, Ref, nearest
 
 log = logging.getLogger(__name__)
 
@@ -68,14 +68,6 @@ def _strip_urdf(root: ET.Element) -> ET.Element:
     for m in root.findall("mujoco"):
         root.remove(m)
     return root
-
-
-def nearest(name: str, candidates, n: int = 3) -> str:
-    """", nearest: 'a', 'b'" (difflib) for an error message, or "" when nothing is close."""
-    import difflib
-
-    near = difflib.get_close_matches(name, [c for c in candidates if c], n=n, cutoff=0.5)
-    return f" (nearest: {', '.join(repr(c) for c in near)})" if near else ""
 
 
 def model_names(model, kind: str) -> list[str]:
@@ -415,7 +407,10 @@ COINCIDENT_M = 0.005
 COLLINEAR_SIN = 0.2
 """The index-minus-little knuckle direction within ~11.5° of the wrist-to-middle direction
 (|sin| below this) leaves the palm normal undetermined."""
-WRIST_TO_ROW_M = 0.03
+THUMB_SIDE_M = 0.002
+"""A two-finger hand's thumb jaw this far (metres) on the −z side of its index jaw at rest is on
+the wrong side (closer calls are jaws at rest closed)."""
+WRIST_TO_ROW_M = 0.04
 """A wrist closer than this (metres) to the knuckle row gives a short, arbitrary forward axis; a
 human wrist sits 8-10 cm behind the knuckles."""
 
@@ -463,17 +458,20 @@ def knuckle_problems(knuckles: dict[str, np.ndarray]) -> list[tuple[str, str]]:
                      "palm_normal = ... } from the wrist body's axes, docs/robots.md)")]
     row = i - li
     to_row = float(np.linalg.norm(np.cross(i, row)) / np.linalg.norm(row))  # wrist to the row
-    near = min(to_row, float(np.linalg.norm(m)))
-    if near < WRIST_TO_ROW_M:
-        return [("wrist_on_knuckle_row", f"the wrist is {near * 100:.1f} cm from the knuckle "
-                 f"row (a human's is 8-10 cm; at least {WRIST_TO_ROW_M * 100:.0f} cm needed), so "
-                 "the forward axis is arbitrary: name as wrist the body where the hand meets the "
-                 "arm, or move it back with wrist.offset")]
     sin = float(np.linalg.norm(np.cross(m / np.linalg.norm(m), row / np.linalg.norm(row))))
+    on_row = ("wrist_on_knuckle_row", f"the wrist is {min(to_row, np.linalg.norm(m)) * 100:.1f} "
+              f"cm from the knuckle row (a human's is 8-10 cm; at least {WRIST_TO_ROW_M * 100:.0f}"
+              " cm needed), so the forward axis is arbitrary: name as wrist the body where the "
+              "hand meets the arm, or move it back with wrist.offset")
+    # a wrist at the middle knuckle first: its direction is then noise, and so is the angle
+    if np.linalg.norm(m) < WRIST_TO_ROW_M:
+        return [on_row]
     if sin < COLLINEAR_SIN:
         return [("degenerate_frame", f"the knuckles are collinear with the wrist (index-to-{side} "
                  f"is {np.degrees(np.arcsin(min(sin, 1.0))):.1f}° from wrist-to-middle), so the "
                  "palm normal is undetermined: choose knuckles across the palm")]
+    if to_row < WRIST_TO_ROW_M:
+        return [on_row]
     return []
 
 
@@ -508,7 +506,7 @@ def frame_findings(emb: Embodiment, fk: ForwardKinematics) -> list:
                                 "body, the tips and, for a frame, its forward axis", "warn"))
         if set(local) == {"thumb", "index"}:
             gap = local["thumb"][2] - local["index"][2]
-            if gap < -COINCIDENT_M:
+            if gap < -THUMB_SIDE_M:
                 out.append(_finding(hand.side, "thumb_side", "the thumb jaw lies on the −z side "
                                     f"of the index jaw ({gap * 100:.1f} cm) at rest; the "
                                     "two-finger convention puts it on +z: swap thumb and index, "

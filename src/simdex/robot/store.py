@@ -340,6 +340,7 @@ class RobotStore(Store):
         emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
         if emb.kinematics == "mujoco":
             _kinematics(str(emb.path))  # compile and check names once, before any work
+        emb.check_widths(ds.features, str(ds.root))  # every index within its feature, once
         out = Path(out)
         if not ds.episodes:
             raise SimdexError(f"{ds.root}: the dataset has no episodes")
