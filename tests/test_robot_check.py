@@ -194,3 +194,22 @@ def test_fingertips_far_from_the_human_range_warn(tmp_path):
     assert r.ok and "tip_distance" in _codes(r, "warn")
     w = next(f for f in r.warnings if f.code == "tip_distance")
     assert w.hand == "left" and "index" in w.message and r.hands["left"].tip_distance["index"] > 0.3
+
+
+def test_aloha_passes_and_knuckles_on_its_jaws_fail(tmp_path):
+    # the built-in gripper (a frame from the gripper link's axes) passes; the natural first try,
+    # knuckles on the two jaw links, is refused by name instead of importing 0 % valid frames
+    assert check_embodiment("aloha").ok
+    dst = tmp_path / "aloha"
+    shutil.copytree(BUILTIN_DIR / "aloha", dst)
+    toml = dst / "aloha.toml"
+    text = toml.read_text()
+    frame = 'frame = { forward = "x", palm_normal = "-z" }'
+    assert text.count(frame) == 2
+    jaws = ('knuckles = { middle = { body = "vx300s_left/left_finger_link" }, '
+            'index = { body = "vx300s_left/left_finger_link" }, '
+            'little = { body = "vx300s_left/right_finger_link" } }')
+    toml.write_text(text.replace(frame, jaws, 1))
+    r = check_embodiment(toml)
+    assert not r.ok and _codes(r) == {"degenerate_frame"}
+    assert r.errors[0].hand == "left" and "coincide" in r.errors[0].message

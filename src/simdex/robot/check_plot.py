@@ -113,6 +113,9 @@ def plot_check(res, emb, fk, cols, pool, out: str | Path) -> Path:
             if side in human:
                 _draw(ax, _segments(None, human[side]), a, b, color="0.6", ls="--", lw=1.5,
                       label="human (pool)")
+                for f, p in human[side].items() if c == 0 else ():
+                    ax.annotate(f[0], (p[a], p[b]), fontsize=7, color="0.45", xytext=(2, -8),
+                                textcoords="offset points")
             for (label, kn, tp), colour in zip(frames.get(side, []), FRAME_COLOURS,
                                                strict=False):
                 _draw(ax, _segments(kn, tp), a, b, color=colour, lw=1.2, label=label)
@@ -129,7 +132,7 @@ def plot_check(res, emb, fk, cols, pool, out: str | Path) -> Path:
             ax.set_aspect("equal", adjustable="datalim")
             ax.grid(alpha=0.3)
             ax.set_title(f"{side} hand: {title}")
-            ax.set_xlabel("x: toward the middle knuckle (m)")
+            ax.set_xlabel("x: forward, toward the middle knuckle (m)")
             ax.set_ylabel(ylabel)
             if r == 0 and c == 0:
                 ax.legend(fontsize=8, loc="best")
