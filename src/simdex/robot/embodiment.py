@@ -227,8 +227,7 @@ class Embodiment:
 
     def check_widths(self, widths: dict[str, int] | dict[str, dict], where: str) -> None:
         """Raise :class:`EmbodimentError` (one line, naming the dataset ``where``) when a
-        feature the embodiment reads is missing from ``widths`` or narrower than an index read
-        from it.
+        feature the embodiment reads is narrower than an index read from it.
 
         ``widths``: feature -> values per frame, or ``info.json``'s ``features`` (feature ->
         ``{"dtype", "shape", ...}``; the width is the shape's product)."""
@@ -236,10 +235,9 @@ class Embodiment:
                   for k, v in widths.items() if isinstance(v, int) or (
                       isinstance(v, dict) and v.get("dtype") not in ("video", "image", "string"))}
         for what, feat, i in self.reads():
-            if feat not in widths:
-                raise EmbodimentError(where, f"{what} reads feature {feat!r}, which the dataset "
-                                             f"lacks" + nearest(feat, widths))
-            if i >= widths[feat]:
+            # a feature info.json does not declare is left to the per-episode read, which names
+            # the episode lacking it
+            if feat in widths and i >= widths[feat]:
                 raise EmbodimentError(where, f"feature {feat!r} is {widths[feat]} wide; {what} "
                                              f"reads index {i} (embodiment {self.path})")
 
