@@ -213,3 +213,22 @@ def test_aloha_passes_and_knuckles_on_its_jaws_fail(tmp_path):
     r = check_embodiment(toml)
     assert not r.ok and _codes(r) == {"degenerate_frame"}
     assert r.errors[0].hand == "left" and "coincide" in r.errors[0].message
+
+
+def test_a_poses_embodiment_checks_its_columns_and_constant_knuckles(tmp_path, small_g1):
+    toml = tmp_path / "poses.toml"
+    toml.write_text(
+        'name = "p"\nkinematics = "poses"\n[hands.right]\n'
+        'wrist = { position = { feature = "observation.state", index = 0 }, '
+        'rotation = { feature = "observation.state", index = 3, format = "rotvec" } }\n'
+        'tips = { thumb = { feature = "observation.state", index = 6 }, '
+        'index = { feature = "observation.state", index = 24 } }\n'
+        'knuckles = { middle = [0.09, 0, 0], index = [0.085, 0, 0.02], little = KN }\n'
+        '[robot_dims]\naction = { feature = "action", indices = [0] }\n'
+        'state = { feature = "observation.state", indices = [0] }\n'
+        .replace("KN", "[0.085, 0, 0.02]"))
+    r = check_embodiment(toml, dataset=small_g1)
+    assert _codes(r) == {"degenerate_frame", "index_out_of_range"}
+    assert "no_model" in _codes(r, "warn")
+    msg = next(f.message for f in r.errors if f.code == "index_out_of_range")
+    assert "tip index reads observation.state[26]" in msg and "width 26" in msg

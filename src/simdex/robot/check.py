@@ -26,7 +26,7 @@ import numpy as np
 
 from simdex.errors import SimdexError
 from simdex.layout import FINGERS, HANDS
-from simdex.robot.embodiment import Embodiment, Hand
+from simdex.robot.embodiment import ROT_FORMATS, Embodiment, Hand
 
 log = logging.getLogger(__name__)
 
@@ -194,6 +194,13 @@ def _check_widths(emb: Embodiment, widths: dict[str, int], res: CheckResult, whe
     uses: list[tuple[str, str, int]] = []  # (what, feature, index)
     for hand in emb.hands.values():
         uses += [(f"hands.{hand.side}: joint {j.joint}", j.feature, j.index) for j in hand.joints]
+        refs = {"wrist": hand.wrist, "wrist rotation": hand.wrist_rotation,
+                **{f"tip {f}": r for f, r in hand.tips.items()},
+                **{f"knuckle {k}": r for k, r in hand.knuckles.items()}}
+        for what, r in refs.items():  # poses embodiments: each reads 3 (or 4, 9) values
+            if r is not None and r.kind == "feature":
+                last = r.index + ROT_FORMATS.get(r.format, 3) - 1
+                uses.append((f"hands.{hand.side}: {what}", r.name, last))
     uses += [("robot_dims.action", emb.robot_feature, i) for i in emb.robot_indices]
     uses += [("robot_dims.state", emb.state_feature or emb.robot_feature, i)
              for i in (emb.state_indices or emb.robot_indices)]
@@ -206,7 +213,7 @@ def _check_widths(emb: Embodiment, widths: dict[str, int], res: CheckResult, whe
         if f in widths and i >= widths[f]:
             ok = False
             res._add("error", "index_out_of_range", "", f"{what} reads {f}[{i}], but {f!r} has "
-                     f"width {widths[f]} (indices 0-{widths[f] - 1}): check the joint's index")
+                     f"width {widths[f]} (indices 0-{widths[f] - 1}): check the index")
     return ok
 
 
@@ -334,8 +341,12 @@ def check_embodiment(embodiment: str | Path, dataset: str | Path | None = None,
         return res
     res.embodiment, res.path = emb.name, str(emb.path)
     if emb.kinematics != "mujoco":
+        from simdex.robot.embodiment import check_frame
+
         res._add("warn", "no_model", "", "kinematics = 'poses': the wrists and tips come from "
-                 "the data, so there is no rest pose to check; only the dataset checks run")
+                 "the data, so there is no rest pose to check; only constant knuckles and the "
+                 "dataset are checked")
+        res.findings += [Finding(f.severity, f.code, f.hand, f.message) for f in check_frame(emb)]
         fk = None
     else:
         fk = _model(emb, res)

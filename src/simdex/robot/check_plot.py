@@ -126,7 +126,10 @@ def plot_check(res, emb, fk, cols, pool, out: str | Path) -> Path:
                     ax.annotate(f, (p[a], p[b]), fontsize=8, xytext=(3, 3),
                                 textcoords="offset points")
             else:
-                ax.text(0.5, 0.5, "no canonical frame\n(see the check's errors)",
+                why = ("no rest pose: kinematics = 'poses'" if emb is None or
+                       emb.kinematics == "poses" else "no canonical frame\n(see the check's "
+                                                      "errors)")
+                ax.text(0.5, 0.5, why,
                         transform=ax.transAxes, ha="center", va="center", color="tab:red")
             ax.plot([0], [0], "k^", ms=8)
             ax.set_aspect("equal", adjustable="datalim")
@@ -134,7 +137,7 @@ def plot_check(res, emb, fk, cols, pool, out: str | Path) -> Path:
             ax.set_title(f"{side} hand: {title}")
             ax.set_xlabel("x: forward, toward the middle knuckle (m)")
             ax.set_ylabel(ylabel)
-            if r == 0 and c == 0:
+            if r == 0 and c == 0 and ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=8, loc="best")
     fig.suptitle(f"simdex robot check: {res.embodiment}", fontsize=12)
     fig.tight_layout()
