@@ -231,4 +231,4 @@ def test_a_poses_embodiment_checks_its_columns_and_constant_knuckles(tmp_path, s
     assert _codes(r) == {"degenerate_frame", "index_out_of_range"}
     assert "no_model" in _codes(r, "warn")
     msg = next(f.message for f in r.errors if f.code == "index_out_of_range")
-    assert "tip index reads observation.state[26]" in msg and "width 26" in msg
+    assert "tips.index reads observation.state[26]" in msg and "width 26" in msg

@@ -26,7 +26,7 @@ import numpy as np
 
 from simdex.errors import SimdexError
 from simdex.layout import FINGERS, HANDS
-from simdex.robot.embodiment import ROT_FORMATS, Embodiment, Hand
+from simdex.robot.embodiment import Embodiment, Hand
 
 log = logging.getLogger(__name__)
 
@@ -191,19 +191,7 @@ def _widths(ds) -> dict[str, int]:
 def _check_widths(emb: Embodiment, widths: dict[str, int], res: CheckResult, where: str) -> bool:
     """Every feature the embodiment reads exists and is wide enough; False on an error."""
     ok = True
-    uses: list[tuple[str, str, int]] = []  # (what, feature, index)
-    for hand in emb.hands.values():
-        uses += [(f"hands.{hand.side}: joint {j.joint}", j.feature, j.index) for j in hand.joints]
-        refs = {"wrist": hand.wrist, "wrist rotation": hand.wrist_rotation,
-                **{f"tip {f}": r for f, r in hand.tips.items()},
-                **{f"knuckle {k}": r for k, r in hand.knuckles.items()}}
-        for what, r in refs.items():  # poses embodiments: each reads 3 (or 4, 9) values
-            if r is not None and r.kind == "feature":
-                last = r.index + ROT_FORMATS.get(r.format, 3) - 1
-                uses.append((f"hands.{hand.side}: {what}", r.name, last))
-    uses += [("robot_dims.action", emb.robot_feature, i) for i in emb.robot_indices]
-    uses += [("robot_dims.state", emb.state_feature or emb.robot_feature, i)
-             for i in (emb.state_indices or emb.robot_indices)]
+    uses = emb.reads()  # (what, feature, index) of every column read, as the import checks
     missing = sorted({f for _, f, _ in uses if f not in widths})
     for f in missing:
         ok = False
@@ -428,13 +416,11 @@ def _dataset_checks(emb: Embodiment, res: CheckResult, dataset: str | Path,
     except SimdexError as e:
         res._add("error", "dataset", "", str(e))
         return None
-    for f, a in cols.items():  # the data may disagree with info.json
-        need = [i for h in emb.hands.values() for j in h.joints if j.feature == f
-                for i in [j.index]]
-        if need and max(need) >= a.shape[1]:
-            res._add("error", "index_out_of_range", "", f"{ds.root}: feature {f!r} holds "
-                     f"{a.shape[1]} values per frame, the embodiment reads index {max(need)}")
-            return None
+    try:  # the data may disagree with info.json
+        emb.check_widths({f: a.shape[1] for f, a in cols.items()}, f"{ds.root} (data files)")
+    except SimdexError as e:
+        res._add("error", "index_out_of_range", "", str(e))
+        return None
     if res.hands:
         _check_limits(emb, res, cols)
     return cols
