@@ -16,10 +16,14 @@ def register(synth_subparsers) -> None:
     p = synth_subparsers.add_parser(
         "robot", help="a LeRobot v3.0 dataset of robot demonstrations retargeted from human "
                       "EgoDex episodes (real files and/or synthetic skills)",
-        description="Retarget human hand motion onto a robot as teleoperation does (wrist pose "
-                    "copied, fingertips by damped least squares IK on the MuJoCo model) and "
-                    "write joint states, joint actions and the task string as a LeRobot v3.0 "
-                    "dataset; the embodiment used is written inside it (embodiment/).")
+        description="Retarget human hand motion onto a robot as teleoperation does and write "
+                    "joint states, joint actions and the task string as a LeRobot v3.0 "
+                    "dataset; the embodiment used is written inside it (embodiment/). Any "
+                    "'mujoco' embodiment (MJCF or URDF, bodies or sites): floating hands "
+                    "(six mount_* joints) copy the wrist pose and solve the fingers by damped "
+                    "least squares IK; arms (ALOHA, G1) solve the whole chain, the human wrist "
+                    "mapped into the arm's workspace (offset and scale about the arm's root, "
+                    "simdex.synth.robot_chain).")
     p.add_argument("--from-egodex", nargs="+", default=[], metavar="EPISODE.hdf5",
                    help="real EgoDex episodes to retarget")
     p.add_argument("--root", default=None,
@@ -30,7 +34,8 @@ def register(synth_subparsers) -> None:
                    help="synthetic episodes per skill (default 1)")
     p.add_argument("--seed", type=nonneg_int, default=0, help="seed of the synthetic episodes")
     p.add_argument("--embodiment", default="shadow_bimanual",
-                   help="built-in embodiment name or TOML file (default shadow_bimanual)")
+                   help="built-in embodiment name (shadow_bimanual, g1_inspire, aloha, ...) "
+                        "or TOML file (default shadow_bimanual)")
     p.add_argument("--out", required=True, metavar="DATASET", help="dataset folder to write")
     p.add_argument("--min-frames", type=positive_int, default=31,
                    help="skip human episodes shorter than this (default 31, one window)")

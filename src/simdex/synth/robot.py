@@ -282,6 +282,27 @@ class RobotRetargeter:
         return {self.state_feature: dict(ft), "action": dict(ft)}
 
 
+def floating_mounts(emb) -> bool:
+    """Whether every hand is a floating hand as ``shadow_bimanual``'s: a wrist site and the six
+    mapped joints ``<prefix>mount_{x,y,z,yaw,pitch,roll}`` (the wrist pose is then copied)."""
+    return all(h.wrist.kind == "site"
+               and sum(any(j.joint.endswith(m) for m in MOUNT) for j in h.joints) == 6
+               for h in emb.hands.values())
+
+
+def make_retargeter(embodiment, config: RetargetConfig | None = None):
+    """The retargeter for an embodiment: :class:`RobotRetargeter` (wrist pose copied into the
+    mount joints) for floating hands, else :class:`simdex.synth.robot_chain.ChainRetargeter`
+    (whole-chain IK: arms, URDFs, bodies without sites)."""
+    from simdex.robot.embodiment import Embodiment
+    from simdex.synth.robot_chain import ChainRetargeter
+
+    emb = embodiment if isinstance(embodiment, Embodiment) else Embodiment.load(embodiment)
+    if emb.kinematics == "mujoco" and floating_mounts(emb):
+        return RobotRetargeter(str(emb.path), config)
+    return ChainRetargeter(emb, config)
+
+
 # ---------------------------------------------------------------------------------------------
 # Datasets.
 
@@ -366,7 +387,8 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     skills : synthetic skills (:data:`simdex.synth.skills.SKILLS`), ``episodes`` of each
     episodes : synthetic episodes per skill
     seed : seed of the synthetic episodes
-    embodiment : built-in name or TOML path (a floating-mount hand embodiment)
+    embodiment : built-in name or TOML path: any "mujoco" embodiment (floating hands by wrist
+        copy, arms by whole-chain IK: :func:`make_retargeter`)
     config : RetargetConfig
     overwrite : replace an existing dataset
     min_frames : human episodes shorter than this are skipped (default one 31-frame window,
@@ -392,7 +414,7 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
     out = Path(out)
     if out.exists() and not overwrite:
         raise SimdexError(f"{out}: already exists (use --overwrite to replace it)")
-    rt = RobotRetargeter(embodiment, config)
+    rt = make_retargeter(embodiment, config)
     total = len(egodex) + len(skills) * episodes
     eps, tasks, meta, errors, residuals, ik_time = [], [], [], [], [], 0.0
     clips = _clips(rt, out, video_size) if video else None
@@ -463,7 +485,18 @@ def _provenance(rt: RobotRetargeter, seed: int, stats: dict, meta: list, errors:
 
     return {"generator": "simdex synth robot", "embodiment": rt.emb.name,
             "embodiment_sha256": rt.emb.checksum(), "scale": rt.scale, "seed": seed,
-            "retarget": {"human_hand_length": rt.config.human_hand_length,
-                         "base_offset": list(rt.config.base_offset), "ik": vars(rt.config.ik)},
+            "retarget": _retarget_settings(rt),
             "residual_mm": stats, "episodes": meta, "errors": [list(e) for e in errors],
             "inputs": {str(p): sha256_file(p) for p in egodex if Path(p).is_file()}}
+
+
+def _retarget_settings(rt) -> dict:
+    """The retargeting settings recorded in ``simdex_synth.json``."""
+    from dataclasses import asdict
+
+    if isinstance(rt, RobotRetargeter):
+        return {"human_hand_length": rt.config.human_hand_length,
+                "base_offset": list(rt.config.base_offset), "ik": vars(rt.config.ik)}
+    return {"method": "chain", "human_hand_length": rt.config.human_hand_length,
+            "arm": asdict(rt.arm), "arm_scale": rt.arm_scale.tolist(),
+            "wrist_center": {HANDS[h]: c.tolist() for h, c in rt.centers.items()}}
