@@ -26,7 +26,6 @@ Whatever the user must still decide gets a ``# TODO:`` comment in the file.
 
 from __future__ import annotations
 
-import json
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
@@ -35,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.errors import SimdexError
-from simdex.layout import FINGERS, HANDS, ROBOT_DIM
+from simdex.layout import FINGERS, HANDS
 from simdex.robot.embodiment import Embodiment
 
 MATCH_MIN = 0.5
@@ -401,6 +400,7 @@ def scaffold_embodiment(model: str | Path, dataset: str | Path | None = None,
         ``problems`` lists the frame-check errors of the written file (each also a TODO).
     """
     from simdex.robot.kinematics import compile_model
+    from simdex.robot.scaffold_toml import render
 
     emb, raw = _load(model)
     if out is not None and Path(out).exists() and not overwrite:
@@ -409,26 +409,47 @@ def scaffold_embodiment(model: str | Path, dataset: str | Path | None = None,
     hands = _hands(t, set(words(emb.model.stem)))
     mimic = _mimics([(emb.model, "")] + [(emb.path.parent / a.model, a.prefix)
                                           for a in emb.attach])
-    per = _hand_joints(t, hands)
-    feature, names, action, shape = "observation.state", [], "action", None
-    if dataset is not None:
-        from simdex.sources.lerobot import LeRobotDataset
+    feature, names, action, width = _dataset_names(dataset)
+    res = Scaffold(str(emb.model), str(out or ""),
+                   [(t.name[b], t.name[t.parent[b]]) for b in range(1, t.n)], t.joint_info,
+                   hands, feature if dataset is not None else "", width)
+    res.mapped = _map_joints(hands, _hand_joints(t, hands), mimic, names, feature)
+    res.text, res.todos = render(emb, raw, res, action, out)
+    if out is not None:
+        from simdex.io import atomic_write_bytes
 
-        info = LeRobotDataset.open(dataset).info
-        named = [f for f in info.get("features", {}) if feature_names(info, f)]
-        feature = "observation.state" if "observation.state" in named else (named or [feature])[0]
-        names = feature_names(info, feature)
-        feats = info.get("features", {})
-        shape = feats.get(feature, {}).get("shape")
-        action = "action" if feats.get("action", {}).get("shape") == shape else feature
-    res = Scaffold(str(emb.model), str(out or ""), [(t.name[b], t.name[t.parent[b]])
-                                                    for b in range(1, t.n)],
-                   t.joint_info, hands, feature if dataset is not None else "")
-    if isinstance(shape, list):
-        res.width = int(np.prod(shape))
-    matched = {j: (i, names[i]) for i, j, _ in match_names(names, [j for js in per.values()
-                                                                   for j in js
-                                                                   if j not in mimic])}
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(out, res.text.encode())
+        res.problems = _verify(Path(out))
+    return res
+
+
+def _dataset_names(dataset: str | Path | None) -> tuple[str, list[str], str, int]:
+    """(feature, its per-value names, the action feature, its width) of a dataset's
+    ``info.json``: ``observation.state`` when it names its values, else the first feature that
+    does; without a dataset ("observation.state", [], "action", 0)."""
+    if dataset is None:
+        return "observation.state", [], "action", 0
+    from simdex.sources.lerobot import LeRobotDataset
+
+    info = LeRobotDataset.open(dataset).info
+    feats = info.get("features", {})
+    named = [f for f in feats if feature_names(info, f)]
+    feature = "observation.state" if "observation.state" in named else (
+        named or ["observation.state"])[0]
+    shape = feats.get(feature, {}).get("shape")
+    action = "action" if feats.get("action", {}).get("shape") == shape else feature
+    width = int(np.prod(shape)) if isinstance(shape, list) else 0
+    return feature, feature_names(info, feature), action, width
+
+
+def _map_joints(hands: dict[str, HandProposal], per: dict[str, list[str]],
+                mimic: dict[str, tuple[str, float, float]], names: list[str],
+                feature: str) -> list[tuple[str, str, int]]:
+    """Fill each hand's joints (matched to ``names``, else numbered), unmapped joints with
+    hints, and coupled joints; return the (name, joint, index) matches."""
+    free_all = [j for js in per.values() for j in js if j not in mimic]
+    matched = {j: (i, names[i]) for i, j, _ in match_names(names, free_all)}
     k = 0
     for s, h in hands.items():
         free = [j for j in per[s] if j not in mimic]
@@ -441,7 +462,6 @@ def scaffold_embodiment(model: str | Path, dataset: str | Path | None = None,
             nums = _numbers(free)
             h.joints = [(j, feature, nums[j] if nums else k + n, "") for n, j in enumerate(free)]
             k += len(free)
-        res.mapped += [(name, j, i) for j, _, i, name in h.joints if name]
     taken = {i for h in hands.values() for _, _, i, n in h.joints if n}
     for h in hands.values():  # the closest names still free, below the matching threshold
         for j in h.unmapped:
@@ -450,14 +470,7 @@ def scaffold_embodiment(model: str | Path, dataset: str | Path | None = None,
             if top > 0:
                 h.hints[j] = " (maybe " + " or ".join(f"{names[i]} [{i}]" for i, v in sc.items()
                                                       if v == top) + "?)"
-    res.text, res.todos = _toml(emb, raw, res, action, out)
-    if out is not None:
-        from simdex.io import atomic_write_bytes
-
-        Path(out).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out, res.text.encode())
-        res.problems = _verify(Path(out))
-    return res
+    return [(name, j, i) for h in hands.values() for j, _, i, name in h.joints if name]
 
 
 def _verify(path: Path) -> list[str]:
@@ -469,109 +482,3 @@ def _verify(path: Path) -> list[str]:
         return [f.message for f in check_frame(emb) if f.severity == "error"]
     except SimdexError as e:
         return [str(e)]
-
-
-# ---------------------------------------------------------------------------------------------
-# The TOML.
-
-
-def _q(s: str) -> str:
-    return json.dumps(s)  # a TOML basic string for plain names
-
-
-def _rel(p: Path, out: str | Path | None) -> str:
-    import os
-
-    here = Path(out).resolve().parent if out else Path.cwd()
-    if os.path.commonpath([here, p.resolve()]) == os.sep:  # nothing shared: keep it absolute
-        return p.resolve().as_posix()
-    return Path(os.path.relpath(p.resolve(), here)).as_posix()
-
-
-def _toml(emb: Embodiment, raw: dict, res: Scaffold, action: str,
-          out: str | Path | None) -> tuple[str, int]:
-    todo = 0
-
-    def T(msg: str) -> str:
-        nonlocal todo
-        todo += 1
-        return f"# TODO: {msg}"
-
-    L = [f"# Embodiment scaffolded by `simdex robot new` from {Path(res.model).name}.",
-         "# Check it with `simdex robot check THIS.toml --dataset DATASET --pool POOL --out "
-         "check.png`;",
-         "# the schema is in docs/robots.md.",
-         f"name = {_q(str(raw.get('name', emb.model.stem)))}",
-         'kinematics = "mujoco"', f"model = {_q(_rel(emb.model, out))}",
-         f"base = {_q(str(raw.get('base', 'world')))}"]
-    if emb.base == "world" and not raw:
-        L.append(T("base: the body whose frame is the body-centred frame (the robot's torso or "
-                   "world for a fixed mount)"))
-    for a in emb.attach:
-        L += ["", "[[attach]]", f"model = {_q(_rel(emb.path.parent / a.model, out))}",
-              f"body = {_q(a.body)}", f"parent = {_q(a.parent)}",
-              f"pos = {list(a.pos)}", f"quat = {list(a.quat)}"]
-        if a.prefix:
-            L.append(f"prefix = {_q(a.prefix)}")
-    for s, h in res.hands.items():
-        L += ["", f"[hands.{s}]"]
-        if h.others:
-            L.append(T(f"other candidate hands on this side: {', '.join(h.others)}"))
-        L.append(T(f"side {s!r}: from the names; check it, and that the hand has all its "
-                   "fingers"))
-        L.append(T(f"wrist: {h.wrist} (palm {h.palm}); the wrist is the body where the hand "
-                   "meets the arm, 8-10 cm behind the knuckles on a human hand"
-                   + (f"; {h.wrist_note}" if h.wrist_note else "")))
-        L.append(f"wrist = {{ body = {_q(h.wrist)} }}")
-        how = ("from the names in each chain" if h.fingers_from == "names" else
-               "two jaws, named arbitrarily" if h.frame else
-               "from the geometry: the thumb's tip stands apart, the others along the knuckle "
-               "row from the thumb's side")
-        L.append(T(f"which chain is which finger ({how}); a tip is each chain's leaf body: give "
-                   "offset = [x, y, z] (m, in its frame) if the fingertip pad lies beyond it"))
-        L.append("tips = { " + ", ".join(f"{f} = {{ body = {_q(b)} }}"
-                                         for f, b in h.tips.items()) + " }")
-        if h.frame:
-            L.append(T("a two-finger hand: thumb is the jaw on the +z side (canonical), index "
-                       "the other; the frame comes from the wrist body's axes: forward (toward "
-                       "the jaws) and palm_normal, each one of x, y, z, -x, -y, -z"))
-            L.append('frame = { forward = "x", palm_normal = "z" }')
-        else:
-            side_k = "little" if "little" in h.knuckles else "ring"
-            L.append(T("knuckles: each finger's first body; pick bodies on the finger centre "
-                       "lines if these sit to one side" + (" (ring stands in for the missing "
-                                                           "little finger)" if side_k == "ring"
-                                                           else "")))
-            L.append("knuckles = { " + ", ".join(f"{k} = {{ body = {_q(b)} }}"
-                                                 for k, b in h.knuckles.items()) + " }")
-        L.append(T("joints: joint = feature[index] * scale + offset, in radians (metres for "
-                   "slides); set scale and offset where the dataset uses other units or zeros "
-                   "(simdex robot check --dataset shows each joint's range beside its limits)"))
-        if any(not name for *_, name in h.joints):
-            L.append(T(f"no dataset names matched: the indices into {h.joints[0][1]!r} follow "
-                       "the numbers in the joint names, else the model's order; set each to the "
-                       "dataset's column"))
-        L.append("joints = [")
-        for j, feat, i, name in h.joints:
-            note = f"  # {name}" if name else ""
-            L.append(f"  {{ joint = {_q(j)}, feature = {_q(feat)}, index = {i} }},{note}")
-        L.append("]")
-        if h.unmapped:
-            L.append(T("joints no dataset name matched (left at rest unless mapped): "
-                       + ", ".join(f"{j}{h.hints.get(j, '')}" for j in h.unmapped)))
-        if h.coupled:
-            L.append("coupled = [")
-            for j, src, mul, off in h.coupled:
-                L.append(f"  {{ joint = {_q(j)}, source = {_q(src)}, multiplier = {mul:g}, "
-                         f"offset = {off:g} }},")
-            L.append("]")
-    idx = sorted({i for h in res.hands.values() for _, _, i, _ in h.joints})[:ROBOT_DIM]
-    if 0 < res.width <= ROBOT_DIM:  # the dataset's whole state vector (as a policy reads it)
-        idx = list(range(res.width))
-    feat = next((j[1] for h in res.hands.values() for j in h.joints), "observation.state")
-    L += ["", "[robot_dims]",
-          T("the robot dims: the commanded joints (action) and the same joints measured "
-            "(state), at most 46"),
-          f"action = {{ feature = {_q(action if res.feature else 'action')}, indices = {idx} }}",
-          f"state = {{ feature = {_q(feat)}, indices = {idx} }}", ""]
-    return "\n".join(L), todo
