@@ -1,28 +1,12 @@
 """Embodiment files (TOML): how to get wrists, fingertips and robot dims out of a dataset.
 
-The schema is the one in ``docs/design.md`` ("Embodiment files"), with these extensions:
-
-- ``[[attach]]`` (mujoco only): further models (MJCF or URDF) attached into the main model with
-  ``MjSpec``, e.g. a hand on an arm's wrist link::
-
-      [[attach]]
-      model = "inspire_hand_right.urdf"   # relative to the TOML file
-      body = "R_hand_base_link"           # the attached model's root body
-      parent = "right_wrist_yaw_link"     # body of the main model it is mounted on
-      pos = [0.05, 0.0, 0.0]              # mount offset in the parent's frame, metres
-      quat = [0.0, 0.7071068, -0.7071068, 0.0]   # mount rotation (w, x, y, z)
-      prefix = ""                         # name prefix for the attached elements
-
-- ``kinematics = "poses"``: per hand ``wrist = { position = REF, rotation = REF }`` where
-  ``REF = { feature = "...", index = i }`` names 3 consecutive values for positions and
-  ``rotation.format`` one of "quat_wxyz" (4 values, default), "quat_xyzw", "rotvec" (3),
-  "matrix" (9, row-major); ``tips = { thumb = REF, ... }`` (3 values each) and ``knuckles`` either
-  REFs (averaged over the episode, in the native wrist frame) or constant ``[x, y, z]`` vectors in
-  the native wrist frame.
-- ``fps`` is not part of the file: it comes from the dataset.
+The schema, with every field, the canonical-wrist-frame conventions (five-, four- and two-finger
+hands, ``frame`` from a body's axes) and worked examples, is in ``docs/robots.md``; this module
+parses and validates it (:meth:`Embodiment.load`) and holds the frame checks' entry point
+(:func:`check_frame`). ``fps`` is not part of the file: it comes from the dataset.
 
 Built-in embodiments live in ``simdex/embodiments/<name>/`` (``embodiment.toml`` or
-``<name>.toml``) and are addressable by name: ``Embodiment.load("g1_inspire")``.
+``<name>.toml``) and are addressable by name: ``Embodiment.load("aloha")``.
 """
 
 from __future__ import annotations
