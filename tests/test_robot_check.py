@@ -120,6 +120,9 @@ def test_knuckles_on_two_coincident_bodies_fail(tmp_path, capsys):
     assert r.hands["left"].tips is None and r.hands["right"].tips is not None
     assert main(["robot", "check", str(toml)]) == 2
     assert "degenerate_frame" in capsys.readouterr().out
+    assert main(["-q", "robot", "check", str(toml)]) == 2  # quiet: still the reason, on stderr
+    got = capsys.readouterr()
+    assert got.out == "" and "degenerate_frame" in got.err and "coincide" in got.err
 
 
 def test_wrist_on_the_knuckle_row_fails(tmp_path):

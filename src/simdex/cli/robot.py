@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from simdex.cli.common import (
     add_engine_args,
     add_json,
@@ -138,10 +140,14 @@ def print_alignment(a: dict) -> None:
 
 
 def _check(args) -> int:
+    from simdex.cli import common
     from simdex.robot.check import check_embodiment
 
     r = check_embodiment(args.embodiment, dataset=args.dataset, pool=args.pool, out=args.out)
     emit(args, r.to_dict(), lambda: print_check(r))
+    if common.QUIET and not args.json:  # -q: the reasons still print
+        for f in r.errors:
+            print(f"simdex robot check: {f.code}: {f.message}", file=sys.stderr)
     return 0 if r.ok else 2
 
 
