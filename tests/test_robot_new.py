@@ -118,7 +118,9 @@ def test_cli(tmp_path, capsys):
     out = tmp_path / "leap.toml"
     model = str(LEAP / "leap_hand_right.urdf")
     assert main(["robot", "new", model, "--out", str(out)]) == 0
-    assert "wrist base" in capsys.readouterr().out and out.exists()
+    printed = capsys.readouterr().out
+    assert "wrist base" in printed and out.exists()
+    assert "22 bodies, 16 joints" in printed and "thumb_temp_base" in printed  # the listing
     assert main(["robot", "new", model, "--out", str(out)]) == 2  # never over a file
     assert "exists" in capsys.readouterr().err
     assert main(["robot", "new", model, "--out", str(out), "--overwrite", "--json"]) == 0

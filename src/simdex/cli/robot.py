@@ -207,9 +207,21 @@ def _new(args) -> int:
 
     def human() -> None:
         from rich.console import Console
+        from rich.table import Table
 
         c = Console()
-        c.print(f"{len(s.bodies)} bodies, {len(s.joints)} joints in {s.model}")
+        if not c.is_terminal:
+            c = Console(width=130)
+        t = Table(title=f"{len(s.bodies)} bodies, {len(s.joints)} joints in {s.model}")
+        for col in ("body", "parent", "joints (type, range)"):
+            t.add_column(col)
+        joints: dict[str, list[str]] = {}
+        for name, body, kind, rng in s.joints:
+            joints.setdefault(body, []).append(
+                f"{name} ({kind}" + (f", {rng[0]:.3g} .. {rng[1]:.3g})" if rng else ")"))
+        for body, parent in s.bodies:
+            t.add_row(body, parent, "; ".join(joints.get(body, [])))
+        c.print(t)
         for side, h in s.hands.items():
             c.print(f"{side}: wrist {h.wrist}; tips "
                     + ", ".join(f"{f} {b}" for f, b in h.tips.items()))
