@@ -12,7 +12,7 @@ $(BIN)/simdex: pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
 	# torch first and pinned: the CPU wheel; an unpinned torch pulls a multi-GB CUDA build
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,ray]'
+	$(BIN)/pip install -q -e '.[dev,ray,view]'
 	touch $(BIN)/simdex
 
 venv: $(BIN)/simdex
