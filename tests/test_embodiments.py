@@ -369,3 +369,54 @@ def test_feature_narrower_than_a_joint_index(tmp_path, capsys):
     assert code == 2 and len(err) == 1  # one line, before any episode is read
     assert "feature 'observation.state' is 7 wide; hands.right.joints[0]" in err[0]
     assert str(narrow) in err[0]
+
+
+def test_axes_from_directions_match_the_knuckle_rule():
+    """A frame from forward and palm-normal directions is the frame knuckles along those axes
+    give: right-handed for the right hand, the mirror for the left."""
+    from simdex.representation import axes_from_directions, canonical_axes
+
+    rng = np.random.default_rng(0)
+    Q = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    Q *= np.sign(np.linalg.det(Q))  # a proper rotation: the native axes of some wrist body
+    fwd, normal = Q[:, 0], Q[:, 1]
+    for side, z_sign in (("right", 1.0), ("left", -1.0)):
+        M = axes_from_directions(fwd, normal + 0.3 * fwd, side)  # normal made orthogonal
+        assert np.allclose(M[:, 0], fwd) and np.allclose(M[:, 1], normal)
+        assert np.linalg.det(M) == pytest.approx(z_sign)
+        z = M[:, 2]  # knuckles: middle ahead, index on +z, little on −z
+        K = canonical_axes(0.09 * fwd, 0.09 * fwd + 0.02 * z, 0.09 * fwd - 0.04 * z, side)
+        assert np.allclose(K, M)
+
+
+POSES = """name = "poses_hand"
+kinematics = "poses"
+[robot_dims]
+action = {{ feature = "action", indices = [0] }}
+state = {{ feature = "observation.state", indices = [0] }}
+[hands.right]
+tips = {{ index = {{ feature = "poses", index = 6 }} }}
+{frame}
+[hands.right.wrist]
+position = {{ feature = "poses", index = 0 }}
+rotation = {{ feature = "poses", index = 3, format = "rotvec" }}
+"""
+
+
+def test_poses_constant_knuckles_checked_at_load_and_frame_from_wrist_axes(tmp_path):
+    from simdex.representation import axes_from_directions
+    from simdex.robot.kinematics import poses_from_columns
+
+    p = tmp_path / "a.toml"
+    p.write_text(POSES.format(frame="knuckles = { middle = [0.09, 0, 0], index = [0.09, 0, 0], "
+                                    "little = [0.08, 0, -0.04] }"))
+    with pytest.raises(EmbodimentError, match="hands.right: knuckles middle and index coincide"):
+        Embodiment.load(p)
+    p.write_text(POSES.format(frame='frame = { forward = "z", palm_normal = "-x" }'))
+    emb = Embodiment.load(p)
+    cols = {"poses": np.zeros((4, 9)), "observation.state": np.zeros((4, 1))}
+    cols["poses"][:, 8] = 0.1  # the index tip 10 cm along the wrist's z: forward
+    _, tips, axes, mask = poses_from_columns(emb, cols)
+    M = axes_from_directions(np.array([0, 0, 1.0]), np.array([-1.0, 0, 0]), "right")
+    assert np.allclose(axes[1], M) and mask[1].tolist() == [False, True, False, False, False]
+    assert np.allclose(M.T @ tips[0, 1, 1], [0.1, 0, 0])  # in front, in the canonical frame

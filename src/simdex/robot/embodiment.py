@@ -251,18 +251,13 @@ def check_frame(emb: Embodiment, fk: Any = None) -> list[FrameFinding]:
 
     Returns
     -------
-    list of FrameFinding; empty for a ``poses`` embodiment whose knuckles come from the data
-    (those are checked at import).
+    list of FrameFinding; empty for a ``poses`` embodiment (constant knuckles are checked by
+    :meth:`Embodiment.load`, knuckles from the data per episode on import).
     """
-    from simdex.robot.kinematics import ForwardKinematics, _finding, knuckle_problems
+    from simdex.robot.kinematics import ForwardKinematics
 
-    if emb.kinematics == "poses":
-        out = []
-        for hand in emb.hands.values():
-            if hand.frame is None and all(r.kind == "const" for r in hand.knuckles.values()):
-                kn = {k: np.asarray(r.offset) for k, r in hand.knuckles.items()}
-                out += [_finding(hand.side, c, m) for c, m in knuckle_problems(kn)]
-        return out
+    if emb.kinematics == "poses":  # constant knuckles were checked by load, data ones on import
+        return []
     return list((fk or ForwardKinematics(emb, check=False)).findings)
 
 
@@ -501,6 +496,14 @@ def _parse(raw: dict, path: Path) -> Embodiment:
                 "%s: robot_dims names one source (%s) for both the target and the input; name "
                 "the commanded joints as robot_dims.action and the measured ones as "
                 "robot_dims.state", path, a_feat)
+    if poses:  # constant knuckles fix the frame now: a degenerate one fails at load
+        from simdex.robot.kinematics import knuckle_problems
+
+        for hand in hands.values():
+            if hand.frame is None and all(r.kind == "const" for r in hand.knuckles.values()):
+                kn = {k: np.asarray(r.offset) for k, r in hand.knuckles.items()}
+                for _, msg in knuckle_problems(kn):
+                    raise EmbodimentError(str(path), f"hands.{hand.side}: {msg}")
     return Embodiment(
         name=str(raw.get("name", path.stem)), kinematics=kin, path=path, model=model,
         base=str(raw.get("base", "world")), hands=hands,
