@@ -88,6 +88,7 @@ CASES = {
     "bad/empty_file.hdf5": (lambda r, p: (r / p).write_bytes(b""), "unreadable"),
     "bad/text_file.hdf5": (lambda r, p: (r / p).write_text("not hdf5"), "unreadable"),
     "bad/fifo.hdf5": (lambda r, p: os.mkfifo(r / p), "not a regular file (a FIFO)"),
+    "bad/0.hdf5": (lambda r, p: (r / p).mkdir(), "a folder, not an episode file; skipped"),
     "bad/video_mismatch.mp4": (lambda r, p: (_copy(r, "bad/video_mismatch.hdf5"), shutil.copy(
         EGODEX / "basic_pick_and_place/0.mp4", r / p)), "video has"),
     "bad/video_garbage.mp4": (lambda r, p: (_copy(r, "bad/video_garbage.hdf5"),

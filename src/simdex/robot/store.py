@@ -45,6 +45,7 @@ from simdex.robot.kinematics import (
     resample_poses,
     resample_times,
 )
+from simdex.robot.limits import invalidate_frames, joint_limit_violations, resampled_flags
 from simdex.sources.lerobot import LeRobotDataset, feature_array
 from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, shard_done, write_shard
 
@@ -172,9 +173,14 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
     info = ds.episode(index)
     notes = [] if notes is None else notes
     where = f"{ds.root}: episode {index}"
-    cols = _columns(emb, ds.episode_table(index), where)
+    table = ds.episode_table(index)
+    ds.check_widths(table, emb.features(), where, info.data_file)
+    cols = _columns(emb, table, where)
     n_in = len(next(iter(cols.values())))
     at = resample_times(n_in, ds.fps, where)
+    beyond = _beyond_limits(emb, fk, cols, where, notes)
+    if problem := ds.timestamp_problem(table):
+        notes.append((where, f"{problem}; resampled by fps, in frame_index order"))
     if len(at) < WINDOW:
         raise InputError(where, f"field length: {len(at)} frames at 30 Hz, shorter than one "
                                 f"{WINDOW}-frame window")
@@ -208,10 +214,35 @@ def episode_record(ds: LeRobotDataset, emb: Embodiment, fk: ForwardKinematics | 
     meta = {"episode_index": index, "data_file": info.data_file, "fps_source": ds.fps,
             "n_frames_source": n_in, "video_from": v_from, "video_to": v_to,
             "embodiment": emb.name}
-    return EpisodeRecord(path=f"episode_{index:06d}", task=info.task, instruction=info.task,
-                         session=ds.name, action=action, valid=valid, wrist=ret.wrist,
-                         video=video, confidence_known=False, metadata=meta, robot=robot,
-                         mask=mask, robot_state=state)
+    rec = EpisodeRecord(path=f"episode_{index:06d}", task=info.task, instruction=info.task,
+                        session=ds.name, action=action, valid=valid, wrist=ret.wrist,
+                        video=video, confidence_known=False, metadata=meta, robot=robot,
+                        mask=mask, robot_state=state)
+    if beyond.any():
+        invalidate_frames(rec, resampled_flags(beyond, at))
+    return rec
+
+
+def _beyond_limits(emb: Embodiment, fk: ForwardKinematics | None, cols: dict[str, np.ndarray],
+                   where: str, notes: list) -> np.ndarray:
+    """Source frames (n,) bool with a joint value beyond its limits by more than the margin
+    (:mod:`simdex.robot.limits`), noted in ``notes``; every frame beyond is an error."""
+    n = len(next(iter(cols.values())))
+    if fk is None:
+        return np.zeros(n, dtype=bool)
+    found, beyond = joint_limit_violations(emb, cols, fk.model)
+    if not found:
+        return beyond
+    said = found[0].describe(n)
+    if len(found) > 1:
+        said += "; also " + ", ".join(f"{v.feature!r}[{v.index}] ({v.joint}, {v.n_frames})"
+                                      for v in found[1:4])
+        said += f" and {len(found) - 4} more columns" if len(found) > 4 else ""
+    if beyond.all():
+        raise InputError(where, f"every frame is beyond the joint limits: {said}")
+    notes.append((where, f"{int(beyond.sum())} of {n} frames beyond the joint limits made "
+                         f"invalid: {said}"))
+    return beyond
 
 
 def import_shard(task: ImportTask) -> str:
@@ -380,7 +411,7 @@ class RobotStore(Store):
         manifest = build_store(out, "robot", settings, fingerprint, make_tasks, import_shard,
                                "robot import", source_root=str(ds.root),
                                inputs=lambda: _inputs(ds, emb), engine=engine, workers=workers,
-                               progress=progress, overwrite=overwrite,
+                               progress=progress, overwrite=overwrite, errors=ds.notes,
                                check=lambda ts: require_an_episode(ts, str(ds.root), "imported"))
         if manifest is None:
             return cls.open(out)

@@ -422,7 +422,7 @@ def find_episodes(root: Path, errors: list[tuple[str, str]] | None = None) -> li
 
     What cannot be an episode is appended to ``errors`` as ``(path, reason)`` and skipped: a
     folder that cannot be listed, a ``.hdf5`` that is not a regular file (a FIFO would hang the
-    reader), a name that is not valid UTF-8.
+    reader), a folder named ``*.hdf5``, a name that is not valid UTF-8.
     """
     import os
     import stat
@@ -457,6 +457,9 @@ def find_episodes(root: Path, errors: list[tuple[str, str]] | None = None) -> li
                                         "skipped"))
                 continue
             if is_dir:
+                if e.name.endswith(".hdf5"):  # named like an episode: say so, never silently
+                    errors.append((show(p), "a folder, not an episode file; skipped (what it "
+                                            "holds is searched like any folder)"))
                 walk(p)
                 continue
             if not e.name.endswith(".hdf5"):

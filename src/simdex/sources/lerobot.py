@@ -75,9 +75,45 @@ class EpisodeInfo:
     videos: dict[str, tuple[str, float, float]] = field(default_factory=dict)
 
 
+TIMESTAMP_TOL = 0.25
+"""A step between two frames' ``timestamp`` that differs from ``1 / fps`` by more than this
+fraction of it contradicts ``fps`` (a dropped or repeated frame, another rate)."""
+
+
 def _read_jsonl(path: Path) -> list[dict]:
+    """The JSON objects of a JSON-lines file, each with its line number under ``"__line__"``."""
     with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+        rows = [(k, json.loads(line)) for k, line in enumerate(f, 1) if line.strip()]
+    for k, r in rows:
+        if not isinstance(r, dict):
+            raise InputError(str(path), f"line {k}: expected a JSON object, found a "
+                                        f"{type(r).__name__}")
+    return [{**r, "__line__": k} for k, r in rows]
+
+
+def _unique_episodes(rows: list[dict], where: str, unit: str, notes: list) -> list[dict]:
+    """``rows`` without repeated ``episode_index`` values. An exact repeat (a line pasted twice)
+    is dropped and noted in ``notes`` as (where, reason); a repeat that differs is an error."""
+    first: dict[int, dict] = {}
+    repeats: dict[int, list[int]] = {}
+    for r in rows:
+        i = int(r["episode_index"])
+        if i not in first:
+            first[i] = r
+            continue
+        a = {k: v for k, v in first[i].items() if k != "__line__"}
+        b = {k: v for k, v in r.items() if k != "__line__"}
+        if a != b:
+            raise InputError(where, f"episode_index {i} is listed twice, differently "
+                                    f"({unit}s {first[i]['__line__']} and {r['__line__']})")
+        repeats.setdefault(i, [first[i]["__line__"]]).append(r["__line__"])
+    for i, at in repeats.items():
+        notes.append((where, f"episode_index {i} is listed {len(at)} times ({unit}s "
+                             f"{', '.join(map(str, at))}); imported once"))
+    if repeats:
+        log.warning("%s: %d episodes listed more than once; each imported once", where,
+                    len(repeats))
+    return list(first.values())
 
 
 class LeRobotDataset:
@@ -90,14 +126,17 @@ class LeRobotDataset:
     version : str               ``codebase_version`` ("v2.1", "v3.0", ...)
     fps : float
     episodes : list of EpisodeInfo, in ``episode_index`` order
+    notes : list of (path, reason)  metadata flagged but usable (an episode listed twice)
     """
 
-    def __init__(self, root: Path, info: dict, episodes: list[EpisodeInfo]):
+    def __init__(self, root: Path, info: dict, episodes: list[EpisodeInfo],
+                 notes: list[tuple[str, str]] | None = None):
         self.root = Path(root)
         self.info = info
         self.version = str(info.get("codebase_version", ""))
         self.fps = float(info.get("fps", 0))
         self.episodes = episodes
+        self.notes = list(notes or [])
 
     @property
     def name(self) -> str:
@@ -135,17 +174,25 @@ class LeRobotDataset:
             raise InputError(str(info_path), f"expected a JSON object, found a "
                                              f"{type(info).__name__}")
         version = str(info.get("codebase_version", ""))
+        if "fps" not in info:
+            raise InputError(str(info_path), "'fps' is missing (the frame rate, a number in "
+                                             "(0, 10000])")
         fps = info.get("fps")
         if isinstance(fps, bool) or not isinstance(fps, int | float) or not math.isfinite(fps) \
                 or not 0 < fps <= 10000:
             raise InputError(str(info_path), f"fps = {fps!r}: expected a number in (0, 10000]")
         if not isinstance(info.get("features", {}), dict):
             raise InputError(str(info_path), "'features' is not a JSON object")
+        chunks = info.get("chunks_size", 1000)
+        if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+            raise InputError(str(info_path), f"chunks_size = {chunks!r}: expected a positive "
+                                             "integer (episodes per chunk directory)")
+        notes: list[tuple[str, str]] = []
         try:
             if version in ("v2.0", "v2.1"):
-                episodes = _episodes_v21(root, info)
+                episodes = _episodes_v21(root, info, notes)
             elif version.startswith("v3."):
-                episodes = _episodes_v30(root, info)
+                episodes = _episodes_v30(root, info, notes)
             else:
                 raise InputError(str(info_path),
                                  f"codebase_version {version!r} is not supported (v2.1 or v3.0)")
@@ -156,7 +203,41 @@ class LeRobotDataset:
             raise InputError(str(root / "meta"), f"malformed episode metadata "
                                                  f"({type(e).__name__}: {e})") from None
         episodes.sort(key=lambda e: e.index)
-        return cls(root, info, episodes)
+        return cls(root, info, episodes, notes)
+
+    def check_widths(self, table: pa.Table, names, where: str, file: str = "") -> None:
+        """Raise :class:`InputError` when a column ``names`` reads holds another number of
+        values per frame than its ``shape`` in ``meta/info.json`` declares."""
+        for name in sorted(names):
+            shape = self.features.get(name, {}).get("shape")
+            if name not in table.column_names or not isinstance(shape, list) or not shape or \
+                    not all(isinstance(x, int) and not isinstance(x, bool) for x in shape):
+                continue
+            width = _width(table.column(name))
+            if width is not None and width != math.prod(shape):
+                in_file = f"data file {file}: " if file else ""
+                raise InputError(where, f"{in_file}field {name!r} has {width} values per "
+                                        f"frame, meta/info.json declares shape {shape}")
+
+    def timestamp_problem(self, table: pa.Table) -> str | None:
+        """How an episode's ``timestamp`` column contradicts ``fps``, or None (also when there
+        is no such column)."""
+        if "timestamp" not in table.column_names or table.num_rows < 2:
+            return None
+        try:
+            ts = feature_array(table, "timestamp")[:, 0]
+        except InputError:
+            return None
+        step = 1.0 / self.fps
+        steps = np.diff(ts)
+        off = ~(np.abs(steps - step) <= TIMESTAMP_TOL * step)
+        if not off.any():
+            return None
+        med = float(np.median(steps))
+        rate = f", {1 / med:.3g} Hz" if med > 0 else ""
+        return (f"timestamps contradict fps {self.fps:g} (meta/info.json): {int(off.sum())} of "
+                f"{len(steps)} steps differ from 1/fps = {step:.4g} s by more than "
+                f"{TIMESTAMP_TOL:.0%} (median step {med:.4g} s{rate})")
 
     def episode(self, index: int) -> EpisodeInfo:
         """The episode whose ``episode_index`` is ``index``."""
@@ -210,12 +291,23 @@ def _read_parquet(path: str, mtime_ns: int, size: int) -> pa.Table:
     return pq.read_table(path)
 
 
-def _episodes_v21(root: Path, info: dict) -> list[EpisodeInfo]:
+def _width(col: pa.ChunkedArray) -> int | None:
+    """Values per row of a column: 1 for scalars, the list length for lists (None when the
+    rows differ, which :func:`feature_array` reports)."""
+    if pa.types.is_fixed_size_list(col.type):
+        return col.type.list_size
+    if pa.types.is_list(col.type) or pa.types.is_large_list(col.type):
+        lens = pc.list_value_length(col.combine_chunks()).to_numpy(zero_copy_only=False)
+        return int(lens[0]) if len(lens) and (lens == lens[0]).all() else None
+    return 1
+
+
+def _episodes_v21(root: Path, info: dict, notes: list) -> list[EpisodeInfo]:
     ep_path, task_path = root / "meta" / "episodes.jsonl", root / "meta" / "tasks.jsonl"
     for p in (ep_path, task_path):
         if not p.exists():
             raise InputError(str(root), f"v2.1 layout: {p.relative_to(root)} is missing")
-    rows = _read_jsonl(ep_path)
+    rows = _unique_episodes(_read_jsonl(ep_path), str(ep_path), "line", notes)
     tasks = {int(t["task_index"]): str(t["task"]) for t in _read_jsonl(task_path)}
     chunks = int(info.get("chunks_size", 1000))
     data_t = info.get("data_path") or V21_DATA
@@ -250,7 +342,7 @@ def _tasks_v30(root: Path) -> dict[int, str]:
                     strict=True))
 
 
-def _episodes_v30(root: Path, info: dict) -> list[EpisodeInfo]:
+def _episodes_v30(root: Path, info: dict, notes: list) -> list[EpisodeInfo]:
     files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
     if not files:
         raise InputError(str(root), "v3.0 layout: no meta/episodes/chunk-*/file-*.parquet")
@@ -263,8 +355,9 @@ def _episodes_v30(root: Path, info: dict) -> list[EpisodeInfo]:
     data_t = info.get("data_path") or V30_DATA
     video_t = info.get("video_path") or V30_VIDEO
     vkeys = [k for k, f in info.get("features", {}).items() if f.get("dtype") == "video"]
+    rows = [{**r, "__line__": k} for k, r in enumerate(table.to_pylist(), 1)]
     out = []
-    for r in table.to_pylist():
+    for r in _unique_episodes(rows, str(root / "meta" / "episodes"), "row", notes):
         ep_tasks = r.get("tasks") or [tasks.get(r.get("task_index", -1), "")]
         videos = {}
         for k in vkeys:
