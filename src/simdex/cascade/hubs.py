@@ -84,3 +84,80 @@ def cap_hubs(anchor: np.ndarray, sample: np.ndarray, rank: np.ndarray, per_ancho
         np.add.at(count, s_idx[grant], 1)
         np.add.at(taken, a_idx[grant], 1)
     return chosen
+
+
+HUB_PROBE = 8192
+"""Anchors whose Stage I and II lists fit the hub correction (:func:`hub_pass`): every anchor of
+a run up to this many, else this many spread evenly over them (the statistics of a pool
+sample's nearest anchors need a sample of the anchors, not all of a million)."""
+
+
+def probe_anchors(anchors: np.ndarray) -> np.ndarray:
+    """The anchors :func:`hub_pass` measures: all, or :data:`HUB_PROBE` evenly spaced."""
+    if len(anchors) <= HUB_PROBE:
+        return anchors
+    return anchors[np.linspace(0, len(anchors) - 1, HUB_PROBE).round().astype(np.int64)]
+
+
+def plain_top(episodes: np.ndarray, cand: np.ndarray, per_scale: list, keep: int
+              ) -> np.ndarray:
+    """Each anchor's top ``keep`` samples (one per source episode) by Stage II's plain rank
+    sum, without a hub correction: the lists a correction is measured against.
+
+    ``episodes`` is the pool's ``sample_episode``; ``cand (a, K)`` and ``per_scale`` as in
+    :func:`simdex.cascade.ranking.batch_ranks`.
+    """
+    from simdex.cascade.ranking import batch_dedup, batch_ranks
+
+    n, _, rsum, _ = batch_ranks(per_scale, cand.shape[1])
+    order = np.argsort(rsum, axis=1, kind="stable")
+    r, j, _ = batch_dedup(order, np.asarray(episodes)[np.maximum(cand, 0)], n, keep)
+    return cand[r, order[r, j]]
+
+
+def hub_pass(anchors: np.ndarray, cfg, stage12, episodes: np.ndarray, n_indexed: int,
+             work, chunk: int = 512):
+    """The hub correction of a run (``cfg.hub``), fitted on its probe anchors; None for none.
+
+    ``stage12(ids)`` returns ``(cand (a, K), per_scale)`` of anchors ``ids``: Stage I's lists
+    and Stage II's distances (:func:`simdex.cascade.ranking.candidate_distances` per time
+    scale), the same code the batches run, locally or on Ray shards. The correction and its
+    record (``hub.json``: method, k, probe anchors, the hubness of the uncorrected lists) are
+    kept in ``work`` so a resumed run does not measure again. A run with fewer probe anchors
+    or indexed pool samples than ``cfg.hub_k`` falls back to no correction with a warning.
+    """
+    import json
+    import logging
+    from pathlib import Path
+
+    from simdex.cascade.ranking import HubScale, hub_entries
+    from simdex.io import atomic_write_json
+
+    if cfg.hub == "none" or "rank" not in cfg.stages:
+        return None
+    work = Path(work)
+    path, info_path = work / "hub.npz", work / "hub.json"
+    if path.exists() and info_path.exists():
+        return HubScale.load(path)
+    probe = probe_anchors(anchors)
+    if min(len(probe), n_indexed) < cfg.hub_k:
+        logging.getLogger(__name__).warning(
+            "hub correction %s needs at least hub_k=%d anchors and pool samples (here %d and "
+            "%d); ranking without it", cfg.hub, cfg.hub_k, len(probe), n_indexed)
+        atomic_write_json(info_path, {"method": "none", "requested": cfg.hub, "k": cfg.hub_k,
+                                      "fallback": True, "probe_anchors": int(len(probe))})
+        return None
+    ids, dist, plain = [], [], []
+    for i in range(0, len(probe), chunk):
+        cand, per_scale = stage12(probe[i:i + chunk])
+        s, d = hub_entries(cand, per_scale)
+        ids.append(s)
+        dist.append(d)
+        plain.append(plain_top(episodes, cand, per_scale, cfg.per_anchor))
+    scale = HubScale.fit(np.concatenate(ids), np.concatenate(dist), cfg.hub, cfg.hub_k)
+    scale.save(path)
+    info = {"method": cfg.hub, "k": cfg.hub_k, "fallback": False,
+            "probe_anchors": int(len(probe)), "samples_fitted": int(len(scale.samples)),
+            "uncorrected": hubness(np.concatenate(plain), n_indexed, len(probe))}
+    atomic_write_json(info_path, json.loads(json.dumps(info)))
+    return scale

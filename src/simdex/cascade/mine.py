@@ -82,6 +82,17 @@ class MineConfig:
         :func:`simdex.cascade.flow.rerank_order`
     max_anchor_share : no sample serves more than this share of the anchors in the mined subset
         (:mod:`simdex.cascade.hubs`; the next candidates refill the places); None: no cap
+    hub : the hub correction of Stage II's component distances before they are ranked
+        (:class:`simdex.cascade.ranking.HubScale`): "csls" (local scaling), "mp" (mutual
+        proximity) or "none"; fitted on the run's anchors before the batches
+        (:func:`simdex.cascade.hubs.hub_pass`). The cap (``max_anchor_share``) stays the
+        backstop on the mined subset
+    hub_k : the nearest anchors whose distances make a pool sample's local scale
+    relative_distances : Stage II compares each hand's component as ``‖a − x‖ / (‖a‖ + ‖x‖)``
+        (:func:`simdex.cascade.ranking.component_distances`), not as ``‖a − x‖``; local
+        engine only
+    skip_episode_starts : leave out of Stage I the pool windows that start before their
+        episode's hands settle (:func:`simdex.cascade.idle.episode_start`)
     max_pool_share : the mined subset holds at most this share of the pool's samples, the
         best-ranked kept (the paper mines 1.49M of 32M samples, "under 5 %": selective, not a
         re-draw of the pool); with ``budget`` the smaller cap holds. It binds where anchors'
@@ -106,6 +117,10 @@ class MineConfig:
     max_anchor_share: float | None = 0.05
     max_pool_share: float | None = 0.05
     rerank_weight: float = 0.05
+    hub: str = "none"
+    hub_k: int = 10
+    relative_distances: bool = False
+    skip_episode_starts: bool = False
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -128,6 +143,11 @@ class MineConfig:
             raise SimdexError(f"idle_thresholds must be 3 numbers >= 0, not {th}")
         object.__setattr__(self, "idle_thresholds", tuple(float(v) for v in th))
         check_number("rerank_weight", self.rerank_weight, minimum=0)
+        from simdex.cascade.ranking import HUB_METHODS
+
+        if self.hub not in HUB_METHODS:
+            raise SimdexError(f"hub must be one of {', '.join(HUB_METHODS)}, not {self.hub!r}")
+        check_int("hub_k", self.hub_k)
         if self.flow:  # a bad Stage III setting fails here, not after Stages I and II
             from simdex.cascade.flow import FlowConfig
 
@@ -203,8 +223,14 @@ def anchor_batches(robot: Store, cfg: MineConfig) -> tuple[np.ndarray, list[np.n
 
 def pool_include(pool: Store, cfg: MineConfig) -> np.ndarray | None:
     """Which pool samples Stage I may return, bool ``(n_samples,)``: the moving ones, or None
-    (all) with ``keep_idle``."""
-    return None if cfg.keep_idle else ~is_idle(pool.motion, cfg.idle_thresholds)
+    (all) with ``keep_idle``; without the episode-start windows with ``skip_episode_starts``."""
+    include = None if cfg.keep_idle else ~is_idle(pool.motion, cfg.idle_thresholds)
+    if cfg.skip_episode_starts:
+        from simdex.cascade.idle import episode_start
+
+        start = episode_start(pool)
+        include = ~start if include is None else include & ~start
+    return include
 
 
 def idle_counts(robot: Store, pool: Store, cfg: MineConfig) -> dict:
@@ -265,14 +291,18 @@ def _peak_bytes() -> int:
 
 
 def _batch_table(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
-                 scales: np.ndarray, keep: int) -> pa.Table:
+                 scales: np.ndarray, keep: int, hub=None) -> pa.Table:
     """Rows for one batch: per anchor, its kept candidates with recall and rank results.
 
     ``per_scale`` is ``distances``' result (per time scale, per anchor ``(pos, dist)``);
     each candidate keeps its best time scale; ranks after deduplication are positions in the
-    deduplicated list.
+    deduplicated list. ``hub`` (a :class:`simdex.cascade.ranking.HubScale`) corrects the
+    distances before they are ranked.
     """
     cand, rscore, prank, lrank = rec
+    if hub is not None:
+        per_scale = [[(pos, hub.correct(cand[i][pos], d)) for i, (pos, d) in enumerate(ps)]
+                     for ps in per_scale]
     n, ranks, rsum, which = batch_ranks(per_scale, cand.shape[1])
     order = np.argsort(rsum, axis=1, kind="stable")  # stage2_order: ties by Stage I order
     r, j, place = batch_dedup(order, pool.sample_episode[np.maximum(cand, 0)], n, keep)
@@ -287,7 +317,7 @@ def _batch_table(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
 
 
 def _batch_tables(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
-                  scales: np.ndarray, keep: int, threads: int) -> list[pa.Table]:
+                  scales: np.ndarray, keep: int, threads: int, hub=None) -> list[pa.Table]:
     """:func:`_batch_table` of runs of consecutive anchors on ``threads`` threads (its sorts
     release the GIL), in anchor order: the same rows as one call."""
     if len(anchors) < 2 * threads:
@@ -297,7 +327,7 @@ def _batch_tables(pool: Store, anchors: np.ndarray, rec: tuple, per_scale: list,
     def run(j: int) -> pa.Table:
         sl = slice(cuts[j], cuts[j + 1])
         return _batch_table(pool, anchors[sl], tuple(x[sl] for x in rec),
-                            [p[sl] for p in per_scale], scales, keep)
+                            [p[sl] for p in per_scale], scales, keep, hub)
 
     return thread_map(run, range(threads), threads)
 
@@ -325,23 +355,49 @@ RANK_BATCH = 512
 """Anchors whose Stage II features are held at once (about 1 GB for 512 × 1000 candidates)."""
 
 
-def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, cfg: MineConfig,
-               meter: _Meter) -> pa.Table:
-    with meter("recall"):
-        # one search for the whole batch: the index is scanned once per batch, not per anchor
-        desc = pose_descriptors(robot, anchors, fingers=recall.fingers)
-        rec = recall.search(desc, robot.sample_instruction(anchors), robot.embeddings)
-    if "rank" not in cfg.stages:
-        return _recall_only_table(anchors, pool, rec, cfg.keep)
+def _search(robot: Store, recall: Recall, anchors: np.ndarray) -> tuple:
+    # one search for the whole batch: the index is scanned once per batch, not per anchor
+    desc = pose_descriptors(robot, anchors, fingers=recall.fingers)
+    return recall.search(desc, robot.sample_instruction(anchors), robot.embeddings)
+
+
+def _local_distances(pool: Store, cfg: MineConfig, fingers: np.ndarray | None) -> Callable:
+    """Stage II's ``distances(a_feats, cand)`` in this process (:func:`ranked_table`)."""
     threads = cfg.threads or default_workers()
 
     def distances(a_feats: list, cand: np.ndarray) -> list:
         uniq, rows = distinct_candidates(cand)
         c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads,
-                                 fingers=recall.fingers)
-        return [candidate_distances(a, cand, rows, c_feat, threads=threads) for a in a_feats]
+                                 fingers=fingers)
+        return [candidate_distances(a, cand, rows, c_feat, threads=threads,
+                                    relative=cfg.relative_distances) for a in a_feats]
 
-    return ranked_table(robot, pool, anchors, rec, cfg, meter, distances, recall.fingers)
+    return distances
+
+
+def stage12(robot: Store, cfg: MineConfig, search: Callable, distances: Callable,
+            fingers: np.ndarray | None) -> Callable:
+    """``ids -> (cand, per_scale)``: Stage I's lists and Stage II's distances of anchors
+    ``ids``, unranked (:func:`simdex.cascade.hubs.hub_pass`)."""
+    rates = time_scales_of(robot, cfg)
+
+    def run(ids: np.ndarray) -> tuple:
+        cand = search(ids)[0]
+        a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
+                                   time_scale=r) for r in rates]
+        return cand, distances(a_feats, cand)
+
+    return run
+
+
+def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, cfg: MineConfig,
+               meter: _Meter, hub=None) -> pa.Table:
+    with meter("recall"):
+        rec = _search(robot, recall, anchors)
+    if "rank" not in cfg.stages:
+        return _recall_only_table(anchors, pool, rec, cfg.keep)
+    return ranked_table(robot, pool, anchors, rec, cfg, meter,
+                        _local_distances(pool, cfg, recall.fingers), recall.fingers, hub)
 
 
 PROCESS_MIN_ANCHORS = 8192
@@ -388,11 +444,26 @@ def _worker_init(robot_cls: type, robot_path: str, pool_cls: type, pool_path: st
     _WORKER.update(robot=robot, pool=pool, cfg=one, recall=recall)
 
 
-def _worker_part(anchors: np.ndarray) -> tuple[pa.Table, dict, dict]:
-    """Stages I and II of a run of consecutive anchors: its table, its stage times and peaks."""
+def _worker_part(anchors: np.ndarray, hub_path: str | None = None
+                 ) -> tuple[pa.Table, dict, dict]:
+    """Stages I and II of a run of consecutive anchors: its table, its stage times and peaks.
+    ``hub_path``: the run's hub correction (``hub.npz``), loaded once per worker."""
+    from simdex.cascade.ranking import HubScale
+
     w, meter = _WORKER, _Meter()
-    table = _run_batch(w["robot"], w["pool"], w["recall"], anchors, w["cfg"], meter)
+    if hub_path is not None and w.get("hub_path") != hub_path:
+        w.update(hub_path=hub_path, hub=HubScale.load(hub_path))
+    table = _run_batch(w["robot"], w["pool"], w["recall"], anchors, w["cfg"], meter,
+                       w.get("hub") if hub_path else None)
     return table, meter.time, meter.peak
+
+
+def _worker_stage12(anchors: np.ndarray) -> tuple:
+    """:func:`stage12` of anchors in a worker (the hub pass)."""
+    w = _WORKER
+    f = w["recall"].fingers
+    return stage12(w["robot"], w["cfg"], lambda ids: _search(w["robot"], w["recall"], ids),
+                   _local_distances(w["pool"], w["cfg"], f), f)(anchors)
 
 
 class _BatchProcesses:
@@ -431,11 +502,20 @@ class _BatchProcesses:
     def __exit__(self, *exc) -> None:
         self.pool.shutdown(cancel_futures=True)
 
-    def submit(self, anchors: np.ndarray) -> list:
+    def submit(self, anchors: np.ndarray, hub_path: str | None = None) -> list:
         """Queue a batch: its runs of :data:`PART` consecutive anchors, each handed to the
         next free worker (so neither waits on the other, within a batch or between two)."""
-        return [self.pool.submit(_worker_part, anchors[i:i + PART])
+        return [self.pool.submit(_worker_part, anchors[i:i + PART], hub_path)
                 for i in range(0, len(anchors), PART)]
+
+    def stage12(self, anchors: np.ndarray) -> tuple:
+        """:func:`stage12` of anchors, split between the workers; parts in anchor order."""
+        parts = list(self.pool.map(_worker_stage12, [anchors[i:i + PART // 4] for i in
+                                                     range(0, len(anchors), PART // 4)]))
+        width = max(p[0].shape[1] for p in parts)
+        cand = np.concatenate([np.pad(c, ((0, 0), (0, width - c.shape[1])), constant_values=-1)
+                               for c, _ in parts])
+        return cand, [sum((p[1][s] for p in parts), []) for s in range(len(parts[0][1]))]
 
     def collect(self, futures: list, meter: _Meter) -> pa.Table:
         """A queued batch's table, once its parts are done. The wall time since the last batch
@@ -465,13 +545,14 @@ def _worker_ready_wait(_: int) -> int:
 
 def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg: MineConfig,
                  meter: _Meter, distances: Callable[..., list],
-                 fingers: np.ndarray | None = None) -> pa.Table:
+                 fingers: np.ndarray | None = None, hub=None) -> pa.Table:
     """Stage II of a batch in parts of :data:`RANK_BATCH` anchors, as the batch's table.
 
     ``distances(anchor_features, cand)`` returns, per time scale of ``anchor_features`` and per
     anchor, ``(pos, dist (4, k))`` for its Stage I candidates ``cand (a, K)``
     (:func:`simdex.cascade.ranking.candidate_distances`; the Ray engine computes them next to
-    the data). Each candidate keeps its best time scale.
+    the data). Each candidate keeps its best time scale; ``hub`` corrects the distances
+    (:func:`simdex.cascade.hubs.hub_pass`).
     """
     tables = []
     rates = time_scales_of(robot, cfg)
@@ -484,7 +565,7 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
                                        time_scale=r) for r in rates]
             per_scale = distances(a_feats, part[0])
             tables += _batch_tables(pool, ids, part, per_scale, scales, cfg.keep,
-                                    cfg.threads or default_workers())
+                                    cfg.threads or default_workers(), hub)
     return pa.concat_tables(tables)
 
 
@@ -629,6 +710,8 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     before = hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors)
     hubs = {"k": cfg.per_anchor, "cap": cap, "before": before,
             "after": hubness(s_col[chosen], n_items, n_anchors)}
+    if (work / "hub.json").exists():  # the correction, and the lists' hubness without it
+        hubs["correction"] = read_json(work / "hub.json")
     cands = candidates_table(table, robot, pool, cfg)
     mined = mined_table(table, pool, cfg)
     run = {
@@ -712,13 +795,24 @@ def _mine(robot, pool, out, cfg: MineConfig, progress: Progress | None,
                     log.warning("%s: the worker processes did not start (a script that calls "
                                 "simdex.mine outside `if __name__ == \"__main__\":` is re-run "
                                 "by each one); mining on threads in this process", out)
+        hub = None
+        if todo:
+            from simdex.cascade.hubs import hub_pass
+
+            run12 = runner.stage12 if runner else stage12(
+                robot, cfg, lambda ids: _search(robot, recall, ids),
+                _local_distances(pool, cfg, recall.fingers), recall.fingers)
+            with meter("hub"):
+                hub = hub_pass(anchors, cfg, run12, pool.sample_episode, len(recall.indexed),
+                               work)
+        hub_path = str(work / "hub.npz") if hub is not None else None
         # with workers, every batch is queued at once and written as soon as its parts are done
-        queued = {b: runner.submit(batches[b]) for b in todo} if runner else {}
+        queued = {b: runner.submit(batches[b], hub_path) for b in todo} if runner else {}
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():
                 table = (runner.collect(queued.pop(b), meter) if runner
-                         else _run_batch(robot, pool, recall, ids, cfg, meter))
+                         else _run_batch(robot, pool, recall, ids, cfg, meter, hub))
                 atomic_write_parquet(path, table)
             if progress:
                 progress("recall+rank", b + 1, len(batches))

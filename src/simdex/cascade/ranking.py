@@ -206,20 +206,30 @@ def _squared_distances(flat: np.ndarray, h: int, rows: np.ndarray, a: np.ndarray
 
 
 def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
-                        rows: np.ndarray | None = None) -> np.ndarray:
+                        rows: np.ndarray | None = None, relative: bool = False) -> np.ndarray:
     """Distances ``(4, k)`` (tr, rot, fg, ee) from anchor ``i`` to candidates.
 
     ``rows`` selects the candidates among ``cand``'s samples (default: all of them).
+    ``relative`` divides each hand's component distance by ``‖a‖ + ‖x‖`` (in [0, 1]): a still
+    window, near the origin of the speed and wrist-path components, is then no longer close
+    to every slow anchor (it sits at 1, the far end); ``MineConfig.relative_distances``.
     """
     valid = cand.valid if rows is None else cand.valid[rows]
     dist = np.zeros((4, len(valid)), dtype=np.float64)
+    idx = np.arange(len(valid)) if rows is None else np.asarray(rows, np.int64)
     for h, bit in enumerate((LEFT, RIGHT)):
         if not anchor.valid[i] & bit:
             continue  # a hand invalid in the anchor does not vote
-        sq = _squared_distances(cand.flat, h, np.arange(len(valid)) if rows is None
-                                else np.asarray(rows, np.int64), anchor.flat[i, h])
+        sq = _squared_distances(cand.flat, h, idx, anchor.flat[i, h])
+        d = np.sqrt(sq.T.astype(np.float64))
+        if relative:
+            zero = np.zeros(FEATURE_DIM, np.float32)
+            nx = np.sqrt(_squared_distances(cand.flat, h, idx, zero).T.astype(np.float64))
+            na = np.sqrt(_squared_distances(anchor.flat[i:i + 1], h, np.zeros(1, np.int64),
+                                            zero).T.astype(np.float64))
+            d = d / np.maximum(na + nx, 1e-9)
         miss = (valid & bit) == 0
-        dist += np.where(miss[None], np.inf, np.sqrt(sq.T))
+        dist += np.where(miss[None], np.inf, d)
     return dist
 
 
@@ -240,7 +250,7 @@ def distinct_candidates(cand_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, rows: np.ndarray,
-                        feats: MotionFeatures, threads: int = 1
+                        feats: MotionFeatures, threads: int = 1, relative: bool = False
                         ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Stage II distances for a batch of anchors.
 
@@ -251,6 +261,7 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, rows: np.n
     rows : int (a, K) each candidate's row in ``feats`` (:func:`distinct_candidates`)
     feats : features of the distinct candidates
     threads : anchors scored in parallel (numpy releases the GIL in the array work)
+    relative : :func:`component_distances`' ``relative``
 
     Returns
     -------
@@ -261,7 +272,7 @@ def candidate_distances(anchor: MotionFeatures, cand_ids: np.ndarray, rows: np.n
         pos = np.flatnonzero(cand_ids[i] >= 0)
         if anchor.available is not None and not anchor.available[i]:
             return pos, np.full((4, len(pos)), np.inf)
-        return pos, component_distances(anchor, i, feats, rows[i][pos])
+        return pos, component_distances(anchor, i, feats, rows[i][pos], relative)
 
     return thread_map(one, range(len(cand_ids)), threads)
 
@@ -431,3 +442,126 @@ def dedup_by_episode(order: np.ndarray, episodes: np.ndarray, keep: int) -> np.n
     """
     _, first = np.unique(episodes[order], return_index=True)
     return order[np.sort(first)][:keep]
+
+
+HUB_METHODS = ("none", "csls", "mp")
+"""Hub corrections of Stage II's component distances (:class:`HubScale`, ``MineConfig.hub``)."""
+
+
+def hub_entries(cand_ids: np.ndarray, per_scale: list[list[tuple[np.ndarray, np.ndarray]]]
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Every finite (anchor, candidate) pair of a batch as ``(sample (m,), dist (m, 4))``:
+    each component's distance at the anchor's best time scale for it.
+
+    Parameters
+    ----------
+    cand_ids : int (a, K) Stage I lists; per_scale : :func:`candidate_distances`' result per
+        time scale
+    """
+    ids, dist = [], []
+    for i, (pos, _) in enumerate(per_scale[0]):
+        d = np.min(np.stack([ps[i][1] for ps in per_scale]), axis=0)   # (4, k)
+        ok = np.isfinite(d).all(axis=0)
+        ids.append(cand_ids[i][pos][ok])
+        dist.append(d[:, ok].T)
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, 4))
+    return np.concatenate(ids).astype(np.int64), np.concatenate(dist)
+
+
+@dataclass
+class HubScale:
+    """Per pool sample and component, how close it sits to the anchors in general; Stage II
+    ranks what is left of a distance once that is taken out.
+
+    - ``"csls"`` (cross-domain similarity local scaling, Lample et al. 2018, as distances):
+      ``d' = 2 d(a, x) − r(x)``, ``r(x)`` the mean distance of ``x`` to its ``k`` nearest
+      anchors. A window close to every anchor (a hub) has a small ``r``, so only the anchors
+      closer to it than its usual neighbours keep it high. The anchor's own term, ``r(a)``
+      over its ``k`` nearest candidates, is one constant per anchor: it cannot change the
+      anchor's list, so it is left out.
+    - ``"mp"`` (mutual proximity, Schnitzer et al. 2012, its Gaussian form): ``d' = (d(a, x)
+      − μ(x)) / σ(x)`` over the anchors whose Stage I list holds ``x``: where this anchor
+      stands among the anchors that ``x`` is compared with.
+
+    A sample met by fewer than ``k`` anchors gets the median ``loc``/``spread`` of those
+    that were (too few pairs to tell it from a hub).
+
+    Attributes
+    ----------
+    samples : int64 (u,) sorted pool sample ids with their own statistics
+    loc, spread : float64 (u, 4); fallback_loc, fallback_spread : float64 (4,)
+    """
+
+    method: str
+    k: int
+    samples: np.ndarray
+    loc: np.ndarray
+    spread: np.ndarray
+    fallback_loc: np.ndarray
+    fallback_spread: np.ndarray
+
+    @classmethod
+    def fit(cls, sample: np.ndarray, dist: np.ndarray, method: str, k: int) -> HubScale:
+        """From the pairs of :func:`hub_entries` (every probed anchor's): ``sample (m,)``,
+        ``dist (m, 4)``. Deterministic (sorts only)."""
+        if method not in HUB_METHODS[1:]:
+            raise ValueError(f"hub method must be one of {HUB_METHODS[1:]}, not {method!r}")
+        sample = np.asarray(sample, np.int64)
+        uniq, inv, count = np.unique(sample, return_inverse=True, return_counts=True)
+        loc = np.zeros((len(uniq), 4))
+        spread = np.ones((len(uniq), 4))
+        for c in range(4):
+            d = dist[:, c]
+            if method == "csls":
+                o = np.lexsort((d, inv))                      # by sample, nearest first
+                g = inv[o]
+                place = np.arange(len(o)) - np.searchsorted(g, g, side="left")
+                near = place < k
+                loc[:, c] = np.bincount(g[near], d[o][near], len(uniq)) / np.maximum(
+                    np.minimum(count, k), 1)
+            else:
+                mu = np.bincount(inv, d, len(uniq)) / np.maximum(count, 1)
+                var = np.bincount(inv, (d - mu[inv]) ** 2, len(uniq)) / np.maximum(count, 1)
+                loc[:, c], spread[:, c] = mu, np.sqrt(var)
+        enough = count >= k
+        if enough.any():
+            f_loc, f_spread = np.median(loc[enough], axis=0), np.median(spread[enough], axis=0)
+        else:
+            f_loc, f_spread = np.zeros(4), np.ones(4)
+        # a spread near 0 (a sample all its anchors see alike) would blow its ratios up
+        spread = np.maximum(spread, 0.1 * f_spread + 1e-9)
+        keep = enough
+        return cls(method, int(k), uniq[keep], loc[keep], spread[keep], f_loc,
+                   np.maximum(f_spread, 1e-9))
+
+    def correct(self, ids: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        """Corrected distances ``(4, k)`` of candidates ``ids (k,)`` at ``dist (4, k)``
+        (``+inf`` stays ``+inf``)."""
+        ids = np.asarray(ids, np.int64)
+        j = np.minimum(np.searchsorted(self.samples, ids), max(len(self.samples) - 1, 0))
+        own = (self.samples[j] == ids) if len(self.samples) else np.zeros(len(ids), bool)
+        loc = np.where(own[:, None], self.loc[j] if len(self.samples) else 0.0,
+                       self.fallback_loc).T
+        if self.method == "csls":
+            return 2.0 * dist - loc
+        spread = np.where(own[:, None], self.spread[j] if len(self.samples) else 1.0,
+                          self.fallback_spread).T
+        return (dist - loc) / spread
+
+    def save(self, path) -> None:
+        import io
+
+        from simdex.io import atomic_write_bytes
+
+        buf = io.BytesIO()
+        np.savez(buf, method=np.array(self.method), k=np.array(self.k), samples=self.samples,
+                 loc=self.loc, spread=self.spread, fallback_loc=self.fallback_loc,
+                 fallback_spread=self.fallback_spread)
+        atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path) -> HubScale:
+        with np.load(path, allow_pickle=False) as z:
+            return cls(str(z["method"]), int(z["k"]), z["samples"], z["loc"], z["spread"],
+                       z["fallback_loc"], z["fallback_spread"])
