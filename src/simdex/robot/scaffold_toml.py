@@ -86,9 +86,12 @@ def _hand(h, T: Callable[[str], str]) -> list[str]:
     L.append("tips = { " + ", ".join(f"{f} = {{ body = {_q(b)} }}" for f, b in h.tips.items())
              + " }")
     if h.frame:
-        L.append(T("a two-finger hand: thumb is the jaw on the +z side (canonical), index the "
-                   "other; the frame comes from the wrist body's axes: forward (toward the "
-                   "jaws) and palm_normal, each one of x, y, z, -x, -y, -z"))
+        what = ("a two-finger hand: thumb is the jaw on the +z side (canonical), index the "
+                "other" if len(h.tips) == 2 else
+                f"{len(h.tips) - 1} fingers besides the thumb: no knuckle row (middle, index "
+                "and little or ring)")
+        L.append(T(f"{what}; the frame comes from the wrist body's axes: forward (toward the "
+                   "fingers) and palm_normal, each one of x, y, z, -x, -y, -z"))
         L.append('frame = { forward = "x", palm_normal = "z" }')
     else:
         ring = "ring" in h.knuckles
