@@ -135,14 +135,18 @@ def test_mining_reads_the_aligned_store(human_robot, real_pool, tmp_path, caplog
     raw = mine(RobotStore.open(path), real_pool, tmp_path / "noalign",
                MineConfig(**{**cfg.__dict__, "align": False}))
     assert raw["inputs"]["robot"]["aligned_to"] is None
-    # a pool the store was not aligned to: a warning naming both, the alignment still applied
+    # a pool the store was not aligned to: refused naming both, unless allow_stale_align
     other = copy.copy(real_pool)
     other.path = tmp_path / "elsewhere"
     from simdex.cascade.mine import _aligned
 
+    pool_id = {"path": str(other.path), "sha256": "f" * 64}
+    with pytest.raises(SimdexError, match="fitted on pool .*; this pool .*elsewhere.* differs"):
+        _aligned(RobotStore.open(path), other, pool_id, cfg)
     with caplog.at_level(logging.WARNING):
-        _aligned(RobotStore.open(path), other, {"sha256": "x"}, cfg)
-    assert "not to the pool mined here" in caplog.text
+        _aligned(RobotStore.open(path), other, pool_id,
+                 MineConfig(**{**cfg.__dict__, "allow_stale_align": True}))
+    assert "applied anyway (--allow-stale-align)" in caplog.text
 
 
 def test_pool_without_the_robots_hand_is_a_clear_error(human_robot, real_pool):

@@ -11,7 +11,9 @@ from conftest import EGODEX, copy_episodes
 from simdex.cascade.mine import MineConfig, mine
 from simdex.cascade.recall import RecallConfig
 from simdex.errors import SimdexError
+from simdex.io import read_json
 from simdex.pool import Pool
+from simdex.store import write_sealed
 
 ALL = sorted(p.relative_to(EGODEX).as_posix() for p in EGODEX.rglob("*.hdf5"))
 FIRST, LATER = ALL[:8], ALL[8:]  # the later ones sort after: a union build has the same order
@@ -72,8 +74,7 @@ def test_adding_again_skips_and_a_changed_file_is_an_error(grown, tmp_path):
     root = tmp_path / "root2"
     shutil.copytree(src, root)
     m = work / "manifest.json"
-    m.write_text(m.read_text().replace(f'"source_root": "{src}"', f'"source_root": "{root}"'))
-    # the manifest changed: the store's checksums still hold (they cover the other files)
+    write_sealed(m, {**read_json(m), "source_root": str(root)})  # as if moved, resealed
     target = root / LATER[0]
     data = bytearray(target.read_bytes())
     data[-1] ^= 1

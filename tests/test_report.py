@@ -22,6 +22,7 @@ from simdex.cascade.run import Run
 from simdex.cli import main
 from simdex.errors import SimdexError
 from simdex.report.page import choose_anchors, write_report
+from simdex.store import write_sealed
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 VIEWPORT = (1366, 900)  # a laptop screen
@@ -246,7 +247,7 @@ def test_unreadable_videos_are_listed_not_fatal(run_dir, real_pool, tmp_path):
             (root / rel).write_bytes(b"not a video")
     manifest = json.loads((pool / "manifest.json").read_text())
     manifest["source_root"] = str(root)
-    (pool / "manifest.json").write_text(json.dumps(manifest))
+    write_sealed(pool / "manifest.json", manifest)  # a pool moved away from its videos
     index = write_report(run_dir, tmp_path / "rep", anchors=1, pool=pool)
     html = index.read_text()
     listed = re.search(r"videos this report could not read: (\d+)", html)

@@ -12,13 +12,13 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 import pytest
 import torch
 
+from simdex.cascade.mine import publish_run
 from simdex.errors import InputError, SimdexError
 from simdex.layout import ACTION_DIM, HORIZON, ROBOT_DIM, SHARED_DIM, delta_slice, finger_slice
-from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, write_shard
+from simdex.store import LEFT, RIGHT, EpisodeRecord, Store, assemble, write_sealed, write_shard
 from simdex.train.data import (
     HUMAN_STREAM,
     ROBOT_STREAM,
@@ -88,12 +88,14 @@ def data(tmp_path_factory) -> dict[str, Path]:
              "heldout": _store(root, "heldout", "robot", 2, 45, 1),
              "pool": _store(root, "pool", "pool", 4, 50, 2)}
     run = root / "run"
-    run.mkdir()
-    pq.write_table(pa.table({"episode": pa.array([0, 1, 1, 3, 7], pa.int32()),
-                             "start_frame": pa.array([0, 5, 12, 19, 0], pa.int64()),
-                             "best_rank": [0, 1, 2, 3, 4], "n_anchors": [1] * 5,
-                             "score": [0.9, 0.8, 0.7, 0.6, 0.5]}), run / "mined.parquet")
-    (run / "run.json").write_text(json.dumps({"inputs": {"pool": {"path": str(paths["pool"])}}}))
+    # a finished run (readers verify it) whose last row names no sample of the pool
+    publish_run(run, {"mined.parquet": pa.table({
+        "episode": pa.array([0, 1, 1, 3, 7], pa.int32()),
+        "start_frame": pa.array([0, 5, 12, 19, 0], pa.int64()),
+        "best_rank": [0, 1, 2, 3, 4], "n_anchors": [1] * 5,
+        "score": [0.9, 0.8, 0.7, 0.6, 0.5]})},
+        {"format": "simdex-run", "version": 1, "kind": "random", "counts": {"mined": 5},
+         "inputs": {"pool": {"path": str(paths["pool"])}}})
     paths["run"] = run
     return paths
 
@@ -225,9 +227,9 @@ def test_human_playback_follows_the_robot_stores_speed_ratio(data, tmp_path):
     aligned = tmp_path / "aligned"
     shutil.copytree(data["robot"], aligned)
     m = json.loads((aligned / "manifest.json").read_text())
-    (aligned / "manifest.json").write_text(json.dumps({**m, "alignment": {"speed_ratio": 3.9}}))
+    write_sealed(aligned / "manifest.json", {**m, "alignment": {"speed_ratio": 3.9}})
     assert human_playback(Store.open(aligned), TrainConfig()) == 3.9
-    (aligned / "manifest.json").write_text(json.dumps({**m, "alignment": {"speed_ratio": 0.6}}))
+    write_sealed(aligned / "manifest.json", {**m, "alignment": {"speed_ratio": 0.6}})
     assert human_playback(Store.open(aligned), TrainConfig()) == 1.0  # never sped up
     for bad in ("fast", 0.5, True):
         with pytest.raises(SimdexError, match="human_playback"):

@@ -137,7 +137,11 @@ class Lock:
 
 @contextmanager
 def claim(out: str | Path, kind: str, overwrite: bool = False) -> Iterator[Path]:
-    """Lock ``out``, check what it holds, recover an interrupted swap; yields the staging path."""
+    """Lock ``out``, check what it holds, recover an interrupted swap; yields the staging path.
+
+    A run is written in place, not swapped in: with ``overwrite``, whatever else ``out`` held
+    is removed once the body has finished (the old contents stay until then), so the run
+    directory holds nothing unknown (:func:`clear_non_run`)."""
     out = Path(out)
     lock = Lock(out)
     lock.acquire()
@@ -145,8 +149,31 @@ def claim(out: str | Path, kind: str, overwrite: bool = False) -> Iterator[Path]
         recover_swap(out)
         check_target(out, kind, overwrite)
         yield staging_dir(out)
+        if kind == "run" and overwrite:
+            clear_non_run(out)
     finally:
         lock.release()
+
+
+def clear_non_run(out: Path) -> list[str]:
+    """Remove every entry of the run directory ``out`` that is not a run's own (its tables and
+    :attr:`simdex.cascade.run.Run.KNOWN`), hidden ones included; returns their names."""
+    from simdex.cascade.run import Run
+
+    out = Path(out)
+    if not out.is_dir():
+        return []
+    own = set(Run.TABLES) | set(Run.KNOWN)
+    gone = sorted(p.name for p in out.iterdir() if p.name not in own)
+    for name in gone:
+        p = out / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        else:
+            p.unlink()
+    if gone:
+        log.info("%s: removed what --overwrite replaced: %s", out, ", ".join(gone))
+    return gone
 
 
 def recover_swap(out: Path) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 
 from simdex.errors import InputError, SimdexError, check_int
 from simdex.io import atomic_write_json, read_json, sha256_file
+from simdex.layout import WINDOW
 from simdex.sources.egodex import (
     POSITION_BOUND_M,
     EgoDexConfig,
@@ -173,7 +174,8 @@ class Pool(Store):
         log.info("pool build: %d episodes", len(paths))
         build_store(out, "pool", settings, fingerprint, make_tasks, build_shard, "pool build",
                     source_root=str(root), engine=engine, workers=workers, progress=progress,
-                    check=lambda tasks: require_an_episode(tasks, str(root), "read"),
+                    check=lambda tasks: (require_an_episode(tasks, str(root), "read"),
+                                         require_a_sample(tasks, str(root))),
                     errors=rejected, overwrite=overwrite)
         return cls.open(out)
 
@@ -197,7 +199,7 @@ class Pool(Store):
         """
         from simdex.build import digest, file_stat, run_shards
         from simdex.outdir import claim, ensure_free_space, swap_into_place
-        from simdex.store import assemble, store_checksum
+        from simdex.store import assemble, store_checksum, write_sealed
 
         pool = Path(pool)
         base = cls.open(pool)
@@ -264,7 +266,7 @@ class Pool(Store):
             manifest["grown_from"] = {"sha256": store_checksum(base),
                                       "n_samples": base.n_samples,
                                       "n_episodes": base.n_episodes}
-            atomic_write_json(staging / "manifest.json", manifest)
+            write_sealed(staging / "manifest.json", manifest)
             fingerprint = {**built, **{_stored_path((r / q).resolve(), src_root):
                                        file_stat(r / q) for r, q in new}}
             atomic_write_json(staging / "build.json", {"fingerprint": fingerprint})
@@ -302,6 +304,16 @@ class Pool(Store):
                 self.errors.column("path").to_pylist(), self.errors.column("reason").to_pylist(),
                 strict=True)],
         }
+
+
+def require_a_sample(tasks, where: str) -> None:
+    """Refuse to assemble a pool without a single sample: every episode read is shorter than
+    one window (an empty pool is an error, not a result)."""
+    lengths = [m["n_frames"] for t in tasks for m in read_json(Path(t.out) / "episodes.json")]
+    if lengths and max(lengths) < WINDOW:
+        raise InputError(where, f"no sample: the {len(lengths)} episode(s) read are all shorter "
+                                f"than one {WINDOW}-frame window (longest {max(lengths)} frames), "
+                                "so the pool would be empty (stopped; nothing was replaced)")
 
 
 def _stored_path(absolute: Path, src_root: Path) -> str:

@@ -482,8 +482,82 @@ def assemble(out: Path, shard_dirs: list[Path], kind: str, settings: dict, input
         "settings": settings, "inputs": dict(sorted(inputs.items())),
         "files": file_checksums(out),
     }
-    atomic_write_json(out / "manifest.json", manifest)
-    return manifest
+    return write_sealed(out / "manifest.json", manifest)
+
+
+# ---------------------------------------------------------------------------------------------
+# Self-checksums of manifests and run records.
+
+SEAL = "self_sha256"
+"""The key under which ``manifest.json`` and ``run.json`` carry the sha256 of their own
+canonical content (:func:`canonical_sha256`): a hand edit of any field is caught on open."""
+
+
+def canonical_sha256(record: dict) -> str:
+    """sha256 of ``record`` without its :data:`SEAL` key, as compact JSON with sorted keys (the
+    content, not the bytes: re-indenting the file keeps it)."""
+    import hashlib
+
+    body = {k: v for k, v in record.items() if k != SEAL}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def seal(record: dict) -> dict:
+    """``record`` (JSON-able) with its :data:`SEAL` set to its canonical checksum."""
+    plain = json.loads(json.dumps(record))  # tuples to lists etc.: what a reader will parse
+    return {**plain, SEAL: canonical_sha256(plain)}
+
+
+def write_sealed(path: Path, record: dict) -> dict:
+    """Write ``record`` sealed (:func:`seal`) to ``path`` atomically; returns what was written.
+    Every writer of a ``manifest.json`` or ``run.json`` goes through here."""
+    sealed = seal(record)
+    atomic_write_json(path, sealed)
+    return sealed
+
+
+_UNSEALED_WARNED: set[str] = set()
+
+
+def check_seal(path: Path, record: dict, remedy: str) -> bool:
+    """Check ``record`` (read from ``path``) against its :data:`SEAL`: True when it matches,
+    False when it has none (written by a simdex before self-checksums: opened, with a warning
+    once per file and process, its counts still checked against the arrays by the caller);
+    :class:`StoreError` when it differs (the file was edited after it was written)."""
+    want = record.get(SEAL)
+    if want is None:
+        if str(path) not in _UNSEALED_WARNED:
+            _UNSEALED_WARNED.add(str(path))
+            log.warning("%s: no self-checksum (written by an earlier simdex); its counts are "
+                        "checked against the data, its other fields cannot be (%s to record "
+                        "one)", path, remedy)
+        return False
+    if want != canonical_sha256(record):
+        raise StoreError(f"{path}: its content does not match its self-checksum (edited after "
+                         f"it was written; {remedy})")
+    return True
+
+
+def unknown_files(root: Path, listed, known: tuple[str, ...] = ()) -> list[str]:
+    """Files under ``root`` that are neither in ``listed`` (relative paths) nor under one of the
+    ``known`` top-level entries (the record itself, caches with their own checks), sorted:
+    what a store or run holds that is not part of it (never read; ``simdex verify`` names them
+    and ``--strict`` fails on them)."""
+    import os
+
+    root = Path(root)
+    listed = set(listed)
+    out = []
+    for dirpath, dirnames, filenames in os.walk(root):
+        rel_dir = Path(dirpath).relative_to(root)
+        if rel_dir == Path("."):
+            dirnames[:] = [d for d in dirnames if d not in known]
+        for name in filenames:
+            rel = (rel_dir / name).as_posix()
+            if rel not in listed and not (rel_dir == Path(".") and name in known):
+                out.append(rel)
+    return sorted(out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -536,9 +610,25 @@ class Store:
     """Stores up to this size are checked against their checksums on every open (sha256 runs at
     about 1.1 GB/s here, so 0.25 s at most); larger ones check sizes only unless ``verify``."""
 
+    REQUIRED = ("episodes.parquet", "errors.parquet", "instructions.parquet", "embeddings.npy",
+                "frames/action.npy", "frames/valid.npy", "frames/wrist.npy",
+                "samples/episode.npy", "samples/start.npy", "samples/valid.npy")
+    """Files every store's manifest lists (a robot store's adds :attr:`ROBOT_FILES`)."""
+    ROBOT_FILES = ("frames/robot.npy", "frames/mask.npy")
+    KNOWN = ("manifest.json", "build.json", "indexes")
+    """Entries of a store directory that its ``files`` table does not list but that are its own:
+    the manifest, the build record and the persisted pose indexes (which check themselves,
+    :mod:`simdex.cascade.index_cache`). Anything else unlisted is unknown and never read."""
+
     def __init__(self, path: Path, manifest: dict):
         self.path = Path(path)
         self.manifest = manifest
+        listed = manifest.get("files", {})
+
+        def optional(rel: str) -> np.ndarray | None:
+            # only files the manifest lists are read: a stray copy is never loaded
+            return load_npy(self.path / rel) if rel in listed else None
+
         f, s = self.path / "frames", self.path / "samples"
         self.action = load_npy(f / "action.npy")          # (n_frames, 42) float16
         self.valid = load_npy(f / "valid.npy")            # (n_frames,) uint8
@@ -550,16 +640,18 @@ class Store:
         self.episodes = pq.read_table(self.path / "episodes.parquet")
         self.errors = pq.read_table(self.path / "errors.parquet")
         self.instructions = pq.read_table(self.path / "instructions.parquet")
-        self.robot = load_npy(f / "robot.npy") if (f / "robot.npy").exists() else None
-        self.mask = load_npy(f / "mask.npy") if (f / "mask.npy").exists() else None
-        self.robot_state = (load_npy(f / "robot_state.npy")
-                            if (f / "robot_state.npy").exists() else None)
-        self._motion: np.ndarray | None = None
+        self.robot = optional("frames/robot.npy")
+        self.mask = optional("frames/mask.npy")
+        self.robot_state = optional("frames/robot_state.npy")
+        self._motion: np.ndarray | None = optional("samples/motion.npy")
+        self.sealed = SEAL in manifest
 
     @classmethod
     def open(cls, path: str | Path, verify: bool | None = None) -> Store:
         """Open a store. ``verify`` True checks every file's sha256, False only sizes; None
-        (default) checks checksums for stores up to :attr:`VERIFY_ON_OPEN_BYTES`.
+        (default) checks checksums for stores up to :attr:`VERIFY_ON_OPEN_BYTES`. Always: the
+        manifest against its self-checksum, every listed file's size, and the manifest's counts
+        against the arrays. Only listed files are read; others are logged by name.
 
         Raises :class:`StoreError` (one line naming the file) for a missing, truncated,
         tampered or foreign store."""
@@ -578,41 +670,98 @@ class Store:
         if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
             raise StoreError(f"{path}: format {manifest.get('format')!r} version "
                              f"{manifest.get('version')!r}, expected {FORMAT!r} {VERSION}")
+        check_seal(mpath, manifest, remedy="rebuild the store")
         if cls.kind is not None and manifest.get("kind") != cls.kind:
             raise StoreError(f"{path}: a {manifest.get('kind')} store, expected a {cls.kind} "
                              "store")
         check_listed(path, mpath, manifest.get("files"), verify, cls.VERIFY_ON_OPEN_BYTES,
                      remedy="rebuild the store")
+        need = cls.REQUIRED + (cls.ROBOT_FILES if manifest.get("kind") == "robot" else ())
+        missing = [f for f in need if f not in manifest["files"]]
+        if missing:
+            raise StoreError(f"{mpath}: does not list {missing[0]} (incomplete or edited "
+                             "manifest; rebuild the store)")
         try:
-            return cls(path, manifest)
+            store = cls(path, manifest)
         except (OSError, ValueError, KeyError) as e:
             raise StoreError(f"{path}: unreadable store ({type(e).__name__}: {e})") from None
+        store.check_counts()
+        extra = store.unknown_files()
+        if extra:
+            log.warning("%s: %d file(s) the manifest does not list, not read: %s", path,
+                        len(extra), ", ".join(extra[:5]) + (" …" if len(extra) > 5 else ""))
+        return store
+
+    def unknown_files(self) -> list[str]:
+        """Files in the store directory that its manifest does not list (never read)."""
+        return unknown_files(self.path, self.manifest.get("files", {}), self.KNOWN)
+
+    def check_counts(self) -> None:
+        """The manifest's counts and the episode table against the arrays' shapes:
+        :class:`StoreError` naming the count and the file on any disagreement."""
+        m, mpath = self.manifest, self.path / "manifest.json"
+        e = self.episodes
+        n_frames, n_samples = len(self.action), len(self.sample_episode)
+
+        def bad(what: str) -> StoreError:
+            return StoreError(f"{mpath}: {what} (edited or damaged; rebuild the store)")
+
+        for name, got, where in (
+                ("n_episodes", e.num_rows, "episodes.parquet"),
+                ("n_frames", n_frames, "frames/action.npy"),
+                ("n_samples", n_samples, "samples/episode.npy"),
+                ("n_errors", self.errors.num_rows, "errors.parquet"),
+                ("n_instructions", self.instructions.num_rows, "instructions.parquet")):
+            if name in m and m[name] != got:
+                raise bad(f"{name} says {m[name]!r}, {where} holds {got:,}")
+        frame_arrays = {"frames/valid.npy": self.valid, "frames/wrist.npy": self.wrist,
+                        "frames/robot.npy": self.robot, "frames/mask.npy": self.mask,
+                        "frames/robot_state.npy": self.robot_state}
+        sample_arrays = {"samples/start.npy": self.sample_start,
+                         "samples/valid.npy": self.sample_valid, "samples/motion.npy": self._motion}
+        for arrays, n, ref in ((frame_arrays, n_frames, "frames/action.npy"),
+                               (sample_arrays, n_samples, "samples/episode.npy")):
+            for rel, a in arrays.items():
+                if a is not None and len(a) != n:
+                    raise bad(f"{rel} has {len(a):,} rows, {ref} has {n:,}")
+        if len(self.embeddings) != self.instructions.num_rows:
+            raise bad(f"embeddings.npy has {len(self.embeddings):,} rows for "
+                      f"{self.instructions.num_rows:,} instructions")
+        if e.num_rows and "n_frames" in e.column_names and "n_samples" in e.column_names:
+            ef, es = (int(np.asarray(e.column(c).to_numpy()).sum()) for c in ("n_frames",
+                                                                              "n_samples"))
+            if (ef, es) != (n_frames, n_samples):
+                raise bad(f"episodes.parquet sums to {ef:,} frames and {es:,} samples, the "
+                          f"arrays hold {n_frames:,} and {n_samples:,}")
+            short = int((np.asarray(e.column("n_frames").to_numpy()) < WINDOW).sum())
+            if m.get("n_short_episodes", short) != short:
+                raise bad(f"n_short_episodes says {m['n_short_episodes']!r}, episodes.parquet "
+                          f"has {short:,}")
 
     def verify(self) -> None:
         """Check every file against the sha256 written at assembly (:class:`StoreError` if not)."""
         check_files(self.path, self.manifest["files"], checksums=True)
 
     # -- sizes ----------------------------------------------------------------------------
+    # counts come from the data (the manifest's are checked against them on open)
     @property
     def n_episodes(self) -> int:
-        return self.manifest["n_episodes"]
+        return self.episodes.num_rows
 
     @property
     def n_frames(self) -> int:
-        return self.manifest["n_frames"]
+        return len(self.action)
 
     @property
     def n_samples(self) -> int:
-        return self.manifest["n_samples"]
+        return len(self.sample_episode)
 
     @property
     def motion(self) -> np.ndarray:
         """``(n_samples, 3)`` float32 motion energy of each window (:func:`window_motion`):
         ``samples/motion.npy``, or computed once for a store written before it existed."""
         if self._motion is None:
-            path = self.path / "samples" / "motion.npy"
-            self._motion = (load_npy(path) if path.exists() else
-                            window_motion(self.action, self.sample_start, self.sample_valid))
+            self._motion = window_motion(self.action, self.sample_start, self.sample_valid)
         return self._motion
 
     def column(self, name: str) -> np.ndarray:

@@ -15,8 +15,10 @@ from test_lerobot import copy_v21  # noqa: E402
 
 from simdex.cli import main  # noqa: E402
 
-GOOD = ["lock_unlock_key/9", "charge_uncharge_airpods/45"]
-"""The two smallest real episodes: every damaged root also holds them, and they must survive."""
+GOOD = ["lock_unlock_key/9", "vertical_pick_place/49"]
+"""The smallest real episode (22 frames) and the smallest with a window (32 frames: a pool of
+them has samples, which a build requires): every damaged root also holds them, and they must
+survive."""
 
 __all__ = ["EGODEX", "G1", "GOOD", "cli", "copy_episodes", "copy_v21", "store_bytes", "flip"]
 

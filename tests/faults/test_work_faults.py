@@ -326,15 +326,6 @@ def test_workers_die_with_a_killed_build(tmp_path):
     assert marked() == []
 
 
-def test_empty_pool_is_refused_by_mine(stores, tmp_path, capsys):
-    _, robot = stores
-    short = copy_episodes(tmp_path / "root", ["lock_unlock_key/9.hdf5"])  # under 31 frames
-    Pool.build(short, tmp_path / "pool", workers=1)
-    code, _, err = cli(capsys, "mine", "--robot", robot.path, "--pool", tmp_path / "pool",
-                       "--out", tmp_path / "run")
-    assert code == 2 and "the pool has no samples" in one_line_error(err)
-
-
 def test_store_open_raises_store_error_not_tracebacks(tmp_path):
     (tmp_path / "f").write_text("a file")
     with pytest.raises(StoreError, match="no such store directory"):

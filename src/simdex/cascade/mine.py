@@ -39,7 +39,7 @@ from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors
 from simdex.engines.local import default_workers
 from simdex.errors import SimdexError, check_int, check_number
 from simdex.io import atomic_write_json, atomic_write_parquet, read_json, sha256_file, thread_map
-from simdex.store import Store, store_checksum  # noqa: F401  (re-exported)
+from simdex.store import Store, store_checksum, write_sealed  # noqa: F401  (re-exported)
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +72,8 @@ class MineConfig:
         ``"auto"`` (the default) the rates the robot store's fitted speed ratio suggests
         (:func:`simdex.robot.align.suggested_time_scales`), ``(1.0,)`` when it has none
     align : read the robot store through its alignment (``simdex robot align``) when it has one
+    allow_stale_align : apply an alignment fitted to another pool, or to this pool before it
+        changed (its checksum differs), with a warning; by default that refuses to mine
     keep_idle : mine idle anchors and index idle pool windows too (:mod:`simdex.cascade.idle`);
         by default neither is
     idle_thresholds : wrist m/s, rotation rad/s, fingertip m/s below which a window is idle
@@ -112,6 +114,7 @@ class MineConfig:
     flow: dict | None = None
     time_scales: tuple[float, ...] | str = "auto"
     align: bool = True
+    allow_stale_align: bool = False
     keep_idle: bool = False
     idle_thresholds: tuple[float, float, float] = IDLE_THRESHOLDS
     max_anchor_share: float | None = 0.05
@@ -583,8 +586,9 @@ def time_scales_of(robot: Store, cfg: MineConfig) -> tuple[float, ...]:
 
 def _result_config(config: dict) -> dict:
     """The settings that change a run's results: all but ``threads`` (speed only, so a resumed
-    or repeated run may use another count)."""
-    return {k: v for k, v in config.items() if k != "threads"}
+    or repeated run may use another count) and ``allow_stale_align`` (it only lets a run start;
+    the alignment applied is in ``inputs.robot``)."""
+    return {k: v for k, v in config.items() if k not in ("threads", "allow_stale_align")}
 
 
 def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
@@ -631,7 +635,8 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
 def _aligned(robot: Store, pool: Store, pool_id: dict, cfg: MineConfig
              ) -> tuple[Store, str | None]:
     """The robot store as the cascade reads it, and the pool its alignment was fitted to (None:
-    not aligned). Warns when that pool is not the one being mined."""
+    not aligned). An alignment fitted to another pool, or to this one before it changed (its
+    checksum differs: grown, rebuilt), refuses to mine unless ``cfg.allow_stale_align``."""
     from simdex.robot.store import RobotStore
 
     if not (cfg.align and isinstance(robot, RobotStore)):
@@ -639,10 +644,18 @@ def _aligned(robot: Store, pool: Store, pool_id: dict, cfg: MineConfig
     a = robot.alignment
     if a is None:
         return robot, None
-    if a.pool.get("sha256") != pool_id["sha256"]:
-        log.warning("%s was aligned to %s, not to the pool mined here (%s); the alignment is "
-                    "applied anyway (fit it to this pool: simdex robot align %s --pool %s)",
-                    robot.path, a.pool.get("path", "?"), pool.path, robot.path, pool.path)
+    fitted, here = a.pool.get("sha256"), pool_id["sha256"]
+    if fitted != here:
+        was = a.pool.get("path", "?")
+        now = (f"this pool changed since (grown or rebuilt; checksum now {here[:12]})"
+               if was == pool_id.get("path") else
+               f"this pool ({pool.path}, checksum {here[:12]}) differs")
+        line = (f"{robot.path}: the alignment was fitted on pool {was} (checksum "
+                f"{str(fitted)[:12]}); {now}: re-run `simdex robot align {robot.path} --pool "
+                f"{pool.path}` or pass `--no-align`")
+        if not cfg.allow_stale_align:
+            raise SimdexError(f"{line} (or --allow-stale-align to apply it anyway)")
+        log.warning("%s; applied anyway (--allow-stale-align)", line)
     return robot.aligned(), a.pool.get("path")
 
 
@@ -663,8 +676,7 @@ def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
             (out / name).unlink(missing_ok=True)  # a stale table of an earlier kind of run
     for name in tables:
         (work / name).replace(out / name)
-    run = {**run, "files": files}
-    atomic_write_json(out / "run.json", run)
+    run = write_sealed(out / "run.json", {**run, "files": files})
     shutil.rmtree(work, ignore_errors=True)
     return run
 

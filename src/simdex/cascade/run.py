@@ -36,6 +36,7 @@ rank over the anchors that chose it), ``n_anchors`` (how many anchors chose it),
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +45,9 @@ import pyarrow.parquet as pq
 
 from simdex.errors import StoreError
 from simdex.io import read_json
-from simdex.store import Store
+from simdex.store import SEAL, Store
+
+log = logging.getLogger(__name__)
 
 MINED_COLUMNS = ("sample", "episode", "start_frame", "task", "best_rank", "n_anchors", "score")
 
@@ -165,23 +168,38 @@ def mined_table(table: pa.Table, pool: Store, cfg) -> pa.Table:
 
 
 class Run:
-    """A finished run directory (``mine`` or ``sample-random``): ``Run.open(path)``."""
+    """A finished run directory (``mine``, ``sample-random``, a flywheel round):
+    ``Run.open(path)``, the one way every reader (``train``, ``export``, ``report``,
+    ``flywheel``, ``verify``) reads a run, so each checks it alike."""
+
+    TABLES = ("mined.parquet", "candidates.parquet")
+    KNOWN = ("run.json", "_work", "flow_cache", "wall.json", "curation.json")
+    """Entries of a run directory that ``run.json``'s ``files`` does not list but that are its
+    own: the record itself, a rerun's work in progress, Stage III's descriptor cache (keyed by
+    its settings), a benchmark's wall time, the curation record. Anything else is unknown."""
 
     def __init__(self, path: Path, info: dict):
         self.path = Path(path)
         self.info = info
         self.mined = pq.read_table(self.path / "mined.parquet")
-        cpath = self.path / "candidates.parquet"
-        self.candidates = pq.read_table(cpath) if cpath.exists() else None
+        listed = info.get("files", {})
+        # only tables run.json lists are read: a stray candidates.parquet is not this run's
+        self.candidates = (pq.read_table(self.path / "candidates.parquet")
+                           if "candidates.parquet" in listed else None)
+        self.sealed = SEAL in info
 
-    VERIFY_ON_OPEN_BYTES = 256 << 20
-    """Runs up to this size have their tables checked against ``run.json``'s sha256 on open."""
+    VERIFY_ON_OPEN_BYTES = Store.VERIFY_ON_OPEN_BYTES
+    """Runs up to this size have their tables checked against ``run.json``'s sha256 on open
+    (the stores' limit)."""
 
     @classmethod
     def open(cls, path: str | Path, verify: bool | None = None) -> Run:
         """Open a finished run; :class:`StoreError` (one line naming the file) if it is
-        unfinished, tampered, truncated or not a run. ``verify`` as in ``Store.open``."""
-        from simdex.store import check_listed
+        unfinished, tampered, truncated or not a run. Always: ``run.json`` against its
+        self-checksum, every table's size, and its counts against the tables; sha256 of the
+        tables as ``verify`` says (as in ``Store.open``: None checks them up to
+        :attr:`VERIFY_ON_OPEN_BYTES`). Files ``run.json`` does not list are logged, not read."""
+        from simdex.store import check_listed, check_seal
 
         path = Path(path)
         if not path.is_dir():
@@ -195,12 +213,42 @@ class Run:
                              ) from None
         if not isinstance(info, dict) or info.get("format") != "simdex-run":
             raise StoreError(f"{path / 'run.json'}: not a simdex run description")
+        check_seal(path / "run.json", info, remedy="mine it again")
         check_listed(path, path / "run.json", info.get("files"), verify,
                      cls.VERIFY_ON_OPEN_BYTES, remedy="mine it again")
+        if "mined.parquet" not in info["files"]:
+            raise StoreError(f"{path / 'run.json'}: does not list mined.parquet (incomplete or "
+                             "edited; mine it again)")
         try:
-            return cls(path, info)
+            run = cls(path, info)
         except (OSError, ValueError) as e:
             raise StoreError(f"{path}: unreadable run table ({type(e).__name__}: {e})") from None
+        run.check_counts()
+        extra = run.unknown_files()
+        if extra:
+            log.warning("%s: %d file(s) run.json does not list, not read: %s", path, len(extra),
+                        ", ".join(extra[:5]) + (" …" if len(extra) > 5 else ""))
+        return run
+
+    def unknown_files(self) -> list[str]:
+        """Files in the run directory that ``run.json`` does not list (never read)."""
+        from simdex.store import unknown_files
+
+        return unknown_files(self.path, self.info.get("files", {}), self.KNOWN)
+
+    def check_counts(self) -> None:
+        """``run.json``'s counts against the tables: :class:`StoreError` on a disagreement."""
+        counts = self.info.get("counts") or {}
+        subset = self.info.get("subset") or {}
+        checks = [("counts.mined", counts.get("mined"), self.mined.num_rows, "mined.parquet"),
+                  ("subset.kept", subset.get("kept"), self.mined.num_rows, "mined.parquet")]
+        if self.candidates is not None:
+            checks.append(("counts.candidate_rows", counts.get("candidate_rows"),
+                           self.candidates.num_rows, "candidates.parquet"))
+        for name, said, got, where in checks:
+            if said is not None and said != got:
+                raise StoreError(f"{self.path / 'run.json'}: {name} says {said!r}, {where} "
+                                 f"holds {got:,} rows (edited or damaged; mine it again)")
 
     def verify(self) -> None:
         """Check the run's tables against the sha256 in ``run.json``."""

@@ -65,6 +65,9 @@ def register(sub) -> None:
                         "(default 0.05)")
     p.add_argument("--no-align", action="store_true",
                    help="ignore the robot store's alignment (simdex robot align)")
+    p.add_argument("--allow-stale-align", action="store_true",
+                   help="apply the robot store's alignment even though it was fitted to another "
+                        "pool, or to this one before it changed (default: refuse)")
     p.add_argument("--engine", choices=["local", "ray"], default="local",
                    help="ray: the pool in shards held by Ray actors (same output)")
     p.add_argument("--address", default=None,
@@ -144,7 +147,8 @@ def _mine(args) -> int:
     from simdex.cascade.recall import RecallConfig
 
     cfg = MineConfig(
-        time_scales=args.time_scales, align=not args.no_align, keep_idle=args.keep_idle,
+        time_scales=args.time_scales, align=not args.no_align,
+        allow_stale_align=args.allow_stale_align, keep_idle=args.keep_idle,
         rerank_weight=args.rerank_weight, flow=dict(args.flow) or None,
         max_anchor_share=None if args.max_anchor_share >= 1 else args.max_anchor_share,
         max_pool_share=None if args.max_pool_share >= 1 else args.max_pool_share,

@@ -73,14 +73,25 @@ def register(sub) -> None:
 def _import(args) -> int:
     from simdex.robot import RobotStore
 
+    pool = None
+    if args.align_to:  # a pool that cannot be opened stops here, before the import's work
+        from simdex.pool import Pool
+
+        pool = Pool.open(args.align_to)
     with progress_bar("robot import (shards)") as update:
         store = RobotStore.import_dataset(args.dataset, args.embodiment, args.out,
                                           engine=engine_from_args(args), progress=update,
                                           overwrite=args.overwrite)
-    if args.align_to:
+    if pool is not None:
+        from simdex.errors import SimdexError
         from simdex.robot.align import align
 
-        align(store, args.align_to)
+        try:
+            align(store, pool)
+        except SimdexError as e:
+            raise SimdexError(f"{e} (the robot store {store.path} is imported and kept, without "
+                              f"an alignment: simdex robot align {store.path} --pool "
+                              f"{pool.path})") from None
     st = store.import_stats
 
     def human() -> None:

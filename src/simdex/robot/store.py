@@ -441,11 +441,13 @@ class RobotStore(Store):
         """Record ``alignment`` in the manifest (None removes it), replacing an earlier one and
         saying so. The stored arrays are not touched: the raw action stays what export and
         training read; the cascade reads :meth:`aligned`."""
-        from simdex.io import atomic_write_json
         from simdex.outdir import claim
+        from simdex.store import check_seal, write_sealed
 
         with claim(self.path, "robot"):
             manifest = read_json(self.path / "manifest.json")
+            # an edit since the open is refused, not sealed in with the new alignment
+            check_seal(self.path / "manifest.json", manifest, remedy="rebuild the store")
             old = manifest.get("alignment")
             if old is not None and alignment is not None:
                 log.warning("%s: replacing the alignment fitted to %s", self.path,
@@ -454,7 +456,7 @@ class RobotStore(Store):
                 manifest.pop("alignment", None)
             else:
                 manifest["alignment"] = alignment.to_dict()
-            atomic_write_json(self.path / "manifest.json", manifest)
+            manifest = write_sealed(self.path / "manifest.json", manifest)
         self.manifest = manifest
 
     def aligned(self) -> RobotStore:

@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 
 from simdex.errors import InputError, SimdexError
-from simdex.io import read_json
 from simdex.layout import ACTION_DIM, FPS, HORIZON, SHARED_DIM, delta_slice
 from simdex.store import Store
 
@@ -582,7 +581,8 @@ def load_mined(run: str | Path, pool: str | Path | None = None) -> tuple[Store, 
 
     Parameters
     ----------
-    run : directory with ``mined.parquet`` (``episode``, ``start_frame``, ...) and ``run.json``
+    run : a finished run directory (``mined.parquet`` and ``run.json``), opened and checked by
+        :meth:`simdex.cascade.run.Run.open`
     pool : the pool directory; default ``run.json``'s ``inputs.pool.path``
 
     Returns
@@ -591,16 +591,20 @@ def load_mined(run: str | Path, pool: str | Path | None = None) -> tuple[Store, 
     samples : int64 array of shape (n,), sorted distinct sample ids; rows naming no sample of
         the pool are logged and skipped
     """
-    import pyarrow.parquet as pq
+    from simdex.cascade.run import Run
+    from simdex.store import store_checksum
 
     run = Path(run)
     table_path = run / "mined.parquet"
-    if not table_path.exists():
-        raise InputError(str(table_path), "no mined.parquet in the run directory")
+    opened = Run.open(run)  # checked as every reader checks a run: sizes, sha256, record
     if pool is None:
-        pool = _pool_from_run(run)
+        pool = _pool_from_run(run, opened.info)
     store = Store.open(pool)
-    table = pq.read_table(table_path, columns=["episode", "start_frame"])
+    mined_from = (opened.info.get("inputs") or {}).get("pool", {}).get("sha256")
+    if mined_from and mined_from != store_checksum(store):
+        log.warning("%s: not the pool %s was mined from (its checksum differs: grown or rebuilt "
+                    "since); the mined rows are read by episode and start frame", store.path, run)
+    table = opened.mined.select(["episode", "start_frame"])
     ep = table.column("episode").to_numpy().astype(np.int64)
     frame = table.column("start_frame").to_numpy().astype(np.int64)
     ok = (ep >= 0) & (ep < store.n_episodes)
@@ -614,14 +618,9 @@ def load_mined(run: str | Path, pool: str | Path | None = None) -> tuple[Store, 
     return store, samples
 
 
-def _pool_from_run(run: Path) -> Path:
+def _pool_from_run(run: Path, meta: dict) -> Path:
+    """The pool a run's ``run.json`` (``meta``) names."""
     meta_path = run / "run.json"
-    if not meta_path.exists():
-        raise InputError(str(meta_path), "no run.json to name the pool; pass the pool explicitly")
-    try:
-        meta = read_json(meta_path)
-    except (OSError, ValueError) as e:
-        raise InputError(str(meta_path), f"unreadable ({type(e).__name__}: {e})") from None
     try:
         path = Path(meta["inputs"]["pool"]["path"])
     except (KeyError, TypeError) as e:
