@@ -193,6 +193,24 @@ def test_sharded_mining_equals_local_with_time_scales_and_four_fingers(cluster, 
     assert _same_run(tmp_path / "local", tmp_path / "ray")
 
 
+def test_sharded_mining_with_the_hub_correction_equals_local(cluster, real_pool, g1_store,
+                                                            tmp_path):
+    """The hub pass (issue 43) over the shards' Stage I and II: the local run's bytes and its
+    hubness record."""
+    from dataclasses import replace
+
+    from simdex.cascade.mine import mine
+    from simdex.cascade.mine_ray import mine_distributed
+
+    cfg = replace(_cfg(), hub="mp")
+    local = mine(g1_store, real_pool, tmp_path / "local", cfg)
+    run = mine_distributed(g1_store, real_pool, tmp_path / "ray", cfg, cluster, shards=2,
+                           cpus_per_shard=0.5)
+    assert run["hubness"]["correction"] == local["hubness"]["correction"]
+    assert run["hubness"]["correction"]["method"] == "mp"
+    assert _same_run(tmp_path / "local", tmp_path / "ray")
+
+
 def test_mining_survives_a_killed_shard_worker(cluster, real_pool, g1_store, tmp_path):
     from simdex.cascade.mine_ray import mine_distributed
 

@@ -241,23 +241,29 @@ class ShardSet:
 Progress = Callable[[str, int, int], None]
 
 
+def _search(robot: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray, cfg) -> tuple:
+    """Stage I of anchors: the shards' merged pose lists fused with the language lists."""
+    rc = cfg.recall
+    if rc.use_pose:
+        pose_ids = shards.search(pose_descriptors(robot, anchors, fingers=lang.fingers),
+                                 rc.pose_k or rc.recall_k)
+    else:
+        pose_ids = np.full((len(anchors), 0), -1, np.int64)
+    return lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
+
+
 def _batch(robot: Store, pool: Store, lang: Recall, shards: ShardSet, anchors: np.ndarray,
-           cfg, meter):
+           cfg, meter, hub=None):
     """One batch's wide rows (the table of ``simdex.cascade.mine._run_batch``)."""
     from simdex.cascade.mine import _recall_only_table, ranked_table
 
-    rc = cfg.recall
     with meter("recall"):
-        if rc.use_pose:
-            pose_ids = shards.search(pose_descriptors(robot, anchors, fingers=lang.fingers),
-                                     rc.pose_k or rc.recall_k)
-        else:
-            pose_ids = np.full((len(anchors), 0), -1, np.int64)
-        rec = lang.fuse(pose_ids, robot.sample_instruction(anchors), robot.embeddings)
+        rec = _search(robot, lang, shards, anchors, cfg)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
 
-    return ranked_table(robot, pool, anchors, rec, cfg, meter, shards.distances, lang.fingers)
+    return ranked_table(robot, pool, anchors, rec, cfg, meter, shards.distances, lang.fingers,
+                        hub)
 
 
 def mine_distributed(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,
@@ -317,10 +323,25 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
             centroids, kind = (train_shared(pool, lang.indexed, cfg.recall, fingers)
                                if cfg.recall.use_pose else (None, "none"))
             shard_set = ShardSet(pool, shards, cfg, centroids, cpus_per_shard, fingers)
+        hub = None
+        if any(not (work / f"batch-{b:06d}.parquet").exists() for b in range(len(batches))):
+            # the hub correction from the same Stage I and II code as the batches
+            from simdex.cascade.hubs import hub_pass
+            from simdex.cascade.mine import stage12
+
+            if cfg.relative_distances:
+                raise SimdexError("relative_distances is not computed on Ray shards yet; "
+                                  "mine with the local engine")
+            run12 = stage12(robot, cfg, lambda ids: _search(robot, lang, shard_set, ids, cfg),
+                            shard_set.distances, fingers)
+            with meter("hub"):
+                hub = hub_pass(anchors, cfg, run12, pool.sample_episode, len(lang.indexed),
+                               work)
         for b, ids in enumerate(batches):
             path = work / f"batch-{b:06d}.parquet"
             if not path.exists():
-                atomic_write_parquet(path, _batch(robot, pool, lang, shard_set, ids, cfg, meter))
+                atomic_write_parquet(path, _batch(robot, pool, lang, shard_set, ids, cfg, meter,
+                                                  hub))
             if progress:
                 progress("recall+rank", b + 1, len(batches))
         stats = shard_set.ray.get([a.stats.remote() for a in shard_set.actors])
