@@ -221,7 +221,7 @@ def component_distances(anchor: MotionFeatures, i: int, cand: MotionFeatures,
         if not anchor.valid[i] & bit:
             continue  # a hand invalid in the anchor does not vote
         sq = _squared_distances(cand.flat, h, idx, anchor.flat[i, h])
-        d = np.sqrt(sq.T.astype(np.float64))
+        d = np.sqrt(sq.T)  # float32, as Stage II has always ranked
         if relative:
             zero = np.zeros(FEATURE_DIM, np.float32)
             nx = np.sqrt(_squared_distances(cand.flat, h, idx, zero).T.astype(np.float64))
