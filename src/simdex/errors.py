@@ -32,8 +32,8 @@ class DiskFullError(SimdexError):
         what = "the file-size limit was reached" if limit else "no space left on device"
         free_s = f", {free:,} free" if free is not None else ""
         fix = "raise the limit (ulimit -f)" if limit else "free space"
-        super().__init__(f"{what} writing {path}: {needed:,} bytes needed{free_s} (stopped; "
-                         f"{fix} and run the same command again)")
+        self.strerror = f"{what} writing {path}: {needed:,} bytes needed{free_s}"
+        super().__init__(f"{self.strerror} (stopped; {fix} and run the same command again)")
         self.path, self.needed, self.free, self.limit = str(path), needed, free, limit
 
     def __reduce__(self):

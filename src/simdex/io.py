@@ -29,7 +29,7 @@ def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}")
 
 
-def _full(e: OSError) -> bool:
+def is_disk_full(e: OSError) -> bool:
     """Whether a failed write ran out of room: ENOSPC / EDQUOT / EFBIG (RLIMIT_FSIZE), or numpy's
     short write ("N requested and M written"), which carries no errno."""
     if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
@@ -51,7 +51,7 @@ def _write_atomic(path: Path, needed: Callable[[], int], write: Callable[[Any], 
         os.replace(tmp, path)
     except BaseException as e:
         tmp.unlink(missing_ok=True)
-        if isinstance(e, OSError) and _full(e):
+        if isinstance(e, OSError) and is_disk_full(e):
             raise disk_full(path, needed(), e) from None
         raise
 
@@ -101,10 +101,52 @@ def _npy_size(array: np.ndarray) -> int:
     return buf.tell() + array.nbytes
 
 
+def save_npy(path: str | Path, array: np.ndarray) -> None:
+    """An ``.npy`` written in place (inside a temporary folder of its own); a full disk is a
+    :class:`~simdex.errors.DiskFullError` naming it, and the partial file is removed."""
+    path, array = Path(path), np.ascontiguousarray(array)
+    try:
+        with open(path, "wb") as f:
+            np.lib.format.write_array(f, array, allow_pickle=False)
+    except BaseException as e:
+        path.unlink(missing_ok=True)
+        if isinstance(e, OSError) and is_disk_full(e):
+            raise disk_full(path, _npy_size(array), e) from None
+        raise
+
+
 def atomic_save_npy(path: str | Path, array: np.ndarray) -> None:
     array = np.ascontiguousarray(array)
     _write_atomic(Path(path), lambda: _npy_size(array),
                   lambda f: np.lib.format.write_array(f, array, allow_pickle=False))
+
+
+def open_memmap_reserved(path: str | Path, dtype, shape: tuple[int, ...]) -> np.memmap:
+    """A new ``.npy`` memory map (``np.lib.format.open_memmap(path, "w+", ...)``) with its
+    blocks allocated now, so a full disk is a :class:`~simdex.errors.DiskFullError` here
+    instead of a SIGBUS at the first write into an unbacked page (the file is removed)."""
+    path = Path(path)
+    size = -1
+    try:
+        mm = np.lib.format.open_memmap(path, "w+", dtype, shape)
+        size = path.stat().st_size
+        fd = os.open(path, os.O_RDWR)
+        try:
+            os.posix_fallocate(fd, 0, size)
+        except OSError as e:
+            if is_disk_full(e) or e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                del mm
+                raise
+        finally:
+            os.close(fd)
+    except OSError as e:
+        path.unlink(missing_ok=True)
+        if is_disk_full(e):
+            needed = size if size >= 0 else _npy_size(np.empty((0,), dtype)) + int(
+                np.prod(shape)) * np.dtype(dtype).itemsize
+            raise disk_full(path, needed, e) from None
+        raise
+    return mm
 
 
 def load_npy(path: str | Path, mmap: bool = True) -> np.ndarray:

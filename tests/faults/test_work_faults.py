@@ -388,3 +388,21 @@ def test_disk_full_during_mine_names_the_file_and_leaves_no_temporary_files(stor
     if mounted:  # under a file-size limit, whichever file is first to pass it fails
         assert "/run/flow_cache/" in line and ".pairs.npy" in line, line
     assert left == []
+
+
+def test_full_index_dir_falls_back_to_memory_and_leaves_nothing(stores, tmp_path):
+    """The pose index cannot be written (--index-dir on a full disk): mine says why, builds it
+    in memory and finishes; no half-written index set (memory maps included) stays behind."""
+    pool, robot = stores
+    r, mounted, left = _on_a_small_disk(
+        tmp_path, lambda m: ["mine", "--robot", robot.path, "--pool", pool.path, "--out",
+                             tmp_path / "run", "--stages", "recall,rank", "--anchor-stride",
+                             "400", "--index-dir", m / "idx"],
+        size=8 << 10, fsize=8 << 10)
+    assert left == [] and not list((tmp_path / "small").glob("idx/.*"))
+    if mounted:
+        assert r.returncode == 0, r.stderr[-2000:]
+        assert "cannot write the pose index there (no space left on device writing" in r.stderr
+        assert (tmp_path / "run/mined.parquet").is_file()
+    else:  # the file-size limit holds for the run's own files too: any stop is one line
+        assert r.returncode == 0 or "file-size limit was reached" in one_line_error(r.stderr)

@@ -45,7 +45,14 @@ import numpy as np
 
 from simdex.cascade.pose_index import PoseIndex
 from simdex.errors import StoreError
-from simdex.io import atomic_write_json, load_npy, read_json, sha256_file
+from simdex.io import (
+    atomic_write_json,
+    load_npy,
+    open_memmap_reserved,
+    read_json,
+    save_npy,
+    sha256_file,
+)
 
 log = logging.getLogger(__name__)
 
@@ -112,14 +119,17 @@ def check(d: Path, info: dict, full: bool | None = None) -> None:
 def save(indexes: dict[str, PoseIndex], d: Path, settings: dict, key: str) -> None:
     """Write in-memory ``indexes`` as the set ``d`` (atomically: a temporary directory renamed)."""
     tmp = tmp_dir(d)
-    for name, ix in indexes.items():
-        arrays = {"offsets": ix.offsets, "ids": ix.ids, "vectors": ix.packed}
-        if ix.centroids is not None:
-            arrays["centroids"] = ix.centroids
-        for what, arr in arrays.items():
-            with open(tmp / f"{name}.{what}.npy", "wb") as f:
-                np.lib.format.write_array(f, np.ascontiguousarray(arr), allow_pickle=False)
-    publish(tmp, d, indexes, settings, key)
+    try:
+        for name, ix in indexes.items():
+            arrays = {"offsets": ix.offsets, "ids": ix.ids, "vectors": ix.packed}
+            if ix.centroids is not None:
+                arrays["centroids"] = ix.centroids
+            for what, arr in arrays.items():
+                save_npy(tmp / f"{name}.{what}.npy", arr)
+        publish(tmp, d, indexes, settings, key)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a full disk, an interrupt: nothing half-written
+        raise
 
 
 def tmp_dir(d: Path) -> Path:
@@ -206,12 +216,12 @@ def extend(old: PoseIndex, ids: np.ndarray, vectors: np.ndarray, out: Path | Non
     offsets = old.offsets + new_start
     n = int(offsets[-1])
     out = Path(out)
-    np.save(out / f"{name}.offsets.npy", offsets, allow_pickle=False)
+    save_npy(out / f"{name}.offsets.npy", offsets)
     if old.centroids is not None:
-        np.save(out / f"{name}.centroids.npy", old.centroids, allow_pickle=False)
-    f_ids = np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,))
+        save_npy(out / f"{name}.centroids.npy", old.centroids)
+    f_ids = open_memmap_reserved(out / f"{name}.ids.npy", np.int64, (n,))
     d = old.dim
-    f_vec = np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", old.codes, (n * d,))
+    f_vec = open_memmap_reserved(out / f"{name}.vectors.npy", old.codes, (n * d,))
     for lst in range(old.nlist):
         lo, hi, at = int(old.offsets[lst]), int(old.offsets[lst + 1]), int(offsets[lst])
         a, b = int(new_start[lst]), int(new_start[lst + 1])

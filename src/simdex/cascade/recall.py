@@ -35,8 +35,8 @@ import numpy as np
 
 from simdex.cascade import index_cache as ic
 from simdex.cascade.pose_index import CODES, IndexBuilder, PoseIndex
-from simdex.errors import SimdexError, StoreError, check_int, check_number
-from simdex.io import thread_map
+from simdex.errors import DiskFullError, SimdexError, StoreError, check_int, check_number
+from simdex.io import open_memmap_reserved, save_npy, thread_map
 from simdex.layout import finger_columns, tips_slice
 from simdex.store import LEFT, RIGHT, Store
 
@@ -201,7 +201,7 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
     # the first pass keeps the descriptors in a scratch file, read back in order by the
     # second: gathering them from the pool again cost ~30 s of a 200 s build at 32M
     scratch = out / "descriptors.scratch"
-    kept = np.lib.format.open_memmap(scratch, "w+", codes, (len(indexed), 30))
+    kept = open_memmap_reserved(scratch, codes, (len(indexed), 30))
     for b, (_, desc, m) in enumerate(_descriptor_blocks(pool, indexed, block, fingers, codes)):
         kept[b * block:b * block + len(desc)] = desc
         for name, _, cols in PARTS:
@@ -213,12 +213,12 @@ def build_pose_indexes(pool: Store, indexed: np.ndarray,
                      np.zeros(ix.nlist, np.int64))
         ix.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         n = int(ix.offsets[-1])
-        np.save(out / f"{name}.offsets.npy", ix.offsets, allow_pickle=False)
+        save_npy(out / f"{name}.offsets.npy", ix.offsets)
         if ix.centroids is not None:
-            np.save(out / f"{name}.centroids.npy", ix.centroids, allow_pickle=False)
+            save_npy(out / f"{name}.centroids.npy", ix.centroids)
         files[name] = (
-            np.lib.format.open_memmap(out / f"{name}.ids.npy", "w+", np.int64, (n,)),
-            np.lib.format.open_memmap(out / f"{name}.vectors.npy", "w+", codes,
+            open_memmap_reserved(out / f"{name}.ids.npy", np.int64, (n,)),
+            open_memmap_reserved(out / f"{name}.vectors.npy", codes,
                                       (n * ix.dim,)))
     cursor = {name: empty[name].offsets[:-1].copy() for name in empty}
     # blocks come in id order, so every list is filled in id order: sorted, as in memory
@@ -563,14 +563,17 @@ def cached_pose_indexes(pool, indexed: np.ndarray, cfg, fingers: np.ndarray | No
         if got is not None:
             return got, "extended"
     centroids = train_pose_indexes(pool, indexed, cfg, fingers)
+    tmp = None
     try:
         tmp = ic.tmp_dir(d)
         built = build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes, tmp)
         ic.publish(tmp, d, built, settings, key)
         del built
-    except OSError as e:
+    except (OSError, DiskFullError) as e:  # e.g. a full disk: nothing half-written stays
+        if tmp is not None:
+            shutil.rmtree(tmp, ignore_errors=True)
         log.warning("%s: cannot write the pose index there (%s); building it in memory, and "
-                    "the next run builds it again", root, e.strerror or e)
+                    "the next run builds it again", root, getattr(e, "strerror", None) or e)
         return build_pose_indexes(pool, indexed, centroids, block, fingers, cfg.codes), "built"
     ic.prune(root, d, settings["pool_sha256"])
     return ic.load(d, key, full=False), "built"
@@ -614,16 +617,21 @@ def _extend_from_parent(pool, indexed, cfg, fingers, root, settings, key, block
             tmp = None
             log.warning("%s: cannot write the pose index there (%s)", root, e.strerror or e)
         grown = {}
-        for name, _, cols in PARTS:
-            dim = cols.stop - cols.start
-            ids = np.concatenate(adds[name][0]) if adds[name][0] else np.zeros(0, np.int64)
-            vec = (np.concatenate(adds[name][1]) if adds[name][1]
-                   else np.zeros((0, dim), cfg.codes))
-            # streamed into the new set's files: the old index is never copied into memory
-            grown[name] = ic.extend(old[name], ids, vec, tmp, name)
-        if tmp is None:
-            return grown
-        ic.publish(tmp, d, grown, settings, key)
+        try:
+            for name, _, cols in PARTS:
+                dim = cols.stop - cols.start
+                ids = np.concatenate(adds[name][0]) if adds[name][0] else np.zeros(0, np.int64)
+                vec = (np.concatenate(adds[name][1]) if adds[name][1]
+                       else np.zeros((0, dim), cfg.codes))
+                # streamed into the new set's files: the old index is never copied into memory
+                grown[name] = ic.extend(old[name], ids, vec, tmp, name)
+            if tmp is None:
+                return grown
+            ic.publish(tmp, d, grown, settings, key)
+        except BaseException:
+            if tmp is not None:  # a full disk, an interrupt: no half-written set stays
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
         ic.prune(root, d, settings["pool_sha256"])
         return ic.load(d, key, full=False)
     return None
