@@ -64,7 +64,8 @@ class SavingConfig:
     ratios: tuple[float, ...] = (1.0, 3.0, 10.0)   # human:robot at sweep_at
     per_anchor: int = 10                 # the proportional arm's rule
     proportional: bool = True
-    recall_k: int = 300                  # Stage I list per anchor (the budgets draw from it)
+    recall_k: int = 500                  # Stage I list per anchor (the budgets draw from it:
+    #                                      the 10:1 sweep needs ~100 distinct per anchor)
     rq2_low: float = 0.5                 # declared before the run: the gain of + mined over
     rq2_high: float = 2.0                #   robot only at <= rq2_low less that at >= rq2_high
     # training and scoring (the fields simdex.bench.cotrain.train_config reads)
@@ -256,9 +257,10 @@ def cell_tasks(work: Path, cfg: SavingConfig, data: dict) -> list[tuple]:
     return tasks
 
 
-def _keys(task: tuple) -> tuple[Path, Path]:
-    """A cell's result file (keyed by training, scoring and inputs) and model directory (keyed
-    by training and inputs: rescoring on another store never retrains)."""
+def _keys(task: tuple) -> tuple[Path, Path, dict[str, str]]:
+    """A cell's result file (keyed by training, scoring and inputs), its model directory
+    (keyed by training and inputs: scoring on another store never retrains) and each test
+    store's score key (scoring settings and the store's checksum)."""
     from simdex.build import digest
     from simdex.io import sha256_file
     from simdex.store import Store, store_checksum
@@ -268,14 +270,18 @@ def _keys(task: tuple) -> tuple[Path, Path]:
     train = [{k: cfg_d[k] for k in TRAIN_FIELDS}, TRAINER_VERSION, seed,
              store_checksum(Store.open(robot)),
              sha256_file(Path(human) / "mined.parquet") if human else None]
-    scored = [train, {k: cfg_d[k] for k in SCORE_FIELDS},
-              {w: store_checksum(Store.open(p)) for w, p in sorted(stores.items())}]
-    return (Path(work) / "cells" / f"{name}-{digest(scored)[:12]}.json",
-            Path(work) / "models" / f"{name}-{digest(train)[:12]}")
+    per_store = {w: digest([{k: cfg_d[k] for k in SCORE_FIELDS},
+                            store_checksum(Store.open(p))])[:12] for w, p in stores.items()}
+    return (Path(work) / "cells" / f"{name}-{digest([train, sorted(per_store.items())])[:12]}"
+            ".json", Path(work) / "models" / f"{name}-{digest(train)[:12]}", per_store)
 
 
 def run_cell(task: tuple) -> dict:
-    """Train one cell to convergence and score it on the phase's test stores (picklable)."""
+    """Train one cell to convergence and score it on the phase's test stores (picklable).
+
+    A trained model is recorded in ``<model>/cell_train.json`` and each store's score in
+    ``<model>/score-<store>-<key>.json``, so the final phase scores the dev phase's models on
+    the final store without training or scoring them on the dev store again."""
     import torch
 
     from simdex.bench.cotrain import train_config
@@ -284,26 +290,42 @@ def run_cell(task: tuple) -> dict:
 
     work, cfg_d, robot, human, stores, seed, name, meta = task
     cfg = _config(cfg_d)
-    res_file, model = _keys(task)
-    if res_file.exists():
-        try:
-            return read_json(res_file) | {"cached": True}
-        except (OSError, ValueError) as e:
-            log.warning("%s: unreadable cached cell (%s); training it again", res_file, e)
+    res_file, model, per_store = _keys(task)
+    if (got := _read(res_file)) is not None:
+        return got | {"cached": True}
     torch.set_num_threads(1)
     t = time.perf_counter()
-    tr = train(robot, model, human=human, config=train_config(cfg, seed))
+    done = model / "cell_train.json"
+    if (tr := _read(done)) is None:
+        r = train(robot, model, human=human, config=train_config(cfg, seed))
+        tr = {"steps": r.step, "best_step": r.best_step, "stopped_early": r.stopped_early,
+              "val_rule": r.validation["rule"], "train_samples": r.validation["train_samples"],
+              "train_s": time.perf_counter() - t}
+        atomic_write_json(done, tr)
     t_eval = time.perf_counter()
     scores = {}
     for which, path in sorted(stores.items()):
-        store = cd.open_test_store(path, which, cfg.phase)
-        scores[which] = score(model, store.path, cfg.eval_samples, cfg.k_samples, seed=0)
-    res = {"name": name, **meta, "seed": seed, "steps": tr.step, "best_step": tr.best_step,
-           "stopped_early": tr.stopped_early, "val_rule": tr.validation["rule"],
-           "train_samples": tr.validation["train_samples"], "scores": scores,
+        f = model / f"score-{which}-{per_store[which]}.json"
+        if (got := _read(f)) is None:
+            store = cd.open_test_store(path, which, cfg.phase)
+            got = score(model, store.path, cfg.eval_samples, cfg.k_samples, seed=0)
+            atomic_write_json(f, got)
+        scores[which] = got
+    res = {"name": name, **meta, "seed": seed, **tr, "scores": scores,
            "train_s": t_eval - t, "eval_s": time.perf_counter() - t_eval}
     atomic_write_json(res_file, res)
     return res
+
+
+def _read(path: Path) -> dict | None:
+    """A cached JSON record, or None (absent, or unreadable: named, and made again)."""
+    if not path.exists():
+        return None
+    try:
+        return read_json(path)
+    except (OSError, ValueError) as e:
+        log.warning("%s: unreadable cached record (%s); making it again", path, e)
+        return None
 
 
 def _job(job: tuple) -> dict:
@@ -351,14 +373,14 @@ def run_benchmark(work: str | Path, cfg: SavingConfig, data_dir: Path | None = N
         rows = old.grid_rows(g1_prep["cfg"], g1_prep["tasks"], g1_prep["meta"], done[len(tasks):])
         g1 = old.g1_result(g1_prep["g"], rows)
     which = "final" if cfg.phase == "final" else "dev"
+    streams = {f"{s}|{d}": {"robot_samples": u["robot_samples"], "anchors": u["anchors"],
+                            "tags": {t: {k: v for k, v in i.items() if k != "runs"}
+                                     for t, i in u["streams"].items()}}
+               for (s, d), u in data["units"].items()}
     out = {"design": DESIGN, "phase": cfg.phase, "profile": cfg.profile, "config": asdict(cfg),
            "frozen": frozen(cfg), "scored_on": which, "budget": data["budget"],
-           "robot_1x": data["robot_1x"], "world": data["world"],
-           "streams": {f"{s}|{d}": {t: {k: v for k, v in i.items() if k != "runs"}
-                                    for t, i in u["streams"].items()} | {
-                           "robot_samples": u["robot_samples"], "anchors": u["anchors"]}
-                       for (s, d), u in data["units"].items()},
-           "cells": cells, "analysis": analyse(cells, cfg, which, data),
+           "robot_1x": data["robot_1x"], "world": data["world"], "streams": streams,
+           "cells": cells, "analysis": analyse(cells, cfg, which, streams),
            "g1": g1, "prep_s": prep_s, "train_wall_s": time.perf_counter() - t0 - prep_s,
            "trained": int(sum(not c.get("cached") for c in cells)),
            "cell_s": float(sum(c["train_s"] + c["eval_s"] for c in cells if not c.get("cached"))),
@@ -391,8 +413,10 @@ def _by(cells: list[dict], which: str, metric: str = HEADLINE) -> dict:
     return out
 
 
-def analyse(cells: list[dict], cfg: SavingConfig, which: str, data: dict) -> dict:
-    """Savings, efficiencies, paired gains, the RQ2 contrast, the sweep and per-group limits."""
+def analyse(cells: list[dict], cfg: SavingConfig, which: str, streams: dict) -> dict:
+    """Savings, efficiencies, paired gains, the RQ2 contrast, the sweep and per-group limits,
+    from the cells' results and the streams' sizes (``results.json``'s ``streams``), so a
+    section is rendered again from ``results.json`` alone."""
     by = _by(cells, which)
     at = cfg.sweep_at
     curve = {s: by[(s, "robot only", "none")] for s in cfg.scales}
@@ -421,6 +445,9 @@ def analyse(cells: list[dict], cfg: SavingConfig, which: str, data: dict) -> dic
             v = by.get((at, a, f"r{r:g}"), {})
             sweep.setdefault(a, {})[f"{r:g}"] = list(cd.t_interval(list(v.values())))
     sweep["robot only"] = {"0": list(cd.t_interval(list(curve[at].values())))}
+    sweep["human samples"] = {f"{r:g}": float(np.mean([
+        streams[f"{at}|{d}"]["tags"][f"r{r:g}"]["count"] for d in draws_at(cfg, at)]))
+        for r in cfg.ratios}
     table = []
     for (s, a, tag), v in sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
         row = {"scale": s, "arm": a, "tag": tag, "draws": len(v),
@@ -432,7 +459,7 @@ def analyse(cells: list[dict], cfg: SavingConfig, which: str, data: dict) -> dic
         table.append(row)
     return {"savings": sav, "gains": {str(s): g for s, g in gains.items()}, "rq2": rq2,
             "sweep": sweep, "table": table, "limits": limits(cells, cfg, which),
-            "mining": mining_quality(data, cfg)}
+            "mining": mining_quality(streams, cfg)}
 
 
 def limits(cells: list[dict], cfg: SavingConfig, which: str) -> dict:
@@ -451,12 +478,12 @@ def limits(cells: list[dict], cfg: SavingConfig, which: str) -> dict:
     return out
 
 
-def mining_quality(data: dict, cfg: SavingConfig) -> dict:
+def mining_quality(streams: dict, cfg: SavingConfig) -> dict:
     """Per scale: mined precision (the anchor's own skill) and relevant share, against random's
     relevant share, at the fixed budget (mean over draws)."""
     out = {}
     for s in cfg.scales:
-        infos = [data["units"][(s, d)]["streams"]["fixed"] for d in draws_at(cfg, s)]
+        infos = [streams[f"{s}|{d}"]["tags"]["fixed"] for d in draws_at(cfg, s)]
         out[str(s)] = {k: float(np.mean([i[k] for i in infos])) for k in
                        ("count", "precision", "mined_relevant", "random_relevant",
                         "ideal_precision")}
@@ -486,7 +513,7 @@ def _pct(g: dict) -> str:
 def markdown(res: dict, figures: bool = True) -> str:
     """The benchmark's section of docs/benchmarks.md."""
     cfg = res["config"]
-    a = res["analysis"]
+    a = analyse(res["cells"], _config(cfg), res["scored_on"], _streams(res))
     w = res["world"]
     prof = res.get("profile", "default")
     lines = [TITLE, ""]
@@ -531,9 +558,13 @@ def markdown(res: dict, figures: bool = True) -> str:
         eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
                if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
         lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
-    lines += ["", "**Reading.**", ""] + reading(res) + [""]
-    lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]):", "",
-              "| arm | " + " | ".join(f"{r:g}:1" for r in cfg["ratios"]) + " |",
+    lines += ["", "**Reading.**", ""] + reading(res, a) + [""]
+    hs = a["sweep"]["human samples"]
+    lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]; "
+              "human samples per cell, mean over draws, in brackets: fewer than the ratio "
+              "asks where the anchors' lists unite to fewer distinct windows):", "",
+              "| arm | " + " | ".join(f"{r:g}:1 ({hs[f'{r:g}']:,.0f})" for r in cfg["ratios"])
+              + " |",
               "|---|" + "---|" * len(cfg["ratios"])]
     for arm in cd.HUMAN_ARMS:
         lines.append(f"| {arm} | " + " | ".join(_ci(a["sweep"][arm][f"{r:g}"])
@@ -588,9 +619,18 @@ def markdown(res: dict, figures: bool = True) -> str:
     return "\n".join(lines)
 
 
-def reading(res: dict) -> list[str]:
+def _streams(res: dict) -> dict:
+    """``results.json``'s streams (the first form of 2026-12-22 kept each draw's budgets
+    beside its sizes, not under ``tags``)."""
+    sizes = ("robot_samples", "anchors")
+    return {k: v if "tags" in v else {**{s: v[s] for s in sizes},
+                                      "tags": {t: i for t, i in v.items() if t not in sizes}}
+            for k, v in res["streams"].items()}
+
+
+def reading(res: dict, a: dict) -> list[str]:
     """The target wording: S_ideal and what limits it, efficiency, S_mined against 1, RQ2."""
-    a, cfg = res["analysis"], res["config"]
+    cfg = res["config"]
     sav = a["savings"]
     si, sm, sr = sav["+ ideal"], sav["+ mined"], sav["+ random"]
     out = [f"- Ideal arm: S_ideal = {_x(si['S'])} [{_x(si['lo'])}, {_x(si['hi'])}] "
