@@ -284,3 +284,25 @@ def test_joint_limit_violations_of_the_real_g1_data(dataset):
     found, beyond = joint_limit_violations(emb, degrees)
     assert beyond.all()
     assert {(v.feature, v.index) for v in found} >= {("observation.state", 3), ("action", 10)}
+
+
+def test_v30_episode_rows_repeated(tmp_path):
+    """v3.0 keeps its episodes in parquet: an exact repeated row is read once and noted, a
+    repeat that differs names the rows."""
+    from test_lerobot import write_v30
+
+    from simdex.errors import InputError
+    from simdex.sources.lerobot import LeRobotDataset
+
+    root = write_v30(tmp_path / "v3", EPISODES)
+    meta = root / "meta/episodes/chunk-000/file-000.parquet"
+    rows = pq.read_table(meta).to_pylist()
+    pq.write_table(pa.Table.from_pylist(rows + [rows[1]]), meta)
+    ds = LeRobotDataset.open(root)
+    assert [e.index for e in ds.episodes] == EPISODES
+    assert ds.notes == [(str(root / "meta/episodes"),
+                         "episode_index 1 is listed 2 times (rows 2, 4); imported once")]
+    pq.write_table(pa.Table.from_pylist(rows + [{**rows[1], "length": 5}]), meta)
+    with pytest.raises(InputError, match=r"meta/episodes: episode_index 1 is listed twice, "
+                                         r"differently \(rows 2 and 4\)"):
+        LeRobotDataset.open(root)
