@@ -163,6 +163,7 @@ def test_joints_in_degrees_fail(tmp_path, small_g1):
     r = check_embodiment("g1_inspire", dataset=root)
     assert not r.ok and _codes(r) == {"degrees"}
     assert {f.hand for f in r.errors} == {"left", "right"}
+    assert {f.message.split("'")[1] for f in r.errors} == {"observation.state", "action"}
     assert "left_elbow_joint" in next(f.message for f in r.errors if f.hand == "left")
     assert "0.0174533" in r.errors[0].message
     # the hand joints (normalised, not angles) are untouched and stay inside their limits
@@ -186,8 +187,14 @@ def test_values_outside_the_limits_warn(tmp_path, small_g1):
     toml = _variant(tmp_path, "sign", 'index = 23, scale = -1.7', 'index = 23, scale = 1.7')
     r = check_embodiment(toml, dataset=small_g1)
     assert r.ok and _codes(r, "warn") == {"outside_limits"}
-    (w,) = r.warnings
-    assert w.hand == "right" and "R_index_proximal_joint" in w.message and "units" in w.message
+    # the measured column and the commanded one (robot_dims.action, paired with it)
+    state, action = r.warnings
+    assert "observation.state[23]" in state.message and "action[23]" in action.message
+    for w in (state, action):
+        assert w.hand == "right" and "R_index_proximal_joint" in w.message
+        assert "units" in w.message and "robot import marks invalid" in w.message
+    row = next(j for j in r.hands["right"].joints if j.joint == "R_index_proximal_joint")
+    assert row.outside == 1.0 and row.data_min >= 1.7  # the table shows the measured column
 
 
 def test_fingertips_far_from_the_human_range_warn(tmp_path):
@@ -219,19 +226,21 @@ def test_aloha_passes_and_knuckles_on_its_jaws_fail(tmp_path):
 
 
 def test_a_poses_embodiment_checks_its_columns_and_constant_knuckles(tmp_path, small_g1):
+    text = ('name = "p"\nkinematics = "poses"\n[hands.right]\n'
+            'wrist = { position = { feature = "observation.state", index = 0 }, '
+            'rotation = { feature = "observation.state", index = 3, format = "rotvec" } }\n'
+            'tips = { thumb = { feature = "observation.state", index = 6 }, '
+            'index = { feature = "observation.state", index = 24 } }\n'
+            'knuckles = { middle = [0.09, 0, 0], index = [0.085, 0, 0.02], little = KN }\n'
+            '[robot_dims]\naction = { feature = "action", indices = [0] }\n'
+            'state = { feature = "observation.state", indices = [0] }\n')
     toml = tmp_path / "poses.toml"
-    toml.write_text(
-        'name = "p"\nkinematics = "poses"\n[hands.right]\n'
-        'wrist = { position = { feature = "observation.state", index = 0 }, '
-        'rotation = { feature = "observation.state", index = 3, format = "rotvec" } }\n'
-        'tips = { thumb = { feature = "observation.state", index = 6 }, '
-        'index = { feature = "observation.state", index = 24 } }\n'
-        'knuckles = { middle = [0.09, 0, 0], index = [0.085, 0, 0.02], little = KN }\n'
-        '[robot_dims]\naction = { feature = "action", indices = [0] }\n'
-        'state = { feature = "observation.state", indices = [0] }\n'
-        .replace("KN", "[0.085, 0, 0.02]"))
+    toml.write_text(text.replace("KN", "[0.08, 0, -0.04]"))
     r = check_embodiment(toml, dataset=small_g1)
-    assert _codes(r) == {"degenerate_frame", "index_out_of_range"}
-    assert "no_model" in _codes(r, "warn")
-    msg = next(f.message for f in r.errors if f.code == "index_out_of_range")
+    assert _codes(r) == {"index_out_of_range"} and "no_model" in _codes(r, "warn")
+    msg = r.errors[0].message
     assert "tips.index reads observation.state[26]" in msg and "width 26" in msg
+    # constant knuckles that coincide fail at load: the check names it instead of raising
+    toml.write_text(text.replace("KN", "[0.085, 0, 0.02]"))
+    r = check_embodiment(toml, dataset=small_g1)
+    assert _codes(r) == {"load"} and "coincide" in r.errors[0].message

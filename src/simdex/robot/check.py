@@ -231,32 +231,54 @@ def _outside(q: np.ndarray, lo: float, hi: float) -> float:
     return float(((q < lo - tol) | (q > hi + tol)).mean()) if len(q) else 0.0
 
 
-def _check_limits(emb: Embodiment, res: CheckResult, cols: dict[str, np.ndarray]) -> None:
+def _check_limits(emb: Embodiment, res: CheckResult, cols: dict[str, np.ndarray],
+                  model) -> None:
     """Fill each joint row's data range; errors for angles in degrees, warnings for values
-    outside the limits. (``simdex.robot.limits`` of issue 45b does the import-time version.)"""
-    degrees: dict[tuple[str, str], list[str]] = {}
+    outside the limits, on every column :func:`simdex.robot.limits.joint_checks` reads (the
+    hand joint maps and the robot-dims target paired with them). Columns past the import's
+    margin (:func:`simdex.robot.limits.joint_limit_violations`) are named as frames
+    ``robot import`` will mark invalid."""
+    from dataclasses import replace
+
+    from simdex.robot.limits import joint_checks, joint_limit_violations
+
+    found, _ = joint_limit_violations(emb, cols, model)
+    at_import = {(v.feature, v.index): v for v in found}
+    n = len(next(iter(cols.values())))
+    checked: list[tuple[str, JointRow]] = []
     for side, rep in res.hands.items():
-        for row in rep.joints:
-            v = cols[row.feature][:, row.index]
-            q = v * row.scale + row.offset
-            row.data_min, row.data_max = float(np.nanmin(q)), float(np.nanmax(q))
-            if row.lower is None:
-                continue
-            row.outside = _outside(q, row.lower, row.upper)
-            if row.outside <= OUTSIDE_FRAC:
-                continue
-            # in degrees: beyond any revolute turn, yet inside the limits once read as degrees
-            q_deg = v * np.pi / 180 * row.scale + row.offset
-            if (row.kind == "hinge" and np.abs(v * row.scale).max() > 2 * np.pi
-                    and _outside(q_deg, row.lower, row.upper) <= OUTSIDE_FRAC):
-                degrees.setdefault((side, row.feature), []).append(row.joint)
-                continue
-            res._add("warn", "outside_limits", side,
-                     f"joint {row.joint} = {row.feature}[{row.index}] * {row.scale:g} + "
-                     f"{row.offset:g} spans [{row.data_min:.3g}, {row.data_max:.3g}] in the "
-                     f"dataset, {row.outside:.0%} of frames outside its limits "
-                     f"[{row.lower:.3g}, {row.upper:.3g}]: check the units (scale, offset) and "
-                     "the index")
+        checked += [(side, row) for row in rep.joints]
+    by_joint = {row.joint: (side, row) for side, row in checked}
+    table = {(row.feature, row.index) for _, row in checked}
+    for c in joint_checks(emb):  # the target's columns of the mapped joints: not in the table
+        if (c.feature, c.index) not in table and c.joint in by_joint:
+            side, row = by_joint[c.joint]
+            checked.append((side, replace(row, feature=c.feature, index=c.index)))
+    degrees: dict[tuple[str, str], list[str]] = {}
+    for side, row in checked:
+        v = cols[row.feature][:, row.index]
+        q = v * row.scale + row.offset
+        row.data_min, row.data_max = float(np.nanmin(q)), float(np.nanmax(q))
+        if row.lower is None:
+            continue
+        row.outside = _outside(q, row.lower, row.upper)
+        if row.outside <= OUTSIDE_FRAC:
+            continue
+        # in degrees: beyond any revolute turn, yet inside the limits once read as degrees
+        q_deg = v * np.pi / 180 * row.scale + row.offset
+        if (row.kind == "hinge" and np.abs(v * row.scale).max() > 2 * np.pi
+                and _outside(q_deg, row.lower, row.upper) <= OUTSIDE_FRAC):
+            degrees.setdefault((side, row.feature), []).append(row.joint)
+            continue
+        imp = at_import.get((row.feature, row.index))
+        res._add("warn", "outside_limits", side,
+                 f"joint {row.joint} = {row.feature}[{row.index}] * {row.scale:g} + "
+                 f"{row.offset:g} spans [{row.data_min:.3g}, {row.data_max:.3g}] in the "
+                 f"dataset, {row.outside:.0%} of frames outside its limits "
+                 f"[{row.lower:.3g}, {row.upper:.3g}]: check the units (scale, offset) and "
+                 "the index" + (f"; {imp.n_frames} of the {n} frames read are beyond the "
+                                f"import's margin ({imp.margin:.3g}), which robot import marks "
+                                "invalid" if imp else ""))
     for (side, feat), joints in degrees.items():
         res._add("error", "degrees", side,
                  f"{len(joints)} joint(s) read from {feat!r} ({', '.join(joints)}) take values "
@@ -348,7 +370,7 @@ def check_embodiment(embodiment: str | Path, dataset: str | Path | None = None,
     _check_tips(res)
     cols = None
     if dataset is not None:
-        cols = _dataset_checks(emb, res, dataset, max_episodes)
+        cols = _dataset_checks(emb, res, fk, dataset, max_episodes)
     if out is not None:
         from simdex.robot.check_plot import plot_check
 
@@ -397,7 +419,7 @@ def _model(emb: Embodiment, res: CheckResult):
     return fk
 
 
-def _dataset_checks(emb: Embodiment, res: CheckResult, dataset: str | Path,
+def _dataset_checks(emb: Embodiment, res: CheckResult, fk, dataset: str | Path,
                     max_episodes: int) -> dict[str, np.ndarray] | None:
     from simdex.sources.lerobot import LeRobotDataset
 
@@ -421,6 +443,6 @@ def _dataset_checks(emb: Embodiment, res: CheckResult, dataset: str | Path,
     except SimdexError as e:
         res._add("error", "index_out_of_range", "", str(e))
         return None
-    if res.hands:
-        _check_limits(emb, res, cols)
+    if res.hands and fk is not None:
+        _check_limits(emb, res, cols, fk.model)
     return cols
