@@ -84,10 +84,13 @@ def main(argv: list[str] | None = None) -> int:
         _fail(args, f"simdex: error: {e}")
         return 2
     except OSError as e:
+        from simdex.io import is_disk_full
+
         where = e.filename or "simdex"
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            _fail(args, f"simdex: error: {where}: disk full (stopped; free space and run the "
-                        "same command again to resume)")
+        if e.errno in (errno.ENOSPC, errno.EDQUOT) or is_disk_full(e):  # numpy: no errno
+            _fail(args, f"simdex: error: {where}: disk full or file-size limit reached "
+                        f"({e.strerror or e}) (stopped; free space and run the same command "
+                        "again to resume)")
         else:
             _fail(args, f"simdex: error: {where}: {e.strerror or e} (stopped)")
         return 2
