@@ -182,6 +182,24 @@ def test_scale_bound_warning_says_what_to_check_in_the_data_and_the_file(real_po
     assert "Check in the embodiment file: that each tip is the fingertip body" in text
 
 
+def test_two_tip_hand_is_fitted_rigidly_with_a_bounded_rotation(real_pool):
+    """A gripper's two jaw tips: scale kept at 1, rotation within FEW_TIPS_ROTATION_DEG, the
+    offset (which the pairs determine) recovered; unconstrained, the same data lets the scale
+    drift off 1."""
+    from simdex.robot.align import FEW_TIPS_ROTATION_DEG, _pool_states, fit_hand
+
+    fingers = np.array([True, True, False, False, False])  # thumb and index
+    y = _pool_states(real_pool, 1, fingers, 20_000, 0)
+    x = y[::7][:1500] + np.array([0.04, 0.0, 0.0])  # seen from a wrist named 4 cm off
+    a = fit_hand(x, y, AlignSettings())
+    assert a.scale == 1.0 and not a.at_scale_limit
+    assert a.rotation_deg <= FEW_TIPS_ROTATION_DEG + 1e-6
+    assert a.few_tips and "reached the rotation limit" not in a.problems()  # a bound on purpose
+    assert np.linalg.norm(np.asarray(a.offset) - [0.04, 0.0, 0.0]) < 0.01  # p' = Qᵀ(p − δ)
+    free = fit_hand(x, y, AlignSettings(few_tips_rotation_deg=35.0, few_tips_fixed_scale=False))
+    assert free.scale != 1.0
+
+
 def test_speed_ratio_and_time_scaled_features(real_pool, tmp_path):
     clean = corrupt_store(real_pool, tmp_path / "c", Corruption("c", "clean", 0))
     slow = corrupt_store(real_pool, tmp_path / "s", Corruption("s", "slower", 2, slow=2.0))

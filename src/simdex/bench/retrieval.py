@@ -252,10 +252,17 @@ def register(sub) -> None:
                    help="robot demonstrations per target skill")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the generated data and sampling (default 0)")
+    from simdex.bench.gripper import add_args
+
+    add_args(p)
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
+    if args.gripper:
+        from simdex.bench.gripper import publish, retrieval_markdown
+
+        return publish(args, "retrieval-gripper", retrieval_markdown)
     cfg = QUICK if args.quick else RetrievalConfig()
     changes = {k: v for k, v in (("per_skill", args.per_skill),
                                  ("robot_episodes", args.robot_episodes)) if v is not None}

@@ -509,10 +509,17 @@ def register(sub) -> None:
     add_result_args(p, "out/bench/robustness")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the generated data and sampling (default 0)")
+    from simdex.bench.gripper import add_args
+
+    add_args(p)
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
+    if args.gripper:
+        from simdex.bench.gripper import publish, robustness_markdown
+
+        return publish(args, "robustness-gripper", robustness_markdown)
     cfg = replace(QUICK if args.quick else RobustnessConfig(), seed=args.seed,
                   workers=args.workers)
     return run_and_publish(args, "robustness", lambda: run_benchmark(args.work, cfg),

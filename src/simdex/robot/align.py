@@ -25,7 +25,11 @@ the stored deltas, :meth:`Alignment.apply`). It is estimated by trimmed ICP: alt
 sample of the robot's fingertip states, the nearest pool state (all fingertips of the hand at
 once, the space Stage I searches) with the closed-form similarity Procrustes fit (Umeyama) of
 the matched fingertips, keeping the best :data:`TRIM` of the pairs; from several starts, on a
-seeded sample. Deterministic for a fixed seed.
+seeded sample. Deterministic for a fixed seed. A hand with two fingertips or fewer (a
+parallel-jaw gripper) is fitted with the scale kept at 1 and the rotation within 10°
+(:data:`FEW_TIPS`): two jaw tips determine where the wrist is, not how the frame turns about
+the jaws' line nor how large the hand is (measured: ``docs/benchmarks.md``, "A gripper under
+corrupted retargeting").
 
 The speed ratio compares the wrist translation speeds of the moving frames on both sides; it
 suggests the playback rates (``MineConfig.time_scales``) at which anchors are compared.
@@ -52,6 +56,14 @@ well under this (the G1 + Inspire fit turns its frame by a few degrees); a large
 usually means the fit is explaining different postures, not a different frame."""
 SCALE_RANGE = (0.5, 2.0)
 """Smallest and largest hand-size ratio the fit may use."""
+FEW_TIPS = 2
+"""A hand with this many fingertips or fewer (a parallel-jaw gripper: thumb and index jaw) is
+fitted constrained: two points that mostly move along one line (the jaws closing) cannot
+determine a rotation about that line, nor a scale apart from how far the jaws open (which is
+the robot's, not a size), so the fit keeps the scale at 1 and bounds the rotation by
+:data:`FEW_TIPS_ROTATION_DEG`; the offset, which the matched pairs do determine, is fitted."""
+FEW_TIPS_ROTATION_DEG = 10.0
+"""The rotation bound of a hand with :data:`FEW_TIPS` fingertips or fewer."""
 TRIM = 0.8
 """Share of matched robot states (the closest) each Procrustes step fits."""
 MOVING_SHARE = 0.1
@@ -73,6 +85,9 @@ class AlignSettings:
     tolerance : a step that moves no fingertip by more than this (m) has converged
     rotation_limit_deg, trim : see the module constants
     seed : the pool sample's seed
+    few_tips_rotation_deg, few_tips_fixed_scale : the constraints of a hand with
+        :data:`FEW_TIPS` fingertips or fewer (a bound above ``rotation_limit_deg`` and False
+        fit such a hand as any other)
     """
 
     pool_samples: int = 50_000
@@ -82,6 +97,8 @@ class AlignSettings:
     rotation_limit_deg: float = ROTATION_LIMIT_DEG
     trim: float = TRIM
     seed: int = 0
+    few_tips_rotation_deg: float = FEW_TIPS_ROTATION_DEG
+    few_tips_fixed_scale: bool = True
 
 
 @dataclass(frozen=True)
@@ -98,6 +115,7 @@ class HandAlignment:
     iterations, converged : the chosen start's ICP steps and whether it settled
     at_rotation_limit, at_scale_limit : the fit pressed against a bound
     frames, pool_samples : states fitted
+    few_tips : fitted with the constraints of a hand of :data:`FEW_TIPS` fingertips or fewer
     """
 
     offset: tuple[float, float, float]
@@ -111,15 +129,18 @@ class HandAlignment:
     at_scale_limit: bool
     frames: int
     pool_samples: int
+    few_tips: bool = False
 
     @property
     def rotation_deg(self) -> float:
         return math.degrees(float(np.linalg.norm(self.rotation)))
 
     def problems(self) -> list[str]:
-        """What to warn about: not converged, on the rotation limit, on a scale bound."""
+        """What to warn about: not converged, on the rotation limit, on a scale bound (a hand
+        with :data:`FEW_TIPS` tips or fewer is bounded on purpose: its bound is no warning)."""
         return [w for w, bad in (("did not converge", not self.converged),
-                                 ("reached the rotation limit", self.at_rotation_limit),
+                                 ("reached the rotation limit",
+                                  self.at_rotation_limit and not self.few_tips),
                                  ("reached a scale bound", self.at_scale_limit)) if bad]
 
     def matrix(self) -> np.ndarray:
@@ -212,7 +233,7 @@ def finger_set(store: Store) -> np.ndarray:
 
 
 def similarity_fit(x: np.ndarray, y: np.ndarray, limit_rad: float,
-                   scale_range: tuple[float, float] = SCALE_RANGE
+                   scale_range: tuple[float, float] = SCALE_RANGE, fixed_scale: bool = False
                    ) -> tuple[np.ndarray, float, np.ndarray, bool, bool]:
     """Least-squares ``y ≈ s R x + t`` over matched points (Umeyama 1991), R bounded.
 
@@ -221,6 +242,7 @@ def similarity_fit(x: np.ndarray, y: np.ndarray, limit_rad: float,
     x, y : (m, 3) matched points
     limit_rad : largest rotation angle; a larger optimum is shortened to it along its axis
         (then s and t are refitted for that R)
+    fixed_scale : keep s = 1 (a rigid fit; never "on a bound")
 
     Returns
     -------
@@ -237,13 +259,14 @@ def similarity_fit(x: np.ndarray, y: np.ndarray, limit_rad: float,
     if on_limit:
         R = rotvec_to_matrix(v * (limit_rad / angle))
     s = float(np.sum(yc * (xc @ R.T)) / max(float(np.sum(xc * xc)), 1e-18))
-    on_bound = not (scale_range[0] <= s <= scale_range[1])
-    s = float(np.clip(s, *scale_range))
+    on_bound = not (scale_range[0] <= s <= scale_range[1]) and not fixed_scale
+    s = 1.0 if fixed_scale else float(np.clip(s, *scale_range))
     return R, s, my - s * R @ mx, on_limit, on_bound
 
 
 def _icp(x: np.ndarray, index, pool_pts: np.ndarray, start: tuple[np.ndarray, float, np.ndarray],
-         iterations: int, tol: float, trim: float, limit: float) -> dict:
+         iterations: int, tol: float, trim: float, limit: float, fixed_scale: bool = False
+         ) -> dict:
     """Trimmed ICP from one start. x (m, f, 3) robot states; ``index`` searches the pool's
     (n, f·3) states ``pool_pts``. Returns R, s, t, residual, iterations, converged, bounds."""
     R, s, t = start
@@ -259,7 +282,8 @@ def _icp(x: np.ndarray, index, pool_pts: np.ndarray, start: tuple[np.ndarray, fl
         dist, nn = index.search(xt, 1)
         keep = np.argsort(dist[:, 0], kind="stable")[:keep_n]
         y = pool_pts[nn[keep, 0]].reshape(-1, 3).astype(np.float64)
-        R2, s2, t2, on_limit, on_bound = similarity_fit(x[keep].reshape(-1, 3), y, limit)
+        R2, s2, t2, on_limit, on_bound = similarity_fit(x[keep].reshape(-1, 3), y, limit,
+                                                        fixed_scale=fixed_scale)
         moved = np.abs((s2 * flat @ R2.T + t2) - (s * flat @ R.T + t)).max()
         R, s, t = R2, s2, t2
         if moved < tol:
@@ -272,13 +296,13 @@ def _icp(x: np.ndarray, index, pool_pts: np.ndarray, start: tuple[np.ndarray, fl
             "on_limit": on_limit, "on_bound": on_bound}
 
 
-def _starts(x: np.ndarray, y: np.ndarray, limit: float) -> list[tuple[np.ndarray, float,
-                                                                       np.ndarray]]:
+def _starts(x: np.ndarray, y: np.ndarray, limit: float, fixed_scale: bool = False
+            ) -> list[tuple[np.ndarray, float, np.ndarray]]:
     """Identity; the centroids and spreads matched; that turned by ±limit/2 about each axis."""
     mx, my = x.reshape(-1, 3).mean(axis=0), y.reshape(-1, 3).mean(axis=0)
     sx = np.sqrt(((x.reshape(-1, 3) - mx) ** 2).sum(axis=1).mean())
     sy = np.sqrt(((y.reshape(-1, 3) - my) ** 2).sum(axis=1).mean())
-    s0 = float(np.clip(sy / max(sx, 1e-9), *SCALE_RANGE))
+    s0 = 1.0 if fixed_scale else float(np.clip(sy / max(sx, 1e-9), *SCALE_RANGE))
     out = [(np.eye(3), 1.0, np.zeros(3)), (np.eye(3), s0, my - s0 * mx)]
     for axis in range(3):
         for sign in (1.0, -1.0):
@@ -306,8 +330,11 @@ def fit_hand(robot_tips: np.ndarray, pool_tips: np.ndarray, settings: AlignSetti
     robot_tips : (m, f, 3) the robot's wrist-local fingertips (its f present fingers)
     pool_tips : (n, f, 3) the pool's, same fingers
     """
-    limit = math.radians(settings.rotation_limit_deg)
     m, f = robot_tips.shape[:2]
+    few = f <= FEW_TIPS
+    limit = math.radians(min(settings.rotation_limit_deg, settings.few_tips_rotation_deg)
+                         if few else settings.rotation_limit_deg)
+    fixed = few and settings.few_tips_fixed_scale
     pool_flat = np.ascontiguousarray(pool_tips.reshape(len(pool_tips), f * 3), np.float32)
     full = _flat_index(pool_flat)
     # coarse: every start on a small sample; then the two best refined on everything
@@ -315,11 +342,12 @@ def fit_hand(robot_tips: np.ndarray, pool_tips: np.ndarray, settings: AlignSetti
     coarse_n = np.linspace(0, len(pool_flat) - 1, min(len(pool_flat), 10_000)).astype(int)
     coarse = _flat_index(pool_flat[coarse_n])
     tried = [_icp(coarse_x, coarse, pool_flat[coarse_n], st, 15, settings.tolerance * 10,
-                  settings.trim, limit)
-             for st in _starts(robot_tips, pool_tips, limit)]
+                  settings.trim, limit, fixed)
+             for st in _starts(robot_tips, pool_tips, limit, fixed)]
     best = sorted(range(len(tried)), key=lambda i: (tried[i]["residual"], i))[:2]
     fits = [_icp(robot_tips, full, pool_flat, (tried[i]["R"], tried[i]["s"], tried[i]["t"]),
-                 settings.iterations, settings.tolerance, settings.trim, limit) for i in best]
+                 settings.iterations, settings.tolerance, settings.trim, limit, fixed)
+            for i in best]
     fit = min(fits, key=lambda r: r["residual"])
     before = _icp(robot_tips, full, pool_flat, (np.eye(3), 1.0, np.zeros(3)), 0, 0.0,
                   settings.trim, limit)["residual"]
@@ -332,7 +360,7 @@ def fit_hand(robot_tips: np.ndarray, pool_tips: np.ndarray, settings: AlignSetti
                          iterations=int(fit["iterations"]), converged=bool(fit["converged"]),
                          at_rotation_limit=bool(fit["on_limit"]),
                          at_scale_limit=bool(fit["on_bound"]), frames=int(m),
-                         pool_samples=int(len(pool_flat)))
+                         pool_samples=int(len(pool_flat)), few_tips=bool(few))
 
 
 def _robot_states(robot: Store, h: int, fingers: np.ndarray, count: int) -> np.ndarray:
@@ -408,6 +436,9 @@ def what_to_check(a: HandAlignment, n_tips: int) -> str:
                     "jaw or finger is the thumb")
     if not a.converged:
         data.append(f"that the store has enough distinct frames (fitted {a.frames})")
+    if n_tips <= FEW_TIPS:
+        data.append(f"that {n_tips} fingertip(s) determine the offset only: the scale is kept "
+                    "at 1 and the rotation bounded (AlignSettings.few_tips_*)")
     out = "Check in the data: " + "; ".join(data) + "."
     return out + (" Check in the embodiment file: " + "; ".join(file) + "." if file else "")
 

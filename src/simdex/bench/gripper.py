@@ -1,0 +1,262 @@
+"""A parallel-jaw gripper on synthetic data: retrieval and robustness (issue 42).
+
+``simdex bench retrieval --gripper`` and ``simdex bench robustness --gripper`` both run this one
+measurement (reused from ``<work>/results.json`` when its configuration matches) and write their
+own sections of docs/benchmarks.md:
+
+- **inputs**: a synthetic pool of all 14 skills (no video: a gripper store has none, so Stage III
+  is skipped) and ALOHA demonstrations of the three target skills (:data:`simdex.bench.data.
+  TARGETS`), made by whole-chain IK from the generator's human motions
+  (:mod:`simdex.synth.robot_chain`) and imported with the built-in ``aloha`` embodiment: two
+  fingertips per hand, the jaws;
+- **retrieval**: every anchor's Stage II list, motion only (no language: the instructions name
+  their skill), scored by precision@k of the anchor's skill;
+- **robustness**: the gripper store under the offsets and rotations ``bench robustness`` injects
+  (:func:`simdex.bench.robustness.corrupt_store`), as is and aligned (``simdex robot align``), the
+  alignment fitted as it is for grippers (scale 1, rotation bounded:
+  :data:`simdex.robot.align.FEW_TIPS`) and, for comparison, unconstrained as for hands.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from simdex.bench import data as bd
+from simdex.bench import table
+from simdex.store import Store
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GripperConfig:
+    """Sizes (defaults: the robustness benchmark's pool and robot sizes)."""
+
+    per_skill: int = 30
+    frames: tuple[int, int] = (90, 150)
+    robot_episodes: int = 4
+    anchor_stride: int = 10
+    recall_k: int = 1000
+    seed: int = 0
+    workers: int = 2
+    quick: bool = False
+
+
+QUICK = GripperConfig(per_skill=6, frames=(70, 100), robot_episodes=1, recall_k=300, quick=True)
+CORRUPTIONS = ("clean", "offset 4 cm x", "offset 8 cm x", "offset 8 cm y", "offset 8 cm z",
+               "offset 8 cm xy", "offset 8 cm xyz", "rotation 10°", "rotation 20°")
+"""The offsets and rotations of ``bench robustness`` (its :data:`CORRUPTIONS`, by name)."""
+VARIANTS = ("as is", "aligned", "aligned, unconstrained")
+
+
+def _settings(variant: str, seed: int):
+    from simdex.robot.align import ROTATION_LIMIT_DEG, AlignSettings
+
+    if variant == "aligned, unconstrained":  # a hand's fit: scale and 35° free
+        return AlignSettings(seed=seed, few_tips_rotation_deg=ROTATION_LIMIT_DEG,
+                             few_tips_fixed_scale=False)
+    return AlignSettings(seed=seed)
+
+
+def inputs(work: Path, cfg: GripperConfig) -> tuple[Store, Store]:
+    """(pool, gripper robot store), made once under ``work``."""
+    from simdex.pool import Pool
+    from simdex.robot import RobotStore
+    from simdex.synth.robot import synth_robot
+
+    root = bd.write_human(work / "human", cfg.per_skill, cfg.seed, cfg.frames, cfg.workers,
+                          real=False, video=False)
+    pool = (Pool.open(work / "pool") if (work / "pool" / "manifest.json").exists()
+            else Pool.build(root, work / "pool", workers=cfg.workers))
+    ds = work / "aloha_ds"
+    if not (ds / "meta" / "info.json").exists():
+        synth_robot(ds, skills=list(bd.TARGETS), episodes=cfg.robot_episodes,
+                    seed=cfg.seed + 1, embodiment="aloha", overwrite=True)
+    robot = RobotStore.import_dataset(ds, "aloha", work / "robot", workers=1)
+    return pool, robot
+
+
+def _mine_score(robot: Store, pool: Store, out: Path, cfg: GripperConfig, align: bool) -> dict:
+    from simdex.cascade.mine import MineConfig, mine
+    from simdex.cascade.recall import RecallConfig
+    from simdex.cascade.run import Run
+
+    mcfg = MineConfig(stages=("recall", "rank"), anchor_stride=cfg.anchor_stride,
+                      per_anchor=10, align=align,
+                      recall=RecallConfig(recall_k=cfg.recall_k, use_language=False))
+    t = time.perf_counter()
+    mine(robot, pool, out, mcfg, overwrite=True)
+    lists = bd.stage_lists(Run.open(out).candidates, "rank")
+    p = bd.precision_at(lists, np.asarray(pool.column("task")), bd.robot_truth(robot), (1, 10))
+    return {"p": p, "anchors": len(lists), "mine_s": time.perf_counter() - t}
+
+
+def _chance(robot: Store, pool: Store) -> float:
+    """Share of the pool's samples with the anchor's skill, over the robot's episodes."""
+    task = np.asarray(pool.column("task"))[np.asarray(pool.sample_episode)]
+    return float(np.mean([np.mean(task == t) for t in bd.robot_truth(robot)]))
+
+
+def run(work: str | Path, cfg: GripperConfig) -> dict:
+    """Measure (or reuse ``<work>/results.json`` made with the same configuration)."""
+    from simdex.bench.robustness import CORRUPTIONS as ALL
+    from simdex.bench.robustness import _slug, corrupt_store
+    from simdex.robot.align import fit_alignment
+
+    work = Path(work)
+    done = work / "results.json"
+    if done.exists():
+        old = json.loads(done.read_text())
+        if old.get("config") == json.loads(json.dumps(asdict(cfg))):
+            log.info("%s: reusing the measurement of this configuration", done)
+            return old
+    t0 = time.perf_counter()
+    pool, clean = inputs(work, cfg)
+    build_s = time.perf_counter() - t0
+    rows = []
+    for c in (c for c in ALL if c.name in CORRUPTIONS):
+        store = corrupt_store(clean, work / "stores" / _slug(c.name), c)
+        for variant in VARIANTS:
+            fit = None
+            if variant != "as is":
+                fit = fit_alignment(store, pool, _settings(variant, cfg.seed))
+            store.set_alignment(fit)
+            r = _mine_score(store, pool, work / "runs" / _slug(c.name) / _slug(variant), cfg,
+                            align=fit is not None)
+            r |= {"corruption": c.name, "family": c.family, "variant": variant,
+                  "injected": asdict(c), "fit": fit.to_dict() if fit else None}
+            rows.append(r)
+            log.info("gripper %s / %s: p@10 %.3f", c.name, variant, r["p"][10])
+        store.set_alignment(None)
+    return {"config": asdict(cfg), "rows": rows, "build_s": build_s,
+            "chance": _chance(clean, pool),
+            "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
+            "robot": {"episodes": clean.n_episodes, "frames": clean.n_frames,
+                      "anchors": rows[0]["anchors"]},
+            "total_s": time.perf_counter() - t0}
+
+
+# ---------------------------------------------------------------------------------------------
+# The sections.
+
+
+def _p(res: dict, corruption: str, variant: str, k: int) -> float:
+    for r in res["rows"]:
+        if (r["corruption"], r["variant"]) == (corruption, variant):
+            return r["p"][k] if k in r["p"] else r["p"][str(k)]
+    return float("nan")
+
+
+def _fit(res: dict, corruption: str, variant: str) -> dict | None:
+    return next((r["fit"] for r in res["rows"]
+                 if (r["corruption"], r["variant"]) == (corruption, variant)), None)
+
+
+def _inputs_line(res: dict) -> str:
+    c = res["config"]
+    reduced = " (the reduced `--quick` configuration)" if c["quick"] else ""
+    return (f"Pool: {res['pool']['episodes']:,} synthetic episodes ({res['pool']['samples']:,} "
+            f"samples, {c['per_skill']} per skill, 14 skills, no video). Robot: "
+            f"{res['robot']['episodes']} ALOHA episodes of {', '.join(bd.TARGETS)} made by "
+            "whole-chain IK from the generator's human motions (`simdex synth robot "
+            "--embodiment aloha`), two jaw tips per hand; "
+            f"{res['robot']['anchors']} anchors (stride {c['anchor_stride']}), recall_k "
+            f"{c['recall_k']}, motion only (no language), Stage II lists (no video: Stage III "
+            f"is skipped){reduced}. Whole measurement {res['total_s']:.0f} s.")
+
+
+RETRIEVAL_TITLE = "## Gripper retrieval, motion only (`simdex bench retrieval --gripper`)"
+ROBUSTNESS_TITLE = "## A gripper under corrupted retargeting (`simdex bench robustness --gripper`)"
+
+
+def retrieval_markdown(res: dict, figures: bool = True) -> str:
+    rows = [{"configuration": f"gripper, {v}", "p@1": _p(res, "clean", v, 1),
+             "p@10": _p(res, "clean", v, 10)} for v in VARIANTS]
+    rows.append({"configuration": "chance (the anchor skill's share of the pool)",
+                 "p@1": res["chance"], "p@10": res["chance"]})
+    p10 = _p(res, "clean", "as is", 10)
+    return "\n".join([
+        RETRIEVAL_TITLE, "", _inputs_line(res), "",
+        "**Precision@k of the anchor's skill** (one candidate per source episode):", "",
+        table(rows), "", "**Reading.**", "",
+        f"- Gripper anchors retrieve same-skill human windows at p@10 {p10:.2f} as is "
+        f"({p10 / max(res['chance'], 1e-9):.1f}x chance) from the wrist motion and the two "
+        "jaw tips alone; aligned (scale 1, rotation bounded) "
+        f"{_p(res, 'clean', 'aligned', 10):.2f}, unconstrained "
+        f"{_p(res, 'clean', 'aligned, unconstrained', 10):.2f}.", ""])
+
+
+def robustness_markdown(res: dict, figures: bool = True) -> str:
+    clean = _p(res, "clean", "aligned", 10)
+    rows = []
+    names = list(dict.fromkeys(r["corruption"] for r in res["rows"]))
+    for n in names:
+        row = {"corruption": n}
+        for v in VARIANTS:
+            row[f"{v} p@10"] = _p(res, n, v, 10)
+        row["aligned / clean aligned"] = _p(res, n, "aligned", 10) / clean
+        injected = np.asarray(next(r["injected"]["offset"] for r in res["rows"]
+                                   if r["corruption"] == n))
+        for v, short in (("aligned", "fit"), ("aligned, unconstrained", "unconstrained fit")):
+            f, f0 = _fit(res, n, v), _fit(res, "clean", v)
+            if f and f0:
+                # the offset recovered relative to the clean store's fit; its truth is −e
+                err = np.mean([np.linalg.norm(np.asarray(f["hands"][k]["offset"])
+                                              - np.asarray(f0["hands"][k]["offset"]) + injected)
+                               for k in f["hands"]]) * 1000
+                hs = list(f["hands"].values())
+                rot = np.mean([math.degrees(float(np.linalg.norm(h["rotation"]))) for h in hs])
+                row[f"{short}: offset error mm, rotation °, scale"] = (
+                    f"{err:.1f}, {rot:.1f}, {np.mean([h['scale'] for h in hs]):.2f}")
+        rows.append(row)
+    worst = min(((n, _p(res, n, "aligned", 10)) for n in names), key=lambda x: x[1])
+    worst_u = min(((n, _p(res, n, "aligned, unconstrained", 10)) for n in names),
+                  key=lambda x: x[1])
+    met = worst[1] >= 0.9 * clean
+    return "\n".join([
+        ROBUSTNESS_TITLE, "", _inputs_line(res), "",
+        "Each corruption is injected into the gripper store as `bench robustness` injects it "
+        "(`corrupt_store`: the wrist named off by the offset, its axes turned by the rotation). "
+        "'aligned' is `simdex robot align` as it fits a hand with two fingertips (scale 1, "
+        "rotation within 10°, `simdex.robot.align.FEW_TIPS`); 'unconstrained' fits it as a "
+        "five-finger hand (scale in [0.5, 2], rotation within 35°). The fits are per hand, "
+        "averaged over both; the clean store's own fit is the gripper's difference from a "
+        "human hand, so an injected offset e is recovered when the fit moves by −e from it "
+        "(the offset error; for a rotation the truth is no move).", "",
+        "**Motion-only p@10 of the anchor's skill** (Stage II):", "",
+        table(rows), "", "**Reading.**", "",
+        f"- Aligned, the gripper keeps p@10 at worst {worst[1]:.2f} ({worst[0]}), "
+        f"{worst[1] / clean:.2f} of its clean aligned p@10 {clean:.2f}: target ≥ 0.9 × clean "
+        f"{'met' if met else 'not met'}. Unconstrained, the worst is {worst_u[1]:.2f} "
+        f"({worst_u[0]}, {worst_u[1] / _p(res, 'clean', 'aligned, unconstrained', 10):.2f} of "
+        "its clean).",
+        f"- Clean, as is {_p(res, 'clean', 'as is', 10):.2f}; the alignment changes it by "
+        f"{clean - _p(res, 'clean', 'as is', 10):+.2f} (constrained) and "
+        f"{_p(res, 'clean', 'aligned, unconstrained', 10) - _p(res, 'clean', 'as is', 10):+.2f}"
+        " (unconstrained).", ""])
+
+
+def add_args(p) -> None:
+    p.add_argument("--gripper", action="store_true",
+                   help="measure the ALOHA gripper instead (synthetic; its own section, "
+                        "default --work out/bench/gripper)")
+
+
+def publish(args, name: str, markdown) -> int:
+    """``--gripper`` of ``bench retrieval`` / ``bench robustness``: one measurement, the
+    section ``name``."""
+    from simdex.bench import load_results, run_and_publish
+
+    cfg = replace(QUICK if args.quick else GripperConfig(), seed=args.seed,
+                  workers=args.workers)
+    if args.work in ("out/bench/retrieval", "out/bench/robustness"):  # the defaults
+        args.work = "out/bench/gripper"  # both commands share one measurement
+    return run_and_publish(args, name, lambda: run(args.work, cfg), markdown,
+                           load=load_results)
