@@ -406,3 +406,14 @@ def test_full_index_dir_falls_back_to_memory_and_leaves_nothing(stores, tmp_path
         assert (tmp_path / "run/mined.parquet").is_file()
     else:  # the file-size limit holds for the run's own files too: any stop is one line
         assert r.returncode == 0 or "file-size limit was reached" in one_line_error(r.stderr)
+
+
+def test_disk_full_while_saving_a_checkpoint_names_the_file(stores, tmp_path):
+    _, robot = stores
+    r, mounted, left = _on_a_small_disk(
+        tmp_path, lambda m: ["train", "--robot", robot.path, "--out", m / "model", "--steps",
+                             "2", "--checkpoint-every", "2", "--batch-size", "8"],
+        size=64 << 10, fsize=64 << 10)
+    line = _disk_full_line(r, mounted, "/model/")
+    assert "model.safetensors" in line or not mounted, line
+    assert left == []

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from simdex.errors import InputError, SimdexError
-from simdex.io import atomic_write_json, read_json, sha256_file
+from simdex.io import atomic_write_json, disk_full, read_json, sha256_file
 from simdex.store import Store
 from simdex.train.data import (
     HUMAN_STREAM,
@@ -517,7 +517,14 @@ def _save(out: Path, policy, optim, c: TrainConfig, norm: NormStats, sampler: St
         parts.append(("best", best))
     for name, tensors in parts:
         tmp = out / files[name].with_name(f".{files[name].name}.tmp")
-        save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp))
+        try:
+            save_file({k: v.detach().contiguous() for k, v in tensors.items()}, str(tmp))
+        except Exception as e:
+            tmp.unlink(missing_ok=True)
+            if "(os error 28)" in str(e) or "(os error 122)" in str(e):  # ENOSPC, EDQUOT
+                raise disk_full(out / files[name], sum(
+                    v.numel() * v.element_size() for v in tensors.values())) from None
+            raise
         os.replace(tmp, out / files[name])
     atomic_write_json(out / "model.json", {
         "format": FORMAT, "version": VERSION, "step": step, "policy": c.policy.to_dict(),
