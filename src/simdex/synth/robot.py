@@ -466,6 +466,9 @@ def synth_robot(out: str | Path, egodex: list | tuple = (), root: str | Path | N
 def _clips(rt: RobotRetargeter, out: Path, size: tuple[int, int]):
     from simdex.synth.robot_video import ClipWriter
 
+    if not isinstance(rt, RobotRetargeter):  # an arm: the head where the mapping puts it
+        R, off = rt.body_frame()
+        return ClipWriter(rt.emb, rt.state_feature, R, off, out, size)
     return ClipWriter(rt.emb, rt.state_feature, BODY_TO_BASE,
                       np.asarray(rt.config.base_offset, np.float64), out, size)
 

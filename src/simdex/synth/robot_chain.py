@@ -192,6 +192,18 @@ class ChainRetargeter:
         no_arm = np.array([not len(self.ik.arm_vars)] * 2)
         return np.where(no_arm, 1.0, out)
 
+    def body_frame(self) -> tuple[np.ndarray, np.ndarray]:
+        """The human body frame placed rigidly in the world, ``(R (3, 3), offset (3,))``, for
+        the head camera of ``--video``: the rotation of the mapping, and the offset that puts
+        the operator's eyes (:data:`simdex.synth.robot_video.HEAD`) where the mapping of each
+        hand would put them, averaged over the hands."""
+        from simdex.synth.robot_video import HEAD
+
+        R = self.facing @ BODY_TO_BASE
+        eyes = [self.centers[h] + self.arm_scale[h] * R @ (HEAD - np.asarray(
+            HUMAN_WRIST_CENTER[HANDS[h]])) for h in range(2) if self.ik.wrists[h][2] is not None]
+        return R, np.mean(eyes, axis=0) - R @ HEAD
+
     # -- one episode ----------------------------------------------------------------------
     def _targets(self, rec: EpisodeRecord, h: int, ok: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
