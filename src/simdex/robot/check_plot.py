@@ -34,9 +34,10 @@ def _segments(kn: dict | None, tips: dict) -> list[tuple[np.ndarray, np.ndarray]
 
 
 def _draw(ax, segs, a: int, b: int, **kw) -> None:
-    label = kw.pop("label", None)
-    for n, (p, q) in enumerate(segs):
-        ax.plot([p[a], q[a]], [p[b], q[b]], label=label if n == 0 else None, **kw)
+    """One line artist per skeleton (segments NaN-separated): a few artists draw fast."""
+    xs = [v for p, q in segs for v in (p[a], q[a], np.nan)]
+    ys = [v for p, q in segs for v in (p[b], q[b], np.nan)]
+    ax.plot(xs, ys, **kw)
 
 
 def _dataset_frames(res, emb, fk, cols) -> dict[str, list[tuple[str, dict, dict]]]:
