@@ -92,12 +92,31 @@ def test_g1_inspire_proposes_the_shipped_tips_and_maps_the_dataset(tmp_path):
 
 
 def test_aloha_is_a_two_finger_hand_with_a_frame(tmp_path):
+    # the names LeRobot's ALOHA datasets give their 14 values (info.json, no episodes needed)
+    names = [f"{s}_{j}" for s in ("left", "right") for j in (
+        "waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate", "gripper")]
+    ds = tmp_path / "ds"
+    (ds / "meta").mkdir(parents=True)
+    feat = {"dtype": "float32", "shape": [14], "names": {"motors": names}}
+    (ds / "meta" / "info.json").write_text(json.dumps({
+        "codebase_version": "v2.1", "fps": 50,
+        "features": {"observation.state": feat, "action": feat}}))
+    for f in ("episodes.jsonl", "tasks.jsonl"):
+        (ds / "meta" / f).write_text("")
     out = tmp_path / "aloha.toml"
-    s = scaffold_embodiment(ALOHA, out=out)
+    s = scaffold_embodiment(ALOHA, dataset=ds, out=out)
     assert set(s.hands) == {"left", "right"} and s.problems == []
-    for side, h in s.hands.items():
+    for k, (side, h) in enumerate(s.hands.items()):
         assert h.frame and set(h.tips) == {"thumb", "index"} and h.knuckles == {}
         assert h.wrist == f"vx300s_{side}/gripper_link"
+        # the six arm joints by name (the model's "vx300s_" prefix, common to all, ignored),
+        # the wrist_rotate joint of the gripper link itself included
+        assert [(j, i) for j, _, i, _ in h.joints] == [
+            (f"vx300s_{side}/{n}", 7 * k + m) for m, n in enumerate(
+                ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate"))]
+        # the jaws (slides in metres) are the user's to map, with the gripper value as a hint
+        assert sorted(h.unmapped) == [f"vx300s_{side}/left_finger", f"vx300s_{side}/right_finger"]
+        assert all(f"{side}_gripper" in v for v in h.hints.values())
     emb = Embodiment.load(out)
     assert emb.hands["left"].frame is not None
 

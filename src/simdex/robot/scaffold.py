@@ -118,9 +118,18 @@ def _side_of(ws: set[str]) -> str | None:
     return hits[0] if len(hits) == 1 else None
 
 
-def _score(name: str, joint: str) -> float:
-    """Jaccard overlap of two names' words; 0 when their sides differ."""
-    nw, w = set(words(name)), set(words(joint))
+def _common(names: list[str]) -> set[str]:
+    """Words every one of ``names`` holds (a model's prefix such as ``vx300s``), side words
+    aside; they tell no two joints apart."""
+    if len(names) < 2:
+        return set()
+    sets = [set(words(n)) for n in names]
+    return set.intersection(*sets) - set(HANDS)
+
+
+def _score(name: str, joint: str, drop: set[str] = frozenset()) -> float:  # type: ignore[assignment]
+    """Jaccard overlap of two names' words (less ``drop``); 0 when their sides differ."""
+    nw, w = set(words(name)) - drop, set(words(joint)) - drop
     if not nw or not w or (_side_of(nw) and _side_of(w) and _side_of(nw) != _side_of(w)):
         return 0.0
     return len(nw & w) / len(nw | w)
@@ -128,9 +137,11 @@ def _score(name: str, joint: str) -> float:
 
 def match_names(names: list[str], joints: list[str]) -> list[tuple[int, str, float]]:
     """Dataset names matched one-to-one to joints by word overlap: (name index, joint, score)
-    with score (Jaccard of the word sets) at least :data:`MATCH_MIN`, best first."""
+    with score (Jaccard of the word sets, less the words all names or all joints share) at
+    least :data:`MATCH_MIN`, best first."""
+    drop = _common(names) | _common(joints)
     scored = [(s, -i, j) for i, n in enumerate(names) for j in joints
-              if (s := _score(n, j)) >= MATCH_MIN]
+              if (s := _score(n, j, drop)) >= MATCH_MIN]
     out, used_n, used_j = [], set(), set()
     for s, mi, j in sorted(scored, key=lambda t: (-t[0], -t[1], t[2])):
         if -mi in used_n or j in used_j:
@@ -373,7 +384,7 @@ def _hand_joints(t: _Tree, hands: dict[str, HandProposal]) -> dict[str, list[str
     per = {}
     for s, h in hands.items():
         palm = ids[h.palm]
-        arm = [b for b in reversed(t.ancestors(palm))]
+        arm = [*reversed(t.ancestors(palm)), palm]  # the palm's own joint too (ALOHA's wrist)
         fingers = [b for b in range(1, t.n) if palm in t.ancestors(b)]
         per[s] = [j for b in arm + fingers for j in t.joints[b]]
     if len(per) == 2:
@@ -463,9 +474,10 @@ def _map_joints(hands: dict[str, HandProposal], per: dict[str, list[str]],
             h.joints = [(j, feature, nums[j] if nums else k + n, "") for n, j in enumerate(free)]
             k += len(free)
     taken = {i for h in hands.values() for _, _, i, n in h.joints if n}
+    drop = _common(names) | _common(free_all)
     for h in hands.values():  # the closest names still free, below the matching threshold
         for j in h.unmapped:
-            sc = {i: _score(names[i], j) for i in range(len(names)) if i not in taken}
+            sc = {i: _score(names[i], j, drop) for i in range(len(names)) if i not in taken}
             top = max(sc.values(), default=0.0)
             if top > 0:
                 h.hints[j] = " (maybe " + " or ".join(f"{names[i]} [{i}]" for i, v in sc.items()
