@@ -109,3 +109,18 @@ def test_synth_robot_aloha_imports_and_mines(real_pool, tmp_path, capsys):
     run = mine(robot, real_pool, tmp_path / "run",
                MineConfig(anchor_stride=30, stages=("recall", "rank"), threads=1))
     assert run["counts"]["mined"] > 0
+
+
+def test_floating_urdf_hands_keep_the_human_wrist_positions():
+    """LEAP on floating mounts (URDF, wrist bodies, no six mount_* joints): chain IK drives
+    the mount joints too, and the wrists go where the human's are (no arm to map into)."""
+    from simdex.synth.robot import BODY_TO_BASE, make_retargeter
+    from simdex.synth.robot_chain import HUMAN_WRIST_CENTER, ChainRetargeter
+
+    rt = make_retargeter("leap_bimanual")
+    assert isinstance(rt, ChainRetargeter) and (rt.arm_scale == 1).all()
+    for h, side in enumerate(("left", "right")):
+        want = BODY_TO_BASE @ np.asarray(HUMAN_WRIST_CENTER[side]) + rt.config.base_offset
+        assert np.allclose(rt.centers[h], want)
+    ep = _check_chain(rt, _records(["pour"])[0])
+    assert np.median(ep.residual[np.isfinite(ep.residual)]) * 1000 < 15  # four fingers follow

@@ -26,6 +26,10 @@ z forward) is moved into the reach of the robot arm driving that hand::
   the right arm's root to the left's (horizontal, z up), forward ``left × up``; ALOHA's arms
   face each other along x, so its operator looks along +y. One arm: the base body's axes.
 
+A hand whose wrist a slide joint moves (a floating mount, such as ``leap_bimanual``'s) has no
+workspace to map into: its wrist goes where the human's is, ``F · BODY_TO_BASE · o`` lifted by
+``RetargetConfig.base_offset``, as :class:`simdex.synth.robot.RobotRetargeter` places it.
+
 The wrist *orientation* is the human's, through the robot's canonical axes (``C Mᵀ``, as in
 :mod:`simdex.synth.robot`), turned by ``F``. Fingertips in the human canonical wrist frame are
 scaled by robot hand size / :data:`~simdex.synth.robot.HUMAN_HAND_LENGTH` (the robot's: its
@@ -125,6 +129,11 @@ class ChainRetargeter:
         self.arm_scale = self._arm_scales()
         self.centers = {h: self.roots[h] + self.arm.reach_fraction
                         * (self.rest_wrist[h, :3, 3] - self.roots[h]) for h in range(2)}
+        if self._floating():  # slides place the hand anywhere: the human's own positions
+            self.arm_scale = np.ones(2)
+            off = np.asarray(self.config.base_offset, np.float64)
+            self.centers = {h: self.facing @ BODY_TO_BASE @ np.asarray(
+                HUMAN_WRIST_CENTER[HANDS[h]]) + off for h in range(2)}
 
     # -- the workspace --------------------------------------------------------------------
     def _roots(self) -> np.ndarray:
@@ -151,6 +160,14 @@ class ChainRetargeter:
                 out[h] = d.xpos[max(depth, key=depth.get)]
         mujoco.mj_kinematics(m, d)
         return out
+
+    def _floating(self) -> bool:
+        """Whether a slide joint moves a wrist (a floating mount, not an arm)."""
+        import mujoco
+
+        m = self.model
+        return any(int(m.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_SLIDE)
+                   for k in self.ik.arm_vars for jid, _, _ in self.ik.drives[k])
 
     def _facing(self) -> np.ndarray:
         """F (3, 3): base-frame axes (forward, left, up) of the robot in the world."""
