@@ -8,12 +8,20 @@ applied), :func:`check_embodiment` runs the wrist-frame checks the import runs
 (:func:`simdex.robot.embodiment.check_frame`), reads the knuckles and fingertips and expresses
 them in the canonical wrist frame. With a dataset it lays each mapped joint beside its limits and
 the range its feature takes in the data; with a pool it measures the human wrist-to-tip range
-there instead of using :data:`HUMAN_TIP_RANGE`. :func:`plot_check` draws the skeletons to a PNG.
+there instead of using :data:`HUMAN_TIP_RANGE`. :func:`simdex.robot.check_plot.plot_check` draws
+the skeletons to a PNG.
 
-Findings are *errors* (the embodiment or dataset cannot give meaningful fingertips: a degenerate
-frame, a wrist on the knuckle row, an index beyond a feature's width, angles in degrees) or
-*warnings* (something to check by eye: fingertips far outside the human range, values outside the
-joint limits). Each names what to check.
+Findings are *errors* (the embodiment or dataset cannot give meaningful fingertips) or *warnings*
+(something to check by eye); each names what to check. Their codes:
+
+- errors: ``load`` (the file or model does not load, a name it lacks), ``degenerate_frame``
+  (coincident or collinear knuckles), ``wrist_on_knuckle_row``, ``dataset`` (unreadable),
+  ``missing_feature``, ``index_out_of_range`` (an index beyond a feature's width), ``degrees``
+  (angles stored in degrees where the model expects radians);
+- warnings: ``tip_distance`` (a rest-pose fingertip far outside the human range),
+  ``outside_limits`` (dataset values outside a joint's limits: units or indices),
+  ``tip_behind_wrist`` and ``thumb_side`` (from the frame checks), ``no_model`` (a ``poses``
+  embodiment: no rest pose).
 """
 
 from __future__ import annotations
