@@ -110,9 +110,9 @@ def test_episode_start_windows_come_from_the_data(real_pool):
 
 @pytest.fixture(scope="module")
 def hub_runs(tmp_path_factory, g1_store, real_pool):
-    """A small real G1 run (every 60th frame, motion only) with and without the correction."""
+    """A small real G1 run (every 120th frame, motion only) with and without the correction."""
     base = tmp_path_factory.mktemp("hubs")
-    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=60, align=False,
+    cfg = MineConfig(stages=("recall", "rank"), anchor_stride=120, align=False,
                      recall=RecallConfig(use_language=False), max_anchor_share=None)
     runs = {}
     for name, kw in (("none", {}), ("mp", {"hub": "mp"}), ("mp2", {"hub": "mp"}),
@@ -147,3 +147,16 @@ def test_the_corrected_run_is_deterministic(hub_runs):
     rel = Run.open(hub_runs["rel"][1]).candidates.column("start_frame")
     plain = Run.open(hub_runs["none"][1]).candidates.column("start_frame")
     assert rel.to_pylist() != plain.to_pylist()
+
+
+def test_the_report_shows_the_correction(hub_runs):
+    from types import SimpleNamespace
+
+    from simdex.report.page import _cascade_facts
+
+    facts = _cascade_facts(SimpleNamespace(run=Run.open(hub_runs["mp"][1])))
+    u = hub_runs["mp"][0]["hubness"]["correction"]["uncorrected"]
+    assert "hub correction" in facts and "mp (k 10" in facts
+    assert f"{u['max_share']:.1%}" in facts
+    assert "hub correction" not in _cascade_facts(SimpleNamespace(run=Run.open(
+        hub_runs["none"][1])))

@@ -33,6 +33,9 @@ PICK = ("basic_pick_place", "Vertical Pick & Place")
 def register(sub) -> None:
     p = sub.add_parser("mined", help="real G1 run: idle anchors, hubs, Stage III cost")
     add_real_data_args(p, "out/bench/mined")
+    p.add_argument("--hubs", action="store_true",
+                   help="only the hub study (issue 43): where hubs come from, the hub-aware "
+                        "Stage II variants side by side (section mined-hubs)")
     p.set_defaults(func=_run)
 
 
@@ -54,6 +57,10 @@ def _run(args) -> int:
     from simdex.robot import RobotStore
     from simdex.robot.align import align
 
+    if getattr(args, "hubs", False):
+        from simdex.bench.mined_hubs import run_cli
+
+        return run_cli(args)
     data, work = Path(args.data), Path(args.work)
     robot = RobotStore.import_dataset(data / "g1_inspire_pick_bottle", "g1_inspire",
                                       work / "robot", workers=args.workers)

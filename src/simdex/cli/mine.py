@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 from simdex.cli.common import (
     add_json,
     emit,
@@ -59,6 +61,18 @@ def register(sub) -> None:
                    help="no mined sample serves more than this share of the anchors (hubs); "
                         "their places go to the next candidates. 1 turns the cap off "
                         "(default 0.05)")
+    p.add_argument("--hub", choices=("none", "csls", "mp"), default=None,
+                   help="hub correction of Stage II's distances before ranking: csls (local "
+                        "scaling), mp (mutual proximity) or none (default: MineConfig's)")
+    p.add_argument("--hub-k", type=int, default=10,
+                   help="nearest anchors of a pool window's local scale (default 10)")
+    p.add_argument("--relative-distances", action=argparse.BooleanOptionalAction, default=None,
+                   help="Stage II compares components as |a-x| / (|a|+|x|), so stillness is "
+                        "not close to every slow anchor (default: MineConfig's)")
+    p.add_argument("--skip-episode-starts", action=argparse.BooleanOptionalAction,
+                   default=None,
+                   help="leave out the pool windows that start before their episode's hands "
+                        "settle (simdex.cascade.idle.episode_start; default: MineConfig's)")
     p.add_argument("--max-pool-share", type=positive_float, default=0.05, metavar="SHARE",
                    help="the mined subset holds at most this share of the pool's samples, the "
                         "best-ranked kept (the paper mines under 5 %%). 1 turns the cap off "
@@ -146,7 +160,11 @@ def _mine(args) -> int:
     from simdex.cascade.mine import MineConfig, mine
     from simdex.cascade.recall import RecallConfig
 
+    hub = {k: v for k, v in (("hub", args.hub), ("relative_distances", args.relative_distances),
+                             ("skip_episode_starts", args.skip_episode_starts))
+           if v is not None}
     cfg = MineConfig(
+        **hub, hub_k=args.hub_k,
         time_scales=args.time_scales, align=not args.no_align,
         allow_stale_align=args.allow_stale_align, keep_idle=args.keep_idle,
         rerank_weight=args.rerank_weight, flow=dict(args.flow) or None,

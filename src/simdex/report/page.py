@@ -242,6 +242,15 @@ def _cascade_facts(ctx: _Ctx) -> str:
                      f"({b['max_share']:.1%}), k-occurrence skewness {b['skewness']:.2f}; in the "
                      f"mined subset (cap {hubs['cap'] or 'none'}): {a['max_share']:.1%}, "
                      f"skewness {a['skewness']:.2f}"))
+        corr = hubs.get("correction")
+        if corr:
+            u = corr.get("uncorrected")
+            rows.append(("hub correction", (
+                f"{corr['requested']} asked, too few anchors or pool samples for k "
+                f"{corr['k']}: none" if corr.get("fallback") else
+                f"{corr['method']} (k {corr['k']}, fitted on {corr['probe_anchors']:,} anchors)"
+                + (f"; without it the top {hubs['k']} lists' largest share was "
+                   f"{u['max_share']:.1%}, skewness {u['skewness']:.2f}" if u else ""))))
     sub = info.get("subset")
     if sub:
         capped = sub["cap"] is not None and sub["united"] > sub["cap"]
