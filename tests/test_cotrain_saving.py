@@ -207,3 +207,14 @@ def test_final_phase_reuses_the_models_and_scores_the_final_store(tiny):
     assert res["frozen"]["digest"] == dev["frozen"]["digest"]  # the same settings, frozen
     saved = json.loads((w / "results.json").read_text())
     assert saved["frozen"]["settings"]["rq2_low"] == 0.5 and saved["phase"] == "final"
+
+
+def test_only_the_final_phase_names_the_final_store_in_the_code():
+    import inspect
+
+    src = inspect.getsource(cs)
+    # built in one place, under the final phase; every test store opened through the guard
+    assert src.count('"test_final"') == 1
+    at = src.index('"test_final"')
+    assert 'if cfg.phase == "final":' in src[src.rfind("\n", 0, at - 120):at]
+    assert src.count("cd.open_test_store(") == 1 and "Store.open(path)" not in src
