@@ -101,9 +101,10 @@ def _unique_episodes(rows: list[dict], where: str, unit: str, notes: list) -> li
         if i not in first:
             first[i] = r
             continue
-        a = {k: v for k, v in first[i].items() if k != "__line__"}
-        b = {k: v for k, v in r.items() if k != "__line__"}
-        if a != b:
+        a, b = ({k: v for k, v in x.items() if k != "__line__"} for x in (first[i], r))
+        # as JSON text: NaN statistics (v3.0 rows) compare equal to themselves
+        if json.dumps(a, sort_keys=True, default=str) != json.dumps(b, sort_keys=True,
+                                                                    default=str):
             raise InputError(where, f"episode_index {i} is listed twice, differently "
                                     f"({unit}s {first[i]['__line__']} and {r['__line__']})")
         repeats.setdefault(i, [first[i]["__line__"]]).append(r["__line__"])
