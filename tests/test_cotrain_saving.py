@@ -185,7 +185,9 @@ def test_the_run_reports_the_design(tiny):
     counts = {(c["scale"], c["tag"]) for c in res["cells"]}
     assert (0.5, "r1") in counts and (2.0, "r1") not in counts
     assert res["frozen"]["rq2_declared"]["contrast"].startswith("mean gain at <= 0.5x")
-    md = cs.markdown(res, figures=False)
+    from simdex.bench.cotrain_report import markdown
+
+    md = markdown(res, figures=False)
     assert "This is the `test` profile" in md and "beyond one std" not in md
     assert "S_ideal" in md and "RQ2, as declared" in md
     row = next(r for r in a["table"] if r["arm"] == "robot only" and r["scale"] == 0.5)

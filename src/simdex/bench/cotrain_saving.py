@@ -14,7 +14,7 @@ phase (:func:`simdex.bench.cotrain_design.open_test_store`); a ``dev`` phase run
 it and never writes the benchmarks document. The settings are frozen into ``results.json``
 with the RQ2 contrast they declare.
 
-Units: a cell writes ``cells/<name>-<key>.json`` when it is done, keyed by everything its result
+The section is rendered by :mod:`simdex.bench.cotrain_report`. Units: a cell writes ``cells/<name>-<key>.json`` when it is done, keyed by everything its result
 depends on, so a killed run resumes without training a finished cell again.
 """
 
@@ -490,192 +490,6 @@ def mining_quality(streams: dict, cfg: SavingConfig) -> dict:
     return out
 
 
-# -- the section ------------------------------------------------------------------------------
-TITLE = "## How much robot data does mining save? Haystack co-training (`simdex bench cotrain`)"
-
-
-def _ci(v: list | tuple, mult: float = 1.0, fmt: str = "{:.3f}") -> str:
-    m, lo, hi = v
-    if not np.isfinite(lo):
-        return fmt.format(m * mult)
-    return f"{fmt.format(m * mult)} [{fmt.format(lo * mult)}, {fmt.format(hi * mult)}]"
-
-
-def _x(v: float) -> str:
-    return "> top scale" if not np.isfinite(v) else f"{v:.2f}×"
-
-
-def _pct(g: dict) -> str:
-    return (f"{100 * g['mean']:+.1f}% [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]"
-            f" ({g['lower']}/{g['n']} draws lower)")
-
-
-def markdown(res: dict, figures: bool = True) -> str:
-    """The benchmark's section of docs/benchmarks.md."""
-    cfg = res["config"]
-    a = analyse(res["cells"], _config(cfg), res["scored_on"], _streams(res))
-    w = res["world"]
-    prof = res.get("profile", "default")
-    lines = [TITLE, ""]
-    if prof != "default":
-        lines += [f"**This is the `{prof}` profile** (smaller world, fewer draws and shorter "
-                  "training than the published design): its numbers check the pipeline, "
-                  "they are not the benchmark's result.", ""]
-    from simdex.synth.skills import CONFUSER_OF
-
-    conf = ", ".join(f"{k} (of {v})" for k, v in CONFUSER_OF.items())
-    lines += [
-        f"**World.** A synthetic pool of {w['pool_samples']:,} samples; each target skill "
-        f"({', '.join(bd.TARGETS)}) is {100 * cfg['target_share']:g} % of the episodes, each "
-        f"near-confuser {100 * cfg['confuser_share']:g} % ({conf}: the target's grip, place "
-        "and orientation, another motion), the other 11 skills the rest. Of the "
-        f"{w['eligible']:,} windows mining may return (a valid hand, not idle), "
-        f"{100 * w['relevant']:.1f} % are of a target skill; random and ideal draw from "
-        "those windows only.",
-        f"**Robot.** Shadow-hand demos of the targets, base {cfg['base_episodes']} episodes "
-        f"per skill at 1×, scales {', '.join(f'{s:g}×' for s in cfg['scales'])}; "
-        f"{cfg['draws_small']} draws at ≤ 0.5×, {cfg['draws_large']} at ≥ 1× (draw d: its "
-        "own demonstrations and training seed). Test stores: dev and final, "
-        f"{cfg['test_episodes']} other episodes per skill each; this run scores the "
-        f"**{res['scored_on']}** store (phase `{res['phase']}`).",
-        f"**Arms.** Robot only; + random, + mined (Stage I + II, the best of each anchor's "
-        f"list round-robin), + ideal (for each mined sample a window of its anchor's own skill: "
-        f"same count, same masking), at one human budget, {res['budget']:,} samples = "
-        f"{cfg['budget_factor']:g}× the robot samples at 1× ({res['robot_1x']:,}), at every "
-        f"scale; the sweep at {cfg['sweep_at']:g}× at human:robot "
-        f"{', '.join(f'{r:g}' for r in cfg['ratios'])}; secondary: {cd.PROPORTIONAL} "
-        f"({cfg['per_anchor']} per anchor).",
-        f"**Score** (headline, lower is better): the mean of the normalised errors of the mean "
-        f"of {cfg['k_samples']} samples on {cfg['eval_samples']} test windows: wrist "
-        "translation, wrist rotation, fingertips (each divided by the test data's spread for "
-        "the group) and the wrist-position trajectory over the chunk. 42-D and 88-D MSE "
-        "(x1e3) are secondary columns.",
-        "", "**The saving** (robot data robot only needs to match each arm at "
-        f"{cfg['sweep_at']:g}×, log-scale interpolation, 95 % bootstrap over draws):", "",
-        "| arm | saving S | mining efficiency (S − 1)/(S_ideal − 1) |", "|---|---|---|"]
-    sav = a["savings"]
-    for arm, s in sav.items():
-        eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
-               if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
-        lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
-    lines += ["", "**Reading.**", ""] + reading(res, a) + [""]
-    hs = a["sweep"]["human samples"]
-    lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]; "
-              "human samples per cell, mean over draws, in brackets: fewer than the ratio "
-              "asks where the anchors' lists unite to fewer distinct windows):", "",
-              "| arm | " + " | ".join(f"{r:g}:1 ({hs[f'{r:g}']:,.0f})" for r in cfg["ratios"])
-              + " |",
-              "|---|" + "---|" * len(cfg["ratios"])]
-    for arm in cd.HUMAN_ARMS:
-        lines.append(f"| {arm} | " + " | ".join(_ci(a["sweep"][arm][f"{r:g}"])
-                                                for r in cfg["ratios"]) + " |")
-    lines.append(f"| robot only (no human) | {_ci(a['sweep']['robot only']['0'])} |"
-                 + " |" * (len(cfg["ratios"]) - 1))
-    lines += ["", "**Mining quality** at the fixed budget (mean over draws):", "",
-              "| scale | human samples | mined precision (anchor's own skill) | mined: any "
-              "target | random: any target | ideal precision |", "|---|---|---|---|---|---|"]
-    for s, q in a["mining"].items():
-        lines.append(f"| {float(s):g}× | {q['count']:,.0f} | {q['precision']:.3f} | "
-                     f"{q['mined_relevant']:.3f} | {q['random_relevant']:.3f} | "
-                     f"{q['ideal_precision']:.3f} |")
-    lines += ["", "**Every cell** (mean over draws; headline with 95 % t-interval):", "",
-              "| scale | arm | budget | draws | headline | wrist trans. | wrist rot. | "
-              "fingertips | trajectory | held state (headline) | 42-D MSE x1e3 | 88-D MSE "
-              "x1e3 | kept step |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in a["table"]:
-        lines.append(
-            f"| {r['scale']:g}× | {r['arm']} | {r['tag']} | {r['draws']} | {_ci(r[HEADLINE])} | "
-            f"{r['wrist_trans']:.3f} | {r['wrist_rot']:.3f} | {r['tips']:.3f} | "
-            f"{r['traj']:.3f} | {r[f'hold_{HEADLINE}']:.3f} | {1e3 * r['mse_mean_shared']:.3f} "
-            f"| {1e3 * r['mse_mean_all']:.3f} | {r['steps']:.0f} |")
-    lines += ["", "**Paired gains** per draw ((base − arm)/base, mean [95 % t-interval]; "
-              "positive = lower error):", "",
-              "| scale | + mined vs + random | + mined vs robot only | + random vs robot only |"
-              " + ideal vs robot only |", "|---|---|---|---|---|"]
-    for s, g in a["gains"].items():
-        lines.append(f"| {float(s):g}× | {_pct(g['+ mined vs + random'])} | "
-                     f"{_pct(g['+ mined vs robot only'])} | {_pct(g['+ random vs robot only'])}"
-                     f" | {_pct(g['+ ideal vs robot only'])} |")
-    fz = res["frozen"]
-    lines += ["", f"**Frozen settings** (digest `{fz['digest']}`, in `results.json`); RQ2 "
-              f"declared before the run: {fz['rq2_declared']['contrast']} "
-              f"({fz['rq2_declared']['gain']}; {fz['rq2_declared']['interval']}). Every "
-              "setting was chosen on the dev store; the final store is built and opened only "
-              "in the final phase (test: `tests/test_cotrain_saving.py`).", "",
-              f"Times: inputs {res['prep_s']:.0f} s; cells {res['train_wall_s']:.0f} s of wall "
-              f"time ({res['trained']} trained now, {len(res['cells']) - res['trained']} from "
-              f"the cache; worker time {res['cell_s']:.0f} s); whole run "
-              f"{res['total_s'] / 60:.1f} min; load average at the end {res['load_avg']:.1f}."]
-    if res.get("g1"):
-        from simdex.bench.cotrain import CotrainConfig, _g1_md
-
-        oc = CotrainConfig()
-        g1 = _g1_md(res["g1"], oc.batch_size, oc.g1_per_anchor)
-        g1[0] = g1[0].replace("**Real robot (G1 + Inspire)**",
-                              "**Check: real human data does not hurt (G1 + Inspire; the real "
-                              f"EgoDex pool behind it has {res['g1']['pool_episodes']} usable "
-                              "episodes)**")
-        lines += [""] + g1
-    return "\n".join(lines)
-
-
-def _streams(res: dict) -> dict:
-    """``results.json``'s streams (the first form of 2026-12-22 kept each draw's budgets
-    beside its sizes, not under ``tags``)."""
-    sizes = ("robot_samples", "anchors")
-    return {k: v if "tags" in v else {**{s: v[s] for s in sizes},
-                                      "tags": {t: i for t, i in v.items() if t not in sizes}}
-            for k, v in res["streams"].items()}
-
-
-def reading(res: dict, a: dict) -> list[str]:
-    """The target wording: S_ideal and what limits it, efficiency, S_mined against 1, RQ2."""
-    cfg = res["config"]
-    sav = a["savings"]
-    si, sm, sr = sav["+ ideal"], sav["+ mined"], sav["+ random"]
-    out = [f"- Ideal arm: S_ideal = {_x(si['S'])} [{_x(si['lo'])}, {_x(si['hi'])}] "
-           f"({si['n_low']} draws at ≤ {cfg['sweep_at']:g}×, {si['n_high']} above)."]
-    if not si["S"] >= 3:
-        lim = a["limits"]
-        parts = [f"{g} {100 * v['closed']:.0f} %" for g, v in lim.items() if g in GROUPS]
-        out.append("- S_ideal < 3×. What limits it, measured: the share of robot only's gap "
-                   f"between {cfg['sweep_at']:g}× and {max(cfg['scales']):g}× that the ideal "
-                   f"stream closes at {cfg['sweep_at']:g}×, per error group: "
-                   + ", ".join(parts) + f"; 88-D MSE {100 * lim['mse_mean_all']['closed']:.0f} %"
-                   " (the 46 robot dims no human row supervises). The groups it closes least "
-                   "are the part of the held-out error no 42-D human stream reduces here.")
-    eff = sm.get("efficiency", float("nan"))
-    reff = sr.get("efficiency", float("nan"))
-    if np.isfinite(eff):
-        ok = "≥ 0.7: met" if eff >= 0.7 else "below 0.7"
-        out.append(f"- Mining efficiency (S_mined − 1)/(S_ideal − 1) = {eff:.2f} "
-                   f"[{sm['eff_lo']:.2f}, {sm['eff_hi']:.2f}] ({ok}); random's "
-                   f"{reff:.2f} [{sr['eff_lo']:.2f}, {sr['eff_hi']:.2f}].")
-    else:
-        out.append("- Mining efficiency is undefined: the ideal arm saves nothing measurable "
-                   f"(S_ideal = {_x(si['S'])}).")
-    if np.isfinite(eff) and eff < 0.7:
-        q = a["mining"][str(cfg["sweep_at"])]
-        out.append(f"  Measured reason: at {cfg['sweep_at']:g}× mined precision is "
-                   f"{q['precision']:.2f} (the ideal stream's 1.00; random's relevant share "
-                   f"{q['random_relevant']:.2f}), so {100 * (1 - q['precision']):.0f} % of the "
-                   "mined windows are of another skill.")
-    excl = "excludes 1" if sm["lo"] > 1 else "does not exclude 1"
-    out.append(f"- S_mined against robot only = {_x(sm['S'])} [{_x(sm['lo'])}, {_x(sm['hi'])}]"
-               f": its interval {excl}. S_random = {_x(sr['S'])} [{_x(sr['lo'])}, "
-               f"{_x(sr['hi'])}].")
-    g = a["gains"][str(cfg["sweep_at"])]["+ mined vs + random"]
-    out.append(f"- Mined against random at {cfg['sweep_at']:g}×, paired: {_pct(g)}.")
-    r = a["rq2"]
-    out.append(f"- RQ2, as declared: the gain of + mined over robot only at ≤ {cfg['rq2_low']:g}× "
-               f"({100 * r['low']:+.1f}%) less that at ≥ {cfg['rq2_high']:g}× "
-               f"({100 * r['high']:+.1f}%) = {100 * r['diff']:+.1f} points "
-               f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] (draws {r['n'][0]} / {r['n'][1]})"
-               + ("; the interval excludes 0." if r["lo"] > 0 or r["hi"] < 0
-                  else "; the interval includes 0."))
-    return out
-
-
 # -- CLI --------------------------------------------------------------------------------------
 def register(sub) -> None:
     p = sub.add_parser("cotrain", help="robot-data saving of mined human data (haystack "
@@ -707,6 +521,8 @@ def _run(args) -> int:
     cfg = config_from_args(args)
     if cfg.phase == "dev":
         args.no_write = True  # a dev run chooses settings: it never publishes
+    from simdex.bench.cotrain_report import markdown
+
     return run_and_publish(args, NAME,
                            lambda: run_benchmark(args.work, cfg,
                                                  Path(args.data) if args.data else None),
