@@ -200,6 +200,20 @@ def exact_scores(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     return acc
 
 
+SCANS = ("numba", "numpy")
+"""What follows a list's product in :meth:`PoseIndex.search`: ``numba``, one compiled pass
+that compares, keeps and re-scores exactly (:mod:`simdex.cascade.pose_scan`); ``numpy``, the
+survivors held, compacted and re-scored by numpy calls. The same bytes with either."""
+
+
+def default_scan() -> str:
+    """``SIMDEX_POSE_SCAN`` (one of :data:`SCANS`) if set, else ``numba``."""
+    name = os.environ.get("SIMDEX_POSE_SCAN") or "numba"
+    if name not in SCANS:
+        raise SimdexError(f"SIMDEX_POSE_SCAN must be one of {list(SCANS)}, not {name!r}")
+    return name
+
+
 CODES = ("float16", "float32")
 """How a pose index stores its vectors. float16 halves the memory; its rounding (≤ 2⁻¹¹
 relative) is below that of the float16 positions the descriptors are computed from, and the
@@ -348,8 +362,8 @@ class PoseIndex:
         order = np.lexsort((part, dd), axis=1)
         return np.take_along_axis(part, order, axis=1).astype(np.int64)
 
-    def search(self, queries: np.ndarray, k: int, nprobe: int = 1, threads: int = 1
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, queries: np.ndarray, k: int, nprobe: int = 1, threads: int = 1,
+               scan: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The exact top ``k`` of each query's probed vectors (see the module docstring).
 
         Parameters
@@ -362,6 +376,8 @@ class PoseIndex:
             sub-runs of :data:`RUN`; consecutive anchors probe the same lists, so a sub-run
             still shares most of its list scans. A query's result does not depend on the
             others, so it does not depend on this or on the batch either
+        scan : what follows each list's product, one of :data:`SCANS` (default
+            :func:`default_scan`): the same ids and scores, bit for bit, with either
 
         Returns
         -------
@@ -373,6 +389,10 @@ class PoseIndex:
         score = np.full((a, k), -np.inf)
         if a == 0 or k == 0 or self.ntotal == 0:
             return ids, score
+        scan = scan or default_scan()
+        if scan not in SCANS:
+            raise ValueError(f"scan must be one of {SCANS}, not {scan!r}")
+        search_run = self._search_run_numba if scan == "numba" else self._search_run
         chunks = self._chunk_table()
         probes = self.probe(q, nprobe)
 
@@ -381,7 +401,7 @@ class PoseIndex:
             # sorted and compacted in cache; a sub-run still shares its list scans
             for lo in range(0, len(r), RUN):
                 part = r[lo:lo + RUN]
-                ids[part], score[part] = self._search_run(q[part], probes[part], k, chunks)
+                ids[part], score[part] = search_run(q[part], probes[part], k, chunks)
 
         # runs of queries, not lists, per thread: the compaction of survivors is then
         # parallel too (with the lists split instead it ran on one core, ~30 % of the time;
@@ -402,15 +422,14 @@ class PoseIndex:
         chunk_hi = np.minimum(chunk_lo + CHUNK, self.offsets[lst + 1])
         return chunk_lo, chunk_hi, lst, first_chunk, n_chunks
 
-    def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
-                    ) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``."""
-        a = len(q)
-        chunk_lo, chunk_hi, chunk_list, first_chunk, n_chunks = chunks
-        ids = np.full((a, k), -1, np.int64)
-        score = np.full((a, k), -np.inf)
-        # (query, chunk) work items: every chunk of every probed list (an empty list has none)
-        # each query's first chunk of its nearest list sets its threshold; the rest follow
+    @staticmethod
+    def _work_items(probes: np.ndarray, chunks: tuple
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (query, chunk) work items of queries with ``probes (a, nprobe)``: every chunk
+        of every probed list (an empty list has none), as query ``(w,)`` and chunk ``(w,)``
+        int64, and ``(w,)`` bool marking each query's first chunk of its nearest list."""
+        _, _, _, first_chunk, n_chunks = chunks
+        a = len(probes)
         qi = np.repeat(np.arange(a), probes.shape[1])
         lists = probes.ravel()
         reps = n_chunks[lists]
@@ -420,6 +439,49 @@ class PoseIndex:
         per_query = np.bincount(qi, minlength=a)
         is_first = np.zeros(len(qi), bool)
         is_first[(np.cumsum(per_query) - per_query)[per_query > 0]] = True
+        return qi, chunk, is_first
+
+    def _search_run_numba(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``: each
+        list's product, then the compiled survivor pass (:mod:`simdex.cascade.pose_scan`)."""
+        from simdex.cascade.pose_scan import new_heaps, scan_scores, sorted_heaps
+
+        chunk_lo, chunk_hi, chunk_list, _, _ = chunks
+        qi, chunk, is_first = self._work_items(probes, chunks)
+        heap_s, heap_id, heap_n = new_heaps(len(q), k)
+        buf32 = np.empty(CHUNK * self.dim, np.float32) if self.codes != "float32" else None
+        product = scan_product()
+        all_ids = np.asarray(self.ids).view(np.ndarray)
+        # each query's nearest list first: its heap fills with good scores, so the threshold
+        # is high before the other lists are scanned
+        for sel in (np.flatnonzero(is_first), np.flatnonzero(~is_first)):
+            sel = sel[np.argsort(chunk[sel], kind="stable")]
+            for grp in np.split(sel, np.flatnonzero(np.diff(chunk[sel])) + 1):
+                if not len(grp):
+                    continue
+                c = int(chunk[grp[0]])
+                lo, hi, lst = int(chunk_lo[c]), int(chunk_hi[c]), int(chunk_list[c])
+                l0 = int(self.offsets[lst])
+                VT = _to_float32(self.list_block(lst)[:, lo - l0:hi - l0], buf32)
+                cid = all_ids[lo:hi]
+                step = max(1, MAX_ELEMS // max(1, hi - lo))
+                for g in range(0, len(grp), step):
+                    qs = qi[grp[g:g + step]]
+                    scan_scores(product(q[qs], VT), qs, VT, q, cid, heap_s, heap_id, heap_n,
+                                SCORE_EPS)
+        return sorted_heaps(heap_s, heap_id)
+
+    def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``: the
+        survivors held, compacted and re-scored in numpy."""
+        a = len(q)
+        chunk_lo, chunk_hi, chunk_list, _, _ = chunks
+        ids = np.full((a, k), -1, np.int64)
+        score = np.full((a, k), -np.inf)
+        # each query's first chunk of its nearest list sets its threshold; the rest follow
+        qi, chunk, is_first = self._work_items(probes, chunks)
 
         thr = np.full(a, -np.inf, np.float32)
         buf: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (query, position, score)

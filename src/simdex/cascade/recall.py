@@ -270,7 +270,7 @@ def index_kind(centroids: dict[str, np.ndarray | None], nprobe: int) -> str:
 
 
 def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, nprobe: int,
-                threads: int = 1) -> tuple[np.ndarray, np.ndarray]:
+                threads: int = 1, scan: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each query's exact top ``k`` pool samples by pose score (then sample id).
 
     Parameters
@@ -281,6 +281,7 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
     threads : each index searches runs of consecutive queries on this many threads
         (:meth:`PoseIndex.search`); a query's list never depends on the others,
         so neither does the result
+    scan : one of :data:`simdex.cascade.pose_index.SCANS` (None: the default); speed only
 
     Returns
     -------
@@ -293,7 +294,7 @@ def pose_search(indexes: dict[str, PoseIndex], queries: np.ndarray, k: int, npro
         rows = np.flatnonzero(hands == bits)
         if len(rows):
             ids[rows], score[rows] = indexes[name].search(
-                np.asarray(queries)[rows][:, cols], k, nprobe, threads=threads)
+                np.asarray(queries)[rows][:, cols], k, nprobe, threads=threads, scan=scan)
     return ids, score
 
 
