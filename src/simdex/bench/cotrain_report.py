@@ -129,7 +129,8 @@ def markdown(res: dict, figures: bool = True) -> str:
               f"Times: inputs {res['prep_s']:.0f} s; cells {res['train_wall_s']:.0f} s of wall "
               f"time ({res['trained']} trained now, {len(res['cells']) - res['trained']} from "
               f"the cache; worker time {res['cell_s']:.0f} s); whole run "
-              f"{res['total_s'] / 60:.1f} min; load average at the end {res['load_avg']:.1f}."]
+              f"{res['total_s'] / 60:.1f} min; load average at the end {res['load_avg']:.1f}"
+              f" on {_cores()} cores." + _time_target(res)]
     if res.get("g1"):
         from simdex.bench.cotrain import CotrainConfig, _g1_md
 
@@ -198,3 +199,24 @@ def reading(res: dict, a: dict) -> list[str]:
                + ("; the interval excludes 0." if r["lo"] > 0 or r["hi"] < 0
                   else "; the interval includes 0."))
     return out
+
+
+TIME_TARGET_MIN = {"default": 150, "quick": 15}
+
+
+def _cores() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
+def _time_target(res: dict) -> str:
+    """The profile's time target against this run (a run resumed from its cache is not a
+    measure of it)."""
+    cap = TIME_TARGET_MIN.get(res.get("profile", ""))
+    if cap is None:
+        return ""
+    if res["trained"] < len(res["cells"]):
+        return f" Target ≤ {cap} min: not measured by this run (cells from the cache)."
+    met = "met" if res["total_s"] / 60 <= cap else "not met"
+    return f" Target ≤ {cap} min from scratch: {met}."
