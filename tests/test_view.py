@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -164,3 +165,30 @@ def test_without_the_extra_one_line_names_the_install(run_dir, tmp_path):
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "pip install 'simdex[view]'" in lines[0]
+
+
+def test_report_links_the_recording_and_shows_every_anchor(run_dir, tmp_path):
+    from simdex.report.page import write_report
+
+    run = Run.open(run_dir)
+    index = write_report(run_dir, tmp_path / "report", anchors=1, recording=True)
+    html = index.read_text()
+    assert (tmp_path / "report" / "run.rrd").stat().st_size > 0
+    assert 'href="run.rrd"' in html
+    rec = rr.dataframe.load_recording(str(tmp_path / "report" / "run.rrd"))
+    ents = {c.entity_path for c in rec.schema().component_columns()}
+    c = run.candidates.to_pydict()
+    anchors = sorted(set(zip(c["anchor_episode"], c["anchor_frame"], strict=True)))
+    assert {f"{anchor_path(*a)}/robot" for a in anchors} <= ents
+    # every anchor in the clips section, with each of its mined samples, in rank order
+    section = html[html.index('<section id="clips">'):]
+    section = section[:section.index("</section>")]
+    rows = section.split('<div class="clips">')[1:]
+    assert len(rows) == len(anchors)
+    for a, row in zip(anchors, rows, strict=True):
+        assert f"robot {a[0]}:{a[1]}" in row
+        want = [f"#{r['rank']} {r['episode']}:{r['start_frame']}" for r in _mined_rows(run, a)]
+        got = [cap.split("<br>")[0] for cap in row.split("<figcaption>")[2:]]
+        assert got == want
+    for img in set(re.findall(r'src="(fig-clip-[^"]+)"', section)):
+        assert (tmp_path / "report" / img).stat().st_size > 0

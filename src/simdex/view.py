@@ -169,8 +169,10 @@ def _scores(cand: dict[str, np.ndarray], rows: np.ndarray) -> dict[tuple, dict[s
 
 
 def _points_columns(rr, pts: np.ndarray, ok: np.ndarray, colors: np.ndarray, x: float,
-                    times: np.ndarray):
-    """``send_columns`` arguments of one window: points of the valid hands per frame."""
+                    times: np.ndarray, values: dict | None = None):
+    """``send_columns`` arguments of one window: points of the valid hands per frame, and
+    ``values`` (scores, flags) repeated on each of those frames: one call per window, where a
+    static log of them would double the calls that bound the recording's time."""
     flat = pts + np.array([x, 0.0, 0.0], np.float32)                        # (31, 2, 6, 3)
     keep = np.repeat(ok[:, :, None], 6, axis=2)                             # (31, 2, 6)
     col = np.broadcast_to(colors[None, None], (len(pts), 2, 6, 3))
@@ -179,8 +181,12 @@ def _points_columns(rr, pts: np.ndarray, ok: np.ndarray, colors: np.ndarray, x: 
     p = flat[keep]
     c = col[keep]
     lengths = lengths[sel]
-    return ([rr.TimeColumn("frame", sequence=times[sel])],
-            rr.Points3D.columns(positions=p, colors=c).partition(lengths))
+    cols = [*rr.Points3D.columns(positions=p, colors=c).partition(lengths)]
+    if values:
+        n = int(sel.sum())
+        cols += rr.AnyValues.columns(**{k: np.repeat(np.asarray([v]), n)
+                                        for k, v in values.items()})
+    return [rr.TimeColumn("frame", sequence=times[sel])], cols
 
 
 def _frames_of(rr, path: Path | None, start: int, n: int, width: int):
@@ -258,7 +264,9 @@ def write_recording(run_dir: str | Path, out: str | Path | None = None,
         rec.connect_grpc(spawn_url)
     else:
         raise SimdexError("write_recording needs out (an .rrd file) or spawn_url")
-    res = _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg, progress)
+    res, shown = _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg, progress)
+    if shown is not None:
+        rec.send_blueprint(_blueprint(shown))
     rec.flush()
     rec.disconnect()
     if tmp is not None:
@@ -298,8 +306,10 @@ def _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg: ViewConfig, p
     has = robot.column("has_video")
     by_video = sorted(range(len(a_pairs)), key=lambda i: (not has[a_pairs[i][0]], i))
     video_set = set(by_video if cfg.video_anchors is None else by_video[:cfg.video_anchors])
+    tasks = pool.column("task")
     r_first = robot.column("first_frame")
     p_first = pool.column("first_frame")
+    r_frames = robot.column("n_frames")
     windows = frames = videos = 0
     rec.log("/", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     for i, (ae, af) in enumerate(a_pairs):
@@ -308,7 +318,7 @@ def _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg: ViewConfig, p
         scale = cand["time_scale"][rows].astype(np.float64) if len(rows) else np.ones(0)
         span = int(round(30 * max(scale.max(initial=1.0), 1.0)))
         r_start = int(r_first[ae]) + af
-        n_robot = min(span + 1, int(robot.column("n_frames")[ae]) - af)
+        n_robot = min(span + 1, int(r_frames[ae]) - af)
         r_pts, r_ok = _span_points(robot, r_start, n_robot)
         args = _points_columns(rr, r_pts, r_ok, _ROBOT, 0.0, np.arange(n_robot))
         rec.send_columns(f"{base}/robot", indexes=args[0], columns=args[1])
@@ -334,16 +344,16 @@ def _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg: ViewConfig, p
             x = 0.0 if cfg.layout == "overlay" else SIDE_STEP * (k + 1)
             times = np.round(np.arange(WINDOW) * ts).astype(np.int64)
             ent = f"{base}/rank_{k + 1:02d}"
-            args = _points_columns(rr, h_pts[k], h_ok[k], _HUMAN, x, times)
-            rec.send_columns(ent, indexes=args[0], columns=args[1])
             sample = int(pool.sample_id(np.array([ep]), np.array([st]))[0])
             sc = scores.get((ae, af, ep, st), {})
             flags = {"hub": sample in hubs, "idle": bool(idle_pool[sample]),
                      "not_verified_by_flow": bool(cand["no_video"][r]) or final != "rerank",
                      "time_scale": ts}
-            task = str(pool.column("task")[ep])
-            rec.log(ent, rr.AnyValues(pool_episode=ep, start_frame=st, task=task,
-                                      final_rank=rank, **sc, **flags), static=True)
+            task = str(tasks[ep])
+            values = {"pool_episode": ep, "start_frame": st, "task": task, "final_rank": rank,
+                      **sc, **flags}
+            args = _points_columns(rr, h_pts[k], h_ok[k], _HUMAN, x, times, values)
+            rec.send_columns(ent, indexes=args[0], columns=args[1])
             windows += 1
             frames += WINDOW
             if with_video:
@@ -363,7 +373,28 @@ def _log_run(rr, rec, run, pool, robot, cand, mined, a_pairs, cfg: ViewConfig, p
                                                   media_type=rr.MediaType.MARKDOWN), static=True)
         if progress is not None:
             progress(i + 1, len(a_pairs))
-    return windows, frames, videos
+    shown = next((a_pairs[i] for i in by_video if a_pairs[i] in rows_by_anchor),
+                 a_pairs[0] if a_pairs else None)
+    return (windows, frames, videos), shown
+
+
+def _blueprint(anchor: tuple[int, int]):
+    """The viewer's first layout: one anchor's 3D view (its robot window and every rank), its
+    scores table and camera frames, on the ``frame`` timeline; another anchor is one origin
+    away (the 3D view's origin in the selection panel, or the streams tree)."""
+    import rerun.blueprint as rrb
+
+    base = anchor_path(*anchor)
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name=f"anchor {anchor[0]}:{anchor[1]} (3D)", origin=base),
+            rrb.Vertical(rrb.TextDocumentView(name="scores and flags", origin=f"{base}/scores"),
+                         rrb.Grid(*[rrb.Spatial2DView(name=f"{who} camera",
+                                                      origin=f"{base}/{who}/camera")
+                                    for who in ("robot", "rank_01", "rank_02", "rank_03")]),
+                         row_shares=[2, 1]),
+            column_shares=[3, 2]),
+        rrb.TimePanel(timeline="frame", state="expanded"), collapse_panels=False)
 
 
 def _span_points(store: Store, start: int, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -136,6 +136,7 @@ def _run(args) -> int:
                            "windows": fc.get("windows", 0), "computed": fc.get("computed", 0),
                            "hit rate": fc.get("hit_rate"), "videos decoded":
                                fc.get("videos_decoded", 0), "whole run s": wall})
+    view = view_timing(work / "runs" / "default", work / "view.rrd")
     d = runs["default"]
     pool_pick = sum(v for k, v in pool_share.items() if k in PICK)
     mined_pick = rows[1]["pick share of mined"]
@@ -152,6 +153,7 @@ def _run(args) -> int:
         f"Pool moving windows per task: {_fmt(pool_share)}.\n\n"
         "**Stage III cost** (cold: an empty descriptor cache; warm: the same run again):\n\n"
         + table(timing) + "\n\n"
+        + _view_line(view) + "\n\n"
         "Reading:\n\n"
         f"- Hubs: in the default run no sample serves more than "
         f"{d['hubness']['after']['max_share']:.1%} of the moving anchors (target 10 %: "
@@ -174,7 +176,46 @@ def _run(args) -> int:
         "(the waits before and after the grasp) and are not mined.")
     print(body)
     (work / "results.json").write_text(json.dumps({"idle": idle_rows, "runs": rows,
-                                                   "timing": timing}, indent=1, default=str))
+                                                   "timing": timing, "view": view},
+                                                  indent=1, default=str))
     if not args.no_write:
         print(f"written to {write_section('mined', body)}")
     return 0
+
+
+VIEW_TARGET_S = 60.0
+"""``simdex view`` writes the recording of the default G1 run within this (issue 46)."""
+
+
+def view_timing(run_dir: Path, out: Path) -> dict:
+    """Seconds ``simdex view`` takes to write the recording of ``run_dir`` (every anchor, the
+    default 12 with camera frames), with what it logged; ``{"error": ...}`` without the
+    ``[view]`` extra."""
+    import resource
+
+    from simdex.errors import SimdexError
+    from simdex.view import write_recording
+
+    def cpu() -> float:  # this process's threads, Rerun's writer among them
+        u = resource.getrusage(resource.RUSAGE_SELF)
+        return u.ru_utime + u.ru_stime
+
+    t, c = time.perf_counter(), cpu()
+    try:
+        r = write_recording(run_dir, out)
+    except SimdexError as e:
+        return {"error": str(e)}
+    wall, c = time.perf_counter() - t, cpu() - c
+    return {"seconds": wall, "cpu_seconds": c, "anchors": r.anchors, "windows": r.windows,
+            "frames": r.frames, "with_video": r.with_video, "bytes": out.stat().st_size,
+            "target_s": VIEW_TARGET_S, "met": wall <= VIEW_TARGET_S}
+
+
+def _view_line(v: dict) -> str:
+    if "error" in v:
+        return f"**`simdex view`** of the default run: not measured ({v['error']})."
+    return (f"**`simdex view`** of the default run (every anchor, {v['with_video']} windows "
+            f"with camera frames): {v['seconds']:.1f} s ({v['cpu_seconds']:.1f} s of CPU) for "
+            f"{v['anchors']:,} anchors and "
+            f"{v['windows']:,} windows, a {v['bytes'] / 2**20:.0f} MiB recording (target ≤ "
+            f"{v['target_s']:.0f} s: {'met' if v['met'] else 'not met'}).")

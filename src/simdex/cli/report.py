@@ -16,6 +16,13 @@ def register(sub) -> None:
                    help="anchors per robot task when --anchors is not given (default 3)")
     p.add_argument("--pool", default=None, help="pool store, if moved since the run")
     p.add_argument("--robot", default=None, help="robot store, if moved since the run")
+    rec = p.add_mutually_exclusive_group()
+    rec.add_argument("--recording", default=None, metavar="FILE.rrd",
+                     help="the run's Rerun recording to link (default: RUN.rrd beside the run, "
+                          "where simdex view writes it, if present)")
+    rec.add_argument("--with-recording", action="store_true",
+                     help="write the recording into the report folder and link it (needs "
+                          "pip install 'simdex[view]')")
     add_json(p, "the page's path and figure count")
     p.set_defaults(func=_report, interrupt="rerun")
 
@@ -30,7 +37,8 @@ def _report(args) -> int:
     announce(args.run)
     with progress_bar("report (anchors drawn)") as update:
         index = write_report(args.run, args.out, anchors=args.anchors, per_task=args.per_task,
-                             pool=args.pool, robot=args.robot, progress=update)
+                             pool=args.pool, robot=args.robot, progress=update,
+                             recording=True if args.with_recording else args.recording)
     figures = len(list(index.parent.glob("fig-*.png")))
     emit(args, {"index": str(index), "figures": figures}, lambda: print(index))
     return 0

@@ -107,7 +107,7 @@ def _columns(run: Run) -> dict[str, np.ndarray] | None:
 def write_report(run_dir: str | Path, out_dir: str | Path,
                  anchors: int | Sequence[tuple[int, int]] | None = None, per_task: int = 3, *,
                  pool: str | Path | None = None, robot: str | Path | None = None,
-                 progress=None) -> Path:
+                 progress=None, recording: str | Path | bool | None = None) -> Path:
     """Write the HTML report of the run at ``run_dir`` into ``out_dir``.
 
     Parameters
@@ -125,6 +125,10 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
         The stores, when they moved since the run (default: the paths in ``run.json``).
     progress : callable, optional
         Called as ``progress(anchors_drawn, anchors)`` while the detailed anchors are drawn.
+    recording : path, True or None
+        The run's Rerun recording to link (``simdex view``): a path; True to write one into
+        ``out_dir`` (``run.rrd``; needs ``simdex[view]``); None to link ``RUN.rrd`` beside the
+        run directory if ``simdex view`` wrote it there.
 
     Returns
     -------
@@ -146,11 +150,15 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
     ctx.hubs = _hub_samples(ctx)
     ctx.out.mkdir(parents=True, exist_ok=True)
     log.info("report of %s: %d stages, writing %s", run.path, len(stages), ctx.out)
-    body = [_summary(ctx)]
+    rec = _recording(run.path, ctx.out, recording, cand is not None)
+    body = [_summary(ctx, rec)]
     if cand is not None and r is not None:
+        from simdex.report.clips import every_anchor_section
+
         chosen = choose_anchors(cand, r, anchors, per_task)
         body.append(_anchor_section(ctx, chosen, progress))
         body.append(_anchor_index(ctx))
+        body.append(every_anchor_section(ctx, rec))
         body.append(_composition(ctx))
         body.append(_scores(ctx))
     else:
@@ -163,18 +171,37 @@ def write_report(run_dir: str | Path, out_dir: str | Path,
         if old.name not in ctx.images:
             old.unlink()
     title = f"simdex {run.info.get('kind', '')} run: {run.path}"
-    page = PAGE.format(title=escape(title), body="\n".join(body))
+    from simdex.report.clips import CSS
+
+    page = PAGE.format(title=escape(title), body="\n".join(body), clips_css=CSS)
     index = ctx.out / "index.html"
     atomic_write_bytes(index, page.encode())
     log.info("wrote %s (%d figures)", index, len(ctx.images))
     return index
 
 
+def _recording(run_dir: Path, out: Path, recording, mined: bool) -> str | None:
+    """The recording's path relative to the report (see :func:`write_report`), or None."""
+    import os
+
+    if recording is True and mined:
+        from simdex.view import write_recording
+
+        out.mkdir(parents=True, exist_ok=True)
+        recording = write_recording(run_dir, out / "run.rrd").path
+    elif recording is None:
+        beside = run_dir.parent / f"{run_dir.resolve().name}.rrd"
+        recording = beside if beside.exists() else None
+    if not recording:
+        return None
+    return os.path.relpath(Path(recording), out)
+
+
 # ---------------------------------------------------------------------------------------------
 # Summary.
 
 
-def _summary(ctx: _Ctx) -> str:
+def _summary(ctx: _Ctx, recording: str | None = None) -> str:
     info = ctx.run.info
     counts = info.get("counts", {})
     pm = ctx.pool.manifest
@@ -208,6 +235,9 @@ def _summary(ctx: _Ctx) -> str:
         if (ctx.run.path / name).exists():
             rel = os.path.relpath(ctx.run.path / name, ctx.out)
             links.append(f'<a href="{escape(rel)}">{escape(name)}</a>')
+    if recording:
+        links.append(f'<a href="{escape(recording)}">Rerun recording</a> (<code>rerun '
+                     f'{escape(recording)}</code>)')
     html += "<p>Run files: " + " · ".join(links) + "</p>"
     return section("summary", "Summary", html)
 
@@ -625,10 +655,12 @@ img {{ max-width: 100%; height: auto; display: block; }}
 pre {{ background: #f7f7f7; padding: .7em; overflow: auto; max-height: 24em; font-size: 13px; }}
 nav a {{ margin-right: 1em; }} .muted {{ color: #888; }}
 h4 {{ margin: 1em 0 .2em; }} p.strip {{ margin: .6em 0 .2em; font-weight: 600; }}
+{clips_css}
 </style></head><body>
 <h1>{title}</h1>
 <nav><a href="#summary">Summary</a><a href="#anchors">Anchors</a>
-<a href="#index">All anchors</a><a href="#composition">Composition</a><a href="#scores">Scores</a>
+<a href="#index">All anchors</a><a href="#clips">Every anchor's clips</a>
+<a href="#composition">Composition</a><a href="#scores">Scores</a>
 <a href="#skipped">Skipped inputs</a></nav>
 {body}
 </body></html>
