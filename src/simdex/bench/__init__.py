@@ -19,14 +19,14 @@ from pathlib import Path
 
 DOC = Path(__file__).resolve().parents[3] / "docs" / "benchmarks.md"
 BENCHES = ("pool", "mine", "shard", "crossover", "g1", "mined", "retrieval", "robustness",
-           "stage3", "stage3_scale", "cotrain", "cotrain_saving")
+           "stage3", "stage3_scale", "cotrain", "cotrain_saving", "standing")
 
 _HEADER = """# Benchmarks
 
 Every section below is written by the `simdex bench …` command it names; rerunning the command
 replaces that section. Figures are measured on the machine the section names. Notes written by
-hand (probes, decisions) sit after a section's end, under "Notes on the … section (by hand)", and
-name the runs they measured; a rerun keeps them.
+hand (probes, decisions) live in `docs/notes/<bench>.md`, linked after their section's end, and
+name the runs they measured; a rerun keeps them. The first table is generated from the sections.
 """
 
 
@@ -67,7 +67,10 @@ def write_section(name: str, body: str, command: str | None = None,
     pat = re.compile(rf"<!-- bench:{re.escape(name)} -->.*?<!-- /bench:{re.escape(name)} -->",
                      re.S)
     text = pat.sub(lambda _: block, text) if pat.search(text) else text.rstrip() + "\n\n" + block
-    atomic_write_bytes(doc, (text.rstrip() + "\n").encode())
+    from simdex.bench.standing import with_standing
+
+    # the "Where simdex stands" table follows every section's figures
+    atomic_write_bytes(doc, (with_standing(text).rstrip() + "\n").encode())
     return doc
 
 
