@@ -111,6 +111,14 @@ def register(sub) -> None:
                         "simdex.bench.memlimit), after dropping the page cache")
     p.add_argument("--nprobe-sweep", default=None, metavar="N,N,...",
                    help="only measure Stage I recall vs exact search and search time per nprobe")
+    p.add_argument("--peers", type=int, default=0, metavar="N",
+                   help="only time Stage I (both survivor passes) beside FAISS IndexIVFFlat "
+                        "and IndexIVFScalarQuantizer fp16 on the same lists, for N bimanual "
+                        "anchors, with recall vs exact search (simdex.bench.mine_peers)")
+    p.add_argument("--full", action="store_true",
+                   help="mine every moving sample of the anchor store (--anchor-frames, "
+                        "--stride) in a fresh process, inside --memory-limit if given; "
+                        "resumable; no projection (simdex.bench.mine_full)")
     p.add_argument("--no-write", action="store_true",
                    help="print the section, do not touch docs/benchmarks.md")
     p.set_defaults(func=_run)
@@ -440,9 +448,21 @@ def _run(args) -> int:
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
+    if args.full:  # its room is checked before the stores are built
+        from simdex.bench.mine_full import run_full
+
+        return run_full(args)
     work = Path(args.work)
     pool, robot, build_s = _stores(work, args.samples, args.anchor_frames, args.workers)
     rcfg = RecallConfig(recall_k=args.recall_k, nprobe=args.nprobe)
+    if args.peers:
+        from simdex.bench.mine_peers import run_peers
+
+        body = run_peers(args, pool, robot, rcfg, work / "indexes")
+        print(body)
+        if not args.no_write:
+            print(f"written to {write_section('mine-peers', body)}")
+        return 0
     if args.nprobe_sweep:
         rows = nprobe_sweep(pool, robot, rcfg, [int(x) for x in args.nprobe_sweep.split(",")],
                             args.exact_queries)

@@ -246,11 +246,13 @@ def idle_counts(robot: Store, pool: Store, cfg: MineConfig) -> dict:
 
 
 class _Meter:
-    """Wall time and peak resident memory per stage (Linux: VmHWM, reset per measurement)."""
+    """Wall time, peak resident memory (Linux: VmHWM, reset per measurement) and page faults
+    (``[minor, major]``, of the process measuring) per stage."""
 
     def __init__(self):
         self.time: dict[str, float] = {}
         self.peak: dict[str, int] = {}
+        self.faults: dict[str, list[int]] = {}
 
     def __call__(self, stage: str):
         meter = self
@@ -258,13 +260,28 @@ class _Meter:
         class _Ctx:
             def __enter__(self):
                 _reset_peak()
+                self.f = _faults()
                 self.t = time.perf_counter()
 
             def __exit__(self, *exc):
                 meter.time[stage] = meter.time.get(stage, 0.0) + time.perf_counter() - self.t
                 meter.peak[stage] = max(meter.peak.get(stage, 0), _peak_bytes())
+                meter.add_faults(stage, [b - a for a, b in zip(self.f, _faults(), strict=True)])
 
         return _Ctx()
+
+    def add_faults(self, stage: str, faults: list[int]) -> None:
+        old = self.faults.get(stage, [0, 0])
+        self.faults[stage] = [old[0] + faults[0], old[1] + faults[1]]
+
+
+def _faults() -> list[int]:
+    """This process's page faults so far, ``[minor, major]`` (a major one read a page from
+    disk: an evicted page of a memory-mapped file read again)."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return [ru.ru_minflt, ru.ru_majflt]
 
 
 def _reset_peak() -> None:
@@ -458,7 +475,7 @@ def _worker_part(anchors: np.ndarray, hub_path: str | None = None
         w.update(hub_path=hub_path, hub=HubScale.load(hub_path))
     table = _run_batch(w["robot"], w["pool"], w["recall"], anchors, w["cfg"], meter,
                        w.get("hub") if hub_path else None)
-    return table, meter.time, meter.peak
+    return table, meter.time, meter.peak, meter.faults
 
 
 def _worker_stage12(anchors: np.ndarray) -> tuple:
@@ -528,15 +545,17 @@ class _BatchProcesses:
         now = time.perf_counter()
         wall, self.last = now - self.last, now
         spent: dict[str, float] = {}
-        for _, times, peaks in got:
+        for _, times, peaks, faults in got:
             for k, v in times.items():
                 spent[k] = spent.get(k, 0.0) + v
             for k, v in peaks.items():
                 meter.peak[k] = max(meter.peak.get(k, 0), v)
+            for k, v in faults.items():  # the workers' faults, summed
+                meter.add_faults(k, v)
         total = sum(spent.values()) or 1.0
         for k, v in spent.items():
             meter.time[k] = meter.time.get(k, 0.0) + wall * v / total
-        return pa.concat_tables([tab for tab, _, _ in got])
+        return pa.concat_tables([tab for tab, _, _, _ in got])
 
 
 def _worker_ready_wait(_: int) -> int:
@@ -744,6 +763,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "flow_cache": json.loads((table.schema.metadata or {}).get(b"flow_cache", b"null")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
         "peak_rss_bytes": meter.peak,
+        "page_faults": {k: {"minor": v[0], "major": v[1]} for k, v in meter.faults.items()},
         **(extra or {}),
     }
     return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, run)

@@ -1,0 +1,96 @@
+"""``bench mine --full`` and ``--peers``: a killed full run resumes to the same bytes, a run
+without room stops before any work, and FAISS searches simdex's own lists."""
+
+import filecmp
+import os
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from simdex.bench.mine_full import FullJob, check_room, child_command, estimate, run_full_job
+from simdex.errors import SimdexError
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    from simdex.store import Store
+    from simdex.synth import SynthConfig, synth_pool
+
+    root = tmp_path_factory.mktemp("full")
+    pool = synth_pool(root / "pool", 3000, SynthConfig(seed=0), workers=1, shard_samples=1500)
+    anchors = synth_pool(root / "anchors", 500, SynthConfig(seed=1), workers=1)
+    return Store.open(pool.path), Store.open(anchors.path), root
+
+
+def _job(stores, out, tmp_path):
+    pool, robot, root = stores
+    return FullJob(robot=str(robot.path), pool=str(pool.path), out=str(out),
+                   index_dir=str(root / "indexes"), batch=16, recall_k=200, nprobe=4,
+                   usage=str(tmp_path / f"{out.name}-usage.json"), exact_max=0, nlist=8)
+
+
+def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path):
+    whole = run_full_job(_job(stores, tmp_path / "whole", tmp_path))
+    assert whole["batches_before"] == 0 and whole["run"]["counts"]["anchors"] > 100
+    assert set(whole["run"]["page_faults"]) >= {"recall", "rank"}
+    assert whole["self"]["minor_faults"] > 0 and whole["wall_s"] > 0
+
+    job = _job(stores, tmp_path / "killed", tmp_path)
+    work = tmp_path / "killed" / "_work"
+    proc = subprocess.Popen(child_command(job))
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list(work.glob("batch-*.parquet"))) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = len(list(work.glob("batch-*.parquet")))
+    assert done >= 2 and not (tmp_path / "killed" / "mined.parquet").exists()
+    resumed = run_full_job(job)
+    assert resumed["batches_before"] == done  # the finished batches were kept, not redone
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(tmp_path / "whole" / f, tmp_path / "killed" / f, shallow=False)
+
+
+def test_a_full_run_without_room_stops_in_one_line_before_any_work(tmp_path, capsys):
+    from simdex.cli import main
+
+    disk, mem = estimate(tmp_path, 10**13, 1_350_000, 20, 8.0)
+    assert disk > 10**15 and mem == 8 * 2**30
+    with pytest.raises(SimdexError, match=r"GiB of disk and .* GiB of memory; .* GiB free "
+                                          r"there and .* GiB of memory available"):
+        check_room(tmp_path / "not" / "yet", 10**18, 0)
+    with pytest.raises(SimdexError, match="GiB of memory available"):
+        check_room(tmp_path, 0, 10**18)
+    check_room(tmp_path, 1, 1)  # room enough: no error
+    for extra in (["--samples", str(10**13)], ["--samples", "1000", "--memory-limit", "1e9"]):
+        work = tmp_path / "w"
+        assert main(["bench", "mine", "--full", "--work", str(work), "--no-write", *extra]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "GiB of disk" in err[0] and "GiB of memory" in err[0]
+        assert not work.exists()  # nothing built
+
+
+def test_faiss_peers_search_the_same_lists(stores):
+    from simdex.bench.mine import _exact_topk
+    from simdex.bench.mine_peers import faiss_copies, stage1_peers
+    from simdex.cascade.recall import Recall, RecallConfig, pose_descriptors, query_hands
+
+    pool, _, _ = stores
+    rec = Recall(RecallConfig(exact_max=0, nlist=8, recall_k=50, use_language=False)).build(pool)
+    ix = rec.indexes["both"]
+    copies = faiss_copies(ix)
+    sizes = [copies["IndexIVFFlat"].invlists.list_size(i) for i in range(ix.nlist)]
+    assert sizes == np.diff(ix.offsets).tolist()  # each vector in simdex's list
+    q = pose_descriptors(pool, rec.indexed[::37])
+    q = q[query_hands(q) == 3][:40]
+    exact = _exact_topk(pool, rec.indexed, q, 50, codes="float16")
+    rows = {r["method"]: r for r in stage1_peers(ix, q, 50, 8, exact, reps=1)}  # every list
+    simdex = [r for m, r in rows.items() if m.startswith("simdex")]
+    assert len(simdex) == 2 and all(r["recall vs exact"] == 1.0 for r in simdex)
+    faiss_rows = [r for m, r in rows.items() if m.startswith("FAISS")]
+    assert len(faiss_rows) == 2 and all(r["recall vs exact"] >= 0.98 for r in faiss_rows)
+    assert rows["the two simdex scans return the same ids"]["ms/anchor"] == "yes"
+    assert all(r["ms/anchor"] > 0 for r in simdex + faiss_rows)
