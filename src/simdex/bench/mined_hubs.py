@@ -32,8 +32,7 @@ VARIANTS = (("plain rank sum", {}), ("CSLS local scaling (k 10)", {"hub": "csls"
             ("episode starts left out", {"skip_episode_starts": True}),
             ("relative + starts left out", {"relative_distances": True,
                                             "skip_episode_starts": True}))
-LEAVE_OUT_VARIANTS = ("plain rank sum", "mutual proximity (k 10)",
-                      "relative + starts left out")
+LEAVE_OUT_VARIANTS = ("plain rank sum", "relative + starts left out")
 
 
 def _pool_root(data: Path, work: Path, leave: str | None) -> Path:

@@ -8,6 +8,15 @@ of anchors whose top ``k = per_anchor`` holds sample ``x``; the largest share ``
 and the skewness of ``N_k`` over the indexed pool (0 for a fair spread, large with hubs).
 :func:`cap_hubs` reduces it: no sample may serve more than ``cap`` anchors in the mined subset;
 an anchor that loses a place to the cap takes its next candidate instead (the budget refilled).
+
+The cap mends the subset, not the lists. :func:`hub_pass` fits a correction of the lists
+themselves (``MineConfig.hub``: CSLS local scaling or mutual proximity,
+:class:`simdex.cascade.ranking.HubScale`) on the run's anchors before the batches: a batch-level
+step, since a window's closeness to the anchors in general needs every anchor's Stage I and II
+lists. Measured on the real G1 runs (``docs/benchmarks.md``, "mined-hubs"), mutual proximity
+spreads the hubs but takes the task signal with them (every G1 anchor is one task), and
+``MineConfig.relative_distances`` with ``skip_episode_starts`` does more for the lists at a cost
+in synthetic precision; all are off by default.
 """
 
 from __future__ import annotations
