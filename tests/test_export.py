@@ -18,7 +18,7 @@ from simdex.export import VIDEO_KEY, ExportConfig, export_lerobot, human_segment
 from simdex.io import sha256_file
 from simdex.layout import ROBOT, SHARED_DIM, WINDOW, delta_slice, tips_slice
 from simdex.sources.lerobot import LeRobotDataset, feature_array
-from simdex.store import LEFT, RIGHT
+from simdex.store import LEFT, RIGHT, write_sealed
 from simdex.train.data import MOTION_DIMS, ChunkSource
 
 ROBOT_EPISODES = (0, 10, 13)  # 0 has no video; 10 and 13 are the shortest with one
@@ -420,7 +420,7 @@ def test_no_video_and_a_broken_video_still_give_valid_datasets(g1_store, g1_run,
     man = json.loads((broken / "manifest.json").read_text())
     man["files"]["episodes.parquet"] = {"bytes": (broken / "episodes.parquet").stat().st_size,
                                         "sha256": sha256_file(broken / "episodes.parquet")}
-    (broken / "manifest.json").write_text(json.dumps(man))
+    write_sealed(broken / "manifest.json", man)
     res = export_lerobot(broken, None, tmp_path / "broken",
                          config=ExportConfig(video_size=SIZE, robot_episodes=(10, 13, 12)))
     ds = LeRobotDataset.open(tmp_path / "broken")

@@ -156,14 +156,20 @@ def claim(out: str | Path, kind: str, overwrite: bool = False) -> Iterator[Path]
 
 
 def clear_non_run(out: Path) -> list[str]:
-    """Remove every entry of the run directory ``out`` that is not a run's own (its tables and
-    :attr:`simdex.cascade.run.Run.KNOWN`), hidden ones included; returns their names."""
+    """Remove every entry of the run directory ``out`` that is not a run's own (its tables, the
+    files its ``run.json`` lists and :attr:`simdex.cascade.run.Run.KNOWN`), hidden ones
+    included; returns their names."""
     from simdex.cascade.run import Run
 
     out = Path(out)
     if not out.is_dir():
         return []
-    own = set(Run.TABLES) | set(Run.KNOWN)
+    try:
+        listed = json.loads((out / "run.json").read_text()).get("files", {})
+    except (OSError, ValueError, AttributeError):
+        listed = {}
+    listed = listed if isinstance(listed, dict) else {}
+    own = set(Run.TABLES) | set(Run.KNOWN) | {Path(f).parts[0] for f in listed}
     gone = sorted(p.name for p in out.iterdir() if p.name not in own)
     for name in gone:
         p = out / name

@@ -173,10 +173,10 @@ class Run:
     ``flywheel``, ``verify``) reads a run, so each checks it alike."""
 
     TABLES = ("mined.parquet", "candidates.parquet")
-    KNOWN = ("run.json", "_work", "flow_cache", "wall.json", "curation.json")
+    KNOWN = ("run.json", "_work", "flow_cache", "wall.json")
     """Entries of a run directory that ``run.json``'s ``files`` does not list but that are its
     own: the record itself, a rerun's work in progress, Stage III's descriptor cache (keyed by
-    its settings), a benchmark's wall time, the curation record. Anything else is unknown."""
+    its settings), a benchmark's wall time. Anything else unlisted is unknown."""
 
     def __init__(self, path: Path, info: dict):
         self.path = Path(path)
