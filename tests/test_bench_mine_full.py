@@ -6,11 +6,19 @@ import os
 import signal
 import subprocess
 import time
+from argparse import Namespace
 
 import numpy as np
 import pytest
 
-from simdex.bench.mine_full import FullJob, check_room, child_command, estimate, run_full_job
+from simdex.bench.mine_full import (
+    FullJob,
+    check_room,
+    child_command,
+    estimate,
+    full_section,
+    run_full_job,
+)
 from simdex.errors import SimdexError
 
 
@@ -21,7 +29,7 @@ def stores(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("full")
     pool = synth_pool(root / "pool", 3000, SynthConfig(seed=0), workers=1, shard_samples=1500)
-    anchors = synth_pool(root / "anchors", 500, SynthConfig(seed=1), workers=1)
+    anchors = synth_pool(root / "anchors", 300, SynthConfig(seed=1), workers=1)
     return Store.open(pool.path), Store.open(anchors.path), root
 
 
@@ -32,11 +40,14 @@ def _job(stores, out, tmp_path):
                    usage=str(tmp_path / f"{out.name}-usage.json"), exact_max=0, nlist=8)
 
 
-def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path):
-    whole = run_full_job(_job(stores, tmp_path / "whole", tmp_path))
-    assert whole["batches_before"] == 0 and whole["run"]["counts"]["anchors"] > 100
-    assert set(whole["run"]["page_faults"]) >= {"recall", "rank"}
-    assert whole["self"]["minor_faults"] > 0 and whole["wall_s"] > 0
+def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path,
+                                                                 monkeypatch):
+    from simdex.cascade import pages
+    from simdex.cascade.mine import mine
+
+    pool, robot, _ = stores
+    ref = _job(stores, tmp_path / "whole", tmp_path)  # uninterrupted, in this process
+    mine(robot, pool, ref.out, ref.config(), index_dir=ref.index_dir)
 
     job = _job(stores, tmp_path / "killed", tmp_path)
     work = tmp_path / "killed" / "_work"
@@ -48,10 +59,25 @@ def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path
     proc.wait()
     done = len(list(work.glob("batch-*.parquet")))
     assert done >= 2 and not (tmp_path / "killed" / "mined.parquet").exists()
-    resumed = run_full_job(job)
+    resumed = run_full_job(job)  # a fresh process again
     assert resumed["batches_before"] == done  # the finished batches were kept, not redone
     for f in ("candidates.parquet", "mined.parquet"):
         assert filecmp.cmp(tmp_path / "whole" / f, tmp_path / "killed" / f, shallow=False)
+    assert resumed["run"]["counts"]["anchors"] > 50 and resumed["wall_s"] > 0
+    assert set(resumed["run"]["page_faults"]) >= {"recall", "rank"}
+    assert resumed["self"]["minor_faults"] > 0
+    body = full_section(resumed, pool, robot, Namespace(memory_limit=None, stride=1, batch=16),
+                        0.0, 1, 1, 10)
+    assert "| stage recall: wall, peak resident set" in body
+    assert f"| finished batches found at the start (a resumed run) | {done} |" in body
+
+    # Stage II's pool pages unmapped after every batch: the same bytes again
+    assert pages.release(pool) >= pool.action.nbytes
+    monkeypatch.setenv("SIMDEX_RELEASE_POOL_PAGES", "1")
+    rel = _job(stores, tmp_path / "released", tmp_path)
+    mine(robot, pool, rel.out, rel.config(), index_dir=rel.index_dir)
+    for f in ("candidates.parquet", "mined.parquet"):
+        assert filecmp.cmp(tmp_path / "whole" / f, tmp_path / "released" / f, shallow=False)
 
 
 def test_a_full_run_without_room_stops_in_one_line_before_any_work(tmp_path, capsys):

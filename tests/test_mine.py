@@ -127,6 +127,7 @@ def test_worker_processes_give_the_same_bytes(g1_run, g1_store, real_pool, tmp_p
     out = tmp_path / "procs"
     info = mine(g1_store, real_pool, out, cfg(threads=2, recall=RecallConfig(recall_k=500)))
     assert info["time_s"]["workers"] > 0  # the workers ran (and the aligned robot in them)
+    assert info["page_faults"]["recall"]["minor"] > 0  # the workers' page faults came back
     for f in ("candidates.parquet", "mined.parquet"):
         assert filecmp.cmp(g1_run.path / f, out / f, shallow=False)
 

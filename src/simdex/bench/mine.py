@@ -119,6 +119,9 @@ def register(sub) -> None:
                    help="mine every moving sample of the anchor store (--anchor-frames, "
                         "--stride) in a fresh process, inside --memory-limit if given; "
                         "resumable; no projection (simdex.bench.mine_full)")
+    p.add_argument("--release-pages", action="store_true",
+                   help="with --full: unmap Stage II's pool pages after every batch "
+                        "(simdex.cascade.pages), in a run directory and section of its own")
     p.add_argument("--no-write", action="store_true",
                    help="print the section, do not touch docs/benchmarks.md")
     p.set_defaults(func=_run)

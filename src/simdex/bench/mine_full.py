@@ -193,15 +193,23 @@ def run_full(args) -> int:
                                    args.memory_limit)
     check_room(work, need_disk, need_mem)
     pool, robot, build_s = _stores(work, args.samples, args.anchor_frames, args.workers)
-    job = FullJob(robot=str(robot.path), pool=str(pool.path), out=str(work / "full"),
+    released = bool(getattr(args, "release_pages", False))
+    if released:  # the child inherits it (simdex.cascade.pages)
+        os.environ["SIMDEX_RELEASE_POOL_PAGES"] = "1"
+    out = work / ("full-released" if released else "full")
+    if (out / "run.json").exists() and not (out / "_work").exists():
+        shutil.rmtree(out)  # a finished run is measured again; an unfinished one resumes
+    job = FullJob(robot=str(robot.path), pool=str(pool.path), out=str(out),
                   index_dir=str(work / "indexes"), batch=args.batch, recall_k=args.recall_k,
                   nprobe=args.nprobe, stride=args.stride, usage=str(work / "full-usage.json"))
     u = run_full_job(job, args.memory_limit, evict=(pool.path, Path(job.index_dir)))
     body = full_section(u, pool, robot, args, build_s, need_disk, need_mem,
                         _tree_bytes(Path(job.out)))
     print(body)
-    if not args.no_write:
-        print(f"written to {write_section('mine-full', body)}")
+    if not args.no_write:  # a pool of another size keeps its own section
+        name = ("mine-full" if args.samples == 32_034_551 else
+                f"mine-full-{args.samples / 1e6:g}m") + ("-released" if released else "")
+        print(f"written to {write_section(name, body)}")
     return 0
 
 
@@ -222,6 +230,12 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
                     f"{args.stride})", "value": f"{pool.n_samples:,} samples / {n:,} anchors "
                                                 f"of {robot.n_samples:,}", "target": "",
          "met": ""},
+        {"measure": "synthetic pool build (this call; 0 when reused): time, rate, store "
+                    "bytes per sample",
+         "value": f"{build_s:,.0f} s"
+                  + (f", {pool.n_samples / build_s:,.0f} samples/s" if build_s >= 1 else "")
+                  + f", {_tree_bytes(Path(pool.path)) / max(1, pool.n_samples):.1f} B",
+         "target": "", "met": ""},
         {"measure": "finished batches found at the start (a resumed run)",
          "value": f"{u['batches_before']:,}", "target": "", "met": ""},
         {"measure": "wall time of the mining process (fresh process, Stage I + II, index "
@@ -263,7 +277,11 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
             "reused); one `mine` call in a fresh process"
             + (f" inside a {args.memory_limit:g} GiB memory cgroup (the pool's and the index's "
                "pages dropped from the cache first)" if limited else "")
-            + f", batches of {args.batch:,}. A killed run started again resumes from its "
+            + f", batches of {args.batch:,}"
+            + ("; Stage II's pool pages unmapped after every batch (`--release-pages`, "
+               "`simdex.cascade.pages`)" if os.environ.get("SIMDEX_RELEASE_POOL_PAGES") == "1"
+               else "")
+            + ". A killed run started again resumes from its "
             "finished batches and ends with the same bytes. Per-stage figures are those of "
             "the last process (a resumed run's stages cover only what it mined). "
             f"Load average at the end: {os.getloadavg()[0]:.1f}.\n\n"

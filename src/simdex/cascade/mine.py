@@ -416,8 +416,13 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
         rec = _search(robot, recall, anchors)
     if "rank" not in cfg.stages:
         return _recall_only_table(anchors, pool, rec, cfg.keep)
-    return ranked_table(robot, pool, anchors, rec, cfg, meter,
-                        _local_distances(pool, cfg, recall.fingers), recall.fingers, hub)
+    table = ranked_table(robot, pool, anchors, rec, cfg, meter,
+                         _local_distances(pool, cfg, recall.fingers), recall.fingers, hub)
+    from simdex.cascade import pages
+
+    if pages.enabled():  # Stage II's pool pages, done with (a measurement switch)
+        pages.release(pool)
+    return table
 
 
 PROCESS_MIN_ANCHORS = 8192

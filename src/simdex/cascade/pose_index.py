@@ -31,7 +31,10 @@ best float32 score in it; every probed vector whose float32 score is within ``2Â
 it survives the scan (so does every vector of the exact top k), and the survivors are re-scored
 exactly. The other lists are then scanned in one pass, list by list; whenever the survivors
 held pass ``16Â·k`` per query, every threshold is raised to the k-th best score its query holds
-and the rest are dropped.
+and the rest are dropped. That is the ``numpy`` survivor pass; the default, ``numba``
+(:mod:`simdex.cascade.pose_scan`), compares, re-scores exactly and keeps each query's exact top
+``k`` in one compiled loop over each product, its threshold one ``SCORE_EPS`` below the k-th
+exact score held; both return the same bytes (``scan=``, :data:`SCANS`).
 """
 
 from __future__ import annotations
