@@ -197,7 +197,7 @@ def test_two_tip_hand_is_fitted_rigidly_with_a_bounded_rotation(real_pool):
     assert a.few_tips and "reached the rotation limit" not in a.problems()  # a bound on purpose
     assert np.linalg.norm(np.asarray(a.offset) - [0.04, 0.0, 0.0]) < 0.01  # p' = Qᵀ(p − δ)
     free = fit_hand(x, y, AlignSettings(few_tips_rotation_deg=35.0, few_tips_fixed_scale=False))
-    assert free.scale != 1.0
+    assert free.scale != 1.0 and not free.few_tips
 
 
 def test_speed_ratio_and_time_scaled_features(real_pool, tmp_path):

@@ -5,7 +5,12 @@ from __future__ import annotations
 
 import argparse
 
-from simdex.bench.gripper import VARIANTS, retrieval_markdown, robustness_markdown
+from simdex.bench.gripper import (
+    VARIANTS,
+    default_variant,
+    retrieval_markdown,
+    robustness_markdown,
+)
 
 
 def _results(aligned_offset_p10: float) -> dict:
@@ -17,7 +22,7 @@ def _results(aligned_offset_p10: float) -> dict:
     for name, inj, p_al in (("clean", (0.0, 0.0, 0.0), 0.4),
                             ("offset 8 cm x", (0.08, 0.0, 0.0), aligned_offset_p10)):
         for v in VARIANTS:
-            p10 = {"as is": 0.1, "aligned": p_al, "aligned, unconstrained": 0.3}[v]
+            p10 = {"as is": 0.1, default_variant(): p_al}.get(v, 0.3)
             rows.append({"corruption": name, "family": "offset", "variant": v,
                          "p": {1: p10, 10: p10}, "anchors": 12,
                          "injected": {"offset": list(inj)},
@@ -29,12 +34,13 @@ def _results(aligned_offset_p10: float) -> dict:
 
 def test_target_is_read_off_the_numbers():
     ok = robustness_markdown(_results(0.38))
-    assert "0.95 of its clean aligned p@10 0.40: target ≥ 0.9 × clean met" in ok
-    assert "| offset 8 cm x | 0.1 | 0.38 | 0.3 | 0.95 | 0.0, 5.7, 1.00 |" in ok  # −e recovered
+    assert "(offset 8 cm x), 0.95 of its clean p@10 0.40: target ≥ 0.9 × clean met" in ok
+    assert "| offset 8 cm x | 0.0, 5.7, 1.00 |" in ok  # the fit moved by −e: recovered
     bad = robustness_markdown(_results(0.3))
     assert "target ≥ 0.9 × clean not met" in bad
     text = retrieval_markdown(_results(0.38))
-    assert "p@10 0.10 as is (1.4x chance)" in text and "| gripper, aligned | 0.4 | 0.4 |" in text
+    assert "p@10 0.10 as is (1.4x chance)" in text
+    assert f"| gripper, {default_variant()} (robot align's) | 0.4 | 0.4 |" in text
 
 
 def test_flag_is_on_both_benchmarks():

@@ -53,16 +53,27 @@ QUICK = GripperConfig(per_skill=6, frames=(70, 100), robot_episodes=1, recall_k=
 CORRUPTIONS = ("clean", "offset 4 cm x", "offset 8 cm x", "offset 8 cm y", "offset 8 cm z",
                "offset 8 cm xy", "offset 8 cm xyz", "rotation 10°", "rotation 20°")
 """The offsets and rotations of ``bench robustness`` (its :data:`CORRUPTIONS`, by name)."""
-VARIANTS = ("as is", "aligned", "aligned, unconstrained")
+FITS = {"aligned, rotation ≤ 10°": (10.0, True), "aligned, offset only": (0.0, True),
+        "aligned, unconstrained": (35.0, False)}
+"""Fits compared: (few_tips_rotation_deg, few_tips_fixed_scale); unconstrained is a hand's fit
+(scale in [0.5, 2], rotation within 35°)."""
+VARIANTS = ("as is", *FITS)
+
+
+def default_variant() -> str:
+    """The variant ``simdex robot align`` fits a gripper with (AlignSettings' defaults)."""
+    from simdex.robot.align import AlignSettings
+
+    d = AlignSettings()
+    return next(v for v, (deg, fixed) in FITS.items()
+                if (deg, fixed) == (d.few_tips_rotation_deg, d.few_tips_fixed_scale))
 
 
 def _settings(variant: str, seed: int):
-    from simdex.robot.align import ROTATION_LIMIT_DEG, AlignSettings
+    from simdex.robot.align import AlignSettings
 
-    if variant == "aligned, unconstrained":  # a hand's fit: scale and 35° free
-        return AlignSettings(seed=seed, few_tips_rotation_deg=ROTATION_LIMIT_DEG,
-                             few_tips_fixed_scale=False)
-    return AlignSettings(seed=seed)
+    deg, fixed = FITS[variant]
+    return AlignSettings(seed=seed, few_tips_rotation_deg=deg, few_tips_fixed_scale=fixed)
 
 
 def inputs(work: Path, cfg: GripperConfig) -> tuple[Store, Store]:
@@ -111,19 +122,21 @@ def run(work: str | Path, cfg: GripperConfig) -> dict:
     from simdex.robot.align import fit_alignment
 
     work = Path(work)
-    done = work / "results.json"
-    if done.exists():
-        old = json.loads(done.read_text())
-        if old.get("config") == json.loads(json.dumps(asdict(cfg))):
-            log.info("%s: reusing the measurement of this configuration", done)
-            return old
+    key = json.loads(json.dumps(asdict(cfg)))
     t0 = time.perf_counter()
     pool, clean = inputs(work, cfg)
     build_s = time.perf_counter() - t0
     rows = []
     for c in (c for c in ALL if c.name in CORRUPTIONS):
-        store = corrupt_store(clean, work / "stores" / _slug(c.name), c)
+        store = None
         for variant in VARIANTS:
+            row_file = work / "rows" / _slug(c.name) / f"{_slug(variant)}.json"
+            if row_file.exists():  # each (corruption, fit) once per configuration
+                r = json.loads(row_file.read_text())
+                if r.get("config") == key:
+                    rows.append(r)
+                    continue
+            store = store or corrupt_store(clean, work / "stores" / _slug(c.name), c)
             fit = None
             if variant != "as is":
                 fit = fit_alignment(store, pool, _settings(variant, cfg.seed))
@@ -131,10 +144,13 @@ def run(work: str | Path, cfg: GripperConfig) -> dict:
             r = _mine_score(store, pool, work / "runs" / _slug(c.name) / _slug(variant), cfg,
                             align=fit is not None)
             r |= {"corruption": c.name, "family": c.family, "variant": variant,
-                  "injected": asdict(c), "fit": fit.to_dict() if fit else None}
+                  "injected": asdict(c), "fit": fit.to_dict() if fit else None, "config": key}
+            row_file.parent.mkdir(parents=True, exist_ok=True)
+            row_file.write_text(json.dumps(r, default=str))
             rows.append(r)
             log.info("gripper %s / %s: p@10 %.3f", c.name, variant, r["p"][10])
-        store.set_alignment(None)
+        if store is not None:
+            store.set_alignment(None)
     return {"config": asdict(cfg), "rows": rows, "build_s": build_s,
             "chance": _chance(clean, pool),
             "pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
@@ -177,8 +193,9 @@ ROBUSTNESS_TITLE = "## A gripper under corrupted retargeting (`simdex bench robu
 
 
 def retrieval_markdown(res: dict, figures: bool = True) -> str:
-    rows = [{"configuration": f"gripper, {v}", "p@1": _p(res, "clean", v, 1),
-             "p@10": _p(res, "clean", v, 10)} for v in VARIANTS]
+    d = default_variant()
+    rows = [{"configuration": f"gripper, {v}" + (" (robot align's)" if v == d else ""),
+             "p@1": _p(res, "clean", v, 1), "p@10": _p(res, "clean", v, 10)} for v in VARIANTS]
     rows.append({"configuration": "chance (the anchor skill's share of the pool)",
                  "p@1": res["chance"], "p@10": res["chance"]})
     p10 = _p(res, "clean", "as is", 10)
@@ -188,23 +205,30 @@ def retrieval_markdown(res: dict, figures: bool = True) -> str:
         table(rows), "", "**Reading.**", "",
         f"- Gripper anchors retrieve same-skill human windows at p@10 {p10:.2f} as is "
         f"({p10 / max(res['chance'], 1e-9):.1f}x chance) from the wrist motion and the two "
-        "jaw tips alone; aligned (scale 1, rotation bounded) "
-        f"{_p(res, 'clean', 'aligned', 10):.2f}, unconstrained "
+        f"jaw tips alone; aligned as `robot align` fits a gripper ({d}) "
+        f"{_p(res, 'clean', d, 10):.2f}, unconstrained "
         f"{_p(res, 'clean', 'aligned, unconstrained', 10):.2f}.", ""])
 
 
+def _worst(res: dict, names: list, v: str) -> tuple[str, float, float]:
+    """(corruption, p@10, share of the clean p@10) of the worst corruption under fit ``v``."""
+    n, p = min(((n, _p(res, n, v, 10)) for n in names), key=lambda x: x[1])
+    return n, p, p / max(_p(res, "clean", v, 10), 1e-9)
+
+
 def robustness_markdown(res: dict, figures: bool = True) -> str:
-    clean = _p(res, "clean", "aligned", 10)
-    rows = []
+    d = default_variant()
+    clean = _p(res, "clean", d, 10)
     names = list(dict.fromkeys(r["corruption"] for r in res["rows"]))
+    fits = [v for v in VARIANTS if v != "as is" and not math.isnan(_p(res, "clean", v, 10))]
+    rows, recov = [], []
     for n in names:
-        row = {"corruption": n}
-        for v in VARIANTS:
-            row[f"{v} p@10"] = _p(res, n, v, 10)
-        row["aligned / clean aligned"] = _p(res, n, "aligned", 10) / clean
+        row = {"corruption": n, "as is": _p(res, n, "as is", 10)}
+        rrow = {"corruption": n}
         injected = np.asarray(next(r["injected"]["offset"] for r in res["rows"]
                                    if r["corruption"] == n))
-        for v, short in (("aligned", "fit"), ("aligned, unconstrained", "unconstrained fit")):
+        for v in fits:
+            row[v] = _p(res, n, v, 10)
             f, f0 = _fit(res, n, v), _fit(res, "clean", v)
             if f and f0:
                 # the offset recovered relative to the clean store's fit; its truth is −e
@@ -213,34 +237,35 @@ def robustness_markdown(res: dict, figures: bool = True) -> str:
                                for k in f["hands"]]) * 1000
                 hs = list(f["hands"].values())
                 rot = np.mean([math.degrees(float(np.linalg.norm(h["rotation"]))) for h in hs])
-                row[f"{short}: offset error mm, rotation °, scale"] = (
-                    f"{err:.1f}, {rot:.1f}, {np.mean([h['scale'] for h in hs]):.2f}")
+                rrow[v] = f"{err:.1f}, {rot:.1f}, {np.mean([h['scale'] for h in hs]):.2f}"
+        row[f"{d} / its clean"] = _p(res, n, d, 10) / clean
         rows.append(row)
-    worst = min(((n, _p(res, n, "aligned", 10)) for n in names), key=lambda x: x[1])
-    worst_u = min(((n, _p(res, n, "aligned, unconstrained", 10)) for n in names),
-                  key=lambda x: x[1])
-    met = worst[1] >= 0.9 * clean
+        recov.append(rrow)
+    worst = _worst(res, names, d)
+    met = worst[2] >= 0.9
+    others = [f"{v}: worst {w[1]:.2f} ({w[0]}, {w[2]:.2f} of its clean "
+              f"{_p(res, 'clean', v, 10):.2f})" for v in fits if v != d
+              for w in [_worst(res, names, v)]]
     return "\n".join([
         ROBUSTNESS_TITLE, "", _inputs_line(res), "",
         "Each corruption is injected into the gripper store as `bench robustness` injects it "
         "(`corrupt_store`: the wrist named off by the offset, its axes turned by the rotation). "
-        "'aligned' is `simdex robot align` as it fits a hand with two fingertips (scale 1, "
-        "rotation within 10°, `simdex.robot.align.FEW_TIPS`); 'unconstrained' fits it as a "
-        "five-finger hand (scale in [0.5, 2], rotation within 35°). The fits are per hand, "
+        "The fits of a hand with two fingertips (`simdex.robot.align.FEW_TIPS`): scale 1 and "
+        "the rotation within 10°, scale 1 and no rotation (the offset only), and unconstrained "
+        "as a five-finger hand's (scale in [0.5, 2], rotation within 35°). The fits are per hand, "
         "averaged over both; the clean store's own fit is the gripper's difference from a "
         "human hand, so an injected offset e is recovered when the fit moves by −e from it "
         "(the offset error; for a rotation the truth is no move).", "",
         "**Motion-only p@10 of the anchor's skill** (Stage II):", "",
-        table(rows), "", "**Reading.**", "",
-        f"- Aligned, the gripper keeps p@10 at worst {worst[1]:.2f} ({worst[0]}), "
-        f"{worst[1] / clean:.2f} of its clean aligned p@10 {clean:.2f}: target ≥ 0.9 × clean "
-        f"{'met' if met else 'not met'}. Unconstrained, the worst is {worst_u[1]:.2f} "
-        f"({worst_u[0]}, {worst_u[1] / _p(res, 'clean', 'aligned, unconstrained', 10):.2f} of "
-        "its clean).",
-        f"- Clean, as is {_p(res, 'clean', 'as is', 10):.2f}; the alignment changes it by "
-        f"{clean - _p(res, 'clean', 'as is', 10):+.2f} (constrained) and "
-        f"{_p(res, 'clean', 'aligned, unconstrained', 10) - _p(res, 'clean', 'as is', 10):+.2f}"
-        " (unconstrained).", ""])
+        table(rows), "",
+        "**The fits** (offset error against the truth in mm, rotation in °, scale):", "",
+        table(recov), "", "**Reading.**", "",
+        f"- Aligned as `simdex robot align` fits a gripper ({d}), p@10 is at worst "
+        f"{worst[1]:.2f} ({worst[0]}), {worst[2]:.2f} of its clean p@10 {clean:.2f}: target "
+        f"≥ 0.9 × clean {'met' if met else 'not met'}.",
+        "- The other fits: " + "; ".join(others) + ".",
+        f"- Clean, as is {_p(res, 'clean', 'as is', 10):.2f}: a gripper's wrist link and jaw "
+        "pads are far from a human wrist and fingertips, so no fit is no retrieval.", ""])
 
 
 def add_args(p) -> None:

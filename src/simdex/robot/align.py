@@ -115,7 +115,7 @@ class HandAlignment:
     iterations, converged : the chosen start's ICP steps and whether it settled
     at_rotation_limit, at_scale_limit : the fit pressed against a bound
     frames, pool_samples : states fitted
-    few_tips : fitted with the constraints of a hand of :data:`FEW_TIPS` fingertips or fewer
+    few_tips : fitted under the constraints of a hand of :data:`FEW_TIPS` fingertips or fewer
     """
 
     offset: tuple[float, float, float]
@@ -360,7 +360,9 @@ def fit_hand(robot_tips: np.ndarray, pool_tips: np.ndarray, settings: AlignSetti
                          iterations=int(fit["iterations"]), converged=bool(fit["converged"]),
                          at_rotation_limit=bool(fit["on_limit"]),
                          at_scale_limit=bool(fit["on_bound"]), frames=int(m),
-                         pool_samples=int(len(pool_flat)), few_tips=bool(few))
+                         pool_samples=int(len(pool_flat)),
+                         few_tips=bool(few and (fixed or settings.few_tips_rotation_deg
+                                                < settings.rotation_limit_deg)))
 
 
 def _robot_states(robot: Store, h: int, fingers: np.ndarray, count: int) -> np.ndarray:
@@ -436,9 +438,12 @@ def what_to_check(a: HandAlignment, n_tips: int) -> str:
                     "jaw or finger is the thumb")
     if not a.converged:
         data.append(f"that the store has enough distinct frames (fitted {a.frames})")
-    if n_tips <= FEW_TIPS:
+    if a.few_tips:
         data.append(f"that {n_tips} fingertip(s) determine the offset only: the scale is kept "
                     "at 1 and the rotation bounded (AlignSettings.few_tips_*)")
+    elif n_tips <= FEW_TIPS:
+        data.append(f"that {n_tips} fingertip(s) cannot determine a rotation or a scale (the "
+                    "few_tips_* constraints are off)")
     out = "Check in the data: " + "; ".join(data) + "."
     return out + (" Check in the embodiment file: " + "; ".join(file) + "." if file else "")
 
