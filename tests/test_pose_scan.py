@@ -75,8 +75,8 @@ def test_kernel_scores_are_exact_scores_and_the_heap_keeps_the_top_k():
     VT = rng.normal(size=(30, 700)).astype(np.float32)
     q = rng.normal(size=(3, 30)).astype(np.float32)
     ids = np.arange(700, dtype=np.int64)[::-1].copy()
-    hs, hi, hn = new_heaps(3, 700)  # k = every vector: each is re-scored
-    n = scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, 8e-6)
+    hs, hi, hn, fl = new_heaps(3, 700)  # k = every vector: each is re-scored
+    n = scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, fl, 8e-6)
     assert n == 3 * 700 and hn.tolist() == [700] * 3
     got_ids, got_s = sorted_heaps(hs, hi)
     for j in range(3):
@@ -84,8 +84,8 @@ def test_kernel_scores_are_exact_scores_and_the_heap_keeps_the_top_k():
         order = np.lexsort((ids, -ex))
         np.testing.assert_array_equal(got_ids[j], ids[order])
         assert got_s[j].tobytes() == ex[order].tobytes()
-    hs, hi, hn = new_heaps(3, 5)  # a short heap re-scores far fewer
-    assert scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, 8e-6) < 3 * 700 / 2
+    hs, hi, hn, fl = new_heaps(3, 5)  # a short heap re-scores far fewer
+    assert scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, fl, 8e-6) < 3 * 700 / 2
     np.testing.assert_array_equal(sorted_heaps(hs, hi)[0], got_ids[:, :5])
 
 

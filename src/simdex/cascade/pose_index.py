@@ -452,13 +452,13 @@ class PoseIndex:
 
         chunk_lo, chunk_hi, chunk_list, _, _ = chunks
         qi, chunk, is_first = self._work_items(probes, chunks)
-        heap_s, heap_id, heap_n = new_heaps(len(q), k)
+        heap_s, heap_id, heap_n, floor = new_heaps(len(q), k)
         buf32 = np.empty(CHUNK * self.dim, np.float32) if self.codes != "float32" else None
         product = scan_product()
         all_ids = np.asarray(self.ids).view(np.ndarray)
         # each query's nearest list first: its heap fills with good scores, so the threshold
         # is high before the other lists are scanned
-        for sel in (np.flatnonzero(is_first), np.flatnonzero(~is_first)):
+        for first, sel in ((True, np.flatnonzero(is_first)), (False, np.flatnonzero(~is_first))):
             sel = sel[np.argsort(chunk[sel], kind="stable")]
             for grp in np.split(sel, np.flatnonzero(np.diff(chunk[sel])) + 1):
                 if not len(grp):
@@ -471,8 +471,11 @@ class PoseIndex:
                 step = max(1, MAX_ELEMS // max(1, hi - lo))
                 for g in range(0, len(grp), step):
                     qs = qi[grp[g:g + step]]
-                    scan_scores(product(q[qs], VT), qs, VT, q, cid, heap_s, heap_id, heap_n,
-                                SCORE_EPS)
+                    S = product(q[qs], VT)                          # (|qs|, hi - lo)
+                    if first and hi - lo >= k:  # the first chunk's k-th float32 score
+                        floor[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k] \
+                            - 2.0 * SCORE_EPS
+                    scan_scores(S, qs, VT, q, cid, heap_s, heap_id, heap_n, floor, SCORE_EPS)
         return sorted_heaps(heap_s, heap_id)
 
     def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple

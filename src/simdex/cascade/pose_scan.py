@@ -6,7 +6,10 @@ pass over ``S`` per query (:func:`scan_scores`):
 
 - each query holds its exact top ``k`` so far in a heap (exact float64 score, sample id),
   whose worst entry sets its threshold: a vector is looked at only if its float32 score is
-  within :data:`~simdex.cascade.pose_index.SCORE_EPS` of that worst exact score;
+  within :data:`~simdex.cascade.pose_index.SCORE_EPS` of that worst exact score. Before the
+  heap is full, the k-th best float32 score of the query's first chunk, less
+  ``2·SCORE_EPS`` (the numpy path's threshold), is the floor, so the first list re-scores about
+  ``k`` vectors, not the ``k·(1 + ln(n/k))`` a heap filling from −inf would;
 - a vector that passes is re-scored exactly at once (float64 products of its float32 code and
   the query, summed over the dimensions in order, as
   :func:`~simdex.cascade.pose_index.exact_scores` sums them: the same bits) and enters the heap
@@ -28,6 +31,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+BLOCK = 64
+"""Columns of a score row tested together before any is looked at one by one."""
 NO_ID = np.iinfo(np.int64).max
 """Sample id of an empty heap slot: after every real id in the (score desc, id asc) order."""
 
@@ -72,8 +77,8 @@ def _replace_root(hs: np.ndarray, hi: np.ndarray, k: int, s: float, sid: int) ->
 
 @numba.njit(nogil=True, boundscheck=False, cache=True)
 def scan_scores(S: np.ndarray, qs: np.ndarray, VT: np.ndarray, q: np.ndarray, ids: np.ndarray,
-                heap_s: np.ndarray, heap_id: np.ndarray, heap_n: np.ndarray, eps: float
-                ) -> int:
+                heap_s: np.ndarray, heap_id: np.ndarray, heap_n: np.ndarray, floor: np.ndarray,
+                eps: float) -> int:
     """Fold one chunk's scores into the queries' heaps; returns the vectors re-scored.
 
     Parameters
@@ -84,7 +89,10 @@ def scan_scores(S: np.ndarray, qs: np.ndarray, VT: np.ndarray, q: np.ndarray, id
     q : float32 ``(a, dim)``, the queries;  ids : int64 ``(n,)``, the chunk's sample ids
     heap_s, heap_id : float64 and int64 ``(a, k)``, each query's exact top k so far, a heap
         with the worst entry first (:data:`NO_ID` and −inf in unused slots)
-    heap_n : int64 ``(a,)``, entries in each heap;  eps : the float32 error bound
+    heap_n : int64 ``(a,)``, entries in each heap
+    floor : float64 ``(a,)``, a threshold known safe for each query before its heap is full
+        (the k-th best float32 score of its first chunk less ``2·eps``, or −inf)
+    eps : the float32 error bound
     """
     m, n = S.shape
     dim = VT.shape[0]
@@ -94,32 +102,44 @@ def scan_scores(S: np.ndarray, qs: np.ndarray, VT: np.ndarray, q: np.ndarray, id
         j = qs[r]
         hs, hi = heap_s[j], heap_id[j]
         cnt = heap_n[j]
-        thr = hs[0] - eps if cnt == k else -np.inf
-        for c in range(n):
-            if S[r, c] < thr:
+        thr = max(floor[j], hs[0] - eps) if cnt == k else floor[j]
+        for c0 in range(0, n, BLOCK):
+            c1 = min(c0 + BLOCK, n)
+            # a branch-free count over the block first (it vectorises): most blocks hold no
+            # survivor. Its float32 threshold is at most thr (|thr| ≤ 2 + eps, so half a
+            # float32 ulp is ≤ 1.2e-7): it skips nothing the exact test below keeps
+            t32 = np.float32(thr - 2.5e-7)
+            hits = 0
+            for c in range(c0, c1):
+                hits += S[r, c] >= t32
+            if hits == 0:
                 continue
-            # the exact score, summed as exact_scores sums it (dimension 0 first)
-            e = np.float64(VT[0, c]) * np.float64(q[j, 0])
-            for d in range(1, dim):
-                e += np.float64(VT[d, c]) * np.float64(q[j, d])
-            scored += 1
-            sid = ids[c]
-            if cnt < k:
-                _push(hs, hi, cnt, e, sid)
-                cnt += 1
-                if cnt == k:
-                    thr = hs[0] - eps
-            elif _worse(hs[0], hi[0], e, sid):
-                _replace_root(hs, hi, k, e, sid)
-                thr = hs[0] - eps
+            for c in range(c0, c1):
+                if S[r, c] < thr:
+                    continue
+                # the exact score, summed as exact_scores sums it (dimension 0 first)
+                e = np.float64(VT[0, c]) * np.float64(q[j, 0])
+                for d in range(1, dim):
+                    e += np.float64(VT[d, c]) * np.float64(q[j, d])
+                scored += 1
+                sid = ids[c]
+                if cnt < k:
+                    _push(hs, hi, cnt, e, sid)
+                    cnt += 1
+                    if cnt == k:
+                        thr = max(thr, hs[0] - eps)
+                elif _worse(hs[0], hi[0], e, sid):
+                    _replace_root(hs, hi, k, e, sid)
+                    thr = max(thr, hs[0] - eps)
         heap_n[j] = cnt
     return scored
 
 
-def new_heaps(a: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def new_heaps(a: int, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Empty heaps for ``a`` queries: scores ``(a, k)`` −inf, ids ``(a, k)`` :data:`NO_ID`,
-    counts ``(a,)`` 0."""
-    return np.full((a, k), -np.inf), np.full((a, k), NO_ID, np.int64), np.zeros(a, np.int64)
+    counts ``(a,)`` 0, and floors ``(a,)`` −inf."""
+    return (np.full((a, k), -np.inf), np.full((a, k), NO_ID, np.int64), np.zeros(a, np.int64),
+            np.full(a, -np.inf))
 
 
 def sorted_heaps(heap_s: np.ndarray, heap_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
