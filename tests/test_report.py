@@ -181,7 +181,8 @@ def test_page_contents(report, run_dir, g1_store, real_pool):
     for src in _img_srcs(html):
         assert "/" not in src and (report.parent / src).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not re.search(r"(src|href)=\"(https?:)?//", html) and "<script" not in html
-    assert sorted(p.name for p in report.parent.glob("*.png")) == sorted(_img_srcs(html))
+    # (a thumbnail of the every-anchor section is written once, shown for each anchor choosing it)
+    assert sorted(p.name for p in report.parent.glob("*.png")) == sorted(set(_img_srcs(html)))
     # summary: counts and the per-stage table
     assert f"{run.info['counts']['anchors']:,}" in html
     for stage in ("index", "recall", "rank", "rerank"):
@@ -214,7 +215,7 @@ def test_cli_same_bytes_and_no_stale_figures(report, run_dir, tmp_path, capsys):
     assert (out / "fig-anchor00-motion.png").exists()
     assert not (out / "fig-anchor01-motion.png").exists()
     assert sorted(p.name for p in out.glob("*.png")) == sorted(
-        _img_srcs((out / "index.html").read_text()))
+        set(_img_srcs((out / "index.html").read_text())))
     # the same report written afresh: the same files, byte for byte
     again = write_report(run_dir, tmp_path / "again", anchors=1).parent
     names = sorted(p.name for p in out.iterdir())
