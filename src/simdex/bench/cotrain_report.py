@@ -82,7 +82,7 @@ def markdown(res: dict, figures: bool = True) -> str:
         eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
                if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
         lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
-    lines += ["", "**Reading.**", ""] + reading(res, a) + [""]
+    lines += ["", "**Reading.**", ""] + checks(res, a) + reading(res, a) + [""]
     hs = a["sweep"]["human samples"]
     lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]; "
               "human samples per cell, mean over draws, in brackets: fewer than the ratio "
@@ -144,6 +144,33 @@ def markdown(res: dict, figures: bool = True) -> str:
     return "\n".join(lines)
 
 
+def checks(res: dict, a: dict) -> list[str]:
+    """What the numbers can bear: human budgets the mined lists did not reach, cells the step
+    cap ended, cells no better than holding the state."""
+    cfg, out = res["config"], []
+    short = [(float(s), q["count"]) for s, q in a["mining"].items()
+             if q["count"] < 0.95 * res["budget"]]
+    if short:
+        out.append("- Budget not reached: the anchors' mined lists united to fewer distinct "
+                   "windows than the fixed budget of " + f"{res['budget']:,} at "
+                   + ", ".join(f"{s:g}× ({c:,.0f})" for s, c in short)
+                   + "; random and ideal take the same count, so the arms stay equal in size.")
+    cells = res["cells"]
+    capped = sum(not c.get("stopped_early") for c in cells)
+    if capped:
+        out.append(f"- Step cap: {capped} of {len(cells)} cells ended at the cap of "
+                   f"{cfg['max_steps']:,} steps, not by early stopping: not trained to "
+                   "convergence, so their errors overstate what the data allow.")
+    which = res["scored_on"]
+    worse = sum(c["scores"][which][HEADLINE] >= c["scores"][which][f"hold_{HEADLINE}"]
+                for c in cells)
+    if worse:
+        out.append(f"- Held state: {worse} of {len(cells)} cells score no better than holding "
+                   "the state (pose held, wrists still) on the headline; gains between arms "
+                   "there compare policies a trivial predictor beats.")
+    return out
+
+
 def _streams(res: dict) -> dict:
     """``results.json``'s streams (the first form of 2026-12-22 kept each draw's budgets
     beside its sizes, not under ``tags``)."""
@@ -162,11 +189,19 @@ def reading(res: dict, a: dict) -> list[str]:
            f"({si['n_low']} draws at ≤ {cfg['sweep_at']:g}×, {si['n_high']} above)."]
     if not si["S"] >= 3:
         lim = a["limits"]
-        parts = [f"{g} {100 * v['closed']:.0f} %" for g, v in lim.items() if g in GROUPS]
+
+        def closed(v: dict) -> str:  # a share only where robot only's own gap is real
+            gap = v["robot_at"] - v["robot_top"]
+            if not gap > 0.01 * abs(v["robot_at"]):
+                return (f"no gap to close (robot only {v['robot_at']:.3f} at "
+                        f"{cfg['sweep_at']:g}×, {v['robot_top']:.3f} at the top scale)")
+            return f"{100 * v['closed']:.0f} %"
+
+        parts = [f"{g} {closed(v)}" for g, v in lim.items() if g in GROUPS]
         out.append("- S_ideal < 3×. What limits it, measured: the share of robot only's gap "
                    f"between {cfg['sweep_at']:g}× and {max(cfg['scales']):g}× that the ideal "
                    f"stream closes at {cfg['sweep_at']:g}×, per error group: "
-                   + ", ".join(parts) + f"; 88-D MSE {100 * lim['mse_mean_all']['closed']:.0f} %"
+                   + "; ".join(parts) + f"; 88-D MSE {closed(lim['mse_mean_all'])}"
                    " (the 46 robot dims no human row supervises). The groups it closes least "
                    "are the part of the held-out error no 42-D human stream reduces here.")
     eff = sm.get("efficiency", float("nan"))

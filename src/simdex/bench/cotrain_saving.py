@@ -14,8 +14,9 @@ phase (:func:`simdex.bench.cotrain_design.open_test_store`); a ``dev`` phase run
 it and never writes the benchmarks document. The settings are frozen into ``results.json``
 with the RQ2 contrast they declare.
 
-The section is rendered by :mod:`simdex.bench.cotrain_report`. Units: a cell writes ``cells/<name>-<key>.json`` when it is done, keyed by everything its result
-depends on, so a killed run resumes without training a finished cell again.
+The section is rendered by :mod:`simdex.bench.cotrain_report`. Units: a cell writes
+``cells/<name>-<key>.json`` when it is done, keyed by everything its result depends on, so a
+killed run resumes without training a finished cell again.
 """
 
 from __future__ import annotations
@@ -64,8 +65,9 @@ class SavingConfig:
     ratios: tuple[float, ...] = (1.0, 3.0, 10.0)   # human:robot at sweep_at
     per_anchor: int = 10                 # the proportional arm's rule
     proportional: bool = True
-    recall_k: int = 500                  # Stage I list per anchor (the budgets draw from it:
-    #                                      the 10:1 sweep needs ~100 distinct per anchor)
+    recall_k: int = 1000                 # Stage I list per anchor; Stage II keeps twice
+    #                                      the per_anchor the largest budget needs (the 10:1
+    #                                      sweep: ~100 distinct windows per anchor)
     rq2_low: float = 0.5                 # declared before the run: the gain of + mined over
     rq2_high: float = 2.0                #   robot only at <= rq2_low less that at >= rq2_high
     # training and scoring (the fields simdex.bench.cotrain.train_config reads)
@@ -93,9 +95,11 @@ class SavingConfig:
 
 QUICK = replace(SavingConfig(), profile="quick", base_episodes=4, scales=(0.5, 1.0, 2.0),
                 draws_small=5, draws_large=3, pool_samples=200_000, target_share=0.02,
-                test_episodes=2, ratios=(1.0, 3.0), max_steps=400, patience=2,
+                test_episodes=2, ratios=(1.0, 3.0), max_steps=2000, patience=2,
                 eval_samples=64, k_samples=8, g1=False)
-"""The quick profile: a few minutes' cells on a smaller haystack (2 % per target)."""
+"""The quick profile: a smaller haystack (2 % per target), 5 / 3 draws. Its first run
+(2026-12-22, max_steps 400) ended every cell at the cap, 84 of 85 no better than the held
+state: the cap is now 2,000 so that early stopping, not the cap, ends a cell."""
 
 RUNTIME = ("workers", "phase", "g1")
 """Fields that change no cell: left out of the frozen settings' digest."""
@@ -195,9 +199,14 @@ def _prepare_unit(unit: tuple) -> dict:
                            cfg.seed + 1 + d * DRAW_STRIDE, video=False)
     run = work / "runs" / f"mine_{n}_d{d}"
     if not (run / "run.json").exists():
-        mine(robot, pool, run, MineConfig(stages=("recall", "rank"), per_anchor=cfg.per_anchor,
-                                          max_pool_share=None, threads=1,
-                                          recall=RecallConfig(recall_k=cfg.recall_k)))
+        mcfg = MineConfig(stages=("recall", "rank"), max_pool_share=None, threads=1,
+                          recall=RecallConfig(recall_k=cfg.recall_k))
+        # Stage II keeps 2 x per_anchor candidates per anchor, one per pool episode: deep
+        # enough lists that the anchors' lists unite to the largest budget asked of them
+        anchors = max(1, robot.n_samples // mcfg.anchor_stride)
+        need = max(_tags(cfg, scale, robot.n_samples, budget, anchors).values())
+        per = min(cfg.recall_k, max(cfg.per_anchor, -(-2 * need // anchors)))
+        mine(robot, pool, run, replace(mcfg, per_anchor=per))
     pairs = cd.ranked_pairs(run, robot, pool)
     n_anchors = int(read_json(run / "run.json")["counts"]["anchors"])
     ok = cd.eligible(pool)
