@@ -26,9 +26,9 @@ sample of the robot's fingertip states, the nearest pool state (all fingertips o
 once, the space Stage I searches) with the closed-form similarity Procrustes fit (Umeyama) of
 the matched fingertips, keeping the best :data:`TRIM` of the pairs; from several starts, on a
 seeded sample. Deterministic for a fixed seed. A hand with two fingertips or fewer (a
-parallel-jaw gripper) is fitted with the scale kept at 1 and the rotation within 10°
-(:data:`FEW_TIPS`): two jaw tips determine where the wrist is, not how the frame turns about
-the jaws' line nor how large the hand is (measured: ``docs/benchmarks.md``, "A gripper under
+parallel-jaw gripper) is fitted with the scale kept at 1 and no rotation (:data:`FEW_TIPS`):
+two jaw tips determine where the wrist is, not how the frame turns about the jaws' line nor
+how large the hand is (measured: ``docs/benchmarks.md``, "A gripper under
 corrupted retargeting").
 
 The speed ratio compares the wrist translation speeds of the moving frames on both sides; it
@@ -61,9 +61,16 @@ FEW_TIPS = 2
 fitted constrained: two points that mostly move along one line (the jaws closing) cannot
 determine a rotation about that line, nor a scale apart from how far the jaws open (which is
 the robot's, not a size), so the fit keeps the scale at 1 and bounds the rotation by
-:data:`FEW_TIPS_ROTATION_DEG`; the offset, which the matched pairs do determine, is fitted."""
-FEW_TIPS_ROTATION_DEG = 10.0
-"""The rotation bound of a hand with :data:`FEW_TIPS` fingertips or fewer."""
+:data:`FEW_TIPS_ROTATION_DEG` (0: the offset alone, which the matched pairs do determine)."""
+FEW_TIPS_ROTATION_DEG = 0.0
+"""The rotation bound of a hand with :data:`FEW_TIPS` fingertips or fewer: none, the offset
+alone is fitted (measured against a 10° bound and an unconstrained fit in
+``docs/benchmarks.md``, "A gripper under corrupted retargeting": the most robust of the three
+under injected offsets and rotations)."""
+FEW_TIPS_SHIFT = 0.05
+"""m: a rigid fit also starts from the centroids matched and shifted this far along each axis
+(it has no rotation starts, and an 8 cm offset along the jaws' normal can hold it in a local
+optimum)."""
 TRIM = 0.8
 """Share of matched robot states (the closest) each Procrustes step fits."""
 MOVING_SHARE = 0.1
@@ -308,8 +315,13 @@ def _starts(x: np.ndarray, y: np.ndarray, limit: float, fixed_scale: bool = Fals
         for sign in (1.0, -1.0):
             v = np.zeros(3)
             v[axis] = sign * limit / 2
-            R0 = rotvec_to_matrix(v)
-            out.append((R0, s0, my - s0 * R0 @ mx))
+            if limit > 0:
+                R0 = rotvec_to_matrix(v)
+                out.append((R0, s0, my - s0 * R0 @ mx))
+            if fixed_scale:  # a rigid fit has only the offset to search: start it around
+                t = my - mx
+                t[axis] += sign * FEW_TIPS_SHIFT
+                out.append((np.eye(3), 1.0, t))
     return out
 
 
