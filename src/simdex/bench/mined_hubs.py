@@ -114,7 +114,8 @@ def hub_study(data: Path, work: Path, workers: int | None = None) -> dict:
         for name, kw in VARIANTS:
             if leave is not None and name not in LEAVE_OUT_VARIANTS:
                 continue
-            out = work / "runs" / slug / name.split()[0].replace("+", "p")
+            out = work / "runs" / slug / "_".join(
+                w for w in name.replace("(", "").replace(")", "").split() if w != "+")
             t = time.perf_counter()
             info = mine(robot, pool, out, replace(base, **kw))
             wall = time.perf_counter() - t
