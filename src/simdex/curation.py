@@ -455,9 +455,9 @@ def curation_note(run_dir: str | Path) -> str | None:
                          "applies it)")
     return (f"{run_dir}: curated: {c['rejected_samples']} of {c['uncurated_mined']} mined "
             f"samples rejected ({c['rejections']} rejection"
-            f"{'' if c['rejections'] == 1 else 's'} in {FILE}); the "
-            f"{c['refilled_places']} anchor places they held refilled from the next "
-            f"candidates ({c['new_samples']} samples new to the subset): {c['mined']} samples")
+            f"{'' if c['rejections'] == 1 else 's'} in {FILE}); {c['rejected_places']} anchor "
+            f"places lost, {c['refilled_places']} taken by the anchors' next candidates "
+            f"({c['new_samples']} samples new to the subset): {c['mined']} samples")
 
 
 def list_rejections(run_dir: str | Path) -> list[dict]:

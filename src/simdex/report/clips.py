@@ -115,9 +115,10 @@ def every_anchor_section(ctx, recording: str | None = None) -> str:
                      f'<code>rerun {escape(recording)}</code>).</p>')
     if cur:
         parts.append(f"<p>Curated: {cur['rejected_samples']:,} of {cur['uncurated_mined']:,} "
-                     f"mined samples rejected ({cur['rejections']:,} rejections); the "
-                     f"{cur['refilled_places']:,} places they held were refilled from each "
-                     "anchor's next candidates. Shown: the curated subset.</p>")
+                     f"mined samples rejected ({cur['rejections']:,} rejections); "
+                     f"{cur['rejected_places']:,} anchor places lost, "
+                     f"{cur['refilled_places']:,} taken by the anchors' next candidates. "
+                     "Shown: the curated subset.</p>")
     parts.append("<p>The middle frame (+15) of each window: the robot's first, then the mined "
                  "human windows in rank order (#rank episode:frame, task, flags; ×r: matched "
                  "with the robot played r times faster). One block per robot episode.</p>")

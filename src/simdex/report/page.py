@@ -291,9 +291,10 @@ def _cascade_facts(ctx: _Ctx) -> str:
     if cur:
         rows.append(("curation", f"{cur['rejected_samples']:,} of {cur['uncurated_mined']:,} "
                      f"mined samples rejected ({cur['rejections']:,} rejections in "
-                     f"curation.json); {cur['refilled_places']:,} anchor places refilled from "
-                     f"the next candidates ({cur['new_samples']:,} samples new to the subset): "
-                     f"{cur['mined']:,} samples"))
+                     f"curation.json); {cur['rejected_places']:,} anchor places lost, "
+                     f"{cur['refilled_places']:,} taken by the anchors' next candidates "
+                     f"({cur['new_samples']:,} samples new to the subset): {cur['mined']:,} "
+                     "samples"))
     aligned = info.get("inputs", {}).get("robot", {}).get("aligned_to")
     rows.append(("robot store read", f"aligned to {aligned}" if aligned else "as imported"))
     if "time_scales" in info:
