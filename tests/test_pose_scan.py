@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from simdex.cascade.pose_index import PoseIndex, default_scan, exact_scores
-from simdex.cascade.pose_scan import new_heaps, scan_scores, sorted_heaps
+from simdex.cascade.pose_scan import finish, new_buffers, scan_scores
 from simdex.cascade.recall import (
     RecallConfig,
     build_pose_indexes,
@@ -70,23 +70,34 @@ def test_ties_duplicates_and_a_flat_index(codes):
     np.testing.assert_array_equal(got[0], tied)
 
 
-def test_kernel_scores_are_exact_scores_and_the_heap_keeps_the_top_k():
+def test_kernel_scores_are_exact_scores_and_the_buffer_keeps_the_top_k():
     rng = np.random.default_rng(2)
     VT = rng.normal(size=(30, 700)).astype(np.float32)
     q = rng.normal(size=(3, 30)).astype(np.float32)
     ids = np.arange(700, dtype=np.int64)[::-1].copy()
-    hs, hi, hn, fl = new_heaps(3, 700)  # k = every vector: each is re-scored
-    n = scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, fl, 8e-6)
-    assert n == 3 * 700 and hn.tolist() == [700] * 3
-    got_ids, got_s = sorted_heaps(hs, hi)
+    st = new_buffers(3, 700)  # k = every vector: each is re-scored and kept
+    n = scan_scores(q @ VT, np.arange(3), VT, q, ids, *st, 700, 8e-6)
+    assert n == 3 * 700 and st[2].tolist() == [700] * 3
+    got_ids, got_s = finish(*st[:3], 700)
     for j in range(3):
         ex = exact_scores(VT.T, q[j])
         order = np.lexsort((ids, -ex))
         np.testing.assert_array_equal(got_ids[j], ids[order])
         assert got_s[j].tobytes() == ex[order].tobytes()
-    hs, hi, hn, fl = new_heaps(3, 5)  # a short heap re-scores far fewer
-    assert scan_scores(q @ VT, np.arange(3), VT, q, ids, hs, hi, hn, fl, 8e-6) < 3 * 700 / 2
-    np.testing.assert_array_equal(sorted_heaps(hs, hi)[0], got_ids[:, :5])
+    st = new_buffers(3, 5, cap=10)  # a short list: compactions raise the k-th score
+    scan_scores(q @ VT, np.arange(3), VT, q, ids, *st, 5, 8e-6)
+    assert (st[2] <= 10).all() and np.isfinite(st[3]).all()
+    np.testing.assert_array_equal(finish(*st[:3], 5)[0], got_ids[:, :5])
+    st = new_buffers(3, 5)  # floored as search floors a query's first chunk: few re-scored
+    S = q @ VT
+    st[4][:] = np.partition(S, 700 - 5, axis=1)[:, 700 - 5] - 2 * 8e-6
+    assert scan_scores(S, np.arange(3), VT, q, ids, *st, 5, 8e-6) < 3 * 700 / 10
+    np.testing.assert_array_equal(finish(*st[:3], 5)[0], got_ids[:, :5])
+    # more ties at the k-th score than the buffer holds: the k smallest ids stay
+    VT[:] = VT[:, :1]
+    st = new_buffers(1, 3, cap=6)
+    scan_scores(q[:1] @ VT, np.arange(1), VT, q[:1], ids, *st, 3, 8e-6)
+    np.testing.assert_array_equal(finish(*st[:3], 3)[0][0], [0, 1, 2])
 
 
 def test_scan_is_chosen_by_argument_or_environment(monkeypatch):

@@ -32,9 +32,9 @@ it survives the scan (so does every vector of the exact top k), and the survivor
 exactly. The other lists are then scanned in one pass, list by list; whenever the survivors
 held pass ``16·k`` per query, every threshold is raised to the k-th best score its query holds
 and the rest are dropped. That is the ``numpy`` survivor pass; the default, ``numba``
-(:mod:`simdex.cascade.pose_scan`), compares, re-scores exactly and keeps each query's exact top
-``k`` in one compiled loop over each product, its threshold one ``SCORE_EPS`` below the k-th
-exact score held; both return the same bytes (``scan=``, :data:`SCANS`).
+(:mod:`simdex.cascade.pose_scan`), compares, re-scores exactly and keeps each query's
+candidates in one compiled loop over each product, its threshold one ``SCORE_EPS`` below the
+k-th exact score found; both return the same bytes (``scan=``, :data:`SCANS`).
 """
 
 from __future__ import annotations
@@ -448,11 +448,11 @@ class PoseIndex:
                           ) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`search` of queries ``q (a, dim)`` with their ``probes (a, nprobe)``: each
         list's product, then the compiled survivor pass (:mod:`simdex.cascade.pose_scan`)."""
-        from simdex.cascade.pose_scan import new_heaps, scan_scores, sorted_heaps
+        from simdex.cascade.pose_scan import finish, new_buffers, scan_scores
 
         chunk_lo, chunk_hi, chunk_list, _, _ = chunks
         qi, chunk, is_first = self._work_items(probes, chunks)
-        heap_s, heap_id, heap_n, floor = new_heaps(len(q), k)
+        buf_s, buf_id, buf_n, kth, floor = new_buffers(len(q), k)
         buf32 = np.empty(CHUNK * self.dim, np.float32) if self.codes != "float32" else None
         product = scan_product()
         all_ids = np.asarray(self.ids).view(np.ndarray)
@@ -475,8 +475,9 @@ class PoseIndex:
                     if first and hi - lo >= k:  # the first chunk's k-th float32 score
                         floor[qs] = np.partition(S, hi - lo - k, axis=1)[:, hi - lo - k] \
                             - 2.0 * SCORE_EPS
-                    scan_scores(S, qs, VT, q, cid, heap_s, heap_id, heap_n, floor, SCORE_EPS)
-        return sorted_heaps(heap_s, heap_id)
+                    scan_scores(S, qs, VT, q, cid, buf_s, buf_id, buf_n, kth, floor, k,
+                                SCORE_EPS)
+        return finish(buf_s, buf_id, buf_n, k)
 
     def _search_run(self, q: np.ndarray, probes: np.ndarray, k: int, chunks: tuple
                     ) -> tuple[np.ndarray, np.ndarray]:
