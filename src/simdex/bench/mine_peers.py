@@ -145,6 +145,12 @@ def run_peers(args, pool, robot, rcfg, ix_dir) -> str:
     rec = Recall(rcfg).build(pool, index_dir=ix_dir, include=pool_include(pool, cfg))
     name, bits, cols = PARTS[0]
     ix = rec.indexes[name]
+    if ix.centroids is None:
+        from simdex.errors import SimdexError
+
+        raise SimdexError(f"{pool.path}: --peers compares IVF lists, and this pool's "
+                          f"{ix.ntotal:,} bimanual samples are searched exactly (RecallConfig."
+                          "exact_max); use a larger pool (--samples)")
     a = anchor_samples(robot, 10)
     desc = pose_descriptors(robot, a)
     desc = desc[query_hands(desc) == bits]
