@@ -8,7 +8,7 @@ from pathlib import Path
 import simdex
 
 PKG = Path(simdex.__file__).parent
-STAGES = ("pose_index", "index_cache", "recall", "ranking", "flow", "rerank")
+STAGES = ("pose_scan", "pose_index", "index_cache", "recall", "ranking", "flow", "rerank")
 RUN_LAYER = ("simdex.cascade.mine", "simdex.cascade.mine_ray", "simdex.cascade.run",
              "simdex.engines")
 
