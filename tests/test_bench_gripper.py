@@ -24,7 +24,7 @@ def _results(aligned_offset_p10: float) -> dict:
         for v in VARIANTS:
             p10 = {"as is": 0.1, default_variant(): p_al}.get(v, 0.3)
             rows.append({"corruption": name, "family": "offset", "variant": v,
-                         "p": {1: p10, 10: p10}, "anchors": 12,
+                         "p": {1: p10, 10: p10}, "anchors": 12, "mine_s": 1.0,
                          "injected": {"offset": list(inj)},
                          "fit": None if v == "as is" else fit((0.05 - inj[0], 0.0, 0.0))})
     return {"config": {"per_skill": 30, "anchor_stride": 10, "recall_k": 1000, "quick": False},
@@ -39,7 +39,7 @@ def test_target_is_read_off_the_numbers():
     bad = robustness_markdown(_results(0.3))
     assert "target ≥ 0.9 × clean not met" in bad
     text = retrieval_markdown(_results(0.38))
-    assert "p@10 0.10 as is (1.4x chance)" in text
+    assert "at p@10 0.40, 5.7x chance" in text and "as is, p@10 0.10" in text
     assert f"| gripper, {default_variant()} (robot align's) | 0.4 | 0.4 |" in text
 
 

@@ -185,7 +185,9 @@ def _inputs_line(res: dict) -> str:
             "--embodiment aloha`), two jaw tips per hand; "
             f"{res['robot']['anchors']} anchors (stride {c['anchor_stride']}), recall_k "
             f"{c['recall_k']}, motion only (no language), Stage II lists (no video: Stage III "
-            f"is skipped){reduced}. Whole measurement {res['total_s']:.0f} s.")
+            f"is skipped){reduced}. Mining {sum(r['mine_s'] for r in res['rows']):.0f} s over "
+            f"{len(res['rows'])} runs (each (corruption, fit) row is kept in `<work>/rows/` and "
+            "reused by a rerun).")
 
 
 RETRIEVAL_TITLE = "## Gripper retrieval, motion only (`simdex bench retrieval --gripper`)"
@@ -198,16 +200,21 @@ def retrieval_markdown(res: dict, figures: bool = True) -> str:
              "p@1": _p(res, "clean", v, 1), "p@10": _p(res, "clean", v, 10)} for v in VARIANTS]
     rows.append({"configuration": "chance (the anchor skill's share of the pool)",
                  "p@1": res["chance"], "p@10": res["chance"]})
-    p10 = _p(res, "clean", "as is", 10)
+    p10, pd = _p(res, "clean", "as is", 10), _p(res, "clean", d, 10)
+    pu = _p(res, "clean", "aligned, unconstrained", 10)
+    chance = max(res["chance"], 1e-9)
     return "\n".join([
         RETRIEVAL_TITLE, "", _inputs_line(res), "",
         "**Precision@k of the anchor's skill** (one candidate per source episode):", "",
         table(rows), "", "**Reading.**", "",
-        f"- Gripper anchors retrieve same-skill human windows at p@10 {p10:.2f} as is "
-        f"({p10 / max(res['chance'], 1e-9):.1f}x chance) from the wrist motion and the two "
-        f"jaw tips alone; aligned as `robot align` fits a gripper ({d}) "
-        f"{_p(res, 'clean', d, 10):.2f}, unconstrained "
-        f"{_p(res, 'clean', 'aligned, unconstrained', 10):.2f}.", ""])
+        f"- Aligned as `simdex robot align` fits a gripper ({d}), gripper anchors retrieve "
+        f"same-skill human windows at p@10 {pd:.2f}, {pd / chance:.1f}x chance, from the wrist "
+        f"motion and the two jaw tips alone; as is, p@10 {p10:.2f}: the gripper's wrist link "
+        "and jaw pads sit far from a human wrist and fingertips, so it needs the fit.",
+        f"- Unconstrained, the clean fit reaches {pu:.2f}, but it is not what the data "
+        "determine: under injected offsets and rotations it falls apart (the section \"A "
+        "gripper under corrupted retargeting\"), so `robot align` fits a gripper's offset "
+        "only.", ""])
 
 
 def _worst(res: dict, names: list, v: str) -> tuple[str, float, float]:

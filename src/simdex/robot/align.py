@@ -67,10 +67,7 @@ FEW_TIPS_ROTATION_DEG = 0.0
 alone is fitted (measured against a 10° bound and an unconstrained fit in
 ``docs/benchmarks.md``, "A gripper under corrupted retargeting": the most robust of the three
 under injected offsets and rotations)."""
-FEW_TIPS_SHIFT = 0.05
-"""m: a rigid fit also starts from the centroids matched and shifted this far along each axis
-(it has no rotation starts, and an 8 cm offset along the jaws' normal can hold it in a local
-optimum)."""
+
 TRIM = 0.8
 """Share of matched robot states (the closest) each Procrustes step fits."""
 MOVING_SHARE = 0.1
@@ -318,10 +315,6 @@ def _starts(x: np.ndarray, y: np.ndarray, limit: float, fixed_scale: bool = Fals
             if limit > 0:
                 R0 = rotvec_to_matrix(v)
                 out.append((R0, s0, my - s0 * R0 @ mx))
-            if fixed_scale:  # a rigid fit has only the offset to search: start it around
-                t = my - mx
-                t[axis] += sign * FEW_TIPS_SHIFT
-                out.append((np.eye(3), 1.0, t))
     return out
 
 
