@@ -19,7 +19,7 @@ from simdex.bench import cotrain_saving as cs
 from simdex.errors import SimdexError
 
 TINY = replace(cs.SavingConfig(), profile="test", base_episodes=2, scales=(0.5, 2.0),
-               draws_small=2, draws_large=2, pool_samples=20_000, target_share=0.05,
+               draws_small=2, draws_large=2, pool_samples=10_000, target_share=0.05,
                test_episodes=1, ratios=(1.0,), proportional=False, recall_k=100,
                max_steps=10, patience=1, val_every=5, d_model=16, d_ff=32, n_layers=1,
                eval_samples=8, k_samples=2, g1=False, phase="dev")
@@ -187,9 +187,11 @@ def test_the_run_reports_the_design(tiny):
     assert res["frozen"]["rq2_declared"]["contrast"].startswith("mean gain at <= 0.5x")
     from simdex.bench.cotrain_report import markdown
 
-    md = markdown(res, figures=False)
+    md, n_cells = markdown(res, figures=False), len(res["cells"])
     assert "This is the `test` profile" in md and "beyond one std" not in md
     assert "S_ideal" in md and "RQ2, as declared" in md
+    capped = sum(not c["stopped_early"] for c in res["cells"])
+    assert capped > 0 and f"{capped} of {n_cells} cells ended at the cap" in md  # said
     row = next(r for r in a["table"] if r["arm"] == "robot only" and r["scale"] == 0.5)
     assert row["hold_motion"] > 0 and row["mse_mean_all"] > row["mse_mean_shared"]
 
