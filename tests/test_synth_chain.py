@@ -13,9 +13,12 @@ pinch opens.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
+import simdex
 from simdex.cascade.mine import MineConfig, mine
 from simdex.cli import main
 from simdex.layout import tips_slice
@@ -102,6 +105,9 @@ def test_synth_robot_aloha_imports_and_mines(real_pool, tmp_path, capsys):
     assert main(["synth", "robot", "--embodiment", "aloha", "--skills", "pinch_grasp", "wipe",
                  "--episodes", "1", "--out", str(ds)]) == 0
     assert "wrote" in capsys.readouterr().out
+    # the model travels with its licence (Apache-2.0) and README
+    shipped = Path(simdex.__file__).parent / "embodiments" / "aloha" / "LICENSE"
+    assert (ds / "embodiment" / "LICENSE").read_bytes() == shipped.read_bytes()
     robot = RobotStore.import_dataset(ds, "aloha", tmp_path / "robot", workers=1)
     assert robot.n_episodes == 2 and (np.asarray(robot.valid) == 3).all()
     names = robot.manifest["settings"]["robot_names"]["state"]

@@ -199,7 +199,9 @@ class RobotRetargeter:
         h = HANDS.index(hand.side)
         d = self.ik.data
         self.ik.local_tips(self.rest_q)
-        kn = hand.knuckles["middle"]
+        kn = hand.knuckles.get("middle")
+        if kn is None:  # a hand framed by a body's axes (a gripper): its reach is its farthest tip
+            return float(np.nanmax(np.linalg.norm(self.rest_tips[h], axis=-1)))
         b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, kn.name)
         w = self.ik.wrist_poses()[h]
         knuckle = w[:3, :3].T @ (d.xpos[b] - w[:3, 3])
@@ -365,7 +367,7 @@ def _embodiment_files(emb) -> dict[str, bytes]:
     """The embodiment's TOML, model and licence notes, for ``embodiment/`` in the dataset."""
     folder = emb.path.parent
     files = {f"embodiment/{p.relative_to(folder)}": p.read_bytes() for p in emb.files()}
-    for extra in ("LICENSE.md", "NOTICE.md"):
+    for extra in ("LICENSE", "LICENSE.md", "LICENSE.txt", "NOTICE.md", "README.md"):
         if (folder / extra).is_file():
             files[f"embodiment/{extra}"] = (folder / extra).read_bytes()
     return files
