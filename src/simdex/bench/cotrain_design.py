@@ -154,9 +154,8 @@ def write_stream(pool, samples: np.ndarray, out: Path, kind: str, config: dict) 
     """A human stream as a run directory (``mined.parquet`` in the mined schema and
     ``run.json``) that :func:`simdex.train.loop.train` reads; kept when ``out`` already holds
     the same ``config``."""
-    import pyarrow as pa
 
-    from simdex.cascade.mine import publish_run
+    from simdex.cascade.mine import publish_run, unranked_table
     from simdex.io import read_json
     from simdex.store import store_checksum
 
@@ -164,17 +163,8 @@ def write_stream(pool, samples: np.ndarray, out: Path, kind: str, config: dict) 
     if (out / "run.json").exists() and read_json(out / "run.json").get("config") == config:
         return out
     s = np.sort(np.asarray(samples, np.int64))
-    ep = pool.sample_episode[s]
+    table = unranked_table(pool, s)
     n = len(s)
-    table = pa.table({
-        "sample": pa.array(s, pa.int64()),
-        "episode": pa.array(ep.astype(np.int32), pa.int32()),
-        "start_frame": pa.array(pool.sample_frame(s).astype(np.int32), pa.int32()),
-        "task": pa.array(pool.column("task")[ep].tolist() if n else [], pa.string()),
-        "best_rank": pa.array(np.zeros(n, np.int32), pa.int32()),
-        "n_anchors": pa.array(np.zeros(n, np.int32), pa.int32()),
-        "score": pa.array(np.zeros(n), pa.float64()),
-    })
     run = {"format": "simdex-run", "version": 1, "kind": kind, "config": config,
            "inputs": {"pool": {"path": str(pool.path.resolve()), "sha256": store_checksum(pool)}},
            "counts": {"mined": n, "pool_samples": pool.n_samples}}

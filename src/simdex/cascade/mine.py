@@ -862,6 +862,23 @@ def with_stages(cfg: MineConfig, stages: tuple[str, ...], **recall_changes) -> M
     return replace(cfg, stages=stages, recall=replace(cfg.recall, **recall_changes))
 
 
+def unranked_table(pool: Store, samples: np.ndarray):
+    """Pool ``samples`` (n,) int64, sorted, as a table in the mined schema with no ranking
+    (``best_rank`` and ``n_anchors`` 0, ``score`` 0.0): a random or otherwise drawn stream."""
+    s = np.asarray(samples, np.int64)
+    ep = pool.sample_episode[s]
+    n = len(s)
+    return pa.table({
+        "sample": pa.array(s, pa.int64()),
+        "episode": pa.array(ep.astype(np.int32), pa.int32()),
+        "start_frame": pa.array(pool.sample_frame(s).astype(np.int32), pa.int32()),
+        "task": pa.array(pool.column("task")[ep].tolist() if n else [], pa.string()),
+        "best_rank": pa.array(np.zeros(n, np.int32), pa.int32()),
+        "n_anchors": pa.array(np.zeros(n, np.int32), pa.int32()),
+        "score": pa.array(np.zeros(n), pa.float64()),
+    })
+
+
 def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Path,
                   overwrite: bool = False) -> dict:
     """The equal-size random baseline: ``count`` pool samples (with a valid hand), seeded.
@@ -880,17 +897,8 @@ def sample_random(pool: str | Path | Store, count: int, seed: int, out: str | Pa
         raise SimdexError(f"{pool.path}: cannot draw {count} of {len(valid)} valid samples")
     rng = np.random.default_rng(seed)
     s = np.sort(rng.choice(valid, count, replace=False)).astype(np.int64)
-    ep = pool.sample_episode[s]
+    table = unranked_table(pool, s)
     n = len(s)
-    table = pa.table({
-        "sample": pa.array(s, pa.int64()),
-        "episode": pa.array(ep.astype(np.int32), pa.int32()),
-        "start_frame": pa.array(pool.sample_frame(s).astype(np.int32), pa.int32()),
-        "task": pa.array(pool.column("task")[ep].tolist() if n else [], pa.string()),
-        "best_rank": pa.array(np.zeros(n, np.int32), pa.int32()),
-        "n_anchors": pa.array(np.zeros(n, np.int32), pa.int32()),
-        "score": pa.array(np.zeros(n), pa.float64()),
-    })
     out = Path(out)
     run = {"format": "simdex-run", "version": 1, "kind": "random", "config": {
         "count": count, "seed": seed},

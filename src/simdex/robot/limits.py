@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from simdex.robot.embodiment import Embodiment
+from simdex.robot.embodiment import Embodiment, JointMap
 
 LIMIT_MARGIN = 0.5
 """How far past a joint limit a value may go, as a fraction of the joint's range."""
@@ -29,15 +29,8 @@ LIMIT_FLOOR = 0.1
 """The smallest margin (radians or metres), for joints of a small range."""
 
 
-@dataclass(frozen=True)
-class JointCheck:
-    """Model joint ``joint`` is read as ``feature[index] * scale + offset``."""
-
-    joint: str
-    feature: str
-    index: int
-    scale: float = 1.0
-    offset: float = 0.0
+JointCheck = JointMap
+"""A checked column: model joint ``joint`` is read as ``feature[index] * scale + offset``."""
 
 
 @dataclass(frozen=True)
