@@ -46,6 +46,7 @@ from simdex.io import (
     atomic_write_json,
     atomic_write_parquet,
     load_npy,
+    open_memmap_reserved,
     read_json,
 )
 from simdex.layout import (
@@ -319,35 +320,19 @@ def _concat_npy(parts: list[Path], out: Path) -> None:
     tail, dtype = arrays[0].shape[1:], arrays[0].dtype
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
-    mm = np.lib.format.open_memmap(tmp, mode="w+", dtype=dtype, shape=(total,) + tail)
-    _reserve(tmp, out)
-    i = 0
-    for a in arrays:
-        mm[i:i + len(a)] = a
-        i += len(a)
-    mm.flush()
-    del mm
-    tmp.replace(out)
-
-
-def _reserve(path: Path, shown: Path) -> None:
-    """Allocate a memory-mapped file's blocks now: on a full disk this raises ``OSError``
-    (ENOSPC) here, instead of a SIGBUS at the first write into an unbacked page."""
-    import errno
-    import os
-
-    size = path.stat().st_size
-    fd = os.open(path, os.O_RDWR)
+    # blocks allocated up front: a full disk is one DiskFullError naming the file, no SIGBUS
+    mm = open_memmap_reserved(tmp, dtype, (total,) + tail)
     try:
-        os.posix_fallocate(fd, 0, size)
-    except OSError as e:
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise StoreError(f"{shown.parent}: disk full while writing {shown.name} "
-                             f"({size:,} bytes) (stopped; free space and rerun)") from None
-        if e.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
-            raise
-    finally:
-        os.close(fd)
+        i = 0
+        for a in arrays:
+            mm[i:i + len(a)] = a
+            i += len(a)
+        mm.flush()
+        del mm
+        tmp.replace(out)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def file_checksums(root: Path) -> dict[str, dict]:

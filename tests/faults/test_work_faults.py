@@ -285,13 +285,15 @@ def test_disk_full_during_assembly_is_an_error_not_sigbus(tmp_path):
 
         r = subprocess.run([sys.executable, "-c", code], preexec_fn=limit, capture_output=True,
                            text=True, timeout=120)
+        left = sorted(p.name for p in (mnt / "frames").glob("*"))  # before the tmpfs goes
     finally:
         if mounted:
             subprocess.run(["umount", str(mnt)])
     assert r.returncode == 1 and r.returncode != -signal.SIGBUS, r.stderr[-2000:]
     last = r.stderr.strip().splitlines()[-1]
-    assert ("disk full while writing action.npy" in last if mounted
-            else "File too large" in last), last
+    assert "DiskFullError" in last and "action.npy.tmp: " in last and "bytes needed" in last, last
+    assert ("no space left on device" if mounted else "file-size limit") in last, last
+    assert left == [], f"temporary files left behind: {left}"
 
 
 def test_workers_die_with_a_killed_build(tmp_path):
