@@ -155,6 +155,11 @@ EMBODIMENT = {
     "model_missing": (lambda f, t: (f / "g1_body29_hand14.urdf").unlink(), "g1_body29_hand14"),
     "joint_unknown": (lambda f, t: t.write_text(t.read_text().replace(
         '"left_shoulder_pitch_joint"', '"no_such_joint"', 1)), "no_such_joint"),
+    # knuckles that coincide (a gripper's two jaws at rest) leave no wrist frame: refused at
+    # load, never imported with every frame marked invalid
+    "knuckles_coincide": (lambda f, t: t.write_text(t.read_text().replace(
+        'index = { body = "L_index_proximal" }', 'index = { body = "L_middle_proximal" }', 1)),
+        "hands.left: knuckles middle and index coincide"),
 }
 
 
@@ -166,6 +171,7 @@ def test_bad_embodiment_is_one_line_exit_2(dataset, tmp_path, capsys, case):
                        "--out", tmp_path / "robot", "--workers", "1")
     assert code == 2
     assert fragment in one_line_error(err)
+    assert not (tmp_path / "robot").exists()  # nothing imported, nothing to clean up
 
 
 def test_unknown_embodiment_name(dataset, tmp_path, capsys):
