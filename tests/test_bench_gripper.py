@@ -1,5 +1,6 @@
-"""The gripper benchmark's sections read their numbers off the results (no run here: the
-measurement itself is ``simdex bench robustness --gripper``, docs/benchmarks.md)."""
+"""The gripper benchmark's sections read their numbers off the results (the
+measurement itself is ``simdex bench robustness --gripper``, docs/benchmarks.md), and the fit
+it measures recovers an injected offset on the quick inputs."""
 
 from __future__ import annotations
 
@@ -51,3 +52,22 @@ def test_flag_is_on_both_benchmarks():
         mod.register(p.add_subparsers())
         args = p.parse_args([mod.__name__.rsplit(".", 1)[1], "--gripper", "--quick"])
         assert args.gripper and args.quick
+
+
+def test_a_grippers_fit_recovers_an_injected_offset_exactly(tmp_path):
+    # the bench's quick inputs (synthetic pool, ALOHA by whole-chain IK); a start at the named
+    # wrist site once made the 8 cm z offset settle 25 mm off, in another basin
+    import numpy as np
+
+    from simdex.bench import gripper as g
+    from simdex.bench.robustness import CORRUPTIONS, _slug, corrupt_store
+    from simdex.robot.align import fit_alignment
+
+    pool, clean = g.inputs(tmp_path, g.QUICK)
+    settings = g._settings(default_variant(), 0)
+    base = fit_alignment(clean, pool, settings)
+    for c in (c for c in CORRUPTIONS if c.name in ("offset 8 cm z", "offset 6.7 cm x-y")):
+        fit = fit_alignment(corrupt_store(clean, tmp_path / _slug(c.name), c), pool, settings)
+        for h in ("left", "right"):
+            moved = np.subtract(fit.hands[h].offset, base.hands[h].offset)
+            assert np.abs(moved + np.asarray(c.offset)).max() < 1e-3, (c.name, h, moved)

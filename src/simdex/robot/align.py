@@ -28,8 +28,9 @@ the matched fingertips, keeping the best :data:`TRIM` of the pairs; from several
 seeded sample. Deterministic for a fixed seed. A hand with two fingertips or fewer (a
 parallel-jaw gripper) is fitted with the scale kept at 1 and no rotation (:data:`FEW_TIPS`):
 two jaw tips determine where the wrist is, not how the frame turns about the jaws' line nor
-how large the hand is (measured: ``docs/benchmarks.md``, "A gripper under
-corrupted retargeting").
+how large the hand is, and it starts from the matched centroids only, so that its answer does
+not depend on where the file put the wrist site (measured: ``docs/benchmarks.md``, "A gripper
+under corrupted retargeting").
 
 The speed ratio compares the wrist translation speeds of the moving frames on both sides; it
 suggests the playback rates (``MineConfig.time_scales``) at which anchors are compared.
@@ -300,14 +301,16 @@ def _icp(x: np.ndarray, index, pool_pts: np.ndarray, start: tuple[np.ndarray, fl
             "on_limit": on_limit, "on_bound": on_bound}
 
 
-def _starts(x: np.ndarray, y: np.ndarray, limit: float, fixed_scale: bool = False
-            ) -> list[tuple[np.ndarray, float, np.ndarray]]:
-    """Identity; the centroids and spreads matched; that turned by ±limit/2 about each axis."""
+def _starts(x: np.ndarray, y: np.ndarray, limit: float, fixed_scale: bool = False,
+            from_site: bool = True) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """Identity (the embodiment's wrist site as named; only ``from_site``); the centroids and
+    spreads matched; that turned by ±limit/2 about each axis."""
     mx, my = x.reshape(-1, 3).mean(axis=0), y.reshape(-1, 3).mean(axis=0)
     sx = np.sqrt(((x.reshape(-1, 3) - mx) ** 2).sum(axis=1).mean())
     sy = np.sqrt(((y.reshape(-1, 3) - my) ** 2).sum(axis=1).mean())
     s0 = 1.0 if fixed_scale else float(np.clip(sy / max(sx, 1e-9), *SCALE_RANGE))
-    out = [(np.eye(3), 1.0, np.zeros(3)), (np.eye(3), s0, my - s0 * mx)]
+    out = [(np.eye(3), 1.0, np.zeros(3))] if from_site else []
+    out.append((np.eye(3), s0, my - s0 * mx))
     for axis in range(3):
         for sign in (1.0, -1.0):
             v = np.zeros(3)
@@ -342,13 +345,17 @@ def fit_hand(robot_tips: np.ndarray, pool_tips: np.ndarray, settings: AlignSetti
     fixed = few and settings.few_tips_fixed_scale
     pool_flat = np.ascontiguousarray(pool_tips.reshape(len(pool_tips), f * 3), np.float32)
     full = _flat_index(pool_flat)
-    # coarse: every start on a small sample; then the two best refined on everything
+    # coarse: every start on a small sample; then the two best refined on everything. A
+    # gripper's fit starts from the matched centroids only: a start at the named wrist site
+    # makes the answer depend on where the file put it, which is what the fit corrects (from
+    # a site 8 cm off it settled 16 mm away, at a lower residual and a worse retrieval:
+    # docs/benchmarks.md, "A gripper under corrupted retargeting")
     coarse_x = robot_tips[np.linspace(0, m - 1, min(m, 400)).astype(int)]
     coarse_n = np.linspace(0, len(pool_flat) - 1, min(len(pool_flat), 10_000)).astype(int)
     coarse = _flat_index(pool_flat[coarse_n])
     tried = [_icp(coarse_x, coarse, pool_flat[coarse_n], st, 15, settings.tolerance * 10,
                   settings.trim, limit, fixed)
-             for st in _starts(robot_tips, pool_tips, limit, fixed)]
+             for st in _starts(robot_tips, pool_tips, limit, fixed, from_site=not few)]
     best = sorted(range(len(tried)), key=lambda i: (tried[i]["residual"], i))[:2]
     fits = [_icp(robot_tips, full, pool_flat, (tried[i]["R"], tried[i]["s"], tried[i]["t"]),
                  settings.iterations, settings.tolerance, settings.trim, limit, fixed)
