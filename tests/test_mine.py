@@ -89,12 +89,8 @@ def test_run_outputs_and_schema(g1_run, g1_store, real_pool):
 
 
 def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path):
-    # a second run in the same process: identical tables
-    again = tmp_path / "again"
-    mine(g1_store, real_pool, again, cfg(recall=RecallConfig(recall_k=500)))
-    for f in ("candidates.parquet", "mined.parquet"):
-        assert filecmp.cmp(g1_run.path / f, again / f, shallow=False)
-    # one thread instead of one per core (Stage II and its tables on threads): the same bytes
+    # a second run in the same process, on one thread instead of one per core (Stage II and
+    # its tables on threads): identical tables
     one = tmp_path / "one"
     mine(g1_store, real_pool, one, cfg(threads=1, recall=RecallConfig(recall_k=500)))
     for f in ("candidates.parquet", "mined.parquet"):

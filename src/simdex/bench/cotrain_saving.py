@@ -94,12 +94,15 @@ class SavingConfig:
 
 
 QUICK = replace(SavingConfig(), profile="quick", base_episodes=4, scales=(0.5, 1.0, 2.0),
-                draws_small=5, draws_large=3, pool_samples=200_000, target_share=0.02,
-                test_episodes=2, ratios=(1.0, 3.0), max_steps=2000, patience=2,
-                eval_samples=64, k_samples=8, g1=False)
-"""The quick profile: a smaller haystack (2 % per target), 5 / 3 draws. Its first run
-(2026-12-22, max_steps 400) ended every cell at the cap, 84 of 85 no better than the held
-state: the cap is now 2,000 so that early stopping, not the cap, ends a cell."""
+                draws_small=4, draws_large=3, pool_samples=200_000, target_share=0.02,
+                test_episodes=2, ratios=(1.0, 3.0), proportional=False, max_steps=2000,
+                patience=2, eval_samples=64, k_samples=8, g1=False)
+"""The quick profile: a smaller haystack (2 % per target), 4 / 3 draws, no proportional arm.
+Its first run (2026-12-22, max_steps 400) ended every cell at the cap, 84 of 85 no better than
+the held state: the cap is now 2,000 so that early stopping, not the cap, ends a cell. Its
+second, on a quiet machine (5 / 3 draws, the proportional arm), took 16.9 min: 85 cells of
+1,884 s worker time, of which the proportional arm 259 s and the fifth draw at 0.5x about 370 s,
+so both were cut for the 15 minutes."""
 
 RUNTIME = ("workers", "phase", "g1")
 """Fields that change no cell: left out of the frozen settings' digest."""
