@@ -272,6 +272,19 @@ def test_a_stale_alignment_is_applied_only_when_allowed(aligned, capsys, caplog)
     assert Run.open(tmp / "raw").info["inputs"]["robot"]["aligned_to"] is None
 
 
+def test_flywheel_refuses_a_stale_alignment_unless_allowed(aligned, capsys):
+    tmp, robot, _ = aligned
+    args = ("flywheel", robot, "--pool", tmp / "pool", "--rounds", "1", "--steps", "2",
+            "--patience", "1", "--batch-size", "8")
+    code, _, err = cli(capsys, *args, "--out", tmp / "fw")
+    assert code == 2 and "changed since" in one_line_error(err)
+    assert not (tmp / "fw" / "candidates" / "run.json").exists()
+    code, _, err = cli(capsys, *args, "--out", tmp / "fw2", "--allow-stale-align")
+    assert code == 0, err
+    info = Run.open(tmp / "fw2" / "candidates").info
+    assert info["inputs"]["robot"]["aligned_to"] == str((tmp / "pool").resolve())
+
+
 def test_align_to_a_missing_pool_stops_before_the_import(tmp_path, capsys):
     code, _, err = cli(capsys, "robot", "import", G1, "--embodiment", "g1_inspire", "--out",
                        tmp_path / "robot", "--align-to", tmp_path / "nope", "--workers", "1")

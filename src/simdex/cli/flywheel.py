@@ -39,6 +39,9 @@ def register(sub) -> None:
     p.add_argument("--patch", type=positive_int, default=1,
                    help="chunk timesteps per action token of the policy (a divisor of 30; "
                    "default 1), as simdex train --patch")
+    p.add_argument("--allow-stale-align", action="store_true",
+                   help="apply the robot store's alignment even though it was fitted to another "
+                        "pool, or to this one before it changed (default: refuse), as simdex mine")
     p.add_argument("--seed", type=nonneg_int, default=0, help="training seed")
     p.add_argument("--threads", type=positive_int, default=None, help="torch CPU threads")
     add_json(p, "the budget and the rounds")
@@ -54,7 +57,13 @@ def _run(args) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
+    from dataclasses import replace
+
+    from simdex.train.flywheel import _default_mine
+
+    mine = replace(_default_mine(), allow_stale_align=args.allow_stale_align)
     cfg = FlywheelConfig(rounds=args.rounds, budget=args.budget, per_anchor=args.per_anchor,
+                         mine=mine,
                          train=TrainConfig(steps=args.steps, patience=args.patience,
                                            batch_size=args.batch_size, seed=args.seed,
                                            ema=args.ema, refit=args.refit,

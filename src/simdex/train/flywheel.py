@@ -266,7 +266,9 @@ def flywheel(robot: str | Path, pool: str | Path, out: str | Path,
     out = Path(out)
     robot_store, pool_store = open_robot(robot), Store.open(pool)
     cand_dir = out / "candidates"
-    mine(robot_store, pool_store, cand_dir,
+    # by path: mine opens it as a robot store, so its alignment is applied (and checked
+    # against this pool) as `simdex mine` applies it
+    mine(robot_store.path, pool_store, cand_dir,
          replace(c.mine, per_anchor=c.per_anchor * c.depth))
     ae, af, lists = anchor_lists(cand_dir, pool_store)
     uniform = np.ones(len(lists))
