@@ -18,11 +18,11 @@ from simdex.bench import cotrain_design as cd
 from simdex.bench import cotrain_saving as cs
 from simdex.errors import SimdexError
 
-TINY = replace(cs.SavingConfig(), profile="test", base_episodes=2, scales=(0.5, 2.0),
+TINY = replace(cs.SavingConfig(), profile="test", base_episodes=2, scales=(0.5, 1.0),
                draws_small=2, draws_large=2, pool_samples=10_000, target_share=0.05,
                test_episodes=1, ratios=(1.0,), proportional=False, recall_k=100,
                max_steps=10, patience=1, val_every=5, d_model=16, d_ff=32, n_layers=1,
-               eval_samples=8, k_samples=2, g1=False, phase="dev")
+               eval_samples=8, k_samples=2, g1=False, phase="dev", rq2_high=1.0)
 """The quick profile reduced to seconds: 2 draws per scale, 22 cells of 10 steps."""
 
 SCRIPT = """
@@ -153,7 +153,7 @@ def tiny(tmp_path_factory):
 
 def test_a_killed_run_resumes_without_retraining_finished_cells(tiny):
     w, before, res = tiny
-    # 0.5x: robot only, 3 arms at the fixed budget, 3 at each sweep ratio; 2x: robot only, 3
+    # 0.5x: robot only, 3 arms at the fixed budget, 3 at each sweep ratio; 1x: robot only, 3
     n = TINY.draws_small * (1 + 3 + 3 * len(TINY.ratios)) + TINY.draws_large * 4
     assert 3 <= len(before) < n, "the run was not killed mid-grid"
     for name, data in before.items():
@@ -183,7 +183,7 @@ def test_the_run_reports_the_design(tiny):
     assert q["ideal_precision"] == 1.0 and 0 < q["random_relevant"] < q["precision"]
     # one human budget at every scale; the sweep's at 0.5x
     counts = {(c["scale"], c["tag"]) for c in res["cells"]}
-    assert (0.5, "r1") in counts and (2.0, "r1") not in counts
+    assert (0.5, "r1") in counts and (1.0, "r1") not in counts
     assert res["frozen"]["rq2_declared"]["contrast"].startswith("mean gain at <= 0.5x")
     from simdex.bench.cotrain_report import markdown
 
