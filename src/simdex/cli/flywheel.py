@@ -59,9 +59,7 @@ def _run(args) -> int:
         torch.set_num_threads(args.threads)
     from dataclasses import replace
 
-    from simdex.train.flywheel import _default_mine
-
-    mine = replace(_default_mine(), allow_stale_align=args.allow_stale_align)
+    mine = replace(FlywheelConfig().mine, allow_stale_align=args.allow_stale_align)
     cfg = FlywheelConfig(rounds=args.rounds, budget=args.budget, per_anchor=args.per_anchor,
                          mine=mine,
                          train=TrainConfig(steps=args.steps, patience=args.patience,
