@@ -40,6 +40,17 @@ def _job(stores, out, tmp_path):
                    usage=str(tmp_path / f"{out.name}-usage.json"), exact_max=0, nlist=8)
 
 
+def _vm_flags(path) -> set[str]:
+    """The ``VmFlags`` of this process's mappings of ``path`` (``/proc/self/smaps``)."""
+    flags, inside = set(), False
+    for line in open("/proc/self/smaps"):
+        if "-" in line.split(" ", 1)[0]:  # a mapping's header line
+            inside = line.rstrip().endswith(str(os.path.realpath(path)))
+        elif inside and line.startswith("VmFlags:"):
+            flags |= set(line.split()[1:])
+    return flags
+
+
 def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path,
                                                                  monkeypatch):
     from simdex.cascade import pages
@@ -48,6 +59,9 @@ def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path
     pool, robot, _ = stores
     ref = _job(stores, tmp_path / "whole", tmp_path)  # uninterrupted, in this process
     mine(robot, pool, ref.out, ref.config(), index_dir=ref.index_dir)
+    # mining advised the pool arrays its gathers read as random-access (no read-around)
+    for rel in ("frames/action.npy", "frames/wrist.npy", "samples/start.npy"):
+        assert "rr" in _vm_flags(pool.path / rel), rel
 
     job = _job(stores, tmp_path / "killed", tmp_path)
     work = tmp_path / "killed" / "_work"

@@ -27,6 +27,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simdex.cascade import pages
 from simdex.cascade.idle import IDLE_THRESHOLDS, is_idle
 from simdex.cascade.ranking import (
     batch_dedup,
@@ -418,8 +419,6 @@ def _run_batch(robot: Store, pool: Store, recall: Recall, anchors: np.ndarray, c
         return _recall_only_table(anchors, pool, rec, cfg.keep)
     table = ranked_table(robot, pool, anchors, rec, cfg, meter,
                          _local_distances(pool, cfg, recall.fingers), recall.fingers, hub)
-    from simdex.cascade import pages
-
     if pages.enabled():  # Stage II's pool pages, done with (a measurement switch)
         pages.release(pool)
     return table
@@ -463,6 +462,7 @@ def _worker_init(robot_cls: type, robot_path: str, pool_cls: type, pool_path: st
     if cfg.align and isinstance(robot, RobotStore):  # as _aligned: itself without one
         robot = robot.aligned()
     pool = pool_cls.open(pool_path, verify=False)
+    pages.advise_random(pool)
     one = replace(cfg, threads=1)
     recall = Recall(cfg.recall, fingers=robot_fingers(robot), threads=1).build(
         pool, include=pool_include(pool, cfg), index_dir=ix_dir)
@@ -630,6 +630,7 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
     pool = pool if isinstance(pool, Store) else Pool.open(pool)
     if pool.n_samples == 0:
         raise SimdexError(f"{pool.path}: the pool has no samples (stopped)")
+    pages.advise_random(pool)
     out = Path(out)
     work = out / "_work"
     inputs = {"robot": {"path": str(robot.path.resolve()), "sha256": store_checksum(robot)},
