@@ -110,6 +110,9 @@ class PoseShard:
         self.spec = spec
         self._fingers = None if spec.fingers is None else np.asarray(spec.fingers, bool)
         self.pool = Pool.open(spec.pool)
+        from simdex.cascade import pages
+
+        pages.advise_random(self.pool)  # Stage II gathers its candidates' rows at random
         sv = np.asarray(self.pool.sample_valid[spec.lo:spec.hi])
         ok = (sv & (LEFT | RIGHT)) > 0
         if spec.idle_thresholds is not None:
