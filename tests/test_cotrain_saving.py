@@ -222,3 +222,19 @@ def test_only_the_final_phase_names_the_final_store_in_the_code():
     at = src.index('"test_final"')
     assert 'if cfg.phase == "final":' in src[src.rfind("\n", 0, at - 120):at]
     assert src.count("cd.open_test_store(") == 1 and "Store.open(path)" not in src
+
+
+def test_the_sweep_and_the_proportional_arm_run_where_they_are_read():
+    cfg = replace(cs.SavingConfig(), sweep_draws=10)
+    at = cfg.sweep_at
+    tags = cs._tags(cfg, at, 100, 220, 50, draw=0)
+    assert set(tags) == {"fixed", "r1", "r3", "r10", "prop"} and tags["r10"] == 1000
+    assert set(cs._tags(cfg, at, 100, 220, 50, draw=10)) == {"fixed", "prop"}  # past the sweep
+    assert set(cs._tags(cfg, 0.25, 100, 220, 50, draw=0)) == {"fixed"}
+    assert set(cs._tags(cfg, 2.0, 100, 220, 50, draw=0)) == {"fixed"}
+    # mining is as deep for every draw at the sweep's scale: sized by its fullest draw
+    assert max(cs._tags(cfg, at, 100, 220, 50).values()) == 1000
+    assert list(cs.sweep_draws(cfg)) == list(range(10))
+    cells = sum(1 + 3 * len(cs._tags(cfg, s, 100, 220, 50, d)) - 2 * ("prop" in
+                cs._tags(cfg, s, 100, 220, 50, d)) for s in cfg.scales for d in cs.draws_at(cfg, s))
+    assert cells == 480  # 720 before the cut

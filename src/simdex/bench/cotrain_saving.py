@@ -5,7 +5,8 @@ target skills is about 1 % of the episodes, beside near-confusers of each target
 demonstrations of the targets at 0.25× … 4× a base of 16 episodes per skill, each draw its own
 demonstrations (nested over scales within a draw), 30 draws at ≤ 0.5× and 10 at ≥ 1×; four arms
 (robot only, + random, + mined, + ideal) at one human budget fixed across scales, a human:robot
-sweep at 0.5×, and today's proportional rule as a secondary arm. Every cell trains to
+sweep at 0.5× (its first 10 draws), and today's proportional rule as a secondary arm (at 0.5×,
+where its saving is read): 480 cells in the default. Every cell trains to
 convergence with :func:`simdex.train.loop.train` (the settings of :mod:`simdex.bench.cotrain`)
 and is scored with :func:`simdex.bench.cotrain_metric.score`.
 
@@ -63,8 +64,9 @@ class SavingConfig:
     budget_factor: float = 1.1           # human budget: this x the robot samples at 1x
     sweep_at: float = 0.5
     ratios: tuple[float, ...] = (1.0, 3.0, 10.0)   # human:robot at sweep_at
+    sweep_draws: int = 10                # draws at sweep_at that also run the sweep
     per_anchor: int = 10                 # the proportional arm's rule
-    proportional: bool = True
+    proportional: bool = True            # at sweep_at only, where its saving is read
     recall_k: int = 1000                 # Stage I list per anchor; Stage II keeps twice
     #                                      the per_anchor the largest budget needs (the 10:1
     #                                      sweep: ~100 distinct windows per anchor)
@@ -175,14 +177,22 @@ def prepare(work: Path, cfg: SavingConfig) -> dict:
                                             if k in bd.TARGETS))}}
 
 
+def sweep_draws(cfg: SavingConfig) -> range:
+    """The draws at ``sweep_at`` that run the human:robot sweep (the first ``sweep_draws``)."""
+    return range(min(cfg.sweep_draws, len(draws_at(cfg, cfg.sweep_at))))
+
+
 def _tags(cfg: SavingConfig, scale: float, robot_samples: int, budget: int,
-          n_anchors: int) -> dict[str, int]:
-    """This cell's human budgets: ``fixed``, the sweep's ``r<ratio>`` at ``sweep_at``, and the
-    proportional rule's ``prop`` (mined only)."""
+          n_anchors: int, draw: int | None = None) -> dict[str, int]:
+    """The human budgets of draw ``draw`` at ``scale`` (None: of the scale's fullest draw):
+    ``fixed``; at ``sweep_at``, the sweep's ``r<ratio>`` (its first ``sweep_draws`` draws) and
+    the proportional rule's ``prop`` (mined only). The sweep and the proportional arm are read
+    at ``sweep_at`` only, so the other scales do not train them (240 of the 720 cells the
+    default would otherwise have, docs/notes/cotrain_saving.md)."""
     tags = {"fixed": budget}
-    if scale == cfg.sweep_at:
+    if scale == cfg.sweep_at and (draw is None or draw in sweep_draws(cfg)):
         tags |= {f"r{r:g}": int(round(r * robot_samples)) for r in cfg.ratios}
-    if cfg.proportional:
+    if cfg.proportional and scale == cfg.sweep_at:
         tags["prop"] = cfg.per_anchor * n_anchors
     return tags
 
@@ -215,7 +225,7 @@ def _prepare_unit(unit: tuple) -> dict:
     ok = cd.eligible(pool)
     out = {"robot": str(robot.path), "robot_samples": robot.n_samples, "anchors": n_anchors,
            "streams": {}}
-    tags = _tags(cfg, scale, robot.n_samples, budget, n_anchors)
+    tags = _tags(cfg, scale, robot.n_samples, budget, n_anchors, d)
     for i, (tag, b) in enumerate(tags.items()):
         samples, skills = cd.mined_stream(pairs, b)
         seed = cfg.seed + d * DRAW_STRIDE + 10 * (i + 1)  # each budget its own random draw
@@ -458,7 +468,7 @@ def analyse(cells: list[dict], cfg: SavingConfig, which: str, streams: dict) -> 
             sweep.setdefault(a, {})[f"{r:g}"] = list(cd.t_interval(list(v.values())))
     sweep["robot only"] = {"0": list(cd.t_interval(list(curve[at].values())))}
     sweep["human samples"] = {f"{r:g}": float(np.mean([
-        streams[f"{at}|{d}"]["tags"][f"r{r:g}"]["count"] for d in draws_at(cfg, at)]))
+        streams[f"{at}|{d}"]["tags"][f"r{r:g}"]["count"] for d in sweep_draws(cfg)]))
         for r in cfg.ratios}
     table = []
     for (s, a, tag), v in sorted(by.items(), key=lambda kv: (kv[0][0], kv[0][2], kv[0][1])):
