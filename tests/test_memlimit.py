@@ -35,6 +35,24 @@ def test_usage_inside_the_limit_is_measured_and_the_process_returns(tmp_path):
     assert _my_cgroups() == before and not lim.path.exists()
 
 
+def test_a_command_alone_runs_inside_and_the_caller_stays_out():
+    import subprocess
+    import sys
+
+    before = _my_cgroups()
+    script = ("import mmap, pathlib\n"
+              "x = mmap.mmap(-1, 96 << 20)\n"
+              "for off in range(0, 96 << 20, 4096): x[off] = 1\n"
+              "print(pathlib.Path('/proc/self/cgroup').read_text())")
+    with MemoryLimit(512 << 20, join=False) as lim:
+        assert _my_cgroups() == before  # the caller never joined
+        out = subprocess.run(lim.command([sys.executable, "-c", script]), check=True,
+                             capture_output=True, text=True).stdout
+        assert lim.path.name in out  # the command ran inside
+    assert 96 << 20 <= lim.peak_bytes <= 512 << 20 and lim.oom_kills == 0
+    assert _my_cgroups() == before and not lim.path.exists()
+
+
 def test_drop_cached_counts_the_files_it_advised(tmp_path):
     (tmp_path / "a").write_bytes(b"x" * 1000)
     (tmp_path / "sub").mkdir()

@@ -54,7 +54,8 @@ class MemoryLimit:
     """
 
     def __init__(self, limit_bytes: int, name: str | None = None,
-                 evict: list[Path] | tuple = (), drop_system_cache: bool = False):
+                 evict: list[Path] | tuple = (), drop_system_cache: bool = False,
+                 join: bool = True):
         h = _hierarchy()
         if h is None or not os.access(h[0], os.W_OK):
             raise SimdexError(f"{ROOT}: no writable memory cgroup hierarchy; a memory limit "
@@ -68,6 +69,7 @@ class MemoryLimit:
         self._home: Path | None = None
         self.evict = [Path(x) for x in evict]
         self.drop_system_cache = drop_system_cache  # the whole machine's page cache (root)
+        self.join = join  # False: only the processes started by :meth:`command` run inside
 
     def _file(self, v1: str, v2: str) -> Path:
         return self.path / (v1 if self.version == 1 else v2)
@@ -88,8 +90,16 @@ class MemoryLimit:
             drop_cached(root)
         if self.drop_system_cache:
             drop_page_cache()
-        (self.path / "cgroup.procs").write_text(str(os.getpid()))
+        if self.join:
+            (self.path / "cgroup.procs").write_text(str(os.getpid()))
         return self
+
+    def command(self, argv: list[str]) -> list[str]:
+        """``argv`` run inside the cgroup: a shell that moves itself in, then ``exec``s it, so
+        the command's every page is charged here and the caller's are not (a measurement of
+        that command alone, as ``systemd-run -p MemoryMax=…`` would make it)."""
+        return ["/bin/sh", "-c", 'echo $$ > "$0" && exec "$@"',
+                str(self.path / "cgroup.procs"), *argv]
 
     def _current(self) -> Path:
         for line in Path("/proc/self/cgroup").read_text().splitlines():
@@ -117,6 +127,12 @@ class MemoryLimit:
 
     def __exit__(self, *exc) -> None:
         self.read()
+        if not self.join:
+            try:
+                self.path.rmdir()
+            except OSError:
+                pass
+            return
         home = self._home or self.base
         try:
             (home / "cgroup.procs").write_text(str(os.getpid()))

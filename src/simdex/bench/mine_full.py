@@ -164,9 +164,10 @@ def run_full_job(job: FullJob, memory_limit_gib: float | None = None,
     if memory_limit_gib:
         from simdex.bench.memlimit import MemoryLimit
 
+        # only the child inside: this harness's own memory is not the run's
         with MemoryLimit(int(memory_limit_gib * 2**30), evict=list(evict),
-                         drop_system_cache=True) as lim:
-            done = subprocess.run(child_command(job))
+                         drop_system_cache=True, join=False) as lim:
+            done = subprocess.run(lim.command(child_command(job)))
     else:
         done = subprocess.run(child_command(job))
     if done.returncode != 0 or not Path(job.usage).exists():
@@ -275,8 +276,9 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
     return ("## The full run, measured (`simdex bench mine --full`)\n\n"
             f"Synthetic pool and anchor store from `synth_pool` (built in {build_s:,.0f} s, or "
             "reused); one `mine` call in a fresh process"
-            + (f" inside a {args.memory_limit:g} GiB memory cgroup (the pool's and the index's "
-               "pages dropped from the cache first)" if limited else "")
+            + (f" inside a {args.memory_limit:g} GiB memory cgroup (the mining process and its "
+               "workers only, not this harness; the pool's and the index's pages dropped from "
+               "the cache first)" if limited else "")
             + f", batches of {args.batch:,}"
             + ("; Stage II's pool pages unmapped after every batch (`--release-pages`, "
                "`simdex.cascade.pages`)" if os.environ.get("SIMDEX_RELEASE_POOL_PAGES") == "1"
