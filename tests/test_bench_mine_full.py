@@ -134,3 +134,39 @@ def test_faiss_peers_search_the_same_lists(stores):
     assert len(faiss_rows) == 2 and all(r["recall vs exact"] >= 0.98 for r in faiss_rows)
     assert rows["the two simdex scans return the same ids"]["ms/anchor"] == "yes"
     assert all(r["ms/anchor"] > 0 for r in simdex + faiss_rows)
+
+
+def test_full_quality_is_exact_when_every_list_is_probed(stores, tmp_path):
+    from dataclasses import replace
+
+    from simdex.bench.mine_full import full_quality
+
+    every = replace(_job(stores, tmp_path / "q", tmp_path), nprobe=8)  # all 8 lists
+    q = full_quality(every, n_recall=20, n_overlap=5)
+    assert q["recall"] == 1.0 and q["overlap"] == 1.0 and q["recall_anchors"] == 20
+    few = full_quality(replace(every, nprobe=1), n_recall=20, n_overlap=5)
+    assert few["recall"] < 1.0  # one list of 8 misses true neighbours: the check can fail
+
+
+def test_a_streamed_finish_writes_the_rows_the_whole_finish_writes(stores, tmp_path,
+                                                                   monkeypatch):
+    import json
+
+    import pyarrow.parquet as pq
+
+    from simdex.cascade import mine as m
+    from simdex.cascade.run import Run
+
+    pool, robot, _ = stores
+    whole, streamed = _job(stores, tmp_path / "whole", tmp_path), _job(
+        stores, tmp_path / "streamed", tmp_path)
+    ref = m.mine(robot, pool, whole.out, whole.config(), index_dir=whole.index_dir)
+    monkeypatch.setattr(m, "STREAM_FINISH_ROWS", 0)  # every run streams its finish
+    got = m.mine(robot, pool, streamed.out, streamed.config(), index_dir=streamed.index_dir)
+    a, b = tmp_path / "whole", tmp_path / "streamed"
+    assert pq.read_table(a / "candidates.parquet").equals(pq.read_table(b / "candidates.parquet"))
+    assert pq.ParquetFile(b / "candidates.parquet").metadata.num_row_groups > 1  # batch by batch
+    assert filecmp.cmp(a / "mined.parquet", b / "mined.parquet", shallow=False)
+    for key in ("counts", "hubness", "subset", "flagged_videos", "flow_cache"):
+        assert json.dumps(ref[key], sort_keys=True) == json.dumps(got[key], sort_keys=True), key
+    assert Run.open(b).info["counts"]["candidate_rows"] == ref["counts"]["candidate_rows"]

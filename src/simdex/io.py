@@ -163,6 +163,30 @@ def atomic_write_parquet(path: str | Path, table: pa.Table) -> None:
     atomic_write_bytes(path, sink.getvalue().to_pybytes())
 
 
+def atomic_write_parquet_parts(path: str | Path, parts: Iterable[pa.Table],
+                               estimate: int = 0) -> None:
+    """One parquet file from ``parts`` (tables of one schema, written in order, each its own
+    row groups), streamed to disk: neither the whole table nor the whole file is ever in
+    memory (a 1.33M-anchor run's candidates: 53M rows). Written like
+    :func:`atomic_write_parquet` (zstd, no statistics; equal parts give equal bytes) through a
+    temporary file; a full disk names the file and ``estimate`` bytes."""
+    written = [0]
+
+    def write(f) -> None:
+        writer = None
+        for t in parts:
+            if writer is None:
+                writer = pq.ParquetWriter(f, t.schema, compression="zstd",
+                                          write_statistics=False)
+            writer.write_table(t)
+            written[0] += t.nbytes
+        if writer is None:
+            raise ValueError(f"{path}: no table to write")
+        writer.close()
+
+    _write_atomic(Path(path), lambda: max(estimate, written[0]), write)
+
+
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

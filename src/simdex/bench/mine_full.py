@@ -29,6 +29,8 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from simdex.errors import SimdexError
 
 log = logging.getLogger(__name__)
@@ -182,6 +184,37 @@ def run_full_job(job: FullJob, memory_limit_gib: float | None = None,
     return usage
 
 
+def full_quality(job: FullJob, n_recall: int = 200, n_overlap: int = 50) -> dict:
+    """The full run's Stage I measured against exact search, as ``bench mine`` measures it,
+    on the run's own index (loaded from ``job.index_dir``) and anchors spread evenly over the
+    whole anchor store: pose recall of ``n_recall`` anchors (top ``recall_k``) and the final
+    top-10 overlap of the cascade with IVF Stage I against the same cascade with exact Stage I
+    for ``n_overlap``. Measured after the run, outside its memory limit."""
+    from simdex.bench.mine import _exact_topk, cascade_vs_exact_stage1
+    from simdex.cascade.mine import anchor_samples, robot_fingers
+    from simdex.cascade.recall import Recall, pose_descriptors, pose_search
+    from simdex.store import Store
+
+    pool, robot = Store.open(job.pool, verify=False), Store.open(job.robot, verify=False)
+    cfg = job.config()
+    rec = Recall(cfg.recall, fingers=robot_fingers(robot), threads=1).build(
+        pool, index_dir=job.index_dir)
+    a = anchor_samples(robot, job.stride)
+
+    def spread(n: int) -> np.ndarray:
+        return a[np.linspace(0, len(a) - 1, min(n, len(a))).astype(int)]
+
+    q = pose_descriptors(robot, spread(n_recall), fingers=rec.fingers)
+    k = cfg.recall.pose_k or cfg.recall.recall_k
+    got = pose_search(rec.indexes, q, k, cfg.recall.nprobe)[0]
+    exact = _exact_topk(pool, rec.indexed, q, k, codes=cfg.recall.codes)
+    recall = float(np.mean([len(np.intersect1d(g, e)) / k for g, e in
+                            zip(got, exact, strict=True)]))
+    return {"recall": recall, "recall_anchors": len(q), "top_k": k,
+            "overlap": cascade_vs_exact_stage1(pool, robot, spread(n_overlap), rec),
+            "overlap_anchors": min(n_overlap, len(a)), "index_status": rec.index_status}
+
+
 def run_full(args) -> int:
     """``simdex bench mine --full``: check room, build (or reuse) the stores, mine, report."""
     from simdex.bench import write_section
@@ -204,6 +237,7 @@ def run_full(args) -> int:
                   index_dir=str(work / "indexes"), batch=args.batch, recall_k=args.recall_k,
                   nprobe=args.nprobe, stride=args.stride, usage=str(work / "full-usage.json"))
     u = run_full_job(job, args.memory_limit, evict=(pool.path, Path(job.index_dir)))
+    u["quality"] = full_quality(job, args.exact_queries, args.overlap_anchors)
     body = full_section(u, pool, robot, args, build_s, need_disk, need_mem,
                         _tree_bytes(Path(job.out)))
     print(body)
@@ -262,6 +296,16 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
                               + f", {peaks.get(stage, 0) / g:.2f} GiB, "
                                 f"{f.get('minor', 0):,} / {f.get('major', 0):,}",
                      "target": "", "met": ""})
+    q = u.get("quality")
+    if q:
+        rows += [
+            {"measure": f"Stage I recall vs exact search ({q['recall_anchors']} anchors spread "
+                        f"over the store, top {q['top_k']}; the run's index, after the run)",
+             "value": f"{q['recall']:.3f}", "target": "≥ 0.95",
+             "met": "yes" if q["recall"] >= 0.95 else "no"},
+            {"measure": "cascade with IVF Stage I vs with exact Stage I, final top-10 overlap "
+                        f"({q['overlap_anchors']} anchors)", "value": f"{q['overlap']:.3f}",
+             "target": "≥ 0.95", "met": "yes" if q["overlap"] >= 0.95 else "no"}]
     rows += [
         {"measure": "page faults of the whole process tree (minor / major; the workers once "
                     "reaped)",

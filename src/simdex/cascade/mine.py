@@ -684,7 +684,7 @@ def _aligned(robot: Store, pool: Store, pool_id: dict, cfg: MineConfig
     return robot.aligned(), a.pool.get("path")
 
 
-def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
+def publish_run(out: Path, tables: dict[str, pa.Table | None], run: dict) -> dict:
     """Write a run's tables and ``run.json`` so that a reader sees the old run or the new one:
     the tables are written under ``_work/``, ``run.json`` (the completion marker) is removed,
     the tables are moved into place, and the new ``run.json`` lists their sizes and sha256."""
@@ -692,7 +692,8 @@ def publish_run(out: Path, tables: dict[str, pa.Table], run: dict) -> dict:
     work = out / "_work"
     work.mkdir(parents=True, exist_ok=True)
     for name, table in tables.items():
-        atomic_write_parquet(work / name, table)
+        if table is not None:  # None: already written to _work/<name> (streamed)
+            atomic_write_parquet(work / name, table)
     files = {name: {"bytes": (work / name).stat().st_size, "sha256": sha256_file(work / name)}
              for name in tables}
     (out / "run.json").unlink(missing_ok=True)
@@ -715,8 +716,13 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     ``engine`` computes Stage III's descriptors (:func:`simdex.cascade.rerank.rerank_table`;
     None: local processes, ``cfg.threads`` of them, all cores at 0)."""
     work = out / "_work"
-    table = pa.concat_tables([pq.read_table(work / f"batch-{b:06d}.parquet")
-                              for b in range(n_batches)])
+    files = [work / f"batch-{b:06d}.parquet" for b in range(n_batches)]
+    rows = sum(pq.read_metadata(f).num_rows for f in files)
+    if "rerank" not in cfg.stages and rows > STREAM_FINISH_ROWS and _batches_in_order(
+            robot, files):
+        return _finish_streamed(robot, pool, out, cfg, inputs, anchors, files, recall,
+                                index_kind, meter, extra)
+    table = pa.concat_tables([pq.read_table(f) for f in files])
     if "rerank" in cfg.stages:
         from simdex.cascade.rerank import rerank_table
 
@@ -751,7 +757,91 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         hubs["correction"] = read_json(work / "hub.json")
     cands = candidates_table(table, robot, pool, cfg)
     mined = mined_table(table, pool, cfg)
-    run = {
+    meta = table.schema.metadata or {}
+    return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, _run_record(
+        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, hubs, united,
+        subset_cap, cands.num_rows, mined.num_rows, meta))
+
+
+STREAM_FINISH_ROWS = 4_000_000
+"""Above this many Stage I + II rows, :func:`finish_run` reads the batches twice instead of
+holding them all (:func:`_finish_streamed`): a 1.33M-anchor run has 27M rows, 53M candidate
+rows, and held whole they were killed for memory inside 8 GiB."""
+
+
+def _batches_in_order(robot: Store, files: list[Path]) -> bool:
+    """Whether every batch's anchors come after the previous batch's in (episode, frame)
+    order, so the candidates sorted batch by batch are the candidates sorted whole."""
+    last = (-1, -1)
+    for f in files:
+        a = pq.read_table(f, columns=["anchor"]).column("anchor").to_numpy()
+        if len(a) == 0:
+            continue
+        ep, fr = robot.sample_episode[a].astype(np.int64), robot.sample_frame(a).astype(np.int64)
+        key = ep * (1 << 32) + fr
+        if key.min() <= last[0] * (1 << 32) + last[1]:
+            return False
+        i = int(np.argmax(key))
+        last = (int(ep[i]), int(fr[i]))
+    return True
+
+
+def _finish_streamed(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
+                     anchors: np.ndarray, files: list[Path], recall: Recall, index_kind: str,
+                     meter: _Meter, extra: dict | None) -> dict:
+    """:func:`finish_run` without Stage III, in bounded memory: the mined flags from three
+    columns of every batch, then ``candidates.parquet`` written batch by batch (the same rows
+    in the same order as the whole-table path)."""
+    from simdex.cascade.hubs import hub_cap, hubness
+    from simdex.cascade.run import candidates_table, final_stage, mined_table, select_mined
+    from simdex.io import atomic_write_parquet_parts
+
+    work = out / "_work"
+    schema = pq.read_schema(files[0])
+    stage = final_stage(pa.table({n: pa.array([], t) for n, t in
+                                  zip(schema.names, schema.types, strict=True)}))
+    cols = [pq.read_table(f, columns=["anchor", "sample", f"{stage}_rank"]) for f in files]
+    a_col = np.concatenate([t.column(0).to_numpy() for t in cols])
+    s_col = np.concatenate([t.column(1).to_numpy() for t in cols])
+    rank = np.concatenate([t.column(2).to_numpy() for t in cols])
+    del cols
+    n_anchors = int(len(np.unique(a_col)))
+    cap = hub_cap(cfg.max_anchor_share, n_anchors)
+    subset_cap = cfg.subset_cap(pool.n_samples)
+    chosen, united = select_mined(a_col, s_col, rank, cfg.per_anchor, cap, subset_cap)
+    n_items = len(recall.indexed)
+    hubs = {"k": cfg.per_anchor, "cap": cap,
+            "before": hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors),
+            "after": hubness(s_col[chosen], n_items, n_anchors)}
+    if (work / "hub.json").exists():
+        hubs["correction"] = read_json(work / "hub.json")
+    mined = mined_table(pa.table({"anchor": a_col, "sample": s_col, f"{stage}_rank": rank,
+                                  "mined": pa.array(chosen, pa.bool_())}), pool, cfg)
+    del a_col, s_col, rank
+    n_cands = [0]
+
+    def parts():
+        lo = 0
+        for f in files:
+            t = pq.read_table(f)
+            t = t.append_column("mined", pa.array(chosen[lo:lo + t.num_rows], pa.bool_()))
+            lo += t.num_rows
+            c = candidates_table(t, robot, pool, cfg)
+            n_cands[0] += c.num_rows
+            yield c
+
+    atomic_write_parquet_parts(work / "candidates.parquet", parts())
+    return publish_run(out, {"candidates.parquet": None, "mined.parquet": mined}, _run_record(
+        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, hubs, united,
+        subset_cap, n_cands[0], mined.num_rows, schema.metadata or {}))
+
+
+def _run_record(robot: Store, pool: Store, cfg: MineConfig, inputs: dict, anchors: np.ndarray,
+                recall: Recall, index_kind: str, meter: _Meter, extra: dict | None, hubs: dict,
+                united: int, subset_cap: int | None, candidate_rows: int, mined_rows: int,
+                meta: dict) -> dict:
+    """A mining run's ``run.json`` (before its files are listed and it is sealed)."""
+    return {
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
         "recall_index": index_kind,
@@ -759,20 +849,18 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         "time_scales": list(time_scales_of(robot, cfg)) if "rank" in cfg.stages else [1.0],
         "counts": {"anchors": int(len(anchors)), "robot_episodes": robot.n_episodes,
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
-                   "candidate_rows": cands.num_rows, "mined": mined.num_rows},
+                   "candidate_rows": candidate_rows, "mined": mined_rows},
         "idle": idle_counts(robot, pool, cfg),
         "hubness": hubs,
-        "subset": {"united": united, "cap": subset_cap, "kept": mined.num_rows,
-                   "pool_share": mined.num_rows / max(pool.n_samples, 1)},
-        "flagged_videos": json.loads((table.schema.metadata or {}).get(
-            b"flagged_videos", b"{}")),
-        "flow_cache": json.loads((table.schema.metadata or {}).get(b"flow_cache", b"null")),
+        "subset": {"united": united, "cap": subset_cap, "kept": mined_rows,
+                   "pool_share": mined_rows / max(pool.n_samples, 1)},
+        "flagged_videos": json.loads(meta.get(b"flagged_videos", b"{}")),
+        "flow_cache": json.loads(meta.get(b"flow_cache", b"null")),
         "time_s": {k: round(v, 3) for k, v in meter.time.items()},
         "peak_rss_bytes": meter.peak,
         "page_faults": {k: {"minor": v[0], "major": v[1]} for k, v in meter.faults.items()},
         **(extra or {}),
     }
-    return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, run)
 
 
 def mine(robot: str | Path | Store, pool: str | Path | Store, out: str | Path,

@@ -375,11 +375,15 @@ class Recall:
         key = (instr.astype(np.uint16) if small else instr)[by_tie]
         order = by_tie[np.argsort(key, kind="stable")]
         del key, by_tie
-        self._by_instr = self.indexed[order]
+        # the lists are held by every worker process: 32-bit sample ids and 16-bit
+        # instructions where they fit (0.19 GiB less per worker at 32M samples)
+        self._by_instr = self.indexed[order].astype(pos if pool.n_samples < 1 << 31
+                                                    else np.int64)
         counts = np.bincount(instr, minlength=len(pool.instructions))
         self._instr_counts = counts
         self._instr_first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        self._sample_instr = np.full(pool.n_samples, -1, dtype=np.int32)
+        self._sample_instr = np.full(pool.n_samples, -1, dtype=np.int16 if
+                                     len(pool.instructions) < 1 << 15 else np.int32)
         self._sample_instr[self.indexed] = instr
         self._tie = np.zeros(pool.n_samples, dtype=pos)  # the seeded order breaks ties
         self._tie[self._by_instr] = np.arange(len(self._by_instr), dtype=pos)
