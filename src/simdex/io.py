@@ -163,13 +163,12 @@ def atomic_write_parquet(path: str | Path, table: pa.Table) -> None:
     atomic_write_bytes(path, sink.getvalue().to_pybytes())
 
 
-def atomic_write_parquet_parts(path: str | Path, parts: Iterable[pa.Table],
-                               estimate: int = 0) -> None:
+def atomic_write_parquet_parts(path: str | Path, parts: Iterable[pa.Table]) -> None:
     """One parquet file from ``parts`` (tables of one schema, written in order, each its own
     row groups), streamed to disk: neither the whole table nor the whole file is ever in
     memory (a 1.33M-anchor run's candidates: 53M rows). Written like
     :func:`atomic_write_parquet` (zstd, no statistics; equal parts give equal bytes) through a
-    temporary file; a full disk names the file and ``estimate`` bytes."""
+    temporary file; a full disk names the file and the bytes of the parts written so far."""
     written = [0]
 
     def write(f) -> None:
@@ -184,7 +183,7 @@ def atomic_write_parquet_parts(path: str | Path, parts: Iterable[pa.Table],
             raise ValueError(f"{path}: no table to write")
         writer.close()
 
-    _write_atomic(Path(path), lambda: max(estimate, written[0]), write)
+    _write_atomic(Path(path), lambda: written[0], write)
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:

@@ -127,17 +127,12 @@ class MemoryLimit:
 
     def __exit__(self, *exc) -> None:
         self.read()
-        if not self.join:
+        if self.join:  # back where this process came from
+            home = self._home or self.base
             try:
-                self.path.rmdir()
+                (home / "cgroup.procs").write_text(str(os.getpid()))
             except OSError:
-                pass
-            return
-        home = self._home or self.base
-        try:
-            (home / "cgroup.procs").write_text(str(os.getpid()))
-        except OSError:
-            (self.base / "cgroup.procs").write_text(str(os.getpid()))
+                (self.base / "cgroup.procs").write_text(str(os.getpid()))
         try:
             self.path.rmdir()
         except OSError:

@@ -719,7 +719,7 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
     files = [work / f"batch-{b:06d}.parquet" for b in range(n_batches)]
     rows = sum(pq.read_metadata(f).num_rows for f in files)
     if "rerank" not in cfg.stages and rows > STREAM_FINISH_ROWS and _batches_in_order(
-            robot, files):
+            robot, anchors, cfg.batch):
         return _finish_streamed(robot, pool, out, cfg, inputs, anchors, files, recall,
                                 index_kind, meter, extra)
     table = pa.concat_tables([pq.read_table(f) for f in files])
@@ -732,12 +732,27 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
 
                 engine = LocalEngine(cfg.threads or None)
             table = rerank_table(table, robot, pool, cfg, work, progress, engine)
-    from simdex.cascade.hubs import hub_cap, hubness
-    from simdex.cascade.run import candidates_table, final_stage, mined_table, select_mined
+    from simdex.cascade.run import candidates_table, final_stage, mined_table
 
     stage = final_stage(table)
-    a_col, s_col = table.column("anchor").to_numpy(), table.column("sample").to_numpy()
-    rank = table.column(f"{stage}_rank").to_numpy()
+    chosen, sel = _select(table.column("anchor").to_numpy(), table.column("sample").to_numpy(),
+                          table.column(f"{stage}_rank").to_numpy(), pool, recall, cfg, out)
+    table = table.append_column("mined", pa.array(chosen, pa.bool_()))
+    cands = candidates_table(table, robot, pool, cfg)
+    mined = mined_table(table, pool, cfg)
+    return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, _run_record(
+        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, sel,
+        cands.num_rows, mined.num_rows, table.schema.metadata or {}))
+
+
+def _select(a_col: np.ndarray, s_col: np.ndarray, rank: np.ndarray, pool: Store,
+            recall: Recall, cfg: MineConfig, out: Path) -> tuple[np.ndarray, dict]:
+    """The mined flags of the final-stage rows ``(m,)`` (anchor, sample, rank each) and what
+    ``run.json`` says of them: ``hubs`` (the lists' hubness before and after the cap),
+    ``united`` and ``subset_cap``."""
+    from simdex.cascade.hubs import hub_cap, hubness
+    from simdex.cascade.run import select_mined
+
     n_anchors = int(len(np.unique(a_col)))
     cap = hub_cap(cfg.max_anchor_share, n_anchors)
     subset_cap = cfg.subset_cap(pool.n_samples)
@@ -748,19 +763,13 @@ def finish_run(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: di
         log.info("%s: the anchors' lists unite to %d samples; the mined subset keeps the "
                  "best-ranked %d (%.1f %% of the pool's %d)", out, united, subset_cap,
                  100 * subset_cap / pool.n_samples, pool.n_samples)
-    table = table.append_column("mined", pa.array(chosen, pa.bool_()))
     n_items = len(recall.indexed)
-    before = hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors)
-    hubs = {"k": cfg.per_anchor, "cap": cap, "before": before,
+    hubs = {"k": cfg.per_anchor, "cap": cap,
+            "before": hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors),
             "after": hubness(s_col[chosen], n_items, n_anchors)}
-    if (work / "hub.json").exists():  # the correction, and the lists' hubness without it
-        hubs["correction"] = read_json(work / "hub.json")
-    cands = candidates_table(table, robot, pool, cfg)
-    mined = mined_table(table, pool, cfg)
-    meta = table.schema.metadata or {}
-    return publish_run(out, {"candidates.parquet": cands, "mined.parquet": mined}, _run_record(
-        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, hubs, united,
-        subset_cap, cands.num_rows, mined.num_rows, meta))
+    if (out / "_work" / "hub.json").exists():  # the correction, and the hubness without it
+        hubs["correction"] = read_json(out / "_work" / "hub.json")
+    return chosen, {"hubs": hubs, "united": united, "subset_cap": subset_cap}
 
 
 STREAM_FINISH_ROWS = 4_000_000
@@ -769,21 +778,15 @@ holding them all (:func:`_finish_streamed`): a 1.33M-anchor run has 27M rows, 53
 rows, and held whole they were killed for memory inside 8 GiB."""
 
 
-def _batches_in_order(robot: Store, files: list[Path]) -> bool:
-    """Whether every batch's anchors come after the previous batch's in (episode, frame)
-    order, so the candidates sorted batch by batch are the candidates sorted whole."""
-    last = (-1, -1)
-    for f in files:
-        a = pq.read_table(f, columns=["anchor"]).column("anchor").to_numpy()
-        if len(a) == 0:
-            continue
-        ep, fr = robot.sample_episode[a].astype(np.int64), robot.sample_frame(a).astype(np.int64)
-        key = ep * (1 << 32) + fr
-        if key.min() <= last[0] * (1 << 32) + last[1]:
-            return False
-        i = int(np.argmax(key))
-        last = (int(ep[i]), int(fr[i]))
-    return True
+def _batches_in_order(robot: Store, anchors: np.ndarray, batch: int) -> bool:
+    """Whether every batch of ``anchors`` (consecutive runs of ``batch``, as
+    :func:`anchor_batches` cuts them) comes after the previous one in (episode, frame) order,
+    so the candidates sorted batch by batch are the candidates sorted whole."""
+    key = (robot.sample_episode[anchors].astype(np.int64) << 32) | np.asarray(
+        robot.sample_frame(anchors), np.int64)
+    starts = np.arange(0, len(key), batch)
+    lo, hi = np.minimum.reduceat(key, starts), np.maximum.reduceat(key, starts)
+    return bool(np.all(lo[1:] > hi[:-1]))
 
 
 def _finish_streamed(robot: Store, pool: Store, out: Path, cfg: MineConfig, inputs: dict,
@@ -792,29 +795,17 @@ def _finish_streamed(robot: Store, pool: Store, out: Path, cfg: MineConfig, inpu
     """:func:`finish_run` without Stage III, in bounded memory: the mined flags from three
     columns of every batch, then ``candidates.parquet`` written batch by batch (the same rows
     in the same order as the whole-table path)."""
-    from simdex.cascade.hubs import hub_cap, hubness
-    from simdex.cascade.run import candidates_table, final_stage, mined_table, select_mined
+    from simdex.cascade.run import candidates_table, final_stage, mined_table
     from simdex.io import atomic_write_parquet_parts
 
-    work = out / "_work"
     schema = pq.read_schema(files[0])
-    stage = final_stage(pa.table({n: pa.array([], t) for n, t in
-                                  zip(schema.names, schema.types, strict=True)}))
+    stage = final_stage(schema.empty_table())
     cols = [pq.read_table(f, columns=["anchor", "sample", f"{stage}_rank"]) for f in files]
     a_col = np.concatenate([t.column(0).to_numpy() for t in cols])
     s_col = np.concatenate([t.column(1).to_numpy() for t in cols])
     rank = np.concatenate([t.column(2).to_numpy() for t in cols])
     del cols
-    n_anchors = int(len(np.unique(a_col)))
-    cap = hub_cap(cfg.max_anchor_share, n_anchors)
-    subset_cap = cfg.subset_cap(pool.n_samples)
-    chosen, united = select_mined(a_col, s_col, rank, cfg.per_anchor, cap, subset_cap)
-    n_items = len(recall.indexed)
-    hubs = {"k": cfg.per_anchor, "cap": cap,
-            "before": hubness(s_col[rank <= cfg.per_anchor], n_items, n_anchors),
-            "after": hubness(s_col[chosen], n_items, n_anchors)}
-    if (work / "hub.json").exists():
-        hubs["correction"] = read_json(work / "hub.json")
+    chosen, sel = _select(a_col, s_col, rank, pool, recall, cfg, out)
     mined = mined_table(pa.table({"anchor": a_col, "sample": s_col, f"{stage}_rank": rank,
                                   "mined": pa.array(chosen, pa.bool_())}), pool, cfg)
     del a_col, s_col, rank
@@ -830,17 +821,17 @@ def _finish_streamed(robot: Store, pool: Store, out: Path, cfg: MineConfig, inpu
             n_cands[0] += c.num_rows
             yield c
 
-    atomic_write_parquet_parts(work / "candidates.parquet", parts())
+    atomic_write_parquet_parts(out / "_work" / "candidates.parquet", parts())
     return publish_run(out, {"candidates.parquet": None, "mined.parquet": mined}, _run_record(
-        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, hubs, united,
-        subset_cap, n_cands[0], mined.num_rows, schema.metadata or {}))
+        robot, pool, cfg, inputs, anchors, recall, index_kind, meter, extra, sel,
+        n_cands[0], mined.num_rows, schema.metadata or {}))
 
 
 def _run_record(robot: Store, pool: Store, cfg: MineConfig, inputs: dict, anchors: np.ndarray,
-                recall: Recall, index_kind: str, meter: _Meter, extra: dict | None, hubs: dict,
-                united: int, subset_cap: int | None, candidate_rows: int, mined_rows: int,
-                meta: dict) -> dict:
-    """A mining run's ``run.json`` (before its files are listed and it is sealed)."""
+                recall: Recall, index_kind: str, meter: _Meter, extra: dict | None, sel: dict,
+                candidate_rows: int, mined_rows: int, meta: dict) -> dict:
+    """A mining run's ``run.json`` (before its files are listed and it is sealed); ``sel``:
+    :func:`_select`'s account of the mined flags."""
     return {
         "format": "simdex-run", "version": 1, "kind": "mine",
         "config": cfg.to_dict(), "inputs": inputs,
@@ -851,8 +842,8 @@ def _run_record(robot: Store, pool: Store, cfg: MineConfig, inputs: dict, anchor
                    "pool_samples": pool.n_samples, "pool_indexed": int(len(recall.indexed)),
                    "candidate_rows": candidate_rows, "mined": mined_rows},
         "idle": idle_counts(robot, pool, cfg),
-        "hubness": hubs,
-        "subset": {"united": united, "cap": subset_cap, "kept": mined_rows,
+        "hubness": sel["hubs"],
+        "subset": {"united": sel["united"], "cap": sel["subset_cap"], "kept": mined_rows,
                    "pool_share": mined_rows / max(pool.n_samples, 1)},
         "flagged_videos": json.loads(meta.get(b"flagged_videos", b"{}")),
         "flow_cache": json.loads(meta.get(b"flow_cache", b"null")),

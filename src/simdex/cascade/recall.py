@@ -377,7 +377,7 @@ class Recall:
         del key, by_tie
         # the lists are held by every worker process: 32-bit sample ids and 16-bit
         # instructions where they fit (0.19 GiB less per worker at 32M samples)
-        self._by_instr = self.indexed[order].astype(pos if pool.n_samples < 1 << 31
+        self._by_instr = self.indexed[order].astype(np.int32 if pool.n_samples < 1 << 31
                                                     else np.int64)
         counts = np.bincount(instr, minlength=len(pool.instructions))
         self._instr_counts = counts
