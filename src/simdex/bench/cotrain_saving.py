@@ -73,7 +73,10 @@ class SavingConfig:
     rq2_low: float = 0.5                 # declared before the run: the gain of + mined over
     rq2_high: float = 2.0                #   robot only at <= rq2_low less that at >= rq2_high
     # training and scoring (the fields simdex.bench.cotrain.train_config reads)
-    max_steps: int = 6000
+    max_steps: int = 1500                # the cosine schedule's length, so a cell at the cap
+    #                                      ends a whole schedule; set by the 150-minute budget
+    #                                      (480 cells at the measured ~15 ms a step), not by a
+    #                                      score; the run reports how many cells reach it
     patience: int = 4
     val_every: int = 50
     val_draws: int = 4
