@@ -147,22 +147,26 @@ def tiny(tmp_path_factory):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     before = {p.name: p.read_bytes() for p in (w / "cells").glob("*.json")}
+    # a model may be trained and not yet scored when the kill came: it is not trained again
+    trained_before = len(list((w / "models").glob("*/cell_train.json")))
     res = cs.run_benchmark(w, TINY)
-    return w, before, res
+    return w, before, res, trained_before
 
 
 def test_a_killed_run_resumes_without_retraining_finished_cells(tiny):
-    w, before, res = tiny
+    w, before, res, trained_before = tiny
     # 0.5x: robot only, 3 arms at the fixed budget, 3 at each sweep ratio; 1x: robot only, 3
     n = TINY.draws_small * (1 + 3 + 3 * len(TINY.ratios)) + TINY.draws_large * 4
     assert 3 <= len(before) < n, "the run was not killed mid-grid"
     for name, data in before.items():
         assert (w / "cells" / name).read_bytes() == data  # byte for byte, not retrained
-    assert res["trained"] == n - len(before) and len(res["cells"]) == n
+    assert trained_before >= len(before) and len(res["cells"]) == n
+    assert res["trained"] == n - trained_before
+    assert sum(c.get("cached", False) for c in res["cells"]) == len(before)
 
 
 def test_dev_phase_never_builds_or_scores_the_final_store(tiny):
-    w, _, res = tiny
+    w, _, res, _ = tiny
     assert res["phase"] == "dev" and res["scored_on"] == "dev"
     assert not (w / "test_final").exists() and not (w / "test_final_ds").exists()
     assert all(list(c["scores"]) == ["dev"] for c in res["cells"])
@@ -170,7 +174,7 @@ def test_dev_phase_never_builds_or_scores_the_final_store(tiny):
 
 
 def test_the_run_reports_the_design(tiny):
-    w, _, res = tiny
+    w, _, res, _ = tiny
     from simdex.pool import Pool
 
     task = np.asarray(Pool.open(w / "pool").column("task"))  # the haystack, by its weights
@@ -197,10 +201,26 @@ def test_the_run_reports_the_design(tiny):
 
 
 def test_final_phase_reuses_the_models_and_scores_the_final_store(tiny):
-    w, _, dev = tiny
+    w, _, dev, _ = tiny
     models = sorted(p.name for p in (w / "models").iterdir())
     res = cs.run_benchmark(w, replace(TINY, phase="final"))
     assert sorted(p.name for p in (w / "models").iterdir()) == models
+    # nothing trained now: the run's time is the dev phase's, which trained the models, and
+    # this phase's scoring, both said (the dev record is the resumed run's: not a measure)
+    assert res["trained"] == 0 and not any(c["trained_now"] for c in res["cells"])
+    assert res["dev_run"]["total_s"] == dev["total_s"] and res["dev_run"]["cells"] == len(
+        dev["cells"])
+    from simdex.bench.cotrain_report import _time_target, _times, markdown
+
+    assert "the dev phase" in _times(res) and "This final phase" in _times(res)
+    assert f"{(dev['total_s'] + res['total_s']) / 60:.1f} min." in markdown(res, figures=False)
+    timed = res | {"profile": "default"}
+    assert "not measured by this run" in _time_target(timed)  # the dev phase was resumed
+    fresh = timed | {"dev_run": res["dev_run"] | {"trained": len(res["cells"])}}
+    assert "from scratch: met" in _time_target(fresh | {"total_s": 60.0} | {
+        "dev_run": fresh["dev_run"] | {"total_s": 60.0}})
+    assert "from scratch: not met (151.0 min)" in _time_target(fresh | {"total_s": 60.0} | {
+        "dev_run": fresh["dev_run"] | {"total_s": 150 * 60.0}})
     # the same models: the dev store's scores and the kept steps are the dev phase's
     was = {c["name"]: c for c in dev["cells"]}
     for c in res["cells"]:

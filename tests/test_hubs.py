@@ -90,6 +90,45 @@ def test_relative_distances_put_a_still_window_at_the_far_end(real_pool):
     assert not np.allclose(np.argsort(rel[0]), np.argsort(raw[0]))
 
 
+def test_finger_motion_is_the_trajectory_less_its_first_frame(real_pool):
+    from simdex.cascade.ranking import BOUNDS, SIZES
+
+    p = real_pool
+    s = np.flatnonzero(np.asarray(p.sample_valid) == 3)[:40]
+    fg = slice(BOUNDS[2], BOUNDS[2] + SIZES[2])
+    for rate in (1.0, 1.5):
+        grip = motion_features(p, s, time_scale=rate).flat[..., fg].reshape(40, 2, 30, 15)
+        move = motion_features(p, s, time_scale=rate, finger_motion=True)
+        m = move.flat[..., fg].reshape(40, 2, 30, 15)
+        np.testing.assert_allclose(m, grip - grip[:, :, :1], atol=1e-6)
+        assert (m[:, :, 0] == 0).all() and np.abs(m).max() > 0.01  # the fingers do move
+        # the other components are untouched
+        other = motion_features(p, s, time_scale=rate).flat
+        assert np.array_equal(np.delete(move.flat, np.r_[fg], axis=-1),
+                              np.delete(other, np.r_[fg], axis=-1))
+
+
+def test_a_run_recorded_before_a_setting_existed_is_still_reused(tmp_path, g1_store, real_pool):
+    """``finger_motion`` (and any later setting) absent from an older ``run.json`` reads as its
+    default: the run is not mined again."""
+    import json
+
+    cfg = MineConfig(stages=("recall",), anchor_stride=400, align=False,
+                     recall=RecallConfig(use_language=False))
+    mine(g1_store, real_pool, tmp_path / "run", cfg)
+    f = tmp_path / "run" / "run.json"
+    info = json.loads(f.read_text())
+    del info["config"]["finger_motion"]
+    f.write_text(json.dumps(info))
+    before = f.stat().st_mtime_ns
+    mine(g1_store, real_pool, tmp_path / "run", cfg)
+    assert f.stat().st_mtime_ns == before  # reused, not written again
+    from dataclasses import replace
+
+    again = mine(g1_store, real_pool, tmp_path / "run", replace(cfg, finger_motion=True))
+    assert again["config"]["finger_motion"] is True  # a real change of setting still counts
+
+
 def test_episode_start_windows_come_from_the_data(real_pool):
     p = real_pool
     settle = settle_frames(p)

@@ -126,11 +126,7 @@ def markdown(res: dict, figures: bool = True) -> str:
               f"({fz['rq2_declared']['gain']}; {fz['rq2_declared']['interval']}). Every "
               "setting was chosen on the dev store; the final store is built and opened only "
               "in the final phase (test: `tests/test_cotrain_saving.py`).", "",
-              f"Times: inputs {res['prep_s']:.0f} s; cells {res['train_wall_s']:.0f} s of wall "
-              f"time ({res['trained']} trained now, {len(res['cells']) - res['trained']} from "
-              f"the cache; worker time {res['cell_s']:.0f} s); whole run "
-              f"{res['total_s'] / 60:.1f} min; load average at the end {res['load_avg']:.1f}"
-              f" on {_cores()} cores." + _time_target(res)]
+              _times(res) + _time_target(res)]
     if res.get("g1"):
         from simdex.bench.cotrain import CotrainConfig, _g1_md
 
@@ -245,13 +241,35 @@ def _cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
+def _phase_times(r: dict, n_cells: int) -> str:
+    return (f"inputs {r['prep_s']:.0f} s; cells {r['train_wall_s']:.0f} s of wall time "
+            f"({r['trained']} trained in it, {n_cells - r['trained']} from the cache; worker "
+            f"time {r['cell_s']:.0f} s); {r['total_s'] / 60:.1f} min; load average at the end "
+            f"{r['load_avg']:.1f} on {_cores()} cores")
+
+
+def _times(res: dict) -> str:
+    """The run's time: the final phase of a published run follows the dev phase that trained
+    its models, so both are given (``results.json``'s ``dev_run``)."""
+    dev = res.get("dev_run")
+    if res.get("phase") != "final" or dev is None:
+        return f"Times: {_phase_times(res, len(res['cells']))}."
+    return (f"Times: the dev phase (the world, every model, the dev scores): "
+            f"{_phase_times(dev, dev['cells'])}. This final phase (the same models scored on "
+            f"the final store): {_phase_times(res, len(res['cells']))}. Together "
+            f"{(dev['total_s'] + res['total_s']) / 60:.1f} min.")
+
+
 def _time_target(res: dict) -> str:
-    """The profile's time target against this run (a run resumed from its cache is not a
-    measure of it)."""
+    """The profile's time target against this run: the dev phase that trained every cell
+    in one invocation (a run resumed from its cache is not a measure of it), plus the final
+    phase's scoring where this is the final phase."""
     cap = TIME_TARGET_MIN.get(res.get("profile", ""))
     if cap is None:
         return ""
-    if res["trained"] < len(res["cells"]):
+    dev = (res.get("dev_run") if res.get("phase") == "final" else None) or res
+    if dev["trained"] < len(res["cells"]):
         return f" Target ≤ {cap} min: not measured by this run (cells from the cache)."
-    met = "met" if res["total_s"] / 60 <= cap else "not met"
-    return f" Target ≤ {cap} min from scratch: {met}."
+    total = dev["total_s"] + (res["total_s"] if dev is not res else 0.0)
+    met = "met" if total / 60 <= cap else "not met"
+    return f" Target ≤ {cap} min from scratch: {met} ({total / 60:.1f} min)."

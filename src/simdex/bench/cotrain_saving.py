@@ -321,7 +321,8 @@ def run_cell(task: tuple) -> dict:
     torch.set_num_threads(1)
     t = time.perf_counter()
     done = model / "cell_train.json"
-    if (tr := _read(done)) is None:
+    trained_now = (tr := _read(done)) is None
+    if trained_now:
         r = train(robot, model, human=human, config=train_config(cfg, seed))
         tr = {"steps": r.step, "best_step": r.best_step, "stopped_early": r.stopped_early,
               "val_rule": r.validation["rule"], "train_samples": r.validation["train_samples"],
@@ -336,8 +337,9 @@ def run_cell(task: tuple) -> dict:
             got = score(model, store.path, cfg.eval_samples, cfg.k_samples, seed=0)
             atomic_write_json(f, got)
         scores[which] = got
+    # train_s: the training's own time, when it ran (the final phase trains nothing)
     res = {"name": name, **meta, "seed": seed, **tr, "scores": scores,
-           "train_s": t_eval - t, "eval_s": time.perf_counter() - t_eval}
+           "trained_now": trained_now, "eval_s": time.perf_counter() - t_eval}
     atomic_write_json(res_file, res)
     return res
 
@@ -407,11 +409,37 @@ def run_benchmark(work: str | Path, cfg: SavingConfig, data_dir: Path | None = N
            "robot_1x": data["robot_1x"], "world": data["world"], "streams": streams,
            "cells": cells, "analysis": analyse(cells, cfg, which, streams),
            "g1": g1, "prep_s": prep_s, "train_wall_s": time.perf_counter() - t0 - prep_s,
-           "trained": int(sum(not c.get("cached") for c in cells)),
-           "cell_s": float(sum(c["train_s"] + c["eval_s"] for c in cells if not c.get("cached"))),
+           "trained": int(sum(_trained_now(c) for c in cells)),
+           "cell_s": float(sum(c["train_s"] * _trained_now(c) + c["eval_s"] for c in cells
+                               if not c.get("cached"))),
            "total_s": time.perf_counter() - t0, "load_avg": os.getloadavg()[0]}
+    if cfg.phase == "final":
+        out["dev_run"] = dev_run(work, out["frozen"]["digest"])
     atomic_write_json(results_file(work, cfg.phase), out)
     return out
+
+
+def _trained_now(cell: dict) -> bool:
+    """Whether this invocation trained the cell (not read from the cache, nor a model of the
+    dev phase scored again; records before ``trained_now`` count as trained unless cached)."""
+    return not cell.get("cached") and cell.get("trained_now", True)
+
+
+def dev_run(work: Path, digest: str) -> dict | None:
+    """The timing record of the dev phase that trained the final phase's models
+    (``results-dev.json``, under the same frozen settings), or None: the published run's time
+    is the dev phase's (world, training, dev scores) plus the final phase's (final scores)."""
+    f = results_file(work, "dev")
+    try:
+        r = read_json(f)
+    except (OSError, ValueError):
+        return None
+    if r.get("frozen", {}).get("digest") != digest:
+        log.warning("%s: its settings (digest %s) are not this run's (%s); its time is not "
+                    "reported", f, r.get("frozen", {}).get("digest"), digest)
+        return None
+    keys = ("prep_s", "train_wall_s", "trained", "cell_s", "total_s", "load_avg")
+    return {k: r[k] for k in keys} | {"cells": len(r["cells"])}
 
 
 def _g1_prepare(work: Path, cfg: SavingConfig, data_dir: Path | None) -> dict | None:

@@ -96,6 +96,9 @@ class MineConfig:
         engine only
     skip_episode_starts : leave out of Stage I the pool windows that start before their
         episode's hands settle (:func:`simdex.cascade.idle.episode_start`)
+    finger_motion : Stage II's finger trajectory less its first frame (how the fingers move,
+        not the grip they hold, which Stage I matched),
+        :func:`simdex.cascade.ranking.motion_features`; local engine only
     max_pool_share : the mined subset holds at most this share of the pool's samples, the
         best-ranked kept (the paper mines 1.49M of 32M samples, "under 5 %": selective, not a
         re-draw of the pool); with ``budget`` the smaller cap holds. It binds where anchors'
@@ -125,6 +128,7 @@ class MineConfig:
     hub_k: int = 10
     relative_distances: bool = False
     skip_episode_starts: bool = False
+    finger_motion: bool = False
 
     def __post_init__(self):
         if not self.stages or tuple(self.stages) != STAGES[:len(self.stages)]:
@@ -389,7 +393,7 @@ def _local_distances(pool: Store, cfg: MineConfig, fingers: np.ndarray | None) -
     def distances(a_feats: list, cand: np.ndarray) -> list:
         uniq, rows = distinct_candidates(cand)
         c_feat = motion_features(pool, uniq, cfg.normalize_fingers, threads=threads,
-                                 fingers=fingers)
+                                 fingers=fingers, finger_motion=cfg.finger_motion)
         return [candidate_distances(a, cand, rows, c_feat, threads=threads,
                                     relative=cfg.relative_distances) for a in a_feats]
 
@@ -405,7 +409,7 @@ def stage12(robot: Store, cfg: MineConfig, search: Callable, distances: Callable
     def run(ids: np.ndarray) -> tuple:
         cand = search(ids)[0]
         a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
-                                   time_scale=r) for r in rates]
+                                   time_scale=r, finger_motion=cfg.finger_motion) for r in rates]
         return cand, distances(a_feats, cand)
 
     return run
@@ -589,7 +593,8 @@ def ranked_table(robot: Store, pool: Store, anchors: np.ndarray, rec: tuple, cfg
         ids = anchors[i:i + RANK_BATCH]
         with meter("rank"):
             a_feats = [motion_features(robot, ids, cfg.normalize_fingers, fingers=fingers,
-                                       time_scale=r) for r in rates]
+                                       time_scale=r, finger_motion=cfg.finger_motion)
+                       for r in rates]
             per_scale = distances(a_feats, part[0])
             tables += _batch_tables(pool, ids, part, per_scale, scales, cfg.keep,
                                     cfg.threads or default_workers(), hub)
@@ -611,7 +616,9 @@ def time_scales_of(robot: Store, cfg: MineConfig) -> tuple[float, ...]:
 def _result_config(config: dict) -> dict:
     """The settings that change a run's results: all but ``threads`` (speed only, so a resumed
     or repeated run may use another count) and ``allow_stale_align`` (it only lets a run start;
-    the alignment applied is in ``inputs.robot``)."""
+    the alignment applied is in ``inputs.robot``). A setting added since ``config`` was
+    recorded reads as its default, which is what that run used."""
+    config = {**MineConfig().to_dict(), **config}
     return {k: v for k, v in config.items() if k not in ("threads", "allow_stale_align")}
 
 
@@ -649,12 +656,17 @@ def prepare_run(robot: str | Path | Store, pool: str | Path | Store, out: str | 
             log.info("%s: already mined with these inputs and settings", out)
             return robot, pool, out, inputs, info
     if work.exists() and (not (work / "ident.json").exists()
-                          or read_json(work / "ident.json") != ident):
+                          or _same_ident(read_json(work / "ident.json")) != ident):
         log.info("%s: earlier work used other inputs or settings; starting over", out)
         shutil.rmtree(work)
     work.mkdir(parents=True, exist_ok=True)
     atomic_write_json(work / "ident.json", ident)
     return robot, pool, out, inputs, None
+
+
+def _same_ident(ident: dict) -> dict:
+    """A recorded ``ident.json`` read as now (its config through :func:`_result_config`)."""
+    return {**ident, "config": _result_config(ident.get("config", {}))}
 
 
 def _aligned(robot: Store, pool: Store, pool_id: dict, cfg: MineConfig

@@ -332,9 +332,10 @@ def _mine_distributed(robot, pool, out: Path, cfg, inputs: dict, address, shards
             from simdex.cascade.hubs import hub_pass
             from simdex.cascade.mine import stage12
 
-            if cfg.relative_distances:
-                raise SimdexError("relative_distances is not computed on Ray shards yet; "
-                                  "mine with the local engine")
+            for name in ("relative_distances", "finger_motion"):
+                if getattr(cfg, name):
+                    raise SimdexError(f"{name} is not computed on Ray shards yet; mine with "
+                                      "the local engine")
             run12 = stage12(robot, cfg, lambda ids: _search(robot, lang, shard_set, ids, cfg),
                             shard_set.distances, fingers)
             with meter("hub"):

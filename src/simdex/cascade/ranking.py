@@ -10,6 +10,8 @@ For a sample starting at frame ``t`` and each hand ``H``, over the 30-step futur
   the window's initial fingertip state. That is the scale recall's l2-normalised descriptor
   already ignores: a robot hand 1.3× the size of a human's would otherwise be far from every
   human hand whatever it does (measured on the G1 + Inspire data, ``docs/benchmarks.md``);
+  with ``finger_motion`` less its first frame, ``p_H(t+k) − p_H(t)``: how the fingers move,
+  not the grip they hold (Stage I has matched the initial state already);
 - wrist trajectory ``F_ee ∈ R^{31×3}``: wrist positions ``t … t+30`` in the wrist frame of ``t``,
   ``R_tᵀ(o_{t+k} − o_t)`` (equal to integrating the deltas).
 
@@ -64,7 +66,7 @@ class MotionFeatures:
 
 def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool = True,
                     block: int = 8192, threads: int = 1, fingers: np.ndarray | None = None,
-                    time_scale: float = 1.0) -> MotionFeatures:
+                    time_scale: float = 1.0, finger_motion: bool = False) -> MotionFeatures:
     """Features of pool or robot samples ``(k,)`` — the same code for both sides.
 
     ``fingers`` (2, 5) bool compares only the fingertips a hand has (the others zeroed on
@@ -80,10 +82,10 @@ def motion_features(store: Store, samples: np.ndarray, normalize_fingers: bool =
     def fill(i: int) -> None:
         part = samples[i:i + block]
         if time_scale == 1.0:
-            flat[i:i + block] = _flat(store, part, normalize_fingers, cols)
+            flat[i:i + block] = _flat(store, part, normalize_fingers, cols, finger_motion)
         else:
             flat[i:i + block], available[i:i + block] = _flat_scaled(
-                store, part, normalize_fingers, cols, time_scale)
+                store, part, normalize_fingers, cols, time_scale, finger_motion)
 
     thread_map(fill, range(0, len(samples), block), threads)
     return MotionFeatures(flat, np.asarray(store.sample_valid[samples]), available)
@@ -94,18 +96,22 @@ def _norm3(x: np.ndarray) -> np.ndarray:
     return np.sqrt(x[..., 0] ** 2 + x[..., 1] ** 2 + x[..., 2] ** 2)
 
 
-def _fingers(fg: np.ndarray, normalize: bool, cols: np.ndarray | None, h: int) -> np.ndarray:
-    """Finger trajectory ``(k, 30, 15)``: absent fingers zeroed, divided by the initial norm."""
+def _fingers(fg: np.ndarray, normalize: bool, cols: np.ndarray | None, h: int,
+             motion: bool = False) -> np.ndarray:
+    """Finger trajectory ``(k, 30, 15)``: absent fingers zeroed, divided by the initial norm;
+    with ``motion`` less the first frame."""
     if cols is not None:
         fg = fg * cols[h]
     if normalize:
         scale = np.sqrt((fg[:, 0] ** 2).sum(axis=1))
         fg = fg / np.maximum(scale, 1e-6)[:, None, None]
+    if motion:
+        fg = fg - fg[:, :1]
     return fg
 
 
 def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool,
-          cols: np.ndarray | None = None) -> np.ndarray:
+          cols: np.ndarray | None = None, finger_motion: bool = False) -> np.ndarray:
     w = store.windows(samples)  # (k, 31, 42)
     start = store.sample_start[samples]
     k = len(samples)
@@ -118,14 +124,15 @@ def _flat(store: Store, samples: np.ndarray, normalize_fingers: bool,
         d = w[:, :HORIZON, delta_slice(h)]
         out[:, h, BOUNDS[0]:BOUNDS[1]] = _norm3(d[..., :3])
         out[:, h, BOUNDS[1]:BOUNDS[2]] = _norm3(d[..., 3:])
-        fg = _fingers(w[:, :HORIZON, tips_slice(h)], normalize_fingers, cols, h)
+        fg = _fingers(w[:, :HORIZON, tips_slice(h)], normalize_fingers, cols, h, finger_motion)
         out[:, h, BOUNDS[2]:BOUNDS[3]] = fg.reshape(k, -1)
         out[:, h, BOUNDS[3]:] = (rel[:, :, h] @ R0[:, h]).reshape(k, -1)  # R_tᵀ (o − o_t)
     return out
 
 
 def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
-                 cols: np.ndarray | None, rate: float) -> tuple[np.ndarray, np.ndarray]:
+                 cols: np.ndarray | None, rate: float, finger_motion: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_flat` of windows played ``rate`` times faster, and which samples can be.
 
     The wrist path over the ``ceil(30·rate) + 1`` source frames is integrated from the stored
@@ -164,7 +171,7 @@ def _flat_scaled(store: Store, samples: np.ndarray, normalize_fingers: bool,
         out[:, h, BOUNDS[0]:BOUNDS[1]] = _norm3(d_tr)
         out[:, h, BOUNDS[1]:BOUNDS[2]] = _norm3(d_rot)
         out[:, h, BOUNDS[2]:BOUNDS[3]] = _fingers(fg[:, :HORIZON], normalize_fingers, cols,
-                                                  h).reshape(k, -1)
+                                                  h, finger_motion).reshape(k, -1)
         out[:, h, BOUNDS[3]:] = p.reshape(k, -1)  # already in the wrist frame of t
     return out, ok
 
