@@ -69,6 +69,9 @@ def register(sub) -> None:
     p.add_argument("--relative-distances", action=argparse.BooleanOptionalAction, default=None,
                    help="Stage II compares components as |a-x| / (|a|+|x|), so stillness is "
                         "not close to every slow anchor (default: MineConfig's)")
+    p.add_argument("--finger-motion", action=argparse.BooleanOptionalAction, default=None,
+                   help="Stage II compares the finger trajectory less its first frame (how "
+                        "the fingers move, not the grip; default: MineConfig's)")
     p.add_argument("--skip-episode-starts", action=argparse.BooleanOptionalAction,
                    default=None,
                    help="leave out the pool windows that start before their episode's hands "
@@ -161,7 +164,8 @@ def _mine(args) -> int:
     from simdex.cascade.recall import RecallConfig
 
     hub = {k: v for k, v in (("hub", args.hub), ("relative_distances", args.relative_distances),
-                             ("skip_episode_starts", args.skip_episode_starts))
+                             ("skip_episode_starts", args.skip_episode_starts),
+                             ("finger_motion", args.finger_motion))
            if v is not None}
     cfg = MineConfig(
         **hub, hub_k=args.hub_k,
