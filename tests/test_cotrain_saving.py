@@ -213,6 +213,17 @@ def test_final_phase_reuses_the_models_and_scores_the_final_store(tiny):
     from simdex.bench.cotrain_report import _time_target, _times, markdown
 
     assert "the dev phase" in _times(res) and "This final phase" in _times(res)
+    # the same models read on both stores, side by side; a saving below 1 is said as such
+    from simdex.bench.cotrain_report import reading, stores
+
+    line = stores(res, res["analysis"])[0]
+    assert "on the final store" in line and "on the dev store" in line
+    assert stores(dev, dev["analysis"]) == []  # a dev run has one store
+    a = json.loads(json.dumps(res["analysis"]))
+    a["savings"]["+ mined"].update(S=0.8, lo=0.6, hi=0.9)
+    assert any("lies below 1: + mined does worse" in x for x in reading(res, a))
+    a["savings"]["+ mined"].update(S=1.2, lo=1.1, hi=1.4)
+    assert any("excludes 1: + mined saves" in x for x in reading(res, a))
     assert f"{(dev['total_s'] + res['total_s']) / 60:.1f} min." in markdown(res, figures=False)
     timed = res | {"profile": "default"}
     assert "not measured by this run" in _time_target(timed)  # the dev phase was resumed

@@ -82,7 +82,7 @@ def markdown(res: dict, figures: bool = True) -> str:
         eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
                if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
         lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
-    lines += ["", "**Reading.**", ""] + checks(res, a) + reading(res, a) + [""]
+    lines += ["", "**Reading.**", ""] + checks(res, a) + reading(res, a) + stores(res, a) + [""]
     hs = a["sweep"]["human samples"]
     lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]; "
               "human samples per cell, mean over draws, in brackets: fewer than the ratio "
@@ -167,6 +167,32 @@ def checks(res: dict, a: dict) -> list[str]:
     return out
 
 
+def stores(res: dict, a: dict) -> list[str]:
+    """A final-phase run's savings read on the dev store too (the same models): the intervals
+    resample the training draws, not the test episodes, so the two stores' disagreement is
+    the part of the uncertainty they leave out."""
+    if res["scored_on"] != "final" or not all("dev" in c["scores"] for c in res["cells"]):
+        return []
+    dev = analyse(res["cells"], _config(res["config"]), "dev", _streams(res))["savings"]
+
+    def both(arm: str) -> str:
+        f, d = a["savings"][arm], dev[arm]
+        return (f"{arm} {_x(f['S'])} [{_x(f['lo'])}, {_x(f['hi'])}] on the final store, "
+                f"{_x(d['S'])} [{_x(d['lo'])}, {_x(d['hi'])}] on the dev store")
+
+    n = res["config"]["test_episodes"]
+    agree = all(max(a["savings"][k]["lo"], dev[k]["lo"]) <= min(a["savings"][k]["hi"],
+                                                                 dev[k]["hi"])
+                for k in cd.HUMAN_ARMS)
+    return ["- The two test stores, the same models: " + "; ".join(both(k) for k in
+            cd.HUMAN_ARMS) + f". Each store holds {n} episodes per skill, and the intervals "
+            "resample the training draws, not the test episodes"
+            + (": the stores' intervals overlap for every arm." if agree else
+               ": for at least one arm the stores' intervals do not overlap, so the choice of "
+               "test episodes moves the saving by more than the intervals say, and a reading "
+               "of this run holds for these test episodes only.")]
+
+
 def _streams(res: dict) -> dict:
     """``results.json``'s streams (the first form of 2026-12-22 kept each draw's budgets
     beside its sizes, not under ``tags``)."""
@@ -210,13 +236,19 @@ def reading(res: dict, a: dict) -> list[str]:
     else:
         out.append("- Mining efficiency is undefined: the ideal arm saves nothing measurable "
                    f"(S_ideal = {_x(si['S'])}).")
+    if np.isfinite(eff) and not si["lo"] > 1:
+        out.append(f"  The ratio is ill-conditioned here: S_ideal's interval reaches "
+                   f"{_x(si['lo'])}, so its denominator S_ideal − 1 can be 0 or negative; read "
+                   "the savings themselves, not their ratio.")
     if np.isfinite(eff) and eff < 0.7:
         q = a["mining"][str(cfg["sweep_at"])]
         out.append(f"  Measured reason: at {cfg['sweep_at']:g}× mined precision is "
                    f"{q['precision']:.2f} (the ideal stream's 1.00; random's relevant share "
                    f"{q['random_relevant']:.2f}), so {100 * (1 - q['precision']):.0f} % of the "
                    "mined windows are of another skill.")
-    excl = "excludes 1" if sm["lo"] > 1 else "does not exclude 1"
+    excl = ("excludes 1: + mined saves robot data" if sm["lo"] > 1 else
+            f"lies below 1: + mined does worse than robot only at {cfg['sweep_at']:g}×"
+            if sm["hi"] < 1 else "does not exclude 1")
     out.append(f"- S_mined against robot only = {_x(sm['S'])} [{_x(sm['lo'])}, {_x(sm['hi'])}]"
                f": its interval {excl}. S_random = {_x(sr['S'])} [{_x(sr['lo'])}, "
                f"{_x(sr['hi'])}].")
