@@ -228,10 +228,10 @@ def test_final_phase_reuses_the_models_and_scores_the_final_store(tiny):
     timed = res | {"profile": "default"}
     assert "not measured by this run" in _time_target(timed)  # the dev phase was resumed
     fresh = timed | {"dev_run": res["dev_run"] | {"trained": len(res["cells"])}}
-    assert "from scratch: met" in _time_target(fresh | {"total_s": 60.0} | {
+    assert "min (target ≤ 150 min: met)" in _time_target(fresh | {"total_s": 60.0} | {
         "dev_run": fresh["dev_run"] | {"total_s": 60.0}})
-    assert "from scratch: not met (151.0 min)" in _time_target(fresh | {"total_s": 60.0} | {
-        "dev_run": fresh["dev_run"] | {"total_s": 150 * 60.0}})
+    late = fresh | {"total_s": 60.0, "dev_run": fresh["dev_run"] | {"total_s": 150 * 60.0}}
+    assert "final phase): 151.0 min (target ≤ 150 min: not met)" in _time_target(late)
     # the same models: the dev store's scores and the kept steps are the dev phase's
     was = {c["name"]: c for c in dev["cells"]}
     for c in res["cells"]:

@@ -229,7 +229,7 @@ def reading(res: dict, a: dict) -> list[str]:
     eff = sm.get("efficiency", float("nan"))
     reff = sr.get("efficiency", float("nan"))
     if np.isfinite(eff):
-        ok = "≥ 0.7: met" if eff >= 0.7 else "below 0.7"
+        ok = "target ≥ 0.7: met" if eff >= 0.7 else "target ≥ 0.7: not met"
         out.append(f"- Mining efficiency (S_mined − 1)/(S_ideal − 1) = {eff:.2f} "
                    f"[{sm['eff_lo']:.2f}, {sm['eff_hi']:.2f}] ({ok}); random's "
                    f"{reff:.2f} [{sr['eff_lo']:.2f}, {sr['eff_hi']:.2f}].")
@@ -301,7 +301,8 @@ def _time_target(res: dict) -> str:
         return ""
     dev = (res.get("dev_run") if res.get("phase") == "final" else None) or res
     if dev["trained"] < len(res["cells"]):
-        return f" Target ≤ {cap} min: not measured by this run (cells from the cache)."
+        return f"\n\nRun time: not measured by this run, cells from the cache (target ≤ {cap} min)."
     total = dev["total_s"] + (res["total_s"] if dev is not res else 0.0)
     met = "met" if total / 60 <= cap else "not met"
-    return f" Target ≤ {cap} min from scratch: {met} ({total / 60:.1f} min)."
+    return (f"\n\nRun time from scratch{' (dev phase + final phase)' if dev is not res else ''}: "
+            f"{total / 60:.1f} min (target ≤ {cap} min: {met}).")
