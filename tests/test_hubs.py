@@ -108,18 +108,21 @@ def test_finger_motion_is_the_trajectory_less_its_first_frame(real_pool):
                               np.delete(other, np.r_[fg], axis=-1))
 
 
-def test_a_run_recorded_before_a_setting_existed_is_still_reused(tmp_path, g1_store, real_pool):
+def test_a_run_recorded_before_a_setting_existed_is_still_reused(tmp_path, g1_store, real_pool,
+                                                                 monkeypatch):
     """``finger_motion`` (and any later setting) absent from an older ``run.json`` reads as its
     default: the run is not mined again."""
     import json
 
     cfg = MineConfig(stages=("recall",), anchor_stride=400, align=False,
                      recall=RecallConfig(use_language=False))
-    mine(g1_store, real_pool, tmp_path / "run", cfg)
+    to_dict = MineConfig.to_dict
+    with monkeypatch.context() as m:  # a run made (and sealed) before the setting existed
+        m.setattr(MineConfig, "to_dict",
+                  lambda self: {k: v for k, v in to_dict(self).items() if k != "finger_motion"})
+        mine(g1_store, real_pool, tmp_path / "run", cfg)
     f = tmp_path / "run" / "run.json"
-    info = json.loads(f.read_text())
-    del info["config"]["finger_motion"]
-    f.write_text(json.dumps(info))
+    assert "finger_motion" not in json.loads(f.read_text())["config"]
     before = f.stat().st_mtime_ns
     mine(g1_store, real_pool, tmp_path / "run", cfg)
     assert f.stat().st_mtime_ns == before  # reused, not written again
