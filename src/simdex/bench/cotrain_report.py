@@ -280,11 +280,17 @@ def _phase_times(r: dict, n_cells: int) -> str:
             f"{r['load_avg']:.1f} on {_cores()} cores")
 
 
+def _dev_phase(res: dict) -> dict | None:
+    """The dev phase's record behind a final-phase run (``results.json``'s ``dev_run``), or
+    None where the run timed itself (a dev run, or a final run with no dev record)."""
+    return res.get("dev_run") if res.get("phase") == "final" else None
+
+
 def _times(res: dict) -> str:
     """The run's time: the final phase of a published run follows the dev phase that trained
-    its models, so both are given (``results.json``'s ``dev_run``)."""
-    dev = res.get("dev_run")
-    if res.get("phase") != "final" or dev is None:
+    its models, so both are given."""
+    dev = _dev_phase(res)
+    if dev is None:
         return f"Times: {_phase_times(res, len(res['cells']))}."
     return (f"Times: the dev phase (the world, every model, the dev scores): "
             f"{_phase_times(dev, dev['cells'])}. This final phase (the same models scored on "
@@ -299,7 +305,7 @@ def _time_target(res: dict) -> str:
     cap = TIME_TARGET_MIN.get(res.get("profile", ""))
     if cap is None:
         return ""
-    dev = (res.get("dev_run") if res.get("phase") == "final" else None) or res
+    dev = _dev_phase(res) or res
     if dev["trained"] < len(res["cells"]):
         return f"\n\nRun time: not measured by this run, cells from the cache (target ≤ {cap} min)."
     total = dev["total_s"] + (res["total_s"] if dev is not res else 0.0)
