@@ -100,6 +100,38 @@ def test_paired_gain_and_declared_contrast():
         np.mean(list(gains[0.5].values())) - np.mean(list(gains[2.0].values())))
 
 
+def test_intervals_over_test_episodes_widen_where_the_episodes_disagree():
+    # every draw alike, so the draws alone give a zero-width interval; the test episodes
+    # disagree (resample i moves + mined by noise i), which only the two-way interval sees
+    scales, nb = [0.25, 0.5, 1.0, 2.0, 4.0], 400
+    noise = np.random.default_rng(0).normal(0, 0.03, nb)
+    curve = {s: {d: 1.0 - 0.1 * np.log2(s / 0.25) for d in range(6)} for s in scales}
+    arms = {"+ ideal": {d: curve[2.0][0] for d in range(6)},
+            "+ mined": {d: curve[1.0][0] for d in range(6)}}
+
+    def rep(v: dict) -> dict:
+        return {d: np.full(nb, x) for d, x in v.items()}
+
+    r_arms = {"+ ideal": rep(arms["+ ideal"]),
+              "+ mined": {d: curve[1.0][0] + noise for d in range(6)}}
+    sav = cd.savings(curve, arms, at=0.5, n_boot=nb,
+                     reps=({s: rep(v) for s, v in curve.items()}, r_arms))
+    m = sav["+ mined"]
+    assert m["lo_draws"] == pytest.approx(2.0) and m["hi_draws"] == pytest.approx(2.0)
+    assert m["lo"] < 1.9 and m["hi"] > 2.1 and m["resamples"] == "draws and test episodes"
+    assert sav["+ ideal"]["lo"] == pytest.approx(4.0)  # its episodes agree: no widening
+    base = {d: np.ones(nb) for d in range(10)}
+    lo, hi = cd.paired_boot(base, {d: 0.9 + noise for d in range(10)})
+    assert lo < 0.1 - 0.03 and hi > 0.1 + 0.03  # t over the draws alone: exactly 0.1
+    gains = {0.5: {d: 0.2 + noise for d in range(30)}, 2.0: {d: np.full(nb, 0.05)
+                                                             for d in range(10)}}
+    lo, hi = cd.contrast_boot(gains, 0.5, 2.0)
+    assert lo < 0.15 < hi and hi - lo > 0.08
+    w = cd.episode_weights(7, 50, seed=3)
+    assert w.shape == (50, 7) and np.all(w.sum(1) == 7) and (w == 0).any()
+    assert np.array_equal(w, cd.episode_weights(7, 50, seed=3))
+
+
 def test_final_store_opens_only_in_the_final_phase(tmp_path):
     with pytest.raises(SimdexError, match="only in the final phase"):
         cd.open_test_store(tmp_path / "x", "final", "dev")
@@ -168,7 +200,7 @@ def test_a_killed_run_resumes_without_retraining_finished_cells(tiny):
 def test_dev_phase_never_builds_or_scores_the_final_store(tiny):
     w, _, res, _ = tiny
     assert res["phase"] == "dev" and res["scored_on"] == "dev"
-    assert not (w / "test_final").exists() and not (w / "test_final_ds").exists()
+    assert not list(w.glob("test_final*"))
     assert all(list(c["scores"]) == ["dev"] for c in res["cells"])
     assert (w / "results-dev.json").exists() and not (w / "results.json").exists()
 
@@ -196,6 +228,15 @@ def test_the_run_reports_the_design(tiny):
     assert "S_ideal" in md and "RQ2, as declared" in md
     capped = sum(not c["stopped_early"] for c in res["cells"])
     assert capped > 0 and f"{capped} of {n_cells} cells ended at the cap" in md  # said
+    # each score keeps its test episodes' sums: all of them once is the headline as scored
+    from simdex.bench.cotrain_metric import headline_of
+
+    sc = res["cells"][0]["scores"]["dev"]
+    n_ep = len(sc["episodes"]["episode"])
+    assert headline_of(sc, np.ones(n_ep))[0] == pytest.approx(sc["motion"])
+    assert headline_of(sc, np.ones(n_ep), "hold_err")[0] == pytest.approx(sc["hold_motion"])
+    assert a["test_episodes"] == n_ep >= 2 and f"draws and the {n_ep} test episodes" in md
+    assert a["savings"]["+ mined"]["resamples"] == "draws and test episodes"
     row = next(r for r in a["table"] if r["arm"] == "robot only" and r["scale"] == 0.5)
     assert row["hold_motion"] > 0 and row["mse_mean_all"] > row["mse_mean_shared"]
 
@@ -249,8 +290,8 @@ def test_only_the_final_phase_names_the_final_store_in_the_code():
 
     src = inspect.getsource(cs)
     # built in one place, under the final phase; every test store opened through the guard
-    assert src.count('"test_final"') == 1
-    at = src.index('"test_final"')
+    assert src.count('"test_final') == 1
+    at = src.index('"test_final')
     assert 'if cfg.phase == "final":' in src[src.rfind("\n", 0, at - 120):at]
     assert src.count("cd.open_test_store(") == 1 and "Store.open(path)" not in src
 

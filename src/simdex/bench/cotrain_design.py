@@ -248,38 +248,61 @@ def crossing(scales: np.ndarray, errs: np.ndarray, target: float) -> float:
 
 
 def savings(curve: dict[float, dict[int, float]], arms: dict[str, dict[int, float]],
-            at: float = 0.5, n_boot: int = 2000, seed: int = 0) -> dict:
+            at: float = 0.5, n_boot: int = 2000, seed: int = 0,
+            reps: tuple[dict, dict] | None = None) -> dict:
     """The robot-data saving of each human arm: the robot data robot only needs to reach the
     arm's mean error at ``at``, over ``at`` (interpolated in log scale), with a 95 % bootstrap
-    interval over draws; and each arm's efficiency against ``"+ ideal"``, (S − 1)/(S_ideal − 1).
+    interval; and each arm's efficiency against ``"+ ideal"``, (S − 1)/(S_ideal − 1).
 
     ``curve``: robot only, per scale, error per draw; ``arms``: per arm, error per draw at
     ``at``. Each bootstrap resample draws with replacement the draws of the scales at or below
     ``at`` (the arms' and robot only's together, so they stay paired) and, separately, those
-    of the larger scales. A saving beyond the largest scale reads ``inf``."""
+    of the larger scales. ``reps``: the same two dicts with an array of ``n_boot`` errors in
+    place of each error, each one a resample of the test episodes (:func:`episode_weights`,
+    the same resample for every cell); resample ``i`` then reads them, so the interval
+    (``lo``, ``hi``) covers the test episodes as well as the draws, and ``lo_draws``,
+    ``hi_draws`` keep the draws-only interval beside it. A saving beyond the largest scale
+    reads ``inf``."""
     scales = np.array(sorted(curve))
-    rng = np.random.default_rng(seed)
     low = sorted(set.intersection(*(set(curve[s]) for s in scales if s <= at),
                                   *(set(v) for v in arms.values())))
     high = sorted(set.intersection(*(set(curve[s]) for s in scales if s > at))) if any(
         scales > at) else []
 
-    def one(lo_d: list, hi_d: list) -> dict[str, float]:
-        ys = np.array([np.mean([curve[s][d] for d in (lo_d if s <= at else hi_d)])
-                       for s in scales])
-        return {a: crossing(scales, ys, np.mean([v[d] for d in lo_d])) / at
-                for a, v in arms.items()}
+    def one(lo_d: list, hi_d: list, cv: dict, ar: dict, i: int | None = None
+            ) -> dict[str, float]:
+        def at_i(x):  # an error, or its test-episode resample i
+            return x if i is None else x[i]
 
-    point = one(low, high)
-    boots = [one([low[i] for i in rng.integers(len(low), size=len(low))],
-                 [high[i] for i in rng.integers(len(high), size=len(high))] if high else [])
-             for _ in range(n_boot)]
+        ys = np.array([np.mean([at_i(cv[s][d]) for d in (lo_d if s <= at else hi_d)])
+                       for s in scales])
+        return {a: crossing(scales, ys, np.mean([at_i(v[d]) for d in lo_d])) / at
+                for a, v in ar.items()}
+
+    def boot(cv: dict | None, ar: dict | None) -> list[dict]:
+        rng = np.random.default_rng(seed)  # the same draw resamples for both intervals
+        out = []
+        for i in range(n_boot):
+            lo_d = [low[j] for j in rng.integers(len(low), size=len(low))]
+            hi_d = [high[j] for j in rng.integers(len(high), size=len(high))] if high else []
+            out.append(one(lo_d, hi_d, curve, arms) if cv is None else
+                       one(lo_d, hi_d, cv, ar, i))
+        return out
+
+    def q(b: np.ndarray, p: float) -> float:
+        # inverted_cdf: no interpolation, so a bound beyond the top scale stays inf
+        return float(np.quantile(b, p, method="inverted_cdf"))
+
+    point = one(low, high, curve, arms)
+    by_draws = boot(None, None)
+    boots = boot(*reps) if reps is not None else by_draws
     out = {}
     for a in arms:
         b = np.array([x[a] for x in boots])
-        # inverted_cdf: no interpolation, so a bound beyond the top scale stays inf
-        out[a] = {"S": point[a], "lo": float(np.quantile(b, 0.025, method="inverted_cdf")),
-                  "hi": float(np.quantile(b, 0.975, method="inverted_cdf")),
+        bd = np.array([x[a] for x in by_draws])
+        out[a] = {"S": point[a], "lo": q(b, 0.025), "hi": q(b, 0.975),
+                  "lo_draws": q(bd, 0.025), "hi_draws": q(bd, 0.975),
+                  "resamples": "draws and test episodes" if reps is not None else "draws",
                   "n_low": len(low), "n_high": len(high)}
     if "+ ideal" in arms:
         for a in arms:
@@ -291,6 +314,61 @@ def savings(curve: dict[float, dict[int, float]], arms: dict[str, dict[int, floa
             out[a]["eff_lo"] = float(np.quantile(e, 0.025)) if len(e) else float("nan")
             out[a]["eff_hi"] = float(np.quantile(e, 0.975)) if len(e) else float("nan")
     return out
+
+
+def episode_weights(n_episodes: int, n_boot: int = 2000, seed: int = 0) -> np.ndarray:
+    """``n_boot`` resamples of ``n_episodes`` test episodes with replacement.
+
+    Returns
+    -------
+    float64 array of shape (n_boot, n_episodes): how often each episode is drawn
+    """
+    rng = np.random.default_rng([seed, 41])
+    w = np.zeros((n_boot, n_episodes))
+    for i in range(n_boot):
+        np.add.at(w[i], rng.integers(n_episodes, size=n_episodes), 1.0)
+    return w
+
+
+def paired_boot(base: dict[int, np.ndarray], other: dict[int, np.ndarray],
+                seed: int = 0) -> tuple[float, float]:
+    """95 % percentile interval of the mean relative gain ``(base − other) / base`` over
+    resamples of the draws and, per resample ``i``, the test-episode resample ``i`` that the
+    arrays hold (``{draw: (n_boot,)}``; see :func:`savings`' ``reps``)."""
+    draws = sorted(set(base) & set(other))
+    if len(draws) < 2:
+        return float("nan"), float("nan")
+    b = np.stack([base[d] for d in draws])                         # (n_draws, B)
+    g = (b - np.stack([other[d] for d in draws])) / b
+    rng = np.random.default_rng(seed)
+    n, nb = g.shape
+    pick = rng.integers(n, size=(nb, n))                           # (B, n_draws)
+    m = g[pick, np.arange(nb)[:, None]].mean(1)
+    return float(np.quantile(m, 0.025)), float(np.quantile(m, 0.975))
+
+
+def contrast_boot(gains: dict[float, dict[int, np.ndarray]], low: float, high: float,
+                  seed: int = 0) -> tuple[float, float]:
+    """The RQ2 contrast's 95 % percentile interval over resamples of each side's draws and the
+    test episodes (``gains``: per scale, ``{draw: (n_boot,)}``, resample ``i`` of the episodes
+    in entry ``i``); :func:`contrast` gives the declared t-interval over draws."""
+    rng = np.random.default_rng(seed)
+
+    def side(sel) -> np.ndarray:
+        ss = [s for s in gains if sel(s)]
+        if not ss:
+            return np.zeros((0, 0))
+        draws = sorted(set.intersection(*(set(gains[s]) for s in ss)))
+        return np.stack([np.mean([gains[s][d] for s in ss], axis=0) for d in draws])
+
+    a, b = side(lambda s: s <= low), side(lambda s: s >= high)
+    if len(a) < 2 or len(b) < 2:
+        return float("nan"), float("nan")
+    nb = a.shape[1]
+    col = np.arange(nb)[:, None]
+    d = (a[rng.integers(len(a), size=(nb, len(a))), col].mean(1)
+         - b[rng.integers(len(b), size=(nb, len(b))), col].mean(1))
+    return float(np.quantile(d, 0.025)), float(np.quantile(d, 0.975))
 
 
 def _eff(s: float, s_ideal: float) -> float:

@@ -89,8 +89,11 @@ def score(model: str | Path, store: str | Path, n_samples: int = 192, k_samples:
     -------
     dict with ``motion`` (the headline), ``wrist_trans``, ``wrist_rot``, ``tips``, ``traj``
     (each normalised by the store's spread), ``mse_mean_shared`` and ``mse_mean_all`` (original
-    units), the held-state predictor's ``hold_<name>`` for each, ``spread_<group>`` and
-    ``n_samples``
+    units), the held-state predictor's ``hold_<name>`` for each, ``spread_<group>``,
+    ``n_samples``, and ``episodes``: per test episode scored, its squared-error sums and entry
+    counts per group (``{"episode": [e], "n": {g: [..]}, "err": {g: [..]},
+    "hold_err": {g: [..]}}``), from which :func:`headline_of` recomputes the headline over any
+    resample of the test episodes (the spreads held at the store's)
     """
     import torch
 
@@ -106,6 +109,11 @@ def score(model: str | Path, store: str | Path, n_samples: int = 192, k_samples:
         idx = np.sort(rng.choice(len(idx), size=n_samples, replace=False))
     gen = torch.Generator().manual_seed(seed)
     sums = _Sums(("model", "hold"))
+    # per test episode: squared-error sums and entry counts per group, for the bootstrap over
+    # test episodes (windows of one episode are not independent; episodes are)
+    ep_of = np.asarray(source.store.sample_episode)[source.samples[idx]]
+    eps, ep_pos = np.unique(ep_of, return_inverse=True)
+    per = {k: {g: np.zeros(len(eps)) for g in GROUPS} for k in ("n", "model", "hold")}
     mse = {k: np.zeros(2) for k in ("model", "hold")}
     count = np.zeros(2)
     with torch.no_grad():
@@ -119,11 +127,13 @@ def score(model: str | Path, store: str | Path, n_samples: int = 192, k_samples:
             y = batch.actions.astype(np.float64)
             hold = np.broadcast_to(held_state(batch.state)[:, None, :], y.shape)
             guesses = {"model": norm.decode_chunk(preds, batch.state).mean(0), "hold": hold}
+            pos = ep_pos[i:i + batch_size]
             for k, p in guesses.items():
                 e = np.where(m, p - y, 0.0) ** 2
                 mse[k] += e[..., :SHARED_DIM].sum(), e.sum()
                 for g, dims in (("wrist_trans", TRANS), ("wrist_rot", ROT), ("tips", TIPS)):
                     sums.err[k][g] += float(e[..., dims].sum())
+                    np.add.at(per[k][g], pos, e[..., dims].sum(axis=(1, 2)))
             count += m[..., :SHARED_DIM].sum(), m.sum()
             for g, dims in (("wrist_trans", TRANS), ("wrist_rot", ROT), ("tips", TIPS)):
                 sums.add_truth(g, y[..., dims], m[..., dims])
@@ -135,10 +145,14 @@ def score(model: str | Path, store: str | Path, n_samples: int = 192, k_samples:
                            tm.reshape(-1, HORIZON * 3))
             for k, p in guesses.items():
                 tp = trajectory(np.where(m, p, 0.0))
-                sums.err[k]["traj"] += float((np.where(tm, tp - ty, 0.0) ** 2).sum())
+                te = np.where(tm, tp - ty, 0.0) ** 2
+                sums.err[k]["traj"] += float(te.sum())
+                np.add.at(per[k]["traj"], pos, te.sum(axis=(1, 2, 3)))
             sums.n["traj"] += int(tm.sum())
+            np.add.at(per["n"]["traj"], pos, tm.sum(axis=(1, 2, 3)))
             for g, dims in (("wrist_trans", TRANS), ("wrist_rot", ROT), ("tips", TIPS)):
                 sums.n[g] += int(m[..., dims].sum())
+                np.add.at(per["n"][g], pos, m[..., dims].sum(axis=(1, 2)))
     out: dict = {"n_samples": int(len(idx)), "k_samples": int(k_samples)}
     for g in GROUPS:
         out[f"spread_{g}"] = sums.spread(g)
@@ -150,4 +164,33 @@ def score(model: str | Path, store: str | Path, n_samples: int = 192, k_samples:
         out[prefix + HEADLINE] = float(np.mean([out[prefix + g] for g in GROUPS]))
         out[prefix + "mse_mean_shared"] = float(mse[k][0] / max(count[0], 1))
         out[prefix + "mse_mean_all"] = float(mse[k][1] / max(count[1], 1))
+    out["episodes"] = {"episode": eps.tolist(),
+                       "n": {g: per["n"][g].astype(int).tolist() for g in GROUPS},
+                       "err": {g: per["model"][g].tolist() for g in GROUPS},
+                       "hold_err": {g: per["hold"][g].tolist() for g in GROUPS}}
     return out
+
+
+def headline_of(scored: dict, weights: np.ndarray, which: str = "err") -> np.ndarray:
+    """The headline of one scored model over resamples of its test episodes.
+
+    Parameters
+    ----------
+    scored : a :func:`score` result (with ``episodes``)
+    weights : float array of shape (B, n_episodes): how often each of its episodes is drawn
+        in each of ``B`` resamples (all ones: the store as scored)
+    which : ``"err"`` (the model) or ``"hold_err"`` (the held state)
+
+    Returns
+    -------
+    float64 array of shape (B,): the mean over groups of the error, per entry, over the
+    resampled episodes, divided by the store's spread for the group
+    """
+    ep = scored["episodes"]
+    w = np.atleast_2d(np.asarray(weights, np.float64))
+    parts = []
+    for g in GROUPS:
+        n = w @ np.asarray(ep["n"][g], np.float64)
+        e = w @ np.asarray(ep[which][g], np.float64)
+        parts.append(e / np.maximum(n, 1) / scored[f"spread_{g}"])
+    return np.mean(parts, axis=0)

@@ -30,7 +30,9 @@ def _x(v: float) -> str:
 
 
 def _pct(g: dict) -> str:
-    return (f"{100 * g['mean']:+.1f}% [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]"
+    ep = (f"; with the test episodes [{100 * g['lo_ep']:+.1f}, {100 * g['hi_ep']:+.1f}]"
+          if "lo_ep" in g else "")
+    return (f"{100 * g['mean']:+.1f}% [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]{ep}"
             f" ({g['lower']}/{g['n']} draws lower)")
 
 
@@ -48,6 +50,8 @@ def markdown(res: dict, figures: bool = True) -> str:
     from simdex.synth.skills import CONFUSER_OF
 
     conf = ", ".join(f"{k} (of {v})" for k, v in CONFUSER_OF.items())
+    two_way = a["test_episodes"] is not None
+    over = (f"draws and the {a['test_episodes']} test episodes" if two_way else "draws")
     lines += [
         f"**World.** A synthetic pool of {w['pool_samples']:,} samples; each target skill "
         f"({', '.join(bd.TARGETS)}) is {100 * cfg['target_share']:g} % of the episodes, each "
@@ -60,8 +64,10 @@ def markdown(res: dict, figures: bool = True) -> str:
         f"per skill at 1×, scales {', '.join(f'{s:g}×' for s in cfg['scales'])}; "
         f"{cfg['draws_small']} draws at ≤ 0.5×, {cfg['draws_large']} at ≥ 1× (draw d: its "
         "own demonstrations and training seed). Test stores: dev and final, "
-        f"{cfg['test_episodes']} other episodes per skill each; this run scores the "
-        f"**{res['scored_on']}** store (phase `{res['phase']}`).",
+        f"{cfg['test_episodes']} other episodes per skill each"
+        + (f" (the final store's round {cfg['final_round']}: drawn afresh after round "
+           f"{cfg['final_round'] - 1} was read)" if cfg.get("final_round") else "")
+        + f"; this run scores the **{res['scored_on']}** store (phase `{res['phase']}`).",
         f"**Arms.** Robot only; + random, + mined (Stage I + II, the best of each anchor's "
         f"list round-robin), + ideal (for each mined sample a window of its anchor's own skill: "
         f"same count, same masking), at one human budget, {res['budget']:,} samples = "
@@ -75,13 +81,17 @@ def markdown(res: dict, figures: bool = True) -> str:
         "the group) and the wrist-position trajectory over the chunk. 42-D and 88-D MSE "
         "(x1e3) are secondary columns.",
         "", "**The saving** (robot data robot only needs to match each arm at "
-        f"{cfg['sweep_at']:g}×, log-scale interpolation, 95 % bootstrap over draws):", "",
-        "| arm | saving S | mining efficiency (S − 1)/(S_ideal − 1) |", "|---|---|---|"]
+        f"{cfg['sweep_at']:g}×, log-scale interpolation, 95 % bootstrap over {over}"
+        + ("; the interval over the draws alone beside it" if two_way else "") + "):", "",
+        "| arm | saving S | " + ("over the draws only | " if two_way else "")
+        + "mining efficiency (S − 1)/(S_ideal − 1) |",
+        "|---|---|" + ("---|" if two_way else "") + "---|"]
     sav = a["savings"]
     for arm, s in sav.items():
         eff = (f"{s['efficiency']:.2f} [{s['eff_lo']:.2f}, {s['eff_hi']:.2f}]"
                if "efficiency" in s and np.isfinite(s["efficiency"]) else "—")
-        lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {eff} |")
+        alone = f"[{_x(s['lo_draws'])}, {_x(s['hi_draws'])}] | " if two_way else ""
+        lines.append(f"| {arm} | {_x(s['S'])} [{_x(s['lo'])}, {_x(s['hi'])}] | {alone}{eff} |")
     lines += ["", "**Reading.**", ""] + checks(res, a) + reading(res, a) + stores(res, a) + [""]
     hs = a["sweep"]["human samples"]
     lines += [f"**Human:robot sweep at {cfg['sweep_at']:g}×** (headline, mean [95 % t]; "
@@ -112,8 +122,9 @@ def markdown(res: dict, figures: bool = True) -> str:
             f"{r['wrist_trans']:.3f} | {r['wrist_rot']:.3f} | {r['tips']:.3f} | "
             f"{r['traj']:.3f} | {r[f'hold_{HEADLINE}']:.3f} | {1e3 * r['mse_mean_shared']:.3f} "
             f"| {1e3 * r['mse_mean_all']:.3f} | {r['steps']:.0f} |")
-    lines += ["", "**Paired gains** per draw ((base − arm)/base, mean [95 % t-interval]; "
-              "positive = lower error):", "",
+    lines += ["", "**Paired gains** per draw ((base − arm)/base, mean [95 % t-interval over "
+              "draws]" + ("; then the 95 % bootstrap interval over draws and test episodes"
+                          if two_way else "") + "; positive = lower error):", "",
               "| scale | + mined vs + random | + mined vs robot only | + random vs robot only |"
               " + ideal vs robot only |", "|---|---|---|---|---|"]
     for s, g in a["gains"].items():
@@ -168,9 +179,10 @@ def checks(res: dict, a: dict) -> list[str]:
 
 
 def stores(res: dict, a: dict) -> list[str]:
-    """A final-phase run's savings read on the dev store too (the same models): the intervals
-    resample the training draws, not the test episodes, so the two stores' disagreement is
-    the part of the uncertainty they leave out."""
+    """A final-phase run's savings read on the dev store too (the same models). Where the
+    intervals resample the draws only, the two stores' disagreement is the part of the
+    uncertainty they leave out; where they resample the test episodes too, it is a check that
+    they cover it."""
     if res["scored_on"] != "final" or not all("dev" in c["scores"] for c in res["cells"]):
         return []
     dev = analyse(res["cells"], _config(res["config"]), "dev", _streams(res))["savings"]
@@ -184,13 +196,16 @@ def stores(res: dict, a: dict) -> list[str]:
     agree = all(max(a["savings"][k]["lo"], dev[k]["lo"]) <= min(a["savings"][k]["hi"],
                                                                  dev[k]["hi"])
                 for k in cd.HUMAN_ARMS)
-    return ["- The two test stores, the same models: " + "; ".join(both(k) for k in
-            cd.HUMAN_ARMS) + f". Each store holds {n} episodes per skill, and the intervals "
-            "resample the training draws, not the test episodes"
-            + (": the stores' intervals overlap for every arm." if agree else
+    two_way = a["test_episodes"] is not None
+    what = ("draws and the test episodes" if two_way else
+            "training draws, not the test episodes")
+    verdict = (": the stores' intervals overlap for every arm." if agree else
                ": for at least one arm the stores' intervals do not overlap, so the choice of "
                "test episodes moves the saving by more than the intervals say, and a reading "
-               "of this run holds for these test episodes only.")]
+               "of this run holds for these test episodes only.")
+    return ["- The two test stores, the same models: " + "; ".join(both(k) for k in
+            cd.HUMAN_ARMS) + f". Each store holds {n} episodes per skill, and the intervals "
+            f"resample the {what}" + verdict]
 
 
 def _streams(res: dict) -> dict:
@@ -259,8 +274,12 @@ def reading(res: dict, a: dict) -> list[str]:
                f"({100 * r['low']:+.1f}%) less that at ≥ {cfg['rq2_high']:g}× "
                f"({100 * r['high']:+.1f}%) = {100 * r['diff']:+.1f} points "
                f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] (draws {r['n'][0]} / {r['n'][1]})"
-               + ("; the interval excludes 0." if r["lo"] > 0 or r["hi"] < 0
-                  else "; the interval includes 0."))
+               + ("; the interval excludes 0" if r["lo"] > 0 or r["hi"] < 0
+                  else "; the interval includes 0")
+               + (f"; over the draws and the test episodes [{100 * r['lo_ep']:+.1f}, "
+                  f"{100 * r['hi_ep']:+.1f}], which "
+                  + ("excludes 0." if r["lo_ep"] > 0 or r["hi_ep"] < 0 else "includes 0.")
+                  if "lo_ep" in r else "."))
     return out
 
 
@@ -307,7 +326,9 @@ def _time_target(res: dict) -> str:
         return ""
     dev = _dev_phase(res) or res
     if dev["trained"] < len(res["cells"]):
-        return f"\n\nRun time: not measured by this run, cells from the cache (target ≤ {cap} min)."
+        return (f"\n\nRun time: not measured by this run: {len(res['cells']) - dev['trained']} "
+                f"of {len(res['cells'])} models were trained by an earlier invocation, whose "
+                f"time is not in it (target ≤ {cap} min).")
     total = dev["total_s"] + (res["total_s"] if dev is not res else 0.0)
     met = "met" if total / 60 <= cap else "not met"
     return (f"\n\nRun time from scratch{' (dev phase + final phase)' if dev is not res else ''}: "

@@ -33,7 +33,7 @@ import numpy as np
 from simdex.bench import add_result_args, run_and_publish
 from simdex.bench import cotrain_design as cd
 from simdex.bench import data as bd
-from simdex.bench.cotrain_metric import GROUPS, HEADLINE
+from simdex.bench.cotrain_metric import GROUPS, HEADLINE, headline_of
 from simdex.errors import SimdexError
 from simdex.io import atomic_write_json, read_json
 
@@ -43,6 +43,8 @@ DESIGN = {"design": "cotrain-saving", "version": 1}
 """Written to ``<work>/design.json``; a work directory without it that holds the earlier
 design's runs is refused."""
 DRAW_STRIDE = 1000
+FINAL_ROUND_STRIDE = 1_000_000
+"""Seed offset between the final store's rounds (far from the draws' ``DRAW_STRIDE``)."""
 NAME = "cotrain_saving"
 """The section of docs/benchmarks.md this design writes (the earlier design's is ``cotrain``)."""
 
@@ -60,7 +62,12 @@ class SavingConfig:
     pool_samples: int = 2_000_000
     target_share: float = 0.01           # each target skill's share of the pool's episodes
     confuser_share: float = 0.04         # each near-confuser's
-    test_episodes: int = 4               # per skill, in the dev and in the final store
+    test_episodes: int = 16              # per skill, in the dev and in the final store: the
+    #                                      first run's 4 left the test episodes the largest
+    #                                      uncertainty (the stores' savings disagreed)
+    final_round: int = 1                 # the final store's draw: a new round draws new
+    #                                      episodes, once a published reading has read the
+    #                                      last (round 0: the 4-episode store of 2026-12-22)
     budget_factor: float = 1.1           # human budget: this x the robot samples at 1x
     sweep_at: float = 0.5
     ratios: tuple[float, ...] = (1.0, 3.0, 10.0)   # human:robot at sweep_at
@@ -90,7 +97,7 @@ class SavingConfig:
     ema: float = 0.99
     refit: str = "fallback"
     dropout: float = 0.0
-    eval_samples: int = 192
+    eval_samples: int = 288              # test windows scored, ~6 per test episode
     k_samples: int = 16
     seed: int = 0
     g1: bool = True                      # the real-data check (simdex.bench.cotrain's G1 row)
@@ -159,12 +166,12 @@ def prepare(work: Path, cfg: SavingConfig) -> dict:
     pool = synth_pool(work / "pool", cfg.pool_samples,
                       cd.haystack_config(cfg.seed, cfg.target_share, cfg.confuser_share),
                       workers=cfg.workers)
-    dev = bd.robot_store(work, "test_dev", bd.TARGETS, cfg.test_episodes, cfg.seed + 2,
-                         video=False)
+    n = cfg.test_episodes
+    dev = bd.robot_store(work, f"test_dev_{n}", bd.TARGETS, n, cfg.seed + 2, video=False)
     stores = {"dev": str(dev.path)}
     if cfg.phase == "final":  # built, like opened, in the final phase only
-        fin = bd.robot_store(work, "test_final", bd.TARGETS, cfg.test_episodes, cfg.seed + 3,
-                             video=False)
+        fin = bd.robot_store(work, f"test_final_{n}_r{cfg.final_round}", bd.TARGETS, n,
+                             cfg.seed + 3 + FINAL_ROUND_STRIDE * cfg.final_round, video=False)
         stores["final"] = str(fin.path)
     ref = bd.robot_store(work, f"robot_{episodes(cfg, 1.0)}_d0", bd.TARGETS,
                          episodes(cfg, 1.0), cfg.seed + 1, video=False)
@@ -466,32 +473,74 @@ def _by(cells: list[dict], which: str, metric: str = HEADLINE) -> dict:
     return out
 
 
+def episode_reps(cells: list[dict], which: str, n_boot: int = 2000,
+                 seed: int = 0) -> dict | None:
+    """``{(scale, arm, tag): {draw: (n_boot,) headline}}``: each cell's headline over
+    ``n_boot`` resamples of the test episodes, the same resamples for every cell (they are
+    scored on the same windows). None where a cell's score has no per-episode record (runs
+    scored before 2026-12-22's second form) or the cells were scored on different windows."""
+    recs = [c["scores"][which].get("episodes") for c in cells]
+    if not recs or any(r is None for r in recs):
+        return None
+    first = recs[0]
+    if any(r["episode"] != first["episode"] or r["n"] != first["n"] for r in recs):
+        log.warning("the cells were scored on different test windows; the intervals resample "
+                    "the draws only")
+        return None
+    w = cd.episode_weights(len(first["episode"]), n_boot, seed)
+    out: dict = {}
+    for c in cells:
+        out.setdefault((c["scale"], c["arm"], c["tag"]), {})[c["draw"]] = \
+            headline_of(c["scores"][which], w)
+    return out
+
+
 def analyse(cells: list[dict], cfg: SavingConfig, which: str, streams: dict) -> dict:
     """Savings, efficiencies, paired gains, the RQ2 contrast, the sweep and per-group limits,
     from the cells' results and the streams' sizes (``results.json``'s ``streams``), so a
-    section is rendered again from ``results.json`` alone."""
+    section is rendered again from ``results.json`` alone. Where the scores keep their
+    per-episode records, the savings' intervals, the paired gains' ``lo_ep``/``hi_ep`` and the
+    contrast's resample the test episodes as well as the draws."""
     by = _by(cells, which)
+    reps = episode_reps(cells, which, seed=cfg.seed)
     at = cfg.sweep_at
-    curve = {s: by[(s, "robot only", "none")] for s in cfg.scales}
-    arms = {a: by[(at, a, "fixed")] for a in cd.HUMAN_ARMS}
-    if cfg.proportional:
-        arms[cd.PROPORTIONAL] = by[(at, cd.PROPORTIONAL, "prop")]
-    sav = cd.savings(curve, arms, at=at, seed=cfg.seed)
+
+    def sel(b: dict) -> tuple[dict, dict]:
+        curve = {s: b[(s, "robot only", "none")] for s in cfg.scales}
+        arms = {a: b[(at, a, "fixed")] for a in cd.HUMAN_ARMS}
+        if cfg.proportional:
+            arms[cd.PROPORTIONAL] = b[(at, cd.PROPORTIONAL, "prop")]
+        return curve, arms
+
+    curve, arms = sel(by)
+    sav = cd.savings(curve, arms, at=at, seed=cfg.seed, reps=sel(reps) if reps else None)
+
+    def pair(base: tuple, other: tuple) -> dict:
+        g = cd.paired(by[base], by[other])
+        if reps:
+            g["lo_ep"], g["hi_ep"] = cd.paired_boot(reps[base], reps[other], cfg.seed)
+        return g
+
     gains = {}
     for s in cfg.scales:
-        ro, g = by[(s, "robot only", "none")], {}
+        ro, g = (s, "robot only", "none"), {}
         for a in cd.HUMAN_ARMS:
-            g[f"{a} vs robot only"] = cd.paired(ro, by[(s, a, "fixed")])
-        g["+ mined vs + random"] = cd.paired(by[(s, "+ random", "fixed")],
-                                             by[(s, "+ mined", "fixed")])
-        g["+ mined vs + ideal"] = cd.paired(by[(s, "+ ideal", "fixed")],
-                                            by[(s, "+ mined", "fixed")])
+            g[f"{a} vs robot only"] = pair(ro, (s, a, "fixed"))
+        g["+ mined vs + random"] = pair((s, "+ random", "fixed"), (s, "+ mined", "fixed"))
+        g["+ mined vs + ideal"] = pair((s, "+ ideal", "fixed"), (s, "+ mined", "fixed"))
         gains[s] = g
-    rq2_gain = {}
-    for s in cfg.scales:
-        ro, mi = by[(s, "robot only", "none")], by[(s, "+ mined", "fixed")]
-        rq2_gain[s] = {d: (ro[d] - mi[d]) / ro[d] for d in set(ro) & set(mi)}
-    rq2 = cd.contrast(rq2_gain, cfg.rq2_low, cfg.rq2_high)
+
+    def rq2_gains(b: dict) -> dict:
+        out = {}
+        for s in cfg.scales:
+            ro, mi = b[(s, "robot only", "none")], b[(s, "+ mined", "fixed")]
+            out[s] = {d: (ro[d] - mi[d]) / ro[d] for d in set(ro) & set(mi)}
+        return out
+
+    rq2 = cd.contrast(rq2_gains(by), cfg.rq2_low, cfg.rq2_high)
+    if reps:
+        rq2["lo_ep"], rq2["hi_ep"] = cd.contrast_boot(rq2_gains(reps), cfg.rq2_low,
+                                                      cfg.rq2_high, cfg.seed)
     sweep = {}
     for a in cd.HUMAN_ARMS:
         for r in cfg.ratios:
@@ -511,6 +560,8 @@ def analyse(cells: list[dict], cfg: SavingConfig, which: str, streams: dict) -> 
                                       if (c["scale"], c["arm"], c["tag"]) == (s, a, tag)]))
         table.append(row)
     return {"savings": sav, "gains": {str(s): g for s, g in gains.items()}, "rq2": rq2,
+            "test_episodes": len(cells[0]["scores"][which]["episodes"]["episode"])
+            if reps else None,
             "sweep": sweep, "table": table, "limits": limits(cells, cfg, which),
             "mining": mining_quality(streams, cfg)}
 
