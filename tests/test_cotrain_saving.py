@@ -19,11 +19,12 @@ from simdex.bench import cotrain_saving as cs
 from simdex.errors import SimdexError
 
 TINY = replace(cs.SavingConfig(), profile="test", base_episodes=2, scales=(0.5, 1.0),
-               draws_small=2, draws_large=2, pool_samples=10_000, target_share=0.05,
+               draws_small=2, draws_large=1, pool_samples=10_000, target_share=0.05,
                test_episodes=1, ratios=(1.0,), proportional=False, recall_k=100,
                max_steps=10, patience=1, val_every=5, d_model=16, d_ff=32, n_layers=1,
-               eval_samples=8, k_samples=2, g1=False, phase="dev", rq2_high=1.0)
-"""The quick profile reduced to seconds: 2 draws per scale, 22 cells of 10 steps."""
+               eval_samples=8, k_samples=2, g1=False, phase="dev", rq2_high=1.0, workers=1)
+"""The quick profile reduced to seconds: 2 draws at 0.5x and 1 at 1x, 18 cells of 10 steps, on
+one worker (the suite already runs two; `test_bench_quality` runs the shared `_map` on two)."""
 
 SCRIPT = """
 import json, sys

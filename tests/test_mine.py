@@ -89,13 +89,8 @@ def test_run_outputs_and_schema(g1_run, g1_store, real_pool):
 
 
 def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path):
-    # a second run in the same process, on one thread instead of one per core (Stage II and
-    # its tables on threads): identical tables
-    one = tmp_path / "one"
-    mine(g1_store, real_pool, one, cfg(threads=1, recall=RecallConfig(recall_k=500)))
-    for f in ("candidates.parquet", "mined.parquet"):
-        assert filecmp.cmp(g1_run.path / f, one / f, shallow=False)
-    # kill a run after some batches, then resume it
+    # kill a run after some batches, then resume it on one thread instead of one per core
+    # (Stage II and its tables on threads): the tables are those of the uninterrupted run
     killed = tmp_path / "killed"
     code = ("from simdex.cascade.mine import mine, MineConfig; "
             "from simdex.cascade.recall import RecallConfig; "
@@ -108,7 +103,8 @@ def test_same_bytes_and_resume_after_kill(g1_run, g1_store, real_pool, tmp_path)
     proc.kill()
     proc.wait()
     assert not (killed / "mined.parquet").exists()
-    mine(g1_store, real_pool, killed, cfg(batch=8, recall=RecallConfig(recall_k=500)))
+    mine(g1_store, real_pool, killed, cfg(batch=8, threads=1,
+                                          recall=RecallConfig(recall_k=500)))
     for f in ("candidates.parquet", "mined.parquet"):
         assert filecmp.cmp(g1_run.path / f, killed / f, shallow=False)
 
