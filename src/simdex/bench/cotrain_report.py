@@ -326,9 +326,10 @@ def _time_target(res: dict) -> str:
         return ""
     dev = _dev_phase(res) or res
     if dev["trained"] < len(res["cells"]):
-        return (f"\n\nRun time: not measured by this run: {len(res['cells']) - dev['trained']} "
-                f"of {len(res['cells'])} models were trained by an earlier invocation, whose "
-                f"time is not in it (target ≤ {cap} min).")
+        # unmeasured is not met: the standing table keeps the row, read as not shown
+        return (f"\n\nRun time from scratch: not measured by this run, "
+                f"{len(res['cells']) - dev['trained']} of whose {len(res['cells'])} models an "
+                f"earlier invocation trained (target ≤ {cap} min: not met, not measured).")
     total = dev["total_s"] + (res["total_s"] if dev is not res else 0.0)
     met = "met" if total / 60 <= cap else "not met"
     return (f"\n\nRun time from scratch{' (dev phase + final phase)' if dev is not res else ''}: "

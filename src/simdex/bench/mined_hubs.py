@@ -31,8 +31,19 @@ VARIANTS = (("plain rank sum", {}), ("CSLS local scaling (k 10)", {"hub": "csls"
             ("relative distances", {"relative_distances": True}),
             ("episode starts left out", {"skip_episode_starts": True}),
             ("relative + starts left out", {"relative_distances": True,
-                                            "skip_episode_starts": True}))
-LEAVE_OUT_VARIANTS = ("plain rank sum", "relative + starts left out")
+                                            "skip_episode_starts": True}),
+            ("finger motion", {"finger_motion": True}),
+            ("relative + starts left out + finger motion", {"relative_distances": True,
+                                                            "skip_episode_starts": True,
+                                                            "finger_motion": True}))
+LEAVE_OUT_VARIANTS = ("plain rank sum", "relative + starts left out", "finger motion",
+                      "relative + starts left out + finger motion")
+QUALITY_VARIANTS = ("plain rank sum", "relative distances", "relative + starts left out",
+                    "finger motion", "relative + starts left out + finger motion")
+"""The variants also scored for retrieval quality (:func:`quality`): the real leave-one-out
+top-1 and the synthetic p@1 / p@10 that a hub-free default must not lose."""
+SYNTH_PER_SKILL = 30
+SYNTH_ROBOT_EPISODES = 4
 
 
 def _pool_root(data: Path, work: Path, leave: str | None) -> Path:
@@ -114,8 +125,7 @@ def hub_study(data: Path, work: Path, workers: int | None = None) -> dict:
         for name, kw in VARIANTS:
             if leave is not None and name not in LEAVE_OUT_VARIANTS:
                 continue
-            out = work / "runs" / slug / "_".join(
-                w for w in name.replace("(", "").replace(")", "").split() if w != "+")
+            out = work / "runs" / slug / _vslug(name)
             t = time.perf_counter()
             info = mine(robot, pool, out, replace(base, **kw))
             wall = time.perf_counter() - t
@@ -135,6 +145,110 @@ def hub_study(data: Path, work: Path, workers: int | None = None) -> dict:
                              "anchors": len(np.unique(c["anchor"]))}
     (work / "hubs.json").write_text(json.dumps(res, indent=1, default=str))
     return res
+
+
+def _variant_config(name: str, kind: str, pool, workers: int | None):
+    """A retrieval configuration (``kind``, :data:`simdex.bench.runs.CONFIGS`) with variant
+    ``name``'s Stage II settings, its Stage I list no longer than the pool."""
+    from simdex.bench.runs import RetrievalConfig, mine_config
+
+    m = mine_config(kind, RetrievalConfig(workers=workers or 1))
+    return replace(m, recall=replace(m.recall, recall_k=min(m.recall.recall_k, pool.n_samples)),
+                   **dict(VARIANTS)[name])
+
+
+def _vslug(name: str) -> str:
+    return "_".join(w for w in name.replace("(", "").replace(")", "").split() if w != "+")
+
+
+def quality(work: Path, workers: int | None = None,
+            variants: tuple[str, ...] = QUALITY_VARIANTS) -> dict:
+    """What each variant costs in retrieval quality, in the designs the targets name.
+
+    - Real leave-one-out (:mod:`simdex.bench.real`'s design): every bundled real episode
+      retargeted onto the Shadow hand; for each whose task has another episode, a pool of the
+      others, mined ``recall + rank`` (pose and language); top-1 same-task over the left-out
+      episodes' anchors. Dev = the left-out episodes of even order, test = odd.
+    - Synthetic (``bench retrieval``'s world, smaller): a pool of :data:`SYNTH_PER_SKILL`
+      synthetic episodes per skill and the real ones, :data:`SYNTH_ROBOT_EPISODES` Shadow-hand
+      episodes per target skill; p@1 and p@10, pose only and with language.
+    """
+    from simdex.bench import data as bd
+    from simdex.bench import real
+    from simdex.bench.runs import run_config
+    from simdex.cascade.run import Run
+
+    work.mkdir(parents=True, exist_ok=True)
+    cache = work / "flow_cache"
+    robot, files, ep_path, truth, counts = real.loo_inputs(work / "loo")
+    hits = {v: {"dev": [], "test": []} for v in variants}
+    order = 0
+    for e, rel in enumerate(ep_path):
+        if counts[truth[e]] < 2:
+            continue  # no other episode of this task to find
+        half = "dev" if order % 2 == 0 else "test"
+        order += 1
+        pool = real._loo_pool(work / "loo", files, bd.REAL / rel, workers or 1)
+        task = np.asarray(pool.column("task"))
+        key = f"{Path(rel).parent.name}_{Path(rel).stem}"
+        for v in variants:
+            out = work / "loo" / "runs" / key / _vslug(v)
+            run_config(robot, pool, out, _variant_config(v, "recall + rank", pool, workers),
+                       cache)
+            lists = [x for x in bd.stage_lists(Run.open(out).candidates, "rank") if x[0] == e]
+            hits[v][half] += [float(task[ep[0]] == truth[e]) for _, _, ep, _ in lists
+                              if len(ep)]
+    loo = {v: {"all": float(np.mean(h["dev"] + h["test"])), "dev": float(np.mean(h["dev"])),
+               "test": float(np.mean(h["test"])), "anchors": len(h["dev"]) + len(h["test"])}
+           for v, h in hits.items()}
+    sw = work / "synth"
+    from simdex.pool import Pool
+
+    root = bd.write_human(sw / "human", SYNTH_PER_SKILL, 0, (90, 150), workers or 1,
+                          video=False)  # Stages I + II only: no clip is read
+    pool = Pool.build(root, sw / "pool", workers=workers or 1)
+    srobot = bd.robot_store(sw, "robot", bd.TARGETS, SYNTH_ROBOT_EPISODES, 1, video=False)
+    task, struth = np.asarray(pool.column("task")), bd.robot_truth(srobot)
+    synth = {}
+    for v in variants:
+        synth[v] = {}
+        for kind in ("pose: recall + rank", "recall + rank"):
+            out = sw / "runs" / kind.replace(": ", "-").replace(" + ", "+") / _vslug(v)
+            run_config(srobot, pool, out, _variant_config(v, kind, pool, workers), cache)
+            p = bd.precision_at(bd.stage_lists(Run.open(out).candidates, "rank"), task,
+                                struth, ks=(1, 10))
+            synth[v][kind] = {"p@1": p[1], "p@10": p[10]}
+    res = {"loo": loo, "synth": synth,
+           "synth_pool": {"episodes": pool.n_episodes, "samples": pool.n_samples},
+           "synth_robot": {"episodes": srobot.n_episodes}}
+    (work / "quality.json").write_text(json.dumps(res, indent=1))
+    return res
+
+
+def quality_markdown(q: dict) -> str:
+    """The quality table: leave-one-out top-1 and synthetic p@k per variant, and what each
+    loses against the plain rank sum."""
+    base = q["synth"]["plain rank sum"]
+    rows = []
+    for v, r in q["loo"].items():
+        s = q["synth"][v]
+        row = {"Stage II": v, "real LOO top-1 (dev / test)":
+               f"{r['all']:.3f} ({r['dev']:.3f} / {r['test']:.3f})"}
+        for kind in ("pose: recall + rank", "recall + rank"):
+            d1 = s[kind]["p@1"] - base[kind]["p@1"]
+            d10 = s[kind]["p@10"] - base[kind]["p@10"]
+            row[f"synthetic {kind}: p@1 / p@10"] = (f"{s[kind]['p@1']:.3f} / "
+                                                     f"{s[kind]['p@10']:.3f} ({d1:+.3f} / "
+                                                     f"{d10:+.3f})")
+        rows.append(row)
+    n = next(iter(q["loo"].values()))["anchors"]
+    return ("**Retrieval quality of the variants** (`simdex.bench.mined_hubs.quality`). Real "
+            f"leave-one-out top-1 same-task over {n} anchors of the left-out real episodes "
+            "(`recall + rank`, pose and language; dev = left-out episodes of even order, test "
+            "= odd; target ≥ 0.75). Synthetic p@1 / p@10 on a pool of "
+            f"{q['synth_pool']['episodes']} episodes ({SYNTH_PER_SKILL} synthetic per skill "
+            f"and the real ones) for {q['synth_robot']['episodes']} Shadow-hand episodes, "
+            "against the plain rank sum in brackets (target: within 0.01):\n\n" + table(rows))
 
 
 def _diagnose(c: dict, pool, top: list[int], settle: np.ndarray, start: np.ndarray,
@@ -203,7 +317,8 @@ def hub_markdown(res: dict) -> str:
 def run_cli(args) -> int:
     data, work = Path(args.data), Path(args.work) / "hubs"
     res = hub_study(data, work, args.workers)
-    body = hub_markdown(res)
+    body = hub_markdown(res) + "\n\n" + quality_markdown(quality(work / "quality",
+                                                                 args.workers))
     print(body)
     if not args.no_write:
         print(f"written to {write_section('mined-hubs', body)}")
