@@ -27,3 +27,22 @@ def test_exhaustive_ranking_and_its_motion_recall(real_pool, g1_store):
     eps = real_pool.sample_episode
     assert all(len(set(eps[t])) == 5 for t in tops)  # one sample per source episode
     assert 0 <= found[20] <= found[500] <= found[5000] == 1.0
+
+
+def test_the_pool_build_time_is_one_uninterrupted_builds_and_kept_for_later_runs(tmp_path):
+    import shutil
+
+    from simdex.bench.mine import _stores, pool_build
+    from simdex.outdir import staging_dir
+
+    w = tmp_path / "w"
+    pool, anchors, t1 = _stores(w, 3000, 200, 1)
+    rec = pool_build(w)
+    assert rec["samples"] == pool.n_samples == 3000 and rec["build_s"] == t1 > 0
+    assert not rec["resumed"] and anchors.n_samples > 0
+    assert _stores(w, 3000, 200, 1)[2] == t1  # reused: the build's time, not this call's
+    # a build resumed after a kill (its staging left behind) has no single build's time
+    shutil.rmtree(w / "pool")
+    staging_dir(w / "pool").mkdir()
+    _, _, t3 = _stores(w, 3000, 200, 1)
+    assert pool_build(w) is None and t3 != t1

@@ -2,6 +2,7 @@
 without room stops before any work, and FAISS searches simdex's own lists."""
 
 import filecmp
+import json
 import os
 import signal
 import subprocess
@@ -80,10 +81,24 @@ def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path
     assert resumed["run"]["counts"]["anchors"] > 50 and resumed["wall_s"] > 0
     assert set(resumed["run"]["page_faults"]) >= {"recall", "rank"}
     assert resumed["self"]["minor_faults"] > 0
-    body = full_section(resumed, pool, robot, Namespace(memory_limit=None, stride=1, batch=16),
-                        0.0, 1, 1, 10)
+    from simdex.bench.mine import BUILD_RECORD, PAPER_SAMPLES
+
+    args = Namespace(memory_limit=None, stride=1, batch=16, samples=PAPER_SAMPLES,
+                     work=str(tmp_path))
+    body = full_section(resumed, pool, robot, args, 0.0, 1, 1, 10)
     assert "| stage recall: wall, peak resident set" in body
     assert f"| finished batches found at the start (a resumed run) | {done} |" in body
+    assert "≤ 60 min" in body and "≤ 8 GiB" in body and "≤ 3 h" not in body
+    # all of EgoDex's size: the pool's recorded build counts with the mining, inside 16 GiB
+    big = Namespace(**{**vars(args), "samples": 90_000_000})
+    body = full_section(resumed, pool, robot, big, 600.0, 1, 1, 10)
+    assert "≤ 60 min" not in body and "≤ 16 GiB" in body
+    assert "| ≤ 3 h |" in body and "resumed or reused unrecorded: not measured" in body
+    (tmp_path / BUILD_RECORD).write_text(json.dumps({
+        "samples": 90_000_000, "build_s": 600.0, "complete": True, "resumed": False,
+        "workers": 2, "date": "x"}))
+    body = full_section(resumed, pool, robot, big, 600.0, 1, 1, 10)
+    assert f"| {(600 + resumed['wall_s']) / 3600:.2f} h | ≤ 3 h | resumed |" in body
 
     # Stage II's pool pages unmapped after every batch: the same bytes again
     assert pages.release(pool) >= pool.action.nbytes

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from simdex.bench import table, write_section
+from simdex.io import atomic_write_json, read_json
 
 READING = (
     "Reading. Stage I holds three pose indexes (`simdex.cascade.recall`): the bimanual samples "
@@ -74,9 +75,13 @@ READING = (
     "cascade with IVF Stage I against the same cascade with exact Stage I.")
 
 
+PAPER_SAMPLES = 32_034_551
+"""The paper's pool; a pool of another size (all of EgoDex's, ~90M) has its own targets."""
+
+
 def register(sub) -> None:
     p = sub.add_parser("mine", help="Stage I + II at scale; recall and exhaustive agreement")
-    p.add_argument("--samples", type=int, default=32_034_551, help="pool samples")
+    p.add_argument("--samples", type=int, default=PAPER_SAMPLES, help="pool samples")
     p.add_argument("--anchor-frames", type=int, default=1_350_000,
                    help="frames of the anchor store (anchors = frames / stride)")
     p.add_argument("--stride", type=int, default=1, help="anchor stride in robot frames")
@@ -119,6 +124,9 @@ def register(sub) -> None:
                    help="mine every moving sample of the anchor store (--anchor-frames, "
                         "--stride) in a fresh process, inside --memory-limit if given; "
                         "resumable; no projection (simdex.bench.mine_full)")
+    p.add_argument("--build-only", action="store_true",
+                   help="only build (or resume) the pool and anchor store, recording the "
+                        "pool's build time for a later --full run's section")
     p.add_argument("--release-pages", action="store_true",
                    help="with --full: unmap Stage II's pool pages after every batch "
                         "(simdex.cascade.pages), in a run directory and section of its own")
@@ -127,13 +135,53 @@ def register(sub) -> None:
     p.set_defaults(func=_run)
 
 
+BUILD_RECORD = "pool_build.json"
+"""Beside the pool in the work directory (not in it: a store's bytes are its data's only)."""
+
+
+def pool_build(work: Path) -> dict | None:
+    """The record of the call that built ``work/pool`` from nothing in one go (its time, rate,
+    workers, date), or None: never recorded, or the build was resumed after a kill (its time
+    is then not one build's)."""
+    f = Path(work) / BUILD_RECORD
+    if not f.exists():
+        return None
+    rec = read_json(f)
+    return rec if rec.get("complete") and not rec.get("resumed") else None
+
+
 def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
+    """The synthetic pool and anchor store, built or resumed or reused; ``build_s`` is the
+    pool's build time when one uninterrupted call built it (this one or an earlier one,
+    :func:`pool_build`), else this call's time (0 when reused)."""
+    import datetime
+
+    from simdex.outdir import staging_dir
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
 
+    out = work / "pool"
+
+    def stamp() -> int | None:  # the manifest is written last, when a build ends
+        m = out / "manifest.json"
+        return m.stat().st_mtime_ns if m.exists() else None
+
+    before = stamp()
+    fresh = before is None and not staging_dir(out).exists()
+    rec_file = work / BUILD_RECORD
     t = time.perf_counter()
-    pool = synth_pool(work / "pool", samples, SynthConfig(seed=0), workers=workers)
+    pool = synth_pool(out, samples, SynthConfig(seed=0), workers=workers)
     build_s = time.perf_counter() - t
+    if stamp() != before or not rec_file.exists():  # built now, or never recorded
+        work.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(rec_file, {
+            "samples": pool.n_samples, "build_s": build_s, "complete": True,
+            "resumed": not fresh, "workers": workers or os.cpu_count(),
+            "load_avg": os.getloadavg()[0],
+            "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")})
+    rec = pool_build(work)
+    if rec is not None and rec["samples"] == pool.n_samples:
+        build_s = float(rec["build_s"])
     anchors = synth_pool(work / "anchors", max(anchor_frames - 30, 1), SynthConfig(seed=1),
                          workers=workers)
     return pool, Store.open(anchors.path), build_s
@@ -415,7 +463,6 @@ def limited_run(gib: float, robot, pool, out: Path, cfg, ix_dir: Path,
     import sys
 
     from simdex.bench.memlimit import MemoryLimit
-    from simdex.io import read_json
 
     job = {"robot": str(robot.path), "pool": str(pool.path), "out": str(out),
            "index_dir": str(ix_dir), "stride": cfg.anchor_stride, "batch": cfg.batch,
@@ -457,6 +504,17 @@ def _run(args) -> int:
         return run_full(args)
     work = Path(args.work)
     pool, robot, build_s = _stores(work, args.samples, args.anchor_frames, args.workers)
+    if args.build_only:  # the stores for a later --full (a 90M pool takes over an hour)
+        from simdex.bench.mine_full import _tree_bytes
+
+        rec = pool_build(work)
+        print(f"{pool.path}: {pool.n_samples:,} samples, "
+              f"{_tree_bytes(Path(pool.path)) / max(1, pool.n_samples):.1f} B per sample; "
+              + (f"built in {rec['build_s']:,.0f} s ({pool.n_samples / rec['build_s']:,.0f} "
+                 f"samples/s, {rec['workers']} workers, {rec['date']})" if rec else
+                 f"this call {build_s:,.0f} s (resumed or reused: no build rate)")
+              + f"; anchors {robot.path}: {robot.n_samples:,} samples")
+        return 0
     rcfg = RecallConfig(recall_k=args.recall_k, nprobe=args.nprobe)
     if args.peers:
         from simdex.bench.mine_peers import run_peers

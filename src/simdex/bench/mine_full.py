@@ -218,7 +218,7 @@ def full_quality(job: FullJob, n_recall: int = 200, n_overlap: int = 50) -> dict
 def run_full(args) -> int:
     """``simdex bench mine --full``: check room, build (or reuse) the stores, mine, report."""
     from simdex.bench import write_section
-    from simdex.bench.mine import _stores
+    from simdex.bench.mine import PAPER_SAMPLES, _stores
     from simdex.cascade.mine import MineConfig
 
     work = Path(args.work)
@@ -242,7 +242,7 @@ def run_full(args) -> int:
                         _tree_bytes(Path(job.out)))
     print(body)
     if not args.no_write:  # a pool of another size keeps its own section
-        name = ("mine-full" if args.samples == 32_034_551 else
+        name = ("mine-full" if args.samples == PAPER_SAMPLES else
                 f"mine-full-{args.samples / 1e6:g}m") + ("-released" if released else "")
         print(f"written to {write_section(name, body)}")
     return 0
@@ -252,8 +252,10 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
                  run_bytes: int) -> str:
     """The ``mine-full`` section from the child's measures ``u`` (:func:`run_full_job`)."""
     from simdex.bench import table
+    from simdex.bench.mine import PAPER_SAMPLES, pool_build
 
     g = 2**30
+    paper = args.samples == PAPER_SAMPLES
     run = u["run"]
     st, peaks, faults = run["time_s"], run["peak_rss_bytes"], run.get("page_faults", {})
     n = run["counts"]["anchors"]
@@ -265,7 +267,8 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
                     f"{args.stride})", "value": f"{pool.n_samples:,} samples / {n:,} anchors "
                                                 f"of {robot.n_samples:,}", "target": "",
          "met": ""},
-        {"measure": "synthetic pool build (this call; 0 when reused): time, rate, store "
+        {"measure": "synthetic pool build (the uninterrupted call that built it, "
+                    "`pool_build.json`; else this call's, 0 when reused): time, rate, store "
                     "bytes per sample",
          "value": f"{build_s:,.0f} s"
                   + (f", {pool.n_samples / build_s:,.0f} samples/s" if build_s >= 1 else "")
@@ -275,15 +278,27 @@ def full_section(u: dict, pool, robot, args, build_s: float, need_disk: int, nee
          "value": f"{u['batches_before']:,}", "target": "", "met": ""},
         {"measure": "wall time of the mining process (fresh process, Stage I + II, index "
                     "build or load included; not projected)",
-         "value": f"{u['wall_s'] / 60:,.1f} min", "target": "≤ 60 min",
-         "met": "yes" if u["wall_s"] <= 3600 and not u["batches_before"] else
-                "no" if u["wall_s"] > 3600 else "resumed"},
+         "value": f"{u['wall_s'] / 60:,.1f} min", "target": "≤ 60 min" if paper else "",
+         "met": "" if not paper else "yes" if u["wall_s"] <= 3600 and not u["batches_before"]
+                else "no" if u["wall_s"] > 3600 else "resumed"},
+    ]
+    if not paper:  # all of EgoDex's size: the pool's build counts, and 16 GiB (issue 44)
+        built = pool_build(Path(args.work))
+        total = build_s + u["wall_s"]
+        rows.append({"measure": "pool built, indexed and mined: the pool's build (one "
+                                "uninterrupted call) + the mining process",
+                     "value": f"{total / 3600:.2f} h" if built else
+                              "the pool's build was resumed or reused unrecorded: not measured",
+                     "target": "≤ 3 h",
+                     "met": "" if not built else "yes" if total <= 3 * 3600 and not
+                            u["batches_before"] else "no" if total > 3 * 3600 else "resumed"})
+    cap = 8 if paper else 16
+    rows.append(
         {"measure": ("peak memory: the cgroup's (anonymous and page cache), OOM kills"
                      if limited else "peak memory: the largest resident set (no cgroup)"),
          "value": f"{peak / g:.2f} GiB" + (f", {u['oom_kills']} OOM kills" if limited else ""),
-         "target": "≤ 8 GiB", "met": "yes" if peak <= 8 * g and not u.get("oom_kills")
-                                      else "no"},
-    ]
+         "target": f"≤ {cap} GiB", "met": "yes" if peak <= cap * g and not u.get("oom_kills")
+                                           else "no"})
     for stage in ("index", "workers", "hub", "recall", "rank"):
         if stage not in st:
             continue
