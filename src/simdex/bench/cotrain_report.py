@@ -248,6 +248,17 @@ def reading(res: dict, a: dict) -> list[str]:
         out.append(f"- Mining efficiency (S_mined − 1)/(S_ideal − 1) = {eff:.2f} "
                    f"[{sm['eff_lo']:.2f}, {sm['eff_hi']:.2f}] ({ok}); random's "
                    f"{reff:.2f} [{sr['eff_lo']:.2f}, {sr['eff_hi']:.2f}].")
+    elif not np.isfinite(si["S"]):
+        # S_ideal is beyond the top scale, so it is at least top / at: efficiency is at most
+        top = max(cfg["scales"]) / cfg["sweep_at"]
+        bound = (sm["S"] - 1.0) / (top - 1.0) if np.isfinite(sm["S"]) else float("nan")
+        met = "not met" if bound < 0.7 else "not shown"
+        out.append(f"- Mining efficiency (S_mined − 1)/(S_ideal − 1) is at most {bound:.2f} "
+                   f"(target ≥ 0.7: {met}): the ideal arm's saving lies beyond the top scale "
+                   f"(robot only does not reach + ideal's error by {max(cfg['scales']):g}×), "
+                   f"so S_ideal ≥ {top:g}× and the ratio of the point estimates has only "
+                   f"this bound; random's {(sr['S'] - 1.0) / (top - 1.0):.2f} on the same "
+                   "bound.")
     else:
         out.append("- Mining efficiency is undefined: the ideal arm saves nothing measurable "
                    f"(S_ideal = {_x(si['S'])}).")
@@ -255,7 +266,10 @@ def reading(res: dict, a: dict) -> list[str]:
         out.append(f"  The ratio is ill-conditioned here: S_ideal's interval reaches "
                    f"{_x(si['lo'])}, so its denominator S_ideal − 1 can be 0 or negative; read "
                    "the savings themselves, not their ratio.")
-    if np.isfinite(eff) and eff < 0.7:
+    top = max(cfg["scales"]) / cfg["sweep_at"]
+    low = (eff < 0.7 if np.isfinite(eff) else
+           not np.isfinite(si["S"]) and np.isfinite(sm["S"]) and (sm["S"] - 1) / (top - 1) < 0.7)
+    if low:
         q = a["mining"][str(cfg["sweep_at"])]
         out.append(f"  Measured reason: at {cfg['sweep_at']:g}× mined precision is "
                    f"{q['precision']:.2f} (the ideal stream's 1.00; random's relevant share "
