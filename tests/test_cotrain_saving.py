@@ -266,6 +266,12 @@ def test_final_phase_reuses_the_models_and_scores_the_final_store(tiny):
     assert any("lies below 1: + mined does worse" in x for x in reading(res, a))
     a["savings"]["+ mined"].update(S=1.2, lo=1.1, hi=1.4)
     assert any("excludes 1: + mined saves" in x for x in reading(res, a))
+    # an ideal saving beyond the top scale (1x / 0.5x = 2x here) bounds the efficiency
+    a["savings"]["+ ideal"].update(S=float("inf"), lo=1.5, hi=float("inf"))
+    for arm in ("+ mined", "+ random"):  # as cd.savings leaves them: no finite ratio
+        a["savings"][arm]["efficiency"] = float("nan")
+    line = next(x for x in reading(res, a) if x.startswith("- Mining efficiency"))
+    assert "is at most 0.20 (target ≥ 0.7: not met)" in line and "S_ideal ≥ 2×" in line
     assert f"{(dev['total_s'] + res['total_s']) / 60:.1f} min." in markdown(res, figures=False)
     timed = res | {"profile": "default"}
     assert "not measured by this run" in _time_target(timed)  # the dev phase was resumed
