@@ -325,7 +325,10 @@ def _times(res: dict) -> str:
     dev = _dev_phase(res)
     if dev is None:
         return f"Times: {_phase_times(res, len(res['cells']))}."
-    return (f"Times: the dev phase (the world, every model, the dev scores): "
+    what = ("the world, every model, the dev scores" if dev["trained"] == dev["cells"] else
+            f"the dev scores; {dev['cells'] - dev['trained']} of its {dev['cells']} models "
+            "trained by an earlier invocation")
+    return (f"Times: the dev phase ({what}): "
             f"{_phase_times(dev, dev['cells'])}. This final phase (the same models scored on "
             f"the final store): {_phase_times(res, len(res['cells']))}. Together "
             f"{(dev['total_s'] + res['total_s']) / 60:.1f} min.")
