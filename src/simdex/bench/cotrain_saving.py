@@ -13,7 +13,9 @@ and is scored with :func:`simdex.bench.cotrain_metric.score`.
 Two test stores: *dev* (every choice) and *final*, built and scored only in the ``final``
 phase (:func:`simdex.bench.cotrain_design.open_test_store`); a ``dev`` phase run never opens
 it and never writes the benchmarks document. The settings are frozen into ``results.json``
-with the RQ2 contrast they declare.
+with the RQ2 contrast they declare. Each store holds 16 episodes per skill; a score keeps its
+test episodes' error sums, so the intervals resample the test episodes as well as the draws
+(:func:`episode_reps`), and a new ``final_round`` draws a new final store once one has been read.
 
 The section is rendered by :mod:`simdex.bench.cotrain_report`. Units: a cell writes
 ``cells/<name>-<key>.json`` when it is done, keyed by everything its result depends on, so a
