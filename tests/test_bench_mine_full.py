@@ -95,7 +95,7 @@ def test_a_killed_full_run_resumes_and_ends_with_the_same_bytes(stores, tmp_path
     assert "≤ 60 min" not in body and "≤ 16 GiB" in body
     assert "| ≤ 3 h |" in body and "resumed or reused unrecorded: not measured" in body
     (tmp_path / BUILD_RECORD).write_text(json.dumps({
-        "samples": 90_000_000, "build_s": 600.0, "complete": True, "resumed": False,
+        "samples": 90_000_000, "build_s": 600.0, "resumed": False,
         "workers": 2, "date": "x"}))
     body = full_section(resumed, pool, robot, big, 600.0, 1, 1, 10)
     assert f"| {(600 + resumed['wall_s']) / 3600:.2f} h | ≤ 3 h | resumed |" in body

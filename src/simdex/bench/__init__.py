@@ -50,6 +50,12 @@ def machine() -> str:
     return f"{cpu}, {cores} cores{mem}, Python {platform.python_version()}, {platform.system()}"
 
 
+def utc_stamp(when: float | None = None) -> str:
+    """``YYYY-MM-DD HH:MM UTC`` of POSIX time ``when`` (default now): the documents' dates."""
+    return (_dt.datetime.fromtimestamp(when, _dt.UTC) if when is not None
+            else _dt.datetime.now(_dt.UTC)).strftime("%Y-%m-%d %H:%M UTC")
+
+
 def write_section(name: str, body: str, command: str | None = None,
                   doc: Path | None = None, when: float | None = None) -> Path:
     """Replace the section ``name`` of the benchmarks document with ``body`` (markdown),
@@ -58,8 +64,7 @@ def write_section(name: str, body: str, command: str | None = None,
 
     doc = Path(doc or DOC)
     command = command or "simdex " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-    stamp = (_dt.datetime.fromtimestamp(when, _dt.UTC) if when is not None
-             else _dt.datetime.now(_dt.UTC)).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = utc_stamp(when)
     block = (f"<!-- bench:{name} -->\n{body.strip()}\n\n"
              f"*Command:* `{command}`  \n*Machine:* {machine()}  \n*Date:* {stamp}\n"
              f"<!-- /bench:{name} -->")

@@ -62,11 +62,12 @@ def write_human(root: Path, per_skill: int, seed: int, frames: tuple[int, int],
 
 
 def human_pool(work: Path, per_skill: int, seed: int, frames: tuple[int, int],
-               workers: int = 2, real: bool = True) -> Store:
-    """The retrieval pool: synthetic (with video) plus the bundled real episodes."""
+               workers: int = 2, real: bool = True, video: bool = True) -> Store:
+    """The retrieval pool: synthetic (with video, unless ``video`` is False: Stages I and II
+    read no clip) plus the bundled real episodes."""
     from simdex.pool import Pool
 
-    root = write_human(work / "human", per_skill, seed, frames, workers, real)
+    root = write_human(work / "human", per_skill, seed, frames, workers, real, video)
     return Pool.build(root, work / "pool", workers=workers)
 
 

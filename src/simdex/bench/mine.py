@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simdex.bench import table, write_section
+from simdex.bench import table, utc_stamp, write_section
 from simdex.io import atomic_write_json, read_json
 
 READING = (
@@ -147,15 +147,13 @@ def pool_build(work: Path) -> dict | None:
     if not f.exists():
         return None
     rec = read_json(f)
-    return rec if rec.get("complete") and not rec.get("resumed") else None
+    return None if rec.get("resumed", True) else rec
 
 
 def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
     """The synthetic pool and anchor store, built or resumed or reused; ``build_s`` is the
     pool's build time when one uninterrupted call built it (this one or an earlier one,
     :func:`pool_build`), else this call's time (0 when reused)."""
-    import datetime
-
     from simdex.outdir import staging_dir
     from simdex.store import Store
     from simdex.synth import SynthConfig, synth_pool
@@ -175,10 +173,9 @@ def _stores(work: Path, samples: int, anchor_frames: int, workers: int | None):
     if stamp() != before or not rec_file.exists():  # built now, or never recorded
         work.mkdir(parents=True, exist_ok=True)
         atomic_write_json(rec_file, {
-            "samples": pool.n_samples, "build_s": build_s, "complete": True,
-            "resumed": not fresh, "workers": workers or os.cpu_count(),
-            "load_avg": os.getloadavg()[0],
-            "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")})
+            "samples": pool.n_samples, "build_s": build_s, "resumed": not fresh,
+            "workers": workers or os.cpu_count(), "load_avg": os.getloadavg()[0],
+            "date": utc_stamp()})
     rec = pool_build(work)
     if rec is not None and rec["samples"] == pool.n_samples:
         build_s = float(rec["build_s"])

@@ -175,7 +175,7 @@ def quality(work: Path, workers: int | None = None,
     """
     from simdex.bench import data as bd
     from simdex.bench import real
-    from simdex.bench.runs import run_config
+    from simdex.bench.runs import run_config, slug
     from simdex.cascade.run import Run
 
     work.mkdir(parents=True, exist_ok=True)
@@ -202,18 +202,14 @@ def quality(work: Path, workers: int | None = None,
                "test": float(np.mean(h["test"])), "anchors": len(h["dev"]) + len(h["test"])}
            for v, h in hits.items()}
     sw = work / "synth"
-    from simdex.pool import Pool
-
-    root = bd.write_human(sw / "human", SYNTH_PER_SKILL, 0, (90, 150), workers or 1,
-                          video=False)  # Stages I + II only: no clip is read
-    pool = Pool.build(root, sw / "pool", workers=workers or 1)
+    pool = bd.human_pool(sw, SYNTH_PER_SKILL, 0, (90, 150), workers or 1, video=False)
     srobot = bd.robot_store(sw, "robot", bd.TARGETS, SYNTH_ROBOT_EPISODES, 1, video=False)
     task, struth = np.asarray(pool.column("task")), bd.robot_truth(srobot)
     synth = {}
     for v in variants:
         synth[v] = {}
         for kind in ("pose: recall + rank", "recall + rank"):
-            out = sw / "runs" / kind.replace(": ", "-").replace(" + ", "+") / _vslug(v)
+            out = sw / "runs" / slug(kind) / _vslug(v)
             run_config(srobot, pool, out, _variant_config(v, kind, pool, workers), cache)
             p = bd.precision_at(bd.stage_lists(Run.open(out).candidates, "rank"), task,
                                 struth, ks=(1, 10))
