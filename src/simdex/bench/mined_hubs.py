@@ -182,22 +182,14 @@ def quality(work: Path, workers: int | None = None,
     cache = work / "flow_cache"
     robot, files, ep_path, truth, counts = real.loo_inputs(work / "loo")
     hits = {v: {"dev": [], "test": []} for v in variants}
-    order = 0
-    for e, rel in enumerate(ep_path):
-        if counts[truth[e]] < 2:
-            continue  # no other episode of this task to find
+    left = real.loo_pools(work / "loo", files, ep_path, truth, counts, workers or 1)
+    for order, (e, _, pool, task, key) in enumerate(left):
         half = "dev" if order % 2 == 0 else "test"
-        order += 1
-        pool = real._loo_pool(work / "loo", files, bd.REAL / rel, workers or 1)
-        task = np.asarray(pool.column("task"))
-        key = f"{Path(rel).parent.name}_{Path(rel).stem}"
         for v in variants:
             out = work / "loo" / "runs" / key / _vslug(v)
             run_config(robot, pool, out, _variant_config(v, "recall + rank", pool, workers),
                        cache)
-            lists = [x for x in bd.stage_lists(Run.open(out).candidates, "rank") if x[0] == e]
-            hits[v][half] += [float(task[ep[0]] == truth[e]) for _, _, ep, _ in lists
-                              if len(ep)]
+            hits[v][half] += real.top1_hits(out, "rank", e, task, truth)
     loo = {v: {"all": float(np.mean(h["dev"] + h["test"])), "dev": float(np.mean(h["dev"])),
                "test": float(np.mean(h["test"])), "anchors": len(h["dev"]) + len(h["test"])}
            for v, h in hits.items()}

@@ -72,23 +72,40 @@ def loo_inputs(work: Path):
     return robot, files, ep_path, truth, Counter(truth.tolist())
 
 
+def loo_pools(work: Path, files: list[Path], ep_path: list[str], truth: np.ndarray,
+              counts: Counter, workers: int):
+    """Each left-out episode whose task has another episode to find, with the pool of the
+    others: yields ``(episode, its path, pool, the pool's task per episode, run key)``."""
+    for e, rel in enumerate(ep_path):
+        if counts[truth[e]] < 2:
+            continue  # no other episode of this task to find
+        pool = _loo_pool(work, files, bd.REAL / rel, workers)
+        yield e, rel, pool, np.asarray(pool.column("task")), \
+            f"{Path(rel).parent.name}_{Path(rel).stem}"
+
+
+def top1_hits(run_dir: Path, stage: str, e: int, pool_task: np.ndarray,
+              truth: np.ndarray) -> list[float]:
+    """Per anchor of robot episode ``e``: 1.0 where the first candidate of ``stage`` is from a
+    pool episode of its true task, else 0.0 (anchors with an empty list left out)."""
+    from simdex.cascade.run import Run
+
+    lists = [x for x in bd.stage_lists(Run.open(run_dir).candidates, stage) if x[0] == e]
+    return [float(pool_task[ep[0]] == truth[e]) for _, _, ep, _ in lists if len(ep)]
+
+
 def real_table(work: Path, cfg) -> dict:
     """Top-1 same-task rate per configuration over the left-out episodes' anchors."""
     from simdex.bench.runs import mine_config, run_config, slug
-    from simdex.cascade.run import Run
 
     robot, files, ep_path, truth, counts = loo_inputs(work)
     names = NAMES + tuple(f"{n}, aligned" for n in ALIGNED)
     hits = {n: [] for n in names}
     chance, rows = [], []
-    for e, rel in enumerate(ep_path):
-        if counts[truth[e]] < 2:
-            continue  # no other episode of this task to find
-        pool = _loo_pool(work, files, bd.REAL / rel, cfg.workers)
-        pool_task = np.asarray(pool.column("task"))
+    for e, rel, pool, pool_task, key in loo_pools(work, files, ep_path, truth, counts,
+                                                  cfg.workers):
         chance.append(float(np.mean(pool_task[pool.column("n_samples") > 0] == truth[e])))
         row = {"episode": rel, "task": truth[e]}
-        key = f"{Path(rel).parent.name}_{Path(rel).stem}"
         aligned = _aligned_copy(robot, pool, work / "robot_aligned" / key)
         for name in names:
             base = name.removesuffix(", aligned")
@@ -97,9 +114,7 @@ def real_table(work: Path, cfg) -> dict:
                                                                           pool.n_samples)))
             out = work / "runs" / key / slug(name)
             run_config(aligned if name != base else robot, pool, out, mcfg, work / "flow_cache")
-            stage = mcfg.stages[-1]
-            lists = [x for x in bd.stage_lists(Run.open(out).candidates, stage) if x[0] == e]
-            h = [float(pool_task[ep[0]] == truth[e]) for _, _, ep, _ in lists if len(ep)]
+            h = top1_hits(out, mcfg.stages[-1], e, pool_task, truth)
             hits[name] += h
             row[name] = float(np.mean(h)) if h else float("nan")
         rows.append(row)
